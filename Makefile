@@ -1,0 +1,44 @@
+# spatial-graft: every target works on a fresh machine with only Python >= 3.11 and make.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+export PYTHONPATH := $(CURDIR)
+# Fewer threads fight over 2 CI cores; XLA's CPU client is used everywhere here.
+export JAX_PLATFORMS ?= cpu
+
+.PHONY: setup demo test test-slow bench notebooks lint invariant cost
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	touch $@
+
+setup: $(VENV)/.installed
+
+# The main job on the embedded default suite (CPU is enough); see README.
+demo: setup
+	$(PY) -m benchmarks.demo
+
+test: setup
+	$(PY) -m pytest -q
+
+test-slow: setup
+	$(PY) -m pytest -q -m slow
+
+bench: setup
+	$(PY) -m benchmarks.perf.graft_bench --quick
+	$(PY) -m benchmarks.perf.host_latency --quick
+	$(PY) -m benchmarks.perf.sim_bench --quick
+
+notebooks: setup
+	$(PY) -m benchmarks.run_notebooks
+
+lint: setup
+	$(PY) -m ruff check .
+
+invariant: setup
+	$(PY) -m graft_jax.invariant
+
+cost: setup
+	$(PY) -m graft_jax.cost

@@ -1,0 +1,303 @@
+"""Evaluate a trained checkpoint in batched MJX rollouts on the committed seeds.
+
+    python -m benchmarks.evaluate --checkpoint runs/demo_graft --mode graft [--tasks touch_top]
+        [--config clean|randomized|both] [--num-steps 10] [--n-exec 8] [--out results.json]
+
+Per task and config, all seeds of benchmarks/tasks/seeds.json (20 per task per config) run as one
+vmapped batch: observe (render RGB-D + calibration) -> frozen backbone taps -> the host's own
+flow-matching sampler (prefix and bank K/V once per chunk) -> unnormalise -> execute a prefix of the
+chunk. Modes: graft | bank_off (zero banks) | bank_shuffle (another episode's banks) on a grafted
+checkpoint, base on an ungrafted one. A preflight contract check (view order, RGB/depth
+preprocessing, calibration, chunk sizes, a live bank is nonzero) runs first and fails loudly.
+Output: per-task successes, rates, averages, binomial SEs (benchmarks.report), JSON.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import os
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import policy, report
+from graft_jax.train import CheckpointManager
+from graft_jax.train.normalize import NormStats
+
+SEEDS_PATH = os.path.join(os.path.dirname(__file__), "tasks", "seeds.json")
+
+
+@dataclasses.dataclass
+class LoadedPolicy:
+    """A checkpoint ready to act: model graph + params, host config, norm stats, optional backbone."""
+
+    graphdef: Any
+    params: dict[str, Any]
+    host_cfg: Any
+    norm: NormStats
+    meta: dict[str, Any]
+    backbone: Any = None
+
+    _cache: dict = dataclasses.field(default_factory=dict, repr=False)
+
+    @property
+    def grafted(self) -> bool:
+        return self.host_cfg.graft is not None
+
+    def taps(self, rgb: np.ndarray):
+        """Frozen backbone taps of uint8 views [b v h w 3] (one jitted function per policy)."""
+        if "taps" not in self._cache:
+            self._cache["taps"] = policy.make_tap_fn(self.backbone)
+        return self._cache["taps"](rgb)
+
+    def banks(self, obs, mode: str) -> np.ndarray:
+        """The banks the host builds for obs in mode (jitted once per mode)."""
+        from hosts.pi05.flow import make_banks
+
+        key = ("banks", mode)
+        if key not in self._cache:
+            self._cache[key] = jax.jit(lambda p, o: make_banks(policy.merge(self.graphdef, p), o, mode))
+        return np.asarray(self._cache[key](self.params, obs))
+
+
+def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedPolicy:
+    """Strictly restore a benchmarks.train run (every group of the host it was trained as)."""
+    from graft_jax.train.checkpoint import config_from_dict
+    from hosts.pi05.config import HostConfig
+
+    ckpt = CheckpointManager(os.path.join(run_dir, "checkpoints"))
+    meta = ckpt.read_meta(step)
+    host_cfg = config_from_dict(HostConfig, meta["host_config"])
+    dtype = jnp.bfloat16 if meta["config"].get("dtype") == "bfloat16" else jnp.float32
+    graphdef, abstract = policy.abstract_params(host_cfg, dtype)
+    params, _ = ckpt.restore_groups(list(policy.GROUPS), abstract, step)
+    params = jax.tree.map(jnp.asarray, params)
+    norm = NormStats.from_json(meta["norm_stats"])
+    if host_cfg.graft is not None and backbone is None:
+        from graft_jax.backbone import load_backbone
+
+        if not meta.get("backbone"):
+            raise ValueError(f"checkpoint {run_dir}: grafted, but no backbone path in its metadata")
+        backbone = load_backbone(meta["backbone"])
+    return LoadedPolicy(graphdef, params, host_cfg, norm, meta, backbone)
+
+
+def load_seeds(task: str, config: str, path: str = SEEDS_PATH) -> list[int]:
+    with open(path) as f:
+        seeds = json.load(f)["seeds"]
+    if task not in seeds or config not in seeds[task]:
+        raise ValueError(f"seeds: no committed seeds for task {task!r} config {config!r} in {path}")
+    return list(seeds[task][config])
+
+
+def evaluate(pol: LoadedPolicy, mode: str, tasks: Sequence[str], configs: Sequence[str], *,
+             num_seeds: int | None = None, num_steps: int | None = None, n_exec: int | None = None,
+             seed: int = 0, record_to: str | None = None) -> dict[str, Any]:
+    """raw[config]["per_task"][task] = {"successes", "n", "seeds", "success"} for one mode."""
+    _check_mode(pol, mode)
+    n_exec = n_exec or max(pol.host_cfg.horizon // 2, 1)
+    out: dict[str, Any] = {}
+    for config in configs:
+        per_task = {}
+        for task in tasks:
+            seeds = load_seeds(task, config)[: num_seeds or None]
+            rec = record_to if (record_to and config == configs[0] and task == tasks[0]) else None
+            success = rollout(pol, mode, task, config, seeds, num_steps=num_steps, n_exec=n_exec, seed=seed,
+                              record_to=rec)
+            per_task[task] = {"successes": int(success.sum()), "n": len(seeds), "seeds": seeds,
+                              "success": success.astype(int).tolist()}
+        out[config] = {"per_task": per_task}
+    return out
+
+
+def rollout(pol: LoadedPolicy, mode: str, task: str, config: str, seeds: Sequence[int], *,
+            num_steps: int | None = None, n_exec: int = 8, seed: int = 0, record_to: str | None = None) -> np.ndarray:
+    """Success [n_seeds] bool of one batched rollout (every seed its own world, one vmap)."""
+    env, reset, observe, execute = env_fns(task, config, tuple(pol.host_cfg.image_hw), n_exec)
+    act = make_actor(pol, mode, num_steps)
+    state = reset(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
+    instruction = [env.instruction] * len(seeds)
+    key = jax.random.PRNGKey(seed)
+    frames = []
+    n_chunks = -(-env.episode_steps // n_exec)
+    for c in range(n_chunks):
+        raw = {k: np.asarray(v) for k, v in observe(state).items()}
+        raw["depth_mm"] = raw.pop("depth")
+        raw["instruction"] = instruction
+        if c == 0:
+            preflight(pol, mode, raw, n_exec, table_z=np.asarray(state.info["table_z"]))
+        chunk, banks = act(raw, jax.random.fold_in(key, c), with_banks=bool(record_to))
+        if record_to:
+            frames.append(_frame(pol, raw, chunk, banks))
+        state = execute(state, jnp.asarray(chunk))
+        if bool(np.all(np.asarray(state.done))):
+            break
+    if record_to:
+        from benchmarks.record import record_episode
+
+        record_episode(record_to, frames)
+    return np.asarray(state.success, bool)
+
+
+@functools.lru_cache(maxsize=16)
+def env_fns(task: str, config: str, image_hw: tuple[int, int], n_exec: int):
+    """(env, reset, observe, execute) jitted over a batch of worlds; cached so every mode reuses them."""
+    from benchmarks.sim.env import execute_chunk, make_env
+    from benchmarks.sim.gym_env import make_observe
+
+    env = make_env(task, config)
+    observe = jax.jit(jax.vmap(make_observe(env, images=True, height=image_hw[0], width=image_hw[1])))
+    reset = jax.jit(jax.vmap(env.reset))
+    execute = jax.jit(jax.vmap(lambda s, c: execute_chunk(env, s, c, n_exec)[0]))
+    return env, reset, observe, execute
+
+
+def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
+    """raw observation batch -> (action chunk [b h 8] in world units, banks or None); one jit per mode."""
+    from hosts.pi05.flow import sample_actions
+
+    steps = num_steps or pol.host_cfg.num_steps
+    host_mode = "base" if not pol.grafted else mode
+
+    @jax.jit
+    def run(params, obs, key):
+        return sample_actions(policy.merge(pol.graphdef, params), obs, key, num_steps=steps, mode=host_mode)
+
+    def act(raw, key, with_banks: bool = False):
+        taps = pol.taps(raw["rgb"]) if pol.grafted else None
+        obs, _ = policy.to_batch(raw, pol.host_cfg, pol.norm, taps)
+        a = run(pol.params, obs, key)
+        banks = pol.banks(obs, host_mode) if with_banks and pol.grafted else None
+        return pol.norm.actions.unnormalize(np.asarray(a, np.float32)), banks
+
+    return act
+
+
+def preflight(pol: LoadedPolicy, mode: str, raw: dict[str, Any], n_exec: int, table_z: np.ndarray) -> None:
+    """The evaluation contract, checked on the first observation batch; RuntimeError on any breach."""
+    from benchmarks.sim.render import CAMERA_NAMES
+
+    errs = []
+    cfg = pol.host_cfg
+    if tuple(CAMERA_NAMES) != ("overhead", "left_wrist", "right_wrist"):
+        errs.append(f"view order: renderer cameras {CAMERA_NAMES}, expected overhead, left_wrist, right_wrist")
+    rgb, depth = raw["rgb"], raw["depth_mm"]
+    if rgb.dtype != np.uint8 or rgb.shape[1:] != (cfg.num_views, *cfg.image_hw, 3):
+        errs.append(f"rgb: expected uint8 [b, {cfg.num_views}, {cfg.image_hw}, 3], got {rgb.dtype} {rgb.shape}")
+    obs, _ = policy.to_batch(raw, cfg, pol.norm)
+    if not (obs.images.min() >= -1.0 and obs.images.max() <= 1.0 and obs.images.max() > obs.images.min()):
+        errs.append(f"rgb preprocessing: images must span within [-1, 1], got [{obs.images.min()}, "
+                    f"{obs.images.max()}]")
+    d = obs.depth[:, 0]
+    valid = d > 0
+    med = float(np.median(d[valid])) if valid.any() else 0.0
+    if not 0.2 < med < 3.0 or valid.mean() < 0.5:
+        errs.append(f"depth preprocessing: overhead depth should be metres (median {med:.3f} m, "
+                    f"valid {valid.mean():.2f}); expected 0.2-3 m and >= 50% valid")
+    K, T = obs.K, obs.T_cam_to_world
+    R = T[..., :3, :3]
+    if np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max() > 1e-4 or np.abs(K[..., 2, :] - [0, 0, 1]).max() > 0:
+        errs.append("calibration: T_cam_to_world not rigid or K not a pinhole matrix")
+    # overhead: back-projected pixels at the table must have z = table height (calibration + depth units).
+    pts = _backproject_np(d[:, ::6, ::6], K[:, 0], T[:, 0])
+    z_err = np.abs(np.median(pts[..., 2].reshape(len(d), -1), axis=1) - table_z)
+    if z_err.max() > 0.02:
+        errs.append(f"calibration: overhead back-projection median z differs from the table height by "
+                    f"{z_err.max():.3f} m (> 2 cm)")
+    # wrist views: their optical centres must sit at the matching arm (left view 1, right view 2).
+    tcp = np.stack([raw["state"][:, 0:3], raw["state"][:, 4:7]], 1)  # [b 2 3]
+    cam = T[:, 1:3, :3, 3]
+    same = np.linalg.norm(cam - tcp, axis=-1)
+    swapped = np.linalg.norm(cam - tcp[:, ::-1], axis=-1)
+    if not np.all(same < swapped):
+        errs.append("view order: wrist camera 1 must be the left arm's, 2 the right arm's (anchors swapped)")
+    if not 1 <= n_exec <= cfg.horizon or cfg.action_dim != 8 or len(pol.norm.actions.q01) != 8:
+        errs.append(f"chunk sizes: n_exec {n_exec} must be in [1, horizon {cfg.horizon}], action_dim 8 "
+                    f"(host {cfg.action_dim}, norm {len(pol.norm.actions.q01)})")
+    if pol.grafted:
+        obs_t, _ = policy.to_batch(raw, cfg, pol.norm, pol.taps(raw["rgb"]))
+        live = pol.banks(obs_t, "graft")
+        if not np.all(np.isfinite(live)) or not np.abs(live).max() > 0:
+            errs.append(f"bank: a live bank must be nonzero and finite, got max |bank| = {np.abs(live).max()}")
+        if mode == "bank_off" and np.abs(pol.banks(obs_t, "bank_off")).max() != 0.0:
+            errs.append("bank_off: banks must be exactly zero")
+        if mode == "bank_shuffle" and len(live) > 1 and np.array_equal(pol.banks(obs_t, "bank_shuffle"), live):
+            errs.append("bank_shuffle: banks must come from another episode of the batch")
+    if errs:
+        raise RuntimeError("evaluation preflight failed:\n  " + "\n  ".join(errs))
+
+
+def _backproject_np(depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """float64 back-projection of pixels (every 6th) of depth [b h w]; pixel = 6 * index (centres)."""
+    b, h, w = depth.shape
+    v, u = np.meshgrid(np.arange(h) * 6.0, np.arange(w) * 6.0, indexing="ij")
+    x = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3)
+    rays = np.einsum("bij,pj->bpi", np.linalg.inv(K.astype(np.float64)), x)  # z = 1: depth scales directly
+    cam = rays * depth.reshape(b, -1, 1)
+    pts = np.einsum("bij,bpj->bpi", T[:, :3, :3], cam) + T[:, None, :3, 3]
+    valid = depth.reshape(b, -1) > 0
+    return np.where(valid[..., None], pts, np.nan)
+
+
+def _frame(pol: LoadedPolicy, raw, chunk, banks) -> dict[str, np.ndarray]:
+    """First episode of the batch, for the rerun recording."""
+    from graft_jax import geometry
+
+    fr = {"rgb": raw["rgb"][0], "depth": raw["depth_mm"][0].astype(np.float32) * 1e-3, "K": raw["K"][0],
+          "T_cam_to_world": raw["T_cam_to_world"][0], "chunk": chunk[0],
+          "anchors": raw["T_cam_to_world"][0][1:3, :3, 3]}
+    if banks is not None:
+        grid = pol.host_cfg.graft.bank.grid_hw
+        d = np.asarray(geometry.resample_depth_nearest(jnp.asarray(fr["depth"]), grid)).reshape(3, -1)
+        pix = geometry.grid_pixels(grid, pol.host_cfg.image_hw)
+        pts = [np.asarray(geometry.masked_geometry(jnp.asarray(d[v]), jnp.asarray(fr["K"][v]),
+                                                   jnp.asarray(fr["T_cam_to_world"][v]), pix, 10.0)[0])
+               for v in range(3)]
+        fr.update(bank_points=np.stack(pts), bank_valid=d > 0, bank_tokens=np.asarray(banks[0], np.float32))
+    return fr
+
+
+def _check_mode(pol: LoadedPolicy, mode: str) -> None:
+    if mode not in ("graft", "bank_off", "bank_shuffle", "base"):
+        raise ValueError(f"mode: expected graft, bank_off, bank_shuffle or base, got {mode!r}")
+    if not pol.grafted and mode not in ("graft", "base"):
+        raise ValueError(f"mode {mode!r} needs a grafted checkpoint; this one is an ungrafted base")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalArgs:
+    checkpoint: str  # a benchmarks.train run dir (holds checkpoints/)
+    mode: Literal["graft", "bank_off", "bank_shuffle", "base"] = "graft"
+    tasks: tuple[str, ...] = ("touch_top",)
+    config: Literal["clean", "randomized", "both"] = "both"
+    num_seeds: int | None = None  # None: all committed seeds (20)
+    num_steps: int | None = None  # sampler steps; None: the host's default (paper: 30 for pi0.5)
+    n_exec: int | None = None  # executed prefix of each chunk; None: horizon // 2
+    out: str | None = None  # JSON path; default: <checkpoint>/eval_<mode>.json
+
+
+def main() -> None:
+    import tyro
+
+    args = tyro.cli(EvalArgs)
+    pol = load_policy(args.checkpoint)
+    configs = ("clean", "randomized") if args.config == "both" else (args.config,)
+    raw = evaluate(pol, args.mode, args.tasks, configs, num_seeds=args.num_seeds, num_steps=args.num_steps,
+                   n_exec=args.n_exec)
+    summary = {c: report.summarize(r["per_task"]) for c, r in raw.items()}
+    for c, s in summary.items():
+        rates = ", ".join(f"{t} {r['rate']:.0f}% ± {r['se']:.0f}" for t, r in s["per_task"].items())
+        print(f"{args.mode} {c}: avg {s['avg']:.1f}% ± {s['avg_se']:.1f} ({rates})")
+    path = args.out or os.path.join(args.checkpoint, f"eval_{args.mode}.json")
+    with open(path, "w") as f:
+        json.dump({"mode": args.mode, "raw": raw, "summary": summary}, f, indent=1)
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,182 @@
+"""The pi0.5-like host as a trainable/evaluable policy of the MJX benchmark: build, split, feed, load.
+
+Shared by benchmarks.train and benchmarks.evaluate (one way to do each thing): the host presets
+(hosts.pi05 plus the GPU training size), the nnx split into the trainer's parameter groups
+(graft / lora / host / frozen), raw benchmark frames -> hosts.pi05 Observation/Actions (RGB to
+[-1, 1], depth mm -> m, quantile-normalised state/actions, instruction tokens, precomputed frozen
+taps), fitting the frame on training frames, and loading a checkpoint back into a model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from graft_jax import geometry
+from graft_jax.train.normalize import NormStats
+from hosts.pi05.config import PRESETS as HOST_PRESETS
+from hosts.pi05.config import HostConfig, ImageEncoderConfig, graft_config_for
+from hosts.pi05.encoders import tokenize
+from hosts.pi05.gemma import GemmaConfig
+from hosts.pi05.model import GRAFT, HOST, LORA, Actions, Observation, Pi05
+
+GROUPS = ("graft", "lora", "host", "frozen")  # nnx.split order: first matching filter wins
+
+_GPU_GEMMA = GemmaConfig(width=512, depth=12, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=64)
+_GPU = HostConfig(  # one H100, bf16: ~60M host params; grafted on blocks 8-11 (the last third)
+    trunk=_GPU_GEMMA, expert=_GPU_GEMMA,
+    image=ImageEncoderConfig(patch=6, width=256, depth=4, mlp_dim=1024, num_heads=8), horizon=16,
+)
+_TINY_GEMMA = GemmaConfig(width=32, depth=3, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
+_TINY = HostConfig(  # tests only: compiles in seconds; grafted on its last block
+    trunk=_TINY_GEMMA, expert=_TINY_GEMMA, image=ImageEncoderConfig(patch=12, width=32, depth=1, mlp_dim=64,
+                                                                     num_heads=2), horizon=8,
+)
+HOSTS: dict[str, HostConfig] = {
+    **HOST_PRESETS,
+    "pi05_tiny": _TINY.replace(graft=graft_config_for(_TINY, tap_channels=(16,) * 2, num_heads=2)),
+    "pi05_tiny_base": _TINY,
+    "pi05_gpu": _GPU.replace(graft=graft_config_for(_GPU, tap_channels=(96,) * 4)),
+    "pi05_gpu_base": _GPU,
+}
+
+
+def host_config(name: str, *, p_drop: float | None = None, out_init_std: float | None = None,
+                lora_rank: int = 0, tap_channels: tuple[int, ...] | None = None) -> HostConfig:
+    """A host preset with the run's graft switches (p_drop, output-projection init, LoRA, tap widths)."""
+    if name not in HOSTS:
+        raise ValueError(f"host: unknown preset {name!r}; known: {sorted(HOSTS)}")
+    cfg = HOSTS[name].replace(lora_rank=lora_rank)
+    if cfg.graft is not None:
+        g = cfg.graft
+        if tap_channels is not None and tuple(tap_channels) != tuple(g.bank.tap_channels):
+            g = graft_config_for(cfg, tap_channels=tuple(tap_channels), grid_hw=g.bank.grid_hw,
+                                 num_heads=g.num_heads, p_drop=g.p_drop, out_init_std=g.out_init_std, mode=g.mode)
+        bank = dataclasses.replace(g.bank, out_init_std=out_init_std if out_init_std is not None
+                                   else g.bank.out_init_std)
+        g = dataclasses.replace(g, bank=bank, p_drop=g.p_drop if p_drop is None else p_drop,
+                                out_init_std=g.out_init_std if out_init_std is None else out_init_std)
+        cfg = cfg.replace(graft=g)
+    return cfg
+
+
+def init_params(cfg: HostConfig, frame: geometry.FrameParams | None, seed: int, dtype=jnp.float32):
+    """(graphdef, {group: nnx.State}) of a fresh host, initialised inside jit (one compile, no eager ops)."""
+
+    def make():
+        return Pi05(cfg, rngs=nnx.Rngs(seed), frame=frame, dtype=dtype)
+
+    graphdef = nnx.graphdef(nnx.eval_shape(make))
+    states = jax.jit(lambda: nnx.split(make(), GRAFT, LORA, HOST, ...)[1:])()
+    return graphdef, dict(zip(GROUPS, states, strict=True))
+
+
+def abstract_params(cfg: HostConfig, dtype=jnp.float32):
+    """(graphdef, {group: abstract nnx.State}) without allocating."""
+    m = nnx.eval_shape(lambda: Pi05(cfg, rngs=nnx.Rngs(0), dtype=dtype))
+    graphdef, *states = nnx.split(m, GRAFT, LORA, HOST, ...)
+    return graphdef, dict(zip(GROUPS, states, strict=True))
+
+
+def merge(graphdef, params: Mapping[str, Any]) -> Pi05:
+    return nnx.merge(graphdef, *(params[g] for g in GROUPS))
+
+
+def to_batch(raw: Mapping[str, np.ndarray], cfg: HostConfig, norm: NormStats,
+             taps: tuple[np.ndarray, ...] | None = None) -> tuple[Observation, Actions | None]:
+    """Benchmark frames (NumPy, leading batch axis) -> (Observation, Actions) of the host.
+
+    raw: rgb uint8 [b v h w 3], depth_mm uint16 [b v h w], K [b v 3 3], T_cam_to_world [b v 4 4],
+    state [b 8], tokens/token_mask (or instruction: list[str]), optional actions [b horizon 8].
+    """
+    rgb = np.asarray(raw["rgb"])
+    if rgb.dtype != np.uint8 or rgb.ndim != 5 or rgb.shape[1] != cfg.num_views or rgb.shape[-1] != 3:
+        raise ValueError(f"rgb: expected uint8 [b, {cfg.num_views}, h, w, 3], got {rgb.dtype} {rgb.shape}")
+    if tuple(rgb.shape[2:4]) != tuple(cfg.image_hw):
+        raise ValueError(f"rgb: expected images of {cfg.image_hw} (H, W), got {rgb.shape[2:4]}")
+    depth = np.asarray(raw["depth_mm"])
+    if depth.dtype != np.uint16 or depth.shape != rgb.shape[:4]:
+        raise ValueError(f"depth_mm: expected uint16 {rgb.shape[:4]} (millimetres, 0 = invalid), got "
+                         f"{depth.dtype} {depth.shape}")
+    b = rgb.shape[0]
+    if "tokens" in raw:
+        tokens, tmask = np.asarray(raw["tokens"]), np.asarray(raw["token_mask"])
+    else:
+        tokens, tmask = tokenize(list(raw["instruction"]), cfg.max_text_tokens)
+    obs = Observation(
+        images=rgb.astype(np.float32) / 127.5 - 1.0,  # openpi: uint8 -> [-1, 1]
+        image_masks=np.ones((b, cfg.num_views), bool),
+        state=norm.state.normalize(np.asarray(raw["state"], np.float32)).astype(np.float32),
+        tokens=tokens, token_mask=tmask,
+        depth=depth.astype(np.float32) * 1e-3,  # mm -> m; 0 stays 0 = invalid (masked in the bank)
+        K=np.asarray(raw["K"], np.float32), T_cam_to_world=np.asarray(raw["T_cam_to_world"], np.float32),
+        taps=None if taps is None else tuple(np.asarray(t, np.float32) for t in taps),
+    )
+    acts = None
+    if "actions" in raw:
+        a = np.asarray(raw["actions"], np.float32)
+        if a.ndim != 3 or a.shape[1] < cfg.horizon or a.shape[2] != cfg.action_dim:
+            raise ValueError(f"actions: expected [b, >= {cfg.horizon}, {cfg.action_dim}], got {a.shape}")
+        acts = Actions(actions=norm.actions.normalize(a[:, : cfg.horizon]).astype(np.float32))
+    return obs, acts
+
+
+def make_tap_fn(backbone):
+    """Jitted images uint8 [b v h w 3] -> taps on the grid, cast to float16 for storage."""
+    graphdef, state = nnx.split(backbone)
+
+    @jax.jit
+    def run(state, rgb):
+        bb = nnx.merge(graphdef, state)
+        return tuple(t.astype(jnp.float16) for t in bb.taps(rgb.astype(jnp.float32) / 127.5 - 1.0))
+
+    return lambda rgb: run(state, rgb)
+
+
+def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "taps") -> tuple[np.ndarray, ...]:
+    """Frozen taps of every frame (float16): the backbone never trains, so it runs once per frame."""
+    from tqdm.auto import tqdm
+
+    fn = make_tap_fn(backbone)
+    n = len(rgb)
+    outs: list[list[np.ndarray]] = []
+    for i in tqdm(range(0, n, chunk), desc=desc, leave=False):
+        part = rgb[i : i + chunk]
+        pad = chunk - len(part)  # one compiled shape
+        if pad:
+            part = np.concatenate([part, np.repeat(part[-1:], pad, 0)])
+        res = [np.asarray(t)[: chunk - pad] for t in fn(part)]
+        outs.append(res)
+    return tuple(np.concatenate([o[k] for o in outs]) for k in range(len(outs[0])))
+
+
+def fit_frame_from(raw: Mapping[str, np.ndarray], grid_hw: tuple[int, int], max_depth: float,
+                   wrist_view_ids=(1, 2), max_frames: int = 512, seed: int = 0) -> geometry.FrameParams:
+    """Workspace and hand frames from back-projected grid depth of (a subsample of) training frames."""
+    n = len(raw["depth_mm"])
+    idx = np.sort(np.random.default_rng(seed).permutation(n)[: min(n, max_frames)])
+    depth = geometry.resample_depth_nearest(jnp.asarray(raw["depth_mm"][idx], jnp.float32) * 1e-3, grid_hw)
+    K = jnp.asarray(raw["K"][idx], jnp.float32)
+    T = jnp.asarray(raw["T_cam_to_world"][idx], jnp.float32)
+    pixels = geometry.grid_pixels(grid_hw, raw["depth_mm"].shape[-2:])
+    geo = jax.vmap(jax.vmap(lambda d, k, t: geometry.masked_geometry(d.reshape(-1), k, t, pixels, max_depth)))
+    points, _, valid = geo(depth, K, T)  # [n v p 3], [n v p]
+    # vmap: wrist_anchors' mixed advanced indexing puts the view axis first for batched T.
+    anchors = jax.vmap(lambda t: geometry.wrist_anchors(t, tuple(wrist_view_ids)))(T)
+    m = points.shape[1] * points.shape[2]
+    return geometry.fit_frame(points.reshape(len(idx), m, 3), valid.reshape(len(idx), m), anchors)
+
+
+def frame_from_meta(meta: Mapping[str, Any], where: str) -> geometry.FrameParams:
+    import json
+
+    f = meta.get("frame")
+    if not f:
+        raise ValueError(f"{where}: frame params missing from the checkpoint metadata")
+    return geometry.FrameParams.from_json(json.dumps(f) if isinstance(f, dict) else f)

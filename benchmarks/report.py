@@ -1,0 +1,158 @@
+"""Evaluation results -> numbers, the paper-style table, the ablation bar chart, report files.
+
+Results schema (what `benchmarks.evaluate` writes and this module reads), per mode and config:
+  {"per_task": {task: {"successes": k, "n": n}}}   -> rate, binomial SE, averages.
+Rates are in percent. The average over tasks weighs tasks equally (as the paper's averages) and
+its SE is sqrt(sum_t SE_t^2) / T (independent tasks). matplotlib is imported only when plotting.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from typing import Any
+
+MODES = ("base", "graft", "bank_off", "bank_shuffle")
+CONFIGS = ("clean", "randomized")
+LABELS = {"base": "base", "graft": "graft", "bank_off": "bank-off", "bank_shuffle": "bank-shuffle"}
+
+
+def binomial_se(successes: int, n: int) -> float:
+    """Standard error of a success rate, in percent: 100 sqrt(p (1 - p) / n)."""
+    if n <= 0 or not 0 <= successes <= n:
+        raise ValueError(f"binomial_se: expected 0 <= successes <= n and n > 0, got successes={successes}, n={n}")
+    p = successes / n
+    return 100.0 * math.sqrt(p * (1.0 - p) / n)
+
+
+def summarize(per_task: Mapping[str, Mapping[str, int]]) -> dict[str, Any]:
+    """Per-task rate and SE (percent) plus the task-average and its SE."""
+    if not per_task:
+        raise ValueError("summarize: per_task is empty (expected {task: {'successes': k, 'n': n}})")
+    tasks = {}
+    for task, r in per_task.items():
+        k, n = int(r["successes"]), int(r["n"])
+        tasks[task] = {"successes": k, "n": n, "rate": 100.0 * k / n, "se": binomial_se(k, n)}
+    T = len(tasks)
+    avg = sum(t["rate"] for t in tasks.values()) / T
+    avg_se = math.sqrt(sum(t["se"] ** 2 for t in tasks.values())) / T
+    return {"per_task": tasks, "avg": avg, "avg_se": avg_se}
+
+
+def summarize_all(raw: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> dict[str, Any]:
+    """raw[mode][config]["per_task"] -> the same nesting with summaries, plus gaps and deltas."""
+    out: dict[str, Any] = {"modes": {}}
+    for mode, by_cfg in raw.items():
+        out["modes"][mode] = {cfg: summarize(r["per_task"]) for cfg, r in by_cfg.items()}
+        if all(c in by_cfg for c in CONFIGS):
+            m = out["modes"][mode]
+            m["gap"] = m["clean"]["avg"] - m["randomized"]["avg"]  # Clean - Randomized
+    if "base" in out["modes"] and "graft" in out["modes"]:
+        out["delta"] = {
+            cfg: out["modes"]["graft"][cfg]["avg"] - out["modes"]["base"][cfg]["avg"]
+            for cfg in CONFIGS
+            if cfg in out["modes"]["graft"] and cfg in out["modes"]["base"]
+        }
+    return out
+
+
+def table_markdown(summary: Mapping[str, Any]) -> str:
+    """The paper's Table libero-robotwin row (base -> graft with signed change) + ablations + gap."""
+    modes = summary["modes"]
+    lines = ["| Model | Clean | Randomized | Clean-Rand gap |", "|---|---|---|---|"]
+    if "base" in modes and "graft" in modes:
+        cells = []
+        for cfg in CONFIGS:
+            b, g = modes["base"][cfg], modes["graft"][cfg]
+            d = g["avg"] - b["avg"]
+            cells.append(f"{b['avg']:.1f} -> **{g['avg']:.1f}** ({d:+.1f})")
+        gap = f"{modes['base']['gap']:.1f} -> {modes['graft']['gap']:.1f}"
+        lines.append(f"| base -> graft | {cells[0]} | {cells[1]} | {gap} |")
+    for mode in MODES:
+        if mode in modes:
+            c, r = modes[mode]["clean"], modes[mode]["randomized"]
+            lines.append(
+                f"| {LABELS[mode]} | {c['avg']:.1f} ± {c['avg_se']:.1f} | {r['avg']:.1f} ± {r['avg_se']:.1f} "
+                f"| {modes[mode]['gap']:.1f} |"
+            )
+    return "\n".join(lines)
+
+
+def per_task_markdown(summary: Mapping[str, Any]) -> str:
+    """One row per task: rate ± SE for every mode and config."""
+    modes = [m for m in MODES if m in summary["modes"]]
+    first = summary["modes"][modes[0]]
+    tasks = list(first[CONFIGS[0]]["per_task"])
+    head = "| Task | " + " | ".join(f"{LABELS[m]} {c[:5]}" for m in modes for c in CONFIGS) + " |"
+    lines = [head, "|---" * (1 + len(modes) * len(CONFIGS)) + "|"]
+    for t in tasks:
+        cells = []
+        for m in modes:
+            for c in CONFIGS:
+                r = summary["modes"][m][c]["per_task"][t]
+                cells.append(f"{r['rate']:.0f} ± {r['se']:.0f} ({r['successes']}/{r['n']})")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def bar_chart(summary: Mapping[str, Any], path: str, title: str = "") -> str:
+    """Figure ablations (a): reference graft, base, bank-off, bank-shuffle; equal-width Clean (green)
+    and Randomized (terracotta) bars overlapping at each configuration, on a shared baseline
+    (the paper's 25%, lowered to 0 when a rate falls below it)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    modes = [m for m in ("graft", "base", "bank_off", "bank_shuffle") if m in summary["modes"]]
+    vals = {c: [summary["modes"][m][c]["avg"] for m in modes] for c in CONFIGS}
+    ses = {c: [summary["modes"][m][c]["avg_se"] for m in modes] for c in CONFIGS}
+    base = 25.0 if min(vals["clean"] + vals["randomized"]) >= 25.0 else 0.0
+    colours = {"clean": "#5a9e6f", "randomized": "#c8674a"}
+    fig, ax = plt.subplots(figsize=(1.3 * len(modes) + 1.5, 3.0), dpi=150)
+    x = list(range(len(modes)))
+    for c, off, alpha in (("clean", -0.08, 0.85), ("randomized", 0.08, 0.75)):
+        heights = [v - base for v in vals[c]]
+        xs = [i + off for i in x]
+        ax.bar(xs, heights, width=0.5, bottom=base, color=colours[c], alpha=alpha, label=c.capitalize(),
+               yerr=ses[c], capsize=2, error_kw={"elinewidth": 0.8})
+        for xi, v, se in zip(xs, vals[c], ses[c], strict=True):
+            ax.text(xi + 2.5 * off, v + se + 1.0, f"{v:.1f}", ha="center", va="bottom", fontsize=6,
+                    color=colours[c])
+    ax.set_xticks(x, [LABELS[m] for m in modes])
+    ax.set_ylim(base, 100)
+    ax.set_ylabel("SR (%)")
+    ax.spines[["top", "right"]].set_visible(False)
+    ax.legend(frameon=False, fontsize=7)
+    if title:
+        ax.set_title(title, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_report(run_dir: str, raw: Mapping[str, Any], info: Mapping[str, Any] | None = None) -> dict[str, str]:
+    """results.json, report.md and ablations.png under run_dir; returns their paths."""
+    os.makedirs(run_dir, exist_ok=True)
+    summary = summarize_all(raw)
+    info = dict(info or {})
+    paths = {
+        "results": os.path.join(run_dir, "results.json"),
+        "report": os.path.join(run_dir, "report.md"),
+        "figure": os.path.join(run_dir, "ablations.png"),
+    }
+    with open(paths["results"], "w") as f:
+        json.dump({"info": info, "raw": raw, "summary": summary}, f, indent=1)
+    bar_chart(summary, paths["figure"], title=str(info.get("title", "")))
+    md = [f"# {info.get('title', 'spatial-graft run')}", ""]
+    for k, v in info.items():
+        if k != "title":
+            md.append(f"- {k}: {v}")
+    md += ["", "## Success rate (%), task average ± binomial SE", "", table_markdown(summary), "",
+           "## Per task", "", per_task_markdown(summary), "", "![ablations](ablations.png)", ""]
+    with open(paths["report"], "w") as f:
+        f.write("\n".join(md))
+    return paths

@@ -1,0 +1,365 @@
+"""Batched RGB-D + segmentation raycast camera for MJX worlds, and its calibration.
+
+Pure JAX over MJX geometry: one ray per pixel centre, vmapped over pixels, cameras (and, by the
+caller or `make_batch_renderer`, worlds), jit-compiled. The ray/geom intersections are MJX's own
+(`mujoco.mjx._src.ray`, the functions `mjx.ray` uses), so a hit is exactly what `mjx.ray` returns;
+two drivers compute the same hits:
+  - "analytic" (default): every visible geom against every pixel ray (vmap over geoms and pixels),
+    then a min-reduce over geoms. Measured faster (benchmarks/perf/sim_bench.py).
+  - "mjx_ray": `mjx.ray` vmapped over pixels (the reference; tests check both agree).
+
+Camera convention (graft_jax.geometry, /work/CONTRACT.md): OpenCV camera frame, x right, y down,
+z forward along the optical axis. MuJoCo cameras look along their -z with y up, so
+R_opencv = cam_xmat @ diag(1, -1, -1). Pixel (u, v): u = column, v = row, integer coordinates at
+pixel centres; K = [[f, 0, (W-1)/2], [0, f, (H-1)/2], [0, 0, 1]] with f = (H/2) / tan(fovy/2)
+(MuJoCo's fovy is vertical). Each ray is r = R_opencv @ K^-1 [u, v, 1] (its camera-frame z is 1),
+so the ray parameter at the hit *is* the optical-axis depth in metres.
+
+Outputs (`Views`): rgb uint8 [V, H, W, 3]; depth_mm uint16 [V, H, W] (millimetres, 0 = miss or
+invalid: no hit, depth <= 0, beyond `max_depth`, or beyond 65.535 m); depth float32 metres
+[V, H, W] with the same 0 for invalid; seg int32 [V, H, W] geom id, -1 = miss.
+Colour: geom rgba (the model's `geom_rgba`, or a per-world `geom_rgba` override, e.g. from the env
+State) times Lambertian shading from the model's lights plus MuJoCo's default headlight
+(ambient 0.1, diffuse 0.4, along the view ray). Lights are taken as fixed in the world frame
+(light_pos / light_dir as compiled); a light whose alpha-0 colour hides it is excluded like mjx.ray.
+Visible geoms: groups in `geomgroup` (default 0, 1, 2 = MuJoCo's OpenGL default), rgba alpha > 0,
+types plane/sphere/capsule/ellipsoid/box (cylinder, mesh, hfield are refused: mjx.ray has no
+cylinder and this world uses none of the others).
+
+Imports mujoco/mjx and jax only; never imports hosts or the env (the env imports this).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from jaxtyping import Array, Float, Int, UInt8, UInt16
+from mujoco import mjx
+from mujoco.mjx._src.types import GeomType
+
+CAMERA_NAMES = ("overhead", "left_wrist", "right_wrist")  # openpi view order (CONTRACT.md)
+HEIGHT, WIDTH = 72, 96
+MAX_DEPTH = 10.0  # metres; farther hits are invalid (depth 0), as the tabletop spans ~2 m
+_HEADLIGHT_AMBIENT, _HEADLIGHT_DIFFUSE = 0.1, 0.4  # MuJoCo's default vis.headlight
+_SUPPORTED = (GeomType.PLANE, GeomType.SPHERE, GeomType.CAPSULE, GeomType.ELLIPSOID, GeomType.BOX)
+
+
+@struct.dataclass
+class Views:
+    """Rendered images of V cameras (see module docstring for units and invalid values)."""
+
+    rgb: UInt8[Array, "v h w 3"]
+    depth_mm: UInt16[Array, "v h w"]
+    depth: Float[Array, "v h w"]
+    seg: Int[Array, "v h w"]
+
+
+def render_views(
+    m: mjx.Model,
+    d: mjx.Data,
+    *,
+    cameras: Sequence[str] = CAMERA_NAMES,
+    height: int = HEIGHT,
+    width: int = WIDTH,
+    geom_rgba: Float[Array, "g 4"] | None = None,
+    geomgroup: Sequence[int] = (0, 1, 2),
+    exclude_bodies: Sequence[Sequence[int]] | None = None,
+    max_depth: float = MAX_DEPTH,
+    method: str = "analytic",
+) -> Views:
+    """Renders one world from each named camera; jit-able (static: everything but m's arrays, d, rgba).
+
+    exclude_bodies: per camera, body ids whose geoms that camera does not see (e.g. a wrist
+    camera's own housing); None sees everything.
+    """
+    cam_ids = camera_ids(m, cameras)
+    _check_render_args(m, height, width, geom_rgba, exclude_bodies, len(cam_ids), method)
+    vis = _visible_geoms(m, geomgroup)
+    rgba = m.geom_rgba if geom_rgba is None else geom_rgba
+    dirs_cam = _pixel_rays(height, width)  # [p, 3], camera frame, z = 1
+    fovy = jnp.asarray(m.cam_fovy)[np.asarray(cam_ids)]
+    focal_scale = jnp.tan(jnp.deg2rad(fovy) / 2) / (height / 2)  # 1/f per camera
+    origin = d.cam_xpos[np.asarray(cam_ids)]
+    rot = d.cam_xmat[np.asarray(cam_ids)] * jnp.array([1.0, -1.0, -1.0])  # MuJoCo -> OpenCV axes
+    # K^-1 [u, v, 1] = [(u - cx)/f, (v - cy)/f, 1]: scale the first two coordinates by 1/f.
+    scaled = dirs_cam[None] * jnp.stack([focal_scale, focal_scale, jnp.ones_like(focal_scale)], -1)[:, None]
+    dirs = _matvec(rot[:, None], scaled)  # [v, p, 3]
+    keep = np.ones((len(cam_ids), m.ngeom), bool)
+    for v, bodies in enumerate(exclude_bodies or ()):
+        keep[v] &= ~np.isin(np.asarray(m.geom_bodyid), np.asarray(bodies, int))
+    alpha_ok = rgba[:, 3] != 0
+    if method == "analytic":
+        t, gid = jax.vmap(lambda o, r, k: _cast_analytic(m, d, vis, o, r, k, alpha_ok))(
+            origin, dirs, jnp.asarray(keep))
+    else:
+        t, gid = _cast_mjx(m, d, origin, dirs, geomgroup, exclude_bodies, rgba)
+    valid = (gid >= 0) & jnp.isfinite(t) & (t > 0) & (t <= max_depth)
+    t = jnp.where(valid, t, 0.0)
+    gid = jnp.where(valid, gid, -1)
+    shade = jax.vmap(lambda o, r, tt, g: _shade(m, d, o, r, tt, g))(origin, dirs, t, gid)
+    colour = rgba[jnp.maximum(gid, 0), :3] * shade[..., None]
+    rgb = jnp.where(valid[..., None], jnp.round(jnp.clip(colour, 0, 1) * 255), 0).astype(jnp.uint8)
+    mm = jnp.round(t * 1000.0)
+    depth_mm = jnp.where(valid & (mm <= 65535), mm, 0).astype(jnp.uint16)
+    shape = (len(cam_ids), height, width)
+    return Views(rgb=rgb.reshape(*shape, 3), depth_mm=depth_mm.reshape(shape),
+                 depth=t.reshape(shape).astype(jnp.float32), seg=gid.reshape(shape).astype(jnp.int32))
+
+
+def camera_calibration(
+    m: mjx.Model | mujoco.MjModel,
+    d: mjx.Data | mujoco.MjData,
+    *,
+    cameras: Sequence[str] = CAMERA_NAMES,
+    height: int = HEIGHT,
+    width: int = WIDTH,
+) -> tuple[Float[Array, "v 3 3"], Float[Array, "v 4 4"]]:
+    """K [V, 3, 3] and T_cam_to_world [V, 4, 4] (OpenCV axes, metres) of the named cameras.
+
+    Exactly the model `render_views` rays through: pixel (u, v) -> K^-1 [u, v, 1] in the camera
+    frame, T maps that frame to the world. Works on MjModel/MjData and on mjx Model/Data (jit-able).
+    """
+    ids = np.asarray(camera_ids(m, cameras))
+    fovy = jnp.asarray(m.cam_fovy)[ids]
+    f = (height / 2) / jnp.tan(jnp.deg2rad(fovy) / 2)
+    zeros, ones = jnp.zeros_like(f), jnp.ones_like(f)
+    K = jnp.stack([jnp.stack([f, zeros, zeros + (width - 1) / 2], -1),
+                   jnp.stack([zeros, f, zeros + (height - 1) / 2], -1),
+                   jnp.stack([zeros, zeros, ones], -1)], -2)
+    rot = jnp.asarray(d.cam_xmat).reshape(-1, 3, 3)[ids] * jnp.array([1.0, -1.0, -1.0])
+    pos = jnp.asarray(d.cam_xpos).reshape(-1, 3)[ids]
+    top = jnp.concatenate([rot, pos[:, :, None]], -1)
+    bottom = jnp.broadcast_to(jnp.array([0.0, 0.0, 0.0, 1.0]), (len(ids), 1, 4))
+    return K.astype(jnp.float32), jnp.concatenate([top, bottom], -2).astype(jnp.float32)
+
+
+def make_batch_renderer(m: mjx.Model, model_axes=None, **kwargs):
+    """jit(vmap(render_views)) over worlds: fn(d_batch, geom_rgba_batch=None) -> Views [B, V, ...].
+
+    model_axes: vmap in_axes for m (e.g. a Model pytree of 0/None when geom sizes differ per world);
+    None broadcasts one model to every world.
+    """
+
+    def one(mm, dd, rgba):
+        return render_views(mm, dd, geom_rgba=rgba, **kwargs)
+
+    @jax.jit
+    def fn(mm, dd, rgba):
+        return jax.vmap(one, in_axes=(model_axes, 0, None if rgba is None else 0))(mm, dd, rgba)
+
+    return lambda d, geom_rgba=None: fn(m, d, geom_rgba)
+
+
+def camera_ids(m: mjx.Model | mujoco.MjModel, names: Sequence[str]) -> tuple[int, ...]:
+    """Camera ids of `names` (read from the model's name table, so it works on mjx.Model too)."""
+    raw = bytes(np.asarray(m.names))
+    table = {raw[a:raw.index(b"\0", a)].decode(): i for i, a in enumerate(np.asarray(m.name_camadr))}
+    missing = [n for n in names if n not in table]
+    if missing:
+        raise ValueError(f"cameras: {missing} not in the model (has {sorted(table)})")
+    return tuple(table[n] for n in names)
+
+
+def to_depth_mm(depth: Float[Array, "..."], max_depth: float = MAX_DEPTH) -> UInt16[Array, "..."]:
+    """Metres -> uint16 millimetres; NaN, inf, <= 0, > max_depth or > 65.535 m become 0."""
+    depth = jnp.asarray(depth)
+    mm = jnp.round(jnp.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0) * 1000.0)
+    ok = jnp.isfinite(depth) & (depth > 0) & (depth <= max_depth) & (mm <= 65535)
+    return jnp.where(ok, mm, 0).astype(jnp.uint16)
+
+
+def from_depth_mm(depth_mm: UInt16[Array, "..."]) -> Float[Array, "..."]:
+    """uint16 millimetres -> float32 metres (0 stays 0 = invalid)."""
+    return jnp.asarray(depth_mm).astype(jnp.float32) / 1000.0
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _check_render_args(m, height, width, geom_rgba, exclude_bodies, n_cam, method) -> None:
+    if not (isinstance(height, int) and isinstance(width, int) and height > 0 and width > 0):
+        raise ValueError(f"height, width: expected positive ints, got {height!r}, {width!r}")
+    if geom_rgba is not None and tuple(geom_rgba.shape) != (m.ngeom, 4):
+        raise ValueError(f"geom_rgba: expected shape ({m.ngeom}, 4), got {tuple(geom_rgba.shape)}")
+    if exclude_bodies is not None and len(exclude_bodies) != n_cam:
+        raise ValueError(f"exclude_bodies: expected one sequence per camera ({n_cam}), "
+                         f"got {len(exclude_bodies)}")
+    if method not in ("analytic", "mjx_ray"):
+        raise ValueError(f"method: expected 'analytic' or 'mjx_ray', got {method!r}")
+    if np.any(np.asarray(m.cam_sensorsize) > 0):
+        raise ValueError("cam_sensorsize: only fovy-based pinhole cameras are supported")
+
+
+def _visible_geoms(m, geomgroup) -> dict[int, np.ndarray]:
+    """Geom ids per supported type, among groups `geomgroup` (static, from the model's arrays)."""
+    types = np.asarray(m.geom_type)
+    in_group = np.isin(np.asarray(m.geom_group), np.asarray(geomgroup, int))
+    bad = np.nonzero(in_group & ~np.isin(types, [int(t) for t in _SUPPORTED]))[0]
+    if bad.size:
+        raise ValueError(f"geom_type: geoms {bad.tolist()} have types {types[bad].tolist()}; "
+                         "the renderer supports plane, sphere, capsule, ellipsoid, box")
+    return {int(t): np.nonzero(in_group & (types == int(t)))[0] for t in _SUPPORTED
+            if np.any(in_group & (types == int(t)))}
+
+
+def _pixel_rays(height: int, width: int) -> jax.Array:
+    """[H*W, 3] (u - cx, v - cy, 1), row-major (v outer): rays before the 1/f scale."""
+    v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    pix = np.stack([u - (width - 1) / 2, v - (height - 1) / 2, np.ones_like(u, float)], -1)
+    return jnp.asarray(pix.reshape(-1, 3), jnp.float32)
+
+
+def _cast_analytic(m, d, vis, origin, dirs, keep, alpha_ok):
+    """Nearest hit of P rays from one origin: every visible geom vs every ray, min over geoms.
+
+    Same closed forms as mjx.ray's per-type functions, written on [g, p] component arrays so XLA
+    fuses the whole intersection + min-reduce into one loop (vmapping mjx's per-ray functions
+    materialises [g, p, 6] face arrays and was ~2x slower, sim_bench.py).
+    """
+    dists, ids = [], []
+    for gtype, gids in vis.items():
+        rot = d.geom_xmat[gids]  # [g, 3, 3]
+        o = jnp.einsum("gji,gj->ig", rot, origin - d.geom_xpos[gids])[:, :, None]  # [3, g, 1]
+        # R^T r per geom and pixel as broadcast multiply-adds ([3, g, p]): a K=3 dot_general is far
+        # slower on XLA:CPU and does not fuse into the intersection.
+        v = jnp.stack([sum(dirs[None, :, j] * rot[:, j, i][:, None] for j in range(3)) for i in range(3)])
+        size = m.geom_size[gids].T[:, :, None]  # [3, g, 1]
+        dist = _INTERSECT[gtype](size, o, v)
+        dist = jnp.where((keep[gids] & alpha_ok[gids])[:, None], dist, jnp.inf)
+        dists.append(dist)
+        ids.append(gids)
+    dist = jnp.concatenate(dists)
+    gid = jnp.broadcast_to(jnp.asarray(np.concatenate(ids), jnp.int32)[:, None], dist.shape)
+    # One variadic reduce for (min, argmin): separate min and argmin would each recompute the fused
+    # intersection arithmetic.
+    t, g = jax.lax.reduce((dist, gid), (jnp.inf, jnp.int32(-1)), _min_pair, (0,))
+    return t, jnp.where(jnp.isinf(t), -1, g)
+
+
+def _min_pair(a, b):
+    take_a = (a[0] < b[0]) | ((a[0] == b[0]) & (a[1] < b[1]))  # ties: lower geom id, as argmin
+    return jnp.where(take_a, a[0], b[0]), jnp.where(take_a, a[1], b[1])
+
+
+def _first_root(a, b, c):
+    """Smallest non-negative root of a x^2 + 2 b x + c = 0 (inf if none), as mjx's _ray_quad."""
+    det = b * b - a * c
+    sq = jnp.sqrt(jnp.maximum(det, 0.0))
+    a = jnp.where(jnp.abs(a) < mujoco.mjMINVAL, mujoco.mjMINVAL, a)
+    x0, x1 = (-b - sq) / a, (-b + sq) / a
+    ok = det >= mujoco.mjMINVAL
+    x0 = jnp.where(ok & (x0 >= 0), x0, jnp.inf)
+    x1 = jnp.where(ok & (x1 >= 0), x1, jnp.inf)
+    return x0, x1
+
+
+def _hit_plane(size, o, v):
+    x = -o[2] / jnp.where(v[2] == 0, -mujoco.mjMINVAL, v[2])
+    ok = (v[2] <= -mujoco.mjMINVAL) & (x >= 0)
+    for i in (0, 1):  # finite planes: only the rendered rectangle (size 0 = infinite)
+        ok &= (size[i] <= 0) | (jnp.abs(o[i] + x * v[i]) <= size[i])
+    return jnp.where(ok, x, jnp.inf)
+
+
+def _hit_sphere(size, o, v):
+    x0, x1 = _first_root(_dot(v, v), _dot(v, o), _dot(o, o) - size[0] ** 2)
+    return jnp.minimum(x0, x1)
+
+
+def _hit_ellipsoid(size, o, v):
+    s = 1.0 / size**2
+    x0, x1 = _first_root(_dot(s * v, v), _dot(s * v, o), _dot(s * o, o) - 1.0)
+    return jnp.minimum(x0, x1)
+
+
+def _hit_capsule(size, o, v):
+    r, h = size[0], size[1]
+    x0, x1 = _first_root(v[0] ** 2 + v[1] ** 2, v[0] * o[0] + v[1] * o[1], o[0] ** 2 + o[1] ** 2 - r**2)
+    x = jnp.where(jnp.isinf(x0), x1, x0)
+    x = jnp.where(jnp.abs(o[2] + x * v[2]) <= h, x, jnp.inf)  # round side between the flat ends
+    vv = _dot(v, v)
+    for sign in (1.0, -1.0):  # hemispherical caps at z = +-h, each accepting its own half only
+        oz = o[2] - sign * h
+        c0, c1 = _first_root(vv, v[0] * o[0] + v[1] * o[1] + v[2] * oz, o[0] ** 2 + o[1] ** 2 + oz**2 - r**2)
+        for c in (c0, c1):
+            x = jnp.where((sign * (o[2] + c * v[2]) >= h) & (c < x), c, x)
+    return x
+
+
+def _hit_box(size, o, v):
+    """Slab test: entry distance (exit if the origin is inside), as mjx's face-by-face test."""
+    inv = 1.0 / jnp.where(jnp.abs(v) < 1e-12, 1e-12, v)  # one divide per axis, not two
+    a, b = (-size - o) * inv, (size - o) * inv
+    near = jnp.max(jnp.minimum(a, b), axis=0)
+    far = jnp.min(jnp.maximum(a, b), axis=0)
+    x = jnp.where(near >= 0, near, far)
+    return jnp.where((near <= far) & (far >= 0), x, jnp.inf)
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+_INTERSECT = {int(GeomType.PLANE): _hit_plane, int(GeomType.SPHERE): _hit_sphere,
+              int(GeomType.CAPSULE): _hit_capsule, int(GeomType.ELLIPSOID): _hit_ellipsoid,
+              int(GeomType.BOX): _hit_box}
+
+
+def _cast_mjx(m, d, origin, dirs, geomgroup, exclude_bodies, rgba):
+    """Reference driver: mjx.ray per pixel (its rgba filter reads the model, so pass rgba in)."""
+    mask = tuple(int(g in tuple(geomgroup)) for g in range(mujoco.mjNGROUP))
+    m = m.replace(geom_rgba=rgba)
+    out_t, out_g = [], []
+    for v in range(origin.shape[0]):
+        excl = tuple(exclude_bodies[v]) if exclude_bodies else -1
+        t, g = jax.vmap(lambda r: mjx.ray(m, d, origin[v], r, mask, True, excl))(dirs[v])
+        out_t.append(jnp.where(g < 0, jnp.inf, t))
+        out_g.append(g)
+    return jnp.stack(out_t), jnp.stack(out_g)
+
+
+def _shade(m, d, origin, dirs, t, gid):
+    """Lambertian factor per pixel from the surface normal of the hit geom (0 where no hit)."""
+    # One gather of a packed per-geom table (pose, size, type): separate per-field gathers cost more
+    # than the shading arithmetic on XLA:CPU.
+    table = jnp.concatenate([d.geom_xpos, d.geom_xmat.reshape(-1, 9), m.geom_size,
+                             jnp.asarray(m.geom_type, jnp.float32)[:, None]], -1)
+    row = table[jnp.maximum(gid, 0)]  # [p, 16]
+    pos, rot, size, gtype = row[:, :3], row[:, 3:12].reshape(-1, 3, 3), row[:, 12:15], row[:, 15:16]
+    hit = origin + t[:, None] * dirs
+    local = _matvec(jnp.swapaxes(rot, -1, -2), hit - pos)
+    axis = jnp.argmax(jnp.abs(local) / jnp.maximum(size, 1e-9), -1)
+    n_box = jax.nn.one_hot(axis, 3) * jnp.sign(local)
+    n_cap = local * jnp.array([1.0, 1.0, 0.0]) + jnp.array([0.0, 0.0, 1.0]) * (
+        local[:, 2:] - jnp.clip(local[:, 2:], -size[:, 1:2], size[:, 1:2]))
+    n_ell = local / jnp.maximum(size, 1e-9) ** 2
+    n_plane = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), local.shape)
+    n_local = jnp.select(
+        [gtype == int(GeomType.PLANE), gtype == int(GeomType.BOX),
+         gtype == int(GeomType.CAPSULE), gtype == int(GeomType.ELLIPSOID)],
+        [n_plane, n_box, n_cap, n_ell], local)  # sphere: the local point itself
+    n = _matvec(rot, n_local)
+    n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-9)
+    view = dirs / jnp.linalg.norm(dirs, axis=-1, keepdims=True)
+    n = jnp.where(jnp.sum(n * view, -1, keepdims=True) > 0, -n, n)  # face the camera
+    light = _HEADLIGHT_AMBIENT + _HEADLIGHT_DIFFUSE * jnp.maximum(-jnp.sum(n * view, -1), 0)
+    if m.nlight:
+        active = jnp.asarray(m.light_active, jnp.float32)
+        directional = jnp.asarray(m.light_type) == int(mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+        to_light = jnp.where(directional[None, :, None], -m.light_dir[None],
+                             m.light_pos[None] - hit[:, None])  # [p, l, 3]
+        to_light = to_light / jnp.maximum(jnp.linalg.norm(to_light, axis=-1, keepdims=True), 1e-9)
+        lam = jnp.maximum(jnp.sum(to_light * n[:, None], -1), 0)
+        light = light + jnp.sum(lam * (active * jnp.mean(m.light_diffuse, -1)), -1)
+        light = light + jnp.sum(active * jnp.mean(m.light_ambient, -1))
+    return jnp.where(gid >= 0, light, 0.0)
+
+
+def _matvec(mat, vec):
+    """mat @ vec over leading dims, as broadcast multiply-adds (fuses; tiny dot_generals do not)."""
+    return jnp.sum(mat * vec[..., None, :], -1)

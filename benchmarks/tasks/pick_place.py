@@ -1,0 +1,255 @@
+"""Pick-and-place tasks: place_relative, stack_on, rank_by_size, handover. Success predicates in metres.
+
+Left means +y (the left arm's side), front means -x (towards the robot). Imports benchmarks.tasks.base only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks.sim import env as E
+from benchmarks.sim import world as W
+from benchmarks.tasks import base
+
+PLACE_TOL = 0.02  # place_relative: xy distance to the stated target
+OFFSET = (0.0, 0.10)  # place_relative: 10 cm to the left of the reference box, centre to centre
+STACK_TOL = 0.01  # stack_on: |bottom of the top block - top of the base| and footprint containment
+RANK_SLOTS_X, RANK_SLOTS_Y = -0.12, (0.28, 0.16, 0.04)  # expert's line: smallest (left) .. largest (right)
+RANK_GAP, RANK_LINE_TOL = 0.06, 0.015  # min y spacing between neighbours; max |x - mean x|
+HANDOVER_HALF = 0.025  # half side of the target square (the block centre must lie inside)
+HANDOVER_AT = (0.02, 0.0, 0.15)  # handover point (z above the table); both workspaces contain y = 0
+DIS_COLOURS = ((0.2, 0.6, 0.9, 1.0), (0.9, 0.8, 0.2, 1.0), (0.3, 0.8, 0.3, 1.0))
+
+
+def _cube(name, rgba, half=0.02):
+    return W.ObjectSpec(name, "box", (half, half, half), rgba)
+
+
+def _on_table(state, obj_pos, half_h, tol=0.005):
+    return jnp.abs(obj_pos[2] - half_h - state.info["table_z"]) < tol
+
+
+@dataclasses.dataclass(frozen=True)
+class PlaceRelative(base.Task):
+    name: str = "place_relative"
+    instruction: str = "place the cube 10 cm to the left of the large box"
+    episode_steps: int = base.PICK_PLACE_STEPS + 10
+
+    def world_spec(self, randomized):
+        ref = W.ObjectSpec("ref", "box", (0.045, 0.045, 0.04), (0.2, 0.3, 0.8, 1.0), graspable=False)
+        return W.WorldSpec(
+            objects=(_cube("cube", (0.85, 0.15, 0.15, 1.0)), ref), num_distractors=3 * randomized
+        )
+
+    def sample(self, key, table_z):
+        k1, k2, k3, k4 = jax.random.split(key, 4)
+        cube = jnp.full(3, jax.random.uniform(k1, (), minval=0.015, maxval=0.02))
+        ref = jax.random.uniform(
+            k2, (3,), minval=jnp.array([0.025, 0.025, 0.015]), maxval=jnp.array([0.045, 0.045, 0.04])
+        )
+        # cube in the far-left cells, reference in the near-middle band: the target never overlaps the cube
+        xy = base.grid_positions(k3, 1, [0.1, 0.22], [0.1, 0.22, 0.32])
+        ref_xy = jax.random.uniform(
+            k4, (2,), minval=jnp.array([-0.15, -0.04]), maxval=jnp.array([-0.02, 0.06])
+        )
+        pos = jnp.stack([jnp.append(xy[0], table_z + cube[2]), jnp.append(ref_xy, table_z + ref[2])])
+        target = ref_xy + jnp.array(OFFSET)
+        return base.Layout(
+            obj_pos=pos,
+            obj_size=jnp.stack([cube, ref]),
+            marker_xy=jnp.zeros((0, 2)),
+            keepout=jnp.stack([xy[0], ref_xy, target]),
+            info={},
+        )
+
+    def target(self, world, state):
+        ref = state.data.xpos[world.obj_body[1]]
+        return ref[:2] + jnp.array(OFFSET)
+
+    def success(self, world, state):
+        p = state.data.xpos[world.obj_body[0]]
+        half = state.info["obj_size"][0, 2]
+        near = jnp.linalg.norm(p[:2] - self.target(world, state)) < PLACE_TOL
+        return near & _on_table(state, p, half) & base.resting(world, state.data, 0)
+
+    def plan(self, world, state):
+        half = state.info["obj_size"][0, 2]
+        place = jnp.append(self.target(world, state), state.info["table_z"] + half)
+        return base.pick_place(world, state, 0, 0, place), base.hold(
+            state.data.mocap_pos[world.palm_mocap[1]]
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class StackOn(base.Task):
+    name: str = "stack_on"
+    instruction: str = "stack the cube on top of the other block"
+    episode_steps: int = base.PICK_PLACE_STEPS + 10
+
+    def world_spec(self, randomized):
+        base_block = W.ObjectSpec("base", "box", (0.035, 0.035, 0.03), (0.2, 0.3, 0.8, 1.0), graspable=False)
+        return W.WorldSpec(
+            objects=(_cube("cube", (0.85, 0.15, 0.15, 1.0)), base_block), num_distractors=3 * randomized
+        )
+
+    def sample(self, key, table_z):
+        k1, k2, k3 = jax.random.split(key, 3)
+        cube = jnp.full(3, jax.random.uniform(k1, (), minval=0.015, maxval=0.02))
+        # base block: footprint 5-7 cm, height 2-6 cm
+        blk = jax.random.uniform(
+            k2, (3,), minval=jnp.array([0.025, 0.025, 0.01]), maxval=jnp.array([0.035, 0.035, 0.03])
+        )
+        xy = base.grid_positions(k3, 2, [-0.1, 0.02, 0.14], [0.06, 0.18, 0.3])
+        pos = jnp.stack([jnp.append(xy[0], table_z + cube[2]), jnp.append(xy[1], table_z + blk[2])])
+        return base.Layout(
+            obj_pos=pos, obj_size=jnp.stack([cube, blk]), marker_xy=jnp.zeros((0, 2)), keepout=xy, info={}
+        )
+
+    def success(self, world, state):
+        d, size = state.data, state.info["obj_size"]
+        p, q = d.xpos[world.obj_body[0]], d.xpos[world.obj_body[1]]
+        gap = (p[2] - size[0, 2]) - (q[2] + size[1, 2])
+        inside = jnp.all(jnp.abs(p[:2] - q[:2]) <= size[1, :2])
+        return (jnp.abs(gap) < STACK_TOL) & inside & base.resting(world, d, 0)
+
+    def plan(self, world, state):
+        size = state.info["obj_size"]
+        q = state.data.xpos[world.obj_body[1]]
+        place = q + jnp.array([0.0, 0.0, 1.0]) * (size[1, 2] + size[0, 2])
+        return base.pick_place(world, state, 0, 0, place), base.hold(
+            state.data.mocap_pos[world.palm_mocap[1]]
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class RankBySize(base.Task):
+    name: str = "rank_by_size"
+    instruction: str = (
+        "line up the three cubes in a row from the smallest on the left to the largest on the right"
+    )
+    episode_steps: int = 3 * base.PICK_PLACE_STEPS + 10
+
+    def world_spec(self, randomized):
+        cubes = tuple(_cube(f"cube{i}", c, 0.027) for i, c in enumerate(DIS_COLOURS))
+        return W.WorldSpec(objects=cubes, num_distractors=3 * randomized)
+
+    def sample(self, key, table_z):
+        k1, k2, k3 = jax.random.split(key, 3)
+        steps = jax.random.uniform(
+            k1, (3,), minval=jnp.array([0.012, 0.004, 0.004]), maxval=jnp.array([0.015, 0.006, 0.006])
+        )
+        half = jax.random.permutation(k2, jnp.cumsum(steps))  # distinct sizes, >= 8 mm apart in side length
+        # three distinct y cells and both x rows used, so the start is never already a line (never a success)
+        ky, kx, kj = jax.random.split(k3, 3)
+        ys = jax.random.permutation(ky, jnp.array([0.04, 0.16, 0.28]))
+        xs = jnp.array([0.06, 0.18, 0.0]).at[2].set(jnp.where(jax.random.bernoulli(kx), 0.06, 0.18))
+        xy = jnp.stack([xs, ys], -1) + jax.random.uniform(kj, (3, 2), minval=-0.015, maxval=0.015)
+        pos = jnp.concatenate([xy, (table_z + half)[:, None]], -1)
+        slots = jnp.stack([jnp.full(3, RANK_SLOTS_X), jnp.array(RANK_SLOTS_Y)], -1)
+        return base.Layout(
+            obj_pos=pos,
+            obj_size=jnp.repeat(half[:, None], 3, 1),
+            marker_xy=jnp.zeros((0, 2)),
+            keepout=jnp.concatenate([xy, slots]),
+            info={},
+        )
+
+    def success(self, world, state):
+        d, half = state.data, state.info["obj_size"][:, 2]
+        p = d.xpos[world.obj_body]
+        y = p[jnp.argsort(half), 1]  # smallest .. largest
+        ordered = jnp.all(y[:-1] - y[1:] >= RANK_GAP)
+        line = jnp.all(jnp.abs(p[:, 0] - p[:, 0].mean()) < RANK_LINE_TOL)
+        rest = jnp.all(
+            jnp.array([base.resting(world, d, i) & _on_table(state, p[i], half[i]) for i in range(3)])
+        )
+        return ordered & line & rest
+
+    def plan(self, world, state):
+        half = state.info["obj_size"][:, 2]
+        rank = jnp.argsort(jnp.argsort(half))  # 0 = smallest
+        plans = []
+        for i in range(3):  # cube i -> the slot of its rank, one after the other
+            slot = jnp.stack(
+                [jnp.float32(RANK_SLOTS_X), jnp.array(RANK_SLOTS_Y)[rank[i]], state.info["table_z"] + half[i]]
+            )
+            plans.append(base.pick_place(world, state, 0, i, slot, t0=i * base.PICK_PLACE_STEPS))
+        return base.concat(*plans), base.hold(state.data.mocap_pos[world.palm_mocap[1]])
+
+
+@dataclasses.dataclass(frozen=True)
+class Handover(base.Task):
+    name: str = "handover"
+    instruction: str = (
+        "pick up the block with the left arm, hand it to the right arm and put it in the square"
+    )
+    episode_steps: int = 110
+
+    def world_spec(self, randomized):
+        target = W.MarkerSpec("target", HANDOVER_HALF, (0.95, 0.95, 0.2, 1.0))
+        return W.WorldSpec(
+            objects=(_cube("block", (0.85, 0.15, 0.15, 1.0)),),
+            markers=(target,),
+            num_distractors=3 * randomized,
+        )
+
+    def sample(self, key, table_z):
+        k1, k2, k3 = jax.random.split(key, 3)
+        half = jnp.full(3, jax.random.uniform(k1, (), minval=0.015, maxval=0.02))
+        xy = jax.random.uniform(k2, (2,), minval=jnp.array([-0.1, 0.15]), maxval=jnp.array([0.2, 0.3]))
+        tgt = jax.random.uniform(k3, (2,), minval=jnp.array([-0.1, -0.3]), maxval=jnp.array([0.2, -0.15]))
+        return base.Layout(
+            obj_pos=jnp.append(xy, table_z + half[2])[None],
+            obj_size=half[None],
+            marker_xy=tgt[None],
+            keepout=jnp.stack([xy, tgt]),
+            info={},
+        )
+
+    def success(self, world, state):
+        d = state.data
+        p = d.xpos[world.obj_body[0]]
+        tgt = d.mocap_pos[world.marker_mocap[0], :2]
+        inside = jnp.all(jnp.abs(p[:2] - tgt) <= HANDOVER_HALF)
+        return inside & _on_table(state, p, state.info["obj_size"][0, 2]) & base.resting(world, d, 0)
+
+    def plan(self, world, state):
+        d, z = state.data, state.info["table_z"]
+        up = jnp.array([0.0, 0.0, 1.0])
+        meet = jnp.array(HANDOVER_AT) + up * z
+        p = d.xpos[world.obj_body[0]]
+        held = base.held(world, d, 0)
+        tcp = d.mocap_pos[world.palm_mocap]
+        off = jnp.where(held[:, None], tcp - p, 0.0)  # [arm, 3]
+        carry = z + base.CARRY_Z
+        t_meet = base.APPROACH + base.DESCEND + base.CLOSE + base.LIFT + 14
+        left = base.segments(
+            [
+                (p.at[2].set(carry), 0, base.APPROACH),
+                (p, 0, base.DESCEND),
+                (p, 1, base.CLOSE),
+                (p.at[2].set(carry) + off[0], 1, base.LIFT),
+                (meet + off[0], 1, 14),
+                (meet + off[0], 1, 9),
+                (meet + off[0], 0, 3),
+                (jnp.array(E.HOME[0]) + up * z, 0, 100),
+            ]
+        )
+        grab = meet + jnp.array([0.0, -0.015, 0.0])  # where the block will be; inside the capture region
+        tgt = jnp.append(d.mocap_pos[world.marker_mocap[0], :2], z + state.info["obj_size"][0, 2] + base.DROP)
+        right = base.segments(
+            [
+                (tcp[1], 0, t_meet - 20),
+                (meet + jnp.array([0.0, -0.08, 0.0]), 0, 20),
+                (grab, 0, 6),
+                (grab, 1, 6),
+                ((tgt + off[1]).at[2].set(carry), 1, 20),
+                (tgt + off[1], 1, base.LOWER),
+                (tgt + off[1], 0, base.OPEN),
+                ((tgt + off[1]).at[2].set(carry), 0, 100),
+            ]
+        )
+        return left, right

@@ -1,0 +1,134 @@
+"""Scripted-expert and random-policy success over the committed seeds (benchmarks/tasks/seeds.json).
+
+    PYTHONPATH=. python -m benchmarks.tasks.success_table            # all 5 tasks x 2 configs x 20 seeds
+    PYTHONPATH=. python -m benchmarks.tasks.success_table --tasks touch_top --num-seeds 4
+
+Prints the table and writes benchmarks/results/expert_success.json (command, device, date, numbers).
+The expert predicts chunks of CHUNK actions and executes the first EXECUTE (the paper's 32 / 24); the random
+policy draws every action uniformly from the gym action space. State only (no rendering).
+Imports benchmarks.sim and benchmarks.tasks only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks.sim import env as E
+from benchmarks.tasks import TASKS
+
+CHUNK, EXECUTE = 32, 24
+SEEDS_PATH = os.path.join(os.path.dirname(__file__), "seeds.json")
+OUT_PATH = os.path.join(os.path.dirname(__file__), "..", "results", "expert_success.json")
+
+
+def load_seeds(task: str, config: str) -> list[int]:
+    with open(SEEDS_PATH) as f:
+        return json.load(f)["seeds"][task][config]
+
+
+def evaluate(task: str, config: str, seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-seed episode success (bool [n]) of the expert and of the random policy, in one vmapped batch."""
+    env = E.make_env(task, config)
+    lo, hi = _action_bounds()
+    n_chunks = -(-env.episode_steps // EXECUTE)
+
+    def run(seed_key, expert):
+        def act(state, key):
+            rnd = jax.random.uniform(key, (CHUNK, 8), minval=lo, maxval=hi)
+            return jnp.where(expert, env.expert(state, CHUNK), rnd)
+
+        s = env.reset(seed_key)
+        s, _ = E.rollout(env, s, act, CHUNK, EXECUTE, n_chunks, key=jax.random.fold_in(seed_key, 1))
+        return s.success
+
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds] * 2)
+    expert = jnp.arange(2 * len(seeds)) < len(seeds)
+    ok = np.asarray(jax.jit(jax.vmap(run))(keys, expert))
+    return ok[: len(seeds)], ok[len(seeds) :]
+
+
+def _action_bounds():
+    from benchmarks.sim.gym_env import action_space  # gymnasium only needed for its bounds
+
+    space = action_space()
+    return jnp.asarray(space.low), jnp.asarray(space.high)
+
+
+def markdown(rows: list[dict]) -> str:
+    """The README table: expert / random success in percent (n seeds), clean and randomized."""
+    by = {(r["task"], r["config"]): r for r in rows}
+    head = "| task | expert clean | expert randomized | random clean | random randomized |"
+    lines = [head, "|---|---|---|---|---|"]
+    for task in dict.fromkeys(r["task"] for r in rows):
+        cells = []
+        for pol in ("expert", "random"):
+            for config in ("clean", "randomized"):
+                r = by.get((task, config))
+                cells.append("-" if r is None else f"{100 * r[pol]:.0f}% (n={r['n']})")
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="*", default=list(TASKS))
+    p.add_argument("--configs", nargs="*", default=["clean", "randomized"])
+    p.add_argument("--num-seeds", type=int, default=20)
+    p.add_argument("--out", default=OUT_PATH)
+    p.add_argument("--merge", action="store_true", help="update the rows of an existing --out file")
+    a = p.parse_args(argv)
+    rows = []
+    for task in a.tasks:
+        for config in a.configs:
+            seeds = load_seeds(task, config)[: a.num_seeds]
+            t0 = time.time()
+            exp, rnd = evaluate(task, config, seeds)
+            rows.append(
+                {
+                    "task": task,
+                    "config": config,
+                    "n": len(seeds),
+                    "expert": float(exp.mean()),
+                    "random": float(rnd.mean()),
+                    "expert_failed_seeds": [s for s, ok in zip(seeds, exp, strict=True) if not ok],
+                    "seconds": round(time.time() - t0, 1),
+                }
+            )
+            r = rows[-1]
+            print(
+                f"{task:15s} {config:10s} n={r['n']:2d} expert {100 * r['expert']:5.1f}%  "
+                f"random {100 * r['random']:5.1f}%  ({r['seconds']} s)",
+                flush=True,
+            )
+    if a.merge and os.path.exists(a.out):  # keep rows of (task, config) pairs not rerun this time
+        with open(a.out) as f:
+            old = json.load(f)
+        done = {(r["task"], r["config"]) for r in rows}
+        rows = [r for r in old["rows"] if (r["task"], r["config"]) not in done] + rows
+    print(markdown(rows))
+    result = {
+        "command": "python -m benchmarks.tasks.success_table " + " ".join(argv or sys.argv[1:]),
+        "device": str(jax.devices()[0]),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(),
+        "chunk": CHUNK,
+        "execute": EXECUTE,
+        "rows": rows,
+    }
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    with open(a.out, "w") as f:
+        json.dump(result, f, indent=1)
+    print(f"wrote {a.out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,294 @@
+"""Train the pi0.5-like host, ungrafted or grafted, on MJX demonstrations (openpi-style CLI).
+
+    python -m benchmarks.train pi05_mini_base --exp-name demo_base
+    python -m benchmarks.train pi05_mini_graft --exp-name demo_graft --init-from runs/demo_base
+    python -m benchmarks.train pi05_mini_graft --exp-name demo_graft --resume   # continue the latest step
+
+Presets (PRESETS below) are frozen TrainConfigs; every field can be overridden on the command line
+(tyro). The paper's recipe, each switch a field: the host's own flow-matching loss with the banks in
+its conditioning, no auxiliary loss; the graft starts from the trained base (`init_from`); graft
+output projections at std 1e-2 (`graft_out_init_std`); a graft-only warmup with the host fixed
+(`graft_warmup_steps`), then full fine-tuning (or LoRA, `finetune="lora"`, the ablation); whole-graft
+dropout (`p_drop` 0.1); openpi's AdamW + warmup/cosine + global-norm clipping. The frozen backbone
+never trains: its taps are computed once per frame. The fair base (`*_base_fair`) continues the base
+for the graft run's number of steps on the same data. Frame params and action/state normalisation
+are fitted on the training split before training (or inherited from `init_from`) and stored in
+every checkpoint with the optimizer state, step, RNG, config and data position (= step).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import time
+from collections.abc import Mapping
+from typing import Any, Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import policy
+from graft_jax.train import (
+    CheckpointManager,
+    MetricsLog,
+    OptimizerConfig,
+    Progress,
+    config_to_dict,
+    init_train_state,
+    make_mesh,
+    make_optimizer,
+    make_train_step,
+    replicated,
+    shard_batch,
+)
+from graft_jax.train.normalize import NormStats, fit_norm_stats
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Demonstrations written by `python -m benchmarks.collect` (see benchmarks/README.md)."""
+
+    root: str = "data/demo"
+    tasks: tuple[str, ...] = ("touch_top",)
+    configs: tuple[str, ...] = ("clean", "randomized")
+    max_frames: int | None = None  # subsample the training frames (CPU budget); None = all
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    host: str = "pi05_mini"  # benchmarks.policy.HOSTS preset; a *_base preset is the ungrafted host
+    exp_name: str = ""  # the run directory is runs_dir/exp_name
+    runs_dir: str = "runs"
+    data: DataConfig = DataConfig()
+    backbone: str | None = "runs/backbone"  # MiniRecon checkpoint (benchmarks.train_backbone); grafts only
+    init_from: str | None = None  # checkpoint dir whose "host" params start this run (graft: the trained base)
+    steps: int = 400
+    graft_warmup_steps: int = 0  # first steps: only the graft trains, the host is held fixed
+    finetune: Literal["full", "lora"] = "full"  # after the warmup: host + graft, or LoRA adapters + graft
+    lora_rank: int = 8  # used when finetune == "lora"
+    p_drop: float = 0.1  # whole-graft dropout, one Bernoulli per sample shared by every grafted block
+    graft_out_init_std: float = 1e-2  # graft output projections (W_O, W_merge, W_out) init std
+    batch_size: int = 32
+    optimizer: OptimizerConfig = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4)
+    dtype: Literal["float32", "bfloat16"] = "float32"
+    fsdp_devices: int = 1
+    seed: int = 0
+    log_interval: int = 10
+    save_interval: int = 200
+    keep: int = 2
+    resume: bool = False  # continue from the latest checkpoint of runs_dir/exp_name
+    overwrite: bool = False  # delete runs_dir/exp_name first
+    progress: bool = True
+
+    @property
+    def run_dir(self) -> str:
+        return os.path.join(self.runs_dir, self.exp_name)
+
+
+_MINI_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4)
+_GPU_OPT = OptimizerConfig(peak_lr=3e-4, warmup_steps=500, decay_steps=20_000, decay_lr=3e-5)
+PRESETS: dict[str, tuple[str, TrainConfig]] = {
+    "pi05_mini_base": (
+        "CPU demo base: pi05_mini host from scratch, 400 steps x batch 32 (~5 min on 2 CPU cores).",
+        TrainConfig(host="pi05_mini_base", steps=400, optimizer=_MINI_OPT, backbone=None),
+    ),
+    "pi05_mini_graft": (
+        "CPU demo graft: from the base (--init-from), 60 graft-only + 240 full steps (~5 min on 2 cores).",
+        TrainConfig(host="pi05_mini", steps=300, graft_warmup_steps=60,
+                    optimizer=dataclasses.replace(_MINI_OPT, decay_steps=300)),
+    ),
+    "pi05_mini_base_fair": (
+        "CPU demo fair base: continues the base (--init-from) for the graft's 300 steps on the same data.",
+        TrainConfig(host="pi05_mini_base", steps=300, backbone=None,
+                    optimizer=dataclasses.replace(_MINI_OPT, decay_steps=300)),
+    ),
+    "pi05_gpu_base": (
+        "GPU base: pi05_gpu host (~60M) from scratch, bf16, 20k steps x batch 128 (one H100, ~1 h).",
+        TrainConfig(host="pi05_gpu_base", steps=20_000, batch_size=128, optimizer=_GPU_OPT, dtype="bfloat16",
+                    backbone=None, save_interval=2000, log_interval=100),
+    ),
+    "pi05_gpu_graft": (
+        "GPU graft: from the GPU base, 1k graft-only + 9k full steps, bf16, batch 128 (one H100, ~40 min).",
+        TrainConfig(host="pi05_gpu", steps=10_000, graft_warmup_steps=1000, batch_size=128, dtype="bfloat16",
+                    optimizer=dataclasses.replace(_GPU_OPT, decay_steps=10_000), save_interval=2000,
+                    log_interval=100),
+    ),
+    "pi05_gpu_base_fair": (
+        "GPU fair base: continues the GPU base for the graft's 10k steps on the same data.",
+        TrainConfig(host="pi05_gpu_base", steps=10_000, batch_size=128, dtype="bfloat16", backbone=None,
+                    optimizer=dataclasses.replace(_GPU_OPT, decay_steps=10_000), save_interval=2000,
+                    log_interval=100),
+    ),
+}
+
+
+def get_preset(name: str) -> TrainConfig:
+    if name not in PRESETS:
+        raise ValueError(f"preset: unknown {name!r}; known: {sorted(PRESETS)}")
+    return PRESETS[name][1]
+
+
+def train(cfg: TrainConfig, frames: Mapping[str, np.ndarray] | None = None, *,
+          backbone=None, taps: tuple[np.ndarray, ...] | None = None) -> dict[str, Any]:
+    """Run cfg; returns {"run_dir", "step", "losses" (per logged step), "invariant"}.
+
+    frames: in-memory training frames (benchmarks.policy.to_batch layout plus "actions"); None reads
+    cfg.data from disk. backbone/taps: a loaded MiniRecon or its precomputed taps (grafted hosts).
+    """
+    if not cfg.exp_name:
+        raise ValueError("exp_name: expected a non-empty run name (--exp-name NAME)")
+    if cfg.overwrite and not cfg.resume and os.path.exists(cfg.run_dir):
+        shutil.rmtree(cfg.run_dir)
+    ckpt = CheckpointManager(os.path.join(cfg.run_dir, "checkpoints"), max_to_keep=cfg.keep)
+    if ckpt.latest_step() is not None and not cfg.resume:
+        raise ValueError(f"run dir {cfg.run_dir} already has checkpoints; pass --resume or --overwrite")
+    frames = load_frames(cfg.data) if frames is None else frames
+    host_probe = policy.host_config(cfg.host)
+    grafted = host_probe.graft is not None
+    if grafted and taps is None:
+        backbone = backbone if backbone is not None else _load_backbone(cfg)
+        taps = policy.precompute_taps(backbone, frames["rgb"])
+    host_cfg = policy.host_config(cfg.host, p_drop=cfg.p_drop, out_init_std=cfg.graft_out_init_std,
+                                  lora_rank=cfg.lora_rank if cfg.finetune == "lora" else 0,
+                                  tap_channels=None if taps is None else tuple(t.shape[-1] for t in taps))
+    if grafted and not cfg.init_from:
+        raise ValueError("init_from: a graft starts from the trained base checkpoint (the paper's recipe); "
+                         "pass --init-from RUN_DIR of the base")
+    dtype = jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
+
+    # Frame + normalisation: inherited from init_from (the host was trained with them), else fitted here.
+    base_meta = None
+    if cfg.init_from:
+        base_meta = CheckpointManager(os.path.join(cfg.init_from, "checkpoints")).read_meta()
+        norm = NormStats.from_json(base_meta["norm_stats"])
+        frame = policy.frame_from_meta(base_meta, f"init_from {cfg.init_from}")
+    else:
+        norm = fit_norm_stats(frames["state"], frames["actions"])
+        grid = (host_cfg.graft or policy.HOSTS["pi05_mini"].graft).bank.grid_hw
+        frame = policy.fit_frame_from(frames, grid, max_depth=10.0)
+
+    graphdef, params = policy.init_params(host_cfg, frame, cfg.seed, dtype)
+    if cfg.init_from:
+        loaded, _ = CheckpointManager(os.path.join(cfg.init_from, "checkpoints")).restore_groups(["host"], params)
+        params["host"] = jax.tree.map(jnp.asarray, loaded["host"])
+
+    stages = _stages(cfg, grafted)
+    groups = sorted({g for s in stages.values() for g in s})
+    opts = {g: make_optimizer(dataclasses.replace(cfg.optimizer, decay_steps=max(
+        _group_steps(cfg, g, grafted), cfg.optimizer.warmup_steps + 1))) for g in groups}
+    mesh = make_mesh(cfg.fsdp_devices)
+    state = jax.device_put(init_train_state(params, opts, cfg.seed), replicated(mesh))
+    meta = {"config": config_to_dict(cfg), "host_config": config_to_dict(host_cfg),
+            "frame": json.loads(frame.to_json()), "norm_stats": norm.to_json(), "data_position": 0,
+            "grafted": grafted, "backbone": cfg.backbone if grafted else None}
+    if cfg.resume and ckpt.latest_step() is not None:
+        state, saved = ckpt.restore(state)
+        state = jax.device_put(state, replicated(mesh))
+        meta["data_position"] = saved["data_position"]
+
+    def loss(p, batch, key):
+        from hosts.pi05.flow import loss_fn
+
+        return loss_fn(policy.merge(graphdef, p), batch, key, train=True)
+
+    steps = {name: jax.jit(make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm),
+                           donate_argnums=0) for name, trainable in stages.items()}
+    sampler = BatchSampler(len(frames["state"]), cfg.batch_size, cfg.seed)
+    log = MetricsLog(os.path.join(cfg.run_dir, "metrics.jsonl"))
+    start = int(state.step)
+    bar = Progress(cfg.steps, start, desc=cfg.exp_name, disable=not cfg.progress)
+    losses, t0 = {}, time.perf_counter()
+    for i in range(start, cfg.steps):
+        idx = sampler.indices(i)
+        raw = {k: v[idx] for k, v in frames.items() if k != "instruction"}
+        if "instruction" in frames:
+            raw["instruction"] = [frames["instruction"][j] for j in idx]
+        batch = policy.to_batch(raw, host_cfg, norm, None if taps is None else tuple(t[idx] for t in taps))
+        stage = "warmup" if grafted and i < cfg.graft_warmup_steps else "main"
+        state, m = steps[stage](state, shard_batch(batch, mesh))
+        if (i + 1) % cfg.log_interval == 0 or i + 1 == cfg.steps or i == start:
+            rec = {"step": i + 1, "stage": stage, **{k: float(v) for k, v in m.items()},
+                   "steps_per_s": bar.update(i + 1, {"loss": m["loss"]}), "wall_s": time.perf_counter() - t0}
+            losses[i + 1] = rec["loss"]
+            log.write(rec)
+        if (i + 1) % cfg.save_interval == 0 or i + 1 == cfg.steps:
+            ckpt.save(state, {**meta, "data_position": i + 1})
+    bar.close()
+    out = {"run_dir": cfg.run_dir, "step": int(state.step), "losses": losses, "invariant": None}
+    if grafted:
+        out["invariant"] = _invariant(graphdef, state.params, host_cfg)
+        log.write({"step": int(state.step), "invariant_passed": out["invariant"]["passed"],
+                   "invariant_drift": out["invariant"]["drift"]})
+    return out
+
+
+def load_frames(data: DataConfig) -> dict[str, np.ndarray]:
+    """Every training frame of data.tasks x data.configs in memory (benchmarks.data reader)."""
+    from benchmarks import data as reader
+
+    return reader.load_frames(data.root, tasks=data.tasks, configs=data.configs, max_frames=data.max_frames)
+
+
+class BatchSampler:
+    """Deterministic shuffled batches: batch i of epoch e from permutation(seed, e); resumable by i."""
+
+    def __init__(self, n: int, batch: int, seed: int):
+        if n < 1 or batch < 1:
+            raise ValueError(f"BatchSampler: expected n >= 1 frames and batch >= 1, got n={n}, batch={batch}")
+        self.n, self.batch, self.seed = n, batch, seed
+        self.per_epoch = max(n // batch, 1)
+
+    def indices(self, i: int) -> np.ndarray:
+        epoch, j = divmod(i, self.per_epoch)
+        perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
+        if self.n < self.batch:  # fewer frames than a batch: sample with replacement inside the epoch
+            perm = np.resize(perm, self.batch)
+        return np.sort(perm[j * self.batch : (j + 1) * self.batch])
+
+
+def _stages(cfg: TrainConfig, grafted: bool) -> dict[str, tuple[str, ...]]:
+    if not grafted:
+        return {"main": ("host",)}
+    main = ("graft", "host") if cfg.finetune == "full" else ("graft", "lora")
+    stages = {"main": main}
+    if cfg.graft_warmup_steps > 0:
+        stages["warmup"] = ("graft",)
+    return stages
+
+
+def _group_steps(cfg: TrainConfig, group: str, grafted: bool) -> int:
+    """Updates a group receives: the host/LoRA skip the warmup (their schedule starts after it)."""
+    return cfg.steps if group == "graft" or not grafted else cfg.steps - cfg.graft_warmup_steps
+
+
+def _load_backbone(cfg: TrainConfig):
+    from graft_jax.backbone import load_backbone
+
+    if not cfg.backbone:
+        raise ValueError("backbone: a grafted host needs a MiniRecon checkpoint dir (--backbone DIR)")
+    return load_backbone(cfg.backbone)
+
+
+def _invariant(graphdef, params, host_cfg) -> dict[str, Any]:
+    """Proposition 1 on the final weights (strict: zero banks give Delta == 0 bitwise at every block)."""
+    from graft_jax.invariant import check_invariant
+
+    model = policy.merge(graphdef, params)
+    rep = check_invariant(model.graft, host_cfg.graft, jax.random.PRNGKey(0))
+    print(rep.table())
+    return {"passed": bool(rep.passed), "drift": float(rep.drift), "criterion": rep.criterion}
+
+
+def main() -> None:
+    import tyro
+
+    cfg = tyro.extras.overridable_config_cli({k: v for k, v in PRESETS.items()})
+    out = train(cfg)
+    print(json.dumps({k: v for k, v in out.items() if k != "losses"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,265 @@
+"""The spatial bank builder (paper Algorithm 1, top half): frozen taps bound to metric geometry.
+
+One bank per view, [b, v, P, d]: each grid cell's fused backbone feature phi is FiLM-modulated by, and
+concatenated with, an encoding s of its metric, hand-relative geometry u, then projected, normalised,
+tagged with grid and view embeddings and centred. The bank feeds the graft; the zero-bank invariant is
+about zero banks given to the graft, not about this builder, so the builder keeps biases where useful.
+
+Must not import hosts, benchmarks, mujoco or rerun (geometry and config only).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+from jaxtyping import Array, Float
+
+from graft_jax import geometry
+from graft_jax.config import BankConfig
+from graft_jax.geometry import FrameParams
+
+
+class BankBuilder(nnx.Module):
+    """Trainable parameters (d = cfg.width, L taps of widths c_l, h = geometry_hidden or d, P cells,
+    V views, u = 3 (2B+1)(1+E) + 4 inputs of the geometry MLP):
+
+      tap_proj[l]   P_l, c_l x d, no bias (a LayerNorm follows)        sum_l c_l d
+      tap_gain      learned per-tap, per-channel gain, init 1          L d
+      layer_embed   eta_l, init std 0.02                               L d
+      fuse          W_fuse, L d x d, no bias                           L d^2
+      geo_in/out    MLP(u): u -> h (GELU) -> d, with biases            u h + h + h d + d
+      film_gamma    Gamma(s), d x d + bias, init std film_init_std     d^2 + d
+      film_beta     beta(s),  d x d + bias, init std film_init_std     d^2 + d
+      out_proj      W_out [s; f'], 2d x d, no bias, init out_init_std  2 d^2
+      out_norm      LN with scale and bias                             2 d
+      grid_embed    P x d, std 1 (added x embed_scale)                 P d
+      view_embed    V x d, std 1 (added x embed_scale)                 V d
+
+    Only tap_proj depends on the tap widths. Order (Alg. 1 lines 3-8): h_l = LN(P_l F_l) * gain_l,
+    centred over tokens (center_taps: removes each tap's DC component), + eta_l; phi = W_fuse concat_l h_l,
+    centred over tokens (center_fused); s = MLP(u); f' = FiLM(phi, s); z = LN(W_out [s; f'])
+    + embed_scale (grid + view embeddings); z centred over tokens (center_sample).
+    Every centering is over the P tokens of one sample and one view: Alg. 1 line 8 sits inside the loop
+    over views, and each view has its own cross-attention in the graft. Consequences, pinned by tests:
+    with center_fused the token-constant W_fuse eta_l is removed, and with center_sample the view
+    embedding is, so their gradients vanish; they act only with those flags off (ablations).
+    Invalid depth cells carry u = 0 (m = 0, no geometry); their token is the appearance feature under
+    the modulation MLP(0).
+    """
+
+    def __init__(self, cfg: BankConfig, *, rngs: nnx.Rngs, dtype=jnp.float32, param_dtype=jnp.float32):
+        self.cfg = cfg
+        self.dtype = dtype
+        d, n_taps = cfg.width, len(cfg.tap_channels)
+        hidden = cfg.geometry_hidden or d
+        lin = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        normal = jax.nn.initializers.normal
+        self.tap_proj = nnx.List([nnx.Linear(c, d, use_bias=False, **lin) for c in cfg.tap_channels])
+        self.tap_norm = nnx.LayerNorm(d, use_bias=False, use_scale=False, **lin)
+        self.tap_gain = nnx.Param(jnp.ones((n_taps, d), param_dtype))
+        self.layer_embed = nnx.Param(normal(0.02)(rngs.params(), (n_taps, d), param_dtype))
+        self.fuse = nnx.Linear(n_taps * d, d, use_bias=False, **lin)
+        self.geo_in = nnx.Linear(spatial_dim(cfg), hidden, **lin)
+        self.geo_out = nnx.Linear(hidden, d, **lin)
+        self.film_gamma = nnx.Linear(d, d, kernel_init=normal(cfg.film_init_std), **lin)
+        self.film_beta = nnx.Linear(d, d, kernel_init=normal(cfg.film_init_std), **lin)
+        self.out_proj = nnx.Linear(2 * d, d, use_bias=False, kernel_init=normal(cfg.out_init_std), **lin)
+        self.out_norm = nnx.LayerNorm(d, **lin)
+        self.grid_embed = nnx.Param(normal(1.0)(rngs.params(), (cfg.num_tokens, d), param_dtype))
+        self.view_embed = nnx.Param(normal(1.0)(rngs.params(), (cfg.num_views, d), param_dtype))
+
+    def __call__(
+        self,
+        taps: Sequence[Float[Array, "b v p c"]],
+        depth: Float[Array, "b v gh gw"],
+        K: Float[Array, "b v 3 3"],
+        T_cam_to_world: Float[Array, "b v 4 4"],
+        frame: FrameParams,
+        wrist_view_ids: tuple[int, ...] = (1, 2),
+    ) -> Float[Array, "b v p d"]:
+        """Banks B_v of every view (Alg. 1 lines 3-8). Checks inputs first when they are concrete."""
+        if _is_concrete((taps, depth, K, T_cam_to_world, frame)):
+            check_bank_inputs(taps, depth, K, T_cam_to_world, frame, self.cfg, wrist_view_ids)
+        phi = self.appearance(taps)
+        u = spatial_vector(depth, K, T_cam_to_world, frame, self.cfg, tuple(wrist_view_ids))
+        s = self.geo_out(jax.nn.gelu(self.geo_in(u.astype(self.dtype))))
+        f = self.film(phi, s)
+        z = self.out_norm(self.out_proj(jnp.concatenate([s, f], axis=-1))).astype(jnp.float32)
+        embed = self.grid_embed[...][None, None] + self.view_embed[...][None, :, None]
+        z = z + self.cfg.embed_scale * embed.astype(jnp.float32)
+        if self.cfg.center_sample:
+            z = z - jnp.mean(z, axis=-2, keepdims=True)
+        return z.astype(self.dtype)
+
+    def appearance(self, taps: Sequence[Float[Array, "b v p c"]]) -> Float[Array, "b v p d"]:
+        """phi = W_fuse concat_l(LN(P_l F_l) * gain_l [- mean_tokens] + eta_l) [- mean_tokens]."""
+        cfg = self.cfg
+        parts = []
+        for i, (proj, tap) in enumerate(zip(self.tap_proj, taps, strict=True)):
+            h = self.tap_norm(proj(tap.astype(self.dtype))) * self.tap_gain[i].astype(self.dtype)
+            if cfg.center_taps:
+                h = _center_tokens(h)
+            parts.append(h + self.layer_embed[i].astype(self.dtype))
+        phi = self.fuse(jnp.concatenate(parts, axis=-1))
+        return _center_tokens(phi) if cfg.center_fused else phi
+
+    def film(self, phi: Float[Array, "... d"], s: Float[Array, "... d"]) -> Float[Array, "... d"]:
+        """FiLM binding f' = (1 + Gamma(s)) * phi + beta(s) (Alg. 1 line 6)."""
+        return (1 + self.film_gamma(s)) * phi + self.film_beta(s)
+
+
+def spatial_dim(cfg: BankConfig) -> int:
+    """Width of u: gamma_B of p_hat and of the E relative points (3 coords each), q (3) and m (1)."""
+    return 3 * (2 * cfg.fourier_bands + 1) * (1 + cfg.num_anchors) + 4
+
+
+def spatial_vector(
+    depth: Float[Array, "b v gh gw"],
+    K: Float[Array, "b v 3 3"],
+    T_cam_to_world: Float[Array, "b v 4 4"],
+    frame: FrameParams,
+    cfg: BankConfig,
+    wrist_view_ids: tuple[int, ...],
+) -> Float[Array, "b v p u"]:
+    """u = [gamma(p_hat); {gamma(rel_k_hat)}_k; q; m] per cell (Eq. spatial-vector); u = 0 where m = 0.
+
+    Always float32 or wider: in bfloat16 a 1 m depth carries ~4 mm error, and the top band 2^9 pi turns
+    that into noise. rel_k_hat = clip((p - e_k - hand_centre_k) / hand_scale_k, -1, 1).
+    """
+    ftype = jnp.result_type(depth.dtype, K.dtype, T_cam_to_world.dtype, jnp.float32)
+    b, v = depth.shape[:2]
+    pixels = geometry.grid_pixels(cfg.grid_hw, cfg.image_hw)
+    per_view = lambda dd, kk, tt: geometry.masked_geometry(dd, kk, tt, pixels, cfg.max_depth)
+    points, dirs, m = jax.vmap(jax.vmap(per_view))(
+        depth.reshape(b, v, -1).astype(ftype), K.astype(ftype), T_cam_to_world.astype(ftype)
+    )
+    anchors = geometry.wrist_anchors(T_cam_to_world.astype(ftype), wrist_view_ids)  # [b e 3]
+    p_hat = geometry.normalize(points, jnp.asarray(frame.centre, ftype), jnp.asarray(frame.scale, ftype))
+    rel = points[:, :, :, None, :] - anchors[:, None, None]  # [b v p e 3]
+    hand_c, hand_s = jnp.asarray(frame.hand_centres, ftype), jnp.asarray(frame.hand_scales, ftype)
+    rel_hat = geometry.normalize(rel, hand_c, hand_s)
+    gamma_rel = geometry.fourier(rel_hat, cfg.fourier_bands)  # [b v p e 3(2B+1)]
+    gamma_rel = gamma_rel.reshape(*gamma_rel.shape[:3], gamma_rel.shape[3] * gamma_rel.shape[4])  # E may be 0
+    u = jnp.concatenate([geometry.fourier(p_hat, cfg.fourier_bands), gamma_rel, dirs], axis=-1)
+    # Invalid cells carry no geometry at all (gamma(0) would not be zero: cos 0 = 1).
+    u = jnp.where(m[..., None], u, 0.0)
+    return jnp.concatenate([u, m[..., None].astype(ftype)], axis=-1)
+
+
+def check_bank_inputs(
+    taps: Sequence[Float[Array, "b v p c"]],
+    depth: Float[Array, "b v gh gw"],
+    K: Float[Array, "b v 3 3"],
+    T_cam_to_world: Float[Array, "b v 4 4"],
+    frame: FrameParams,
+    cfg: BankConfig,
+    wrist_view_ids: Sequence[int] = (1, 2),
+) -> None:
+    """Refuse malformed bank inputs with a ValueError naming the field (host side, before jit).
+
+    NaN, inf, zero, negative or out-of-range depth is NOT an error: those cells are masked (m = 0).
+    """
+    v, (gh, gw) = cfg.num_views, cfg.grid_hw
+    if not isinstance(taps, (tuple, list)) or len(taps) != len(cfg.tap_channels):
+        n = len(taps) if isinstance(taps, (tuple, list)) else type(taps).__name__
+        want = len(cfg.tap_channels)
+        raise ValueError(f"taps: expected a tuple of {want} arrays (cfg.tap_channels), got {n}")
+    first = _shape_of(taps[0], "taps[0]")
+    b = first[0] if first else None
+    for i, (tap, c) in enumerate(zip(taps, cfg.tap_channels, strict=True)):
+        _expect(tap, f"taps[{i}]", (b, v, cfg.num_tokens, c), "b v p c_l")
+    _expect(depth, "depth", (b, v, gh, gw), "b v gh gw (metres, already on the grid)")
+    _expect(K, "K", (b, v, 3, 3), "b v 3 3")
+    _expect(T_cam_to_world, "T_cam_to_world", (b, v, 4, 4), "b v 4 4")
+    _check_intrinsics(np.asarray(K, np.float64), cfg.image_hw)
+    _check_rigid(np.asarray(T_cam_to_world, np.float64))
+    _check_frame(frame, cfg.num_anchors)
+    ids = tuple(wrist_view_ids)
+    if len(ids) != cfg.num_anchors:
+        raise ValueError(f"wrist_view_ids: expected {cfg.num_anchors} ids (cfg.num_anchors), got {ids}")
+    if not all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) and 0 <= i < v for i in ids):
+        raise ValueError(f"wrist_view_ids: expected distinct ints in [0, {v}), got {ids}")
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"wrist_view_ids: expected distinct ids, got {ids}")
+
+
+def _shape_of(x, name: str) -> tuple[int, ...]:
+    if not hasattr(x, "shape") or not hasattr(x, "dtype"):
+        raise ValueError(f"{name}: expected an array, got {type(x).__name__}")
+    return tuple(x.shape)
+
+
+def _expect(x, name: str, shape: tuple, layout: str) -> None:
+    got = _shape_of(x, name)
+    if len(got) != len(shape) or any(e is not None and g != e for g, e in zip(got, shape, strict=True)):
+        want = tuple("b" if e is None else e for e in shape)
+        raise ValueError(f"{name}: expected shape {want} ({layout}), got {got}")
+    if not jnp.issubdtype(x.dtype, jnp.floating):
+        hint = " (depth is metres: convert uint16 mm with / 1000)" if name == "depth" else ""
+        raise ValueError(f"{name}: expected a floating dtype{hint}, got {x.dtype}")
+
+
+def _check_intrinsics(K: np.ndarray, image_hw: tuple[int, int]) -> None:
+    if not np.all(np.isfinite(K)):
+        raise ValueError("K: expected finite intrinsics, got NaN/inf")
+    flat = K.reshape(-1, 3, 3)
+    off = np.abs(flat[:, [1, 2, 2], [0, 0, 1]]).max(-1) + np.abs(flat[:, 2, 2] - 1)
+    if np.max(off) > 1e-6:
+        bad = np.round(flat[np.argmax(off)], 4).tolist()
+        raise ValueError(f"K: expected pinhole [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {bad}")
+    if np.min(K[..., 0, 0]) <= 0 or np.min(K[..., 1, 1]) <= 0:
+        raise ValueError(f"K: singular or flipped, expected fx, fy > 0, got min fx {K[..., 0, 0].min()}, "
+                         f"min fy {K[..., 1, 1].min()}")
+    # K must be of the image the grid cells sample (cfg.image_hw); a K of another resolution would
+    # silently pair each cell's depth with the wrong ray. Its principal point is a cheap witness.
+    h, w = image_hw
+    cx, cy = K[..., 0, 2], K[..., 1, 2]
+    if cx.min() < 0 or cx.max() > w or cy.min() < 0 or cy.max() > h:
+        raise ValueError(f"K: principal point outside the cfg.image_hw = {tuple(image_hw)} image, got cx in "
+                         f"[{cx.min():.1f}, {cx.max():.1f}], cy in [{cy.min():.1f}, {cy.max():.1f}]")
+
+
+def _check_rigid(T: np.ndarray, tol: float = 1e-4) -> None:
+    if not np.all(np.isfinite(T)):
+        raise ValueError("T_cam_to_world: expected finite transforms, got NaN/inf")
+    if np.max(np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0]))) > 1e-6:
+        raise ValueError("T_cam_to_world: expected last row [0, 0, 0, 1]")
+    R = T[..., :3, :3]
+    err = np.max(np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)))
+    det = np.linalg.det(R)
+    if err > tol or np.max(np.abs(det - 1)) > tol:
+        raise ValueError(f"T_cam_to_world: expected a rigid transform (R orthonormal, det +1 within {tol}), "
+                         f"got |R^T R - I| = {err:.2e}, det in [{det.min():.4f}, {det.max():.4f}]")
+
+
+def _check_frame(frame: FrameParams, num_anchors: int) -> None:
+    if not isinstance(frame, FrameParams):
+        got = type(frame).__name__
+        raise ValueError(f"frame: expected FrameParams (fitted on the training split), got {got}")
+    want = {"centre": (3,), "scale": (), "hand_centres": (num_anchors, 3), "hand_scales": (num_anchors,)}
+    for name, shape in want.items():
+        val = np.asarray(getattr(frame, name), np.float64)
+        if val.shape != shape:
+            raise ValueError(f"frame.{name}: expected shape {shape} (E = {num_anchors}), got {val.shape}")
+        if not np.all(np.isfinite(val)) or ("scale" in name and np.any(val <= 0)):
+            raise ValueError(f"frame.{name}: expected finite values (scales > 0), got {val.tolist()}")
+
+
+def _center_tokens(x: Float[Array, "... p d"]) -> Float[Array, "... p d"]:
+    # Mean in float32 so bfloat16 banks are centred as well as their precision allows.
+    mean = jnp.mean(x.astype(jnp.float32), axis=-2, keepdims=True)
+    return (x.astype(jnp.float32) - mean).astype(x.dtype)
+
+
+def _is_concrete(tree) -> bool:
+    return not any(isinstance(x, _Tracer) for x in jax.tree.leaves(tree))
+
+
+try:  # public name in jax 0.10; guarded because jax.core keeps shrinking across releases
+    from jax.core import Tracer as _Tracer
+except ImportError:  # pragma: no cover
+    from jax._src.core import Tracer as _Tracer

@@ -1,0 +1,184 @@
+"""Metric geometry of the spatial bank: grid pixels, back-projection, frames, Fourier features.
+
+Pure functions of arrays (no state, no randomness), jit/vmap friendly, float32 and float64.
+Paper: Sec. "Grounding the latent space", Eq. world-point, "Frame parameters".
+Conventions: OpenCV camera frame (x right, y down, z forward); pixel (u, v) with u along columns and
+integer coordinates at pixel centres; K the 3x3 pinhole matrix of that frame; T_cam_to_world maps
+camera to world (metres); depth is optical-axis depth in metres.
+
+Grid convention (one for RGB and depth): feature-grid cell (i, j) of a gh x gw grid over an h x w
+image covers rows [i h/gh, (i+1) h/gh) and columns [j w/gw, (j+1) w/gw). Its geometry is that of ONE
+image pixel, the pixel containing the cell centre: row floor((i + 1/2) h/gh), column
+floor((j + 1/2) w/gw). `resample_depth_nearest` takes the depth of exactly that pixel and
+`grid_pixels` returns exactly its integer (u, v), so back-projecting the sampled depth through K is
+exact (no half-pixel offset between the depth and the ray it is paired with). Any other per-pixel
+image resampled to the grid must use `grid_indices`, the same rule.
+
+Must not import hosts, benchmarks, mujoco or rerun.
+"""
+
+from __future__ import annotations
+
+import json
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+
+def grid_pixels(grid_hw: tuple[int, int], image_hw: tuple[int, int]) -> Float[Array, "p 2"]:
+    """(u, v) pixel coordinates of the pixel each grid cell samples, cells in row-major order."""
+    rows, cols = grid_indices(grid_hw, image_hw)
+    vv, uu = np.meshgrid(rows, cols, indexing="ij")
+    return jnp.asarray(np.stack([uu.ravel(), vv.ravel()], axis=-1), dtype=jnp.float32)
+
+
+def resample_depth_nearest(
+    depth: Float[Array, "... h w"], grid_hw: tuple[int, int]
+) -> Float[Array, "... gh gw"]:
+    """Nearest-neighbour depth on the grid: the depth of the pixel `grid_pixels` names for each cell.
+
+    Nearest, not bilinear or pooled: depth edges must not blend foreground and background into a point
+    that lies on neither (paper: depth kept at millimetre precision, nearest resampling to 18x24).
+    """
+    rows, cols = grid_indices(grid_hw, depth.shape[-2:])
+    return depth[..., rows[:, None], cols[None, :]]
+
+
+def grid_indices(grid_hw: tuple[int, int], image_hw: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column index of the pixel containing each cell centre (static NumPy, shapes known)."""
+    (gh, gw), (h, w) = grid_hw, image_hw
+    if gh > h or gw > w or gh < 1 or gw < 1:
+        raise ValueError(f"grid_hw: expected 1 <= grid <= image {tuple(image_hw)}, got {tuple(grid_hw)}")
+    rows = np.floor((np.arange(gh) + 0.5) * h / gh).astype(np.int32)
+    cols = np.floor((np.arange(gw) + 0.5) * w / gw).astype(np.int32)
+    return rows, cols
+
+
+def backproject(
+    depth: Float[Array, " p"],
+    K: Float[Array, "3 3"],
+    T_cam_to_world: Float[Array, "4 4"],
+    pixels: Float[Array, "p 2"],
+) -> tuple[Float[Array, "p 3"], Float[Array, "p 3"]]:
+    """World points and unit viewing rays of grid cells (paper Eq. world-point).
+
+    r = K^-1 x~ / |K^-1 x~|, p = R (D / r_z) r + t, q = R r. depth is optical-axis depth, so a ray whose
+    unit direction has z-component r_z reaches depth D at distance D / r_z. No masking here: invalid
+    depth gives invalid points; `masked_geometry` is the safe entry point.
+    """
+    dtype = jnp.result_type(depth.dtype, K.dtype, T_cam_to_world.dtype, jnp.float32)
+    homog = jnp.concatenate([pixels.astype(dtype), jnp.ones_like(pixels[:, :1], dtype=dtype)], axis=-1)
+    # K is upper triangular (pinhole, checked at the boundary): a triangular solve, not an inverse.
+    ray = jax.scipy.linalg.solve_triangular(K.astype(dtype), homog.T, lower=False).T
+    r = ray / jnp.linalg.norm(ray, axis=-1, keepdims=True)
+    R, t = T_cam_to_world[:3, :3].astype(dtype), T_cam_to_world[:3, 3].astype(dtype)
+    points = ((depth.astype(dtype) / r[:, 2])[:, None] * r) @ R.T + t
+    return points, r @ R.T
+
+
+def valid_depth(depth: Float[Array, "*s"], max_depth: float) -> Bool[Array, "*s"]:
+    """m: finite, strictly positive and at most max_depth metres (NaN, inf, 0 = miss, < 0 are invalid)."""
+    return jnp.isfinite(depth) & (depth > 0) & (depth <= max_depth)
+
+
+def masked_geometry(
+    depth: Float[Array, " p"],
+    K: Float[Array, "3 3"],
+    T_cam_to_world: Float[Array, "4 4"],
+    pixels: Float[Array, "p 2"],
+    max_depth: float,
+) -> tuple[Float[Array, "p 3"], Float[Array, "p 3"], Bool[Array, " p"]]:
+    """backproject with invalid cells zeroed: (points, dirs, m), finite for any depth values."""
+    m = valid_depth(depth, max_depth)
+    # Substitute a harmless depth before the arithmetic so no NaN/inf exists even in unused lanes
+    # (a NaN in a where's dead branch would still poison gradients).
+    points, dirs = backproject(jnp.where(m, depth, 1.0), K, T_cam_to_world, pixels)
+    return jnp.where(m[:, None], points, 0.0), jnp.where(m[:, None], dirs, 0.0), m
+
+
+def normalize(
+    p: Float[Array, "... 3"], centre: Float[Array, "... 3"], scale: Float[Array, "..."]
+) -> Float[Array, "... 3"]:
+    """p_hat = clip((p - c) / lambda, -1, 1): one isotropic scale, so 10 cm is 10 cm along every axis."""
+    return jnp.clip((p - centre) / jnp.asarray(scale)[..., None], -1.0, 1.0)
+
+
+def fourier(x: Float[Array, "... n"], bands: int) -> Float[Array, "... n*(2*bands+1)"]:
+    """gamma_B(x): per coordinate [x, sin(2^k pi x)_{k<B}, cos(2^k pi x)_{k<B}], coordinate-major.
+
+    x itself IS included: at k = 0 the pair (sin pi x, cos pi x) maps x = -1 and x = +1 (the two clip
+    bounds) to the same angle, and the raw coordinate removes that ambiguity.
+    """
+    freqs = (2.0 ** jnp.arange(bands, dtype=x.dtype)) * jnp.pi
+    ang = x[..., None] * freqs
+    feats = jnp.concatenate([x[..., None], jnp.sin(ang), jnp.cos(ang)], axis=-1)
+    return feats.reshape(*x.shape[:-1], x.shape[-1] * (2 * bands + 1))
+
+
+def wrist_anchors(
+    T_cam_to_world: Float[Array, "... v 4 4"], wrist_view_ids: tuple[int, ...]
+) -> Float[Array, "... e 3"]:
+    """End-effector anchors e_k = t_k, the optical centres of the wrist cameras (a fixed rigid offset
+    from the gripper, absorbed by the geometry encoder, so no kinematic model is needed)."""
+    centres = T_cam_to_world[..., :3, 3]  # [..., v, 3]; index in two steps: mixed advanced indices transpose
+    return jnp.take(centres, jnp.asarray(wrist_view_ids, jnp.int32), axis=-2)
+
+
+@flax.struct.dataclass
+class FrameParams:
+    """The frame the graft reasons in, fitted once on the training split and stored with checkpoints.
+
+    centre, scale: workspace centre c [3] and isotropic scale lambda [] for p_hat.
+    hand_centres, hand_scales: per anchor k, centre [e 3] and scale [e] for the relative p - e_k.
+    """
+
+    centre: Float[Array, "3"]
+    scale: Float[Array, ""]
+    hand_centres: Float[Array, "e 3"]
+    hand_scales: Float[Array, " e"]
+
+    def to_json(self) -> str:
+        return json.dumps({k: np.asarray(getattr(self, k), np.float64).tolist() for k in _FRAME_FIELDS})
+
+    @classmethod
+    def from_json(cls, text: str) -> FrameParams:
+        data = json.loads(text)
+        missing = [k for k in _FRAME_FIELDS if k not in data]
+        if missing:
+            raise ValueError(f"FrameParams JSON: missing fields {missing}")
+        return cls(**{k: jnp.asarray(data[k], jnp.float32) for k in _FRAME_FIELDS})
+
+
+_FRAME_FIELDS = ("centre", "scale", "hand_centres", "hand_scales")
+
+
+def fit_frame(
+    points: Float[Array, "n m 3"],
+    valid: Bool[Array, "n m"],
+    anchors: Float[Array, "n e 3"],
+    percentile: float = 1.0,
+) -> FrameParams:
+    """Fit c, lambda and the hand-relative frames on a training split (n observations, m cells each).
+
+    Rule (robust bounding box): over the valid points, per axis take the `percentile` and
+    100 - `percentile` percentiles lo, hi; the centre is the midpoint (lo + hi) / 2 and the one isotropic
+    scale is the largest half-extent max_axis (hi - lo) / 2, so all but ~percentile % of points per side
+    and axis land inside [-1, 1]^3. The hand frame k applies the same rule to p - e_k (e_k of the same
+    observation), which is why its centre differs from the workspace centre.
+    """
+    valid = valid & jnp.all(jnp.isfinite(points), axis=-1)
+    centre, scale = _robust_box(points.reshape(-1, 3), valid.reshape(-1), percentile)
+    rel = points[:, :, None, :] - anchors[:, None, :, :]  # [n m e 3]
+    rel = jnp.moveaxis(rel, 2, 0).reshape(anchors.shape[1], -1, 3)
+    hand_centres, hand_scales = jax.vmap(lambda r: _robust_box(r, valid.reshape(-1), percentile))(rel)
+    return FrameParams(centre=centre, scale=scale, hand_centres=hand_centres, hand_scales=hand_scales)
+
+
+def _robust_box(points: Float[Array, "n 3"], valid: Bool[Array, " n"], percentile: float):
+    masked = jnp.where(valid[:, None], points, jnp.nan)  # nanpercentile: masking stays jit-friendly
+    lo = jnp.nanpercentile(masked, percentile, axis=0)
+    hi = jnp.nanpercentile(masked, 100.0 - percentile, axis=0)
+    return (lo + hi) / 2, jnp.max(hi - lo) / 2

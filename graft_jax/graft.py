@@ -1,0 +1,284 @@
+"""The bank-only injection of Algorithm 1 (bottom half): per-view cross-attention into the last M blocks.
+
+For grafted block l (paper Eqs. crossattn, primary-injection, aux-attention, multi-view-injection):
+
+    CA_v(Q, B) = W_O Attn(nu(W_Q LN(Q)), nu(W_K N(B)), W_V N(B))
+    Hbar   = H + rho * CA_1(H, B_1)                      # primary view writes first
+    A_v    = CA_v(P_v Hbar, B_v),  v = 2..N               # P_v builds queries only
+    Htilde = Hbar + rho * W_merge concat(A_2..A_N)        # merges attention OUTPUTS, bias-free
+    Delta  = Htilde - H = rho * CA_1 + rho * W_merge concat(A_v)
+
+Delta is computed as the sum of the two residual terms, not as Htilde - H: in bfloat16 the difference of
+two nearly equal states would round a small graft update to zero.
+
+Design decisions (documented because the paper leaves them open):
+- N (key/value norm) is a LayerNorm whose additive bias exists only in `paper` mode; in `strict` it is
+  scale-only, so N(0) = 0 * rsqrt(eps) * gamma = 0 exactly.
+- nu is a per-head RMS norm with a learned scale (shared over heads). The logits are
+  min(g, g_max) * mean_k(nu(q)_k nu(k)_k): for unit scales the mean is the cosine similarity, so the clamped
+  gain alone sets the logit range (+-g), independent of head dim; 1/sqrt(hd) would give +-g*sqrt(hd).
+  Without qk_norm the logits are min(g, g_max) * <q, k> / sqrt(hd). One gain per head, initialised at 3.
+- Softmax over the bank tokens runs in float32 whatever the compute dtype.
+- Modes. `strict`: W_K, W_V, W_O of every view and W_merge bias-free, N scale-only -> Proposition 1 holds
+  for any weights. `paper` (the paper's JAX pi0.5 code, "Implementation status"): zero-initialised biases on
+  the primary W_O and on W_K, W_V and the K/V LayerNorm of every view; auxiliary W_O and W_merge stay
+  bias-free. W_Q and P_v are bias-free in both modes (a query bias cannot break the invariant anyway).
+- Views are vectorised: the N-1 auxiliary views are one stacked module (leading view axis), no Python loop.
+- Bridges (host_width > width): bias-free down (host -> d) and up (d -> host) per grafted block; the block
+  runs in the injection width on down(H) and returns up(Delta).
+
+Host use (CONTRACT.md): kv = graft.bank_kv(banks) once per observation; at grafted block i, before the
+block, H = H + kappa[:, None, None] * graft.delta(i, H, kv).
+Must not import hosts, benchmarks, mujoco or rerun.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx, struct
+from jaxtyping import Array, Float
+
+from graft_jax.bank import BankBuilder
+from graft_jax.config import GraftConfig
+
+_LN_EPS = 1e-6
+_RMS_EPS = 1e-6
+
+
+@struct.dataclass
+class BankKV:
+    """Projected bank keys/values of every grafted block: k[i], v[i] are [b, views, p, heads, head_dim].
+
+    Keys are after N, W_K (+ bias in paper mode) and the key head norm; values after N and W_V.
+    """
+
+    k: tuple[Array, ...]
+    v: tuple[Array, ...]
+
+
+class Graft(nnx.Module):
+    """Bank builder plus M injection blocks. Pure: calls read parameters and never mutate them."""
+
+    def __init__(self, cfg: GraftConfig, *, rngs: nnx.Rngs, dtype=jnp.float32, param_dtype=jnp.float32):
+        check_config(cfg)
+        self.cfg = cfg
+        self.dtype = dtype
+        self.bank = BankBuilder(cfg.bank, rngs=rngs, dtype=dtype, param_dtype=param_dtype)
+        self.blocks = nnx.List(
+            [InjectionBlock(cfg, rngs=rngs, dtype=dtype, param_dtype=param_dtype) for _ in range(cfg.num_blocks)]
+        )
+
+    def bank_kv(self, banks: Float[Array, "b v p d"]) -> BankKV:
+        """K/V of every grafted block and view, once per observation (reused by every denoising step)."""
+        check_banks(banks, self.cfg)
+        kvs = [blk.bank_kv(banks) for blk in self.blocks]
+        return BankKV(k=tuple(k for k, _ in kvs), v=tuple(v for _, v in kvs))
+
+    def delta(self, i: int, H: Float[Array, "b t host"], kv: BankKV) -> Float[Array, "b t host"]:
+        """Delta of grafted block i (0..M-1) from cached bank K/V."""
+        check_block_index(i, self.cfg)
+        check_states(H, self.cfg, batch=kv.k[i].shape[0])
+        return self.blocks[i](H, kv.k[i], kv.v[i])
+
+    def delta_from_banks(self, i: int, H: Float[Array, "b t host"], banks: Float[Array, "b v p d"]):
+        """Uncached path (benchmarks, tests): block i projects the banks itself, then the same code."""
+        check_block_index(i, self.cfg)
+        check_banks(banks, self.cfg)
+        check_states(H, self.cfg, batch=banks.shape[0])
+        return self.blocks[i](H, *self.blocks[i].bank_kv(banks))
+
+
+def init_graft(cfg: GraftConfig, seed: int = 0, dtype=jnp.float32, param_dtype=jnp.float32) -> Graft:
+    """Graft(cfg) built in one compiled call (eager init dispatches, and compiles, one op per parameter)."""
+    make = lambda: Graft(cfg, rngs=nnx.Rngs(seed), dtype=dtype, param_dtype=param_dtype)  # noqa: E731
+    graphdef = nnx.graphdef(nnx.eval_shape(make))
+    return nnx.merge(graphdef, jax.jit(lambda: nnx.state(make()))())
+
+
+def zero_banks(cfg: GraftConfig, batch: int, dtype=jnp.float32) -> Float[Array, "b v p d"]:
+    """All-zero banks (bank-off): by Proposition 1 they give Delta == 0 in strict mode."""
+    _check_batch(batch)
+    return jnp.zeros((batch, cfg.num_views, cfg.bank.num_tokens, cfg.width), dtype)
+
+
+def draw_kappa(key: Array, batch: int, p_drop: float) -> Float[Array, "b"]:
+    """Whole-graft dropout: one kappa ~ Bernoulli(1 - p_drop) per sample, shared by all grafted blocks.
+
+    Kept samples are not rescaled (kappa is exactly 0 or 1).
+    """
+    _check_batch(batch)
+    if not 0.0 <= float(p_drop) < 1.0:
+        raise ValueError(f"p_drop: expected a probability in [0, 1), got {p_drop}")
+    return jax.random.bernoulli(key, 1.0 - p_drop, (batch,)).astype(jnp.float32)
+
+
+# ----------------------------------------------------------------------------- validation (before jit)
+def check_config(cfg: GraftConfig) -> None:
+    if cfg.width % cfg.num_heads:
+        raise ValueError(f"num_heads: width {cfg.width} is not divisible by num_heads {cfg.num_heads}")
+    if cfg.num_blocks < 1 or cfg.num_views < 1:
+        raise ValueError(f"num_blocks/num_views: expected >= 1, got {cfg.num_blocks}/{cfg.num_views}")
+    if cfg.host_width < cfg.width:
+        raise ValueError(f"host_width: expected >= width {cfg.width}, got {cfg.host_width}")
+    if cfg.mode not in ("strict", "paper"):
+        raise ValueError(f"mode: expected 'strict' or 'paper', got {cfg.mode!r}")
+    if not 0.0 <= cfg.p_drop < 1.0:
+        raise ValueError(f"p_drop: expected a probability in [0, 1), got {cfg.p_drop}")
+
+
+def check_block_index(i, cfg: GraftConfig) -> None:
+    if isinstance(i, bool) or not isinstance(i, int) or not 0 <= i < cfg.num_blocks:
+        raise ValueError(f"i: expected a Python int block index in [0, {cfg.num_blocks}), got {i!r}")
+
+
+def check_states(H, cfg: GraftConfig, batch: int | None = None) -> None:
+    """Shape/dtype checks are static, so they also run (once, at trace time) under jit."""
+    if H.ndim != 3 or H.shape[-1] != cfg.host_width:
+        raise ValueError(f"H: expected shape [b, t, host_width={cfg.host_width}], got {tuple(H.shape)}")
+    if not jnp.issubdtype(H.dtype, jnp.floating):
+        raise ValueError(f"H: expected a floating dtype, got {H.dtype}")
+    if batch is not None and H.shape[0] != batch:
+        raise ValueError(f"H: batch {H.shape[0]} does not match the bank K/V batch {batch}")
+
+
+def check_banks(banks, cfg: GraftConfig) -> None:
+    want = (cfg.num_views, cfg.bank.num_tokens, cfg.width)
+    if banks.ndim != 4 or tuple(banks.shape[1:]) != want:
+        raise ValueError(f"banks: expected shape [b, views, P, d] = [b, {want[0]}, {want[1]}, {want[2]}], "
+                         f"got {tuple(banks.shape)}")
+    if not jnp.issubdtype(banks.dtype, jnp.floating):
+        raise ValueError(f"banks: expected a floating dtype, got {banks.dtype}")
+
+
+def _check_batch(batch) -> None:
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch: expected a positive int, got {batch!r}")
+
+
+# ----------------------------------------------------------------------------- modules
+class InjectionBlock(nnx.Module):
+    """One grafted block: primary CA, N-1 query projections P_v, N-1 auxiliary CAs, one merge (6N-2)d^2."""
+
+    def __init__(self, cfg: GraftConfig, *, rngs: nnx.Rngs, dtype, param_dtype):
+        d, n_aux, paper = cfg.width, cfg.num_views - 1, cfg.mode == "paper"
+        self.rho, self.dtype, self.n_aux = cfg.residual_scale, dtype, n_aux
+        self.primary = CrossAttention(1, cfg, kv_bias=paper, out_bias=paper, rngs=rngs, param_dtype=param_dtype)
+        self.aux = (CrossAttention(n_aux, cfg, kv_bias=paper, out_bias=False, rngs=rngs, param_dtype=param_dtype)
+                    if n_aux else None)
+        lecun = nnx.initializers.lecun_normal()
+        out_init = nnx.initializers.normal(cfg.out_init_std)
+        self.proj = nnx.Param(lecun(rngs.params(), (n_aux, d, d), param_dtype)) if n_aux else None
+        self.w_merge = nnx.Param(out_init(rngs.params(), (n_aux * d, d), param_dtype)) if n_aux else None
+        if cfg.has_bridges:
+            self.bridge_down = nnx.Param(lecun(rngs.params(), (cfg.host_width, d), param_dtype))
+            self.bridge_up = nnx.Param(lecun(rngs.params(), (d, cfg.host_width), param_dtype))
+        else:
+            self.bridge_down = self.bridge_up = None
+
+    def bank_kv(self, banks: Float[Array, "b v p d"]) -> tuple[Array, Array]:
+        banks = banks.astype(self.dtype)
+        k, v = self.primary.bank_kv(banks[:, :1])
+        if self.aux is not None:
+            ka, va = self.aux.bank_kv(banks[:, 1:])
+            k, v = jnp.concatenate([k, ka], axis=1), jnp.concatenate([v, va], axis=1)
+        return k, v
+
+    def __call__(self, H: Float[Array, "b t host"], k: Array, v: Array) -> Float[Array, "b t host"]:
+        x = H.astype(self.dtype)
+        if self.bridge_down is not None:
+            x = x @ self.bridge_down[...].astype(self.dtype)
+        delta = self.rho * self.primary(x[:, None], k[:, :1], v[:, :1])[:, 0]
+        if self.aux is not None:
+            hbar = x + delta
+            q_in = jnp.einsum("btd,nde->bnte", hbar, self.proj[...].astype(self.dtype))
+            a = self.aux(q_in, k[:, 1:], v[:, 1:])  # [b, n_aux, t, d]: attention outputs, not q_in
+            w = self.w_merge[...].astype(self.dtype).reshape(self.n_aux, x.shape[-1], x.shape[-1])
+            delta = delta + self.rho * jnp.einsum("bnte,nef->btf", a, w)
+        if self.bridge_up is not None:
+            delta = delta @ self.bridge_up[...].astype(self.dtype)
+        return delta
+
+
+class CrossAttention(nnx.Module):
+    """n independent cross-attentions (one per view, stacked on a leading axis) of Eq. crossattn."""
+
+    def __init__(self, n: int, cfg: GraftConfig, *, kv_bias: bool, out_bias: bool, rngs: nnx.Rngs, param_dtype):
+        d, h = cfg.width, cfg.num_heads
+        self.heads, self.gain_max, self.qk_norm = h, cfg.logit_gain_max, cfg.qk_norm
+        lecun = nnx.initializers.lecun_normal()
+        ones = lambda *s: nnx.Param(jnp.ones(s, param_dtype))  # noqa: E731
+        zeros = lambda *s: nnx.Param(jnp.zeros(s, param_dtype))  # noqa: E731
+        self.q_ln_scale, self.q_ln_bias = ones(n, d), zeros(n, d)
+        self.kv_ln_scale = ones(n, d)
+        self.kv_ln_bias = zeros(n, d) if kv_bias else None
+        self.w_q = nnx.Param(lecun(rngs.params(), (n, d, d), param_dtype))
+        self.w_k = nnx.Param(lecun(rngs.params(), (n, d, d), param_dtype))
+        self.w_v = nnx.Param(lecun(rngs.params(), (n, d, d), param_dtype))
+        self.w_o = nnx.Param(nnx.initializers.normal(cfg.out_init_std)(rngs.params(), (n, d, d), param_dtype))
+        self.b_k, self.b_v = (zeros(n, d), zeros(n, d)) if kv_bias else (None, None)
+        self.b_o = zeros(n, d) if out_bias else None
+        self.q_head_scale = ones(n, d // h) if cfg.qk_norm else None
+        self.k_head_scale = ones(n, d // h) if cfg.qk_norm else None
+        self.logit_gain = nnx.Param(jnp.full((n, h), cfg.logit_gain_init, param_dtype))
+
+    def bank_kv(self, banks: Float[Array, "b n p d"]) -> tuple[Array, Array]:
+        dt = banks.dtype
+        x = _layer_norm(banks, self.kv_ln_scale[...], _opt(self.kv_ln_bias), dt)
+        k = _linear(x, self.w_k[...], _opt(self.b_k), dt)
+        v = _linear(x, self.w_v[...], _opt(self.b_v), dt)
+        k, v = _split_heads(k, self.heads), _split_heads(v, self.heads)
+        if self.qk_norm:
+            k = _rms_heads(k, self.k_head_scale[...])
+        return k, v
+
+    def __call__(self, q: Float[Array, "b n t d"], k: Array, v: Array) -> Float[Array, "b n t d"]:
+        dt = q.dtype
+        x = _layer_norm(q, self.q_ln_scale[...], self.q_ln_bias[...], dt)
+        qh = _split_heads(_linear(x, self.w_q[...], None, dt), self.heads)  # [b n t h k]
+        hd = qh.shape[-1]
+        if self.qk_norm:
+            qh, scale = _rms_heads(qh, self.q_head_scale[...]), 1.0 / hd
+        else:
+            scale = hd**-0.5
+        gain = jnp.minimum(self.logit_gain[...].astype(jnp.float32), self.gain_max)  # [n h], clamped at 8
+        logits = jnp.einsum("bnthk,bnphk->bnhtp", qh, k, preferred_element_type=jnp.float32)
+        logits = logits * (scale * gain)[None, :, :, None, None]
+        probs = jax.nn.softmax(logits, axis=-1).astype(dt)  # over bank tokens
+        out = jnp.einsum("bnhtp,bnphk->bnthk", probs, v)  # convex combination of values
+        out = out.reshape(*out.shape[:3], -1)
+        return _linear(out, self.w_o[...], _opt(self.b_o), dt)
+
+
+# ----------------------------------------------------------------------------- helpers
+def _opt(p):
+    return None if p is None else p[...]
+
+
+def _linear(x: Array, w: Array, b: Array | None, dt) -> Array:
+    y = jnp.einsum("bn...d,nde->bn...e", x, w.astype(dt))
+    if b is not None:
+        y = y + b.astype(dt)[None, :, None, :]
+    return y
+
+
+def _layer_norm(x: Array, scale: Array, bias: Array | None, dt) -> Array:
+    """LayerNorm over the last axis with per-view scale [n, d]; statistics in float32. LN(0) = 0 without bias."""
+    x32 = x.astype(jnp.float32)
+    mu = jnp.mean(x32, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mu), axis=-1, keepdims=True)
+    y = ((x32 - mu) * jax.lax.rsqrt(var + _LN_EPS)).astype(dt) * scale.astype(dt)[None, :, None, :]
+    if bias is not None:
+        y = y + bias.astype(dt)[None, :, None, :]
+    return y
+
+
+def _rms_heads(x: Array, scale: Array) -> Array:
+    """Per-head RMS norm (nu) of [b, n, s, h, k] with a per-view scale [n, k] shared over heads; nu(0) = 0."""
+    x32 = x.astype(jnp.float32)
+    y = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + _RMS_EPS)
+    return y.astype(x.dtype) * scale.astype(x.dtype)[None, :, None, None, :]
+
+
+def _split_heads(x: Array, heads: int) -> Array:
+    return x.reshape(*x.shape[:-1], heads, x.shape[-1] // heads)

@@ -1,0 +1,148 @@
+"""Numeric checker of the bank-only invariant (Proposition 1, paper "Architectural verification").
+
+Feeds zero banks and random nonzero banks, with random action states, through every grafted block:
+  strict: zero banks must give Delta == 0.0 bitwise and nonzero banks Delta != 0, else a violation;
+  paper:  the same numbers are reported as drift (a trained bias can emit a bank-independent constant).
+
+    python -m graft_jax.invariant [--preset NAME] [--mode strict|paper] [--checkpoint DIR] [--perturb STD]
+
+prints a per-block table and exits 1 on a violation under the strict criterion. With --checkpoint the
+architecture comes from the checkpoint and --mode picks only the criterion (default: the checkpoint's mode).
+--perturb adds N(0, STD^2) noise to every parameter, standing in for trained weights.
+Python API: check_invariant (used by tests and training). Must not import hosts, benchmarks, mujoco or rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from graft_jax.config import PRESETS, GraftConfig, preset
+from graft_jax.graft import Graft, init_graft, zero_banks
+
+
+@dataclasses.dataclass(frozen=True)
+class BlockReport:
+    block: int
+    max_abs_zero: float  # max |Delta| with zero banks
+    bitwise_zero: bool  # every element of Delta is +0.0 (all bits zero)
+    min_norm_nonzero: float  # min over samples of ||Delta||_F with random nonzero banks
+
+    @property
+    def ok(self) -> bool:
+        return self.bitwise_zero and self.min_norm_nonzero > 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class InvariantReport:
+    criterion: str  # "strict" (violations fail) or "paper" (drift reported)
+    blocks: tuple[BlockReport, ...]
+
+    @property
+    def passed(self) -> bool:
+        return self.criterion == "paper" or all(b.ok for b in self.blocks)
+
+    @property
+    def drift(self) -> float:
+        return max(b.max_abs_zero for b in self.blocks)
+
+    def table(self) -> str:
+        lines = [f"{'block':>5}  {'max|Delta| zero banks':>22}  {'bitwise 0':>9}  "
+                 f"{'min||Delta|| nonzero banks':>27}  status"]
+        for b in self.blocks:
+            status = "ok" if b.ok else ("VIOLATION" if self.criterion == "strict" else "drift")
+            lines.append(f"{b.block:>5}  {b.max_abs_zero:>22.3e}  {str(b.bitwise_zero):>9}  "
+                         f"{b.min_norm_nonzero:>27.3e}  {status}")
+        verdict = "PASS" if self.passed else "FAIL"
+        lines.append(f"criterion {self.criterion}: {verdict} (max drift with zero banks {self.drift:.3e})")
+        return "\n".join(lines)
+
+
+def check_invariant(graft: Graft | nnx.State, cfg: GraftConfig, key: jax.Array, *, batch: int = 2,
+                    tokens: int = 8, criterion: str | None = None) -> InvariantReport:
+    """Per grafted block: max |Delta| with zero banks and min ||Delta|| with random banks.
+
+    graft is a Graft or the nnx.State of one built from cfg; criterion defaults to cfg.mode.
+    """
+    criterion = criterion or cfg.mode
+    if criterion not in ("strict", "paper"):
+        raise ValueError(f"criterion: expected 'strict' or 'paper', got {criterion!r}")
+    if isinstance(graft, nnx.State):
+        graphdef = nnx.graphdef(nnx.eval_shape(lambda: Graft(cfg, rngs=nnx.Rngs(0))))
+        graft = nnx.merge(graphdef, graft)
+    graphdef, state = nnx.split(graft)
+    k_h, k_b = jax.random.split(key)
+    dt = graft.dtype
+    H = jax.random.normal(k_h, (batch, tokens, cfg.host_width), jnp.float32).astype(dt)
+    banks = jax.random.normal(k_b, (batch, cfg.num_views, cfg.bank.num_tokens, cfg.width), jnp.float32)
+    run = jax.jit(lambda s, H, b: _all_deltas(nnx.merge(graphdef, s), H, b))
+    zero = np.asarray(run(state, H, zero_banks(cfg, batch, dt)).astype(jnp.float32))
+    nonzero = np.asarray(run(state, H, banks.astype(dt)).astype(jnp.float32))
+    rows = tuple(
+        BlockReport(
+            block=i,
+            max_abs_zero=float(np.max(np.abs(zero[i]))),
+            bitwise_zero=bool(np.all(zero[i].view(np.uint32) == 0)),  # exact upcast keeps the bits of 0
+            min_norm_nonzero=float(np.min(np.sqrt(np.sum(nonzero[i].astype(np.float64) ** 2, axis=(1, 2))))),
+        )
+        for i in range(cfg.num_blocks)
+    )
+    return InvariantReport(criterion=criterion, blocks=rows)
+
+
+def perturb_params(graft: Graft, key: jax.Array, std: float) -> Graft:
+    """A copy of graft with N(0, std^2) added to every parameter (stand-in for trained weights)."""
+    graphdef, state = nnx.split(graft)
+    return nnx.merge(graphdef, _perturb_state(state, key, std))
+
+
+@jax.jit
+def _perturb_state(state, key, std):
+    leaves, treedef = jax.tree.flatten(state)
+    keys = jax.random.split(key, len(leaves))
+    noisy = [x + (std * jax.random.normal(k, x.shape, jnp.float32)).astype(x.dtype) for x, k in zip(leaves, keys)]
+    return jax.tree.unflatten(treedef, noisy)
+
+
+def _all_deltas(graft: Graft, H, banks) -> jax.Array:
+    kv = graft.bank_kv(banks)
+    return jnp.stack([graft.delta(i, H, kv) for i in range(graft.cfg.num_blocks)])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description="Check the bank-only invariant (Proposition 1) block by block.")
+    ap.add_argument("--preset", default="pi05", choices=sorted(PRESETS))
+    ap.add_argument("--mode", choices=("strict", "paper"), default=None,
+                    help="fresh params: architecture and criterion (default strict); checkpoint: criterion only")
+    ap.add_argument("--checkpoint", default=None, help="directory written by graft_jax.checkpoint.save_graft")
+    ap.add_argument("--perturb", type=float, default=0.0, help="add N(0, STD^2) to every parameter first")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--tokens", type=int, default=8)
+    args = ap.parse_args(argv)
+    key = jax.random.key(args.seed)
+    if args.checkpoint:
+        from graft_jax.checkpoint import load_graft
+
+        graft, cfg, _ = load_graft(args.checkpoint)
+        source = f"checkpoint {args.checkpoint} (mode {cfg.mode}, {cfg.num_blocks} blocks)"
+    else:
+        cfg = preset(args.preset, mode=args.mode or "strict")
+        graft = init_graft(cfg, seed=args.seed)
+        source = f"fresh params, preset {args.preset} (mode {cfg.mode})"
+    if args.perturb:
+        graft = perturb_params(graft, jax.random.fold_in(key, 1), args.perturb)
+    report = check_invariant(graft, cfg, key, batch=args.batch, tokens=args.tokens,
+                             criterion=args.mode or cfg.mode)
+    print(f"bank-only invariant: {source}, perturb {args.perturb}")
+    print(report.table())
+    return 0 if report.passed else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,78 @@
+"""hosts.pi05: a pi0.5-like flow-matching policy, structurally identical to openpi's ``Pi0(pi05=True)``.
+
+Structure (openpi ``models/pi0.py`` + ``gemma.py``): a prefix trunk (expert 0: Gemma, plain RMSNorm) over
+[image tokens of 3 views | instruction tokens | 256-bin state tokens], bidirectional, its K/V cached once
+per observation; an action expert (expert 1: Gemma with adaptive RMSNorm on the flow time) whose action
+tokens attend to the prefix K/V and to each other; the graft adds ``kappa * Delta_i`` to the action states
+before each grafted block (default: the last third). Loading openpi weights: hosts/pi05/openpi_params.py.
+
+API (stable; the trainer codes against it)::
+
+    from hosts.pi05 import PRESETS, create_host, Observation, Actions, loss_fn, sample_actions, trainable
+    cfg = PRESETS["pi05_mini"]                      # HostConfig; "pi05_mini_base" has no graft
+    model = create_host(cfg, seed=0, backbone=recon, frame=fitted_frame,   # frame: graft_jax FrameParams
+                        dtype=jnp.float32, param_dtype=jnp.float32)        # bf16 on GPU
+    obs = Observation(images=[b,3,H,W,3] in [-1,1], image_masks=[b,3] bool, state=[b,s] in [-1,1],
+                      tokens=[b,L] int32, token_mask=[b,L] bool,          # tokenize(instructions, L)
+                      depth=[b,3,H,W] metres (or [b,3,gh,gw]), K=[b,3,3,3], T_cam_to_world=[b,3,4,4],
+                      taps=None (or precomputed backbone taps), wrist_view_ids=(1, 2))
+    batch = (obs, Actions(actions=[b, horizon, action_dim]))
+    check_batch(cfg, batch)                         # ValueError naming the field; call before jit
+    loss, metrics = loss_fn(model, batch, key, train=True, mode="graft")   # scalar f32, {"loss","kappa"}
+    actions = sample_actions(model, obs, key, num_steps=10, mode="graft")  # [b, horizon, action_dim]
+
+* ``mode``: "graft" (normal), "bank_off" (zero banks), "bank_shuffle" (banks rolled by one sample
+  across the batch), "base" (graft skipped). kappa = draw_kappa(key, b, p_drop) only when train=True.
+* Jit over nnx.split state: ``graphdef, state = nnx.split(model)``; inside ``jax.jit``
+  ``nnx.merge(graphdef, state)``. ``jit_sampler(model, num_steps, mode)`` returns fn(state, obs, key).
+* Parameter partitions (nnx filters): ``GRAFT`` (graft + bank builder), ``HOST`` (everything of the
+  policy except graft, backbone and LoRA adapters), ``LORA`` (adapters, cfg.lora_rank > 0),
+  ``BACKBONE`` (frozen; never give it to an optimizer; the host stop-gradients its taps).
+  ``trainable(stage)``: "graft" (warmup, host fixed), "full" (host + graft), "lora" (LoRA + graft,
+  host base frozen), "host" (ungrafted baseline). E.g. ``nnx.split(model, trainable("graft"), ...)``.
+* LoRA: ``cfg.replace(lora_rank=r)`` adds rank-r adapters (B = 0 at init) on q/kv/attn_vec/gating/linear
+  einsums of the action expert.
+* Frame: ``model.set_frame(frame)`` stores the fitted workspace frame (checkpointed with the state).
+* openpi reference path (bypasses image encoder and embedder): ``joint_velocity``, ``prefix_cache``,
+  ``cached_velocity``, ``sample_from_prefix`` on given prefix embeddings.
+* ``python -m hosts.pi05 --preset pi05_full --count --json``: parameter counts (jax.eval_shape).
+
+Imports nothing of benchmarks, mujoco or rerun.
+"""
+
+from hosts.pi05.config import PRESETS, HostConfig, ImageEncoderConfig, get_preset, graft_config_for
+from hosts.pi05.encoders import tokenize
+from hosts.pi05.flow import (
+    MODES,
+    cached_velocity,
+    embed_prefix,
+    graft_inputs,
+    jit_sampler,
+    joint_velocity,
+    loss_fn,
+    make_banks,
+    prefix_cache,
+    sample_actions,
+    sample_from_prefix,
+)
+from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
+from hosts.pi05.model import (
+    BACKBONE,
+    GRAFT,
+    HOST,
+    LORA,
+    Actions,
+    Observation,
+    Pi05,
+    check_batch,
+    create_host,
+    trainable,
+)
+
+__all__ = [
+    "BACKBONE", "GEMMA_VARIANTS", "GRAFT", "HOST", "LORA", "MODES", "PRESETS", "Actions", "GemmaConfig",
+    "HostConfig", "ImageEncoderConfig", "Observation", "Pi05", "cached_velocity", "check_batch",
+    "create_host", "embed_prefix", "get_preset", "graft_config_for", "graft_inputs", "jit_sampler",
+    "joint_velocity", "loss_fn", "make_banks", "prefix_cache", "sample_actions", "sample_from_prefix",
+    "tokenize", "trainable",
+]

@@ -1,0 +1,124 @@
+"""Host configurations of the pi0.5-like policy and their named registry (``PRESETS``).
+
+A preset is a frozen ``HostConfig``: the two Gemma experts (prefix trunk = expert 0, action expert =
+expert 1), the per-view image encoder (a SigLIP stand-in), the token layout of the prefix, the
+action chunk, the grafted blocks and the graft's own config. Imports nothing of benchmarks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from graft_jax.config import BankConfig, GraftConfig
+from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
+
+Grafted = Literal["last_third", "all"] | tuple[int, ...]
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageEncoderConfig:
+    """Patchify + pre-LN transformer per view (shared weights across views), projected to the trunk."""
+
+    patch: int
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+
+
+@dataclasses.dataclass(frozen=True)
+class HostConfig:
+    """One pi0.5-like host. Prefix = [image tokens of each view | instruction tokens | state tokens]."""
+
+    trunk: GemmaConfig
+    expert: GemmaConfig
+    image: ImageEncoderConfig
+    image_hw: tuple[int, int] = (72, 96)
+    num_views: int = 3  # openpi order: overhead (base_0), left wrist, right wrist
+    vocab_size: int = 512  # embedding rows; the word list and 256 state bins must fit (tokens.py)
+    max_text_tokens: int = 16  # instruction tokens (padded with a mask)
+    state_dim: int = 8  # one token per state dimension, 256 bins (pi0.5 discrete state)
+    action_dim: int = 8
+    horizon: int = 16
+    grafted: Grafted = "last_third"
+    graft: GraftConfig | None = None  # None: the base host (no graft)
+    lora_rank: int = 0  # >0: rank-r LoRA adapters on every action-expert einsum
+    num_steps: int = 10  # Euler steps of sample_actions (openpi default)
+
+    def __post_init__(self):
+        t, e = self.trunk, self.expert
+        if (t.depth, t.num_heads, t.num_kv_heads, t.head_dim) != (e.depth, e.num_heads, e.num_kv_heads, e.head_dim):
+            raise ValueError(f"trunk and expert must share depth/heads/kv heads/head dim (openpi): {t} vs {e}")
+        h, w = self.image_hw
+        if h % self.image.patch or w % self.image.patch:
+            raise ValueError(f"image_hw {self.image_hw} must be a multiple of patch {self.image.patch}")
+        blocks = self.grafted_blocks
+        if self.graft is not None:
+            if self.graft.num_blocks != len(blocks):
+                raise ValueError(f"graft.num_blocks={self.graft.num_blocks} but grafted blocks are {blocks}")
+            if self.graft.host_width != e.width:
+                raise ValueError(f"graft.host_width={self.graft.host_width} but expert width is {e.width}")
+            if self.graft.num_views != self.num_views:
+                raise ValueError(f"graft.num_views={self.graft.num_views} but host has {self.num_views} views")
+
+    @property
+    def grafted_blocks(self) -> tuple[int, ...]:
+        """Expert blocks that receive H <- H + kappa * Delta before them (default: the last third)."""
+        L = self.expert.depth
+        if self.grafted == "last_third":
+            return tuple(range(L - L // 3, L))
+        if self.grafted == "all":
+            return tuple(range(L))
+        blocks = tuple(self.grafted)
+        if not blocks or any(not 0 <= b < L for b in blocks) or list(blocks) != sorted(set(blocks)):
+            raise ValueError(f"grafted must be increasing block ids in [0, {L}), got {blocks}")
+        return blocks
+
+    @property
+    def image_tokens(self) -> int:
+        return (self.image_hw[0] // self.image.patch) * (self.image_hw[1] // self.image.patch)
+
+    @property
+    def prefix_len(self) -> int:
+        return self.num_views * self.image_tokens + self.max_text_tokens + self.state_dim
+
+    def replace(self, **kw) -> HostConfig:
+        return dataclasses.replace(self, **kw)
+
+
+def graft_config_for(host: HostConfig, tap_channels: tuple[int, ...], grid_hw: tuple[int, int] = (18, 24),
+                     num_heads: int | None = None, **kw) -> GraftConfig:
+    """The graft of a host: injection width = expert width, M = number of grafted blocks."""
+    e = host.expert
+    bank = BankConfig(width=e.width, tap_channels=tuple(tap_channels), grid_hw=grid_hw, num_views=host.num_views)
+    return GraftConfig(bank=bank, num_blocks=len(host.grafted_blocks), host_width=e.width,
+                       num_heads=num_heads or e.num_heads, **kw)
+
+
+_MINI_GEMMA = GemmaConfig(width=128, depth=6, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32)
+_MINI = HostConfig(  # 2-core CPU: ~1.6M host params; prefix 3*48 image + 16 text + 8 state = 168 tokens
+    trunk=_MINI_GEMMA, expert=_MINI_GEMMA,
+    image=ImageEncoderConfig(patch=12, width=128, depth=2, mlp_dim=256, num_heads=4),
+)
+_FULL = HostConfig(  # openpi pi0.5 sizes: Gemma-2B trunk, Gemma-300M expert, So400m-sized encoder; GPU only
+    trunk=GEMMA_VARIANTS["gemma_2b"], expert=GEMMA_VARIANTS["gemma_300m"],
+    image=ImageEncoderConfig(patch=14, width=1152, depth=27, mlp_dim=4304, num_heads=16),
+    image_hw=(224, 224), vocab_size=257_152, max_text_tokens=168, state_dim=32,  # 3*256 + 168 + 32 = 968
+    action_dim=32, horizon=50, grafted=(12, 13, 14, 15, 16, 17),
+)
+
+PRESETS: dict[str, HostConfig] = {
+    # CPU demo host, grafted on its last 2 of 6 blocks; a 18x24 bank of the in-project backbone's taps.
+    "pi05_mini": _MINI.replace(graft=graft_config_for(_MINI, tap_channels=(96,) * 4)),  # MiniRecon vit taps
+    "pi05_mini_base": _MINI,  # the same host without a graft (the baseline of every ablation)
+    # openpi's pi0.5 (3.3B) with the paper's graft on blocks 12-17 (DA3-Giant taps, 4 x 1536 channels).
+    "pi05_full": _FULL.replace(graft=graft_config_for(_FULL, tap_channels=(1536,) * 4)),
+    "pi05_full_base": _FULL,
+}
+
+
+def get_preset(name: str) -> HostConfig:
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; known: {sorted(PRESETS)}")
+    return PRESETS[name]

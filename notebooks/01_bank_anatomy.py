@@ -1,0 +1,118 @@
+# ---
+# jupyter:
+#   jupytext:
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#   kernelspec:
+#     display_name: Python 3
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Anatomy of a spatial bank
+#
+# One MJX observation of `touch_top` (three calibrated RGB-D views), the frozen backbone's taps on the
+# 18x24 grid, and the bank builder of Algorithm 1: each grid cell is back-projected to a metric world
+# point, Fourier-encoded in the fitted workspace frame and relative to both end-effector anchors, and
+# bound to its features by FiLM. We plot the back-projected points coloured by a PCA of the bank tokens,
+# check the bank-only invariant (Proposition 1) and time bank construction. Runs in well under a minute
+# once compiled; uses the trained backbone at `runs/backbone` if it exists, else a random one.
+
+# %%
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import matplotlib.pyplot as plt
+import numpy as np
+from flax import nnx
+
+from benchmarks import policy
+from benchmarks.record import pca_colors
+from benchmarks.sim.env import make_env
+from benchmarks.sim.gym_env import make_observe
+from graft_jax import geometry
+from graft_jax.backbone import MiniRecon, MiniReconConfig, load_backbone
+from graft_jax.bank import BankBuilder
+from graft_jax.config import BankConfig, GraftConfig
+from graft_jax.graft import Graft
+from graft_jax.invariant import check_invariant
+
+# %% [markdown]
+# ## One observation: three views in openpi order (overhead, left wrist, right wrist)
+
+# %%
+env = make_env("touch_top", "randomized")
+state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+obs = {k: np.asarray(v)[None] for k, v in jax.jit(make_observe(env))(state).items()}
+fig, axes = plt.subplots(2, 3, figsize=(9, 4))
+for v, name in enumerate(("overhead", "left wrist", "right wrist")):
+    axes[0, v].imshow(obs["rgb"][0, v])
+    axes[0, v].set_title(name, fontsize=8)
+    axes[1, v].imshow(np.where(obs["depth"][0, v] > 0, obs["depth"][0, v] * 1e-3, np.nan), cmap="viridis")
+for a in axes.ravel():
+    a.axis("off")
+plt.tight_layout()
+print("K[overhead] =\n", obs["K"][0, 0].round(2))
+
+# %% [markdown]
+# ## Taps of the frozen backbone and the bank
+
+# %%
+backbone = (load_backbone("runs/backbone") if os.path.isdir("runs/backbone")
+            else MiniRecon(MiniReconConfig(), rngs=nnx.Rngs(0)))
+taps = policy.make_tap_fn(backbone)(obs["rgb"])
+taps = tuple(jnp.asarray(t, jnp.float32) for t in taps)
+grid = backbone.grid_hw
+raw = {"depth_mm": obs["depth"], "K": obs["K"], "T_cam_to_world": obs["T_cam_to_world"]}
+frame = policy.fit_frame_from(raw, grid, max_depth=10.0)
+print("frame: centre", np.asarray(frame.centre).round(3), "scale", float(frame.scale))
+
+cfg = BankConfig(width=64, tap_channels=tuple(backbone.tap_channels), grid_hw=grid)
+bank = BankBuilder(cfg, rngs=nnx.Rngs(1))
+depth = geometry.resample_depth_nearest(jnp.asarray(obs["depth"], jnp.float32) * 1e-3, grid)
+K, T = jnp.asarray(obs["K"]), jnp.asarray(obs["T_cam_to_world"])
+graphdef, bstate = nnx.split(bank)
+build = jax.jit(lambda s, taps, d, K, T: nnx.merge(graphdef, s)(taps, d, K, T, frame, (1, 2)))
+banks = build(bstate, taps, depth, K, T)
+print("banks", banks.shape, "finite", bool(jnp.all(jnp.isfinite(banks))))
+
+# %% [markdown]
+# ## Back-projected grid points coloured by a PCA of their bank tokens
+
+# %%
+pix = geometry.grid_pixels(grid, obs["depth"].shape[-2:])
+fig = plt.figure(figsize=(6, 5))
+ax = fig.add_subplot(projection="3d")
+for v, marker in enumerate("o^s"):
+    pts, _, m = geometry.masked_geometry(depth[0, v].reshape(-1), K[0, v], T[0, v], pix, 10.0)
+    pts, m = np.asarray(pts), np.asarray(m)
+    col = pca_colors(np.asarray(banks[0, v]), m)
+    ax.scatter(*pts[m].T, c=col[m] / 255.0, s=4, marker=marker, label=("overhead", "left", "right")[v])
+anchors = np.asarray(geometry.wrist_anchors(T[0], (1, 2)))
+ax.scatter(*anchors.T, c="k", s=40, marker="x", label="anchors")
+ax.set_xlabel("x (m)")
+ax.set_ylabel("y (m)")
+ax.set_zlabel("z (m)")
+ax.legend(fontsize=7)
+
+# %% [markdown]
+# ## The bank-only invariant on a graft at this bank width
+
+# %%
+gcfg = GraftConfig(bank=cfg, num_blocks=2, host_width=64, num_heads=4)
+rep = check_invariant(Graft(gcfg, rngs=nnx.Rngs(2)), gcfg, jax.random.PRNGKey(3))
+print(rep.table())
+assert rep.passed
+
+# %% [markdown]
+# ## Bank construction time (jitted, one observation of three views)
+
+# %%
+jax.block_until_ready(build(bstate, taps, depth, K, T))
+t0 = time.perf_counter()
+for _ in range(10):
+    jax.block_until_ready(build(bstate, taps, depth, K, T))
+print(f"bank construction: {(time.perf_counter() - t0) / 10 * 1e3:.2f} ms per observation on {jax.devices()[0]}")

@@ -1,0 +1,261 @@
+"""graft_jax.backbone: MiniRecon taps/depth, checkpoints, PrecomputedTaps schema, and frozenness."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import ml_dtypes
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+from graft_jax.backbone import (
+    Backbone,
+    MiniRecon,
+    MiniReconConfig,
+    PrecomputedTaps,
+    frozen_depth,
+    frozen_taps,
+    load_backbone,
+    save_backbone,
+    save_precomputed,
+)
+
+# Small widths keep the test fast; layout (72x96 -> 18x24, 4 taps) is the real one.
+TINY = {
+    "vit": MiniReconConfig(width=16, num_blocks=4, num_heads=2, tap_layers=(0, 1, 2, 3), head_width=16),
+    "conv": MiniReconConfig(arch="conv", conv_channels=(8, 16, 24, 32), conv_blocks=1, tap_layers=(0, 1, 2, 3),
+                            head_width=16),
+}
+
+
+def _images(key, shape=(2, 3)):
+    return jax.random.uniform(jax.random.key(key), (*shape, 72, 96, 3), minval=-1.0, maxval=1.0)
+
+
+@pytest.fixture(scope="module", params=["vit", "conv"])
+def tiny(request):
+    """(cfg, graphdef, fwd): one jitted taps_and_depth per architecture, shared by the tests (compiles dominate)."""
+    cfg = TINY[request.param]
+    graphdef, _ = nnx.split(MiniRecon(cfg, rngs=nnx.Rngs(0)))
+    fwd = jax.jit(lambda state, x: nnx.merge(graphdef, state).taps_and_depth(x))
+    return cfg, graphdef, fwd
+
+
+def _state(cfg, seed):
+    return nnx.split(MiniRecon(cfg, rngs=nnx.Rngs(seed)))[1]
+
+
+def test_tap_shapes_grid_and_protocol(tiny):
+    cfg, graphdef, fwd = tiny
+    m = nnx.merge(graphdef, _state(cfg, 0))
+    assert isinstance(m, Backbone)
+    assert m.grid_hw == (18, 24) and m.tap_layers == (0, 1, 2, 3)
+    expected_c = (16, 16, 16, 16) if cfg.arch == "vit" else (8, 16, 24, 32)
+    assert m.tap_channels == expected_c
+    x = _images(0)
+    taps, depth = fwd(_state(cfg, 0), x)
+    assert [t.shape for t in taps] == [(2, 3, 432, c) for c in expected_c]
+    assert depth.shape == (2, 3, 18, 24)
+    # leading dims are pure batch dims: permuting the samples permutes the outputs
+    taps_r, depth_r = fwd(_state(cfg, 0), x[::-1])
+    np.testing.assert_allclose(np.asarray(taps_r[-1][::-1]), np.asarray(taps[-1]), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(depth_r[::-1]), np.asarray(depth), rtol=1e-5)
+
+
+def test_deterministic_for_fixed_params(tiny):
+    cfg, _, fwd = tiny
+    x = _images(1)
+    (ta, da), (tb, db), (tc, _) = fwd(_state(cfg, 7), x), fwd(_state(cfg, 7), x), fwd(_state(cfg, 8), x)
+    for u, v in zip(ta, tb):
+        assert np.array_equal(np.asarray(u), np.asarray(v))  # same params -> bitwise same taps
+    assert np.array_equal(np.asarray(da), np.asarray(db))
+    assert float(jnp.max(jnp.abs(ta[-1] - tc[-1]))) > 1e-3  # another seed really differs
+
+
+def test_depth_finite_positive_and_bounded(tiny):
+    cfg, graphdef, fwd = tiny
+    state = _state(cfg, 0)
+    x = jnp.concatenate([_images(2, (1, 3)), -jnp.ones((1, 3, 72, 96, 3))])  # random and constant images
+    d = np.asarray(fwd(state, x)[1])
+    assert np.all(np.isfinite(d)) and d.min() >= cfg.min_depth * (1 - 1e-6)
+    assert d.max() <= cfg.max_depth * (1 + 1e-6)
+    # at init the output conv is small: depth ~ init_depth (0.6 m) to within a factor exp(0.5)
+    assert np.all(np.abs(np.log(d / cfg.init_depth)) < 0.5)
+    # huge output weights: the clip keeps depth at the documented bounds, never inf / 0 / NaN
+    m = nnx.merge(graphdef, state)
+    m.head.out2.kernel[...] = m.head.out2.kernel[...] * 1e6
+    d = np.asarray(fwd(nnx.split(m)[1], x)[1])
+    assert np.all(np.isfinite(d)) and d.min() >= cfg.min_depth * (1 - 1e-6) and d.max() <= cfg.max_depth * (1 + 1e-6)
+    assert np.isclose(d.min(), cfg.min_depth, rtol=1e-5) and np.isclose(d.max(), cfg.max_depth, rtol=1e-5)
+
+
+def test_checkpoint_round_trip(tiny, tmp_path):
+    cfg, _, fwd = tiny
+    state = _state(cfg, 3)
+    save_backbone(tmp_path / "ck", nnx.merge(tiny[1], state), metadata={"preset": "tiny"})
+    r = load_backbone(tmp_path / "ck")
+    assert r.cfg == cfg
+    x = _images(4)
+    (t0, d0), (t1, d1) = fwd(state, x), fwd(nnx.split(r)[1], x)
+    assert np.array_equal(np.asarray(d0), np.asarray(d1))
+    for u, v in zip(t0, t1):
+        assert np.array_equal(np.asarray(u), np.asarray(v))
+    with pytest.raises(ValueError, match="config.json"):
+        load_backbone(tmp_path / "nothing_here")
+
+
+def test_bad_images_refused():
+    m = MiniRecon(TINY["vit"], rngs=nnx.Rngs(0))  # checks run before any compute
+    with pytest.raises(ValueError, match="images: expected shape"):
+        m.taps(jnp.zeros((2, 64, 96, 3)))
+    with pytest.raises(ValueError, match="dtype"):
+        m.taps(jnp.zeros((2, 72, 96, 3), jnp.uint8))
+    with pytest.raises(ValueError, match=r"\[-1, 1\]"):
+        m.taps(jnp.full((1, 72, 96, 3), 255.0))
+    with pytest.raises(ValueError, match="tap_layers"):
+        MiniReconConfig(num_blocks=4, tap_layers=(1, 2, 3, 4))
+
+
+def test_checkpoint_round_trip(tmp_path):
+    m = MiniRecon(TINY["conv"], rngs=nnx.Rngs(3))
+    save_backbone(tmp_path / "ck", m, metadata={"preset": "tiny"})
+    r = load_backbone(tmp_path / "ck")
+    assert r.cfg == m.cfg
+    x = _images(4, (1,))
+    assert np.array_equal(np.asarray(r.depth(x)), np.asarray(m.depth(x)))
+    for u, v in zip(r.taps(x), m.taps(x)):
+        assert np.array_equal(np.asarray(u), np.asarray(v))
+    with pytest.raises(ValueError, match="config.json"):
+        load_backbone(tmp_path / "nothing_here")
+
+
+# ----------------------------------------------------------------------------- PrecomputedTaps
+
+
+def _tap_file(tmp_path, *, name="taps", suffix=".npz", dtype=np.float16, grid=(18, 24), views=("overhead", "left_wrist",
+              "right_wrist"), layers=(19, 27, 33, 39), n=5, with_depth=True, p=None):
+    rng = np.random.default_rng(0)
+    p = grid[0] * grid[1] if p is None else p
+    taps = {k: rng.standard_normal((n, len(views), p, 8 + i)).astype(dtype) for i, k in enumerate(layers)}
+    episode, step = np.arange(n) // 2, np.arange(n) % 2
+    depth = rng.uniform(0.2, 2.0, (n, len(views), *grid)).astype(np.float32) if with_depth else None
+    path = save_precomputed(tmp_path / f"{name}{suffix}", taps, episode, step, grid_hw=grid, view_names=views,
+                            depth=depth, source="test")
+    return path, taps, episode, step, depth
+
+
+@pytest.mark.parametrize("suffix,dtype", [(".npz", np.float16), (".npz", ml_dtypes.bfloat16),
+                                          (".npz", np.float32), (".safetensors", np.float16)])
+def test_precomputed_round_trip(tmp_path, suffix, dtype):
+    if suffix == ".safetensors":
+        pytest.importorskip("safetensors")
+    path, taps, episode, step, depth = _tap_file(tmp_path, suffix=suffix, dtype=dtype)
+    pt = PrecomputedTaps(path)
+    assert len(pt) == 5 and pt.tap_layers == (19, 27, 33, 39) and pt.tap_channels == (8, 9, 10, 11)
+    assert pt.grid_hw == (18, 24) and pt.dtype == np.dtype(dtype).name and pt.has_depth
+    order = [3, 0, 4]  # rows requested out of file order come back in request order
+    got = pt.taps(episode[order], step[order])
+    for k, g in zip(pt.tap_layers, got):
+        assert g.dtype == np.dtype(dtype) and np.array_equal(g.view(np.uint8), taps[k][order].view(np.uint8))
+    assert np.array_equal(pt.depth(episode[order], step[order]), depth[order])
+    sub = PrecomputedTaps(path, tap_layers=(27, 39))
+    assert sub.tap_channels == (9, 11)
+    with pytest.raises(ValueError, match="no taps for"):
+        pt.taps([9], [0])
+
+
+def test_precomputed_errors(tmp_path):
+    path, *_ = _tap_file(tmp_path)
+    with pytest.raises(ValueError, match=r"grid_hw expected \(9, 12\)"):
+        PrecomputedTaps(path, grid_hw=(9, 12))
+    with pytest.raises(ValueError, match="missing tap layer"):
+        PrecomputedTaps(path, tap_layers=(19, 40))
+    with pytest.raises(ValueError, match="expected 2 views"):
+        PrecomputedTaps(path, view_names=("overhead", "left_wrist"))
+    with pytest.raises(ValueError, match="view order"):
+        PrecomputedTaps(path, view_names=("left_wrist", "overhead", "right_wrist"))
+    two, *_ = _tap_file(tmp_path, name="two_views", views=("overhead", "left_wrist"))
+    with pytest.raises(ValueError, match="expected 3 views"):
+        PrecomputedTaps(two)
+    bad_p, *_ = _tap_file(tmp_path, name="bad_p", p=400)  # 400 cells declared as an 18x24 grid
+    with pytest.raises(ValueError, match=r"P=432"):
+        PrecomputedTaps(bad_p)
+    # declared dtype disagrees with the stored arrays
+    z = dict(np.load(path))
+    z["dtype"] = np.asarray("float32")
+    np.savez(tmp_path / "wrong_dtype.npz", **z)
+    with pytest.raises(ValueError, match="dtype expected float32"):
+        PrecomputedTaps(tmp_path / "wrong_dtype.npz")
+    z["dtype"] = np.asarray("int8")
+    np.savez(tmp_path / "int_dtype.npz", **z)
+    with pytest.raises(ValueError, match="dtype expected one of"):
+        PrecomputedTaps(tmp_path / "int_dtype.npz")
+    # a declared layer whose array is absent
+    z = dict(np.load(path))
+    del z["tap_33"]
+    np.savez(tmp_path / "no_layer.npz", **z)
+    with pytest.raises(ValueError, match=r"missing tap layer\(s\) \[33\]"):
+        PrecomputedTaps(tmp_path / "no_layer.npz")
+    with pytest.raises(ValueError, match="share one dtype"):
+        save_precomputed(tmp_path / "x.npz", {1: np.zeros((1, 3, 432, 2), np.float16),
+                                              2: np.zeros((1, 3, 432, 2), np.float32)}, [0], [0], grid_hw=(18, 24))
+
+
+# ----------------------------------------------------------------------------- frozen in a host's training step
+
+
+class _Probe(nnx.Module):
+    """A stand-in for the graft: reads taps and depth of the frozen backbone, has its own params."""
+
+    def __init__(self, c: int, rngs):
+        self.lin = nnx.Linear(c, 1, rngs=rngs)
+
+    def __call__(self, taps, depth):
+        return jnp.mean((self.lin(taps[-1])[..., 0] - 1.0) ** 2) + jnp.mean(depth)
+
+
+def test_frozen_zero_grads_and_bitwise_unchanged_params():
+    cfg = TINY["vit"]
+    bb = MiniRecon(cfg, rngs=nnx.Rngs(0))
+    probe = _Probe(cfg.tap_channels[-1], nnx.Rngs(1))
+    bb_def, bb_state = nnx.split(bb)
+    pr_def, pr_state = nnx.split(probe)
+    x = _images(5, (1,))
+
+    def loss(params, frozen: bool):
+        b = nnx.merge(bb_def, params["backbone"])
+        taps, depth = (frozen_taps(b, x), frozen_depth(b, x)) if frozen else b.taps_and_depth(x)
+        return nnx.merge(pr_def, params["probe"])(taps, depth)
+
+    params = {"backbone": bb_state, "probe": pr_state}
+    grads = jax.jit(jax.grad(loss), static_argnums=1)(params, True)
+    bb_grads = jax.tree.leaves(grads["backbone"])
+    assert all(np.all(np.asarray(g) == 0.0) for g in bb_grads)  # exactly zero, not small
+    assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(grads["probe"])) > 1e-4
+    # control: without the stop-gradient the same loss does reach the backbone
+    open_grads = jax.jit(jax.grad(loss), static_argnums=1)(params, False)
+    assert max(float(jnp.max(jnp.abs(g))) for g in jax.tree.leaves(open_grads["backbone"])) > 1e-6
+
+    # an optimizer over a partition that excludes the backbone leaves it bitwise unchanged,
+    # even with weight decay (which alone would move every parameter)
+    labels = {"backbone": jax.tree.map(lambda _: "frozen", bb_state), "probe": jax.tree.map(lambda _: "train", pr_state)}
+    adamw = optax.adamw(1e-2, weight_decay=0.1)
+    tx = optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, labels)
+    new = optax.apply_updates(params, tx.update(grads, tx.init(params), params)[0])
+    for a, b in zip(jax.tree.leaves(bb_state), jax.tree.leaves(new["backbone"])):
+        assert np.array_equal(np.asarray(a).view(np.uint8), np.asarray(b).view(np.uint8))
+    moved = [not np.array_equal(np.asarray(a), np.asarray(b))
+             for a, b in zip(jax.tree.leaves(pr_state), jax.tree.leaves(new["probe"]))]
+    assert all(moved)
+    plain = optax.apply_updates(params, adamw.update(grads, adamw.init(params), params)[0])
+    assert any(not np.array_equal(np.asarray(a), np.asarray(b))
+               for a, b in zip(jax.tree.leaves(bb_state), jax.tree.leaves(plain["backbone"])))
+
+
+def test_config_json_round_trip():
+    cfg = dataclasses.replace(TINY["conv"], max_depth=4.0)
+    assert MiniReconConfig.from_json(cfg.to_json()) == cfg

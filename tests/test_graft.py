@@ -1,0 +1,249 @@
+"""graft_jax.graft: Proposition 1 (property test), a float64 NumPy reference of Eqs. crossattn and
+primary/aux/merge, whole-graft dropout, the cached K/V path, jit + vmap + grad, and bad inputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from graft_jax.config import BankConfig, GraftConfig
+from graft_jax.graft import Graft, draw_kappa, init_graft, zero_banks
+from graft_jax.invariant import perturb_params
+
+
+def small_cfg(n=3, e=2, d=16, heads=2, m=2, host=None, mode="strict") -> GraftConfig:
+    bank = BankConfig(width=d, tap_channels=(8,), grid_hw=(2, 3), num_views=n, num_anchors=e)
+    return GraftConfig(bank=bank, num_blocks=m, host_width=host or d, num_heads=heads, mode=mode)
+
+
+def _inputs(cfg, key, b=2, t=3, dtype=jnp.float32):
+    k1, k2 = jax.random.split(key)
+    H = jax.random.normal(k1, (b, t, cfg.host_width)).astype(dtype)
+    banks = jax.random.normal(k2, (b, cfg.num_views, cfg.bank.num_tokens, cfg.width)).astype(dtype)
+    return H, banks
+
+
+@functools.lru_cache
+def graft_for(cfg: GraftConfig, seed: int = 0, std: float = 0.0) -> Graft:
+    """Built (and perturbed) in compiled calls; eager init would compile one op at a time. Do not mutate."""
+    g = init_graft(cfg, seed)
+    return perturb_params(g, jax.random.key(seed + 100), std) if std else g
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _deltas(graphdef, state, H, banks, cached=True):
+    """Delta of every grafted block, through the cached K/V (default) or the uncached path."""
+    g = nnx.merge(graphdef, state)
+    if not cached:
+        return jnp.stack([g.delta_from_banks(i, H, banks) for i in range(g.cfg.num_blocks)])
+    kv = g.bank_kv(banks)
+    return jnp.stack([g.delta(i, H, kv) for i in range(g.cfg.num_blocks)])
+
+
+def deltas(g: Graft, H, banks, cached=True) -> np.ndarray:
+    return np.asarray(_deltas(*nnx.split(g), H, banks, cached))
+
+
+def _prop1_outputs(cfg, dtype, seed):
+    """One compiled call: build, perturb every weight, deltas for zero and random banks, VJP wrt H at zero."""
+    H, banks = _inputs(cfg, jax.random.key(seed + 1), dtype=dtype)
+    cot = jax.random.normal(jax.random.key(seed + 2), (cfg.num_blocks, *H.shape)).astype(dtype)
+
+    @jax.jit
+    def run(H, banks, cot):
+        g = Graft(cfg, rngs=nnx.Rngs(seed), dtype=dtype, param_dtype=dtype)
+        g = perturb_params(g, jax.random.key(seed + 3), 0.3)  # random weights, not only init
+
+        def deltas(H, b):
+            kv = g.bank_kv(b)
+            return jnp.stack([g.delta(i, H, kv) for i in range(cfg.num_blocks)])
+
+        dz, vjp = jax.vjp(lambda h: deltas(h, jnp.zeros_like(banks)), H)
+        return dz, deltas(H, banks), vjp(cot)[0]
+
+    return [np.asarray(x.astype(jnp.float32)) for x in run(H, banks, cot)]
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    n=st.sampled_from([1, 2, 3, 4]), e=st.sampled_from([1, 2]), d=st.sampled_from([8, 16]),
+    heads=st.sampled_from([1, 2, 4]), m=st.sampled_from([1, 2]), dtype=st.sampled_from(["float32", "bfloat16"]),
+    seed=st.integers(0, 1000),
+)
+def test_proposition1_strict_random_weights(n, e, d, heads, m, dtype, seed):
+    """Prop. 1: zero banks -> Delta bitwise +0 and dDelta/dH == 0 exactly; nonzero banks -> Delta != 0."""
+    cfg = small_cfg(n=n, e=e, d=d, heads=heads, m=m)
+    dz, dn, grad_h = _prop1_outputs(cfg, jnp.dtype(dtype), seed)
+    assert np.all(dz.view(np.uint32) == 0), "zero banks must give Delta == +0.0 bitwise"
+    assert np.all(grad_h.view(np.uint32) == 0), "no bank-independent path from H to Delta"
+    norms = np.sqrt((dn.astype(np.float64) ** 2).sum(axis=(2, 3)))  # [M, b]
+    assert norms.min() > 0.0
+
+
+def test_paper_mode_nonzero_biases_break_the_invariant():
+    """Paper mode: trained (here perturbed) biases emit a bank-independent constant: Delta != 0 at zero banks."""
+    cfg = small_cfg(mode="paper")
+    H, _ = _inputs(cfg, jax.random.key(2))
+    d = deltas(graft_for(cfg, std=0.1), H, zero_banks(cfg, 2))
+    assert np.abs(d).max() > 1e-3
+    # at initialisation the biases are zero, so the invariant holds there (paper "Implementation status")
+    assert np.abs(deltas(graft_for(cfg), H, zero_banks(cfg, 2))).max() == 0.0
+
+
+def test_kappa_one_draw_per_sample_shared_and_unscaled():
+    kappa = np.asarray(draw_kappa(jax.random.key(0), 10_000, 0.1))
+    assert set(np.unique(kappa)) <= {0.0, 1.0}  # no 1/(1-p) rescale
+    se = np.sqrt(0.9 * 0.1 / 10_000)
+    assert abs(kappa.mean() - 0.9) < 3 * se
+    # one draw shared by every grafted block: a dropped sample is untouched by all M blocks, a kept one gets
+    # exactly H + Delta_1 then + Delta_2 (host update of CONTRACT.md)
+    cfg = small_cfg(m=2)
+    graphdef, state = nnx.split(graft_for(cfg))
+    H, banks = _inputs(cfg, jax.random.key(3), b=8)
+    kap = draw_kappa(jax.random.key(7), 8, 0.5)
+    assert 0 < float(kap.sum()) < 8
+
+    @jax.jit
+    def host(state, H, banks, kap):
+        g = nnx.merge(graphdef, state)
+        kv = g.bank_kv(banks)
+        h_drop, h_full = H, H
+        for i in range(cfg.num_blocks):
+            h_drop = h_drop + kap[:, None, None] * g.delta(i, h_drop, kv)
+            h_full = h_full + g.delta(i, h_full, kv)
+        return h_drop, h_full
+
+    h_drop, h_full = map(np.asarray, host(state, H, banks, kap))
+    keep = np.asarray(kap) == 1.0
+    assert np.abs(h_full - np.asarray(H)).max() > 1e-4
+    np.testing.assert_array_equal(h_drop[~keep], np.asarray(H)[~keep])
+    np.testing.assert_array_equal(h_drop[keep], h_full[keep])
+
+
+# ----------------------------------------------------------------------------- float64 NumPy reference
+def _ref_ln(x, s, b, eps=1e-6):
+    mu = x.mean(-1, keepdims=True)
+    return (x - mu) / np.sqrt(((x - mu) ** 2).mean(-1, keepdims=True) + eps) * s + b
+
+
+def _ref_ca(p, j, q_in, bank, cfg):
+    """Eq. crossattn for view j of a stacked CrossAttention parameter dict p (float64)."""
+    hd = cfg.width // cfg.num_heads
+    g = lambda name: p[name][j] if name in p else 0.0  # noqa: E731 -- absent bias == 0
+
+    def heads(x):
+        return x.reshape(*x.shape[:-1], cfg.num_heads, hd)
+
+    def rms(x, s):
+        return x / np.sqrt((x**2).mean(-1, keepdims=True) + 1e-6) * s
+
+    q = rms(heads(_ref_ln(q_in, g("q_ln_scale"), g("q_ln_bias")) @ g("w_q")), g("q_head_scale"))
+    kb = _ref_ln(bank, g("kv_ln_scale"), g("kv_ln_bias"))
+    k = rms(heads(kb @ g("w_k") + g("b_k")), g("k_head_scale"))
+    v = heads(kb @ g("w_v") + g("b_v"))
+    logits = np.einsum("bthk,bphk->bhtp", q, k) / hd * np.minimum(g("logit_gain"), 8.0)[None, :, None, None]
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    w /= w.sum(-1, keepdims=True)
+    out = np.einsum("bhtp,bphk->bthk", w, v).reshape(*q_in.shape[:-1], cfg.width)
+    return out @ g("w_o") + g("b_o")
+
+
+def _ref_delta(p, H, B, cfg):
+    """Eqs. primary-injection, aux-attention, multi-view-injection; Delta = Htilde - H (float64)."""
+    x = H @ p["bridge_down"] if "bridge_down" in p else H
+    hbar = x + cfg.residual_scale * _ref_ca(p["primary"], 0, x, B[:, 0], cfg)
+    htilde = hbar
+    if cfg.num_views > 1:
+        a = [_ref_ca(p["aux"], j, hbar @ p["proj"][j], B[:, 1 + j], cfg) for j in range(cfg.num_views - 1)]
+        htilde = hbar + cfg.residual_scale * np.concatenate(a, -1) @ p["w_merge"]
+    delta = htilde - x
+    return delta @ p["bridge_up"] if "bridge_up" in p else delta
+
+
+@pytest.mark.parametrize("mode,host", [("strict", None), ("paper", 24)])
+def test_block_matches_float64_reference(mode, host):
+    cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=1, host=host, mode=mode), residual_scale=0.7)
+    g = perturb_params(init_graft(cfg), jax.random.key(1), 0.2)  # nonzero biases in paper mode
+    g.blocks[0].primary.logit_gain[...] = g.blocks[0].primary.logit_gain[...].at[0, 0].set(10.0)  # clamped at 8
+    H, banks = _inputs(cfg, jax.random.key(2))
+    got = deltas(g, H, banks)[0]
+    to64 = lambda t: jax.tree.map(lambda a: np.asarray(a, np.float64), t)  # noqa: E731
+    p = to64(nnx.state(g.blocks[0], nnx.Param).to_pure_dict())
+    want = _ref_delta(p, np.asarray(H, np.float64), np.asarray(banks, np.float64), cfg)
+    assert np.abs(want).max() > 1e-2  # a real signal, not a trivially small one
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_cached_kv_equals_uncached():
+    cfg = small_cfg(n=3, m=2)
+    g = graft_for(cfg, std=0.1)
+    H, banks = _inputs(cfg, jax.random.key(2))
+    kv = jax.jit(lambda s, b: nnx.merge(nnx.graphdef(g), s).bank_kv(b))(nnx.state(g), banks)
+    assert kv.k[1].shape == (2, 3, 6, 2, 8) and kv.v[1].shape == (2, 3, 6, 2, 8)
+    cached, uncached = deltas(g, H, banks), deltas(g, H, banks, cached=False)
+    assert np.abs(cached).max() > 1e-3
+    np.testing.assert_array_equal(cached, uncached)
+
+
+def test_jit_vmap_grad_nonzero_for_every_graft_parameter():
+    cfg = small_cfg(n=3, m=2)
+    graphdef, params = nnx.split(graft_for(cfg), nnx.Param)
+    H, banks = _inputs(cfg, jax.random.key(1), b=2)
+    Hs, Bs = jnp.stack([H, -H]), jnp.stack([banks, 0.5 * banks])  # vmapped over 2 observations
+
+    def loss(p, H, banks):
+        g = nnx.merge(graphdef, p)
+        kv = g.bank_kv(banks)
+        return sum(jnp.sum(jnp.sin(g.delta(i, H, kv))) for i in range(cfg.num_blocks))
+
+    grads = jax.jit(jax.grad(lambda p: jnp.sum(jax.vmap(loss, (None, 0, 0))(p, Hs, Bs))))(params)
+    flat = jax.tree_util.tree_leaves_with_path(grads)
+    blocks = [(jax.tree_util.keystr(k), float(jnp.abs(v).max())) for k, v in flat if "blocks" in str(k[0])]
+    assert len(blocks) >= 25
+    dead = [k for k, v in blocks if not v > 0.0]
+    assert not dead, f"zero gradient for {dead}"
+
+
+@pytest.mark.parametrize(
+    "case,field",
+    [
+        ("H wrong width", "H"), ("H 2-D", "H"), ("H int dtype", "H"), ("batch mismatch", "H"),
+        ("banks wrong views", "banks"), ("banks wrong tokens", "banks"), ("banks wrong width", "banks"),
+        ("banks int dtype", "banks"), ("block index too big", "i"), ("block index negative", "i"),
+        ("block index float", "i"), ("p_drop 1", "p_drop"), ("batch 0", "batch"), ("heads", "num_heads"),
+        ("host narrower", "host_width"),
+    ],
+)
+def test_bad_inputs_raise_value_error_naming_the_field(case, field):
+    cfg = small_cfg(n=3, m=2)
+    g = graft_for(cfg)
+    H, banks = _inputs(cfg, jax.random.key(0))
+    kv = jax.jit(lambda s, b: nnx.merge(nnx.graphdef(g), s).bank_kv(b))(nnx.state(g), banks)
+    calls = {
+        "H wrong width": lambda: g.delta(0, H[..., :-1], kv),
+        "H 2-D": lambda: g.delta(0, H[0], kv),
+        "H int dtype": lambda: g.delta(0, H.astype(jnp.int32), kv),
+        "batch mismatch": lambda: g.delta(0, H[:1], kv),
+        "banks wrong views": lambda: g.bank_kv(banks[:, :2]),
+        "banks wrong tokens": lambda: g.bank_kv(banks[:, :, :5]),
+        "banks wrong width": lambda: g.delta_from_banks(0, H, banks[..., :8]),
+        "banks int dtype": lambda: g.bank_kv(banks.astype(jnp.int32)),
+        "block index too big": lambda: g.delta(2, H, kv),
+        "block index negative": lambda: g.delta(-1, H, kv),
+        "block index float": lambda: g.delta(1.0, H, kv),
+        "p_drop 1": lambda: draw_kappa(jax.random.key(0), 4, 1.0),
+        "batch 0": lambda: zero_banks(cfg, 0),
+        "heads": lambda: Graft(dataclasses.replace(cfg, num_heads=3), rngs=nnx.Rngs(0)),
+        "host narrower": lambda: Graft(dataclasses.replace(cfg, host_width=8), rngs=nnx.Rngs(0)),
+    }
+    with pytest.raises(ValueError, match=rf"^{field}\b"):
+        calls[case]()
+

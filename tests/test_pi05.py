@@ -1,0 +1,206 @@
+"""hosts/pi05 (issue 3): cached = joint, strict bank-only graft, prefix isolation, adaRMS init, flow
+matching learns a bimodal law, eval switches, shapes/dtypes and parameter counts.
+
+Numbers: 1e-5 (f32 cached vs uncached), bitwise (strict invariant, prefix isolation), a float64 NumPy
+closed form (velocity at init), openpi's sizes (427,932,672 expert parameters; ~3.35B pi0.5).
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+from flax import nnx
+
+from graft_jax.config import BankConfig, GraftConfig
+from hosts.pi05 import (
+    GRAFT, HOST, LORA, PRESETS, Actions, GemmaConfig, HostConfig, ImageEncoderConfig, Observation, check_batch,
+    create_host, embed_prefix, graft_inputs, joint_velocity, loss_fn, make_banks, prefix_cache, sample_actions,
+    sample_from_prefix, tokenize, trainable,
+)
+from hosts.pi05 import flow
+from hosts.pi05.__main__ import main as count_main
+from hosts.pi05.model import count_params
+
+_G = GemmaConfig(width=32, depth=3, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
+_BASE = HostConfig(trunk=_G, expert=_G, image=ImageEncoderConfig(8, 16, 1, 32, 2), image_hw=(16, 16),
+                   max_text_tokens=4, state_dim=2, action_dim=3, horizon=4)
+TINY = _BASE.replace(graft=GraftConfig(bank=BankConfig(width=32, tap_channels=(8, 8), grid_hw=(4, 4)),
+                                       num_blocks=1, host_width=32, num_heads=2))
+
+
+class TinyTaps(nnx.Module):
+    """A frozen patch-embedding tap model (the Backbone protocol): 4x4 patches -> two taps on a 4x4 grid."""
+
+    tap_layers, tap_channels, grid_hw = (0, 1), (8, 8), (4, 4)
+
+    def __init__(self, seed: int = 0):
+        r = np.random.default_rng(seed)
+        self.w1 = nnx.Param(jnp.asarray(r.normal(size=(48, 8)) / 7, jnp.float32))
+        self.w2 = nnx.Param(jnp.asarray(r.normal(size=(8, 8)) / 3, jnp.float32))
+
+    def taps(self, images):
+        *lead, h, w, c = images.shape
+        x = images.reshape(*lead, 4, h // 4, 4, w // 4, c)
+        x = jnp.moveaxis(x, -4, -3).reshape(*lead, 16, 48)
+        t0 = x @ self.w1[...]
+        return t0, jnp.tanh(t0) @ self.w2[...]
+
+
+def _obs(cfg: HostConfig, b: int, seed: int) -> Observation:
+    r = np.random.default_rng(seed)
+    h, w = cfg.image_hw
+    K = np.tile(np.array([[16.0, 0, 8], [0, 16.0, 8], [0, 0, 1]], np.float32), (b, 3, 1, 1))
+    T = np.tile(np.eye(4, dtype=np.float32), (b, 3, 1, 1))
+    T[..., :3, 3] = r.uniform(-0.3, 0.3, (b, 3, 3))
+    tok, tm = tokenize(["place the red cube"] * b, cfg.max_text_tokens)
+    return Observation(
+        images=jnp.asarray(r.uniform(-1, 1, (b, 3, h, w, 3)), jnp.float32), image_masks=jnp.ones((b, 3), bool),
+        state=jnp.asarray(r.uniform(-1, 1, (b, cfg.state_dim)), jnp.float32), tokens=jnp.asarray(tok),
+        token_mask=jnp.asarray(tm), depth=jnp.asarray(r.uniform(0.3, 1.5, (b, 3, h, w)), jnp.float32),
+        K=jnp.asarray(K), T_cam_to_world=jnp.asarray(T))
+
+
+def _perturb(model, std: float, seed: int):
+    """Random weights everywhere (adaRMS and gates included), so no zero init hides a path."""
+    r = np.random.default_rng(seed)
+    state = nnx.state(model, nnx.Param)
+    nnx.update(model, jax.tree.map(lambda x: x + jnp.asarray(std * r.normal(size=x.shape), x.dtype), state))
+
+
+@pytest.fixture(scope="module")
+def grafted():
+    model = create_host(TINY, seed=0, backbone=TinyTaps())
+    _perturb(model, 0.05, 1)
+    return model
+
+
+@pytest.fixture(scope="module")
+def probe(grafted):
+    """Everything the graft/caching tests compare, in one jit (one compile on the 2-core CI)."""
+    obs = _obs(TINY, 2, 0)
+    check_batch(TINY, obs, grafted)
+    graphdef, state = nnx.split(grafted)
+    r = np.random.default_rng(2)
+    x_t = jnp.asarray(r.normal(size=(2, 4, 3)), jnp.float32)
+    x_t2 = x_t.at[:, 1].add(1.0)
+    t = jnp.asarray([0.3, 0.85], jnp.float32)
+    noise = jnp.asarray(r.normal(size=(2, 4, 3)), jnp.float32)
+
+    @jax.jit
+    def run(state, obs):
+        m = nnx.merge(graphdef, state)
+        embs, mask = embed_prefix(m, obs)
+        gkv, kappa = graft_inputs(m, obs, "graft", None)
+        out = {}
+        out["v_joint"], out["p_out"], _ = joint_velocity(m, embs, mask, x_t, t, gkv, kappa)
+        _, out["p_out2"], _ = joint_velocity(m, embs, mask, x_t2, t, gkv, kappa)
+        kv, _ = prefix_cache(m, embs, mask)
+        out["v_cached"], _ = flow.cached_velocity(m, kv, mask, x_t, t, gkv, kappa)
+        for mode in ("base", "bank_off", "bank_shuffle"):
+            g, k = graft_inputs(m, obs, mode, None)
+            out["v_" + mode], _, _ = joint_velocity(m, embs, mask, x_t, t, g, k)
+        out["x0_cached"] = sample_from_prefix(m, embs, mask, noise, 5, gkv, kappa)
+        x = noise  # the same Euler steps, every step a full joint pass (nothing cached)
+        for i in range(5):
+            v, _, _ = joint_velocity(m, embs, mask, x, jnp.full((2,), 1.0 - i / 5, jnp.float32), gkv, kappa)
+            x = x + (-1.0 / 5) * v
+        out["x0_joint"] = x
+        for mode in ("graft", "bank_off", "bank_shuffle"):
+            out["banks_" + mode] = make_banks(m, obs, mode)
+        return out
+
+    return jax.tree.map(np.asarray, run(state, obs))
+
+
+def test_cached_equals_joint(probe):
+    """Prefix K/V once + bank K/V once (cached step, 5-step sample) = uncached joint passes, 1e-5 in f32."""
+    assert np.max(np.abs(probe["v_cached"] - probe["v_joint"])) < 1e-5
+    assert np.max(np.abs(probe["x0_cached"] - probe["x0_joint"])) < 1e-5
+
+
+def test_strict_zero_banks_bitwise_base(probe):
+    """Proposition 1 through the host: bank_off velocity == graft removed, bitwise; real banks differ."""
+    assert np.array_equal(probe["v_bank_off"], probe["v_base"])
+    assert np.max(np.abs(probe["v_joint"] - probe["v_base"])) > 1e-4
+    assert np.max(np.abs(probe["v_bank_shuffle"] - probe["v_joint"])) > 1e-6
+
+
+def test_prefix_never_sees_actions(probe):
+    assert np.array_equal(probe["p_out"], probe["p_out2"])
+
+
+def test_bank_switches(probe):
+    """bank_off = zeros; bank_shuffle = banks rolled by one sample (sample i reads sample i-1's bank)."""
+    b = probe["banks_graft"]
+    assert np.all(probe["banks_bank_off"] == 0.0) and probe["banks_bank_off"].shape == b.shape
+    assert np.array_equal(probe["banks_bank_shuffle"], np.roll(b, 1, axis=0))
+    assert np.max(np.abs(b[0] - b[1])) > 1e-3  # a roll of identical banks would prove nothing
+
+
+def test_adarms_gates_zero_at_init():
+    """Fresh host: every modulation Dense is 0, so gates are 0 and every expert residual branch is off;
+    v = action_out_proj(RMSNorm(action_in_proj(x_t))) (float64 NumPy), whatever the observation."""
+    model = create_host(_BASE, seed=3)
+    ex = model.expert
+    for name in ("pre_attention_norm", "pre_ffw_norm", "final_norm"):
+        assert np.all(np.asarray(getattr(ex, name + "_kernel")[...]) == 0)
+        assert np.all(np.asarray(getattr(ex, name + "_bias")[...]) == 0)
+    x_t = np.random.default_rng(4).normal(size=(2, 4, 3))
+    vs = [np.asarray(jax.jit(lambda o: joint_velocity(model, *embed_prefix(model, o), jnp.asarray(x_t, jnp.float32),
+                                                      jnp.asarray([0.2, 0.7]))[0])(_obs(_BASE, 2, s))) for s in (5, 6)]
+    f64 = lambda a: np.asarray(a[...], np.float64)  # noqa: E731
+    h = x_t @ f64(model.action_in_proj.kernel) + f64(model.action_in_proj.bias)
+    h = h / np.sqrt(np.mean(h**2, -1, keepdims=True) + 1e-6)
+    want = h @ f64(model.action_out_proj.kernel) + f64(model.action_out_proj.bias)
+    assert np.max(np.abs(vs[0] - want)) < 1e-5 and np.max(np.abs(vs[1] - want)) < 1e-5
+
+
+def test_learns_conditional_bimodal():
+    """Flow matching on a tiny host: action = c +- 0.4 (p = 1/2 each) with c = +-0.3 read from the state
+    token; after training, Euler samples put each mode within 0.05 and split mass within 10%."""
+    g = GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
+    cfg = HostConfig(trunk=g, expert=g, image=ImageEncoderConfig(8, 8, 1, 16, 1), image_hw=(8, 8),
+                     max_text_tokens=1, state_dim=1, action_dim=1, horizon=1, num_steps=10)
+    model = create_host(cfg, seed=0)
+    b = 256
+
+    def batch(key):
+        kc, km = jax.random.split(key)
+        c = jnp.where(jax.random.bernoulli(kc, 0.5, (b,)), 0.3, -0.3)
+        a = c + jnp.where(jax.random.bernoulli(km, 0.5, (b,)), 0.4, -0.4)
+        obs = Observation(images=jnp.zeros((b, 3, 8, 8, 3)), image_masks=jnp.ones((b, 3), bool), state=c[:, None],
+                          tokens=jnp.zeros((b, 1), jnp.int32), token_mask=jnp.ones((b, 1), bool))
+        return obs, Actions(actions=a[:, None, None]), c
+
+    opt = optax.adam(optax.warmup_cosine_decay_schedule(0.0, 3e-3, 50, 600, 3e-4))
+    graphdef, params, rest = nnx.split(model, nnx.Param, ...)
+    opt_state = opt.init(params)
+
+    @jax.jit
+    def train(params, opt_state, key):
+        def step(carry, k):
+            p, s = carry
+            kb, kl = jax.random.split(k)
+            obs, act, _ = batch(kb)
+            grad = jax.grad(lambda p: loss_fn(nnx.merge(graphdef, p, rest), (obs, act), kl)[0])(p)
+            upd, s = opt.update(grad, s, p)
+            return (optax.apply_updates(p, upd), s), None
+        return jax.lax.scan(step, (params, opt_state), jax.random.split(key, 600))[0]
+
+    t0 = time.time()
+    params, _ = train(params, opt_state, jax.random.key(0))
+    obs, _, c = batch(jax.random.key(1))
+    a = np.asarray(jax.jit(lambda p, o, k: sample_actions(nnx.merge(graphdef, p, rest), o, k))(
+        params, obs, jax.random.key(2)))[:, 0, 0]
+    c = np.asarray(c)
+    assert time.time() - t0 < 60
+    for cc in (0.3, -0.3):
+        x = a[c == cc]
+        hi, lo = x[x > cc], x[x <= cc]
+        assert abs(hi.mean() - (cc + 0.4)) < 0.05 and abs(lo.mean() - (cc - 0.4)) < 0.05, (cc, hi.mean(), lo.mean())
+        assert abs(len(hi) / len(x) - 0.5) < 0.1, (cc, len(hi) / len(x))

@@ -1,0 +1,48 @@
+"""benchmarks.report: binomial SEs (closed form), the paper-style table, report files."""
+
+import json
+import math
+
+import pytest
+
+from benchmarks import report
+
+
+def _raw():
+    # clean/randomized successes out of 20 for two tasks, per mode
+    counts = {"base": ((10, 14), (8, 12)), "graft": ((16, 18), (15, 17)),
+              "bank_off": ((9, 12), (6, 10)), "bank_shuffle": ((4, 6), (3, 5))}
+    return {m: {c: {"per_task": {"touch_top": {"successes": k[0], "n": 20}, "stack_on": {"successes": k[1], "n": 20}}}
+                for c, k in zip(("clean", "randomized"), ks, strict=True)} for m, ks in counts.items()}
+
+
+def test_binomial_se_closed_form():
+    assert report.binomial_se(10, 20) == pytest.approx(100 * math.sqrt(0.25 / 20))  # 11.18 %
+    assert report.binomial_se(0, 20) == 0.0
+    assert report.binomial_se(20, 20) == 0.0
+    with pytest.raises(ValueError, match="successes"):
+        report.binomial_se(21, 20)
+
+
+def test_summary_averages_and_gap():
+    s = report.summarize_all(_raw())
+    base_c = s["modes"]["base"]["clean"]
+    assert base_c["avg"] == pytest.approx((50 + 70) / 2)
+    se = math.sqrt(report.binomial_se(10, 20) ** 2 + report.binomial_se(14, 20) ** 2) / 2
+    assert base_c["avg_se"] == pytest.approx(se)
+    assert s["modes"]["graft"]["gap"] == pytest.approx((80 + 90) / 2 - (75 + 85) / 2)  # 5.0
+    assert s["delta"]["clean"] == pytest.approx(85.0 - 60.0)
+    table = report.table_markdown(s)
+    assert "60.0 -> **85.0** (+25.0)" in table and "50.0 -> **80.0** (+30.0)" in table
+    assert "| bank-shuffle | 25.0 ±" in table
+
+
+def test_write_report_files(tmp_path):
+    paths = report.write_report(str(tmp_path / "run"), _raw(), {"title": "test run", "wall_s": 1.0})
+    data = json.loads(open(paths["results"]).read())
+    assert data["summary"]["modes"]["graft"]["randomized"]["avg"] == pytest.approx(80.0)
+    assert data["summary"]["delta"]["randomized"] == pytest.approx(30.0)
+    md = open(paths["report"]).read()
+    assert "50.0 -> **80.0** (+30.0)" in md and "| touch_top |" in md
+    with open(paths["figure"], "rb") as f:
+        assert f.read(8) == b"\x89PNG\r\n\x1a\n"

@@ -1,0 +1,144 @@
+"""benchmarks.sim.world / env: model structure, camera poses, randomisation, weld grasp, chunk execution."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from benchmarks.sim import env as E
+from benchmarks.sim import world as W
+from benchmarks.tasks import TASKS
+
+
+@pytest.fixture(scope="module")
+def place_env():
+    return E.make_env("place_relative", "clean")
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_world_structure(task):
+    """Cameras named in openpi order, one material on every geom, only ray-able, MJX-collidable shapes."""
+    for randomized in (False, True):
+        w = W.build(TASKS[task].world_spec(randomized))
+        m = w.mj_model
+        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam)]
+        assert names == list(W.CAMERAS)
+        assert m.nmat == 1 and np.all(m.geom_matid == 0)
+        allowed = {mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE}
+        assert set(m.geom_type.tolist()) <= {int(g) for g in allowed}
+        assert np.all(m.geom_contype[w.robot_geom] == 0) and np.all(m.geom_conaffinity[w.robot_geom] == 0)
+        assert w.weld.shape == (2, w.graspable.size)
+        assert w.dis_body.size == (3 if randomized else 0)
+        assert w.control_dt == pytest.approx(0.05)  # 20 Hz
+
+
+def test_camera_poses_closed_form():
+    """Overhead looks straight down (image right = -y, up = +x); wrists pitch 25 deg forward (+x)."""
+    w = W.build(TASKS["touch_top"].world_spec(False))
+    d = mujoco.MjData(w.mj_model)
+    mujoco.mj_forward(w.mj_model, d)
+    R = d.cam_xmat[0].reshape(3, 3)
+    np.testing.assert_allclose(R, [[0, 1, 0], [-1, 0, 0], [0, 0, 1]], atol=1e-9)
+    np.testing.assert_allclose(d.cam_xpos[0], W.OVERHEAD_POS, atol=1e-12)
+    a = np.deg2rad(W.WRIST_PITCH_DEG)
+    for c in (1, 2):
+        look = -d.cam_xmat[c].reshape(3, 3)[:, 2]  # MuJoCo cameras look along -z
+        np.testing.assert_allclose(look, [np.sin(a), 0, -np.cos(a)], atol=1e-9)
+        palm = d.xpos[w.mj_model.cam_bodyid[c]]
+        np.testing.assert_allclose(d.cam_xpos[c] - palm, W.WRIST_CAM_POS, atol=1e-12)
+
+
+def _reset_many(task, config, n=6):
+    env = E.make_env(task, config)
+    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), n))
+    return env, states
+
+
+def test_randomized_changes_table_camera_colours_and_clean_does_not():
+    for config in ("clean", "randomized"):
+        env, s = _reset_many("stack_on", config)
+        w = env.world
+        table_top = np.asarray(s.data.mocap_pos[:, w.table_mocap, 2]) + W.TABLE_HALF[2]
+        np.testing.assert_allclose(table_top, np.asarray(s.info["table_z"]), atol=1e-6)
+        cam = np.asarray(s.data.cam_xpos[:, 0])
+        cam_mat = np.asarray(s.data.cam_xmat[:, 0])
+        rgba = np.asarray(s.params.geom_rgba)
+        light = np.asarray(s.params.light_dir)
+        if config == "clean":
+            assert np.all(table_top == 0.0)
+            np.testing.assert_allclose(cam, np.broadcast_to(W.OVERHEAD_POS, cam.shape), atol=1e-6)
+            assert np.all(rgba == rgba[0]) and np.all(light == light[0])
+            assert not np.any(np.asarray(s.data.eq_active))  # no grasp, no parked distractor
+        else:
+            assert np.all(np.abs(table_top) <= 0.05) and np.ptp(table_top) > 0.01
+            off = cam - np.array(W.OVERHEAD_POS)
+            assert np.all(np.abs(off) <= 0.03 + 1e-6) and np.ptp(off[:, 0]) > 0.005
+            # rotation jitter: angle between optical axes of two worlds, <= 2 x 2.5 deg x sqrt(3)
+            z = cam_mat.reshape(-1, 3, 3)[:, :, 2]
+            ang = np.degrees(np.arccos(np.clip(z @ z[0], -1, 1)))
+            assert np.max(ang) > 0.3 and np.max(ang) < 2 * 2.5 * np.sqrt(3) + 1e-3
+            assert np.ptp(rgba[:, w.obj_geom, :3], axis=0).min() > 0.01
+            assert np.ptp(rgba[:, w.table_geom, 0]) > 0.01 and np.ptp(light[:, 0, 0]) > 0.01
+            active = ~np.asarray(s.data.eq_active[:, w.dis_eq])  # parked distractors keep their weld on
+            assert np.all((active.sum(1) >= 1) & (active.sum(1) <= 3))
+            dz = np.asarray(s.data.xpos[:, w.dis_body, 2]) - table_top[:, None]
+            assert np.all(np.where(active, (dz > 0.005) & (dz < 0.03), dz < -1.0))
+
+
+def test_weld_grasp_holds_while_closed_and_releases_on_open(place_env):
+    """Close on the cube, lift 10 cm: it follows within 5 mm; open: it drops back to the table."""
+    env, w = place_env, place_env.world
+    step = jax.jit(env.step)
+    s = jax.jit(env.reset)(jax.random.PRNGKey(11))
+    cube = np.asarray(s.data.xpos[w.obj_body[0]])
+    half = float(s.info["obj_size"][0, 2])
+    right = np.asarray(s.obs["state"][4:7])
+
+    def act(p, g):
+        return jnp.asarray(np.concatenate([p, [g], right, [0.0]]), jnp.float32)
+
+    for _ in range(30):  # reach the cube centre, open
+        s = step(s, act(cube, 0.0))
+    np.testing.assert_allclose(np.asarray(s.obs["state"][:3]), cube, atol=1e-5)
+    assert not bool(s.data.eq_active[w.weld[0, 0]])
+    for _ in range(3):
+        s = step(s, act(cube, 1.0))
+    assert bool(s.data.eq_active[w.weld[0, 0]]) and float(s.grip[0]) == 1.0
+    lift = cube + np.array([0.0, 0.0, 0.1])
+    for _ in range(12):
+        s = step(s, act(lift, 1.0))
+    held = np.asarray(s.data.xpos[w.obj_body[0]])
+    assert np.linalg.norm(held - lift) < 0.005
+    for _ in range(12):
+        s = step(s, act(lift, 0.0))
+    assert not bool(s.data.eq_active[w.weld[0, 0]])
+    fallen = np.asarray(s.data.xpos[w.obj_body[0]])
+    assert abs(fallen[2] - half) < 0.003 and np.linalg.norm(fallen[:2] - cube[:2]) < 0.01
+
+
+def test_speed_limit_and_workspace_clip(place_env):
+    env = place_env
+    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    start = np.asarray(s.obs["state"])
+    far = np.array([0.3, -0.4, 0.0, 0.0, 0.3, 0.4, 1.0, 0.0], np.float32)  # both arms across the middle
+    run = jax.jit(lambda s, c: E.execute_chunk(env, s, c, 5))
+    chunk = jnp.tile(jnp.asarray(far), (6, 1))
+    s2, rec = run(s, chunk)
+    path = np.concatenate([start[None], np.asarray(rec["state"][1:]), np.asarray(s2.obs["state"])[None]])
+    moved = np.linalg.norm(np.diff(path, axis=0)[:, :3], axis=1)
+    np.testing.assert_allclose(moved, E.MAX_SPEED * env.world.control_dt, rtol=1e-4)  # 2.5 cm per step
+    assert np.asarray(rec["state"]).shape == (5, 8) and int(s2.t) == 5
+    for _ in range(7):
+        s2, _ = run(s2, chunk)
+    st = np.asarray(s2.obs["state"])
+    np.testing.assert_allclose(st[:3], [0.3, -0.05, 0.005], atol=1e-5)  # left arm stops at y = -0.05
+    np.testing.assert_allclose(st[4:7], [0.3, 0.05, 0.4], atol=1e-5)
+    with pytest.raises(ValueError, match="n_exec"):
+        E.execute_chunk(env, s2, jnp.zeros((4, 8)), 5)
+    with pytest.raises(ValueError, match="chunk"):
+        E.execute_chunk(env, s2, jnp.zeros((4, 7)), 2)
+    with pytest.raises(ValueError, match="task"):
+        E.make_env("no_such_task")

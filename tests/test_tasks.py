@@ -1,0 +1,158 @@
+"""benchmarks.tasks: success predicates at their metric thresholds, samplers, expert and random success."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from benchmarks.sim import env as E
+from benchmarks.sim import world as W
+from benchmarks.tasks import TASKS, pick_place, success_table, touch
+
+
+def _env_state(task, config="clean", seed=0):
+    env = E.make_env(task, config)
+    return env, jax.jit(env.reset)(jax.random.PRNGKey(seed))
+
+
+def _place(env, s, positions, held=None):
+    """s with task objects at positions {obj: xyz} (at rest) and poses recomputed; held: {obj: arm}."""
+    w = env.world
+    qpos = s.data.qpos
+    for i, p in positions.items():
+        qpos = qpos.at[w.obj_qadr[i]:w.obj_qadr[i] + 3].set(jnp.asarray(p, jnp.float32))
+    eq = s.data.eq_active
+    for i, arm in (held or {}).items():
+        eq = eq.at[w.weld[arm, list(w.graspable).index(i)]].set(True)
+    d = s.data.replace(qpos=qpos, qvel=jnp.zeros_like(s.data.qvel), eq_active=eq)
+    poses = _jitted(env, "poses", lambda d, p: E.poses(W.model_for(w.mjx_model, p), d))
+    return s.replace(data=poses(d, s.params))
+
+
+def _ok(env, s):
+    return bool(_jitted(env, "success", lambda st: env.task.success(env.world, st))(s))
+
+
+_JIT: dict = {}
+
+
+def _jitted(env, name, fn):
+    """One compiled function per (env, name): eager MJX kinematics would compile op by op."""
+    return _JIT.setdefault((id(env), name), jax.jit(fn))
+
+
+def test_touch_top_threshold_1cm():
+    env, s = _env_state("touch_top", seed=4)
+    top = np.asarray(env.task.top_centre(env.world, s))
+    size = np.asarray(s.info["obj_size"][0])
+    centre = np.asarray(s.data.xpos[env.world.obj_body[0]])
+    np.testing.assert_allclose(top, centre + [0, 0, size[2]], atol=1e-6)
+    assert top[2] == pytest.approx(2 * size[2], abs=1e-6)  # clean table top at z = 0
+    for off, want in (((0.0095, 0, 0), True), ((0, 0.006, 0.007), True), ((0.0105, 0, 0), False),
+                      ((0, 0, 0.0105), False)):
+        pos = s.data.mocap_pos.at[env.world.palm_mocap[0]].set(jnp.asarray(top + off, jnp.float32))
+        assert _ok(env, s.replace(data=s.data.replace(mocap_pos=pos))) is want, off
+    assert touch.TOL == 0.01
+
+
+def test_place_relative_threshold_2cm():
+    env, s = _env_state("place_relative", seed=5)
+    half = float(s.info["obj_size"][0, 2])
+    tgt = np.asarray(s.data.xpos[env.world.obj_body[1], :2]) + pick_place.OFFSET
+    on = lambda dx, dz=0.0: [tgt[0] + dx, tgt[1], half + dz]  # noqa: E731
+    assert _ok(env, _place(env, s, {0: on(0.019)}))
+    assert not _ok(env, _place(env, s, {0: on(0.021)}))
+    assert not _ok(env, _place(env, s, {0: on(0.0, 0.02)}))  # hovering, not on the table
+    assert not _ok(env, _place(env, s, {0: on(0.0)}, held={0: 0}))  # still in the gripper
+
+
+def test_stack_on_footprint_and_height():
+    env, s = _env_state("stack_on", seed=6)
+    size = np.asarray(s.info["obj_size"])
+    assert 0.02 - 1e-6 <= 2 * size[1, 2] <= 0.06 + 1e-6  # base block height 2-6 cm
+    b = np.asarray(s.data.xpos[env.world.obj_body[1]])
+    top = b[2] + size[1, 2] + size[0, 2]
+    assert _ok(env, _place(env, s, {0: [b[0], b[1], top]}))
+    assert _ok(env, _place(env, s, {0: [b[0] + size[1, 0] - 1e-3, b[1], top + 0.009]}))
+    assert not _ok(env, _place(env, s, {0: [b[0] + size[1, 0] + 1e-3, b[1], top]}))
+    assert not _ok(env, _place(env, s, {0: [b[0], b[1] - size[1, 1] - 1e-3, top]}))
+    assert not _ok(env, _place(env, s, {0: [b[0], b[1], top + 0.011]}))
+
+
+def test_rank_by_size_order_line_gap():
+    env, s = _env_state("rank_by_size", seed=7)
+    half = np.asarray(s.info["obj_size"][:, 2])
+    order = np.argsort(half)  # smallest first -> leftmost (largest y)
+    ys = {int(order[k]): 0.15 - 0.07 * k for k in range(3)}
+    line = {i: [-0.1, ys[i], half[i]] for i in range(3)}
+    assert _ok(env, _place(env, s, line))
+    swapped = dict(line)
+    swapped[int(order[0])], swapped[int(order[2])] = ([-0.1, ys[int(order[2])], half[order[0]]],
+                                                      [-0.1, ys[int(order[0])], half[order[2]]])
+    assert not _ok(env, _place(env, s, swapped))
+    # middle cube 2.5 cm off the line: |x - mean x| = 1.67 cm > 1.5 cm
+    bent = {**line, int(order[1]): [-0.1 + 0.025, ys[int(order[1])], half[order[1]]]}
+    assert not _ok(env, _place(env, s, bent))
+    # middle cube 5.5 cm from the smallest: below the 6 cm gap
+    close = {**line, int(order[1]): [-0.1, ys[int(order[0])] - 0.055, half[order[1]]]}
+    assert not _ok(env, _place(env, s, close))
+
+
+def test_handover_target_square():
+    env, s = _env_state("handover", seed=8)
+    half = float(s.info["obj_size"][0, 2])
+    tgt = np.asarray(s.data.mocap_pos[env.world.marker_mocap[0], :2])
+    assert _ok(env, _place(env, s, {0: [tgt[0] + 0.024, tgt[1] - 0.024, half]}))
+    assert not _ok(env, _place(env, s, {0: [tgt[0] + 0.026, tgt[1], half]}))
+    assert not _ok(env, _place(env, s, {0: [tgt[0], tgt[1], half]}, held={0: 1}))
+
+
+def _radius(shape, size):
+    return {"box": np.hypot(size[0], size[1]), "sphere": size[0], "capsule": size[0] + size[1]}[shape]
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_samplers_on_table_disjoint_and_not_yet_solved(task):
+    """Committed seeds, both configs: objects rest on the table, footprints are disjoint, start != success."""
+    for config in ("clean", "randomized"):
+        env = E.make_env(task, config)
+        w = env.world
+        seeds = success_table.load_seeds(task, config)
+        assert len(seeds) == 20
+        states = jax.jit(jax.vmap(env.reset))(jnp.stack([jax.random.PRNGKey(x) for x in seeds]))
+        ok = jax.vmap(lambda st, env=env: env.task.success(env.world, st))(states)
+        assert not np.any(np.asarray(ok))
+        shapes = [o.shape for o in w.spec.objects]
+        shapes += [W.DISTRACTOR_SHAPES[i % 3] for i in range(w.dis_body.size)]
+        geoms = np.concatenate([w.obj_geom, w.dis_geom]).astype(int)
+        bodies = np.concatenate([w.obj_body, w.dis_body]).astype(int)
+        for b in range(len(seeds)):
+            z0 = float(states.info["table_z"][b])
+            size = np.asarray(states.params.geom_size[b])[geoms]
+            pos = np.asarray(states.data.xpos[b])[bodies]
+            live = pos[:, 2] > z0 - 0.5  # parked distractors wait 2 m below
+            half_h = [s[2] if sh == "box" else s[0] for sh, s in zip(shapes, size, strict=True)]
+            np.testing.assert_allclose(pos[live, 2] - z0, np.asarray(half_h)[live], atol=1e-5)
+            r = np.array([_radius(sh, s) for sh, s in zip(shapes, size, strict=True)])
+            idx = np.nonzero(live)[0]
+            for i in idx:
+                for j in idx[idx > i]:
+                    assert np.linalg.norm(pos[i, :2] - pos[j, :2]) > r[i] + r[j], (b, i, j)
+
+
+def test_touch_top_expert_succeeds_and_random_fails_on_committed_seeds():
+    for config in ("clean", "randomized"):
+        seeds = success_table.load_seeds("touch_top", config)[:3]
+        expert, rand = success_table.evaluate("touch_top", config, seeds)
+        assert expert.tolist() == [True] * 3 and rand.tolist() == [False] * 3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_success_table_expert_95_random_5(task):
+    """The README table: expert >= 95 %, random <= 5 % on all 20 committed seeds of both configs."""
+    for config in ("clean", "randomized"):
+        expert, rand = success_table.evaluate(task, config, success_table.load_seeds(task, config))
+        assert expert.mean() >= 0.95 and rand.mean() <= 0.05, (config, expert, rand)
