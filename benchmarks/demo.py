@@ -34,8 +34,9 @@ class DemoArgs:
     configs: tuple[str, ...] = ("clean", "randomized")
     episodes: int = 40  # scripted demonstrations per task per config
     data_dir: str = "data/demo"
-    backbone: str = "runs/backbone"  # MiniRecon checkpoint; trained here when missing
-    backbone_preset: str = "demo"  # benchmarks.train_backbone preset used when it must be trained
+    max_frames: int | None = 1500  # training frames kept (their float16 taps take ~0.7 MB each)
+    backbone: str = "benchmarks/assets/minirecon_cpu"  # MiniRecon checkpoint; trained here when missing
+    backbone_preset: str = "cpu"  # benchmarks.train_backbone preset used when it must be trained
     base_steps: int = 400
     graft_steps: int = 300
     graft_warmup_steps: int = 60
@@ -49,12 +50,17 @@ class DemoArgs:
 
 def run_demo(a: DemoArgs) -> dict:
     from benchmarks import evaluate as E
+    from benchmarks import policy
     from benchmarks import train as T
     from benchmarks.record import rerun_available
 
-    if a.fast:
-        a = dataclasses.replace(a, episodes=4, base_steps=20, graft_steps=20, graft_warmup_steps=5,
-                                batch_size=8, num_seeds=2, num_steps=4)
+    if a.fast:  # smoke run of every stage; a backbone from the tiny `smoke` preset unless one exists
+        has_bb = os.path.exists(os.path.join(a.backbone, "config.json"))
+        a = dataclasses.replace(
+            a, episodes=4, base_steps=20, graft_steps=20, graft_warmup_steps=5, batch_size=8, num_seeds=2,
+            num_steps=4, backbone=a.backbone if has_bb else os.path.join("runs", a.run, "backbone_smoke"),
+            backbone_preset=a.backbone_preset if has_bb else "smoke", data_dir=f"{a.data_dir}_fast",
+        )
     t0 = time.perf_counter()
     times: dict[str, float] = {}
     runs = os.path.join("runs", a.run)
@@ -66,30 +72,46 @@ def run_demo(a: DemoArgs) -> dict:
     _backbone(a)
     times["backbone_s"] = time.perf_counter() - t0 - sum(times.values())
 
-    data = T.DataConfig(root=a.data_dir, tasks=a.tasks, configs=a.configs)
-    frames = T.load_frames(data)
+    data = T.DataConfig(root=a.data_dir, tasks=a.tasks, configs=a.configs, max_frames=a.max_frames)
+    frames = T.load_frames(data, horizon=policy.host_config("pi05_mini").horizon)
     common = dict(runs_dir=runs, data=data, batch_size=a.batch_size, overwrite=True)
     base = T.get_preset("pi05_mini_base")
-    base = dataclasses.replace(base, exp_name="base", steps=a.base_steps, **common,
-                               optimizer=dataclasses.replace(base.optimizer, decay_steps=a.base_steps))
+    base = dataclasses.replace(
+        base,
+        exp_name="base",
+        steps=a.base_steps,
+        **common,
+        optimizer=_schedule(base.optimizer, a.base_steps),
+    )
     b = T.train(base, frames)
     times["train_base_s"] = time.perf_counter() - t0 - sum(times.values())
 
     from graft_jax.backbone import load_backbone
 
     backbone = load_backbone(a.backbone)
-    from benchmarks import policy
-
     taps = policy.precompute_taps(backbone, frames["rgb"])
     g_cfg = T.get_preset("pi05_mini_graft")
-    g_cfg = dataclasses.replace(g_cfg, exp_name="graft", steps=a.graft_steps, init_from=b["run_dir"],
-                                graft_warmup_steps=a.graft_warmup_steps, backbone=a.backbone, **common,
-                                optimizer=dataclasses.replace(g_cfg.optimizer, decay_steps=a.graft_steps))
+    g_cfg = dataclasses.replace(
+        g_cfg,
+        exp_name="graft",
+        steps=a.graft_steps,
+        init_from=b["run_dir"],
+        graft_warmup_steps=a.graft_warmup_steps,
+        backbone=a.backbone,
+        **common,
+        optimizer=_schedule(g_cfg.optimizer, a.graft_steps),
+    )
     g = T.train(g_cfg, frames, backbone=backbone, taps=taps)
     times["train_graft_s"] = time.perf_counter() - t0 - sum(times.values())
     f_cfg = T.get_preset("pi05_mini_base_fair")
-    f_cfg = dataclasses.replace(f_cfg, exp_name="base_fair", steps=a.graft_steps, init_from=b["run_dir"],
-                                **common, optimizer=dataclasses.replace(f_cfg.optimizer, decay_steps=a.graft_steps))
+    f_cfg = dataclasses.replace(
+        f_cfg,
+        exp_name="base_fair",
+        steps=a.graft_steps,
+        init_from=b["run_dir"],
+        **common,
+        optimizer=_schedule(f_cfg.optimizer, a.graft_steps),
+    )
     f = T.train(f_cfg, frames)
     times["train_fair_base_s"] = time.perf_counter() - t0 - sum(times.values())
     del frames, taps
@@ -109,10 +131,15 @@ def run_demo(a: DemoArgs) -> dict:
     times["evaluate_s"] = time.perf_counter() - t0 - sum(times.values())
     times["total_s"] = time.perf_counter() - t0
 
-    info = {"title": f"spatial-graft demo ({', '.join(a.tasks)})", "command": " ".join(sys.argv),
-            "args": dataclasses.asdict(a), "times": {k: round(v, 1) for k, v in times.items()},
-            "invariant": g["invariant"], "base": "fair base (the base continued for the graft's steps)",
-            "episode_rrd": rrd if record else None}
+    info = {
+        "title": f"spatial-graft demo ({', '.join(a.tasks)})",
+        "command": " ".join(sys.argv),
+        "args": dataclasses.asdict(a),
+        "times": {k: round(v, 1) for k, v in times.items()},
+        "invariant": g["invariant"],
+        "base": "fair base (the base continued for the graft's steps)",
+        "episode_rrd": rrd if record else None,
+    }
     paths = report.write_report(out_dir, raw, info)
     summary = report.summarize_all(raw)
     print(report.table_markdown(summary))
@@ -120,16 +147,34 @@ def run_demo(a: DemoArgs) -> dict:
     return {"paths": paths, "summary": summary, "times": times}
 
 
+def _schedule(opt, steps: int):
+    """The preset's schedule over `steps` updates (warmup at most a tenth of them)."""
+    return dataclasses.replace(opt, decay_steps=steps, warmup_steps=min(opt.warmup_steps, steps // 10))
+
+
 def _collect(a: DemoArgs) -> None:
     """Demonstrations per task and config, collected once (a data dir that has them is reused)."""
     for task in a.tasks:
         for config in a.configs:
             out = os.path.join(a.data_dir, task, config)
-            if os.path.isdir(out) and any(n.endswith(".npz") for n in os.listdir(out)):
+            if os.path.exists(os.path.join(out, "meta.json")):
                 print(f"demonstrations: reusing {out}")
                 continue
-            _run([sys.executable, "-m", "benchmarks.collect", "--task", task, "--config", config,
-                  "--episodes", str(a.episodes), "--out", out])
+            _run(
+                [
+                    sys.executable,
+                    "-m",
+                    "benchmarks.collect",
+                    "--task",
+                    task,
+                    "--config",
+                    config,
+                    "--episodes",
+                    str(a.episodes),
+                    "--out",
+                    out,
+                ]
+            )
 
 
 def _backbone(a: DemoArgs) -> None:

@@ -95,9 +95,18 @@ def load_seeds(task: str, config: str, path: str = SEEDS_PATH) -> list[int]:
     return list(seeds[task][config])
 
 
-def evaluate(pol: LoadedPolicy, mode: str, tasks: Sequence[str], configs: Sequence[str], *,
-             num_seeds: int | None = None, num_steps: int | None = None, n_exec: int | None = None,
-             seed: int = 0, record_to: str | None = None) -> dict[str, Any]:
+def evaluate(
+    pol: LoadedPolicy,
+    mode: str,
+    tasks: Sequence[str],
+    configs: Sequence[str],
+    *,
+    num_seeds: int | None = None,
+    num_steps: int | None = None,
+    n_exec: int | None = None,
+    seed: int = 0,
+    record_to: str | None = None,
+) -> dict[str, Any]:
     """raw[config]["per_task"][task] = {"successes", "n", "seeds", "success"} for one mode."""
     _check_mode(pol, mode)
     n_exec = n_exec or max(pol.host_cfg.horizon // 2, 1)
@@ -107,16 +116,31 @@ def evaluate(pol: LoadedPolicy, mode: str, tasks: Sequence[str], configs: Sequen
         for task in tasks:
             seeds = load_seeds(task, config)[: num_seeds or None]
             rec = record_to if (record_to and config == configs[0] and task == tasks[0]) else None
-            success = rollout(pol, mode, task, config, seeds, num_steps=num_steps, n_exec=n_exec, seed=seed,
-                              record_to=rec)
-            per_task[task] = {"successes": int(success.sum()), "n": len(seeds), "seeds": seeds,
-                              "success": success.astype(int).tolist()}
+            success = rollout(
+                pol, mode, task, config, seeds, num_steps=num_steps, n_exec=n_exec, seed=seed, record_to=rec
+            )
+            per_task[task] = {
+                "successes": int(success.sum()),
+                "n": len(seeds),
+                "seeds": seeds,
+                "success": success.astype(int).tolist(),
+            }
         out[config] = {"per_task": per_task}
     return out
 
 
-def rollout(pol: LoadedPolicy, mode: str, task: str, config: str, seeds: Sequence[int], *,
-            num_steps: int | None = None, n_exec: int = 8, seed: int = 0, record_to: str | None = None) -> np.ndarray:
+def rollout(
+    pol: LoadedPolicy,
+    mode: str,
+    task: str,
+    config: str,
+    seeds: Sequence[int],
+    *,
+    num_steps: int | None = None,
+    n_exec: int = 8,
+    seed: int = 0,
+    record_to: str | None = None,
+) -> np.ndarray:
     """Success [n_seeds] bool of one batched rollout (every seed its own world, one vmap)."""
     env, reset, observe, execute = env_fns(task, config, tuple(pol.host_cfg.image_hw), n_exec)
     act = make_actor(pol, mode, num_steps)
@@ -185,30 +209,43 @@ def preflight(pol: LoadedPolicy, mode: str, raw: dict[str, Any], n_exec: int, ta
     errs = []
     cfg = pol.host_cfg
     if tuple(CAMERA_NAMES) != ("overhead", "left_wrist", "right_wrist"):
-        errs.append(f"view order: renderer cameras {CAMERA_NAMES}, expected overhead, left_wrist, right_wrist")
-    rgb, depth = raw["rgb"], raw["depth_mm"]
+        errs.append(
+            f"view order: renderer cameras {CAMERA_NAMES}, expected overhead, left_wrist, right_wrist"
+        )
+    rgb = raw["rgb"]
     if rgb.dtype != np.uint8 or rgb.shape[1:] != (cfg.num_views, *cfg.image_hw, 3):
-        errs.append(f"rgb: expected uint8 [b, {cfg.num_views}, {cfg.image_hw}, 3], got {rgb.dtype} {rgb.shape}")
+        errs.append(
+            f"rgb: expected uint8 [b, {cfg.num_views}, {cfg.image_hw}, 3], got {rgb.dtype} {rgb.shape}"
+        )
     obs, _ = policy.to_batch(raw, cfg, pol.norm)
     if not (obs.images.min() >= -1.0 and obs.images.max() <= 1.0 and obs.images.max() > obs.images.min()):
-        errs.append(f"rgb preprocessing: images must span within [-1, 1], got [{obs.images.min()}, "
-                    f"{obs.images.max()}]")
+        errs.append(
+            f"rgb preprocessing: images must span within [-1, 1], got [{obs.images.min()}, "
+            f"{obs.images.max()}]"
+        )
     d = obs.depth[:, 0]
     valid = d > 0
     med = float(np.median(d[valid])) if valid.any() else 0.0
     if not 0.2 < med < 3.0 or valid.mean() < 0.5:
-        errs.append(f"depth preprocessing: overhead depth should be metres (median {med:.3f} m, "
-                    f"valid {valid.mean():.2f}); expected 0.2-3 m and >= 50% valid")
+        errs.append(
+            f"depth preprocessing: overhead depth should be metres (median {med:.3f} m, "
+            f"valid {valid.mean():.2f}); expected 0.2-3 m and >= 50% valid"
+        )
     K, T = obs.K, obs.T_cam_to_world
     R = T[..., :3, :3]
-    if np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max() > 1e-4 or np.abs(K[..., 2, :] - [0, 0, 1]).max() > 0:
+    if (
+        np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max() > 1e-4
+        or np.abs(K[..., 2, :] - [0, 0, 1]).max() > 0
+    ):
         errs.append("calibration: T_cam_to_world not rigid or K not a pinhole matrix")
     # overhead: back-projected pixels at the table must have z = table height (calibration + depth units).
     pts = _backproject_np(d[:, ::6, ::6], K[:, 0], T[:, 0])
     z_err = np.abs(np.median(pts[..., 2].reshape(len(d), -1), axis=1) - table_z)
     if z_err.max() > 0.02:
-        errs.append(f"calibration: overhead back-projection median z differs from the table height by "
-                    f"{z_err.max():.3f} m (> 2 cm)")
+        errs.append(
+            f"calibration: overhead back-projection median z differs from the table height by "
+            f"{z_err.max():.3f} m (> 2 cm)"
+        )
     # wrist views: their optical centres must sit at the matching arm (left view 1, right view 2).
     tcp = np.stack([raw["state"][:, 0:3], raw["state"][:, 4:7]], 1)  # [b 2 3]
     cam = T[:, 1:3, :3, 3]
@@ -217,16 +254,24 @@ def preflight(pol: LoadedPolicy, mode: str, raw: dict[str, Any], n_exec: int, ta
     if not np.all(same < swapped):
         errs.append("view order: wrist camera 1 must be the left arm's, 2 the right arm's (anchors swapped)")
     if not 1 <= n_exec <= cfg.horizon or cfg.action_dim != 8 or len(pol.norm.actions.q01) != 8:
-        errs.append(f"chunk sizes: n_exec {n_exec} must be in [1, horizon {cfg.horizon}], action_dim 8 "
-                    f"(host {cfg.action_dim}, norm {len(pol.norm.actions.q01)})")
+        errs.append(
+            f"chunk sizes: n_exec {n_exec} must be in [1, horizon {cfg.horizon}], action_dim 8 "
+            f"(host {cfg.action_dim}, norm {len(pol.norm.actions.q01)})"
+        )
     if pol.grafted:
         obs_t, _ = policy.to_batch(raw, cfg, pol.norm, pol.taps(raw["rgb"]))
         live = pol.banks(obs_t, "graft")
         if not np.all(np.isfinite(live)) or not np.abs(live).max() > 0:
-            errs.append(f"bank: a live bank must be nonzero and finite, got max |bank| = {np.abs(live).max()}")
+            errs.append(
+                f"bank: a live bank must be nonzero and finite, got max |bank| = {np.abs(live).max()}"
+            )
         if mode == "bank_off" and np.abs(pol.banks(obs_t, "bank_off")).max() != 0.0:
             errs.append("bank_off: banks must be exactly zero")
-        if mode == "bank_shuffle" and len(live) > 1 and np.array_equal(pol.banks(obs_t, "bank_shuffle"), live):
+        if (
+            mode == "bank_shuffle"
+            and len(live) > 1
+            and np.array_equal(pol.banks(obs_t, "bank_shuffle"), live)
+        ):
             errs.append("bank_shuffle: banks must come from another episode of the batch")
     if errs:
         raise RuntimeError("evaluation preflight failed:\n  " + "\n  ".join(errs))
@@ -248,16 +293,30 @@ def _frame(pol: LoadedPolicy, raw, chunk, banks) -> dict[str, np.ndarray]:
     """First episode of the batch, for the rerun recording."""
     from graft_jax import geometry
 
-    fr = {"rgb": raw["rgb"][0], "depth": raw["depth_mm"][0].astype(np.float32) * 1e-3, "K": raw["K"][0],
-          "T_cam_to_world": raw["T_cam_to_world"][0], "chunk": chunk[0],
-          "anchors": raw["T_cam_to_world"][0][1:3, :3, 3]}
+    fr = {
+        "rgb": raw["rgb"][0],
+        "depth": raw["depth_mm"][0].astype(np.float32) * 1e-3,
+        "K": raw["K"][0],
+        "T_cam_to_world": raw["T_cam_to_world"][0],
+        "chunk": chunk[0],
+        "anchors": raw["T_cam_to_world"][0][1:3, :3, 3],
+    }
     if banks is not None:
         grid = pol.host_cfg.graft.bank.grid_hw
         d = np.asarray(geometry.resample_depth_nearest(jnp.asarray(fr["depth"]), grid)).reshape(3, -1)
         pix = geometry.grid_pixels(grid, pol.host_cfg.image_hw)
-        pts = [np.asarray(geometry.masked_geometry(jnp.asarray(d[v]), jnp.asarray(fr["K"][v]),
-                                                   jnp.asarray(fr["T_cam_to_world"][v]), pix, 10.0)[0])
-               for v in range(3)]
+        pts = [
+            np.asarray(
+                geometry.masked_geometry(
+                    jnp.asarray(d[v]),
+                    jnp.asarray(fr["K"][v]),
+                    jnp.asarray(fr["T_cam_to_world"][v]),
+                    pix,
+                    10.0,
+                )[0]
+            )
+            for v in range(3)
+        ]
         fr.update(bank_points=np.stack(pts), bank_valid=d > 0, bank_tokens=np.asarray(banks[0], np.float32))
     return fr
 
@@ -287,8 +346,15 @@ def main() -> None:
     args = tyro.cli(EvalArgs)
     pol = load_policy(args.checkpoint)
     configs = ("clean", "randomized") if args.config == "both" else (args.config,)
-    raw = evaluate(pol, args.mode, args.tasks, configs, num_seeds=args.num_seeds, num_steps=args.num_steps,
-                   n_exec=args.n_exec)
+    raw = evaluate(
+        pol,
+        args.mode,
+        args.tasks,
+        configs,
+        num_seeds=args.num_seeds,
+        num_steps=args.num_steps,
+        n_exec=args.n_exec,
+    )
     summary = {c: report.summarize(r["per_task"]) for c, r in raw.items()}
     for c, s in summary.items():
         rates = ", ".join(f"{t} {r['rate']:.0f}% ± {r['se']:.0f}" for t, r in s["per_task"].items())

@@ -30,13 +30,17 @@ GROUPS = ("graft", "lora", "host", "frozen")  # nnx.split order: first matching 
 
 _GPU_GEMMA = GemmaConfig(width=512, depth=12, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=64)
 _GPU = HostConfig(  # one H100, bf16: ~60M host params; grafted on blocks 8-11 (the last third)
-    trunk=_GPU_GEMMA, expert=_GPU_GEMMA,
-    image=ImageEncoderConfig(patch=6, width=256, depth=4, mlp_dim=1024, num_heads=8), horizon=16,
+    trunk=_GPU_GEMMA,
+    expert=_GPU_GEMMA,
+    image=ImageEncoderConfig(patch=6, width=256, depth=4, mlp_dim=1024, num_heads=8),
+    horizon=16,
 )
 _TINY_GEMMA = GemmaConfig(width=32, depth=3, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
 _TINY = HostConfig(  # tests only: compiles in seconds; grafted on its last block
-    trunk=_TINY_GEMMA, expert=_TINY_GEMMA, image=ImageEncoderConfig(patch=12, width=32, depth=1, mlp_dim=64,
-                                                                     num_heads=2), horizon=8,
+    trunk=_TINY_GEMMA,
+    expert=_TINY_GEMMA,
+    image=ImageEncoderConfig(patch=12, width=32, depth=1, mlp_dim=64, num_heads=2),
+    horizon=8,
 )
 HOSTS: dict[str, HostConfig] = {
     **HOST_PRESETS,
@@ -47,8 +51,14 @@ HOSTS: dict[str, HostConfig] = {
 }
 
 
-def host_config(name: str, *, p_drop: float | None = None, out_init_std: float | None = None,
-                lora_rank: int = 0, tap_channels: tuple[int, ...] | None = None) -> HostConfig:
+def host_config(
+    name: str,
+    *,
+    p_drop: float | None = None,
+    out_init_std: float | None = None,
+    lora_rank: int = 0,
+    tap_channels: tuple[int, ...] | None = None,
+) -> HostConfig:
     """A host preset with the run's graft switches (p_drop, output-projection init, LoRA, tap widths)."""
     if name not in HOSTS:
         raise ValueError(f"host: unknown preset {name!r}; known: {sorted(HOSTS)}")
@@ -56,12 +66,24 @@ def host_config(name: str, *, p_drop: float | None = None, out_init_std: float |
     if cfg.graft is not None:
         g = cfg.graft
         if tap_channels is not None and tuple(tap_channels) != tuple(g.bank.tap_channels):
-            g = graft_config_for(cfg, tap_channels=tuple(tap_channels), grid_hw=g.bank.grid_hw,
-                                 num_heads=g.num_heads, p_drop=g.p_drop, out_init_std=g.out_init_std, mode=g.mode)
-        bank = dataclasses.replace(g.bank, out_init_std=out_init_std if out_init_std is not None
-                                   else g.bank.out_init_std)
-        g = dataclasses.replace(g, bank=bank, p_drop=g.p_drop if p_drop is None else p_drop,
-                                out_init_std=g.out_init_std if out_init_std is None else out_init_std)
+            g = graft_config_for(
+                cfg,
+                tap_channels=tuple(tap_channels),
+                grid_hw=g.bank.grid_hw,
+                num_heads=g.num_heads,
+                p_drop=g.p_drop,
+                out_init_std=g.out_init_std,
+                mode=g.mode,
+            )
+        bank = dataclasses.replace(
+            g.bank, out_init_std=out_init_std if out_init_std is not None else g.bank.out_init_std
+        )
+        g = dataclasses.replace(
+            g,
+            bank=bank,
+            p_drop=g.p_drop if p_drop is None else p_drop,
+            out_init_std=g.out_init_std if out_init_std is None else out_init_std,
+        )
         cfg = cfg.replace(graft=g)
     return cfg
 
@@ -88,8 +110,12 @@ def merge(graphdef, params: Mapping[str, Any]) -> Pi05:
     return nnx.merge(graphdef, *(params[g] for g in GROUPS))
 
 
-def to_batch(raw: Mapping[str, np.ndarray], cfg: HostConfig, norm: NormStats,
-             taps: tuple[np.ndarray, ...] | None = None) -> tuple[Observation, Actions | None]:
+def to_batch(
+    raw: Mapping[str, np.ndarray],
+    cfg: HostConfig,
+    norm: NormStats,
+    taps: tuple[np.ndarray, ...] | None = None,
+) -> tuple[Observation, Actions | None]:
     """Benchmark frames (NumPy, leading batch axis) -> (Observation, Actions) of the host.
 
     raw: rgb uint8 [b v h w 3], depth_mm uint16 [b v h w], K [b v 3 3], T_cam_to_world [b v 4 4],
@@ -102,8 +128,10 @@ def to_batch(raw: Mapping[str, np.ndarray], cfg: HostConfig, norm: NormStats,
         raise ValueError(f"rgb: expected images of {cfg.image_hw} (H, W), got {rgb.shape[2:4]}")
     depth = np.asarray(raw["depth_mm"])
     if depth.dtype != np.uint16 or depth.shape != rgb.shape[:4]:
-        raise ValueError(f"depth_mm: expected uint16 {rgb.shape[:4]} (millimetres, 0 = invalid), got "
-                         f"{depth.dtype} {depth.shape}")
+        raise ValueError(
+            f"depth_mm: expected uint16 {rgb.shape[:4]} (millimetres, 0 = invalid), got "
+            f"{depth.dtype} {depth.shape}"
+        )
     b = rgb.shape[0]
     if "tokens" in raw:
         tokens, tmask = np.asarray(raw["tokens"]), np.asarray(raw["token_mask"])
@@ -113,9 +141,11 @@ def to_batch(raw: Mapping[str, np.ndarray], cfg: HostConfig, norm: NormStats,
         images=rgb.astype(np.float32) / 127.5 - 1.0,  # openpi: uint8 -> [-1, 1]
         image_masks=np.ones((b, cfg.num_views), bool),
         state=norm.state.normalize(np.asarray(raw["state"], np.float32)).astype(np.float32),
-        tokens=tokens, token_mask=tmask,
+        tokens=tokens,
+        token_mask=tmask,
         depth=depth.astype(np.float32) * 1e-3,  # mm -> m; 0 stays 0 = invalid (masked in the bank)
-        K=np.asarray(raw["K"], np.float32), T_cam_to_world=np.asarray(raw["T_cam_to_world"], np.float32),
+        K=np.asarray(raw["K"], np.float32),
+        T_cam_to_world=np.asarray(raw["T_cam_to_world"], np.float32),
         taps=None if taps is None else tuple(np.asarray(t, np.float32) for t in taps),
     )
     acts = None
@@ -156,8 +186,14 @@ def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "tap
     return tuple(np.concatenate([o[k] for o in outs]) for k in range(len(outs[0])))
 
 
-def fit_frame_from(raw: Mapping[str, np.ndarray], grid_hw: tuple[int, int], max_depth: float,
-                   wrist_view_ids=(1, 2), max_frames: int = 512, seed: int = 0) -> geometry.FrameParams:
+def fit_frame_from(
+    raw: Mapping[str, np.ndarray],
+    grid_hw: tuple[int, int],
+    max_depth: float,
+    wrist_view_ids=(1, 2),
+    max_frames: int = 512,
+    seed: int = 0,
+) -> geometry.FrameParams:
     """Workspace and hand frames from back-projected grid depth of (a subsample of) training frames."""
     n = len(raw["depth_mm"])
     idx = np.sort(np.random.default_rng(seed).permutation(n)[: min(n, max_frames)])
@@ -167,8 +203,7 @@ def fit_frame_from(raw: Mapping[str, np.ndarray], grid_hw: tuple[int, int], max_
     pixels = geometry.grid_pixels(grid_hw, raw["depth_mm"].shape[-2:])
     geo = jax.vmap(jax.vmap(lambda d, k, t: geometry.masked_geometry(d.reshape(-1), k, t, pixels, max_depth)))
     points, _, valid = geo(depth, K, T)  # [n v p 3], [n v p]
-    # vmap: wrist_anchors' mixed advanced indexing puts the view axis first for batched T.
-    anchors = jax.vmap(lambda t: geometry.wrist_anchors(t, tuple(wrist_view_ids)))(T)
+    anchors = geometry.wrist_anchors(T, tuple(wrist_view_ids))  # [n e 3]
     m = points.shape[1] * points.shape[2]
     return geometry.fit_frame(points.reshape(len(idx), m, 3), valid.reshape(len(idx), m), anchors)
 

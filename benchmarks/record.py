@@ -62,13 +62,25 @@ def record_episode(path: str, frames: Sequence[Mapping[str, Any]], app_id: str =
             T = np.asarray(fr["T_cam_to_world"][v], np.float64)
             rec.log(f"world/{name}", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
             h, w = np.shape(fr["rgb"][v])[:2]
-            rec.log(f"world/{name}/image", rr.Pinhole(image_from_camera=np.asarray(fr["K"][v]), width=w, height=h,
-                                                     camera_xyz=rr.ViewCoordinates.RDF))
+            rec.log(
+                f"world/{name}/image",
+                rr.Pinhole(
+                    image_from_camera=np.asarray(fr["K"][v]),
+                    width=w,
+                    height=h,
+                    camera_xyz=rr.ViewCoordinates.RDF,
+                ),
+            )
             rec.log(f"world/{name}/image/rgb", rr.Image(np.asarray(fr["rgb"][v])))
             if "depth" in fr:
-                rec.log(f"world/{name}/image/depth", rr.DepthImage(np.asarray(fr["depth"][v], np.float32), meter=1.0))
+                rec.log(
+                    f"world/{name}/image/depth",
+                    rr.DepthImage(np.asarray(fr["depth"][v], np.float32), meter=1.0),
+                )
             if "bank_points" in fr and "bank_tokens" in fr:
-                valid = np.asarray(fr.get("bank_valid", np.ones(np.shape(fr["bank_points"])[:2], bool))[v], bool)
+                valid = np.asarray(
+                    fr.get("bank_valid", np.ones(np.shape(fr["bank_points"])[:2], bool))[v], bool
+                )
                 colours = pca_colors(np.asarray(fr["bank_tokens"][v]), valid)
                 pts = np.asarray(fr["bank_points"][v])
                 rec.log(f"world/bank/{name}", rr.Points3D(pts[valid], colors=colours[valid], radii=0.004))
@@ -76,7 +88,9 @@ def record_episode(path: str, frames: Sequence[Mapping[str, Any]], app_id: str =
             rec.log("world/anchors", rr.Points3D(np.asarray(fr["anchors"]), colors=[255, 200, 0], radii=0.01))
         if "chunk" in fr:
             c = np.asarray(fr["chunk"])  # [h, 8]: left xyz, grip, right xyz, grip
-            rec.log("world/chunk", rr.LineStrips3D([c[:, 0:3], c[:, 4:7]], colors=[[80, 160, 255], [255, 90, 90]],
-                                                   radii=0.003))
+            rec.log(
+                "world/chunk",
+                rr.LineStrips3D([c[:, 0:3], c[:, 4:7]], colors=[[80, 160, 255], [255, 90, 90]], radii=0.003),
+            )
     rec.flush()
     return path

@@ -22,7 +22,9 @@ LABELS = {"base": "base", "graft": "graft", "bank_off": "bank-off", "bank_shuffl
 def binomial_se(successes: int, n: int) -> float:
     """Standard error of a success rate, in percent: 100 sqrt(p (1 - p) / n)."""
     if n <= 0 or not 0 <= successes <= n:
-        raise ValueError(f"binomial_se: expected 0 <= successes <= n and n > 0, got successes={successes}, n={n}")
+        raise ValueError(
+            f"binomial_se: expected 0 <= successes <= n and n > 0, got successes={successes}, n={n}"
+        )
     p = successes / n
     return 100.0 * math.sqrt(p * (1.0 - p) / n)
 
@@ -116,11 +118,28 @@ def bar_chart(summary: Mapping[str, Any], path: str, title: str = "") -> str:
     for c, off, alpha in (("clean", -0.08, 0.85), ("randomized", 0.08, 0.75)):
         heights = [v - base for v in vals[c]]
         xs = [i + off for i in x]
-        ax.bar(xs, heights, width=0.5, bottom=base, color=colours[c], alpha=alpha, label=c.capitalize(),
-               yerr=ses[c], capsize=2, error_kw={"elinewidth": 0.8})
+        ax.bar(
+            xs,
+            heights,
+            width=0.5,
+            bottom=base,
+            color=colours[c],
+            alpha=alpha,
+            label=c.capitalize(),
+            yerr=ses[c],
+            capsize=2,
+            error_kw={"elinewidth": 0.8},
+        )
         for xi, v, se in zip(xs, vals[c], ses[c], strict=True):
-            ax.text(xi + 2.5 * off, v + se + 1.0, f"{v:.1f}", ha="center", va="bottom", fontsize=6,
-                    color=colours[c])
+            ax.text(
+                xi + 2.5 * off,
+                v + se + 1.0,
+                f"{v:.1f}",
+                ha="center",
+                va="bottom",
+                fontsize=6,
+                color=colours[c],
+            )
     ax.set_xticks(x, [LABELS[m] for m in modes])
     ax.set_ylim(base, 100)
     ax.set_ylabel("SR (%)")
@@ -134,7 +153,9 @@ def bar_chart(summary: Mapping[str, Any], path: str, title: str = "") -> str:
     return path
 
 
-def write_report(run_dir: str, raw: Mapping[str, Any], info: Mapping[str, Any] | None = None) -> dict[str, str]:
+def write_report(
+    run_dir: str, raw: Mapping[str, Any], info: Mapping[str, Any] | None = None
+) -> dict[str, str]:
     """results.json, report.md and ablations.png under run_dir; returns their paths."""
     os.makedirs(run_dir, exist_ok=True)
     summary = summarize_all(raw)
@@ -151,8 +172,19 @@ def write_report(run_dir: str, raw: Mapping[str, Any], info: Mapping[str, Any] |
     for k, v in info.items():
         if k != "title":
             md.append(f"- {k}: {v}")
-    md += ["", "## Success rate (%), task average ± binomial SE", "", table_markdown(summary), "",
-           "## Per task", "", per_task_markdown(summary), "", "![ablations](ablations.png)", ""]
+    md += [
+        "",
+        "## Success rate (%), task average ± binomial SE",
+        "",
+        table_markdown(summary),
+        "",
+        "## Per task",
+        "",
+        per_task_markdown(summary),
+        "",
+        "![ablations](ablations.png)",
+        "",
+    ]
     with open(paths["report"], "w") as f:
         f.write("\n".join(md))
     return paths

@@ -63,8 +63,10 @@ class TrainConfig:
     exp_name: str = ""  # the run directory is runs_dir/exp_name
     runs_dir: str = "runs"
     data: DataConfig = DataConfig()
-    backbone: str | None = "runs/backbone"  # MiniRecon checkpoint (benchmarks.train_backbone); grafts only
-    init_from: str | None = None  # checkpoint dir whose "host" params start this run (graft: the trained base)
+    backbone: str | None = "benchmarks/assets/minirecon_cpu"  # MiniRecon dir (train_backbone); grafts only
+    init_from: str | None = (
+        None  # checkpoint dir whose "host" params start this run (graft: the trained base)
+    )
     steps: int = 400
     graft_warmup_steps: int = 0  # first steps: only the graft trains, the host is held fixed
     finetune: Literal["full", "lora"] = "full"  # after the warmup: host + graft, or LoRA adapters + graft
@@ -72,7 +74,9 @@ class TrainConfig:
     p_drop: float = 0.1  # whole-graft dropout, one Bernoulli per sample shared by every grafted block
     graft_out_init_std: float = 1e-2  # graft output projections (W_O, W_merge, W_out) init std
     batch_size: int = 32
-    optimizer: OptimizerConfig = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4)
+    optimizer: OptimizerConfig = OptimizerConfig(
+        peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4
+    )
     dtype: Literal["float32", "bfloat16"] = "float32"
     fsdp_devices: int = 1
     seed: int = 0
@@ -97,30 +101,60 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     ),
     "pi05_mini_graft": (
         "CPU demo graft: from the base (--init-from), 60 graft-only + 240 full steps (~5 min on 2 cores).",
-        TrainConfig(host="pi05_mini", steps=300, graft_warmup_steps=60,
-                    optimizer=dataclasses.replace(_MINI_OPT, decay_steps=300)),
+        TrainConfig(
+            host="pi05_mini",
+            steps=300,
+            graft_warmup_steps=60,
+            optimizer=dataclasses.replace(_MINI_OPT, decay_steps=300),
+        ),
     ),
     "pi05_mini_base_fair": (
         "CPU demo fair base: continues the base (--init-from) for the graft's 300 steps on the same data.",
-        TrainConfig(host="pi05_mini_base", steps=300, backbone=None,
-                    optimizer=dataclasses.replace(_MINI_OPT, decay_steps=300)),
+        TrainConfig(
+            host="pi05_mini_base",
+            steps=300,
+            backbone=None,
+            optimizer=dataclasses.replace(_MINI_OPT, decay_steps=300),
+        ),
     ),
     "pi05_gpu_base": (
         "GPU base: pi05_gpu host (~60M) from scratch, bf16, 20k steps x batch 128 (one H100, ~1 h).",
-        TrainConfig(host="pi05_gpu_base", steps=20_000, batch_size=128, optimizer=_GPU_OPT, dtype="bfloat16",
-                    backbone=None, save_interval=2000, log_interval=100),
+        TrainConfig(
+            host="pi05_gpu_base",
+            steps=20_000,
+            batch_size=128,
+            optimizer=_GPU_OPT,
+            dtype="bfloat16",
+            backbone=None,
+            save_interval=2000,
+            log_interval=100,
+        ),
     ),
     "pi05_gpu_graft": (
         "GPU graft: from the GPU base, 1k graft-only + 9k full steps, bf16, batch 128 (one H100, ~40 min).",
-        TrainConfig(host="pi05_gpu", steps=10_000, graft_warmup_steps=1000, batch_size=128, dtype="bfloat16",
-                    optimizer=dataclasses.replace(_GPU_OPT, decay_steps=10_000), save_interval=2000,
-                    log_interval=100),
+        TrainConfig(
+            host="pi05_gpu",
+            steps=10_000,
+            graft_warmup_steps=1000,
+            batch_size=128,
+            dtype="bfloat16",
+            optimizer=dataclasses.replace(_GPU_OPT, decay_steps=10_000),
+            save_interval=2000,
+            log_interval=100,
+        ),
     ),
     "pi05_gpu_base_fair": (
         "GPU fair base: continues the GPU base for the graft's 10k steps on the same data.",
-        TrainConfig(host="pi05_gpu_base", steps=10_000, batch_size=128, dtype="bfloat16", backbone=None,
-                    optimizer=dataclasses.replace(_GPU_OPT, decay_steps=10_000), save_interval=2000,
-                    log_interval=100),
+        TrainConfig(
+            host="pi05_gpu_base",
+            steps=10_000,
+            batch_size=128,
+            dtype="bfloat16",
+            backbone=None,
+            optimizer=dataclasses.replace(_GPU_OPT, decay_steps=10_000),
+            save_interval=2000,
+            log_interval=100,
+        ),
     ),
 }
 
@@ -131,8 +165,13 @@ def get_preset(name: str) -> TrainConfig:
     return PRESETS[name][1]
 
 
-def train(cfg: TrainConfig, frames: Mapping[str, np.ndarray] | None = None, *,
-          backbone=None, taps: tuple[np.ndarray, ...] | None = None) -> dict[str, Any]:
+def train(
+    cfg: TrainConfig,
+    frames: Mapping[str, np.ndarray] | None = None,
+    *,
+    backbone=None,
+    taps: tuple[np.ndarray, ...] | None = None,
+) -> dict[str, Any]:
     """Run cfg; returns {"run_dir", "step", "losses" (per logged step), "invariant"}.
 
     frames: in-memory training frames (benchmarks.policy.to_batch layout plus "actions"); None reads
@@ -145,18 +184,24 @@ def train(cfg: TrainConfig, frames: Mapping[str, np.ndarray] | None = None, *,
     ckpt = CheckpointManager(os.path.join(cfg.run_dir, "checkpoints"), max_to_keep=cfg.keep)
     if ckpt.latest_step() is not None and not cfg.resume:
         raise ValueError(f"run dir {cfg.run_dir} already has checkpoints; pass --resume or --overwrite")
-    frames = load_frames(cfg.data) if frames is None else frames
     host_probe = policy.host_config(cfg.host)
+    frames = load_frames(cfg.data, host_probe.horizon) if frames is None else frames
     grafted = host_probe.graft is not None
     if grafted and taps is None:
         backbone = backbone if backbone is not None else _load_backbone(cfg)
         taps = policy.precompute_taps(backbone, frames["rgb"])
-    host_cfg = policy.host_config(cfg.host, p_drop=cfg.p_drop, out_init_std=cfg.graft_out_init_std,
-                                  lora_rank=cfg.lora_rank if cfg.finetune == "lora" else 0,
-                                  tap_channels=None if taps is None else tuple(t.shape[-1] for t in taps))
+    host_cfg = policy.host_config(
+        cfg.host,
+        p_drop=cfg.p_drop,
+        out_init_std=cfg.graft_out_init_std,
+        lora_rank=cfg.lora_rank if cfg.finetune == "lora" else 0,
+        tap_channels=None if taps is None else tuple(t.shape[-1] for t in taps),
+    )
     if grafted and not cfg.init_from:
-        raise ValueError("init_from: a graft starts from the trained base checkpoint (the paper's recipe); "
-                         "pass --init-from RUN_DIR of the base")
+        raise ValueError(
+            "init_from: a graft starts from the trained base checkpoint (the paper's recipe); "
+            "pass --init-from RUN_DIR of the base"
+        )
     dtype = jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
 
     # Frame + normalisation: inherited from init_from (the host was trained with them), else fitted here.
@@ -172,18 +217,32 @@ def train(cfg: TrainConfig, frames: Mapping[str, np.ndarray] | None = None, *,
 
     graphdef, params = policy.init_params(host_cfg, frame, cfg.seed, dtype)
     if cfg.init_from:
-        loaded, _ = CheckpointManager(os.path.join(cfg.init_from, "checkpoints")).restore_groups(["host"], params)
+        loaded, _ = CheckpointManager(os.path.join(cfg.init_from, "checkpoints")).restore_groups(
+            ["host"], params
+        )
         params["host"] = jax.tree.map(jnp.asarray, loaded["host"])
 
     stages = _stages(cfg, grafted)
     groups = sorted({g for s in stages.values() for g in s})
-    opts = {g: make_optimizer(dataclasses.replace(cfg.optimizer, decay_steps=max(
-        _group_steps(cfg, g, grafted), cfg.optimizer.warmup_steps + 1))) for g in groups}
+    opts = {
+        g: make_optimizer(
+            dataclasses.replace(
+                cfg.optimizer, decay_steps=max(_group_steps(cfg, g, grafted), cfg.optimizer.warmup_steps + 1)
+            )
+        )
+        for g in groups
+    }
     mesh = make_mesh(cfg.fsdp_devices)
     state = jax.device_put(init_train_state(params, opts, cfg.seed), replicated(mesh))
-    meta = {"config": config_to_dict(cfg), "host_config": config_to_dict(host_cfg),
-            "frame": json.loads(frame.to_json()), "norm_stats": norm.to_json(), "data_position": 0,
-            "grafted": grafted, "backbone": cfg.backbone if grafted else None}
+    meta = {
+        "config": config_to_dict(cfg),
+        "host_config": config_to_dict(host_cfg),
+        "frame": json.loads(frame.to_json()),
+        "norm_stats": norm.to_json(),
+        "data_position": 0,
+        "grafted": grafted,
+        "backbone": cfg.backbone if grafted else None,
+    }
     if cfg.resume and ckpt.latest_step() is not None:
         state, saved = ckpt.restore(state)
         state = jax.device_put(state, replicated(mesh))
@@ -194,8 +253,12 @@ def train(cfg: TrainConfig, frames: Mapping[str, np.ndarray] | None = None, *,
 
         return loss_fn(policy.merge(graphdef, p), batch, key, train=True)
 
-    steps = {name: jax.jit(make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm),
-                           donate_argnums=0) for name, trainable in stages.items()}
+    steps = {
+        name: jax.jit(
+            make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm), donate_argnums=0
+        )
+        for name, trainable in stages.items()
+    }
     sampler = BatchSampler(len(frames["state"]), cfg.batch_size, cfg.seed)
     log = MetricsLog(os.path.join(cfg.run_dir, "metrics.jsonl"))
     start = int(state.step)
@@ -210,8 +273,13 @@ def train(cfg: TrainConfig, frames: Mapping[str, np.ndarray] | None = None, *,
         stage = "warmup" if grafted and i < cfg.graft_warmup_steps else "main"
         state, m = steps[stage](state, shard_batch(batch, mesh))
         if (i + 1) % cfg.log_interval == 0 or i + 1 == cfg.steps or i == start:
-            rec = {"step": i + 1, "stage": stage, **{k: float(v) for k, v in m.items()},
-                   "steps_per_s": bar.update(i + 1, {"loss": m["loss"]}), "wall_s": time.perf_counter() - t0}
+            rec = {
+                "step": i + 1,
+                "stage": stage,
+                **{k: float(v) for k, v in m.items()},
+                "steps_per_s": bar.update(i + 1, {"loss": m["loss"]}),
+                "wall_s": time.perf_counter() - t0,
+            }
             losses[i + 1] = rec["loss"]
             log.write(rec)
         if (i + 1) % cfg.save_interval == 0 or i + 1 == cfg.steps:
@@ -220,16 +288,22 @@ def train(cfg: TrainConfig, frames: Mapping[str, np.ndarray] | None = None, *,
     out = {"run_dir": cfg.run_dir, "step": int(state.step), "losses": losses, "invariant": None}
     if grafted:
         out["invariant"] = _invariant(graphdef, state.params, host_cfg)
-        log.write({"step": int(state.step), "invariant_passed": out["invariant"]["passed"],
-                   "invariant_drift": out["invariant"]["drift"]})
+        log.write(
+            {
+                "step": int(state.step),
+                "invariant_passed": out["invariant"]["passed"],
+                "invariant_drift": out["invariant"]["drift"],
+            }
+        )
     return out
 
 
-def load_frames(data: DataConfig) -> dict[str, np.ndarray]:
-    """Every training frame of data.tasks x data.configs in memory (benchmarks.data reader)."""
+def load_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
+    """Every training frame of data.tasks x data.configs in memory, with its action chunk of `horizon`."""
     from benchmarks import data as reader
 
-    return reader.load_frames(data.root, tasks=data.tasks, configs=data.configs, max_frames=data.max_frames)
+    return reader.load_frames(data.root, tasks=data.tasks, configs=data.configs, horizon=horizon,
+                              max_frames=data.max_frames)
 
 
 class BatchSampler:

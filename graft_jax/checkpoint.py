@@ -38,7 +38,7 @@ def save_graft(directory, graft: Graft, cfg: GraftConfig, frame: FrameParams) ->
 
 
 def load_graft(directory, *, dtype=jnp.float32) -> tuple[Graft, GraftConfig, FrameParams]:
-    """(graft, cfg, frame) from DIR; every parameter of Graft(cfg) must be present with its shape, no extra."""
+    """(graft, cfg, frame) from DIR; every parameter of Graft(cfg) present with its shape, none extra."""
     path = pathlib.Path(directory).absolute()
     for name in ("params", "config.json", "frame.json"):
         if not (path / name).exists():
@@ -57,8 +57,10 @@ def load_graft(directory, *, dtype=jnp.float32) -> tuple[Graft, GraftConfig, Fra
         raise ValueError(f"checkpoint {path}: unexpected parameter(s) {extra}")
     for k, spec in want.items():
         if tuple(saved[k].shape) != tuple(spec.shape):
-            raise ValueError(f"checkpoint {path}: parameter {k} has shape {tuple(saved[k].shape)}, "
-                             f"expected {tuple(spec.shape)}")
+            raise ValueError(
+                f"checkpoint {path}: parameter {k} has shape {tuple(saved[k].shape)}, "
+                f"expected {tuple(spec.shape)}"
+            )
     pure = state.to_pure_dict()
     _assign(pure, {k: jnp.asarray(saved[k], want[k].dtype) for k in want})
     nnx.replace_by_pure_dict(state, pure)

@@ -83,7 +83,10 @@ PRESETS: dict[str, GraftConfig] = {
     "lingbotva": GraftConfig(num_blocks=10, host_width=3072),
     # Laptop-CPU size (not in the paper): d = 64, 2 blocks, 6 x 8 grid, two 32-wide taps; tests and demos
     "mini": GraftConfig(
-        bank=BankConfig(width=64, tap_channels=(32, 32), grid_hw=(6, 8)), num_blocks=2, host_width=64, num_heads=4
+        bank=BankConfig(width=64, tap_channels=(32, 32), grid_hw=(6, 8)),
+        num_blocks=2,
+        host_width=64,
+        num_heads=4,
     ),
 }
 

@@ -101,20 +101,32 @@ def cost_table(names=tuple(PAPER_TABLE), **overrides) -> list[dict]:
         cfg = preset(name, **overrides)
         c = count_params(cfg)
         p = PAPER_TABLE.get(name)
-        rows.append(dict(
-            preset=name, mode=cfg.mode, blocks=c.blocks, bank=c.bank, injection=c.injection, norms=c.norms,
-            bridges=c.bridges, total=c.total,
-            injection_formula=injection_formula(cfg.num_blocks, cfg.num_views, cfg.width),
-            paper=None if p is None else dict(zip(("blocks", "bank", "injection", "bridges", "total"), p)),
-        ))
+        rows.append(
+            dict(
+                preset=name,
+                mode=cfg.mode,
+                blocks=c.blocks,
+                bank=c.bank,
+                injection=c.injection,
+                norms=c.norms,
+                bridges=c.bridges,
+                total=c.total,
+                injection_formula=injection_formula(cfg.num_blocks, cfg.num_views, cfg.width),
+                paper=None
+                if p is None
+                else dict(zip(("blocks", "bank", "injection", "bridges", "total"), p, strict=True)),
+            )
+        )
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
     m = lambda n: f"{n / 1e6:.1f}M"  # noqa: E731
     pm = lambda r, k: "--" if r["paper"] is None else (f"{r['paper'][k]:.1f}M" if r["paper"][k] else "--")  # noqa: E731
-    head = (f"{'preset':<10} {'blocks':>6}  {'bank ours/paper':>16}  {'injection ours/paper':>20}  "
-            f"{'norms':>6}  {'bridges ours/paper':>18}  {'total ours/paper':>17}")
+    head = (
+        f"{'preset':<10} {'blocks':>6}  {'bank ours/paper':>16}  {'injection ours/paper':>20}  "
+        f"{'norms':>6}  {'bridges ours/paper':>18}  {'total ours/paper':>17}"
+    )
     lines = [head, "-" * len(head)]
     for r in rows:
         br = m(r["bridges"]) if r["bridges"] else "--"
@@ -125,8 +137,10 @@ def format_table(rows: list[dict]) -> str:
         )
     by = {r["preset"]: r for r in rows}
     if "pi05" in by and "pi05_vggt" in by:
-        lines.append(f"VGGT - DA3 bank builder: {(by['pi05_vggt']['bank'] - by['pi05']['bank']) / 1e6:.1f}M "
-                     "(paper 48.1M - 46.0M = 2.1M)")
+        lines.append(
+            f"VGGT - DA3 bank builder: {(by['pi05_vggt']['bank'] - by['pi05']['bank']) / 1e6:.1f}M "
+            "(paper 48.1M - 46.0M = 2.1M)"
+        )
     ok = all(r["injection"] == r["injection_formula"] for r in rows)
     lines.append(f"injection == M(6N-2)d^2 for every preset: {ok}")
     return "\n".join(lines)
@@ -136,7 +150,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--json", action="store_true", help="print JSON instead of the table")
     ap.add_argument("--mode", choices=("strict", "paper"), default="strict")
-    ap.add_argument("--preset", action="append", choices=sorted(PRESETS), help="repeatable; default: the table")
+    ap.add_argument(
+        "--preset", action="append", choices=sorted(PRESETS), help="repeatable; default: the table"
+    )
     args = ap.parse_args(argv)
     rows = cost_table(tuple(args.preset or PAPER_TABLE), mode=args.mode)
     print(json.dumps(rows, indent=2) if args.json else format_table(rows))

@@ -66,7 +66,10 @@ class Graft(nnx.Module):
         self.dtype = dtype
         self.bank = BankBuilder(cfg.bank, rngs=rngs, dtype=dtype, param_dtype=param_dtype)
         self.blocks = nnx.List(
-            [InjectionBlock(cfg, rngs=rngs, dtype=dtype, param_dtype=param_dtype) for _ in range(cfg.num_blocks)]
+            [
+                InjectionBlock(cfg, rngs=rngs, dtype=dtype, param_dtype=param_dtype)
+                for _ in range(cfg.num_blocks)
+            ]
         )
 
     def bank_kv(self, banks: Float[Array, "b v p d"]) -> BankKV:
@@ -81,7 +84,9 @@ class Graft(nnx.Module):
         check_states(H, self.cfg, batch=kv.k[i].shape[0])
         return self.blocks[i](H, kv.k[i], kv.v[i])
 
-    def delta_from_banks(self, i: int, H: Float[Array, "b t host"], banks: Float[Array, "b v p d"]):
+    def delta_from_banks(
+        self, i: int, H: Float[Array, "b t host"], banks: Float[Array, "b v p d"]
+    ) -> Float[Array, "b t host"]:
         """Uncached path (benchmarks, tests): block i projects the banks itself, then the same code."""
         check_block_index(i, self.cfg)
         check_banks(banks, self.cfg)
@@ -102,7 +107,7 @@ def zero_banks(cfg: GraftConfig, batch: int, dtype=jnp.float32) -> Float[Array, 
     return jnp.zeros((batch, cfg.num_views, cfg.bank.num_tokens, cfg.width), dtype)
 
 
-def draw_kappa(key: Array, batch: int, p_drop: float) -> Float[Array, "b"]:
+def draw_kappa(key: Array, batch: int, p_drop: float) -> Float[Array, " b"]:
     """Whole-graft dropout: one kappa ~ Bernoulli(1 - p_drop) per sample, shared by all grafted blocks.
 
     Kept samples are not rescaled (kappa is exactly 0 or 1).
@@ -145,8 +150,10 @@ def check_states(H, cfg: GraftConfig, batch: int | None = None) -> None:
 def check_banks(banks, cfg: GraftConfig) -> None:
     want = (cfg.num_views, cfg.bank.num_tokens, cfg.width)
     if banks.ndim != 4 or tuple(banks.shape[1:]) != want:
-        raise ValueError(f"banks: expected shape [b, views, P, d] = [b, {want[0]}, {want[1]}, {want[2]}], "
-                         f"got {tuple(banks.shape)}")
+        raise ValueError(
+            f"banks: expected shape [b, views, P, d] = [b, {want[0]}, {want[1]}, {want[2]}], "
+            f"got {tuple(banks.shape)}"
+        )
     if not jnp.issubdtype(banks.dtype, jnp.floating):
         raise ValueError(f"banks: expected a floating dtype, got {banks.dtype}")
 
@@ -163,9 +170,14 @@ class InjectionBlock(nnx.Module):
     def __init__(self, cfg: GraftConfig, *, rngs: nnx.Rngs, dtype, param_dtype):
         d, n_aux, paper = cfg.width, cfg.num_views - 1, cfg.mode == "paper"
         self.rho, self.dtype, self.n_aux = cfg.residual_scale, dtype, n_aux
-        self.primary = CrossAttention(1, cfg, kv_bias=paper, out_bias=paper, rngs=rngs, param_dtype=param_dtype)
-        self.aux = (CrossAttention(n_aux, cfg, kv_bias=paper, out_bias=False, rngs=rngs, param_dtype=param_dtype)
-                    if n_aux else None)
+        self.primary = CrossAttention(
+            1, cfg, kv_bias=paper, out_bias=paper, rngs=rngs, param_dtype=param_dtype
+        )
+        self.aux = (
+            CrossAttention(n_aux, cfg, kv_bias=paper, out_bias=False, rngs=rngs, param_dtype=param_dtype)
+            if n_aux
+            else None
+        )
         lecun = nnx.initializers.lecun_normal()
         out_init = nnx.initializers.normal(cfg.out_init_std)
         self.proj = nnx.Param(lecun(rngs.params(), (n_aux, d, d), param_dtype)) if n_aux else None
@@ -203,7 +215,9 @@ class InjectionBlock(nnx.Module):
 class CrossAttention(nnx.Module):
     """n independent cross-attentions (one per view, stacked on a leading axis) of Eq. crossattn."""
 
-    def __init__(self, n: int, cfg: GraftConfig, *, kv_bias: bool, out_bias: bool, rngs: nnx.Rngs, param_dtype):
+    def __init__(
+        self, n: int, cfg: GraftConfig, *, kv_bias: bool, out_bias: bool, rngs: nnx.Rngs, param_dtype
+    ):
         d, h = cfg.width, cfg.num_heads
         self.heads, self.gain_max, self.qk_norm = h, cfg.logit_gain_max, cfg.qk_norm
         lecun = nnx.initializers.lecun_normal()
@@ -263,7 +277,7 @@ def _linear(x: Array, w: Array, b: Array | None, dt) -> Array:
 
 
 def _layer_norm(x: Array, scale: Array, bias: Array | None, dt) -> Array:
-    """LayerNorm over the last axis with per-view scale [n, d]; statistics in float32. LN(0) = 0 without bias."""
+    """LayerNorm over the last axis, per-view scale [n, d], float32 statistics; LN(0) = 0 without bias."""
     x32 = x.astype(jnp.float32)
     mu = jnp.mean(x32, axis=-1, keepdims=True)
     var = jnp.mean(jnp.square(x32 - mu), axis=-1, keepdims=True)

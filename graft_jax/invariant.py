@@ -52,22 +52,34 @@ class InvariantReport:
         return max(b.max_abs_zero for b in self.blocks)
 
     def table(self) -> str:
-        lines = [f"{'block':>5}  {'max|Delta| zero banks':>22}  {'bitwise 0':>9}  "
-                 f"{'min||Delta|| nonzero banks':>27}  status"]
+        lines = [
+            f"{'block':>5}  {'max|Delta| zero banks':>22}  {'bitwise 0':>9}  "
+            f"{'min||Delta|| nonzero banks':>27}  status"
+        ]
         for b in self.blocks:
             status = "ok" if b.ok else ("VIOLATION" if self.criterion == "strict" else "drift")
-            lines.append(f"{b.block:>5}  {b.max_abs_zero:>22.3e}  {str(b.bitwise_zero):>9}  "
-                         f"{b.min_norm_nonzero:>27.3e}  {status}")
+            lines.append(
+                f"{b.block:>5}  {b.max_abs_zero:>22.3e}  {str(b.bitwise_zero):>9}  "
+                f"{b.min_norm_nonzero:>27.3e}  {status}"
+            )
         verdict = "PASS" if self.passed else "FAIL"
         lines.append(f"criterion {self.criterion}: {verdict} (max drift with zero banks {self.drift:.3e})")
         return "\n".join(lines)
 
 
-def check_invariant(graft: Graft | nnx.State, cfg: GraftConfig, key: jax.Array, *, batch: int = 2,
-                    tokens: int = 8, criterion: str | None = None) -> InvariantReport:
+def check_invariant(
+    graft: Graft | nnx.State,
+    cfg: GraftConfig,
+    key: jax.Array | int,
+    *,
+    batch: int = 2,
+    tokens: int = 8,
+    criterion: str | None = None,
+) -> InvariantReport:
     """Per grafted block: max |Delta| with zero banks and min ||Delta|| with random banks.
 
-    graft is a Graft or the nnx.State of one built from cfg; criterion defaults to cfg.mode.
+    graft is a Graft or the nnx.State of one built from cfg; key (a PRNG key or an int) seeds the random
+    states and banks; criterion defaults to cfg.mode.
     """
     criterion = criterion or cfg.mode
     if criterion not in ("strict", "paper"):
@@ -76,10 +88,13 @@ def check_invariant(graft: Graft | nnx.State, cfg: GraftConfig, key: jax.Array, 
         graphdef = nnx.graphdef(nnx.eval_shape(lambda: Graft(cfg, rngs=nnx.Rngs(0))))
         graft = nnx.merge(graphdef, graft)
     graphdef, state = nnx.split(graft)
-    k_h, k_b = jax.random.split(key)
+    seed = key if isinstance(key, int) else int(np.asarray(jax.random.key_data(key)).ravel()[-1])
+    rng = np.random.default_rng(seed)  # host RNG: no PRNG kernels to compile for a one-off check
     dt = graft.dtype
-    H = jax.random.normal(k_h, (batch, tokens, cfg.host_width), jnp.float32).astype(dt)
-    banks = jax.random.normal(k_b, (batch, cfg.num_views, cfg.bank.num_tokens, cfg.width), jnp.float32)
+    H = jnp.asarray(rng.standard_normal((batch, tokens, cfg.host_width), np.float32).astype(np.dtype(dt)))
+    banks = jnp.asarray(
+        rng.standard_normal((batch, cfg.num_views, cfg.bank.num_tokens, cfg.width), np.float32)
+    )
     run = jax.jit(lambda s, H, b: _all_deltas(nnx.merge(graphdef, s), H, b))
     zero = np.asarray(run(state, H, zero_banks(cfg, batch, dt)).astype(jnp.float32))
     nonzero = np.asarray(run(state, H, banks.astype(dt)).astype(jnp.float32))
@@ -95,18 +110,40 @@ def check_invariant(graft: Graft | nnx.State, cfg: GraftConfig, key: jax.Array, 
     return InvariantReport(criterion=criterion, blocks=rows)
 
 
-def perturb_params(graft: Graft, key: jax.Array, std: float) -> Graft:
-    """A copy of graft with N(0, std^2) added to every parameter (stand-in for trained weights)."""
+def perturb_params(graft: Graft, seed: int, std: float) -> Graft:
+    """A copy of graft with N(0, std^2) added to every parameter (stand-in for trained weights).
+
+    Noise comes from NumPy on the host: no PRNG kernels to compile, any model size.
+    """
+    rng = np.random.default_rng(seed)
     graphdef, state = nnx.split(graft)
-    return nnx.merge(graphdef, _perturb_state(state, key, std))
-
-
-@jax.jit
-def _perturb_state(state, key, std):
     leaves, treedef = jax.tree.flatten(state)
-    keys = jax.random.split(key, len(leaves))
-    noisy = [x + (std * jax.random.normal(k, x.shape, jnp.float32)).astype(x.dtype) for x, k in zip(leaves, keys)]
-    return jax.tree.unflatten(treedef, noisy)
+    noisy = [
+        jax.device_put(
+            (np.asarray(x, np.float32) + std * rng.standard_normal(x.shape, np.float32)).astype(
+                np.dtype(x.dtype)
+            )
+        )
+        for x in leaves
+    ]
+    return nnx.merge(graphdef, jax.tree.unflatten(treedef, noisy))
+
+
+def random_graft(cfg: GraftConfig, seed: int, std: float = 0.3, dtype=jnp.float32) -> Graft:
+    """A Graft whose every parameter is random: norm scales and logit gains ~ 1 + N(0, std^2), the rest
+    ~ N(0, std^2). Proposition 1 claims the invariant for any weights, so tests use these, not only init."""
+    make = lambda: Graft(cfg, rngs=nnx.Rngs(0), dtype=dtype, param_dtype=dtype)  # noqa: E731
+    graphdef, abstract = nnx.split(nnx.eval_shape(make))
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(abstract)
+    base = [np.full(x.shape, 1.0 if _is_scale(path) else 0.0, np.dtype(x.dtype)) for path, x in leaves]
+    return perturb_params(nnx.merge(graphdef, jax.tree.unflatten(treedef, base)), seed, std)
+
+
+def _is_scale(path) -> bool:
+    name = str(
+        getattr(path[-2] if len(path) > 1 and str(path[-1]).endswith("value") else path[-1], "key", "")
+    )
+    return name.endswith("scale") or name.endswith("gain")
 
 
 def _all_deltas(graft: Graft, H, banks) -> jax.Array:
@@ -117,15 +154,18 @@ def _all_deltas(graft: Graft, H, banks) -> jax.Array:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="Check the bank-only invariant (Proposition 1) block by block.")
     ap.add_argument("--preset", default="pi05", choices=sorted(PRESETS))
-    ap.add_argument("--mode", choices=("strict", "paper"), default=None,
-                    help="fresh params: architecture and criterion (default strict); checkpoint: criterion only")
+    ap.add_argument(
+        "--mode",
+        choices=("strict", "paper"),
+        default=None,
+        help="fresh params: architecture and criterion (default strict); checkpoint: criterion only",
+    )
     ap.add_argument("--checkpoint", default=None, help="directory written by graft_jax.checkpoint.save_graft")
     ap.add_argument("--perturb", type=float, default=0.0, help="add N(0, STD^2) to every parameter first")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--tokens", type=int, default=8)
     args = ap.parse_args(argv)
-    key = jax.random.key(args.seed)
     if args.checkpoint:
         from graft_jax.checkpoint import load_graft
 
@@ -136,9 +176,10 @@ def main(argv=None) -> int:
         graft = init_graft(cfg, seed=args.seed)
         source = f"fresh params, preset {args.preset} (mode {cfg.mode})"
     if args.perturb:
-        graft = perturb_params(graft, jax.random.fold_in(key, 1), args.perturb)
-    report = check_invariant(graft, cfg, key, batch=args.batch, tokens=args.tokens,
-                             criterion=args.mode or cfg.mode)
+        graft = perturb_params(graft, args.seed + 1, args.perturb)
+    report = check_invariant(
+        graft, cfg, args.seed, batch=args.batch, tokens=args.tokens, criterion=args.mode or cfg.mode
+    )
     print(f"bank-only invariant: {source}, perturb {args.perturb}")
     print(report.table())
     return 0 if report.passed else 1

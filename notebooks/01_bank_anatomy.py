@@ -17,7 +17,8 @@
 # point, Fourier-encoded in the fitted workspace frame and relative to both end-effector anchors, and
 # bound to its features by FiLM. We plot the back-projected points coloured by a PCA of the bank tokens,
 # check the bank-only invariant (Proposition 1) and time bank construction. Runs in well under a minute
-# once compiled; uses the trained backbone at `runs/backbone` if it exists, else a random one.
+# once compiled; uses the trained backbone at `benchmarks/assets/minirecon_cpu` if it exists, else a
+# random one.
 
 # %%
 import os
@@ -61,8 +62,9 @@ print("K[overhead] =\n", obs["K"][0, 0].round(2))
 # ## Taps of the frozen backbone and the bank
 
 # %%
-backbone = (load_backbone("runs/backbone") if os.path.isdir("runs/backbone")
-            else MiniRecon(MiniReconConfig(), rngs=nnx.Rngs(0)))
+ASSET = os.path.join(os.path.dirname(policy.__file__), "assets", "minirecon_cpu")  # repo-relative, any cwd
+backbone = load_backbone(ASSET) if os.path.isdir(ASSET) else MiniRecon(MiniReconConfig(), rngs=nnx.Rngs(0))
+print("backbone:", ASSET if os.path.isdir(ASSET) else "random MiniRecon (no trained checkpoint found)")
 taps = policy.make_tap_fn(backbone)(obs["rgb"])
 taps = tuple(jnp.asarray(t, jnp.float32) for t in taps)
 grid = backbone.grid_hw
@@ -115,4 +117,6 @@ jax.block_until_ready(build(bstate, taps, depth, K, T))
 t0 = time.perf_counter()
 for _ in range(10):
     jax.block_until_ready(build(bstate, taps, depth, K, T))
-print(f"bank construction: {(time.perf_counter() - t0) / 10 * 1e3:.2f} ms per observation on {jax.devices()[0]}")
+print(
+    f"bank construction: {(time.perf_counter() - t0) / 10 * 1e3:.2f} ms per observation on {jax.devices()[0]}"
+)

@@ -13,6 +13,7 @@ import pytest
 from flax import nnx
 
 from graft_jax.backbone import (
+    VIEW_NAMES,
     Backbone,
     MiniRecon,
     MiniReconConfig,
@@ -27,8 +28,8 @@ from graft_jax.backbone import (
 # Small widths keep the test fast; layout (72x96 -> 18x24, 4 taps) is the real one.
 TINY = {
     "vit": MiniReconConfig(width=16, num_blocks=4, num_heads=2, tap_layers=(0, 1, 2, 3), head_width=16),
-    "conv": MiniReconConfig(arch="conv", conv_channels=(8, 16, 24, 32), conv_blocks=1, tap_layers=(0, 1, 2, 3),
-                            head_width=16),
+    "conv": MiniReconConfig(arch="conv", conv_channels=(8, 16, 24, 32), conv_blocks=1,
+                            tap_layers=(0, 1, 2, 3), head_width=16),
 }
 
 
@@ -38,7 +39,7 @@ def _images(key, shape=(2, 3)):
 
 @pytest.fixture(scope="module", params=["vit", "conv"])
 def tiny(request):
-    """(cfg, graphdef, fwd): one jitted taps_and_depth per architecture, shared by the tests (compiles dominate)."""
+    """(cfg, graphdef, fwd): one jitted taps_and_depth per architecture, shared (compiles dominate)."""
     cfg = TINY[request.param]
     graphdef, _ = nnx.split(MiniRecon(cfg, rngs=nnx.Rngs(0)))
     fwd = jax.jit(lambda state, x: nnx.merge(graphdef, state).taps_and_depth(x))
@@ -70,7 +71,7 @@ def test_deterministic_for_fixed_params(tiny):
     cfg, _, fwd = tiny
     x = _images(1)
     (ta, da), (tb, db), (tc, _) = fwd(_state(cfg, 7), x), fwd(_state(cfg, 7), x), fwd(_state(cfg, 8), x)
-    for u, v in zip(ta, tb):
+    for u, v in zip(ta, tb, strict=True):
         assert np.array_equal(np.asarray(u), np.asarray(v))  # same params -> bitwise same taps
     assert np.array_equal(np.asarray(da), np.asarray(db))
     assert float(jnp.max(jnp.abs(ta[-1] - tc[-1]))) > 1e-3  # another seed really differs
@@ -89,7 +90,7 @@ def test_depth_finite_positive_and_bounded(tiny):
     m = nnx.merge(graphdef, state)
     m.head.out2.kernel[...] = m.head.out2.kernel[...] * 1e6
     d = np.asarray(fwd(nnx.split(m)[1], x)[1])
-    assert np.all(np.isfinite(d)) and d.min() >= cfg.min_depth * (1 - 1e-6) and d.max() <= cfg.max_depth * (1 + 1e-6)
+    assert np.all(np.isfinite(d))
     assert np.isclose(d.min(), cfg.min_depth, rtol=1e-5) and np.isclose(d.max(), cfg.max_depth, rtol=1e-5)
 
 
@@ -102,7 +103,7 @@ def test_checkpoint_round_trip(tiny, tmp_path):
     x = _images(4)
     (t0, d0), (t1, d1) = fwd(state, x), fwd(nnx.split(r)[1], x)
     assert np.array_equal(np.asarray(d0), np.asarray(d1))
-    for u, v in zip(t0, t1):
+    for u, v in zip(t0, t1, strict=True):
         assert np.array_equal(np.asarray(u), np.asarray(v))
     with pytest.raises(ValueError, match="config.json"):
         load_backbone(tmp_path / "nothing_here")
@@ -120,24 +121,11 @@ def test_bad_images_refused():
         MiniReconConfig(num_blocks=4, tap_layers=(1, 2, 3, 4))
 
 
-def test_checkpoint_round_trip(tmp_path):
-    m = MiniRecon(TINY["conv"], rngs=nnx.Rngs(3))
-    save_backbone(tmp_path / "ck", m, metadata={"preset": "tiny"})
-    r = load_backbone(tmp_path / "ck")
-    assert r.cfg == m.cfg
-    x = _images(4, (1,))
-    assert np.array_equal(np.asarray(r.depth(x)), np.asarray(m.depth(x)))
-    for u, v in zip(r.taps(x), m.taps(x)):
-        assert np.array_equal(np.asarray(u), np.asarray(v))
-    with pytest.raises(ValueError, match="config.json"):
-        load_backbone(tmp_path / "nothing_here")
-
-
 # ----------------------------------------------------------------------------- PrecomputedTaps
 
 
-def _tap_file(tmp_path, *, name="taps", suffix=".npz", dtype=np.float16, grid=(18, 24), views=("overhead", "left_wrist",
-              "right_wrist"), layers=(19, 27, 33, 39), n=5, with_depth=True, p=None):
+def _tap_file(tmp_path, *, name="taps", suffix=".npz", dtype=np.float16, grid=(18, 24), views=VIEW_NAMES,
+              layers=(19, 27, 33, 39), n=5, with_depth=True, p=None):
     rng = np.random.default_rng(0)
     p = grid[0] * grid[1] if p is None else p
     taps = {k: rng.standard_normal((n, len(views), p, 8 + i)).astype(dtype) for i, k in enumerate(layers)}
@@ -159,7 +147,7 @@ def test_precomputed_round_trip(tmp_path, suffix, dtype):
     assert pt.grid_hw == (18, 24) and pt.dtype == np.dtype(dtype).name and pt.has_depth
     order = [3, 0, 4]  # rows requested out of file order come back in request order
     got = pt.taps(episode[order], step[order])
-    for k, g in zip(pt.tap_layers, got):
+    for k, g in zip(pt.tap_layers, got, strict=True):
         assert g.dtype == np.dtype(dtype) and np.array_equal(g.view(np.uint8), taps[k][order].view(np.uint8))
     assert np.array_equal(pt.depth(episode[order], step[order]), depth[order])
     sub = PrecomputedTaps(path, tap_layers=(27, 39))
@@ -200,12 +188,12 @@ def test_precomputed_errors(tmp_path):
     np.savez(tmp_path / "no_layer.npz", **z)
     with pytest.raises(ValueError, match=r"missing tap layer\(s\) \[33\]"):
         PrecomputedTaps(tmp_path / "no_layer.npz")
+    mixed = {1: np.zeros((1, 3, 432, 2), np.float16), 2: np.zeros((1, 3, 432, 2), np.float32)}
     with pytest.raises(ValueError, match="share one dtype"):
-        save_precomputed(tmp_path / "x.npz", {1: np.zeros((1, 3, 432, 2), np.float16),
-                                              2: np.zeros((1, 3, 432, 2), np.float32)}, [0], [0], grid_hw=(18, 24))
+        save_precomputed(tmp_path / "x.npz", mixed, [0], [0], grid_hw=(18, 24))
 
 
-# ----------------------------------------------------------------------------- frozen in a host's training step
+# ----------------------------------------------------------------------------- frozen in a host's step
 
 
 class _Probe(nnx.Module):
@@ -242,20 +230,71 @@ def test_frozen_zero_grads_and_bitwise_unchanged_params():
 
     # an optimizer over a partition that excludes the backbone leaves it bitwise unchanged,
     # even with weight decay (which alone would move every parameter)
-    labels = {"backbone": jax.tree.map(lambda _: "frozen", bb_state), "probe": jax.tree.map(lambda _: "train", pr_state)}
+    labels = {"backbone": jax.tree.map(lambda _: "frozen", bb_state),
+              "probe": jax.tree.map(lambda _: "train", pr_state)}
     adamw = optax.adamw(1e-2, weight_decay=0.1)
     tx = optax.multi_transform({"train": adamw, "frozen": optax.set_to_zero()}, labels)
     new = optax.apply_updates(params, tx.update(grads, tx.init(params), params)[0])
-    for a, b in zip(jax.tree.leaves(bb_state), jax.tree.leaves(new["backbone"])):
+    for a, b in zip(jax.tree.leaves(bb_state), jax.tree.leaves(new["backbone"]), strict=True):
         assert np.array_equal(np.asarray(a).view(np.uint8), np.asarray(b).view(np.uint8))
     moved = [not np.array_equal(np.asarray(a), np.asarray(b))
-             for a, b in zip(jax.tree.leaves(pr_state), jax.tree.leaves(new["probe"]))]
+             for a, b in zip(jax.tree.leaves(pr_state), jax.tree.leaves(new["probe"]), strict=True)]
     assert all(moved)
     plain = optax.apply_updates(params, adamw.update(grads, adamw.init(params), params)[0])
     assert any(not np.array_equal(np.asarray(a), np.asarray(b))
-               for a, b in zip(jax.tree.leaves(bb_state), jax.tree.leaves(plain["backbone"])))
+               for a, b in zip(jax.tree.leaves(bb_state), jax.tree.leaves(plain["backbone"]), strict=True))
 
 
 def test_config_json_round_trip():
     cfg = dataclasses.replace(TINY["conv"], max_depth=4.0)
     assert MiniReconConfig.from_json(cfg.to_json()) == cfg
+
+
+# ----------------------------------------------------------------------------- the trainer's loss and probe
+
+
+def test_depth_loss_matches_float64_reference():
+    from benchmarks.train_backbone import depth_loss
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.1, 2.0, (3, 18, 24))
+    depth[0, :2] = 0.0  # invalid (miss)
+    depth[1, 3] = np.nan
+    depth[2, 5] = 25.0  # beyond max_depth
+    log_pred = rng.normal(0.0, 0.5, (3, 18, 24))
+    ok = np.isfinite(depth) & (depth >= 0.02) & (depth <= 10.0)
+    ref = []
+    for i in range(3):
+        d = log_pred[i][ok[i]] - np.log(depth[i][ok[i]])
+        ref.append(np.mean(np.abs(d)) + 0.5 * (np.mean(d**2) - 0.85 * np.mean(d) ** 2))
+    got = depth_loss(jnp.asarray(log_pred, jnp.float32), jnp.asarray(depth, jnp.float32), 0.02, 10.0, 0.5)
+    assert np.isfinite(float(got))
+    np.testing.assert_allclose(float(got), np.mean(ref), rtol=1e-5)
+
+
+def test_ridge_probe_r2_closed_form():
+    """y = x w + noise: the held-out R^2 of the probe approaches 1 - var(noise) / var(y)."""
+    from benchmarks.train_backbone import ridge_r2
+
+    rng = np.random.default_rng(1)
+    w = rng.normal(size=8)
+    x = rng.normal(size=(40_000, 8)) * rng.uniform(0.1, 10, 8)  # unequal scales: standardisation matters
+    signal = x @ (w / np.linspace(1, 5, 8))
+    y = signal + rng.normal(0, np.std(signal), 40_000)  # noise as large as the signal: R^2 = 0.5
+    r2 = ridge_r2(x[:20_000], y[:20_000], x[20_000:], y[20_000:])
+    assert abs(r2 - 0.5) < 0.02
+    assert abs(ridge_r2(x[:20_000], rng.normal(size=20_000), x[20_000:], rng.normal(size=20_000))) < 0.01
+
+
+@pytest.mark.slow
+def test_train_backbone_smoke_end_to_end(tmp_path):
+    """The trainer renders sim scenes, trains, checkpoints, and reports every config x camera (minutes)."""
+    from benchmarks.train_backbone import main
+
+    res = main("smoke", out=tmp_path / "ck", results_dir=tmp_path / "results")
+    assert sorted(res["depth"]) == sorted(f"{c}/{v}" for c in ("clean", "randomized") for v in VIEW_NAMES)
+    for v in res["depth"].values():
+        assert 0.0 <= v["delta_1.25"] <= 1.0 and v["abs_rel"] >= 0.0 and v["cells"] > 0
+    assert len(res["probe_r2"]["trained"]) == 4 and len(res["probe_r2"]["random_init"]) == 4
+    assert (tmp_path / "results" / "backbone_smoke.json").is_file()
+    assert load_backbone(tmp_path / "ck").cfg.grid_hw == (18, 24)

@@ -15,8 +15,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from graft_jax.config import BankConfig, GraftConfig
-from graft_jax.graft import Graft, draw_kappa, init_graft, zero_banks
-from graft_jax.invariant import perturb_params
+from graft_jax.geometry import FrameParams
+from graft_jax.graft import Graft, draw_kappa, zero_banks
+from graft_jax.invariant import random_graft
 
 
 def small_cfg(n=3, e=2, d=16, heads=2, m=2, host=None, mode="strict") -> GraftConfig:
@@ -24,18 +25,18 @@ def small_cfg(n=3, e=2, d=16, heads=2, m=2, host=None, mode="strict") -> GraftCo
     return GraftConfig(bank=bank, num_blocks=m, host_width=host or d, num_heads=heads, mode=mode)
 
 
-def _inputs(cfg, key, b=2, t=3, dtype=jnp.float32):
-    k1, k2 = jax.random.split(key)
-    H = jax.random.normal(k1, (b, t, cfg.host_width)).astype(dtype)
-    banks = jax.random.normal(k2, (b, cfg.num_views, cfg.bank.num_tokens, cfg.width)).astype(dtype)
-    return H, banks
+def _inputs(cfg, seed, b=2, t=3, dtype=jnp.float32):
+    """Random states and banks from NumPy (no PRNG kernels to compile)."""
+    rng = np.random.default_rng(seed)
+    H = rng.standard_normal((b, t, cfg.host_width), np.float32)
+    banks = rng.standard_normal((b, cfg.num_views, cfg.bank.num_tokens, cfg.width), np.float32)
+    return jnp.asarray(H.astype(np.dtype(dtype))), jnp.asarray(banks.astype(np.dtype(dtype)))
 
 
 @functools.lru_cache
-def graft_for(cfg: GraftConfig, seed: int = 0, std: float = 0.0) -> Graft:
-    """Built (and perturbed) in compiled calls; eager init would compile one op at a time. Do not mutate."""
-    g = init_graft(cfg, seed)
-    return perturb_params(g, jax.random.key(seed + 100), std) if std else g
+def graft_for(cfg: GraftConfig, seed: int = 0) -> Graft:
+    """Every parameter random (invariant.random_graft); cached per config. Do not mutate."""
+    return random_graft(cfg, seed)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 4))
@@ -53,14 +54,16 @@ def deltas(g: Graft, H, banks, cached=True) -> np.ndarray:
 
 
 def _prop1_outputs(cfg, dtype, seed):
-    """One compiled call: build, perturb every weight, deltas for zero and random banks, VJP wrt H at zero."""
-    H, banks = _inputs(cfg, jax.random.key(seed + 1), dtype=dtype)
-    cot = jax.random.normal(jax.random.key(seed + 2), (cfg.num_blocks, *H.shape)).astype(dtype)
+    """Random weights (every parameter); one compiled call: deltas for zero and random banks, VJP wrt H."""
+    graphdef, state = nnx.split(random_graft(cfg, seed, dtype=dtype))
+    H, banks = _inputs(cfg, seed + 1, dtype=dtype)
+    cot = jnp.asarray(
+        np.random.default_rng(seed + 2).standard_normal((cfg.num_blocks, *H.shape)).astype(dtype)
+    )
 
     @jax.jit
-    def run(H, banks, cot):
-        g = Graft(cfg, rngs=nnx.Rngs(seed), dtype=dtype, param_dtype=dtype)
-        g = perturb_params(g, jax.random.key(seed + 3), 0.3)  # random weights, not only init
+    def run(state, H, banks, cot):
+        g = nnx.merge(graphdef, state)
 
         def deltas(H, b):
             kv = g.bank_kv(b)
@@ -69,13 +72,17 @@ def _prop1_outputs(cfg, dtype, seed):
         dz, vjp = jax.vjp(lambda h: deltas(h, jnp.zeros_like(banks)), H)
         return dz, deltas(H, banks), vjp(cot)[0]
 
-    return [np.asarray(x.astype(jnp.float32)) for x in run(H, banks, cot)]
+    return [np.asarray(x.astype(jnp.float32)) for x in run(state, H, banks, cot)]
 
 
 @settings(max_examples=15, deadline=None)
 @given(
-    n=st.sampled_from([1, 2, 3, 4]), e=st.sampled_from([1, 2]), d=st.sampled_from([8, 16]),
-    heads=st.sampled_from([1, 2, 4]), m=st.sampled_from([1, 2]), dtype=st.sampled_from(["float32", "bfloat16"]),
+    n=st.sampled_from([1, 2, 3, 4]),
+    e=st.sampled_from([1, 2]),
+    d=st.sampled_from([8, 16]),
+    heads=st.sampled_from([1, 2, 4]),
+    m=st.sampled_from([1, 2]),
+    dtype=st.sampled_from(["float32", "bfloat16"]),
     seed=st.integers(0, 1000),
 )
 def test_proposition1_strict_random_weights(n, e, d, heads, m, dtype, seed):
@@ -89,13 +96,13 @@ def test_proposition1_strict_random_weights(n, e, d, heads, m, dtype, seed):
 
 
 def test_paper_mode_nonzero_biases_break_the_invariant():
-    """Paper mode: trained (here perturbed) biases emit a bank-independent constant: Delta != 0 at zero banks."""
+    """Paper mode: trained (here random) biases emit a bank-independent constant: Delta != 0 at zero banks.
+
+    (At initialisation those biases are zero and the invariant holds: tests/test_invariant.py.)"""
     cfg = small_cfg(mode="paper")
-    H, _ = _inputs(cfg, jax.random.key(2))
-    d = deltas(graft_for(cfg, std=0.1), H, zero_banks(cfg, 2))
+    H, _ = _inputs(cfg, 2)
+    d = deltas(graft_for(cfg), H, zero_banks(cfg, 2))
     assert np.abs(d).max() > 1e-3
-    # at initialisation the biases are zero, so the invariant holds there (paper "Implementation status")
-    assert np.abs(deltas(graft_for(cfg), H, zero_banks(cfg, 2))).max() == 0.0
 
 
 def test_kappa_one_draw_per_sample_shared_and_unscaled():
@@ -107,7 +114,7 @@ def test_kappa_one_draw_per_sample_shared_and_unscaled():
     # exactly H + Delta_1 then + Delta_2 (host update of CONTRACT.md)
     cfg = small_cfg(m=2)
     graphdef, state = nnx.split(graft_for(cfg))
-    H, banks = _inputs(cfg, jax.random.key(3), b=8)
+    H, banks = _inputs(cfg, 3, b=8)
     kap = draw_kappa(jax.random.key(7), 8, 0.5)
     assert 0 < float(kap.sum()) < 8
 
@@ -171,9 +178,11 @@ def _ref_delta(p, H, B, cfg):
 @pytest.mark.parametrize("mode,host", [("strict", None), ("paper", 24)])
 def test_block_matches_float64_reference(mode, host):
     cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=1, host=host, mode=mode), residual_scale=0.7)
-    g = perturb_params(init_graft(cfg), jax.random.key(1), 0.2)  # nonzero biases in paper mode
-    g.blocks[0].primary.logit_gain[...] = g.blocks[0].primary.logit_gain[...].at[0, 0].set(10.0)  # clamped at 8
-    H, banks = _inputs(cfg, jax.random.key(2))
+    g = random_graft(cfg, 1, std=0.2)  # nonzero biases in paper mode
+    g.blocks[0].primary.logit_gain[...] = (
+        g.blocks[0].primary.logit_gain[...].at[0, 0].set(10.0)
+    )  # clamped at 8
+    H, banks = _inputs(cfg, 2)
     got = deltas(g, H, banks)[0]
     to64 = lambda t: jax.tree.map(lambda a: np.asarray(a, np.float64), t)  # noqa: E731
     p = to64(nnx.state(g.blocks[0], nnx.Param).to_pure_dict())
@@ -184,8 +193,8 @@ def test_block_matches_float64_reference(mode, host):
 
 def test_cached_kv_equals_uncached():
     cfg = small_cfg(n=3, m=2)
-    g = graft_for(cfg, std=0.1)
-    H, banks = _inputs(cfg, jax.random.key(2))
+    g = graft_for(cfg)
+    H, banks = _inputs(cfg, 2)
     kv = jax.jit(lambda s, b: nnx.merge(nnx.graphdef(g), s).bank_kv(b))(nnx.state(g), banks)
     assert kv.k[1].shape == (2, 3, 6, 2, 8) and kv.v[1].shape == (2, 3, 6, 2, 8)
     cached, uncached = deltas(g, H, banks), deltas(g, H, banks, cached=False)
@@ -193,39 +202,73 @@ def test_cached_kv_equals_uncached():
     np.testing.assert_array_equal(cached, uncached)
 
 
-def test_jit_vmap_grad_nonzero_for_every_graft_parameter():
+def test_jit_vmap_grad_through_bank_and_graft():
+    """End to end (taps + geometry -> banks -> K/V -> Delta): graft and bank parameters get gradients; the
+    frozen taps, behind stop_gradient as the host calls them, get exactly zero."""
     cfg = small_cfg(n=3, m=2)
     graphdef, params = nnx.split(graft_for(cfg), nnx.Param)
-    H, banks = _inputs(cfg, jax.random.key(1), b=2)
-    Hs, Bs = jnp.stack([H, -H]), jnp.stack([banks, 0.5 * banks])  # vmapped over 2 observations
+    rng = np.random.default_rng(5)
+    o, b, n, p = 2, 2, cfg.num_views, cfg.bank.num_tokens  # o observations vmapped, batch b each
+    taps = (jnp.asarray(rng.standard_normal((o, b, n, p, 8), np.float32)),)
+    depth = jnp.asarray(rng.uniform(0.5, 1.5, (o, b, n, *cfg.bank.grid_hw)).astype(np.float32))
+    K = jnp.asarray(
+        np.broadcast_to(np.array([[80, 0, 47.5], [0, 80, 35.5], [0, 0, 1]], np.float32), (o, b, n, 3, 3))
+    )
+    T = np.broadcast_to(np.eye(4, dtype=np.float32), (o, b, n, 4, 4)).copy()
+    T[..., :3, 3] = rng.uniform(-0.3, 0.3, (o, b, n, 3))
+    H = jnp.asarray(rng.standard_normal((o, b, 3, cfg.host_width), np.float32))
+    frame = FrameParams(
+        centre=jnp.zeros(3),
+        scale=jnp.array(0.5),
+        hand_centres=jnp.zeros((2, 3)),
+        hand_scales=jnp.full((2,), 0.3),
+    )
 
-    def loss(p, H, banks):
-        g = nnx.merge(graphdef, p)
+    def loss(params, taps, depth, K, T, H):
+        g = nnx.merge(graphdef, params)
+        banks = g.bank(tuple(jax.lax.stop_gradient(t) for t in taps), depth, K, T, frame)
         kv = g.bank_kv(banks)
         return sum(jnp.sum(jnp.sin(g.delta(i, H, kv))) for i in range(cfg.num_blocks))
 
-    grads = jax.jit(jax.grad(lambda p: jnp.sum(jax.vmap(loss, (None, 0, 0))(p, Hs, Bs))))(params)
-    flat = jax.tree_util.tree_leaves_with_path(grads)
-    blocks = [(jax.tree_util.keystr(k), float(jnp.abs(v).max())) for k, v in flat if "blocks" in str(k[0])]
-    assert len(blocks) >= 25
-    dead = [k for k, v in blocks if not v > 0.0]
+    total = lambda params, *a: jnp.sum(jax.vmap(loss, (None, 0, 0, 0, 0, 0))(params, *a))  # noqa: E731
+    g_params, g_taps = jax.jit(jax.grad(total, argnums=(0, 1)))(params, taps, depth, K, jnp.asarray(T), H)
+    assert np.all(np.asarray(g_taps[0]) == 0.0)
+    mags = {
+        jax.tree_util.keystr(k): float(jnp.abs(v).max())
+        for k, v in jax.tree_util.tree_leaves_with_path(g_params)
+    }
+    live = [
+        k for k in mags if "blocks" in k or any(n in k for n in ("tap_proj", "fuse", "geo_", "film_", "out_"))
+    ]
+    assert len(live) >= 50
+    dead = [k for k in live if not mags[k] > 0.0]
     assert not dead, f"zero gradient for {dead}"
 
 
 @pytest.mark.parametrize(
     "case,field",
     [
-        ("H wrong width", "H"), ("H 2-D", "H"), ("H int dtype", "H"), ("batch mismatch", "H"),
-        ("banks wrong views", "banks"), ("banks wrong tokens", "banks"), ("banks wrong width", "banks"),
-        ("banks int dtype", "banks"), ("block index too big", "i"), ("block index negative", "i"),
-        ("block index float", "i"), ("p_drop 1", "p_drop"), ("batch 0", "batch"), ("heads", "num_heads"),
+        ("H wrong width", "H"),
+        ("H 2-D", "H"),
+        ("H int dtype", "H"),
+        ("batch mismatch", "H"),
+        ("banks wrong views", "banks"),
+        ("banks wrong tokens", "banks"),
+        ("banks wrong width", "banks"),
+        ("banks int dtype", "banks"),
+        ("block index too big", "i"),
+        ("block index negative", "i"),
+        ("block index float", "i"),
+        ("p_drop 1", "p_drop"),
+        ("batch 0", "batch"),
+        ("heads", "num_heads"),
         ("host narrower", "host_width"),
     ],
 )
 def test_bad_inputs_raise_value_error_naming_the_field(case, field):
     cfg = small_cfg(n=3, m=2)
     g = graft_for(cfg)
-    H, banks = _inputs(cfg, jax.random.key(0))
+    H, banks = _inputs(cfg, 0)
     kv = jax.jit(lambda s, b: nnx.merge(nnx.graphdef(g), s).bank_kv(b))(nnx.state(g), banks)
     calls = {
         "H wrong width": lambda: g.delta(0, H[..., :-1], kv),
@@ -246,4 +289,3 @@ def test_bad_inputs_raise_value_error_naming_the_field(case, field):
     }
     with pytest.raises(ValueError, match=rf"^{field}\b"):
         calls[case]()
-

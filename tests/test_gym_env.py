@@ -49,7 +49,7 @@ def test_observation_shapes_and_values(image_env):
 
 
 def test_check_env_randomized_state_only():
-    env = gym.make("SpatialGraft/StackOnRandomized-v0", images=False).unwrapped
+    env = gym.make("SpatialGraft/TouchTopRandomized-v0", images=False).unwrapped
     check_env(env, skip_render_check=True)
     obs, _ = env.reset(seed=0)
     assert set(obs) == {"K", "T_cam_to_world", "state", "instruction", "task_id"}
@@ -58,7 +58,9 @@ def test_check_env_randomized_state_only():
 
 
 def test_vector_env_steps_and_autoresets():
-    venv = gym_env.SpatialGraftVectorEnv("touch_top", "clean", num_envs=2, images=False)
+    venv = gym.make_vec("SpatialGraft/TouchTop-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                        images=False)
+    assert isinstance(venv, gym_env.SpatialGraftVectorEnv)
     obs, _ = venv.reset(seed=1)
     assert obs["state"].shape == (2, 8) and obs["K"].shape == (2, 3, 3, 3)
     home = np.concatenate([E.HOME[0], [0.0], E.HOME[1], [0.0]])

@@ -27,8 +27,9 @@ if not REF.exists():
     REF = Path("/work/shared/reference/openpi_pi05_dummy.npz")
 TOL = 1e-5
 _G = GEMMA_VARIANTS["dummy"]
-DUMMY = HostConfig(trunk=_G, expert=_G, image=ImageEncoderConfig(4, 16, 1, 32, 2), image_hw=(8, 8),
-                   action_dim=8, horizon=5)
+DUMMY = HostConfig(
+    trunk=_G, expert=_G, image=ImageEncoderConfig(4, 16, 1, 32, 2), image_hw=(8, 8), action_dim=8, horizon=5
+)
 DUMMY_GRAFTED = DUMMY.replace(graft=graft_config_for(DUMMY, tap_channels=(8,), grid_hw=(2, 2), num_heads=4))
 
 
@@ -59,9 +60,19 @@ def _outputs(model: Pi05, ref, zero_graft: bool = False):
         vc, sc = flow.cached_velocity(m, kv, pm, xt, t, gkv, kappa)
         x0 = flow.sample_from_prefix(m, pe, pm, noise, int(ref["num_steps"]), gkv, kappa)
         tokens, cond = flow.embed_suffix(m, xt, t)
-        return dict(v_t_joint=v, prefix_out_joint=p_out, suffix_out_joint=s_out, kv_cache_k=kv[0],
-                    kv_cache_v=kv[1], v_t_cached=vc, suffix_out_cached=sc, x0_sampled=x0,
-                    suffix_tokens=tokens, adarms_cond=cond, time_sincos=flow.posemb_sincos(t, _G.width))
+        return dict(
+            v_t_joint=v,
+            prefix_out_joint=p_out,
+            suffix_out_joint=s_out,
+            kv_cache_k=kv[0],
+            kv_cache_v=kv[1],
+            v_t_cached=vc,
+            suffix_out_cached=sc,
+            x0_sampled=x0,
+            suffix_tokens=tokens,
+            adarms_cond=cond,
+            time_sincos=flow.posemb_sincos(t, _G.width),
+        )
 
     return jax.tree.map(np.asarray, run(state, *args))
 
@@ -78,8 +89,21 @@ def out(host, ref):
     return _outputs(host, ref)
 
 
-@pytest.mark.parametrize("key", ["v_t_joint", "prefix_out_joint", "suffix_out_joint", "kv_cache_k", "kv_cache_v",
-                                 "v_t_cached", "suffix_out_cached", "x0_sampled", "suffix_tokens", "adarms_cond"])
+@pytest.mark.parametrize(
+    "key",
+    [
+        "v_t_joint",
+        "prefix_out_joint",
+        "suffix_out_joint",
+        "kv_cache_k",
+        "kv_cache_v",
+        "v_t_cached",
+        "suffix_out_cached",
+        "x0_sampled",
+        "suffix_tokens",
+        "adarms_cond",
+    ],
+)
 def test_reproduces_openpi(out, ref, key):
     """Both samples, the padded one (batch 1, tokens 10-11) included, within 1e-5 of openpi's f32."""
     err = np.max(np.abs(out[key] - ref[key]))
@@ -99,8 +123,10 @@ def test_masks_and_positions(ref):
     pm = jnp.asarray(ref["prefix_mask"])
     assert np.array_equal(make_attn_mask(pm, jnp.asarray(ref["prefix_ar_mask"])), ref["prefix_attn_mask"])
     sm = jnp.asarray(ref["suffix_mask"])
-    full = jnp.concatenate([jnp.broadcast_to(pm[:, None], (2, 5, 12)),
-                            make_attn_mask(sm, jnp.asarray(ref["suffix_ar_mask"]))], axis=2)
+    full = jnp.concatenate(
+        [jnp.broadcast_to(pm[:, None], (2, 5, 12)), make_attn_mask(sm, jnp.asarray(ref["suffix_ar_mask"]))],
+        axis=2,
+    )
     assert np.array_equal(full, ref["full_attn_mask_cached"])
     assert np.array_equal(jnp.sum(pm, -1)[:, None] + jnp.cumsum(sm, -1) - 1, ref["suffix_positions_cached"])
 
@@ -155,4 +181,7 @@ def test_openpi_layouts_any_size(trunk, expert):
         assert shapes[llm + f"mlp{sfx}/linear"] == (c.depth, c.mlp_dim, c.width)
     assert shapes[llm + "pre_attention_norm_1/Dense_0/kernel"] == (e.depth, e.width, 3 * e.width)
     assert shapes["PaliGemma/llm/final_norm/scale"] == (t.width,)
-    assert shapes["action_in_proj/kernel"] == (32, e.width) and shapes["time_mlp_in/kernel"] == (e.width, e.width)
+    assert shapes["action_in_proj/kernel"] == (32, e.width) and shapes["time_mlp_in/kernel"] == (
+        e.width,
+        e.width,
+    )

@@ -18,19 +18,52 @@ from flax import nnx
 
 from graft_jax.config import BankConfig, GraftConfig
 from hosts.pi05 import (
-    GRAFT, HOST, LORA, PRESETS, Actions, GemmaConfig, HostConfig, ImageEncoderConfig, Observation, check_batch,
-    create_host, embed_prefix, graft_inputs, joint_velocity, loss_fn, make_banks, prefix_cache, sample_actions,
-    sample_from_prefix, tokenize, trainable,
+    GRAFT,
+    HOST,
+    LORA,
+    PRESETS,
+    Actions,
+    GemmaConfig,
+    HostConfig,
+    ImageEncoderConfig,
+    Observation,
+    Pi05,
+    check_batch,
+    create_host,
+    embed_prefix,
+    flow,
+    graft_inputs,
+    joint_velocity,
+    loss_fn,
+    make_banks,
+    prefix_cache,
+    sample_actions,
+    sample_from_prefix,
+    tokenize,
+    trainable,
 )
-from hosts.pi05 import flow
 from hosts.pi05.__main__ import main as count_main
 from hosts.pi05.model import count_params
 
 _G = GemmaConfig(width=32, depth=3, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
-_BASE = HostConfig(trunk=_G, expert=_G, image=ImageEncoderConfig(8, 16, 1, 32, 2), image_hw=(16, 16),
-                   max_text_tokens=4, state_dim=2, action_dim=3, horizon=4)
-TINY = _BASE.replace(graft=GraftConfig(bank=BankConfig(width=32, tap_channels=(8, 8), grid_hw=(4, 4)),
-                                       num_blocks=1, host_width=32, num_heads=2))
+_BASE = HostConfig(
+    trunk=_G,
+    expert=_G,
+    image=ImageEncoderConfig(8, 16, 1, 32, 2),
+    image_hw=(16, 16),
+    max_text_tokens=4,
+    state_dim=2,
+    action_dim=3,
+    horizon=4,
+)
+TINY = _BASE.replace(
+    graft=GraftConfig(
+        bank=BankConfig(width=32, tap_channels=(8, 8), grid_hw=(4, 4)),
+        num_blocks=1,
+        host_width=32,
+        num_heads=2,
+    )
+)
 
 
 class TinyTaps(nnx.Module):
@@ -59,10 +92,15 @@ def _obs(cfg: HostConfig, b: int, seed: int) -> Observation:
     T[..., :3, 3] = r.uniform(-0.3, 0.3, (b, 3, 3))
     tok, tm = tokenize(["place the red cube"] * b, cfg.max_text_tokens)
     return Observation(
-        images=jnp.asarray(r.uniform(-1, 1, (b, 3, h, w, 3)), jnp.float32), image_masks=jnp.ones((b, 3), bool),
-        state=jnp.asarray(r.uniform(-1, 1, (b, cfg.state_dim)), jnp.float32), tokens=jnp.asarray(tok),
-        token_mask=jnp.asarray(tm), depth=jnp.asarray(r.uniform(0.3, 1.5, (b, 3, h, w)), jnp.float32),
-        K=jnp.asarray(K), T_cam_to_world=jnp.asarray(T))
+        images=jnp.asarray(r.uniform(-1, 1, (b, 3, h, w, 3)), jnp.float32),
+        image_masks=jnp.ones((b, 3), bool),
+        state=jnp.asarray(r.uniform(-1, 1, (b, cfg.state_dim)), jnp.float32),
+        tokens=jnp.asarray(tok),
+        token_mask=jnp.asarray(tm),
+        depth=jnp.asarray(r.uniform(0.3, 1.5, (b, 3, h, w)), jnp.float32),
+        K=jnp.asarray(K),
+        T_cam_to_world=jnp.asarray(T),
+    )
 
 
 def _perturb(model, std: float, seed: int):
@@ -105,11 +143,12 @@ def probe(grafted):
             g, k = graft_inputs(m, obs, mode, None)
             out["v_" + mode], _, _ = joint_velocity(m, embs, mask, x_t, t, g, k)
         out["x0_cached"] = sample_from_prefix(m, embs, mask, noise, 5, gkv, kappa)
-        x = noise  # the same Euler steps, every step a full joint pass (nothing cached)
-        for i in range(5):
-            v, _, _ = joint_velocity(m, embs, mask, x, jnp.full((2,), 1.0 - i / 5, jnp.float32), gkv, kappa)
-            x = x + (-1.0 / 5) * v
-        out["x0_joint"] = x
+
+        def euler(i, x):  # the same Euler steps, every step a full joint pass (nothing cached)
+            t_i = jnp.full((2,), 1.0 - i / 5, jnp.float32)
+            return x + (-1.0 / 5) * joint_velocity(m, embs, mask, x, t_i, gkv, kappa)[0]
+
+        out["x0_joint"] = jax.lax.fori_loop(0, 5, euler, noise)
         for mode in ("graft", "bank_off", "bank_shuffle"):
             out["banks_" + mode] = make_banks(m, obs, mode)
         return out
@@ -151,8 +190,12 @@ def test_adarms_gates_zero_at_init():
         assert np.all(np.asarray(getattr(ex, name + "_kernel")[...]) == 0)
         assert np.all(np.asarray(getattr(ex, name + "_bias")[...]) == 0)
     x_t = np.random.default_rng(4).normal(size=(2, 4, 3))
-    vs = [np.asarray(jax.jit(lambda o: joint_velocity(model, *embed_prefix(model, o), jnp.asarray(x_t, jnp.float32),
-                                                      jnp.asarray([0.2, 0.7]))[0])(_obs(_BASE, 2, s))) for s in (5, 6)]
+    velocity = jax.jit(
+        lambda o: joint_velocity(
+            model, *embed_prefix(model, o), jnp.asarray(x_t, jnp.float32), jnp.asarray([0.2, 0.7])
+        )[0]
+    )
+    vs = [np.asarray(velocity(_obs(_BASE, 2, s))) for s in (5, 6)]  # two observations, one compile
     f64 = lambda a: np.asarray(a[...], np.float64)  # noqa: E731
     h = x_t @ f64(model.action_in_proj.kernel) + f64(model.action_in_proj.bias)
     h = h / np.sqrt(np.mean(h**2, -1, keepdims=True) + 1e-6)
@@ -164,8 +207,17 @@ def test_learns_conditional_bimodal():
     """Flow matching on a tiny host: action = c +- 0.4 (p = 1/2 each) with c = +-0.3 read from the state
     token; after training, Euler samples put each mode within 0.05 and split mass within 10%."""
     g = GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
-    cfg = HostConfig(trunk=g, expert=g, image=ImageEncoderConfig(8, 8, 1, 16, 1), image_hw=(8, 8),
-                     max_text_tokens=1, state_dim=1, action_dim=1, horizon=1, num_steps=10)
+    cfg = HostConfig(
+        trunk=g,
+        expert=g,
+        image=ImageEncoderConfig(8, 8, 1, 16, 1),
+        image_hw=(8, 8),
+        max_text_tokens=1,
+        state_dim=1,
+        action_dim=1,
+        horizon=1,
+        num_steps=10,
+    )
     model = create_host(cfg, seed=0)
     b = 256
 
@@ -173,8 +225,13 @@ def test_learns_conditional_bimodal():
         kc, km = jax.random.split(key)
         c = jnp.where(jax.random.bernoulli(kc, 0.5, (b,)), 0.3, -0.3)
         a = c + jnp.where(jax.random.bernoulli(km, 0.5, (b,)), 0.4, -0.4)
-        obs = Observation(images=jnp.zeros((b, 3, 8, 8, 3)), image_masks=jnp.ones((b, 3), bool), state=c[:, None],
-                          tokens=jnp.zeros((b, 1), jnp.int32), token_mask=jnp.ones((b, 1), bool))
+        obs = Observation(
+            images=jnp.zeros((b, 3, 8, 8, 3)),
+            image_masks=jnp.ones((b, 3), bool),
+            state=c[:, None],
+            tokens=jnp.zeros((b, 1), jnp.int32),
+            token_mask=jnp.ones((b, 1), bool),
+        )
         return obs, Actions(actions=a[:, None, None]), c
 
     opt = optax.adam(optax.warmup_cosine_decay_schedule(0.0, 3e-3, 50, 600, 3e-4))
@@ -190,17 +247,135 @@ def test_learns_conditional_bimodal():
             grad = jax.grad(lambda p: loss_fn(nnx.merge(graphdef, p, rest), (obs, act), kl)[0])(p)
             upd, s = opt.update(grad, s, p)
             return (optax.apply_updates(p, upd), s), None
+
         return jax.lax.scan(step, (params, opt_state), jax.random.split(key, 600))[0]
 
-    t0 = time.time()
+    t0 = time.process_time()  # CPU seconds: the CI budget, independent of other jobs on the machine
     params, _ = train(params, opt_state, jax.random.key(0))
     obs, _, c = batch(jax.random.key(1))
-    a = np.asarray(jax.jit(lambda p, o, k: sample_actions(nnx.merge(graphdef, p, rest), o, k))(
-        params, obs, jax.random.key(2)))[:, 0, 0]
+    a = np.asarray(
+        jax.jit(lambda p, o, k: sample_actions(nnx.merge(graphdef, p, rest), o, k))(
+            params, obs, jax.random.key(2)
+        )
+    )[:, 0, 0]
     c = np.asarray(c)
-    assert time.time() - t0 < 60
+    elapsed = time.process_time() - t0
+    print(f"bimodal: trained + sampled in {elapsed:.1f} CPU s")
     for cc in (0.3, -0.3):
         x = a[c == cc]
         hi, lo = x[x > cc], x[x <= cc]
-        assert abs(hi.mean() - (cc + 0.4)) < 0.05 and abs(lo.mean() - (cc - 0.4)) < 0.05, (cc, hi.mean(), lo.mean())
+        assert abs(hi.mean() - (cc + 0.4)) < 0.05 and abs(lo.mean() - (cc - 0.4)) < 0.05, (
+            cc,
+            hi.mean(),
+            lo.mean(),
+        )
+        print(cc, hi.mean(), lo.mean(), len(hi) / len(x))
         assert abs(len(hi) / len(x) - 0.5) < 0.1, (cc, len(hi) / len(x))
+    assert elapsed < 60
+
+
+def _abstract_obs(cfg: HostConfig, b: int, dtype) -> Observation:
+    h, w = cfg.image_hw
+    g = cfg.graft.bank
+    S = jax.ShapeDtypeStruct
+    return Observation(
+        images=S((b, 3, h, w, 3), dtype),
+        image_masks=S((b, 3), jnp.bool_),
+        state=S((b, cfg.state_dim), jnp.float32),
+        tokens=S((b, cfg.max_text_tokens), jnp.int32),
+        token_mask=S((b, cfg.max_text_tokens), jnp.bool_),
+        depth=S((b, 3, h, w), jnp.float32),
+        K=S((b, 3, 3, 3), jnp.float32),
+        T_cam_to_world=S((b, 3, 4, 4), jnp.float32),
+        taps=tuple(S((b, 3, g.num_tokens, c), dtype) for c in g.tap_channels),
+    )
+
+
+@pytest.mark.parametrize(
+    "name,dtype",
+    [
+        ("pi05_mini", jnp.float32),
+        ("pi05_mini", jnp.bfloat16),
+        ("pi05_full", jnp.bfloat16),
+        ("pi05_full", jnp.float32),
+    ],
+)
+def test_shapes_and_dtypes(name, dtype):
+    """eval_shape (nothing allocated): parameters in param_dtype, actions [b, horizon, action_dim] f32,
+    scalar f32 loss, the prefix of the preset's length (pi05_full: openpi's 968 tokens)."""
+    cfg = PRESETS[name]
+    model = nnx.eval_shape(lambda: Pi05(cfg, rngs=nnx.Rngs(0), dtype=dtype, param_dtype=dtype))
+    graphdef, state = nnx.split(model)
+    dts = {x.dtype for x in jax.tree.leaves(nnx.state(model, nnx.Param))}
+    assert dts == {jnp.dtype(dtype)}
+    obs = _abstract_obs(cfg, 2, dtype)
+    acts = Actions(actions=jax.ShapeDtypeStruct((2, cfg.horizon, cfg.action_dim), jnp.float32))
+    key = jax.ShapeDtypeStruct((), jax.random.key(0).dtype)
+    emb = jax.eval_shape(lambda s, o: embed_prefix(nnx.merge(graphdef, s), o), state, obs)
+    assert emb[0].shape == (2, cfg.prefix_len, cfg.trunk.width) and emb[0].dtype == dtype
+    a = jax.eval_shape(lambda s, o, k: sample_actions(nnx.merge(graphdef, s), o, k), state, obs, key)
+    assert a.shape == (2, cfg.horizon, cfg.action_dim) and a.dtype == jnp.float32
+    if dtype == jnp.bfloat16:
+        loss, _ = jax.eval_shape(
+            lambda s, b, k: loss_fn(nnx.merge(graphdef, s), b, k), state, (obs, acts), key
+        )
+        assert loss.shape == () and loss.dtype == jnp.float32
+    if name == "pi05_full":
+        assert cfg.prefix_len == 968 and cfg.grafted_blocks == (12, 13, 14, 15, 16, 17)
+
+
+def _expert_closed_form(c: GemmaConfig) -> int:
+    D, N, K, H, F = c.width, c.num_heads, c.num_kv_heads, c.head_dim, c.mlp_dim
+    per_layer = 2 * N * D * H + 2 * K * D * H + 3 * D * F + 2 * (3 * D * D + 3 * D)
+    return c.depth * per_layer + 3 * D * D + 3 * D
+
+
+def test_parameter_counts():
+    """pi05_full: the expert is openpi's 427,932,672 (= the quoted 427.9M); host within 2% of 3.35B."""
+    full = count_params(PRESETS["pi05_full"])
+    assert full["expert"] == _expert_closed_form(PRESETS["pi05_full"].expert) == 427_932_672
+    assert abs(full["host"] / 3.35e9 - 1) < 0.02
+    assert full["embedding"] == 257_152 * 2048
+    mini = count_params(PRESETS["pi05_mini"])
+    assert mini["expert"] == _expert_closed_form(PRESETS["pi05_mini"].expert)
+    assert mini["total"] == mini["host"] + mini["graft"] and mini["graft"] > 0
+    report = count_main(["--preset", "pi05_mini", "--count", "--json"])
+    assert report["expert"] == mini["expert"] and report["total"] == mini["total"]
+
+
+def test_lora_and_partitions():
+    """LoRA: B = 0 so the effective weights equal the base bitwise; adapters = L * r * (in + out) per
+    einsum. Partitions: HOST, GRAFT, LORA, BACKBONE are disjoint and cover every Param."""
+    cfg = TINY.replace(lora_rank=2)
+    m = nnx.eval_shape(lambda: Pi05(cfg, rngs=nnx.Rngs(0), backbone=TinyTaps()))
+    D, F, N, H, L = 32, 64, 2, 16, 3
+    want = L * 2 * ((D + N * H) + (D + 2 * H) + (N * H + D) + (D + 2 * F) + (F + D))
+    assert count_params(cfg)["lora"] == want
+    n = lambda f: sum(x.size for x in jax.tree.leaves(nnx.state(m, f)))  # noqa: E731
+    assert n(LORA) == want and n(nnx.Param) == n(HOST) + n(GRAFT) + n(LORA) + n(nnx.PathContains("backbone"))
+    assert n(trainable("lora")) == want + n(GRAFT) and n(trainable("graft")) == n(GRAFT)
+    assert n(trainable("full")) == n(HOST) + n(GRAFT)
+    real = create_host(cfg.replace(graft=None), seed=0)
+    _perturb(real, 0.05, 7)  # B != 0 now: the adapters change the weight by (A B) exactly
+    ex = real.expert
+    for name, eq in (("q_einsum", "dr,rnh->ndh"), ("linear", "fr,rd->fd")):
+        a = np.asarray(getattr(ex, name + "_lora_a")[1], np.float64)
+        b = np.asarray(getattr(ex, name + "_lora_b")[1], np.float64)
+        want_w = np.asarray(getattr(ex, name)[1], np.float64) + np.einsum(eq, a, b)
+        assert np.max(np.abs(np.asarray(ex.weight(name, 1)) - want_w)) < 1e-6
+
+
+def test_bad_input_refused(grafted):
+    obs = _obs(TINY, 2, 0)
+    with pytest.raises(ValueError, match="images: expected shape"):
+        check_batch(TINY, obs.replace(images=obs.images[:, :2]))
+    with pytest.raises(ValueError, match=r"images: expected floats in \[-1, 1\]"):
+        check_batch(TINY, obs.replace(images=obs.images * 255))
+    with pytest.raises(ValueError, match="tokens: expected a integer dtype"):
+        check_batch(TINY, obs.replace(tokens=obs.tokens.astype(jnp.float32)))
+    with pytest.raises(ValueError, match="K: expected pinhole"):
+        check_batch(TINY, obs.replace(K=obs.K.at[:, :, 2, 0].set(1.0)), grafted)
+    with pytest.raises(ValueError, match="actions: expected shape"):
+        check_batch(TINY, (obs, Actions(actions=jnp.zeros((2, 5, 3)))))
+    with pytest.raises(ValueError, match="mode must be one of"):
+        loss_fn(grafted, (obs, Actions(actions=jnp.zeros((2, 4, 3)))), jax.random.key(0), mode="off")

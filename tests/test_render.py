@@ -17,6 +17,7 @@ import pytest
 from mujoco import mjx
 
 from benchmarks.sim import render
+from graft_jax import geometry
 
 H, W = render.HEIGHT, render.WIDTH
 _SHAPES = (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
@@ -65,6 +66,23 @@ def make_scene(seed: int, n_objects: int = 6) -> tuple[mujoco.MjModel, mujoco.Mj
     return model, data
 
 
+def to_mjx(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[mjx.Model, mjx.Data]:
+    """mjx (Model, Data) of a make_scene scene, sharing one static structure across seeds.
+
+    make_scene's seeds differ only in array values (sizes, colours, poses), so reusing the first
+    mjx.Model's static fields with this scene's sizes/colours keeps one compilation for all seeds;
+    poses come from this scene's Data.
+    """
+    key = (model.ngeom, tuple(model.geom_type))
+    if key not in _MJX_BASE:
+        _MJX_BASE[key] = mjx.put_model(model)
+    m = _MJX_BASE[key].replace(geom_size=jnp.asarray(model.geom_size), geom_rgba=jnp.asarray(model.geom_rgba))
+    return m, mjx.put_data(model, data)
+
+
+_MJX_BASE: dict = {}
+
+
 def _random_quat(rng) -> list[float]:
     q = rng.normal(size=4)
     return (q / np.linalg.norm(q)).tolist()
@@ -76,38 +94,59 @@ def jit_render():
 
 
 def test_backprojected_depth_reproduces_ray_hits(jit_render):
-    """Depth + (K, T) back-projected (float64) lands on the geom surface hit: < 1e-4 m, 3 cameras."""
+    """graft_jax.geometry.backproject of depth with (K, T) lands on the ray hit: < 1e-4 m, 3 cameras.
+
+    Hit points are checked independently with MuJoCo's C mj_ray (float64) from the camera centre
+    through each back-projected point: same geom, same distance.
+    """
+    v, u = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    pixels = jnp.asarray(np.stack([u, v], -1).reshape(-1, 2), jnp.float32)
     for seed in range(3):
         model, data = make_scene(seed)
-        views = jit_render(mjx.put_model(model), mjx.put_data(model, data))
+        views = jit_render(*to_mjx(model, data))
         K, T = render.camera_calibration(model, data)
-        depth, seg = np.asarray(views.depth, np.float64), np.asarray(views.seg)
-        v, u = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
-        pix = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3).astype(np.float64)
+        seg = np.asarray(views.seg)
         for c in range(3):
             hit = seg[c].reshape(-1) >= 0
             assert hit.mean() > 0.95  # the table/floor fill the view
-            pts = _backproject64(depth[c].reshape(-1), np.asarray(K[c], np.float64),
-                                 np.asarray(T[c], np.float64), pix)[hit]
-            # Independent check: each point's distance from its geom's surface, via mj_ray from
-            # the camera centre through it (MuJoCo C, float64).
+            pts, _ = geometry.backproject(views.depth[c].reshape(-1), K[c], T[c], pixels)
+            pts = np.asarray(pts, np.float64)[hit]
             origin = np.asarray(T[c][:3, 3], np.float64)
-            for p, g in zip(pts[::37], seg[c].reshape(-1)[hit][::37], strict=True):
+            errs = []
+            for p, g in zip(pts[::23], seg[c].reshape(-1)[hit][::23], strict=True):
                 vec = p - origin
                 geomid = np.zeros(1, np.int32)
                 dist = mujoco.mj_ray(model, data, origin, vec / np.linalg.norm(vec), None, 1, -1, geomid)
                 assert geomid[0] == g
-                assert abs(dist - np.linalg.norm(vec)) < 1e-4
+                errs.append(abs(dist - np.linalg.norm(vec)))
+            assert max(errs) < 1e-4, (seed, c, max(errs))
 
 
 def test_methods_agree(jit_render):
     """The analytic driver and mjx.ray per pixel give the same geom and depth (float32 rounding)."""
     model, data = make_scene(7)
-    m, d = mjx.put_model(model), mjx.put_data(model, data)
+    m, d = to_mjx(model, data)
     a = jit_render(m, d, height=24, width=32)
     b = jit_render(m, d, height=24, width=32, method="mjx_ray")
-    assert np.mean(np.asarray(a.seg) == np.asarray(b.seg)) == 1.0
-    np.testing.assert_allclose(np.asarray(a.depth), np.asarray(b.depth), atol=1e-5)
+    # Slab vs face-by-face box tests can round differently on an exact edge: allow 0.1% of pixels.
+    same = np.asarray(a.seg) == np.asarray(b.seg)
+    assert same.mean() >= 0.999
+    np.testing.assert_allclose(np.asarray(a.depth)[same], np.asarray(b.depth)[same], atol=1e-5)
+
+
+def test_exclude_bodies_hides_their_geoms():
+    """A camera's excluded bodies vanish from its view only; what was behind them shows instead."""
+    model, data = make_scene(2)
+    m, d = to_mjx(model, data)
+    body = int(model.geom_bodyid[model.geom("obj0_geom").id])
+    fn = jax.jit(render.render_views, static_argnames=("height", "width", "exclude_bodies"))
+    a = fn(m, d, height=24, width=32)
+    b = fn(m, d, height=24, width=32, exclude_bodies=((body,), (), ()))
+    g = model.geom("obj0_geom").id
+    seen = np.asarray(a.seg[0]) == g
+    assert seen.sum() > 0 and not np.any(np.asarray(b.seg[0]) == g)
+    assert np.all(np.asarray(b.seg[0])[seen] >= 0)  # the table below shows through
+    np.testing.assert_array_equal(np.asarray(a.seg[1:]), np.asarray(b.seg[1:]))
 
 
 def test_calibration_closed_form():
@@ -122,7 +161,7 @@ def test_calibration_closed_form():
     assert float(T[0, 2, 2]) < -0.97
 
 
-def test_depth_mm_round_trip_and_misses():
+def test_depth_mm_round_trip_and_misses(jit_render):
     """uint16 mm: |m - round(m)| <= 0.5 mm; NaN, inf, <= 0, > max_depth all encode as 0."""
     x = jnp.array([0.0016, 0.7504, 1.2345, 9.999, np.nan, np.inf, -1.0, 0.0, 12.0])
     mm = np.asarray(render.to_depth_mm(x))
@@ -133,7 +172,7 @@ def test_depth_mm_round_trip_and_misses():
     # Sky pixels (no hit) are 0: look up from under the table edge.
     model, data = make_scene(0)
     data.cam_xmat[1] = np.diag([1.0, -1.0, -1.0]).reshape(-1)  # wrist cam looks up (+z)
-    views = render.render_views(mjx.put_model(model), mjx.put_data(model, data))
+    views = jit_render(*to_mjx(model, data))
     miss = np.asarray(views.seg[1]) < 0
     assert miss.mean() > 0.9
     assert np.all(np.asarray(views.depth_mm[1])[miss] == 0) and np.all(np.asarray(views.rgb[1])[miss] == 0)
@@ -154,7 +193,7 @@ def test_matches_opengl(jit_render):
     gl = _gl_renderer_or_skip()
     for seed in range(3):
         model, data = make_scene(seed)
-        views = jit_render(mjx.put_model(model), mjx.put_data(model, data))
+        views = jit_render(*to_mjx(model, data))
         with gl(model, H, W) as r:
             r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             for c, name in enumerate(render.CAMERA_NAMES):
@@ -181,9 +220,3 @@ def _gl_renderer_or_skip():
         pytest.skip(f"no OpenGL (MUJOCO_GL={os.environ['MUJOCO_GL']}): {type(e).__name__}: {e}; "
                     "install Debian libegl1 libegl-mesa0 (egl) or libosmesa6 (osmesa)")
     return mujoco.Renderer
-
-
-def _backproject64(depth, K, T, pix):
-    """Float64 reference of graft_jax.geometry.backproject: p = R (D * K^-1 [u, v, 1]) + t."""
-    rays = pix @ np.linalg.inv(K).T
-    return (depth[:, None] * rays) @ T[:3, :3].T + T[:3, 3]

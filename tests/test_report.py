@@ -10,10 +10,24 @@ from benchmarks import report
 
 def _raw():
     # clean/randomized successes out of 20 for two tasks, per mode
-    counts = {"base": ((10, 14), (8, 12)), "graft": ((16, 18), (15, 17)),
-              "bank_off": ((9, 12), (6, 10)), "bank_shuffle": ((4, 6), (3, 5))}
-    return {m: {c: {"per_task": {"touch_top": {"successes": k[0], "n": 20}, "stack_on": {"successes": k[1], "n": 20}}}
-                for c, k in zip(("clean", "randomized"), ks, strict=True)} for m, ks in counts.items()}
+    counts = {
+        "base": ((10, 14), (8, 12)),
+        "graft": ((16, 18), (15, 17)),
+        "bank_off": ((9, 12), (6, 10)),
+        "bank_shuffle": ((4, 6), (3, 5)),
+    }
+    return {
+        m: {
+            c: {
+                "per_task": {
+                    "touch_top": {"successes": k[0], "n": 20},
+                    "stack_on": {"successes": k[1], "n": 20},
+                }
+            }
+            for c, k in zip(("clean", "randomized"), ks, strict=True)
+        }
+        for m, ks in counts.items()
+    }
 
 
 def test_binomial_se_closed_form():

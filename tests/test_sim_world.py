@@ -15,7 +15,16 @@ from benchmarks.tasks import TASKS
 
 @pytest.fixture(scope="module")
 def place_env():
-    return E.make_env("place_relative", "clean")
+    """place_relative, clean, with its compiled batched reset and 5-step chunk executor (shared: compiles
+    dominate this file's time)."""
+    env = E.make_env("place_relative", "clean")
+    resets = jax.jit(jax.vmap(env.reset))
+    run = jax.jit(lambda s, c: E.execute_chunk(env, s, c, 5))
+    return env, resets, run
+
+
+def _first(batch):
+    return jax.tree.map(lambda x: x[0], batch)
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))
@@ -51,15 +60,15 @@ def test_camera_poses_closed_form():
         np.testing.assert_allclose(d.cam_xpos[c] - palm, W.WRIST_CAM_POS, atol=1e-12)
 
 
-def _reset_many(task, config, n=6):
-    env = E.make_env(task, config)
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(3), n))
-    return env, states
-
-
-def test_randomized_changes_table_camera_colours_and_clean_does_not():
+def test_randomized_changes_table_camera_colours_and_clean_does_not(place_env):
+    keys = jax.random.split(jax.random.PRNGKey(3), 6)
     for config in ("clean", "randomized"):
-        env, s = _reset_many("stack_on", config)
+        if config == "clean":
+            env, resets, _ = place_env
+        else:
+            env = E.make_env("place_relative", config)
+            resets = jax.jit(jax.vmap(env.reset))
+        s = resets(keys)
         w = env.world
         table_top = np.asarray(s.data.mocap_pos[:, w.table_mocap, 2]) + W.TABLE_HALF[2]
         np.testing.assert_allclose(table_top, np.asarray(s.info["table_z"]), atol=1e-6)
@@ -90,41 +99,39 @@ def test_randomized_changes_table_camera_colours_and_clean_does_not():
 
 def test_weld_grasp_holds_while_closed_and_releases_on_open(place_env):
     """Close on the cube, lift 10 cm: it follows within 5 mm; open: it drops back to the table."""
-    env, w = place_env, place_env.world
-    step = jax.jit(env.step)
-    s = jax.jit(env.reset)(jax.random.PRNGKey(11))
+    env, resets, run = place_env
+    w = env.world
+    s = _first(resets(jax.random.split(jax.random.PRNGKey(11), 6)))
     cube = np.asarray(s.data.xpos[w.obj_body[0]])
     half = float(s.info["obj_size"][0, 2])
     right = np.asarray(s.obs["state"][4:7])
 
-    def act(p, g):
-        return jnp.asarray(np.concatenate([p, [g], right, [0.0]]), jnp.float32)
+    def act(p, g, chunks):  # chunks x 5 control steps towards p with grip g
+        nonlocal s
+        chunk = jnp.tile(jnp.asarray(np.concatenate([p, [g], right, [0.0]]), jnp.float32), (6, 1))
+        for _ in range(chunks):
+            s, _ = run(s, chunk)
 
-    for _ in range(30):  # reach the cube centre, open
-        s = step(s, act(cube, 0.0))
+    act(cube, 0.0, 5)  # reach the cube centre, open (<= 0.5 m at 2.5 cm per step)
     np.testing.assert_allclose(np.asarray(s.obs["state"][:3]), cube, atol=1e-5)
     assert not bool(s.data.eq_active[w.weld[0, 0]])
-    for _ in range(3):
-        s = step(s, act(cube, 1.0))
+    act(cube, 1.0, 1)
     assert bool(s.data.eq_active[w.weld[0, 0]]) and float(s.grip[0]) == 1.0
     lift = cube + np.array([0.0, 0.0, 0.1])
-    for _ in range(12):
-        s = step(s, act(lift, 1.0))
+    act(lift, 1.0, 2)
     held = np.asarray(s.data.xpos[w.obj_body[0]])
     assert np.linalg.norm(held - lift) < 0.005
-    for _ in range(12):
-        s = step(s, act(lift, 0.0))
+    act(lift, 0.0, 2)
     assert not bool(s.data.eq_active[w.weld[0, 0]])
     fallen = np.asarray(s.data.xpos[w.obj_body[0]])
     assert abs(fallen[2] - half) < 0.003 and np.linalg.norm(fallen[:2] - cube[:2]) < 0.01
 
 
 def test_speed_limit_and_workspace_clip(place_env):
-    env = place_env
-    s = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    env, resets, run = place_env
+    s = _first(resets(jax.random.split(jax.random.PRNGKey(0), 6)))
     start = np.asarray(s.obs["state"])
     far = np.array([0.3, -0.4, 0.0, 0.0, 0.3, 0.4, 1.0, 0.0], np.float32)  # both arms across the middle
-    run = jax.jit(lambda s, c: E.execute_chunk(env, s, c, 5))
     chunk = jnp.tile(jnp.asarray(far), (6, 1))
     s2, rec = run(s, chunk)
     path = np.concatenate([start[None], np.asarray(rec["state"][1:]), np.asarray(s2.obs["state"])[None]])

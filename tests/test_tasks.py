@@ -11,10 +11,19 @@ from benchmarks.sim import env as E
 from benchmarks.sim import world as W
 from benchmarks.tasks import TASKS, pick_place, success_table, touch
 
+_ENVS: dict = {}
+
+
+def _env(task, config="clean"):
+    """One env per (task, config) for the whole file, so each compiled reset / success is reused."""
+    if (task, config) not in _ENVS:
+        _ENVS[task, config] = E.make_env(task, config)
+    return _ENVS[task, config]
+
 
 def _env_state(task, config="clean", seed=0):
-    env = E.make_env(task, config)
-    return env, jax.jit(env.reset)(jax.random.PRNGKey(seed))
+    env = _env(task, config)
+    return env, _jitted(env, "reset", env.reset)(jax.random.PRNGKey(seed))
 
 
 def _place(env, s, positions, held=None):
@@ -113,17 +122,20 @@ def _radius(shape, size):
     return {"box": np.hypot(size[0], size[1]), "sphere": size[0], "capsule": size[0] + size[1]}[shape]
 
 
-@pytest.mark.parametrize("task", sorted(TASKS))
+FAST = ("touch_top", "rank_by_size")  # the rest run with -m slow (each config compiles a reset)
+
+
+@pytest.mark.parametrize("task", [t if t in FAST else pytest.param(t, marks=pytest.mark.slow)
+                                  for t in sorted(TASKS)])
 def test_samplers_on_table_disjoint_and_not_yet_solved(task):
     """Committed seeds, both configs: objects rest on the table, footprints are disjoint, start != success."""
     for config in ("clean", "randomized"):
-        env = E.make_env(task, config)
-        w = env.world
         seeds = success_table.load_seeds(task, config)
         assert len(seeds) == 20
-        states = jax.jit(jax.vmap(env.reset))(jnp.stack([jax.random.PRNGKey(x) for x in seeds]))
-        ok = jax.vmap(lambda st, env=env: env.task.success(env.world, st))(states)
-        assert not np.any(np.asarray(ok))
+        outs = [_env_state(task, config, x) for x in seeds]  # unbatched: compiles faster than vmap
+        env, w = outs[0][0], outs[0][0].world
+        assert not any(_ok(env, o[1]) for o in outs)
+        states = jax.tree.map(lambda *x: np.stack(x), *[o[1] for o in outs])
         shapes = [o.shape for o in w.spec.objects]
         shapes += [W.DISTRACTOR_SHAPES[i % 3] for i in range(w.dis_body.size)]
         geoms = np.concatenate([w.obj_geom, w.dis_geom]).astype(int)

@@ -114,9 +114,8 @@ class Env:
             return mjx.step(m, d.replace(mocap_pos=pos)), None
 
         d, _ = jax.lax.scan(substep, d, jnp.arange(w.spec.substeps))
-        d = poses(
-            m, d
-        )  # mjx.step leaves xpos at the pre-integration qpos; refresh for obs / success / render
+        # mjx.step leaves xpos at the pre-integration qpos; refresh it for obs / success / render
+        d = poses(m, d)
         new = state.replace(data=d, grip=grip, t=state.t + 1, params=state.params.replace(eq_data=eq_data))
         ok = jnp.asarray(self.task.success(w, new), bool)
         return new.replace(

@@ -6,6 +6,7 @@ depth uint16 mm [3, H, W] (0 = invalid), K float32 [3, 3, 3], T_cam_to_world flo
 camera axes, metres), state float32 [8], instruction (Text), task_id (Discrete). Views in openpi order:
 overhead, left_wrist, right_wrist. Action: Box [8] (see benchmarks/sim/env.py). terminated = success,
 truncated = episode step limit. images=False drops rgb / depth (state-only, much faster).
+Vector: gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point") -> SpatialGraftVectorEnv.
 Imports gymnasium, jax and benchmarks.sim only.
 """
 
@@ -33,11 +34,11 @@ def _camel(name: str) -> str:
 
 
 def observation_space(images: bool = True, height: int = R.HEIGHT, width: int = R.WIDTH) -> spaces.Dict:
-    big = np.float32(np.inf)
+    # finite bounds: focal lengths stay < 1e4 px; poses stay within a 10 m cube; TCP within the workspace
     d = {
-        "K": spaces.Box(-big, big, (3, 3, 3), np.float32),
-        "T_cam_to_world": spaces.Box(-big, big, (3, 4, 4), np.float32),
-        "state": spaces.Box(-big, big, (8,), np.float32),
+        "K": spaces.Box(0.0, 1e4, (3, 3, 3), np.float32),
+        "T_cam_to_world": spaces.Box(-10.0, 10.0, (3, 4, 4), np.float32),
+        "state": spaces.Box(-1.0, 1.0, (8,), np.float32),
         "instruction": spaces.Text(max_length=200, min_length=1, charset=CHARSET),
         "task_id": spaces.Discrete(len(TASK_IDS)),
     }
@@ -193,6 +194,7 @@ def register_all() -> None:
                 gym.register(
                     env_id,
                     entry_point="benchmarks.sim.gym_env:SpatialGraftEnv",
+                    vector_entry_point="benchmarks.sim.gym_env:SpatialGraftVectorEnv",
                     kwargs={"task": name, "config": config},
                     max_episode_steps=None,
                     disable_env_checker=True,

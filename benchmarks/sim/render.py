@@ -7,6 +7,9 @@ two drivers compute the same hits:
   - "analytic" (default): every visible geom against every pixel ray (vmap over geoms and pixels),
     then a min-reduce over geoms. Measured faster (benchmarks/perf/sim_bench.py).
   - "mjx_ray": `mjx.ray` vmapped over pixels (the reference; tests check both agree).
+Cost: every visible geom is tested against every ray (H*W*3 rays per world, ~11 geoms in the
+benchmark world), so time is linear in geoms x pixels; the arithmetic of the box slab test (3
+divides per geom and ray) dominates on CPU, then the per-pixel shading (~20 %).
 
 Camera convention (graft_jax.geometry, /work/CONTRACT.md): OpenCV camera frame, x right, y down,
 z forward along the optical axis. MuJoCo cameras look along their -z with y up, so
@@ -87,25 +90,29 @@ def render_views(
     origin = d.cam_xpos[np.asarray(cam_ids)]
     rot = d.cam_xmat[np.asarray(cam_ids)] * jnp.array([1.0, -1.0, -1.0])  # MuJoCo -> OpenCV axes
     # K^-1 [u, v, 1] = [(u - cx)/f, (v - cy)/f, 1]: scale the first two coordinates by 1/f.
-    scaled = dirs_cam[None] * jnp.stack([focal_scale, focal_scale, jnp.ones_like(focal_scale)], -1)[:, None]
-    dirs = _matvec(rot[:, None], scaled)  # [v, p, 3]
+    # Structure of arrays ([v, 3, p], pixels innermost) throughout: XLA:CPU vectorises over the
+    # pixel axis, while [p, 3] layouts ran ~2x slower.
+    scale = jnp.stack([focal_scale, focal_scale, jnp.ones_like(focal_scale)], -1)  # [v, 3]
+    scaled = dirs_cam.T[None] * scale[..., None]
+    dirs = jnp.sum(rot[..., None] * scaled[:, None], 2)  # [v, 3, p]: R_opencv @ K^-1 [u, v, 1]
     keep = np.ones((len(cam_ids), m.ngeom), bool)
     for v, bodies in enumerate(exclude_bodies or ()):
         keep[v] &= ~np.isin(np.asarray(m.geom_bodyid), np.asarray(bodies, int))
     alpha_ok = rgba[:, 3] != 0
     if method == "analytic":
-        t, gid = jax.vmap(lambda o, r, k: _cast_analytic(m, d, vis, o, r, k, alpha_ok))(
-            origin, dirs, jnp.asarray(keep))
+        pix = jnp.asarray(dirs_cam.T[:2])  # [2, p] (u - cx, v - cy), shared by every camera
+        t, gid = jax.vmap(lambda o, a, k: _cast_analytic(m, d, vis, o, a, pix, k, alpha_ok))(
+            origin, rot * scale[:, None, :], jnp.asarray(keep))
     else:
         t, gid = _cast_mjx(m, d, origin, dirs, geomgroup, exclude_bodies, rgba)
     valid = (gid >= 0) & jnp.isfinite(t) & (t > 0) & (t <= max_depth)
     t = jnp.where(valid, t, 0.0)
     gid = jnp.where(valid, gid, -1)
     shade = jax.vmap(lambda o, r, tt, g: _shade(m, d, o, r, tt, g))(origin, dirs, t, gid)
-    colour = rgba[jnp.maximum(gid, 0), :3] * shade[..., None]
-    rgb = jnp.where(valid[..., None], jnp.round(jnp.clip(colour, 0, 1) * 255), 0).astype(jnp.uint8)
-    mm = jnp.round(t * 1000.0)
-    depth_mm = jnp.where(valid & (mm <= 65535), mm, 0).astype(jnp.uint16)
+    colour = rgba[:, :3].T[:, jnp.maximum(gid, 0)] * shade[:, None]  # [3, v, p] (pixels innermost)
+    rgb = jnp.where(valid[None], jnp.round(jnp.clip(colour, 0, 1) * 255), 0).astype(jnp.uint8)
+    rgb = jnp.moveaxis(rgb, 0, -1)
+    depth_mm = to_depth_mm(t, max_depth)  # t is 0 where invalid, which encodes as 0
     shape = (len(cam_ids), height, width)
     return Views(rgb=rgb.reshape(*shape, 3), depth_mm=depth_mm.reshape(shape),
                  depth=t.reshape(shape).astype(jnp.float32), seg=gid.reshape(shape).astype(jnp.int32))
@@ -214,20 +221,24 @@ def _pixel_rays(height: int, width: int) -> jax.Array:
     return jnp.asarray(pix.reshape(-1, 3), jnp.float32)
 
 
-def _cast_analytic(m, d, vis, origin, dirs, keep, alpha_ok):
+def _cast_analytic(m, d, vis, origin, cam, pix, keep, alpha_ok):
     """Nearest hit of P rays from one origin: every visible geom vs every ray, min over geoms.
 
     Same closed forms as mjx.ray's per-type functions, written on [g, p] component arrays so XLA
     fuses the whole intersection + min-reduce into one loop (vmapping mjx's per-ray functions
     materialises [g, p, 6] face arrays and was ~2x slower, sim_bench.py).
+    cam [3, 3] = R_opencv diag(1/f, 1/f, 1), so the world ray of pixel offset (u', v') is cam @ [u', v', 1].
     """
     dists, ids = [], []
     for gtype, gids in vis.items():
         rot = d.geom_xmat[gids]  # [g, 3, 3]
         o = jnp.einsum("gji,gj->ig", rot, origin - d.geom_xpos[gids])[:, :, None]  # [3, g, 1]
-        # R^T r per geom and pixel as broadcast multiply-adds ([3, g, p]): a K=3 dot_general is far
-        # slower on XLA:CPU and does not fuse into the intersection.
-        v = jnp.stack([sum(dirs[None, :, j] * rot[:, j, i][:, None] for j in range(3)) for i in range(3)])
+        # Local ray R_g^T cam [u', v', 1] = A [u', v', 1] with A = R_g^T cam per geom: two multiply-adds
+        # per component and pixel, as broadcasts ([3, g, p]; a K=3 dot_general is far slower on
+        # XLA:CPU and does not fuse into the intersection).
+        A = jnp.einsum("gji,jk->gik", rot, cam)
+        v = jnp.stack([pix[0][None] * A[:, i, 0:1] + pix[1][None] * A[:, i, 1:2] + A[:, i, 2:3]
+                       for i in range(3)])
         size = m.geom_size[gids].T[:, :, None]  # [3, g, 1]
         dist = _INTERSECT[gtype](size, o, v)
         dist = jnp.where((keep[gids] & alpha_ok[gids])[:, None], dist, jnp.inf)
@@ -317,45 +328,50 @@ def _cast_mjx(m, d, origin, dirs, geomgroup, exclude_bodies, rgba):
     out_t, out_g = [], []
     for v in range(origin.shape[0]):
         excl = tuple(exclude_bodies[v]) if exclude_bodies else -1
-        t, g = jax.vmap(lambda r: mjx.ray(m, d, origin[v], r, mask, True, excl))(dirs[v])
+        t, g = jax.vmap(lambda r, o=origin[v], e=excl: mjx.ray(m, d, o, r, mask, True, e), in_axes=1)(dirs[v])
         out_t.append(jnp.where(g < 0, jnp.inf, t))
         out_g.append(g)
     return jnp.stack(out_t), jnp.stack(out_g)
 
 
 def _shade(m, d, origin, dirs, t, gid):
-    """Lambertian factor per pixel from the surface normal of the hit geom (0 where no hit)."""
-    # One gather of a packed per-geom table (pose, size, type): separate per-field gathers cost more
-    # than the shading arithmetic on XLA:CPU.
+    """Lambertian factor per pixel from the surface normal of the hit geom (0 where no hit).
+
+    Structure of arrays: dirs [3, p]; each vector below is a tuple of three [p] arrays.
+    """
+    # One gather of a packed per-geom table (pose, size, type) along the pixel axis.
     table = jnp.concatenate([d.geom_xpos, d.geom_xmat.reshape(-1, 9), m.geom_size,
-                             jnp.asarray(m.geom_type, jnp.float32)[:, None]], -1)
-    row = table[jnp.maximum(gid, 0)]  # [p, 16]
-    pos, rot, size, gtype = row[:, :3], row[:, 3:12].reshape(-1, 3, 3), row[:, 12:15], row[:, 15:16]
-    hit = origin + t[:, None] * dirs
-    local = _matvec(jnp.swapaxes(rot, -1, -2), hit - pos)
-    axis = jnp.argmax(jnp.abs(local) / jnp.maximum(size, 1e-9), -1)
-    n_box = jax.nn.one_hot(axis, 3) * jnp.sign(local)
-    n_cap = local * jnp.array([1.0, 1.0, 0.0]) + jnp.array([0.0, 0.0, 1.0]) * (
-        local[:, 2:] - jnp.clip(local[:, 2:], -size[:, 1:2], size[:, 1:2]))
-    n_ell = local / jnp.maximum(size, 1e-9) ** 2
-    n_plane = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0]), local.shape)
-    n_local = jnp.select(
-        [gtype == int(GeomType.PLANE), gtype == int(GeomType.BOX),
-         gtype == int(GeomType.CAPSULE), gtype == int(GeomType.ELLIPSOID)],
-        [n_plane, n_box, n_cap, n_ell], local)  # sphere: the local point itself
-    n = _matvec(rot, n_local)
-    n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-9)
-    view = dirs / jnp.linalg.norm(dirs, axis=-1, keepdims=True)
-    n = jnp.where(jnp.sum(n * view, -1, keepdims=True) > 0, -n, n)  # face the camera
-    light = _HEADLIGHT_AMBIENT + _HEADLIGHT_DIFFUSE * jnp.maximum(-jnp.sum(n * view, -1), 0)
+                             jnp.asarray(m.geom_type, jnp.float32)[:, None]], -1).T  # [16, g]
+    row = table[:, jnp.maximum(gid, 0)]  # [16, p]
+    pos, rot, size, gtype = row[0:3], row[3:12], row[12:15], row[15]
+    hit = [origin[i] + t * dirs[i] for i in range(3)]
+    rel = [hit[i] - pos[i] for i in range(3)]
+    local = [sum(rot[3 * j + i] * rel[j] for j in range(3)) for i in range(3)]  # R^T (h - x)
+    q = [jnp.abs(local[i]) / jnp.maximum(size[i], 1e-9) for i in range(3)]
+    qmax = jnp.maximum(jnp.maximum(q[0], q[1]), q[2])
+    n_box = [jnp.where(q[i] >= qmax, jnp.sign(local[i]), 0.0) for i in range(3)]
+    n_cap = [local[0], local[1], local[2] - jnp.clip(local[2], -size[1], size[1])]
+    n_ell = [local[i] / jnp.maximum(size[i], 1e-9) ** 2 for i in range(3)]
+    n_plane = [0.0 * t, 0.0 * t, 1.0 + 0.0 * t]
+    conds = [gtype == int(GeomType.PLANE), gtype == int(GeomType.BOX), gtype == int(GeomType.CAPSULE),
+             gtype == int(GeomType.ELLIPSOID)]
+    n_local = [jnp.select(conds, [n_plane[i], n_box[i], n_cap[i], n_ell[i]], local[i])  # sphere: local
+               for i in range(3)]
+    n = [sum(rot[3 * i + j] * n_local[j] for j in range(3)) for i in range(3)]  # R n_local
+    inv_n = jax.lax.rsqrt(jnp.maximum(sum(c * c for c in n), 1e-18))
+    inv_r = jax.lax.rsqrt(sum(c * c for c in dirs))
+    cos_view = sum(n[i] * dirs[i] for i in range(3)) * inv_n * inv_r
+    flip = jnp.where(cos_view > 0, -1.0, 1.0) * inv_n  # face the camera, and normalise
+    n = [c * flip for c in n]
+    light = _HEADLIGHT_AMBIENT + _HEADLIGHT_DIFFUSE * jnp.abs(cos_view)
     if m.nlight:
         active = jnp.asarray(m.light_active, jnp.float32)
         directional = jnp.asarray(m.light_type) == int(mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
-        to_light = jnp.where(directional[None, :, None], -m.light_dir[None],
-                             m.light_pos[None] - hit[:, None])  # [p, l, 3]
-        to_light = to_light / jnp.maximum(jnp.linalg.norm(to_light, axis=-1, keepdims=True), 1e-9)
-        lam = jnp.maximum(jnp.sum(to_light * n[:, None], -1), 0)
-        light = light + jnp.sum(lam * (active * jnp.mean(m.light_diffuse, -1)), -1)
+        diffuse = active * jnp.mean(m.light_diffuse, -1)
+        for k in range(m.nlight):
+            to = [jnp.where(directional[k], -m.light_dir[k, i], m.light_pos[k, i] - hit[i]) for i in range(3)]
+            inv = jax.lax.rsqrt(jnp.maximum(sum(c * c for c in to), 1e-18))
+            light = light + diffuse[k] * jnp.maximum(sum(n[i] * to[i] for i in range(3)) * inv, 0.0)
         light = light + jnp.sum(active * jnp.mean(m.light_ambient, -1))
     return jnp.where(gid >= 0, light, 0.0)
 

@@ -86,7 +86,7 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default=OUT_PATH)
     p.add_argument("--merge", action="store_true", help="update the rows of an existing --out file")
     a = p.parse_args(argv)
-    rows = []
+    rows: list[dict] = []
     for task in a.tasks:
         for config in a.configs:
             seeds = load_seeds(task, config)[: a.num_seeds]
@@ -104,19 +104,30 @@ def main(argv=None) -> dict:
                 }
             )
             r = rows[-1]
+            _write(a, argv, rows)  # after every row: a long run that is cut off keeps what it measured
             print(
                 f"{task:15s} {config:10s} n={r['n']:2d} expert {100 * r['expert']:5.1f}%  "
                 f"random {100 * r['random']:5.1f}%  ({r['seconds']} s)",
                 flush=True,
             )
+    result = _write(a, argv, rows)
+    print(markdown(result["rows"]))
+    print(f"wrote {a.out}")
+    return result
+
+
+def _write(a, argv, rows: list[dict]) -> dict:
+    """Write rows (merged with an existing --out file's other rows if --merge) with command, device, date."""
+    command = "python -m benchmarks.tasks.success_table " + " ".join(argv or sys.argv[1:])
+    commands = [command]
     if a.merge and os.path.exists(a.out):  # keep rows of (task, config) pairs not rerun this time
         with open(a.out) as f:
             old = json.load(f)
         done = {(r["task"], r["config"]) for r in rows}
         rows = [r for r in old["rows"] if (r["task"], r["config"]) not in done] + rows
-    print(markdown(rows))
+        commands = [c for c in old.get("commands", [old.get("command")]) if c != command] + commands
     result = {
-        "command": "python -m benchmarks.tasks.success_table " + " ".join(argv or sys.argv[1:]),
+        "commands": commands,
         "device": str(jax.devices()[0]),
         "date": datetime.datetime.now(datetime.UTC).isoformat(),
         "chunk": CHUNK,
@@ -124,9 +135,10 @@ def main(argv=None) -> dict:
         "rows": rows,
     }
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-    with open(a.out, "w") as f:
+    tmp = a.out + ".tmp"
+    with open(tmp, "w") as f:
         json.dump(result, f, indent=1)
-    print(f"wrote {a.out}")
+    os.replace(tmp, a.out)
     return result
 
 

@@ -79,8 +79,13 @@ class MiniReconConfig:
 
 
 PRESETS: dict[str, MiniReconConfig] = {
-    "vit": MiniReconConfig(),  # ~0.7 M params; the default backbone of the CPU demo
-    "conv": MiniReconConfig(arch="conv", tap_layers=(0, 1, 2, 3)),  # the backbone-swap variant
+    "vit": MiniReconConfig(),  # 1.35 M params, taps 4 x 96: the GPU backbone
+    "conv": MiniReconConfig(arch="conv", tap_layers=(0, 1, 2, 3)),  # 1.9 M params: its backbone-swap variant
+    # the CPU demo's backbone (benchmarks/assets/minirecon_cpu): taps 4 x 64, 0.39 M params
+    "vit_cpu": MiniReconConfig(width=64, num_blocks=4, num_heads=4, tap_layers=(0, 1, 2, 3), head_width=32),
+    # the CPU backbone-swap variant, taps 24/48/64/96
+    "conv_cpu": MiniReconConfig(arch="conv", conv_channels=(24, 48, 64, 96), conv_blocks=1,
+                                tap_layers=(0, 1, 2, 3), head_width=32),
 }
 
 
@@ -235,7 +240,7 @@ class _ConvPyramid(nnx.Module):
 
     def __call__(self, x) -> list:
         taps = []
-        for i, (down, blocks) in enumerate(zip(self.down, self.blocks)):
+        for i, (down, blocks) in enumerate(zip(self.down, self.blocks, strict=True)):
             x = jax.nn.gelu(down(x))
             for block in blocks:
                 x = block(x)

@@ -66,8 +66,8 @@ class PrecomputedTaps:
     """Taps of an external backbone, keyed by (episode, step); validated at open."""
 
     def __init__(
-        self, path: str | Path, *, grid_hw: tuple[int, int] = (18, 24), view_names: tuple[str, ...] = VIEW_NAMES,
-        tap_layers: tuple[int, ...] | None = None,
+        self, path: str | Path, *, grid_hw: tuple[int, int] = (18, 24),
+        view_names: tuple[str, ...] = VIEW_NAMES, tap_layers: tuple[int, ...] | None = None,
     ):
         """grid_hw and view_names are what the caller expects; tap_layers, if given, must all exist."""
         self.path = Path(path)
@@ -100,14 +100,16 @@ class PrecomputedTaps:
             if key not in arrays or arrays[key].ndim != 1 or not np.issubdtype(arrays[key].dtype, np.integer):
                 raise ValueError(f"{self.path.name}: {key!r} must be a 1-d integer array")
         n = arrays["episode"].shape[0]
+        if arrays["step"].shape[0] != n:
+            raise ValueError(f"{self.path.name}: 'step' has {len(arrays['step'])} rows, 'episode' has {n}")
         p = file_grid[0] * file_grid[1]
         self._taps = []
         for k in wanted:
             a = arrays[f"tap_{k}"]
             self._taps.append(_as_dtype(a, dtype, f"{self.path.name}: tap_{k}"))
             if a.ndim != 4 or a.shape[:3] != (n, len(names), p):
-                raise ValueError(f"{self.path.name}: tap_{k} expected shape [N={n}, V={len(names)}, P={p}, c], "
-                                 f"got {list(a.shape)}")
+                raise ValueError(f"{self.path.name}: tap_{k} expected shape [N={n}, V={len(names)}, "
+                                 f"P={p}, c], got {list(a.shape)}")
         self._depth = None
         if "depth" in arrays:
             d = arrays["depth"]
@@ -115,7 +117,8 @@ class PrecomputedTaps:
                 raise ValueError(f"{self.path.name}: depth expected float [N={n}, V={len(names)}, "
                                  f"{file_grid[0]}, {file_grid[1]}], got {d.dtype} {list(d.shape)}")
             self._depth = d.astype(np.float32)
-        self._rows = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(arrays["episode"], arrays["step"]))}
+        pairs = zip(arrays["episode"].tolist(), arrays["step"].tolist(), strict=True)
+        self._rows = {pair: i for i, pair in enumerate(pairs)}
         if len(self._rows) != n:
             raise ValueError(f"{self.path.name}: (episode, step) pairs must be unique")
         self.episode, self.step = arrays["episode"], arrays["step"]
@@ -137,7 +140,7 @@ class PrecomputedTaps:
         """Row index of each (episode, step); a pair that is not in the file is a ValueError."""
         ep, st = np.broadcast_arrays(np.asarray(episode).ravel(), np.asarray(step).ravel())
         try:
-            return np.array([self._rows[(int(e), int(s))] for e, s in zip(ep, st)], np.int64)
+            return np.array([self._rows[(int(e), int(s))] for e, s in zip(ep, st, strict=True)], np.int64)
         except KeyError as err:
             raise ValueError(f"{self.path.name}: no taps for (episode, step) = {err.args[0]}") from None
 

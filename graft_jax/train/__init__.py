@@ -11,7 +11,13 @@ from graft_jax.train.checkpoint import (
     config_to_dict,
 )
 from graft_jax.train.metrics import MetricsLog, Progress
-from graft_jax.train.optimizer import OptimizerConfig, clip_global_norm, global_norm, lr_schedule, make_optimizer
+from graft_jax.train.optimizer import (
+    OptimizerConfig,
+    clip_global_norm,
+    global_norm,
+    lr_schedule,
+    make_optimizer,
+)
 from graft_jax.train.sharding import data_sharding, fsdp_sharding, make_mesh, replicated, shard_batch
 from graft_jax.train.state import TrainState, init_train_state, make_train_step
 

@@ -50,7 +50,9 @@ class CheckpointManager:
         step = int(jax.device_get(state.step))
         self._mngr.save(
             step,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(state.to_dict()), meta=ocp.args.JsonSave(dict(meta))),
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state.to_dict()), meta=ocp.args.JsonSave(dict(meta))
+            ),
             force=True,
         )
         self._mngr.wait_until_finished()
@@ -66,7 +68,9 @@ class CheckpointManager:
         """Strict restore into the structure (and shardings) of `target` (arrays or ShapeDtypeStructs)."""
         step = self._resolve(step)
         meta = self.read_meta(step)
-        check_params_match(self._saved_tree(step)["params"], target.params, f"checkpoint {self.directory} step {step}")
+        check_params_match(
+            self._saved_tree(step)["params"], target.params, f"checkpoint {self.directory} step {step}"
+        )
         abstract = jax.tree.map(_abstract, target.to_dict())
         restored = self._mngr.restore(
             step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
@@ -81,19 +85,17 @@ class CheckpointManager:
         meta = self.read_meta(step)
         saved_tree = self._saved_tree(step)
         where = f"checkpoint {self.directory} step {step}"
-        saved_groups = saved_tree["params"]
-        absent = [g for g in groups if g not in saved_groups]
-        if absent:
-            raise ValueError(f"{where}: parameter groups {absent} missing (saved groups: {sorted(saved_groups)})")
+        saved_groups = saved_tree["params"] or {}
         wanted = {g: target_params[g] for g in groups}
-        check_params_match({g: saved_groups[g] for g in groups}, wanted, where)
+        # An absent group is an empty one (orbax drops empty subtrees): its parameters are named missing.
+        check_params_match({g: saved_groups.get(g) or {} for g in groups}, wanted, where)
         # Restore the whole saved params tree as numpy, then keep the wanted groups (orbax needs
         # the full structure; the unwanted groups are small next to a training run).
         full = self._mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
         out = {}
         for g in groups:
             flat_t, treedef = jax.tree_util.tree_flatten_with_path(wanted[g])
-            saved_flat = dict(_flat_paths(full["params"][g]))
+            saved_flat = dict(_flat_paths((full["params"] or {}).get(g) or {}))
             leaves = [np.asarray(saved_flat[_path_str(p)]).astype(np.dtype(x.dtype)) for p, x in flat_t]
             out[g] = jax.tree_util.tree_unflatten(treedef, leaves)
         return out, meta

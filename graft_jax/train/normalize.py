@@ -42,14 +42,18 @@ class NormStats:
     actions: Quantiles
 
     def to_json(self) -> dict:
-        return {k: {"q01": list(getattr(self, k).q01), "q99": list(getattr(self, k).q99)}
-                for k in ("state", "actions")}
+        return {
+            k: {"q01": list(getattr(self, k).q01), "q99": list(getattr(self, k).q99)}
+            for k in ("state", "actions")
+        }
 
     @classmethod
     def from_json(cls, d: Mapping) -> NormStats:
         for k in ("state", "actions"):
             if k not in d or "q01" not in d[k] or "q99" not in d[k]:
-                raise ValueError(f"norm_stats: expected {{'state', 'actions'}} each with q01/q99, got {dict(d)}")
+                raise ValueError(
+                    f"norm_stats: expected {{'state', 'actions'}} each with q01/q99, got {dict(d)}"
+                )
         return cls(**{k: Quantiles(tuple(d[k]["q01"]), tuple(d[k]["q99"])) for k in ("state", "actions")})
 
 

@@ -37,10 +37,14 @@ class OptimizerConfig:
                 f"warmup_steps={self.warmup_steps}, decay_steps={self.decay_steps}"
             )
         if not self.peak_lr > 0 or self.decay_lr < 0:
-            raise ValueError(f"OptimizerConfig: expected peak_lr > 0 and decay_lr >= 0, got {self.peak_lr}, "
-                             f"{self.decay_lr}")
+            raise ValueError(
+                f"OptimizerConfig: expected peak_lr > 0 and decay_lr >= 0, got {self.peak_lr}, "
+                f"{self.decay_lr}"
+            )
         if not self.clip_gradient_norm > 0:
-            raise ValueError(f"OptimizerConfig.clip_gradient_norm: expected > 0, got {self.clip_gradient_norm}")
+            raise ValueError(
+                f"OptimizerConfig.clip_gradient_norm: expected > 0, got {self.clip_gradient_norm}"
+            )
 
 
 def lr_schedule(cfg: OptimizerConfig) -> optax.Schedule:

@@ -83,7 +83,9 @@ def make_train_step(
         grads, grad_norm = clip_global_norm(grads, clip_norm)  # one norm over every trained group
         new_params, new_opt = dict(state.params), dict(state.opt_state)
         for name in trainable:
-            updates, new_opt[name] = optimizers[name].update(grads[name], state.opt_state[name], train_params[name])
+            updates, new_opt[name] = optimizers[name].update(
+                grads[name], state.opt_state[name], train_params[name]
+            )
             new_params[name] = optax.apply_updates(train_params[name], updates)
         out = {"loss": loss, "grad_norm": grad_norm, **metrics}
         return state.replace(step=state.step + 1, params=new_params, opt_state=new_opt), out

@@ -17,7 +17,7 @@ API (stable; the trainer codes against it)::
                       depth=[b,3,H,W] metres (or [b,3,gh,gw]), K=[b,3,3,3], T_cam_to_world=[b,3,4,4],
                       taps=None (or precomputed backbone taps), wrist_view_ids=(1, 2))
     batch = (obs, Actions(actions=[b, horizon, action_dim]))
-    check_batch(cfg, batch)                         # ValueError naming the field; call before jit
+    check_batch(cfg, batch, model)                  # ValueError naming the field (banks too); before jit
     loss, metrics = loss_fn(model, batch, key, train=True, mode="graft")   # scalar f32, {"loss","kappa"}
     actions = sample_actions(model, obs, key, num_steps=10, mode="graft")  # [b, horizon, action_dim]
 
@@ -32,7 +32,10 @@ API (stable; the trainer codes against it)::
   host base frozen), "host" (ungrafted baseline). E.g. ``nnx.split(model, trainable("graft"), ...)``.
 * LoRA: ``cfg.replace(lora_rank=r)`` adds rank-r adapters (B = 0 at init) on q/kv/attn_vec/gating/linear
   einsums of the action expert.
-* Frame: ``model.set_frame(frame)`` stores the fitted workspace frame (checkpointed with the state).
+* Frame: ``model.set_frame(frame)`` stores the fitted workspace frame as ``FrameVar`` variables (not
+  Params: no optimizer touches them; ``nnx.state(model)`` carries them into every checkpoint).
+* Another backbone: ``cfg.replace(graft=graft_config_for(cfg, tap_channels=bb.tap_channels,
+  grid_hw=bb.grid_hw))``; create_host refuses a backbone whose taps do not match the graft.
 * openpi reference path (bypasses image encoder and embedder): ``joint_velocity``, ``prefix_cache``,
   ``cached_velocity``, ``sample_from_prefix`` on given prefix embeddings.
 * ``python -m hosts.pi05 --preset pi05_full --count --json``: parameter counts (jax.eval_shape).
@@ -70,9 +73,33 @@ from hosts.pi05.model import (
 )
 
 __all__ = [
-    "BACKBONE", "GEMMA_VARIANTS", "GRAFT", "HOST", "LORA", "MODES", "PRESETS", "Actions", "GemmaConfig",
-    "HostConfig", "ImageEncoderConfig", "Observation", "Pi05", "cached_velocity", "check_batch",
-    "create_host", "embed_prefix", "get_preset", "graft_config_for", "graft_inputs", "jit_sampler",
-    "joint_velocity", "loss_fn", "make_banks", "prefix_cache", "sample_actions", "sample_from_prefix",
-    "tokenize", "trainable",
+    "BACKBONE",
+    "GEMMA_VARIANTS",
+    "GRAFT",
+    "HOST",
+    "LORA",
+    "MODES",
+    "PRESETS",
+    "Actions",
+    "GemmaConfig",
+    "HostConfig",
+    "ImageEncoderConfig",
+    "Observation",
+    "Pi05",
+    "cached_velocity",
+    "check_batch",
+    "create_host",
+    "embed_prefix",
+    "get_preset",
+    "graft_config_for",
+    "graft_inputs",
+    "jit_sampler",
+    "joint_velocity",
+    "loss_fn",
+    "make_banks",
+    "prefix_cache",
+    "sample_actions",
+    "sample_from_prefix",
+    "tokenize",
+    "trainable",
 ]

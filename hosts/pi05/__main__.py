@@ -24,17 +24,22 @@ def main(argv: list[str] | None = None) -> dict:
     if not args.count:
         ap.error("nothing to do: pass --count")
     counts = count_params(get_preset(args.preset))
-    report = {"preset": args.preset, **counts,
-              "openpi": {"expert": OPENPI_EXPERT, "total": OPENPI_TOTAL},
-              "expert_vs_openpi": counts["expert"] / OPENPI_EXPERT,
-              "host_vs_openpi": counts["host"] / OPENPI_TOTAL,
-              "graft_fraction_of_host": counts["graft"] / counts["host"]}
+    report = {
+        "preset": args.preset,
+        **counts,
+        "openpi": {"expert": OPENPI_EXPERT, "total": OPENPI_TOTAL},
+        "expert_vs_openpi": counts["expert"] / OPENPI_EXPERT,
+        "host_vs_openpi": counts["host"] / OPENPI_TOTAL,
+        "graft_fraction_of_host": counts["graft"] / counts["host"],
+    }
     if args.json:
         print(json.dumps(report, indent=2))
     else:
         for k in ("expert", "heads", "trunk", "embedding", "image_encoder", "host", "graft", "lora", "total"):
             print(f"{k:>14s} {counts[k]:>15,d}")
-        print(f"{'host/openpi':>14s} {report['host_vs_openpi']:>15.4f}   (openpi pi0.5 ~{OPENPI_TOTAL / 1e9:.2f}B)")
+        print(
+            f"{'host/openpi':>14s} {report['host_vs_openpi']:>15.4f}  (openpi ~{OPENPI_TOTAL / 1e9:.2f}B)"
+        )
     return report
 
 

@@ -48,8 +48,15 @@ class HostConfig:
 
     def __post_init__(self):
         t, e = self.trunk, self.expert
-        if (t.depth, t.num_heads, t.num_kv_heads, t.head_dim) != (e.depth, e.num_heads, e.num_kv_heads, e.head_dim):
-            raise ValueError(f"trunk and expert must share depth/heads/kv heads/head dim (openpi): {t} vs {e}")
+        if (t.depth, t.num_heads, t.num_kv_heads, t.head_dim) != (
+            e.depth,
+            e.num_heads,
+            e.num_kv_heads,
+            e.head_dim,
+        ):
+            raise ValueError(
+                f"trunk and expert must share depth/heads/kv heads/head dim (openpi): {t} vs {e}"
+            )
         h, w = self.image_hw
         if h % self.image.patch or w % self.image.patch:
             raise ValueError(f"image_hw {self.image_hw} must be a multiple of patch {self.image.patch}")
@@ -60,7 +67,9 @@ class HostConfig:
             if self.graft.host_width != e.width:
                 raise ValueError(f"graft.host_width={self.graft.host_width} but expert width is {e.width}")
             if self.graft.num_views != self.num_views:
-                raise ValueError(f"graft.num_views={self.graft.num_views} but host has {self.num_views} views")
+                raise ValueError(
+                    f"graft.num_views={self.graft.num_views} but host has {self.num_views} views"
+                )
 
     @property
     def grafted_blocks(self) -> tuple[int, ...]:
@@ -87,25 +96,44 @@ class HostConfig:
         return dataclasses.replace(self, **kw)
 
 
-def graft_config_for(host: HostConfig, tap_channels: tuple[int, ...], grid_hw: tuple[int, int] = (18, 24),
-                     num_heads: int | None = None, **kw) -> GraftConfig:
+def graft_config_for(
+    host: HostConfig,
+    tap_channels: tuple[int, ...],
+    grid_hw: tuple[int, int] = (18, 24),
+    num_heads: int | None = None,
+    **kw,
+) -> GraftConfig:
     """The graft of a host: injection width = expert width, M = number of grafted blocks."""
     e = host.expert
-    bank = BankConfig(width=e.width, tap_channels=tuple(tap_channels), grid_hw=grid_hw, num_views=host.num_views)
-    return GraftConfig(bank=bank, num_blocks=len(host.grafted_blocks), host_width=e.width,
-                       num_heads=num_heads or e.num_heads, **kw)
+    bank = BankConfig(
+        width=e.width, tap_channels=tuple(tap_channels), grid_hw=grid_hw, num_views=host.num_views
+    )
+    return GraftConfig(
+        bank=bank,
+        num_blocks=len(host.grafted_blocks),
+        host_width=e.width,
+        num_heads=num_heads or e.num_heads,
+        **kw,
+    )
 
 
 _MINI_GEMMA = GemmaConfig(width=128, depth=6, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32)
 _MINI = HostConfig(  # 2-core CPU: ~1.6M host params; prefix 3*48 image + 16 text + 8 state = 168 tokens
-    trunk=_MINI_GEMMA, expert=_MINI_GEMMA,
+    trunk=_MINI_GEMMA,
+    expert=_MINI_GEMMA,
     image=ImageEncoderConfig(patch=12, width=128, depth=2, mlp_dim=256, num_heads=4),
 )
 _FULL = HostConfig(  # openpi pi0.5 sizes: Gemma-2B trunk, Gemma-300M expert, So400m-sized encoder; GPU only
-    trunk=GEMMA_VARIANTS["gemma_2b"], expert=GEMMA_VARIANTS["gemma_300m"],
+    trunk=GEMMA_VARIANTS["gemma_2b"],
+    expert=GEMMA_VARIANTS["gemma_300m"],
     image=ImageEncoderConfig(patch=14, width=1152, depth=27, mlp_dim=4304, num_heads=16),
-    image_hw=(224, 224), vocab_size=257_152, max_text_tokens=168, state_dim=32,  # 3*256 + 168 + 32 = 968
-    action_dim=32, horizon=50, grafted=(12, 13, 14, 15, 16, 17),
+    image_hw=(224, 224),
+    vocab_size=257_152,
+    max_text_tokens=168,
+    state_dim=32,  # 3*256 + 168 + 32 = 968
+    action_dim=32,
+    horizon=50,
+    grafted=(12, 13, 14, 15, 16, 17),
 )
 
 PRESETS: dict[str, HostConfig] = {

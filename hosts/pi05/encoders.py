@@ -26,14 +26,18 @@ from jaxtyping import Array, Bool, Float, Int
 
 from hosts.pi05.config import ImageEncoderConfig
 
-WORDS = tuple(dict.fromkeys((  # the fixed word list of the benchmark instructions; anything else is token 1 (unknown)
-    "a an the to of on in into onto at by with and then next beside near left right front behind "
-    "above below top bottom of from is it its place put move pick lift stack push reach grasp drop "
-    "red green blue yellow orange purple white black gray grey pink brown cube block box cylinder "
-    "ball sphere mug cup bowl plate target marker object objects small smaller smallest large larger "
-    "largest big bigger tall taller short shorter rank by size order height first second third "
-    "arm gripper hand table one two three four five cm centimetres metres distance between"
-).split()))
+WORDS = tuple(
+    dict.fromkeys(
+        (  # the fixed word list of the benchmark instructions; anything else is token 1 (unknown)
+            "a an the to of on in into onto at by with and then next beside near left right front behind "
+            "above below top bottom of from is it its place put move pick lift stack push reach grasp drop "
+            "red green blue yellow orange purple white black gray grey pink brown cube block box cylinder "
+            "ball sphere mug cup bowl plate target marker object objects small smaller smallest large larger "
+            "largest big bigger tall taller short shorter rank by size order height first second third "
+            "arm gripper hand table one two three four five cm centimetres metres distance between"
+        ).split()
+    )
+)
 PAD, UNK = 0, 1
 WORD_OFFSET = 2
 STATE_OFFSET = WORD_OFFSET + len(WORDS)
@@ -63,42 +67,89 @@ def state_tokens(state: Float[Array, "b s"]) -> Int[Array, "b s"]:
 
 
 class ImageEncoder(nnx.Module):
-    """Per-view ViT: [..., H, W, 3] in [-1, 1] -> [..., P_img, out_width] (P_img = H*W / patch^2)."""
+    """Per-view ViT: [..., H, W, 3] in [-1, 1] -> [..., P_img, out_width] (P_img = H*W / patch^2).
 
-    def __init__(self, cfg: ImageEncoderConfig, image_hw: tuple[int, int], out_width: int, *, rngs: nnx.Rngs,
-                 dtype=jnp.float32, param_dtype=jnp.float32):
-        self.cfg, self.image_hw = cfg, image_hw
+    Block parameters are stacked over depth and run with lax.scan (27 So400m-sized blocks compile as
+    one); each stacked tensor takes one key, so initialising under jit/eval_shape traces ~20 RNG calls.
+    """
+
+    def __init__(
+        self,
+        cfg: ImageEncoderConfig,
+        image_hw: tuple[int, int],
+        out_width: int,
+        *,
+        rngs: nnx.Rngs,
+        dtype=jnp.float32,
+        param_dtype=jnp.float32,
+    ):
+        self.cfg, self.image_hw, self.dtype = cfg, image_hw, dtype
         n = (image_hw[0] // cfg.patch) * (image_hw[1] // cfg.patch)
-        kw = dict(rngs=rngs, dtype=dtype, param_dtype=param_dtype)
-        self.patch_embed = nnx.Linear(cfg.patch * cfg.patch * 3, cfg.width, **kw)
-        self.pos_embed = nnx.Param(0.02 * jax.random.normal(rngs.params(), (n, cfg.width), param_dtype))
-        self.blocks = nnx.List([_ViTBlock(cfg, **kw) for _ in range(cfg.depth)])
-        self.norm = nnx.LayerNorm(cfg.width, **kw)
-        self.proj = nnx.Linear(cfg.width, out_width, **kw)
+        W, L, F, Hn = cfg.width, cfg.depth, cfg.mlp_dim, cfg.num_heads
+        pin = cfg.patch * cfg.patch * 3
+
+        def w(shape, fan_in):  # lecun normal
+            return nnx.Param((jax.random.normal(rngs.params(), shape) / np.sqrt(fan_in)).astype(param_dtype))
+
+        def const(shape, v):
+            return nnx.Param(jnp.full(shape, v, param_dtype))
+
+        self.patch_kernel, self.patch_bias = w((pin, W), pin), const((W,), 0.0)
+        self.pos_embed = nnx.Param((0.02 * jax.random.normal(rngs.params(), (n, W))).astype(param_dtype))
+        self.ln1_scale, self.ln1_bias = const((L, W), 1.0), const((L, W), 0.0)
+        self.qkv_kernel, self.qkv_bias = w((L, W, 3, Hn, W // Hn), W), const((L, 3, Hn, W // Hn), 0.0)
+        self.out_kernel, self.out_bias = w((L, Hn, W // Hn, W), W), const((L, W), 0.0)
+        self.ln2_scale, self.ln2_bias = const((L, W), 1.0), const((L, W), 0.0)
+        self.fc1_kernel, self.fc1_bias = w((L, W, F), W), const((L, F), 0.0)
+        self.fc2_kernel, self.fc2_bias = w((L, F, W), F), const((L, W), 0.0)
+        self.norm_scale, self.norm_bias = const((W,), 1.0), const((W,), 0.0)
+        self.proj_kernel, self.proj_bias = w((W, out_width), W), const((out_width,), 0.0)
 
     def __call__(self, images: Float[Array, "*lead h w 3"]) -> Float[Array, "*lead p d"]:
-        p = self.cfg.patch
+        p, dt = self.cfg.patch, self.dtype
         *lead, h, w, c = images.shape
         x = images.reshape(-1, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5)
-        x = self.patch_embed(x.reshape(x.shape[0], (h // p) * (w // p), p * p * c))
-        x = x + self.pos_embed[...].astype(x.dtype)
-        for blk in self.blocks:
-            x = blk(x)
-        x = self.proj(self.norm(x))
+        x = x.reshape(x.shape[0], (h // p) * (w // p), p * p * c).astype(dt)
+        x = x @ self.patch_kernel[...].astype(dt) + self.patch_bias[...].astype(dt)
+        x = x + self.pos_embed[...].astype(dt)
+        names = (
+            "ln1_scale",
+            "ln1_bias",
+            "qkv_kernel",
+            "qkv_bias",
+            "out_kernel",
+            "out_bias",
+            "ln2_scale",
+            "ln2_bias",
+            "fc1_kernel",
+            "fc1_bias",
+            "fc2_kernel",
+            "fc2_bias",
+        )
+        stacked = {k: getattr(self, k)[...].astype(dt) for k in names}
+        x, _ = jax.lax.scan(lambda x, prm: (_vit_block(x, prm), None), x, stacked)
+        x = _layer_norm(x, self.norm_scale[...].astype(dt), self.norm_bias[...].astype(dt))
+        x = x @ self.proj_kernel[...].astype(dt) + self.proj_bias[...].astype(dt)
         return x.reshape(*lead, *x.shape[1:])
 
 
-class _ViTBlock(nnx.Module):
-    def __init__(self, cfg: ImageEncoderConfig, **kw):
-        self.ln1 = nnx.LayerNorm(cfg.width, **{k: kw[k] for k in ("rngs", "dtype", "param_dtype")})
-        self.attn = nnx.MultiHeadAttention(cfg.num_heads, cfg.width, decode=False, **kw)
-        self.ln2 = nnx.LayerNorm(cfg.width, **kw)
-        self.fc1 = nnx.Linear(cfg.width, cfg.mlp_dim, **kw)
-        self.fc2 = nnx.Linear(cfg.mlp_dim, cfg.width, **kw)
+def _layer_norm(x, scale, bias, eps: float = 1e-6):
+    x32 = x.astype(jnp.float32)
+    mu = jnp.mean(x32, -1, keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mu), -1, keepdims=True)
+    return ((x32 - mu) * jax.lax.rsqrt(var + eps)).astype(x.dtype) * scale + bias
 
-    def __call__(self, x):
-        x = x + self.attn(self.ln1(x))
-        return x + self.fc2(jax.nn.gelu(self.fc1(self.ln2(x)), approximate=True))
+
+def _vit_block(x, prm):
+    """Pre-LN block: x + MHA(LN(x)); x + MLP(LN(x)) with tanh-GELU (SigLIP's)."""
+    h = _layer_norm(x, prm["ln1_scale"], prm["ln1_bias"])
+    q, k, v = jnp.einsum("btd,dcnh->cbtnh", h, prm["qkv_kernel"]) + prm["qkv_bias"][:, None, None]
+    logits = jnp.einsum("btnh,bsnh->bnts", q, k, preferred_element_type=jnp.float32) / np.sqrt(q.shape[-1])
+    att = jnp.einsum("bnts,bsnh->btnh", jax.nn.softmax(logits, axis=-1).astype(v.dtype), v)
+    x = x + jnp.einsum("btnh,nhd->btd", att, prm["out_kernel"]) + prm["out_bias"]
+    h = _layer_norm(x, prm["ln2_scale"], prm["ln2_bias"])
+    h = jax.nn.gelu(h @ prm["fc1_kernel"] + prm["fc1_bias"], approximate=True)
+    return x + h @ prm["fc2_kernel"] + prm["fc2_bias"]
 
 
 def image_token_mask(image_masks: Bool[Array, "b v"], tokens_per_view: int) -> Bool[Array, "b vp"]:

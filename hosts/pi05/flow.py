@@ -25,8 +25,9 @@ Mode = Literal["graft", "bank_off", "bank_shuffle", "base"]
 MODES = ("graft", "bank_off", "bank_shuffle", "base")
 
 
-def loss_fn(model: Pi05, batch: tuple[Observation, Actions], key: Array, train: bool = True,
-            mode: Mode = "graft") -> tuple[Float[Array, ""], dict]:
+def loss_fn(
+    model: Pi05, batch: tuple[Observation, Actions], key: Array, train: bool = True, mode: Mode = "graft"
+) -> tuple[Float[Array, ""], dict]:
     """openpi's flow-matching loss: t ~ Beta(1.5,1)*0.999+0.001, x_t = t eps + (1-t) A, MSE to eps - A."""
     obs, actions = batch
     A = actions.actions
@@ -45,8 +46,9 @@ def loss_fn(model: Pi05, batch: tuple[Observation, Actions], key: Array, train: 
     return loss, metrics
 
 
-def sample_actions(model: Pi05, obs: Observation, key: Array, num_steps: int | None = None,
-                   mode: Mode = "graft") -> Float[Array, "b horizon a"]:
+def sample_actions(
+    model: Pi05, obs: Observation, key: Array, num_steps: int | None = None, mode: Mode = "graft"
+) -> Float[Array, "b horizon a"]:
     """Euler from t = 1 (noise) to 0 (data); prefix K/V and bank K/V computed once before the lax loop."""
     _check_mode(model, mode)
     cfg = model.cfg
@@ -78,20 +80,26 @@ def embed_prefix(model: Pi05, obs: Observation) -> tuple[Float[Array, "b s d"], 
     ids = jnp.concatenate([obs.tokens, state_tokens(obs.state)], axis=1)
     table = model.input_embedding[...]
     txt = table[ids].astype(model.dtype) * jnp.sqrt(cfg.trunk.width).astype(model.dtype)
-    mask = jnp.concatenate([image_token_mask(obs.image_masks, cfg.image_tokens), obs.token_mask,
-                            jnp.ones(obs.state.shape, bool)], axis=1)
+    mask = jnp.concatenate(
+        [
+            image_token_mask(obs.image_masks, cfg.image_tokens),
+            obs.token_mask,
+            jnp.ones(obs.state.shape, bool),
+        ],
+        axis=1,
+    )
     return jnp.concatenate([img, txt], axis=1), mask
 
 
-def embed_suffix(model: Pi05, x_t: Float[Array, "b h a"], t: Float[Array, "b"]):
-    """pi0.5 suffix: tokens = action_in_proj(x_t); cond = swish(W2 swish(W1 sincos(t))) (no time in tokens)."""
+def embed_suffix(model: Pi05, x_t: Float[Array, "b h a"], t: Float[Array, " b"]):
+    """pi0.5 suffix: tokens = action_in_proj(x_t); cond = swish(W2 swish(W1 sincos(t))); no time in tokens."""
     tokens = model.action_in_proj(x_t.astype(model.dtype))
     emb = posemb_sincos(t, model.cfg.expert.width).astype(model.dtype)
     cond = jax.nn.swish(model.time_mlp_out(jax.nn.swish(model.time_mlp_in(emb))))
     return tokens, cond
 
 
-def posemb_sincos(t: Float[Array, "b"], dim: int, min_period: float = 4e-3, max_period: float = 4.0):
+def posemb_sincos(t: Float[Array, " b"], dim: int, min_period: float = 4e-3, max_period: float = 4.0):
     """openpi's sincos embedding; arg = t * ((1/period) * 2pi) in this order (README)."""
     fraction = jnp.linspace(0.0, 1.0, dim // 2)
     period = min_period * (max_period / min_period) ** fraction
@@ -99,17 +107,29 @@ def posemb_sincos(t: Float[Array, "b"], dim: int, min_period: float = 4e-3, max_
     return jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], axis=-1)
 
 
-def joint_velocity(model: Pi05, prefix_embs: Float[Array, "b s d"], prefix_mask: Bool[Array, "b s"],
-                   x_t: Float[Array, "b h a"], t: Float[Array, "b"], graft_kv=None, kappa=None):
+def joint_velocity(
+    model: Pi05,
+    prefix_embs: Float[Array, "b s d"],
+    prefix_mask: Bool[Array, "b s"],
+    x_t: Float[Array, "b h a"],
+    t: Float[Array, " b"],
+    graft_kv=None,
+    kappa=None,
+):
     """One joint pass over [prefix | suffix] (as compute_loss): (v_t, prefix_out, suffix_out)."""
     tokens, cond = embed_suffix(model, x_t, t)
     h = tokens.shape[1]
     input_mask = jnp.concatenate([prefix_mask, jnp.ones(tokens.shape[:2], bool)], axis=1)
     ar = jnp.concatenate([jnp.zeros(prefix_mask.shape[1], bool), _suffix_ar(h)])
     positions = jnp.cumsum(input_mask, axis=1) - 1
-    (p_out, s_out), _ = forward([model.trunk, model.expert], [prefix_embs.astype(model.dtype), tokens],
-                                make_attn_mask(input_mask, ar), positions, [None, cond],
-                                hook=_graft_hook(model, graft_kv, kappa))
+    (p_out, s_out), _ = forward(
+        [model.trunk, model.expert],
+        [prefix_embs.astype(model.dtype), tokens],
+        make_attn_mask(input_mask, ar),
+        positions,
+        [None, cond],
+        hook=_graft_hook(model, graft_kv, kappa),
+    )
     return model.action_out_proj(s_out[:, -h:]), p_out, s_out
 
 
@@ -117,27 +137,54 @@ def prefix_cache(model: Pi05, prefix_embs: Float[Array, "b s d"], prefix_mask: B
     """Prefix-only pass: (K/V cache [L b s K Hd] after RoPE, prefix_out). The suffix cannot change it."""
     mask = make_attn_mask(prefix_mask, jnp.zeros(prefix_mask.shape[1], bool))
     positions = jnp.cumsum(prefix_mask, axis=1) - 1
-    (p_out, _), kv = forward([model.trunk, model.expert], [prefix_embs.astype(model.dtype), None], mask,
-                             positions, [None, None])
+    (p_out, _), kv = forward(
+        [model.trunk, model.expert], [prefix_embs.astype(model.dtype), None], mask, positions, [None, None]
+    )
     return kv, p_out
 
 
-def cached_velocity(model: Pi05, kv_cache, prefix_mask: Bool[Array, "b s"], x_t: Float[Array, "b h a"],
-                    t: Float[Array, "b"], graft_kv=None, kappa=None):
+def cached_velocity(
+    model: Pi05,
+    kv_cache,
+    prefix_mask: Bool[Array, "b s"],
+    x_t: Float[Array, "b h a"],
+    t: Float[Array, " b"],
+    graft_kv=None,
+    kappa=None,
+):
     """One suffix step on the cached prefix K/V (as sample_actions' step): (v_t, suffix_out)."""
     tokens, cond = embed_suffix(model, x_t, t)
     b, h = tokens.shape[:2]
     suffix_mask = jnp.ones((b, h), bool)
-    full = jnp.concatenate([jnp.broadcast_to(prefix_mask[:, None, :], (b, h, prefix_mask.shape[1])),
-                            make_attn_mask(suffix_mask, _suffix_ar(h))], axis=2)
+    full = jnp.concatenate(
+        [
+            jnp.broadcast_to(prefix_mask[:, None, :], (b, h, prefix_mask.shape[1])),
+            make_attn_mask(suffix_mask, _suffix_ar(h)),
+        ],
+        axis=2,
+    )
     positions = jnp.sum(prefix_mask, axis=-1)[:, None] + jnp.cumsum(suffix_mask, axis=-1) - 1
-    (_, s_out), _ = forward([model.trunk, model.expert], [None, tokens], full, positions, [None, cond],
-                            kv_cache=kv_cache, hook=_graft_hook(model, graft_kv, kappa))
+    (_, s_out), _ = forward(
+        [model.trunk, model.expert],
+        [None, tokens],
+        full,
+        positions,
+        [None, cond],
+        kv_cache=kv_cache,
+        hook=_graft_hook(model, graft_kv, kappa),
+    )
     return model.action_out_proj(s_out[:, -h:]), s_out
 
 
-def sample_from_prefix(model: Pi05, prefix_embs: Float[Array, "b s d"], prefix_mask: Bool[Array, "b s"],
-                       noise: Float[Array, "b h a"], num_steps: int, graft_kv=None, kappa=None):
+def sample_from_prefix(
+    model: Pi05,
+    prefix_embs: Float[Array, "b s d"],
+    prefix_mask: Bool[Array, "b s"],
+    noise: Float[Array, "b h a"],
+    num_steps: int,
+    graft_kv=None,
+    kappa=None,
+):
     """openpi's Euler loop: dt = -1/n, x <- x + dt v(x, t) while t >= -dt/2, prefix K/V cached once."""
     kv, _ = prefix_cache(model, prefix_embs, prefix_mask)
     dt = -1.0 / num_steps
@@ -176,15 +223,16 @@ def make_banks(model: Pi05, obs: Observation, mode: Mode = "graft") -> Float[Arr
 
 
 def graft_inputs(model: Pi05, obs: Observation, mode: Mode, kappa_key: Array | None):
-    """(bank K/V, kappa) of a batch; (None, None) for the base host. kappa = draw_kappa in training, else 1."""
+    """(bank K/V, kappa) of a batch; (None, None) for the base host. kappa: draw_kappa in training, else 1."""
     if model.graft is None or mode == "base":
         return None, None
     from graft_jax.graft import draw_kappa
 
     b = obs.images.shape[0]
     kv = model.graft.bank_kv(make_banks(model, obs, mode))
-    kappa = (jnp.ones((b,), jnp.float32) if kappa_key is None
-             else draw_kappa(kappa_key, b, model.cfg.graft.p_drop))
+    kappa = (
+        jnp.ones((b,), jnp.float32) if kappa_key is None else draw_kappa(kappa_key, b, model.cfg.graft.p_drop)
+    )
     return kv, kappa
 
 
@@ -204,7 +252,7 @@ def _graft_hook(model: Pi05, graft_kv, kappa):
     return hook
 
 
-def _suffix_ar(h: int) -> Bool[Array, "h"]:
+def _suffix_ar(h: int) -> Bool[Array, " h"]:
     return jnp.arange(h) == 0  # [True, False x (h-1)]: suffix sees the prefix and itself
 
 

@@ -60,8 +60,17 @@ class Expert(nnx.Module):
     so the effective weight is ``w + (alpha / r) A B`` and equals ``w`` at init.
     """
 
-    def __init__(self, cfg: GemmaConfig, *, adaptive: bool, rngs: nnx.Rngs, lora_rank: int = 0,
-                 lora_alpha: float | None = None, dtype=jnp.float32, param_dtype=jnp.float32):
+    def __init__(
+        self,
+        cfg: GemmaConfig,
+        *,
+        adaptive: bool,
+        rngs: nnx.Rngs,
+        lora_rank: int = 0,
+        lora_alpha: float | None = None,
+        dtype=jnp.float32,
+        param_dtype=jnp.float32,
+    ):
         c, L = cfg, cfg.depth
         D, N, K, H, F = c.width, c.num_heads, c.num_kv_heads, c.head_dim, c.mlp_dim
         self.cfg, self.adaptive, self.dtype = cfg, adaptive, dtype
@@ -86,13 +95,18 @@ class Expert(nnx.Module):
         if lora_rank:
             r = lora_rank
             shapes = {  # name: (A shape, B shape) per layer; A in-dims, B out-dims
-                "q_einsum": ((D, r), (r, N, H)), "kv_einsum": ((D, r), (r, 2, K, H)),
-                "attn_vec_einsum": ((N, H, r), (r, D)), "gating_einsum": ((D, r), (r, 2, F)),
+                "q_einsum": ((D, r), (r, N, H)),
+                "kv_einsum": ((D, r), (r, 2, K, H)),
+                "attn_vec_einsum": ((N, H, r), (r, D)),
+                "gating_einsum": ((D, r), (r, 2, F)),
                 "linear": ((F, r), (r, D)),
             }
             for name, (sa, sb) in shapes.items():
-                setattr(self, name + "_lora_a",
-                        nnx.LoRAParam(_init(rngs.params(), (L, *sa), tuple(range(1, len(sa))), p)))
+                setattr(
+                    self,
+                    name + "_lora_a",
+                    nnx.LoRAParam(_init(rngs.params(), (L, *sa), tuple(range(1, len(sa))), p)),
+                )
                 setattr(self, name + "_lora_b", nnx.LoRAParam(jnp.zeros((L, *sb), p)))
 
     def weight(self, name: str, layer: int) -> Array:
@@ -100,8 +114,13 @@ class Expert(nnx.Module):
         w = getattr(self, name)[layer]
         if self.lora_rank:
             a, b = getattr(self, name + "_lora_a")[layer], getattr(self, name + "_lora_b")[layer]
-            eq = {"q_einsum": "dr,rnh->ndh", "kv_einsum": "dr,rckh->ckdh", "attn_vec_einsum": "nhr,rd->nhd",
-                  "gating_einsum": "dr,rcf->cdf", "linear": "fr,rd->fd"}[name]
+            eq = {
+                "q_einsum": "dr,rnh->ndh",
+                "kv_einsum": "dr,rckh->ckdh",
+                "attn_vec_einsum": "nhr,rd->nhd",
+                "gating_einsum": "dr,rcf->cdf",
+                "linear": "fr,rd->fd",
+            }[name]
             w = w + self.lora_scale * jnp.einsum(eq, a, b).astype(w.dtype)
         return w.astype(self.dtype)
 
@@ -112,7 +131,11 @@ class Expert(nnx.Module):
         if not self.adaptive:
             scale = getattr(self, which)[...] if layer is None else getattr(self, which)[layer]
             return (n * (1 + scale)).astype(x.dtype), None
-        k = getattr(self, which + "_kernel")[...] if layer is None else getattr(self, which + "_kernel")[layer]
+        k = (
+            getattr(self, which + "_kernel")[...]
+            if layer is None
+            else getattr(self, which + "_kernel")[layer]
+        )
         b = getattr(self, which + "_bias")[...] if layer is None else getattr(self, which + "_bias")[layer]
         m = (cond.astype(self.dtype) @ k.astype(self.dtype) + b.astype(self.dtype))[:, None, :]
         scale, shift, gate = jnp.split(m, 3, axis=-1)  # README: order scale, shift, gate
@@ -178,7 +201,7 @@ def forward(
         start = 0
         for e in live:
             ex, t = experts[e], xs[e].shape[1]
-            a = jnp.einsum("BTNH,NHD->BTD", enc[:, start:start + t], ex.weight("attn_vec_einsum", layer))
+            a = jnp.einsum("BTNH,NHD->BTD", enc[:, start : start + t], ex.weight("attn_vec_einsum", layer))
             start += t
             x = xs[e] + (a if gates[e] is None else a * gates[e])
             h, g = ex.norm(x, "pre_ffw_norm", layer, conds[e])
@@ -186,8 +209,10 @@ def forward(
             f = jax.nn.gelu(h @ w[0], approximate=True) * (h @ w[1])
             f = f @ ex.weight("linear", layer)
             xs[e] = x + (f if g is None else f * g)
-    outs = [None if xs[e] is None else experts[e].norm(xs[e], "final_norm", None, conds[e])[0]
-            for e in range(len(xs))]
+    outs = [
+        None if xs[e] is None else experts[e].norm(xs[e], "final_norm", None, conds[e])[0]
+        for e in range(len(xs))
+    ]
     return outs, (jnp.stack(ks_all), jnp.stack(vs_all))
 
 

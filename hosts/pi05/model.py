@@ -54,8 +54,16 @@ class FrameVar(nnx.Variable):
 class Pi05(nnx.Module):
     """pi0.5-like policy: prefix trunk + action expert (+ graft). See hosts/pi05/__init__.py for the API."""
 
-    def __init__(self, cfg: HostConfig, *, rngs: nnx.Rngs, backbone=None, frame=None,
-                 dtype=jnp.float32, param_dtype=jnp.float32):
+    def __init__(
+        self,
+        cfg: HostConfig,
+        *,
+        rngs: nnx.Rngs,
+        backbone=None,
+        frame=None,
+        dtype=jnp.float32,
+        param_dtype=jnp.float32,
+    ):
         if cfg.vocab_size < MIN_VOCAB:
             raise ValueError(f"vocab_size={cfg.vocab_size} must be >= {MIN_VOCAB} (words + 256 state bins)")
         self.cfg, self.dtype = cfg, dtype
@@ -69,7 +77,8 @@ class Pi05(nnx.Module):
         self.action_out_proj = nnx.Linear(D, cfg.action_dim, **kw)
         self.image_encoder = ImageEncoder(cfg.image, cfg.image_hw, Dt, **kw)
         self.input_embedding = nnx.Param(  # openpi's Embedder table; rows scaled by sqrt(width) on lookup
-            (0.02 * nnx.initializers.normal(1.0)(rngs.params(), (cfg.vocab_size, Dt))).astype(param_dtype))
+            (0.02 * nnx.initializers.normal(1.0)(rngs.params(), (cfg.vocab_size, Dt))).astype(param_dtype)
+        )
         _check_backbone(cfg, backbone)
         self.graft = nnx.data(None)
         if cfg.graft is not None:
@@ -88,8 +97,12 @@ class Pi05(nnx.Module):
         """The bank's FrameParams (graft_jax.geometry) from the stored variables."""
         from graft_jax.geometry import FrameParams
 
-        return FrameParams(centre=self.frame_centre[...], scale=self.frame_scale[...],
-                           hand_centres=self.frame_hand_centres[...], hand_scales=self.frame_hand_scales[...])
+        return FrameParams(
+            centre=self.frame_centre[...],
+            scale=self.frame_scale[...],
+            hand_centres=self.frame_hand_centres[...],
+            hand_scales=self.frame_hand_scales[...],
+        )
 
     def set_frame(self, frame) -> None:
         """Store a fitted FrameParams (do this before training; checkpoints carry it)."""
@@ -103,8 +116,12 @@ def _unit_frame(num_anchors: int):
     """Identity frame (centre 0, scale 1): for parameter counts and tests only; fit the real one."""
     from graft_jax.geometry import FrameParams
 
-    return FrameParams(centre=np.zeros(3), scale=np.ones(()), hand_centres=np.zeros((num_anchors, 3)),
-                       hand_scales=np.ones(num_anchors))
+    return FrameParams(
+        centre=np.zeros(3),
+        scale=np.ones(()),
+        hand_centres=np.zeros((num_anchors, 3)),
+        hand_scales=np.ones(num_anchors),
+    )
 
 
 def check_batch(cfg: HostConfig, batch, model: Pi05 | None = None) -> None:
@@ -118,8 +135,9 @@ def check_batch(cfg: HostConfig, batch, model: Pi05 | None = None) -> None:
     _expect(obs.state, "state", (b, cfg.state_dim), "floating")
     _expect(obs.tokens, "tokens", (b, cfg.max_text_tokens), "integer")
     _expect(obs.token_mask, "token_mask", (b, cfg.max_text_tokens), "bool")
-    if not isinstance(obs.images, jax.core.Tracer):
-        lo, hi = float(jnp.min(obs.images)), float(jnp.max(obs.images))
+    images = _concrete(obs.images)
+    if images is not None:  # value checks only on concrete arrays (not under jit / eval_shape)
+        lo, hi = float(np.min(images)), float(np.max(images))
         if lo < -1.0 - 1e-6 or hi > 1.0 + 1e-6 or not np.isfinite(lo + hi):
             raise ValueError(f"images: expected floats in [-1, 1] (openpi convention), got [{lo}, {hi}]")
         tok = np.asarray(obs.tokens)
@@ -138,11 +156,23 @@ def check_batch(cfg: HostConfig, batch, model: Pi05 | None = None) -> None:
         taps = obs.taps if obs.taps is not None else jax.eval_shape(model.backbone.taps, obs.images)
         dshape = tuple(obs.depth.shape)
         if dshape[-2:] not in (tuple(g.grid_hw), (h, w)):
-            raise ValueError(f"depth: expected [b, v, {h}, {w}] (image) or [b, v, {g.grid_hw[0]}, "
-                             f"{g.grid_hw[1]}] (grid), got {dshape}")
+            raise ValueError(
+                f"depth: expected [b, v, {h}, {w}] (image) or [b, v, {g.grid_hw[0]}, "
+                f"{g.grid_hw[1]}] (grid), got {dshape}"
+            )
         grid_depth = jax.ShapeDtypeStruct((*dshape[:-2], *g.grid_hw), obs.depth.dtype)
-        check_bank_inputs(tuple(taps), grid_depth, obs.K, obs.T_cam_to_world, model.frame(), g,
-                          obs.wrist_view_ids)
+        check_bank_inputs(
+            tuple(taps), grid_depth, obs.K, obs.T_cam_to_world, model.frame(), g, obs.wrist_view_ids
+        )
+
+
+def _concrete(x) -> np.ndarray | None:
+    if not isinstance(x, (np.ndarray, jax.Array)):
+        return None
+    try:
+        return np.asarray(x)
+    except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return None
 
 
 def _shape(x, name):
@@ -165,8 +195,10 @@ def _expect(x, name: str, shape: tuple, kind: str) -> None:
 GRAFT = nnx.All(nnx.Param, nnx.PathContains("graft"))
 BACKBONE = nnx.PathContains("backbone")
 LORA = nnx.All(nnx.LoRAParam, nnx.Not(nnx.PathContains("backbone")), nnx.Not(nnx.PathContains("graft")))
-HOST = nnx.All(nnx.Param, nnx.Not(nnx.Any(nnx.PathContains("graft"), nnx.PathContains("backbone"),
-                                          nnx.OfType(nnx.LoRAParam))))
+HOST = nnx.All(
+    nnx.Param,
+    nnx.Not(nnx.Any(nnx.PathContains("graft"), nnx.PathContains("backbone"), nnx.OfType(nnx.LoRAParam))),
+)
 TRAINABLE = {  # stage -> filter of what the optimizer updates
     "graft": GRAFT,  # graft-only warmup (paper: the host is held fixed briefly)
     "full": nnx.Any(HOST, GRAFT),  # host + graft finetuning (the paper's recipe)
@@ -182,10 +214,12 @@ def trainable(stage: str):
     return TRAINABLE[stage]
 
 
-def create_host(cfg: HostConfig, *, seed: int = 0, backbone=None, frame=None, dtype=jnp.float32,
-                param_dtype=jnp.float32) -> Pi05:
+def create_host(
+    cfg: HostConfig, *, seed: int = 0, backbone=None, frame=None, dtype=jnp.float32, param_dtype=jnp.float32
+) -> Pi05:
     """Build a Pi05 with its parameters initialised inside one jit (eager init compiles every shape;
     pi05_full initialises straight in param_dtype on the device). The backbone is attached after."""
+
     def make():  # rbg keys: XLA's RngBitGenerator compiles ~6x faster than threefry on the CPU
         rngs = nnx.Rngs(params=jax.random.key(seed, impl="rbg"))
         return Pi05(cfg, rngs=rngs, frame=frame, dtype=dtype, param_dtype=param_dtype)
@@ -204,7 +238,9 @@ def _check_backbone(cfg: HostConfig, backbone) -> None:
         if got != want:
             raise ValueError(f"backbone.tap_channels: the graft expects {want}, got {got}")
         if tuple(backbone.grid_hw) != tuple(cfg.graft.bank.grid_hw):
-            raise ValueError(f"backbone.grid_hw: the graft expects {cfg.graft.bank.grid_hw}, got {backbone.grid_hw}")
+            raise ValueError(
+                f"backbone.grid_hw: the graft expects {cfg.graft.bank.grid_hw}, got {backbone.grid_hw}"
+            )
 
 
 OPENPI_EXPERT = 427.9e6  # openpi's pi0.5 action expert with adaptive norms (issue 3)
@@ -225,9 +261,14 @@ def count_params(cfg: HostConfig) -> dict[str, int]:
         return int(sum(x.size for mod in mods for x in jax.tree.leaves(nnx.state(mod, nnx.Param))))
 
     heads = (m.action_in_proj, m.time_mlp_in, m.time_mlp_out, m.action_out_proj)
-    out = {"expert": n(m.expert), "heads": n(*heads), "trunk": n(m.trunk) + int(m.input_embedding.size),
-           "embedding": int(m.input_embedding.size), "image_encoder": n(m.image_encoder),
-           "graft": n(m.graft) if m.graft is not None else 0}
+    out = {
+        "expert": n(m.expert),
+        "heads": n(*heads),
+        "trunk": n(m.trunk) + int(m.input_embedding.size),
+        "embedding": int(m.input_embedding.size),
+        "image_encoder": n(m.image_encoder),
+        "graft": n(m.graft) if m.graft is not None else 0,
+    }
     out["lora"] = int(sum(x.size for x in jax.tree.leaves(nnx.state(m, LORA))))
     out["expert"] -= out["lora"]  # nnx.LoRAParam is a Param: keep adapters out of the expert count
     out["host"] = out["expert"] + out["heads"] + out["trunk"] + out["image_encoder"]

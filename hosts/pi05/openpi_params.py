@@ -22,9 +22,13 @@ from hosts.pi05.model import Pi05
 
 LLM = "PaliGemma/llm/"
 EMBEDDING = LLM + "embedder/input_embedding"
-_EINSUMS = {"attn/q_einsum{}/w": "q_einsum", "attn/kv_einsum{}/w": "kv_einsum",
-            "attn/attn_vec_einsum{}/w": "attn_vec_einsum", "mlp{}/gating_einsum": "gating_einsum",
-            "mlp{}/linear": "linear"}
+_EINSUMS = {
+    "attn/q_einsum{}/w": "q_einsum",
+    "attn/kv_einsum{}/w": "kv_einsum",
+    "attn/attn_vec_einsum{}/w": "attn_vec_einsum",
+    "mlp{}/gating_einsum": "gating_einsum",
+    "mlp{}/linear": "linear",
+}
 _HEADS = ("action_in_proj", "time_mlp_in", "time_mlp_out", "action_out_proj")
 
 
@@ -69,8 +73,10 @@ def load_openpi(model: Pi05, tree: Mapping[str, np.ndarray], *, ignore: tuple[st
                 misshaped.append(f"{k}: expected {want}, got {tuple(np.shape(v))}")
     if missing or extra or misshaped:
         parts = (("missing", missing), ("extra", extra), ("misshaped", misshaped))
-        raise ValueError("openpi tree does not match the host: "
-                         + "; ".join(f"{name}: {items}" for name, items in parts if items))
+        raise ValueError(
+            "openpi tree does not match the host: "
+            + "; ".join(f"{name}: {items}" for name, items in parts if items)
+        )
     for k, v in flat.items():
         if k in mapping:
             owner, attr = mapping[k]
@@ -90,8 +96,11 @@ def to_openpi(model: Pi05, *, include_embedding: bool = False) -> dict[str, np.n
 
 def openpi_shapes(model: Pi05, *, include_embedding: bool = False) -> dict[str, tuple[int, ...]]:
     """openpi key -> shape the host expects (works on an nnx.eval_shape'd model: no allocation)."""
-    return {k: tuple(getattr(o, a).shape) for k, (o, a) in openpi_mapping(model).items()
-            if include_embedding or k != EMBEDDING}
+    return {
+        k: tuple(getattr(o, a).shape)
+        for k, (o, a) in openpi_mapping(model).items()
+        if include_embedding or k != EMBEDDING
+    }
 
 
 def flatten(tree: Mapping, prefix: str = "") -> dict[str, np.ndarray]:

@@ -1,0 +1,213 @@
+"""Scripted-expert demonstrations in batched MJX, written as NumPy shards (reader: benchmarks/data.py).
+
+    python -m benchmarks.collect --task touch_top --config clean --episodes 64 --out data/demo/touch_top/clean
+
+Runs `--episodes` episodes of the task's scripted expert, `--batch` worlds at a time (jit(vmap) over
+worlds): the expert predicts a chunk of `--expert-horizon` actions from privileged state, the env
+executes its first `--expert-exec`, and the observation is rendered at *every* control step before its
+action (so a policy may observe at any step; chunk boundaries are a subset). Only successful episodes
+are kept; the count is printed and stored in meta.json. Seeds: episode i resets with
+jax.random.PRNGKey(seed_start + i), skipping the task's committed evaluation seeds (seeds.json).
+
+On-disk format (NumPy only: np.load(path) without pickle, json):
+  OUT/meta.json    format "spatial-graft-demos/1"; task, config, instruction, image_hw, camera_names,
+                   control_hz, depth_units, shards: [{file, episodes, frames}], n_attempted, n_kept,
+                   command, date, versions.
+  OUT/shard_XXXXX.npz, frames of its kept episodes concatenated along axis 0 (N frames, E episodes):
+    rgb            uint8   [N, 3, H, W, 3]   views overhead, left_wrist, right_wrist
+    depth_mm       uint16  [N, 3, H, W]      optical-axis depth, millimetres, 0 = invalid / miss
+    K              float32 [N, 3, 3, 3]      OpenCV pinhole per view (benchmarks.sim.render)
+    T_cam_to_world float32 [N, 3, 4, 4]      camera -> world, metres
+    anchors        float32 [N, 2, 3]         wrist-camera optical centres (graft_jax.geometry.wrist_anchors)
+    state          float32 [N, 8]            [left_xyz, left_grip, right_xyz, right_grip] before the action
+    action         float32 [N, 8]            executed action at that step (target xyz + grasp flag)
+    step           int32   [N]               control step within the episode
+    episode        int32   [N]               episode index within the shard
+    ep_seed int64 [E], ep_start int64 [E], ep_length int32 [E], ep_success bool [E],
+    ep_expert_chunks float32 [E, C, h, 8]    every expert chunk predicted (C chunks of h actions)
+    instruction <U [E], task <U [E]
+Shards are written to a temporary name and os.replace'd, so an interrupted run leaves no partial shard.
+Imports benchmarks.sim/tasks, graft_jax.geometry, jax, numpy, tqdm, tyro (never hosts).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import sys
+from collections.abc import Mapping
+
+import numpy as np
+
+FORMAT = "spatial-graft-demos/1"
+
+
+@dataclasses.dataclass(frozen=True)
+class CollectArgs:
+    task: str = "touch_top"
+    config: str = "clean"  # clean | randomized
+    episodes: int = 16  # episodes attempted; only successful ones are kept
+    out: str = "data/demo/touch_top/clean"
+    batch: int = 16  # worlds per jit(vmap) rollout = episodes per shard (before dropping failures)
+    expert_horizon: int = 32  # expert chunk length (paper: predict 32 ...)
+    expert_exec: int = 24  # ... execute 24
+    seed_start: int = 0
+    height: int = 72
+    width: int = 96
+
+
+def collect(args: CollectArgs) -> dict:
+    """Run the expert, write kept episodes shard by shard; returns meta (also written as meta.json)."""
+    import jax
+    from tqdm import tqdm
+
+    from benchmarks.sim import env as E
+    from benchmarks.sim import gym_env
+    from graft_jax import geometry
+
+    if args.episodes < 1 or args.batch < 1:
+        raise ValueError(f"episodes, batch: expected >= 1, got {args.episodes}, {args.batch}")
+    if not 1 <= args.expert_exec <= args.expert_horizon:
+        raise ValueError(f"expert_exec: expected 1 <= expert_exec <= expert_horizon ({args.expert_horizon}), "
+                         f"got {args.expert_exec}")
+    env = E.make_env(args.task, args.config)
+    observe = gym_env.make_observe(env, height=args.height, width=args.width)
+
+    def chunk(state):  # unbatched: one expert chunk, observing before every executed action
+        plan = env.expert(state, args.expert_horizon)
+
+        def body(s, a):
+            o = observe(s)
+            nxt = env.step(s, a)
+            nxt = jax.tree.map(lambda x, y: jax.numpy.where(s.done, x, y), s, nxt)  # frozen once done
+            return nxt, {"rgb": o["rgb"], "depth_mm": o["depth"], "K": o["K"], "T_cam_to_world":
+                         o["T_cam_to_world"], "state": o["state"], "action": a, "done": s.done}
+
+        s, rec = jax.lax.scan(body, state, plan[: args.expert_exec])
+        rec["anchors"] = geometry.wrist_anchors(rec["T_cam_to_world"], (1, 2))
+        return s, rec, plan
+
+    reset, run_chunk = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(chunk))
+    n_chunks = -(-env.episode_steps // args.expert_exec)
+    seeds = _training_seeds(args.task, args.config, args.seed_start, args.episodes)
+    meta = {"format": FORMAT, "task": args.task, "config": args.config, "instruction": env.instruction,
+            "image_hw": [args.height, args.width], "camera_names": ["overhead", "left_wrist", "right_wrist"],
+            "control_hz": 1.0 / env.world.control_dt, "episode_steps": env.episode_steps,
+            "expert_horizon": args.expert_horizon, "expert_exec": args.expert_exec,
+            "depth_units": "uint16 millimetres, optical-axis depth, 0 = invalid/miss",
+            "observed": "every control step, before its action", "shards": [], "n_attempted": 0,
+            "n_kept": 0, "command": " ".join(["python -m benchmarks.collect", *sys.argv[1:]]),
+            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            "versions": _versions()}
+    os.makedirs(args.out, exist_ok=True)
+    bar = tqdm(total=args.episodes, desc=f"collect {args.task}/{args.config}", unit="ep")
+    for shard_id, lo in enumerate(range(0, args.episodes, args.batch)):
+        batch_seeds = seeds[lo: lo + args.batch]
+        state = reset(jax.vmap(jax.random.PRNGKey)(np.asarray(batch_seeds, np.uint32)))
+        recs, plans = [], []
+        for _ in range(n_chunks):
+            state, rec, plan = run_chunk(state)
+            recs.append(jax.device_get(rec))
+            plans.append(np.asarray(plan))
+            if bool(np.all(np.asarray(state.done))):
+                break
+        rec = {k: np.concatenate([r[k] for r in recs], axis=1) for k in recs[0]}  # [b, steps, ...]
+        arrays = episodes_to_shard(rec, np.stack(plans, 1), np.asarray(state.success), batch_seeds,
+                                   env.instruction, args.task)
+        meta["n_attempted"] += len(batch_seeds)
+        if arrays is not None:
+            name = f"shard_{shard_id:05d}.npz"
+            write_shard(os.path.join(args.out, name), arrays)
+            meta["shards"].append({"file": name, "episodes": int(arrays["ep_seed"].size),
+                                   "frames": int(arrays["step"].size)})
+            meta["n_kept"] += int(arrays["ep_seed"].size)
+        write_meta(args.out, meta)
+        bar.update(len(batch_seeds))
+        bar.set_postfix(kept=meta["n_kept"])
+    bar.close()
+    print(f"{args.task}/{args.config}: kept {meta['n_kept']} of {meta['n_attempted']} expert episodes "
+          f"(successful only) -> {args.out}")
+    return meta
+
+
+def episodes_to_shard(rec: Mapping[str, np.ndarray], plans: np.ndarray, success: np.ndarray, seeds,
+                      instruction: str, task: str) -> dict[str, np.ndarray] | None:
+    """Per-world step records [b, steps, ...] -> a shard's flat arrays, successful episodes only.
+
+    An episode's frames are the steps executed before it was done (rec["done"] False).
+    """
+    frames = []
+    ep = {k: [] for k in ("ep_seed", "ep_start", "ep_length", "ep_success", "ep_expert_chunks")}
+    start = 0
+    for b in np.nonzero(np.asarray(success, bool))[0]:
+        n = int(np.sum(~np.asarray(rec["done"][b], bool)))
+        frames.append({k: v[b, :n] for k, v in rec.items() if k != "done"}
+                      | {"step": np.arange(n, dtype=np.int32), "episode": np.full(n, len(frames), np.int32)})
+        ep["ep_seed"].append(seeds[b])
+        ep["ep_start"].append(start)
+        ep["ep_length"].append(n)
+        ep["ep_success"].append(True)
+        ep["ep_expert_chunks"].append(plans[b])
+        start += n
+    if not frames:
+        return None
+    out = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
+    out = {k: (v.astype(np.float32) if v.dtype == np.float64 else v) for k, v in out.items()}
+    dtypes = {"ep_seed": np.int64, "ep_start": np.int64, "ep_length": np.int32, "ep_success": bool,
+              "ep_expert_chunks": np.float32}
+    out |= {k: np.asarray(v, dtypes[k]) for k, v in ep.items()}
+    out["instruction"] = np.array([instruction] * len(frames))
+    out["task"] = np.array([task] * len(frames))
+    return out
+
+
+def write_shard(path: str, arrays: Mapping[str, np.ndarray]) -> None:
+    """np.savez to a temporary file, then os.replace: a reader never sees a partial shard."""
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def write_meta(out: str, meta: Mapping) -> None:
+    path = os.path.join(out, "meta.json")
+    with open(f"{path}.tmp", "w") as f:
+        json.dump(meta, f, indent=1)
+    os.replace(f"{path}.tmp", path)
+
+
+def _training_seeds(task: str, config: str, start: int, n: int) -> list[int]:
+    """start, start+1, ... skipping the committed evaluation seeds of (task, config)."""
+    path = os.path.join(os.path.dirname(__file__), "tasks", "seeds.json")
+    with open(path) as f:
+        held_out = set(json.load(f)["seeds"].get(task, {}).get(config, []))
+    seeds, s = [], start
+    while len(seeds) < n:
+        if s not in held_out:
+            seeds.append(s)
+        s += 1
+    return seeds
+
+
+def _versions() -> dict[str, str]:
+    import jax
+    import mujoco
+
+    return {"python": sys.version.split()[0], "jax": jax.__version__, "mujoco": mujoco.__version__,
+            "numpy": np.__version__}
+
+
+def main() -> None:
+    import tyro
+
+    collect(tyro.cli(CollectArgs))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,118 @@
+"""Reader of the demonstration shards written by benchmarks/collect.py (format in its docstring).
+
+A training sample is (observation at step t, action chunk of `horizon` actions from t): actions
+t..t+horizon-1 of the same episode; past the episode's end the chunk repeats its last action
+(openpi / LeRobot padding) and `action_is_pad` marks those entries. Keys of a sample dict follow the
+observation/action contract (/work/CONTRACT.md, benchmarks.policy.to_batch): rgb uint8 [v h w 3],
+depth_mm uint16 [v h w] (0 = invalid), K [v 3 3], T_cam_to_world [v 4 4], anchors [2 3], state [8],
+actions [horizon 8], action_is_pad [horizon], instruction str, task str, plus episode/step ids.
+
+NumPy only (no jax, never hosts or graft_jax models); normalisation statistics reuse
+graft_jax.train.normalize.fit_norm_stats (imported lazily).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+
+FORMAT = "spatial-graft-demos/1"
+FRAME_KEYS = ("rgb", "depth_mm", "K", "T_cam_to_world", "anchors", "state")
+
+
+def dataset_dirs(root: str, tasks: Sequence[str] | None = None,
+                 configs: Sequence[str] | None = None) -> list[str]:
+    """Dataset directories (those holding meta.json): root itself, or root/<task>/<config>."""
+    if os.path.exists(os.path.join(root, "meta.json")):
+        return [root]
+    tasks = sorted(os.listdir(root)) if tasks is None else list(tasks)
+    dirs = []
+    for t in tasks:
+        for c in (("clean", "randomized") if configs is None else configs):
+            d = os.path.join(root, t, c)
+            if os.path.exists(os.path.join(d, "meta.json")):
+                dirs.append(d)
+            elif tasks is not None and configs is not None:
+                raise ValueError(f"root: no dataset (meta.json) at {d}; run python -m benchmarks.collect "
+                                 f"--task {t} --config {c} --out {d}")
+    if not dirs:
+        raise ValueError(f"root: no dataset (meta.json) under {root!r}")
+    return dirs
+
+
+def load_frames(root: str, tasks: Sequence[str] | None = None, configs: Sequence[str] | None = None,
+                horizon: int = 32, max_frames: int | None = None, seed: int = 0) -> dict[str, np.ndarray]:
+    """Every training sample of the datasets under root, in memory, as arrays with a leading frame axis.
+
+    max_frames: keep a uniformly random subset of that many samples (seeded), in dataset order.
+    """
+    if horizon < 1:
+        raise ValueError(f"horizon: expected >= 1, got {horizon}")
+    parts = []
+    for d in dataset_dirs(root, tasks, configs):
+        for shard in read_meta(d)["shards"]:
+            parts.append(_samples(np.load(os.path.join(d, shard["file"])), horizon))
+    if not parts:
+        raise ValueError(f"root: the datasets under {root!r} hold no kept episodes")
+    frames = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    if max_frames is not None and max_frames < len(frames["state"]):
+        keep = np.sort(np.random.default_rng(seed).choice(len(frames["state"]), max_frames, replace=False))
+        frames = {k: v[keep] for k, v in frames.items()}
+    return frames
+
+
+def iterate_batches(root: str, batch_size: int, *, horizon: int = 32, seed: int | None = 0,
+                    epochs: int | None = 1, drop_last: bool = True, tasks: Sequence[str] | None = None,
+                    configs: Sequence[str] | None = None) -> Iterator[dict[str, np.ndarray]]:
+    """Shuffled batches, epoch by epoch: epoch e visits every sample once in permutation (seed, e).
+
+    seed None: a fresh random order; epochs None: forever. Deterministic for a given seed.
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
+    frames = load_frames(root, tasks, configs, horizon=horizon)
+    n = len(frames["state"])
+    base = np.random.SeedSequence(seed).entropy if seed is not None else np.random.SeedSequence().entropy
+    epoch = 0
+    while epochs is None or epoch < epochs:
+        perm = np.random.default_rng([base, epoch]).permutation(n)
+        stop = n - n % batch_size if drop_last else n
+        for i in range(0, stop, batch_size):
+            idx = perm[i: i + batch_size]
+            yield {k: v[idx] for k, v in frames.items()}
+        epoch += 1
+
+
+def norm_stats(root: str, tasks: Sequence[str] | None = None, configs: Sequence[str] | None = None,
+               horizon: int = 32):
+    """State/action normalisation statistics (graft_jax.train.normalize.NormStats) of the datasets."""
+    from graft_jax.train.normalize import fit_norm_stats
+
+    frames = load_frames(root, tasks, configs, horizon=horizon)
+    return fit_norm_stats(frames["state"], frames["actions"])
+
+
+def read_meta(directory: str) -> dict:
+    with open(os.path.join(directory, "meta.json")) as f:
+        meta = json.load(f)
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"meta.json format: expected {FORMAT!r}, got {meta.get('format')!r} in {directory}")
+    return meta
+
+
+def _samples(shard, horizon: int) -> dict[str, np.ndarray]:
+    """One shard's frames with their action chunks [N, horizon, 8] (padded past each episode's end)."""
+    start, length = shard["ep_start"], shard["ep_length"]
+    episode, step = shard["episode"], shard["step"]
+    last = start[episode] + length[episode] - 1  # [N] index of each frame's episode's last frame
+    idx = np.arange(len(step))[:, None] + np.arange(horizon)[None]  # [N, horizon]
+    is_pad = idx > last[:, None]
+    actions = shard["action"][np.minimum(idx, last[:, None])]
+    out = {k: shard[k] for k in FRAME_KEYS}
+    out |= {"actions": actions.astype(np.float32), "action_is_pad": is_pad,
+            "episode_seed": shard["ep_seed"][episode],
+            "step": step, "instruction": shard["instruction"][episode], "task": shard["task"][episode]}
+    return out

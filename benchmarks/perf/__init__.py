@@ -1,0 +1,1 @@
+"""Performance benchmarks (GPU and CPU): `python -m benchmarks.perf.NAME`."""

@@ -1,0 +1,249 @@
+"""Latency of the pi0.5-like host, base vs grafted, against a roofline floor (issue 3, "Speed").
+
+    python -m benchmarks.perf.host_latency --preset pi05_full           # one GPU, bf16 (the lead runs it)
+    python -m benchmarks.perf.host_latency --preset pi05_mini --quick   # the 2-core CPU, f32, ~2 min
+
+Random weights; the backbone is outside the timed path (its taps are given as precomputed inputs, as
+for DA3 features computed elsewhere), so "bank build" is the bank builder + bank K/V projection.
+Measured: prefix (image encoder + trunk -> prefix K/V); bank build; one expert step base / grafted
+with bank K/V cached / grafted with bank K/V recomputed in the step; the whole chunk (prefix [+ bank
+build] + num_steps Euler steps, one jit) base vs grafted, at batch 1 and 16. Floor = max(FLOPs / peak,
+bytes / HBM) from an analytic count: 2 FLOPs per weight per token it touches plus attention, and every
+weight, the prefix K/V and the bank K/V read once (HBM 3.0 TB/s, 800 TFLOP/s bf16: this workplace's
+H100). JSON under benchmarks/results/ with the command, device, versions and date.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from graft_jax.bank import BankBuilder
+from hosts.pi05 import (
+    PRESETS,
+    Observation,
+    create_host,
+    embed_prefix,
+    graft_inputs,
+    make_banks,
+    sample_actions,
+)
+from hosts.pi05.flow import cached_velocity, prefix_cache
+from hosts.pi05.model import count_params
+
+HBM_BYTES_S = 3.0e12
+PEAK_FLOPS = 800e12
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--preset",
+        default="pi05_full" if jax.default_backend() == "gpu" else "pi05_mini",
+        choices=[k for k in PRESETS if PRESETS[k].graft is not None],
+    )
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 16])
+    ap.add_argument("--num-steps", type=int, default=10)
+    ap.add_argument(
+        "--dtype", choices=["bfloat16", "float32"], default=None, help="default: bf16 GPU, f32 CPU"
+    )
+    ap.add_argument("--reps", type=int, default=20)
+    ap.add_argument("--quick", action="store_true", help="3 reps, for the CPU")
+    ap.add_argument(
+        "--out", default=None, help="JSON path (default benchmarks/results/host_latency_<preset>_<dev>.json)"
+    )
+    args = ap.parse_args(argv)
+    dtype = jnp.dtype(args.dtype or ("bfloat16" if jax.default_backend() == "gpu" else "float32"))
+    reps = 3 if args.quick else args.reps
+    cfg = PRESETS[args.preset]
+    t0 = time.perf_counter()
+    model = create_host(cfg, seed=0, dtype=dtype, param_dtype=dtype)
+    init_s = time.perf_counter() - t0
+    counts = count_params(cfg)
+    rows = {}
+    for b in args.batch:
+        rows[str(b)] = _bench_batch(model, cfg, b, args.num_steps, reps, dtype, counts)
+    dev = jax.devices()[0]
+    report = {
+        "command": "python -m benchmarks.perf.host_latency "
+        + " ".join(argv if argv is not None else sys.argv[1:]),
+        "preset": args.preset,
+        "dtype": str(dtype),
+        "num_steps": args.num_steps,
+        "reps": reps,
+        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
+        "num_devices": jax.device_count(),
+        "versions": {
+            "jax": jax.__version__,
+            "flax": flax.__version__,
+            "numpy": np.__version__,
+            "python": platform.python_version(),
+        },
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "load_average_1min": os.getloadavg()[0],  # CPU runs on the shared machine are contended
+        "init_seconds": init_s,
+        "params": counts,
+        "peak": {"hbm_bytes_s": HBM_BYTES_S, "flops_s": PEAK_FLOPS},
+        "batches": rows,
+    }
+    out = Path(args.out or f"benchmarks/results/host_latency_{args.preset}_{dev.platform}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    _print(report)
+    print(f"wrote {out}")
+    return report
+
+
+def _bench_batch(model, cfg, b: int, num_steps: int, reps: int, dtype, counts) -> dict:
+    graphdef, state = nnx.split(model)
+    obs = _random_obs(cfg, b, dtype)
+    x = jnp.zeros((b, cfg.horizon, cfg.action_dim), jnp.float32)
+    t = jnp.full((b,), 0.5, jnp.float32)
+    key = jax.random.key(0)
+
+    def f(fn):
+        return jax.jit(lambda st, *a: fn(nnx.merge(graphdef, st), *a))
+
+    prefix = f(lambda m, o: prefix_cache(m, *embed_prefix(m, o)))
+    kv, _ = prefix(state, obs)
+    mask = f(lambda m, o: embed_prefix(m, o)[1])(state, obs)
+    bank = f(lambda m, o: graft_inputs(m, o, "graft", None))
+    gkv, kappa = bank(state, obs)
+    banks = f(lambda m, o: make_banks(m, o, "graft"))(state, obs)
+    step_base = f(lambda m, kv, mask, x, t: cached_velocity(m, kv, mask, x, t)[0])
+    step_graft = f(lambda m, kv, mask, x, t, g, k: cached_velocity(m, kv, mask, x, t, g, k)[0])
+    step_uncached = f(
+        lambda m, kv, mask, x, t, bk, k: cached_velocity(m, kv, mask, x, t, m.graft.bank_kv(bk), k)[0]
+    )
+    chunk_base = f(lambda m, o, k: sample_actions(m, o, k, num_steps, "base"))
+    chunk_graft = f(lambda m, o, k: sample_actions(m, o, k, num_steps, "graft"))
+    ms = {
+        "prefix": _time(prefix, reps, state, obs),
+        "bank_build": _time(bank, reps, state, obs),
+        "step_base": _time(step_base, reps, state, kv, mask, x, t),
+        "step_graft_cached": _time(step_graft, reps, state, kv, mask, x, t, gkv, kappa),
+        "step_graft_uncached": _time(step_uncached, reps, state, kv, mask, x, t, banks, kappa),
+        "chunk_base": _time(chunk_base, reps, state, obs, key),
+        "chunk_graft": _time(chunk_graft, reps, state, obs, key),
+    }
+    floor = _floors(cfg, b, num_steps, jnp.dtype(dtype).itemsize, counts)
+    return {
+        "ms": ms,
+        "floor_ms": floor,
+        "ratio_to_floor": {k: ms[k] / floor[k] for k in ms},
+        "graft_over_base": {
+            "step": ms["step_graft_cached"] / ms["step_base"],
+            "chunk": ms["chunk_graft"] / ms["chunk_base"],
+        },
+    }
+
+
+def _time(fn, reps: int, *args) -> float:
+    """Median wall ms of a compiled call (compile and one warm-up call excluded)."""
+    jax.block_until_ready(fn(*args))
+    jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(ts)
+
+
+def _floors(cfg, b: int, n: int, isz: int, c: dict) -> dict:
+    """Roofline floor (ms) of each measurement: max(FLOPs / PEAK, bytes / HBM), weights read once."""
+    t, e, im, g = cfg.trunk, cfg.expert, cfg.image, cfg.graft
+    S, H, v = cfg.prefix_len, cfg.horizon, cfg.num_views
+    n_img = cfg.image_tokens
+    P, d, M = g.bank.num_tokens, g.width, g.num_blocks
+    trunk_stack = c["trunk"] - c["embedding"]
+    ada = (
+        e.depth * 2 * (3 * e.width * e.width + 3 * e.width) + 3 * e.width * e.width
+    )  # act on b rows, not tokens
+    kv_bytes = e.depth * b * S * e.num_kv_heads * e.head_dim * 2 * isz
+    bank_kv_bytes = M * b * v * P * d * 2 * isz
+    bank_kv_flops = 2 * M * b * v * P * d * d * 2  # W_K, W_V of every block and view
+    prefix_f = (
+        2 * c["image_encoder"] * b * v * n_img
+        + 4 * b * v * n_img**2 * im.width * im.depth
+        + 2 * trunk_stack * b * S
+        + 4 * b * S * S * t.num_heads * t.head_dim * t.depth
+    )
+    prefix_b = (c["image_encoder"] + trunk_stack) * isz + kv_bytes
+    step_f = (
+        2 * (c["expert"] - ada + c["heads"]) * b * H
+        + 2 * ada * b
+        + 4 * b * H * (S + H) * e.num_heads * e.head_dim * e.depth
+    )
+    step_b = (c["expert"] + c["heads"]) * isz + kv_bytes
+    inj = c["graft"] - _bank_params(c, cfg)  # injection blocks: queries/outputs act on the b*H action tokens
+    graft_f = 2 * inj * b * H + 4 * b * H * v * P * d * M
+    bank_f = 2 * _bank_params(c, cfg) * b * v * P + bank_kv_flops
+    bank_b = c["graft"] * isz + b * v * P * (sum(g.bank.tap_channels) + d) * isz + bank_kv_bytes
+
+    def fl(flops, byts):
+        return 1e3 * max(flops / PEAK_FLOPS, byts / HBM_BYTES_S)
+
+    sg_f, sg_b = step_f + graft_f, step_b + inj * isz + bank_kv_bytes
+    return {
+        "prefix": fl(prefix_f, prefix_b),
+        "bank_build": fl(bank_f, bank_b),
+        "step_base": fl(step_f, step_b),
+        "step_graft_cached": fl(sg_f, sg_b),
+        "step_graft_uncached": fl(sg_f + bank_kv_flops, sg_b + b * v * P * d * isz),
+        "chunk_base": fl(prefix_f, prefix_b) + n * fl(step_f, step_b),
+        "chunk_graft": fl(prefix_f, prefix_b) + fl(bank_f, bank_b) + n * fl(sg_f, sg_b),
+    }
+
+
+def _bank_params(c: dict, cfg) -> int:
+    m = nnx.eval_shape(lambda: BankBuilder(cfg.graft.bank, rngs=nnx.Rngs(0)))
+    return int(sum(x.size for x in jax.tree.leaves(nnx.state(m, nnx.Param))))
+
+
+def _random_obs(cfg, b: int, dtype) -> Observation:
+    r = np.random.default_rng(0)
+    h, w = cfg.image_hw
+    g = cfg.graft.bank
+    fx = 0.8 * w
+    K = np.tile(np.array([[fx, 0, w / 2], [0, fx, h / 2], [0, 0, 1]], np.float32), (b, 3, 1, 1))
+    T = np.tile(np.eye(4, dtype=np.float32), (b, 3, 1, 1))
+    T[..., :3, 3] = r.uniform(-0.3, 0.3, (b, 3, 3))
+    return Observation(
+        images=jnp.asarray(r.uniform(-1, 1, (b, 3, h, w, 3)), jnp.float32),
+        image_masks=jnp.ones((b, 3), bool),
+        state=jnp.asarray(r.uniform(-1, 1, (b, cfg.state_dim)), jnp.float32),
+        tokens=jnp.ones((b, cfg.max_text_tokens), jnp.int32),
+        token_mask=jnp.ones((b, cfg.max_text_tokens), bool),
+        depth=jnp.asarray(r.uniform(0.3, 1.5, (b, 3, *g.grid_hw)), jnp.float32),
+        K=jnp.asarray(K),
+        T_cam_to_world=jnp.asarray(T),
+        taps=tuple(jnp.asarray(r.normal(size=(b, 3, g.num_tokens, ch)), dtype) for ch in g.tap_channels),
+    )
+
+
+def _print(report: dict) -> None:
+    print(f"{report['preset']} {report['dtype']} on {report['device']} ({report['num_steps']} steps)")
+    for b, row in report["batches"].items():
+        print(f"batch {b}: {'':22s} {'ms':>10s} {'floor ms':>10s} {'x floor':>8s}")
+        for k, ms in row["ms"].items():
+            print(f"  {k:28s} {ms:10.3f} {row['floor_ms'][k]:10.3f} {row['ratio_to_floor'][k]:8.1f}")
+        gob = row["graft_over_base"]
+        print(f"  grafted/base: step {gob['step']:.3f}, chunk {gob['chunk']:.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,123 @@
+"""Simulator throughput: rendered frames/s (3 cameras, 72x96 RGB-D + seg) and env steps/s vs batch.
+
+    python -m benchmarks.perf.sim_bench --quick          # 2-core CPU, < 3 min
+    python -m benchmarks.perf.sim_bench                  # GPU: batches up to 4096
+
+A "frame" is one camera image (RGB + depth + segmentation); an observation is 3 frames. Times are
+medians over repeats of a jit-compiled, vmapped call with block_until_ready (compile excluded).
+On a CPU shared with other processes, wall-clock time understates the machine, so CPU runs also
+report frames per CPU-second x cores ("cpu_equiv"): what an unshared machine would give if the work
+scales over its cores. Both renderer drivers are timed at one batch ("analytic", the default, vs
+`mjx.ray` per pixel). Writes benchmarks/results/sim_bench_<device>.json (command, device, versions,
+date). Imports benchmarks.sim and jax (never hosts).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchArgs:
+    task: str = "touch_top"
+    config: str = "randomized"  # distractors on: the most geoms a view has to test
+    quick: bool = False  # CPU smoke run (< 3 min on 2 cores)
+    batches: tuple[int, ...] | None = None  # default: CPU (1, 16, 64), GPU (1, 64, 256, 1024, 4096)
+    repeats: int = 5
+    out_dir: str = os.path.join(os.path.dirname(os.path.dirname(__file__)), "results")
+
+
+def run(args: BenchArgs) -> dict:
+    from benchmarks.sim import env as E
+    from benchmarks.sim import render as R
+    from benchmarks.sim import world as W
+
+    dev = jax.devices()[0]
+    on_cpu = dev.platform == "cpu"
+    batches = args.batches or ((1, 16, 64) if on_cpu else (1, 64, 256, 1024, 4096))
+    repeats = 3 if args.quick else args.repeats
+    env = E.make_env(args.task, args.config)
+    m0 = env.world.mjx_model
+    reset = jax.jit(jax.vmap(env.reset))
+
+    def renderer(method):
+        return jax.jit(jax.vmap(lambda s: R.render_views(W.model_for(m0, s.params), s.data, method=method)))
+
+    step = jax.jit(jax.vmap(lambda s: env.step(s, s.obs["state"])))  # hold still: a valid action
+    render = renderer("analytic")
+    rows = []
+    for b in batches:
+        state = reset(jax.random.split(jax.random.PRNGKey(0), b))
+        r = _time(render, state, repeats)
+        s = _time(step, state, repeats)
+        rows.append({"batch": b, "frames_per_s": 3 * b / r["wall"], "frames_per_s_cpu_equiv":
+                     3 * b / r["cpu"] * os.cpu_count() if on_cpu else None, "render_compile_s": r["compile"],
+                     "env_steps_per_s": b / s["wall"], "env_steps_per_s_cpu_equiv":
+                     b / s["cpu"] * os.cpu_count() if on_cpu else None, "step_compile_s": s["compile"]})
+        _print_row(rows[-1])
+    b = batches[min(1, len(batches) - 1)]
+    state = reset(jax.random.split(jax.random.PRNGKey(0), b))
+    drivers = {}
+    for method in ("analytic", "mjx_ray"):
+        t = _time(renderer(method), state, repeats)
+        drivers[method] = {"batch": b, "frames_per_s": 3 * b / t["wall"],
+                           "frames_per_s_cpu_equiv": 3 * b / t["cpu"] * os.cpu_count() if on_cpu else None}
+        print(f"driver {method:8s} batch {b}: {drivers[method]['frames_per_s']:.0f} frames/s wall")
+    import mujoco
+
+    record = {"command": " ".join(["python -m benchmarks.perf.sim_bench", *sys.argv[1:]]),
+              "device": f"{dev.platform}:{dev.device_kind}", "cpu_count": os.cpu_count(),
+              "load_avg_1min": os.getloadavg()[0], "date": datetime.datetime.now(datetime.UTC).isoformat(
+                  timespec="seconds"), "versions": {"jax": jax.__version__, "mujoco": mujoco.__version__,
+                                                    "python": sys.version.split()[0]},
+              "task": args.task, "config": args.config, "image_hw": [R.HEIGHT, R.WIDTH], "cameras": 3,
+              "ngeom": int(m0.ngeom), "rows": rows, "drivers": drivers}
+    os.makedirs(args.out_dir, exist_ok=True)
+    name = "cpu" if on_cpu else dev.device_kind.lower().replace(" ", "_")
+    path = os.path.join(args.out_dir, f"sim_bench_{name}.json")
+    with open(path, "w") as f:
+        json.dump(record, f, indent=1)
+    print(f"wrote {path}")
+    return record
+
+
+def _time(fn, state, repeats: int) -> dict[str, float]:
+    """Median wall and process-CPU seconds of fn(state) after one compiling call."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(state))
+    compile_s = time.perf_counter() - t0
+    walls, cpus = [], []
+    for _ in range(repeats):
+        w, c = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn(state))
+        walls.append(time.perf_counter() - w)
+        cpus.append(time.process_time() - c)
+    return {"wall": float(np.median(walls)), "cpu": float(np.median(cpus)), "compile": compile_s}
+
+
+def _print_row(r: dict) -> None:
+    eq = "" if r["frames_per_s_cpu_equiv"] is None else (
+        f" (cpu-equiv {r['frames_per_s_cpu_equiv']:8.0f}; steps {r['env_steps_per_s_cpu_equiv']:8.0f})")
+    print(f"batch {r['batch']:5d} | frames/s {r['frames_per_s']:9.0f} | "
+          f"env steps/s {r['env_steps_per_s']:9.0f}"
+          f"{eq}", flush=True)
+
+
+def main() -> None:
+    import tyro
+
+    jnp.zeros(())  # initialise the backend before timing
+    run(tyro.cli(BenchArgs))
+
+
+if __name__ == "__main__":
+    main()

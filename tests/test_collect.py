@@ -1,0 +1,129 @@
+"""benchmarks.collect (writer, atomic shards) and benchmarks.data (reader, chunks, shuffling).
+
+Fast tests build shards from step records of our own rendered test scene (tests/test_render.py)
+with known states/actions, so every read-back value has a closed form. The end-to-end expert
+collection through the world's env is marked slow (its jit of env.step + render dominates).
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import numpy as np
+import pytest
+from test_render import make_scene, to_mjx
+
+from benchmarks import collect, data
+from benchmarks.sim import render
+
+H, W, HORIZON = 24, 32, 4
+
+
+@pytest.fixture(scope="module")
+def views():
+    model, d = make_scene(1)
+    fn = jax.jit(render.render_views, static_argnames=("height", "width"))
+    v = fn(*to_mjx(model, d), height=H, width=W)
+    K, T = render.camera_calibration(model, d, height=H, width=W)
+    return np.asarray(v.rgb), np.asarray(v.depth_mm), np.asarray(K), np.asarray(T)
+
+
+def _records(views, lengths, steps=7):
+    """Fake rollout records [b, steps, ...]: world b is done after lengths[b] steps."""
+    rgb, depth, K, T = views
+    b = len(lengths)
+    rng = np.random.default_rng(0)
+    rep = lambda x: np.broadcast_to(x, (b, steps, *x.shape)).copy()  # noqa: E731
+    return {"rgb": rep(rgb), "depth_mm": rep(depth), "K": rep(K), "T_cam_to_world": rep(T),
+            "anchors": rep(T[1:, :3, 3]), "state": rng.normal(size=(b, steps, 8)).astype(np.float32),
+            "action": np.arange(b * steps * 8, dtype=np.float32).reshape(b, steps, 8),
+            "done": np.arange(steps)[None] >= np.asarray(lengths)[:, None]}
+
+
+def _write(out, views, lengths, success):
+    rec = _records(views, lengths)
+    arrays = collect.episodes_to_shard(rec, np.zeros((len(lengths), 2, 3, 8)), np.asarray(success),
+                                       [10 + i for i in range(len(lengths))], "touch it", "touch_top")
+    os.makedirs(out, exist_ok=True)
+    collect.write_shard(os.path.join(out, "shard_00000.npz"), arrays)
+    collect.write_meta(out, {"format": collect.FORMAT, "shards": [{"file": "shard_00000.npz"}]})
+    return rec
+
+
+def test_shard_round_trip_dtypes_and_chunks(tmp_path, views):
+    """Only successful episodes are kept; chunks are actions t..t+H-1, padded with the last action."""
+    rec = _write(str(tmp_path), views, lengths=[5, 3, 6], success=[True, False, True])
+    f = data.load_frames(str(tmp_path), horizon=HORIZON)
+    assert len(f["state"]) == 5 + 6  # episode 1 failed: dropped
+    assert f["rgb"].dtype == np.uint8 and f["rgb"].shape == (11, 3, H, W, 3)
+    assert f["depth_mm"].dtype == np.uint16 and f["depth_mm"].shape == (11, 3, H, W)
+    assert f["K"].shape == (11, 3, 3, 3) and f["T_cam_to_world"].shape == (11, 3, 4, 4)
+    assert f["actions"].shape == (11, HORIZON, 8) and f["actions"].dtype == np.float32
+    np.testing.assert_array_equal(f["rgb"][0], views[0])
+    np.testing.assert_array_equal(f["depth_mm"][3], views[1])
+    assert 300 < np.median(f["depth_mm"][f["depth_mm"] > 0]) < 2000  # mm of a ~1 m tabletop scene
+    np.testing.assert_array_equal(f["state"][:5], rec["state"][0, :5])
+    # world 2, step 4 (frame 5 + 4): actions 4, 5, then the last (5) twice, flagged as padding
+    a = rec["action"][2]
+    np.testing.assert_array_equal(f["actions"][9], np.stack([a[4], a[5], a[5], a[5]]))
+    np.testing.assert_array_equal(f["action_is_pad"][9], [False, False, True, True])
+    np.testing.assert_array_equal(f["episode_seed"], [10] * 5 + [12] * 6)
+    assert list(f["instruction"][:1]) == ["touch it"]
+
+
+def test_interrupted_write_leaves_no_shard(tmp_path, views, monkeypatch):
+    rec = _records(views, [2])
+    arrays = collect.episodes_to_shard(rec, np.zeros((1, 1, 3, 8)), np.array([True]), [0], "x", "t")
+
+    def broken_savez(f, **kw):
+        f.write(b"PK\x03\x04 half a zip")
+        raise KeyboardInterrupt  # e.g. Ctrl-C mid-write
+
+    monkeypatch.setattr(np, "savez", broken_savez)
+    with pytest.raises(KeyboardInterrupt):
+        collect.write_shard(str(tmp_path / "shard_00000.npz"), arrays)
+    assert os.listdir(tmp_path) == []
+
+
+def test_batches_deterministic_per_seed_and_cover_epoch(tmp_path, views):
+    _write(str(tmp_path), views, lengths=[5, 3, 6], success=[True, True, True])
+    key = lambda b: (b["episode_seed"] * 100 + b["step"]).tolist()  # noqa: E731
+    run = lambda seed: [key(b) for b in data.iterate_batches(str(tmp_path), 4, horizon=HORIZON, seed=seed,  # noqa: E731
+                                                             epochs=2)]
+    a, b, c = run(3), run(3), run(4)
+    assert a == b and a != c
+    assert len(a) == 2 * (14 // 4)  # drop_last: 3 full batches per epoch of 14 samples
+    epoch0 = sorted(sum(a[:3], []))
+    assert len(set(epoch0)) == 12  # no sample twice within an epoch
+
+
+def test_norm_stats_match_numpy(tmp_path, views):
+    rec = _write(str(tmp_path), views, lengths=[5, 7], success=[True, True])
+    stats = data.norm_stats(str(tmp_path), horizon=HORIZON)
+    states = np.concatenate([rec["state"][0, :5], rec["state"][1, :7]])
+    js = stats.to_json()
+    assert np.allclose(np.asarray(js["state"]["q01"]), np.quantile(states, 0.01, axis=0), atol=1e-5)
+
+
+def test_reader_errors(tmp_path):
+    with pytest.raises(ValueError, match="root"):
+        data.load_frames(str(tmp_path))
+    with pytest.raises(ValueError, match="horizon"):
+        data.load_frames(str(tmp_path), horizon=0)
+
+
+@pytest.mark.slow
+def test_collect_end_to_end(tmp_path):
+    """Two touch_top expert episodes: kept ones are successful, shapes/dtypes/ranges as documented."""
+    out = str(tmp_path / "d")
+    meta = collect.collect(collect.CollectArgs(task="touch_top", config="clean", episodes=2, batch=2,
+                                               out=out, height=H, width=W))
+    assert meta["n_attempted"] == 2 and meta["n_kept"] >= 1  # the expert succeeds >= 95% (tasks tests)
+    f = data.load_frames(out, horizon=8)
+    assert f["rgb"].shape[1:] == (3, H, W, 3) and f["depth_mm"].dtype == np.uint16
+    valid = f["depth_mm"] > 0
+    assert valid.mean() > 0.5 and f["depth_mm"][valid].max() < 3000
+    np.testing.assert_allclose(f["anchors"], f["T_cam_to_world"][:, 1:, :3, 3], atol=1e-6)
+    assert np.all(f["step"][f["episode_seed"] == f["episode_seed"][0]] == np.arange(
+        np.sum(f["episode_seed"] == f["episode_seed"][0])))

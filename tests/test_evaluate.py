@@ -1,0 +1,102 @@
+"""benchmarks.evaluate on a tiny trained checkpoint: all three bank modes on two committed seeds,
+the preflight contract, and the report files with the table's numbers."""
+
+import json
+
+import numpy as np
+import pytest
+
+from benchmarks import evaluate as E
+from benchmarks import report
+from benchmarks import train as T
+from tests.test_train import synth_frames, tiny, use_compile_cache
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    from flax import nnx
+
+    from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
+
+    tmp = tmp_path_factory.mktemp("eval")
+    use_compile_cache(tmp_path_factory)
+    bb = MiniRecon(
+        MiniReconConfig(width=16, num_blocks=2, num_heads=2, tap_layers=(0, 1), head_width=16),
+        rngs=nnx.Rngs(0),
+    )
+    save_backbone(tmp / "backbone", bb)
+    frames = synth_frames()
+    base = T.train(tiny(tmp, "base", steps=2), frames)
+    graft = T.train(
+        tiny(
+            tmp,
+            "graft",
+            steps=2,
+            host="pi05_tiny",
+            init_from=base["run_dir"],
+            backbone=str(tmp / "backbone"),
+            graft_warmup_steps=1,
+        ),
+        frames,
+    )
+    assert graft["invariant"]["passed"] and graft["invariant"]["drift"] == 0.0
+    return tmp, base, graft
+
+
+def test_all_modes_on_two_seeds_and_report(checkpoints):
+    tmp, base, graft = checkpoints
+    seeds = E.load_seeds("touch_top", "clean")
+    assert len(seeds) == 20 and len(E.load_seeds("touch_top", "randomized")) == 20
+    pol = E.load_policy(graft["run_dir"])
+    assert pol.grafted and pol.meta["data_position"] == 2
+    raw = {}
+    for mode in ("graft", "bank_off", "bank_shuffle"):
+        raw[mode] = E.evaluate(
+            pol,
+            mode,
+            ["touch_top"],
+            ["clean"],
+            num_seeds=2,
+            num_steps=2,
+            record_to=str(tmp / "episode.rrd") if mode == "graft" else None,
+        )
+        r = raw[mode]["clean"]["per_task"]["touch_top"]
+        assert r["n"] == 2 and r["seeds"] == seeds[:2] and r["successes"] == sum(r["success"])
+    raw["base"] = E.evaluate(
+        E.load_policy(base["run_dir"]), "base", ["touch_top"], ["clean"], num_seeds=2, num_steps=2
+    )
+    assert (tmp / "episode.rrd").stat().st_size > 10_000
+    for m in raw:  # the report needs both configs; reuse clean as randomized for the file check
+        raw[m]["randomized"] = raw[m]["clean"]
+    paths = report.write_report(str(tmp / "report"), raw, {"title": "tiny"})
+    data = json.loads(open(paths["results"]).read())
+    for m in raw:
+        k = raw[m]["clean"]["per_task"]["touch_top"]["successes"]
+        assert data["summary"]["modes"][m]["clean"]["avg"] == pytest.approx(100 * k / 2)
+        assert data["summary"]["modes"][m]["clean"]["avg_se"] == pytest.approx(report.binomial_se(k, 2))
+    assert "| base -> graft |" in open(paths["report"]).read()
+
+
+def test_preflight_fails_loudly(checkpoints):
+    tmp, base, graft = checkpoints
+    pol = E.load_policy(graft["run_dir"])
+    env, reset, observe, _ = E.env_fns("touch_top", "clean", (72, 96), 4)
+    import jax
+    import jax.numpy as jnp
+
+    state = reset(jnp.stack([jax.random.PRNGKey(s) for s in E.load_seeds("touch_top", "clean")[:2]]))
+    raw = {k: np.asarray(v) for k, v in observe(state).items()}
+    raw["depth_mm"] = raw.pop("depth")
+    raw["instruction"] = [env.instruction] * 2
+    table_z = np.asarray(state.info["table_z"])
+    E.preflight(pol, "graft", raw, 4, table_z)  # the real contract passes
+    swapped = dict(raw, T_cam_to_world=raw["T_cam_to_world"][:, [0, 2, 1]])
+    with pytest.raises(RuntimeError, match="view order"):
+        E.preflight(pol, "graft", swapped, 4, table_z)
+    metres = dict(raw, depth_mm=(raw["depth_mm"] // 1000).astype(np.uint16))  # depth given in metres
+    with pytest.raises(RuntimeError, match="depth preprocessing"):
+        E.preflight(pol, "graft", metres, 4, table_z)
+    with pytest.raises(RuntimeError, match="chunk sizes"):
+        E.preflight(pol, "graft", raw, 99, table_z)
+    with pytest.raises(ValueError, match="needs a grafted checkpoint"):
+        E.evaluate(E.load_policy(base["run_dir"]), "bank_off", ["touch_top"], ["clean"], num_seeds=2)

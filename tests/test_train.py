@@ -1,0 +1,170 @@
+"""benchmarks.train on the tiny test host: a few steps, checkpoint, resume, strict loading, 2 devices.
+
+The synthetic frames are random but well-formed (pinhole K, rigid T, depth in mm), so every number
+checked here is about the trainer (resumed losses equal uninterrupted ones bitwise; two forced host
+devices reproduce the one-device losses), not about the task.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import numpy as np
+import pytest
+
+from benchmarks import train as T
+from graft_jax.train import CheckpointManager
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def synth_frames(n: int = 8, horizon: int = 8, seed: int = 0) -> dict:
+    r = np.random.default_rng(seed)
+    K = np.array([[80, 0, 47.5], [0, 80, 35.5], [0, 0, 1]], np.float32)
+    Tm = np.tile(np.eye(4, dtype=np.float32), (3, 1, 1))
+    Tm[:, 2, 3] = 0.9
+    Tm[1, 1, 3], Tm[2, 1, 3] = 0.2, -0.2
+    return {
+        "rgb": r.integers(0, 255, (n, 3, 72, 96, 3), dtype=np.uint8),
+        "depth_mm": r.integers(500, 900, (n, 3, 72, 96)).astype(np.uint16),
+        "K": np.tile(K, (n, 3, 1, 1)),
+        "T_cam_to_world": np.tile(Tm, (n, 1, 1, 1)),
+        "state": r.normal(size=(n, 8)).astype(np.float32),
+        "actions": r.normal(size=(n, horizon, 8)).astype(np.float32),
+        "instruction": ["touch the centre of the top of the box with the left gripper"] * n,
+    }
+
+
+def use_compile_cache(tmp_path_factory) -> None:
+    """One XLA cache per pytest session: runs with the same HLO (base, resumed, fair base) compile once."""
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.getbasetemp() / "xla_cache"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def tiny(tmp, name, **kw) -> T.TrainConfig:
+    base = dict(
+        host="pi05_tiny_base",
+        exp_name=name,
+        runs_dir=str(tmp),
+        steps=4,
+        batch_size=4,
+        log_interval=1,
+        save_interval=2,
+        backbone=None,
+        progress=False,
+    )
+    return T.TrainConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("runs")
+    use_compile_cache(tmp_path_factory)
+    frames = synth_frames()
+    full = T.train(tiny(tmp, "full"), frames)
+    first = T.train(tiny(tmp, "resumed", steps=2), frames)
+    resumed = T.train(tiny(tmp, "resumed", steps=4, resume=True), frames)
+    return tmp, frames, full, first, resumed
+
+
+def test_resume_continues_with_the_same_losses(runs):
+    tmp, _, full, first, resumed = runs
+    assert sorted(full["losses"]) == [1, 2, 3, 4] and full["step"] == 4
+    assert first["losses"][2] == full["losses"][2]
+    # Steps 3 and 4 after a restart from the step-2 checkpoint: params, optimizer state, RNG and the
+    # data position were restored, so the losses are bitwise those of the uninterrupted run.
+    assert resumed["losses"][3] == full["losses"][3]
+    assert resumed["losses"][4] == full["losses"][4]
+    log = [json.loads(x) for x in open(tmp / "resumed" / "metrics.jsonl")]
+    assert [r["step"] for r in log] == [1, 2, 3, 4] and all(np.isfinite(r["loss"]) for r in log)
+    meta = CheckpointManager(tmp / "resumed" / "checkpoints").read_meta()
+    assert meta["data_position"] == 4 and len(meta["frame"]["centre"]) == 3
+    assert len(meta["norm_stats"]["actions"]["q01"]) == 8 and meta["config"]["host"] == "pi05_tiny_base"
+
+
+def test_existing_run_needs_resume_or_overwrite(runs):
+    tmp, frames, *_ = runs
+    with pytest.raises(ValueError, match="--resume or --overwrite"):
+        T.train(tiny(tmp, "full"), frames)
+
+
+def test_strict_load_names_missing_graft_params(runs):
+    """A base checkpoint restored as a grafted host: every graft parameter is named missing."""
+    from benchmarks import policy
+
+    tmp, *_ = runs
+    _, abstract = policy.abstract_params(policy.host_config("pi05_tiny"))
+    ckpt = CheckpointManager(tmp / "full" / "checkpoints")
+    with pytest.raises(ValueError, match=r"missing parameters \(\d+\): graft/"):
+        ckpt.restore_groups(["graft", "host"], abstract)
+    with pytest.raises(ValueError, match="frame params missing"):
+        policy.frame_from_meta({"frame": None}, "checkpoint x")
+
+
+def test_graft_needs_the_base(runs):
+    tmp, frames, *_ = runs
+    with pytest.raises(ValueError, match="init_from"):
+        T.train(tiny(tmp, "g", host="pi05_tiny"), frames, taps=(np.zeros((8, 3, 432, 16), np.float16),) * 2)
+
+
+def test_preset_registry_and_cli_overrides():
+    assert {"pi05_mini_base", "pi05_mini_graft", "pi05_gpu_base", "pi05_gpu_graft"} <= set(T.PRESETS)
+    g = T.get_preset("pi05_mini_graft")
+    assert (g.p_drop, g.graft_out_init_std, g.finetune) == (0.1, 1e-2, "full") and g.graft_warmup_steps > 0
+    assert T.get_preset("pi05_mini_base_fair").steps == g.steps  # the fair base matches the graft's steps
+    code = (
+        "import tyro, benchmarks.train as T; c = tyro.extras.overridable_config_cli(T.PRESETS, "
+        "args=['pi05_mini_graft', '--exp-name', 'x', '--steps', '7', '--optimizer.peak-lr', '0.5']); "
+        "print(c.exp_name, c.steps, c.optimizer.peak_lr, c.graft_warmup_steps)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=ROOT),
+    )
+    assert out.stdout.split() == ["x", "7", "0.5", str(g.graft_warmup_steps)]
+
+
+TWO = textwrap.dedent("""
+    import json, sys
+    sys.path.insert(0, {root!r})
+    from tests.test_train import synth_frames, tiny
+    from benchmarks import train as T
+    out = T.train(tiny({tmp!r}, "two_dev"), synth_frames())
+    import jax
+    from graft_jax.train import fsdp_sharding, make_mesh
+    sh = fsdp_sharding({{"w": jax.ShapeDtypeStruct((1024, 2048), "float32")}}, make_mesh(fsdp_devices=2), 1.0)
+    print(json.dumps({{"n": len(jax.devices()), "losses": out["losses"], "fsdp_spec": str(sh["w"].spec)}}))
+""")
+
+
+def test_two_forced_host_devices_match_one_device(runs):
+    """Data parallel over 2 CPU devices (batch split over the `data` axis) gives the 1-device losses."""
+    tmp, _, full, *_ = runs
+    env = dict(
+        os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu", PYTHONPATH=ROOT
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", TWO.format(root=ROOT, tmp=str(tmp))],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    two = json.loads(res.stdout.strip().splitlines()[-1])
+    assert two["n"] == 2
+    assert two["fsdp_spec"] == str(jax.sharding.PartitionSpec(None, "fsdp"))  # largest divisible axis split
+    two_l = [two["losses"][str(k)] for k in (1, 2, 3, 4)]
+    one_l = [full["losses"][k] for k in (1, 2, 3, 4)]
+    # Step 1 sees identical params: only the forward's reduction order differs.
+    np.testing.assert_allclose(two_l[0], one_l[0], rtol=1e-6)
+    # Later steps follow different all-reduce orders of the gradient, which Adam's per-coordinate
+    # normalisation amplifies for near-zero coordinates (measured: <= 3e-5 relative after 3 updates).
+    np.testing.assert_allclose(two_l, one_l, rtol=2e-4)
