@@ -1,6 +1,6 @@
 """`make demo`: the whole pipeline on a small suite, end to end, on a 2-core CPU.
 
-    python -m benchmarks.demo [--run demo] [--tasks touch_top] [--episodes 40] [--fast]
+    python -m benchmarks.demo [--run demo] [--tasks touch_top] [--episodes 24] [--fast]
 
 1. collect scripted demonstrations (clean + randomized) with `benchmarks.collect` (skipped when the
    data directory already holds them);
@@ -9,15 +9,23 @@
    normalisation fitted on the training split before the base was trained: the graft
    (pi05_mini_graft: graft-only warmup, then full fine-tuning, p_drop 0.1, output projections at
    1e-2) and the fair base (pi05_mini_base_fair: the same number of further steps on the same data);
-4. evaluate fair base, graft, bank-off and bank-shuffle on Clean and Randomized over the committed
-   seeds; 5. print the paper-style table and write benchmarks/results/<run>/ report.md,
-   results.json, ablations.png and episode.rrd (rerun, optional).
+4. evaluate fair base, graft, bank-off and bank-shuffle on Clean and Randomized over the first
+   `num_seeds` committed seeds; 5. print the paper-style table and write benchmarks/results/<run>/
+   report.md (with per-stage wall/CPU seconds and a plain verdict on graft vs base), results.json,
+   ablations.png and episode.rrd (rerun, optional).
+
+The defaults are sized for <= 15 min on a quiet 2-core CPU (see the report's stage table). At this
+size the comparison is small: with 10 seeds per config a binomial SE is up to 16 points, so the
+report states whether graft and base are separated rather than reading a difference into noise.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import math
 import os
+import resource
 import subprocess
 import sys
 import time
@@ -32,18 +40,18 @@ class DemoArgs:
     run: str = "demo"  # results go to benchmarks/results/<run>/, checkpoints to runs/<run>/
     tasks: tuple[str, ...] = ("touch_top",)
     configs: tuple[str, ...] = ("clean", "randomized")
-    episodes: int = 40  # scripted demonstrations per task per config
+    episodes: int = 24  # scripted demonstrations per task per config (~23 frames each on touch_top)
     data_dir: str = "data/demo"
-    max_frames: int | None = 1500  # training frames kept (their float16 taps take ~0.7 MB each)
+    max_frames: int | None = None  # training frames kept (None: all)
     backbone: str = "benchmarks/assets/minirecon_cpu"  # MiniRecon checkpoint; trained here when missing
     backbone_preset: str = "cpu"  # benchmarks.train_backbone preset used when it must be trained
-    base_steps: int = 400
-    graft_steps: int = 300
-    graft_warmup_steps: int = 60
-    batch_size: int = 32
-    num_seeds: int = 20  # evaluation seeds per task per config (the committed list has 20)
-    num_steps: int = 10  # sampler steps at evaluation
-    n_exec: int = 8  # executed prefix of each predicted chunk (horizon 16)
+    base_steps: int = 200  # = graft_steps: the fair base then reuses the base's compiled step
+    graft_steps: int = 200
+    graft_warmup_steps: int = 40
+    batch_size: int = 16
+    num_seeds: int = 10  # evaluation seeds per task per config (the committed list has 20)
+    num_steps: int = 5  # sampler (Euler) steps at evaluation
+    n_exec: int = 12  # executed prefix of each predicted chunk (horizon 16)
     fast: bool = False  # a smoke run: few demos, steps and seeds (numbers are not meaningful)
     record: bool = True  # write episode.rrd when rerun is installed
 
@@ -57,94 +65,196 @@ def run_demo(a: DemoArgs) -> dict:
     if a.fast:  # smoke run of every stage; a backbone from the tiny `smoke` preset unless one exists
         has_bb = os.path.exists(os.path.join(a.backbone, "config.json"))
         a = dataclasses.replace(
-            a, episodes=4, base_steps=20, graft_steps=20, graft_warmup_steps=5, batch_size=8, num_seeds=2,
-            num_steps=4, backbone=a.backbone if has_bb else os.path.join("runs", a.run, "backbone_smoke"),
-            backbone_preset=a.backbone_preset if has_bb else "smoke", data_dir=f"{a.data_dir}_fast",
+            a,
+            episodes=4,
+            base_steps=20,
+            graft_steps=20,
+            graft_warmup_steps=5,
+            batch_size=8,
+            num_seeds=2,
+            num_steps=4,
+            backbone=a.backbone if has_bb else os.path.join("runs", a.run, "backbone_smoke"),
+            backbone_preset=a.backbone_preset if has_bb else "smoke",
+            data_dir=f"{a.data_dir}_fast",
         )
-    t0 = time.perf_counter()
-    times: dict[str, float] = {}
+    clock = StageClock()
     runs = os.path.join("runs", a.run)
     out_dir = os.path.join(ROOT, "benchmarks", "results", a.run)
     _enable_compile_cache(os.path.join("runs", "jax_cache"))
 
-    _collect(a)
-    times["collect_s"] = time.perf_counter() - t0
-    _backbone(a)
-    times["backbone_s"] = time.perf_counter() - t0 - sum(times.values())
+    with clock.stage("collect"):
+        _collect(a)
+    with clock.stage("backbone"):
+        _backbone(a)
+        from graft_jax.backbone import load_backbone
 
-    data = T.DataConfig(root=a.data_dir, tasks=a.tasks, configs=a.configs, max_frames=a.max_frames)
-    frames = T.load_frames(data, horizon=policy.host_config("pi05_mini").horizon)
+        backbone = load_backbone(a.backbone)
+    with clock.stage("load_frames"):
+        data = T.DataConfig(root=a.data_dir, tasks=a.tasks, configs=a.configs, max_frames=a.max_frames)
+        frames = T.load_frames(data, horizon=policy.host_config("pi05_mini").horizon)
+    print(f"training frames: {len(frames['state'])}")
     common = dict(runs_dir=runs, data=data, batch_size=a.batch_size, overwrite=True)
-    base = T.get_preset("pi05_mini_base")
-    base = dataclasses.replace(
-        base,
-        exp_name="base",
-        steps=a.base_steps,
-        **common,
-        optimizer=_schedule(base.optimizer, a.base_steps),
-    )
-    b = T.train(base, frames)
-    times["train_base_s"] = time.perf_counter() - t0 - sum(times.values())
-
-    from graft_jax.backbone import load_backbone
-
-    backbone = load_backbone(a.backbone)
-    taps = policy.precompute_taps(backbone, frames["rgb"])
-    g_cfg = T.get_preset("pi05_mini_graft")
-    g_cfg = dataclasses.replace(
-        g_cfg,
-        exp_name="graft",
-        steps=a.graft_steps,
-        init_from=b["run_dir"],
-        graft_warmup_steps=a.graft_warmup_steps,
-        backbone=a.backbone,
-        **common,
-        optimizer=_schedule(g_cfg.optimizer, a.graft_steps),
-    )
-    g = T.train(g_cfg, frames, backbone=backbone, taps=taps)
-    times["train_graft_s"] = time.perf_counter() - t0 - sum(times.values())
-    f_cfg = T.get_preset("pi05_mini_base_fair")
-    f_cfg = dataclasses.replace(
-        f_cfg,
-        exp_name="base_fair",
-        steps=a.graft_steps,
-        init_from=b["run_dir"],
-        **common,
-        optimizer=_schedule(f_cfg.optimizer, a.graft_steps),
-    )
-    f = T.train(f_cfg, frames)
-    times["train_fair_base_s"] = time.perf_counter() - t0 - sum(times.values())
+    with clock.stage("train_base"):
+        base = T.get_preset("pi05_mini_base")
+        base = dataclasses.replace(
+            base,
+            exp_name="base",
+            steps=a.base_steps,
+            **common,
+            optimizer=_schedule(base.optimizer, a.base_steps),
+        )
+        b = T.train(base, frames)
+    with clock.stage("taps"):  # the frozen backbone runs once per training frame
+        taps = policy.precompute_taps(backbone, frames["rgb"])
+    with clock.stage("train_graft"):
+        g_cfg = T.get_preset("pi05_mini_graft")
+        g_cfg = dataclasses.replace(
+            g_cfg,
+            exp_name="graft",
+            steps=a.graft_steps,
+            init_from=b["run_dir"],
+            graft_warmup_steps=a.graft_warmup_steps,
+            backbone=a.backbone,
+            **common,
+            optimizer=_schedule(g_cfg.optimizer, a.graft_steps),
+        )
+        g = T.train(g_cfg, frames, backbone=backbone, taps=taps)
+    with clock.stage("train_fair_base"):
+        f_cfg = T.get_preset("pi05_mini_base_fair")
+        f_cfg = dataclasses.replace(
+            f_cfg,
+            exp_name="base_fair",
+            steps=a.graft_steps,
+            init_from=b["run_dir"],
+            **common,
+            optimizer=_schedule(f_cfg.optimizer, a.graft_steps),
+        )
+        f = T.train(f_cfg, frames)
+    n_frames = len(frames["state"])
     del frames, taps
 
     raw = {}
     ev = dict(num_seeds=a.num_seeds, num_steps=a.num_steps, n_exec=a.n_exec)
-    raw["base"] = E.evaluate(E.load_policy(f["run_dir"]), "base", a.tasks, a.configs, **ev)
-    pol = E.load_policy(g["run_dir"], backbone=backbone)
     os.makedirs(out_dir, exist_ok=True)
     rrd = os.path.join(out_dir, "episode.rrd")
     record = a.record and rerun_available()
     if a.record and not record:
         print("rerun is not installed: skipping episode.rrd (pip install rerun-sdk)")
-    raw["graft"] = E.evaluate(pol, "graft", a.tasks, a.configs, record_to=rrd if record else None, **ev)
-    raw["bank_off"] = E.evaluate(pol, "bank_off", a.tasks, a.configs, **ev)
-    raw["bank_shuffle"] = E.evaluate(pol, "bank_shuffle", a.tasks, a.configs, **ev)
-    times["evaluate_s"] = time.perf_counter() - t0 - sum(times.values())
-    times["total_s"] = time.perf_counter() - t0
+    with clock.stage("eval_base"):
+        raw["base"] = E.evaluate(E.load_policy(f["run_dir"]), "base", a.tasks, a.configs, **ev)
+    pol = E.load_policy(g["run_dir"], backbone=backbone)
+    for mode in ("graft", "bank_off", "bank_shuffle"):
+        with clock.stage(f"eval_{mode}"):
+            rec = rrd if record and mode == "graft" else None
+            raw[mode] = E.evaluate(pol, mode, a.tasks, a.configs, record_to=rec, **ev)
+    if record and os.path.exists(rrd):
+        print(f"episode.rrd: {os.path.getsize(rrd) / 1e6:.1f} MB")
 
+    summary = report.summarize_all(raw)
     info = {
         "title": f"spatial-graft demo ({', '.join(a.tasks)})",
-        "command": " ".join(sys.argv),
+        "command": "python -m benchmarks.demo " + " ".join(sys.argv[1:]),
         "args": dataclasses.asdict(a),
-        "times": {k: round(v, 1) for k, v in times.items()},
+        "training_frames": n_frames,
+        "final_loss": {k: _last(r["losses"]) for k, r in (("base", b), ("graft", g), ("base_fair", f))},
         "invariant": g["invariant"],
         "base": "fair base (the base continued for the graft's steps)",
         "episode_rrd": rrd if record else None,
+        "verdict": verdict(summary),
+        "stages": clock.rows,
+        "total_wall_s": round(clock.total_wall(), 1),
+        "total_cpu_s": round(clock.total_cpu(), 1),
+        "machine": _machine(),
     }
     paths = report.write_report(out_dir, raw, info)
-    summary = report.summarize_all(raw)
+    with open(paths["report"], "a") as fh:
+        fh.write("\n## Verdict\n\n" + info["verdict"] + "\n\n## Stages\n\n" + clock.markdown() + "\n")
+    print()
     print(report.table_markdown(summary))
-    print(f"\nwall time {times['total_s'] / 60:.1f} min; report: {paths['report']}")
-    return {"paths": paths, "summary": summary, "times": times}
+    print()
+    print(info["verdict"])
+    print()
+    print(clock.markdown())
+    print(f"\nreport: {paths['report']}")
+    return {"paths": paths, "summary": summary, "stages": clock.rows}
+
+
+def verdict(summary: dict) -> str:
+    """Plain words on graft vs base per config: separated only when |delta| >= 2 SE of the difference.
+
+    The SE is the pooled two-proportion one per task (sqrt(p (1 - p) (1/n_g + 1/n_b)), p pooled over
+    both arms), averaged over tasks as the table's averages are: unlike the plug-in binomial SE it is
+    not 0 when one arm sits at 0% or 100%.
+    """
+    modes = summary["modes"]
+    if "base" not in modes or "graft" not in modes:
+        return "no base/graft pair evaluated"
+    out = []
+    for cfg in report.CONFIGS:
+        if cfg not in modes["graft"] or cfg not in modes["base"]:
+            continue
+        g, b = modes["graft"][cfg], modes["base"][cfg]
+        d = g["avg"] - b["avg"]
+        var = 0.0
+        for task, tg in g["per_task"].items():
+            tb = b["per_task"][task]
+            p = (tg["successes"] + tb["successes"]) / (tg["n"] + tb["n"])
+            var += (100.0**2) * p * (1.0 - p) * (1.0 / tg["n"] + 1.0 / tb["n"])
+        se = math.sqrt(var) / len(g["per_task"])
+        n = sum(t["n"] for t in g["per_task"].values())
+        if se == 0.0:
+            word = "not separated (both arms at the same bound, 0% or 100%)"
+        elif abs(d) >= 2.0 * se:
+            word = f"separated ({'graft above' if d > 0 else 'graft below'} base by more than 2 SE)"
+        else:
+            word = "not separated (|difference| < 2 SE): this run cannot tell graft from base"
+        out.append(
+            f"- {cfg}: graft - base = {d:+.1f} points, pooled SE of the difference {se:.1f} "
+            f"(n = {n} episodes per arm): {word}."
+        )
+    return "\n".join(out)
+
+
+class StageClock:
+    """Wall and CPU seconds (user + sys of this process and its finished subprocesses) per stage."""
+
+    def __init__(self):
+        self.rows: list[dict] = []
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        w0, c0 = time.perf_counter(), _cpu_s()
+        print(f"== {name}", flush=True)
+        yield
+        row = {"stage": name, "wall_s": round(time.perf_counter() - w0, 1), "cpu_s": round(_cpu_s() - c0, 1)}
+        self.rows.append(row)
+        print(f"== {name}: wall {row['wall_s']:.0f} s, cpu {row['cpu_s']:.0f} s", flush=True)
+
+    def total_wall(self) -> float:
+        return sum(r["wall_s"] for r in self.rows)
+
+    def total_cpu(self) -> float:
+        return sum(r["cpu_s"] for r in self.rows)
+
+    def markdown(self) -> str:
+        lines = ["| stage | wall s | cpu s |", "|---|---|---|"]
+        lines += [f"| {r['stage']} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} |" for r in self.rows]
+        lines.append(f"| total | {self.total_wall():.0f} | {self.total_cpu():.0f} |")
+        return "\n".join(lines)
+
+
+def _cpu_s() -> float:
+    s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
+
+def _machine() -> str:
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    return f"{os.cpu_count()} CPUs, load average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}"
+
+
+def _last(losses: dict) -> float | None:
+    return round(float(losses[max(losses)]), 4) if losses else None
 
 
 def _schedule(opt, steps: int):
@@ -160,19 +270,16 @@ def _collect(a: DemoArgs) -> None:
             if os.path.exists(os.path.join(out, "meta.json")):
                 print(f"demonstrations: reusing {out}")
                 continue
+            shards = -(-a.episodes // 16)  # equal shards of <= 16 worlds: one compiled batch shape
+            cmd = ["-m", "benchmarks.collect", "--task", task, "--config", config, "--out", out]
             _run(
                 [
                     sys.executable,
-                    "-m",
-                    "benchmarks.collect",
-                    "--task",
-                    task,
-                    "--config",
-                    config,
+                    *cmd,
                     "--episodes",
                     str(a.episodes),
-                    "--out",
-                    out,
+                    "--batch",
+                    str(-(-a.episodes // shards)),
                 ]
             )
 
@@ -190,7 +297,8 @@ def _run(cmd: list[str]) -> None:
 
 
 def _enable_compile_cache(path: str) -> None:
-    """Persistent XLA cache: a second `make demo` skips most compiles."""
+    """Persistent XLA cache: a second `make demo` skips most compiles (and the fair base reuses the
+    base's train step when their schedules match)."""
     import jax
 
     jax.config.update("jax_compilation_cache_dir", os.path.abspath(path))

@@ -29,7 +29,7 @@ from hosts.pi05.model import GRAFT, HOST, LORA, Actions, Observation, Pi05
 GROUPS = ("graft", "lora", "host", "frozen")  # nnx.split order: first matching filter wins
 
 _GPU_GEMMA = GemmaConfig(width=512, depth=12, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=64)
-_GPU = HostConfig(  # one H100, bf16: ~60M host params; grafted on blocks 8-11 (the last third)
+_GPU = HostConfig(  # one GPU, bf16; grafted on blocks 8-11 (the last third)
     trunk=_GPU_GEMMA,
     expert=_GPU_GEMMA,
     image=ImageEncoderConfig(patch=6, width=256, depth=4, mlp_dim=1024, num_heads=8),

@@ -96,11 +96,18 @@ _MINI_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, deca
 _GPU_OPT = OptimizerConfig(peak_lr=3e-4, warmup_steps=500, decay_steps=20_000, decay_lr=3e-5)
 PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "pi05_mini_base": (
-        "CPU demo base: pi05_mini host from scratch, 400 steps x batch 32 (~5 min on 2 CPU cores).",
+        (
+            "CPU demo base: pi05_mini host from scratch, 400 steps x batch 32 (measured on a loaded 2-core "
+            "box: ~1.7 s/step at batch 8 after a ~3 min compile; a quiet-machine time is still to be "
+            "measured)."
+        ),
         TrainConfig(host="pi05_mini_base", steps=400, optimizer=_MINI_OPT, backbone=None),
     ),
     "pi05_mini_graft": (
-        "CPU demo graft: from the base (--init-from), 60 graft-only + 240 full steps (~5 min on 2 cores).",
+        (
+            "CPU demo graft: from the base (--init-from), 60 graft-only + 240 full steps, batch 32 (two step "
+            "compiles: warmup and full)."
+        ),
         TrainConfig(
             host="pi05_mini",
             steps=300,
@@ -118,7 +125,10 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         ),
     ),
     "pi05_gpu_base": (
-        "GPU base: pi05_gpu host (~60M) from scratch, bf16, 20k steps x batch 128 (one H100, ~1 h).",
+        (
+            "GPU base: pi05_gpu host (width 512, 12 blocks) from scratch, bf16, 20k steps x batch 128 (one "
+            "GPU; cost not measured yet)."
+        ),
         TrainConfig(
             host="pi05_gpu_base",
             steps=20_000,
@@ -131,7 +141,10 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         ),
     ),
     "pi05_gpu_graft": (
-        "GPU graft: from the GPU base, 1k graft-only + 9k full steps, bf16, batch 128 (one H100, ~40 min).",
+        (
+            "GPU graft: from the GPU base, 1k graft-only + 9k full steps, bf16, batch 128 (cost not measured "
+            "yet)."
+        ),
         TrainConfig(
             host="pi05_gpu",
             steps=10_000,
@@ -302,8 +315,9 @@ def load_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
     """Every training frame of data.tasks x data.configs in memory, with its action chunk of `horizon`."""
     from benchmarks import data as reader
 
-    return reader.load_frames(data.root, tasks=data.tasks, configs=data.configs, horizon=horizon,
-                              max_frames=data.max_frames)
+    return reader.load_frames(
+        data.root, tasks=data.tasks, configs=data.configs, horizon=horizon, max_frames=data.max_frames
+    )
 
 
 class BatchSampler:

@@ -1,6 +1,5 @@
 """graft_jax.train: openpi's schedule and clipping, grouped steps, strict checkpoints, sharding."""
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np

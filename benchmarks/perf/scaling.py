@@ -154,8 +154,9 @@ def collect_scaling(counts: list[int]) -> dict[str, Any]:
 
     names = [n for n in dir(collect) if "rollout" in n.lower() and callable(getattr(collect, n))]
     msg = (
-        f"skipped: benchmarks.collect has no documented batched rollout to shard (callables with "
-        f"'rollout' in the name: {names}); the scaling script needs one taking a batch of keys"
+        "skipped: benchmarks.collect builds its jit(vmap) reset/chunk functions inside collect() and "
+        f"exposes no batched rollout (module callables with 'rollout' in the name: {names}); sharding "
+        "collection over devices needs e.g. make_rollout(args) -> (reset, run_chunk) taking a batch of keys"
     )
     print(msg)
     return {"skipped": msg, "device_counts": counts}

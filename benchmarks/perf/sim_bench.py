@@ -32,6 +32,10 @@ class BenchArgs:
     config: str = "randomized"  # distractors on: the most geoms a view has to test
     quick: bool = False  # CPU smoke run (< 3 min on 2 cores)
     batches: tuple[int, ...] | None = None  # default: CPU (1, 16, 64), GPU (1, 64, 256, 1024, 4096)
+    # env steps are timed at these batches only (default: CPU (1, 16), GPU = batches): on this 2-core
+    # CPU (jax 0.10.2, mujoco 3.17) vmap(env.step) at batch 64 compiles but never returns (all XLA
+    # threads asleep on a futex), so the CPU default leaves it out; reported to the env owner.
+    step_batches: tuple[int, ...] | None = None
     repeats: int = 5
     out_dir: str = os.path.join(os.path.dirname(os.path.dirname(__file__)), "results")
 
@@ -44,6 +48,7 @@ def run(args: BenchArgs) -> dict:
     dev = jax.devices()[0]
     on_cpu = dev.platform == "cpu"
     batches = args.batches or ((1, 16, 64) if on_cpu else (1, 64, 256, 1024, 4096))
+    step_batches = args.step_batches or ((1, 16) if on_cpu else batches)
     repeats = 3 if args.quick else args.repeats
     env = E.make_env(args.task, args.config)
     m0 = env.world.mjx_model
@@ -56,19 +61,25 @@ def run(args: BenchArgs) -> dict:
     render = renderer("analytic")
     rows = []
     for b in batches:
-        state = reset(jax.random.split(jax.random.PRNGKey(0), b))
-        r = _time(render, state, repeats)
-        s = _time(step, state, repeats)
+        try:
+            state = reset(jax.random.split(jax.random.PRNGKey(0), b))
+            r = _time(render, state, repeats)
+            s = _time(step, state, repeats) if b in step_batches else None
+        except Exception as e:  # noqa: BLE001 -- e.g. out of device memory at the largest batch: record it
+            rows.append({"batch": b, "error": f"{type(e).__name__}: {str(e)[:300]}"})
+            print(f"batch {b:5d} | failed: {rows[-1]['error']}", flush=True)
+            continue
         rows.append({"batch": b, "frames_per_s": 3 * b / r["wall"], "frames_per_s_cpu_equiv":
                      3 * b / r["cpu"] * os.cpu_count() if on_cpu else None, "render_compile_s": r["compile"],
-                     "env_steps_per_s": b / s["wall"], "env_steps_per_s_cpu_equiv":
-                     b / s["cpu"] * os.cpu_count() if on_cpu else None, "step_compile_s": s["compile"]})
+                     "env_steps_per_s": None if s is None else b / s["wall"], "env_steps_per_s_cpu_equiv":
+                     b / s["cpu"] * os.cpu_count() if on_cpu and s is not None else None,
+                     "step_compile_s": None if s is None else s["compile"]})
         _print_row(rows[-1])
     b = batches[min(1, len(batches) - 1)]
     state = reset(jax.random.split(jax.random.PRNGKey(0), b))
     drivers = {}
-    for method in ("analytic", "mjx_ray"):
-        t = _time(renderer(method), state, repeats)
+    for method, fn in (("analytic", render), ("mjx_ray", renderer("mjx_ray"))):  # analytic: compiled
+        t = _time(fn, state, repeats)
         drivers[method] = {"batch": b, "frames_per_s": 3 * b / t["wall"],
                            "frames_per_s_cpu_equiv": 3 * b / t["cpu"] * os.cpu_count() if on_cpu else None}
         print(f"driver {method:8s} batch {b}: {drivers[method]['frames_per_s']:.0f} frames/s wall")
@@ -105,11 +116,11 @@ def _time(fn, state, repeats: int) -> dict[str, float]:
 
 
 def _print_row(r: dict) -> None:
+    fmt = lambda x: "        -" if x is None else f"{x:9.0f}"  # noqa: E731
     eq = "" if r["frames_per_s_cpu_equiv"] is None else (
-        f" (cpu-equiv {r['frames_per_s_cpu_equiv']:8.0f}; steps {r['env_steps_per_s_cpu_equiv']:8.0f})")
-    print(f"batch {r['batch']:5d} | frames/s {r['frames_per_s']:9.0f} | "
-          f"env steps/s {r['env_steps_per_s']:9.0f}"
-          f"{eq}", flush=True)
+        f" (cpu-equiv {fmt(r['frames_per_s_cpu_equiv'])}; steps {fmt(r['env_steps_per_s_cpu_equiv'])})")
+    print(f"batch {r['batch']:5d} | frames/s {fmt(r['frames_per_s'])} | "
+          f"env steps/s {fmt(r['env_steps_per_s'])}{eq}", flush=True)
 
 
 def main() -> None:

@@ -26,6 +26,7 @@ from benchmarks.sim import env as E
 from benchmarks.tasks import TASKS
 
 CHUNK, EXECUTE = 32, 24
+BATCH = 10  # worlds per compiled call
 SEEDS_PATH = os.path.join(os.path.dirname(__file__), "seeds.json")
 OUT_PATH = os.path.join(os.path.dirname(__file__), "..", "results", "expert_success.json")
 
@@ -52,8 +53,16 @@ def evaluate(task: str, config: str, seeds: list[int]) -> tuple[np.ndarray, np.n
 
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds] * 2)
     expert = jnp.arange(2 * len(seeds)) < len(seeds)
-    ok = np.asarray(jax.jit(jax.vmap(run))(keys, expert))
-    return ok[: len(seeds)], ok[len(seeds) :]
+    # fixed-size batches (padded): one compile; a single vmap over 40 worlds hung (futex wait, 0 % CPU)
+    # in stack_on / rank_by_size randomized on the 2-core CPU, batches of <= 10 did not
+    fn, n = jax.jit(jax.vmap(run)), keys.shape[0]
+    pad = -n % BATCH
+    keys = jnp.concatenate([keys, jnp.repeat(keys[:1], pad, 0)])
+    expert = jnp.concatenate([expert, jnp.zeros(pad, bool)])
+    ok = np.concatenate(
+        [np.asarray(fn(keys[i : i + BATCH], expert[i : i + BATCH])) for i in range(0, n, BATCH)]
+    )
+    return ok[: len(seeds)], ok[len(seeds) : n]
 
 
 def _action_bounds():

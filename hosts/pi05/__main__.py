@@ -37,9 +37,7 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         for k in ("expert", "heads", "trunk", "embedding", "image_encoder", "host", "graft", "lora", "total"):
             print(f"{k:>14s} {counts[k]:>15,d}")
-        print(
-            f"{'host/openpi':>14s} {report['host_vs_openpi']:>15.4f}  (openpi ~{OPENPI_TOTAL / 1e9:.2f}B)"
-        )
+        print(f"{'host/openpi':>14s} {report['host_vs_openpi']:>15.4f}  (openpi ~{OPENPI_TOTAL / 1e9:.2f}B)")
     return report
 
 

@@ -106,7 +106,8 @@ def graft_config_for(
     """The graft of a host: injection width = expert width, M = number of grafted blocks."""
     e = host.expert
     bank = BankConfig(
-        width=e.width, tap_channels=tuple(tap_channels), grid_hw=grid_hw, num_views=host.num_views
+        width=e.width, tap_channels=tuple(tap_channels), grid_hw=grid_hw, num_views=host.num_views,
+        image_hw=host.image_hw,  # K and the depth grid refer to the host's own image size
     )
     return GraftConfig(
         bank=bank,
