@@ -45,10 +45,10 @@ class DemoArgs:
     max_frames: int | None = None  # training frames kept (None: all)
     backbone: str = "benchmarks/assets/minirecon_cpu"  # MiniRecon checkpoint; trained here when missing
     backbone_preset: str = "cpu"  # benchmarks.train_backbone preset used when it must be trained
-    base_steps: int = 200  # = graft_steps: the fair base then reuses the base's compiled step
-    graft_steps: int = 200
-    graft_warmup_steps: int = 40
-    batch_size: int = 16
+    base_steps: int = 160  # = graft_steps: the fair base then reuses the base's compiled step
+    graft_steps: int = 160
+    graft_warmup_steps: int = 32
+    batch_size: int = 12
     num_seeds: int = 10  # evaluation seeds per task per config (the committed list has 20)
     num_steps: int = 5  # sampler (Euler) steps at evaluation
     n_exec: int = 12  # executed prefix of each predicted chunk (horizon 16)

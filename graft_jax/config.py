@@ -32,6 +32,9 @@ class BankConfig:
     center_fused: bool = True
     center_sample: bool = True
     max_depth: float = 10.0  # metres; depth beyond is invalid (m = 0)
+    # "measured": the sensor's (simulator's) depth; "predicted": the frozen backbone's own metric depth
+    # (paper Sec. problem: D* "measured by the sensor or predicted by the same frozen reconstruction model").
+    depth_source: Literal["measured", "predicted"] = "measured"
 
     @property
     def num_tokens(self) -> int:

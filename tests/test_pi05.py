@@ -379,3 +379,30 @@ def test_bad_input_refused(grafted):
         check_batch(TINY, (obs, Actions(actions=jnp.zeros((2, 5, 3)))))
     with pytest.raises(ValueError, match="mode must be one of"):
         loss_fn(grafted, (obs, Actions(actions=jnp.zeros((2, 4, 3)))), jax.random.key(0), mode="off")
+
+
+class TinyTapsDepth(TinyTaps):
+    """TinyTaps plus predicted metric depth on its 4x4 grid (positive, image-dependent)."""
+
+    def depth(self, images):
+        return 0.5 + jax.nn.sigmoid(self.taps(images)[0][..., 0]).reshape(*images.shape[:-3], 4, 4)
+
+
+def test_predicted_depth_mode_reads_the_backbone_depth():
+    """depth_source='predicted': banks equal those built from backbone.depth and ignore measured depth."""
+    import dataclasses
+
+    bank = dataclasses.replace(TINY.graft.bank, depth_source="predicted")
+    cfg = TINY.replace(graft=dataclasses.replace(TINY.graft, bank=bank))
+    bb = TinyTapsDepth()
+    model = create_host(cfg, seed=0, backbone=bb)
+    obs = _obs(cfg, 2, 3)
+    banks = np.asarray(make_banks(model, obs, "graft"))
+    want = model.graft.bank(bb.taps(obs.images), bb.depth(obs.images), obs.K, obs.T_cam_to_world,
+                            model.frame(), obs.wrist_view_ids)
+    np.testing.assert_allclose(banks, np.asarray(want), atol=1e-6)
+    moved = obs.replace(depth=obs.depth * 2.0)
+    assert np.array_equal(np.asarray(make_banks(model, moved, "graft")), banks)
+    measured = create_host(TINY, seed=0, backbone=bb)
+    assert np.max(np.abs(np.asarray(make_banks(measured, moved, "graft"))
+                         - np.asarray(make_banks(measured, obs, "graft")))) > 1e-4

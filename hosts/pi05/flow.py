@@ -202,7 +202,7 @@ def sample_from_prefix(
 def make_banks(model: Pi05, obs: Observation, mode: Mode = "graft") -> Float[Array, "b v p d"]:
     """Banks of a batch: built from stop-gradient taps and grid depth; zero (bank_off) or rolled by one
     sample across the batch (bank_shuffle, so every sample reads another sample's banks)."""
-    from graft_jax.backbone import frozen_taps
+    from graft_jax.backbone import frozen_depth, frozen_taps
     from graft_jax.geometry import resample_depth_nearest
     from graft_jax.graft import zero_banks
 
@@ -217,7 +217,14 @@ def make_banks(model: Pi05, obs: Observation, mode: Mode = "graft") -> Float[Arr
     else:
         raise ValueError("a grafted host needs obs.taps or a backbone")
     grid = gcfg.bank.grid_hw
-    depth = obs.depth if obs.depth.shape[-2:] == grid else resample_depth_nearest(obs.depth, grid)
+    if gcfg.bank.depth_source == "predicted":  # the backbone's own metric depth, already on the grid
+        if model.backbone is None:
+            raise ValueError("depth_source: 'predicted' needs a backbone with depth(images); got none")
+        depth = frozen_depth(model.backbone, obs.images)
+    elif obs.depth.shape[-2:] == grid:
+        depth = obs.depth
+    else:
+        depth = resample_depth_nearest(obs.depth, grid)
     banks = model.graft.bank(taps, depth, obs.K, obs.T_cam_to_world, model.frame(), obs.wrist_view_ids)
     return jnp.roll(banks, 1, axis=0) if mode == "bank_shuffle" else banks
 
