@@ -32,7 +32,7 @@ bench: setup
 	$(PY) -m benchmarks.perf.sim_bench --quick
 
 notebooks: setup
-	$(PY) -m benchmarks.run_notebooks
+	$(PY) -m pytest -q tests/test_notebooks.py
 
 lint: setup
 	$(PY) -m ruff check .

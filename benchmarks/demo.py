@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import math
 import os
 import resource
@@ -49,7 +50,7 @@ class DemoArgs:
     graft_steps: int = 160
     graft_warmup_steps: int = 32
     batch_size: int = 12
-    num_seeds: int = 10  # evaluation seeds per task per config (the committed list has 20)
+    num_seeds: int = 20  # evaluation seeds per task per config (all of the committed list)
     num_steps: int = 5  # sampler (Euler) steps at evaluation
     n_exec: int = 12  # executed prefix of each predicted chunk (horizon 16)
     fast: bool = False  # a smoke run: few demos, steps and seeds (numbers are not meaningful)
@@ -159,22 +160,20 @@ def run_demo(a: DemoArgs) -> dict:
         "final_loss": {k: _last(r["losses"]) for k, r in (("base", b), ("graft", g), ("base_fair", f))},
         "invariant": g["invariant"],
         "base": "fair base (the base continued for the graft's steps)",
-        "episode_rrd": rrd if record else None,
+        "episode_rrd": os.path.relpath(rrd, ROOT) if record else None,
         "verdict": verdict(summary),
         "stages": clock.rows,
         "total_wall_s": round(clock.total_wall(), 1),
         "total_cpu_s": round(clock.total_cpu(), 1),
         "machine": _machine(),
     }
-    paths = report.write_report(out_dir, raw, info)
-    with open(paths["report"], "a") as fh:
-        fh.write("\n## Verdict\n\n" + info["verdict"] + "\n\n## Stages\n\n" + clock.markdown() + "\n")
+    paths = write_outputs(out_dir, raw, info)
     print()
     print(report.table_markdown(summary))
     print()
     print(info["verdict"])
     print()
-    print(clock.markdown())
+    print(stage_table(clock.rows))
     print(f"\nreport: {paths['report']}")
     return {"paths": paths, "summary": summary, "stages": clock.rows}
 
@@ -215,6 +214,37 @@ def verdict(summary: dict) -> str:
     return "\n".join(out)
 
 
+def write_outputs(out_dir: str, raw: dict, info: dict) -> dict[str, str]:
+    """report.write_report (results.json, report.md, ablations.png) plus the demo's own sections:
+    the verdict and the stage table go to the end of report.md and into results.json's info."""
+    extra = {k: info[k] for k in ("verdict", "stages") if k in info}
+    paths = report.write_report(out_dir, raw, {k: v for k, v in info.items() if k not in extra})
+    with open(paths["results"]) as fh:
+        res = json.load(fh)
+    res["info"].update(extra)
+    with open(paths["results"], "w") as fh:
+        json.dump(res, fh, indent=1)
+    with open(paths["report"], "a") as fh:
+        fh.write("\n## Verdict (graft vs base)\n\n" + extra.get("verdict", "") + "\n")
+        if "stages" in extra:
+            cpu = sum(r["cpu_s"] for r in extra["stages"])
+            fh.write(
+                "\n## Stages (seconds)\n\n" + stage_table(extra["stages"]) + "\n\n"
+                "CPU seconds are user + sys of the demo and its subprocesses. A quiet 2-core machine needs "
+                f"about CPU / 2 = {cpu / 120:.1f} min for the parallel XLA work; compiles and Python use one "
+                "core, so expect somewhat more. The wall column is this run's (`machine` above: its load).\n"
+            )
+    return paths
+
+
+def stage_table(rows: list[dict]) -> str:
+    """Markdown table of StageClock rows with a total line."""
+    lines = ["| stage | wall s | cpu s |", "|---|---|---|"]
+    lines += [f"| {r['stage']} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} |" for r in rows]
+    lines.append(f"| total | {sum(r['wall_s'] for r in rows):.0f} | {sum(r['cpu_s'] for r in rows):.0f} |")
+    return "\n".join(lines)
+
+
 class StageClock:
     """Wall and CPU seconds (user + sys of this process and its finished subprocesses) per stage."""
 
@@ -235,12 +265,6 @@ class StageClock:
 
     def total_cpu(self) -> float:
         return sum(r["cpu_s"] for r in self.rows)
-
-    def markdown(self) -> str:
-        lines = ["| stage | wall s | cpu s |", "|---|---|---|"]
-        lines += [f"| {r['stage']} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} |" for r in self.rows]
-        lines.append(f"| total | {self.total_wall():.0f} | {self.total_cpu():.0f} |")
-        return "\n".join(lines)
 
 
 def _cpu_s() -> float:
