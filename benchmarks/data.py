@@ -13,6 +13,7 @@ graft_jax.train.normalize.fit_norm_stats (imported lazily).
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 from collections.abc import Iterator, Sequence
@@ -65,25 +66,39 @@ def load_frames(root: str, tasks: Sequence[str] | None = None, configs: Sequence
 
 
 def iterate_batches(root: str, batch_size: int, *, horizon: int = 32, seed: int | None = 0,
-                    epochs: int | None = 1, drop_last: bool = True, tasks: Sequence[str] | None = None,
+                    epochs: int | None = 1, tasks: Sequence[str] | None = None,
                     configs: Sequence[str] | None = None) -> Iterator[dict[str, np.ndarray]]:
-    """Shuffled batches, epoch by epoch: epoch e visits every sample once in permutation (seed, e).
+    """Shuffled full batches (BatchSampler order: the trainer's), epoch by epoch.
 
     seed None: a fresh random order; epochs None: forever. Deterministic for a given seed.
     """
-    if batch_size < 1:
-        raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
     frames = load_frames(root, tasks, configs, horizon=horizon)
-    n = len(frames["state"])
-    base = np.random.SeedSequence(seed).entropy if seed is not None else np.random.SeedSequence().entropy
-    epoch = 0
-    while epochs is None or epoch < epochs:
-        perm = np.random.default_rng([base, epoch]).permutation(n)
-        stop = n - n % batch_size if drop_last else n
-        for i in range(0, stop, batch_size):
-            idx = perm[i: i + batch_size]
-            yield {k: v[idx] for k, v in frames.items()}
-        epoch += 1
+    sampler = BatchSampler(len(frames["state"]), batch_size,
+                           np.random.SeedSequence().entropy if seed is None else seed)
+    steps = itertools.count() if epochs is None else range(epochs * sampler.per_epoch)
+    for i in steps:
+        idx = sampler.indices(i)
+        yield {k: v[idx] for k, v in frames.items()}
+
+
+class BatchSampler:
+    """Deterministic shuffled batches: batch i of epoch e from permutation(seed, e); resumable by i.
+
+    Every sample appears at most once per epoch (the last partial batch is dropped).
+    """
+
+    def __init__(self, n: int, batch: int, seed: int):
+        if n < 1 or batch < 1:
+            raise ValueError(f"BatchSampler: expected n >= 1 frames and batch >= 1, got n={n}, batch={batch}")
+        self.n, self.batch, self.seed = n, batch, seed
+        self.per_epoch = max(n // batch, 1)
+
+    def indices(self, i: int) -> np.ndarray:
+        epoch, j = divmod(i, self.per_epoch)
+        perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
+        if self.n < self.batch:  # fewer frames than a batch: sample with replacement inside the epoch
+            perm = np.resize(perm, self.batch)
+        return np.sort(perm[j * self.batch : (j + 1) * self.batch])
 
 
 def norm_stats(root: str, tasks: Sequence[str] | None = None, configs: Sequence[str] | None = None,

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import policy
+from benchmarks.data import BatchSampler
 from graft_jax.train import (
     CheckpointManager,
     MetricsLog,
@@ -318,23 +319,6 @@ def load_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
     return reader.load_frames(
         data.root, tasks=data.tasks, configs=data.configs, horizon=horizon, max_frames=data.max_frames
     )
-
-
-class BatchSampler:
-    """Deterministic shuffled batches: batch i of epoch e from permutation(seed, e); resumable by i."""
-
-    def __init__(self, n: int, batch: int, seed: int):
-        if n < 1 or batch < 1:
-            raise ValueError(f"BatchSampler: expected n >= 1 frames and batch >= 1, got n={n}, batch={batch}")
-        self.n, self.batch, self.seed = n, batch, seed
-        self.per_epoch = max(n // batch, 1)
-
-    def indices(self, i: int) -> np.ndarray:
-        epoch, j = divmod(i, self.per_epoch)
-        perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
-        if self.n < self.batch:  # fewer frames than a batch: sample with replacement inside the epoch
-            perm = np.resize(perm, self.batch)
-        return np.sort(perm[j * self.batch : (j + 1) * self.batch])
 
 
 def _stages(cfg: TrainConfig, grafted: bool) -> dict[str, tuple[str, ...]]:

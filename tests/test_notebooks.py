@@ -21,8 +21,8 @@ def test_notebook_executes(path, monkeypatch):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     nb = jupytext.read(path)
-    nbclient.NotebookClient(nb, kernel_name="python3", timeout=300, resources={"metadata": {"path": str(ROOT)}}
-                            ).execute()
+    resources = {"metadata": {"path": str(ROOT)}}
+    nbclient.NotebookClient(nb, kernel_name="python3", timeout=300, resources=resources).execute()
     text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     if path.stem == "01_bank_anatomy":
         assert "criterion strict: PASS" in text
