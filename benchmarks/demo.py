@@ -14,9 +14,10 @@
    report.md (with per-stage wall/CPU seconds and a plain verdict on graft vs base), results.json,
    ablations.png and episode.rrd (rerun, optional).
 
-The defaults are sized for <= 15 min on a quiet 2-core CPU (see the report's stage table). At this
-size the comparison is small: with 10 seeds per config a binomial SE is up to 16 points, so the
-report states whether graft and base are separated rather than reading a difference into noise.
+The defaults are sized for <= 15 min on a quiet 2-core CPU (the report's stage table gives wall
+and CPU seconds per stage). At this size the comparison is small: with 20 seeds per config a
+binomial SE is up to 11 points, so the report states whether graft and base are separated (pooled
+two-proportion SE) rather than reading a difference into noise.
 """
 
 from __future__ import annotations
