@@ -38,6 +38,7 @@ from graft_jax.train import (
     OptimizerConfig,
     Progress,
     config_to_dict,
+    fsdp_sharding,
     init_train_state,
     make_mesh,
     make_optimizer,
@@ -247,7 +248,10 @@ def train(
         for g in groups
     }
     mesh = make_mesh(cfg.fsdp_devices)
-    state = jax.device_put(init_train_state(params, opts, cfg.seed), replicated(mesh))
+    state = init_train_state(params, opts, cfg.seed)
+    # fsdp_devices > 1 splits parameters and optimizer moments over "fsdp"; 1 replicates everything.
+    shardings = fsdp_sharding(state, mesh)
+    state = jax.device_put(state, shardings)
     meta = {
         "config": config_to_dict(cfg),
         "host_config": config_to_dict(host_cfg),
@@ -259,7 +263,7 @@ def train(
     }
     if cfg.resume and ckpt.latest_step() is not None:
         state, saved = ckpt.restore(state)
-        state = jax.device_put(state, replicated(mesh))
+        state = jax.device_put(state, shardings)
         meta["data_position"] = saved["data_position"]
 
     def loss(p, batch, key):
@@ -269,7 +273,9 @@ def train(
 
     steps = {
         name: jax.jit(
-            make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm), donate_argnums=0
+            make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm),
+            out_shardings=(shardings, replicated(mesh)),
+            donate_argnums=0,
         )
         for name, trainable in stages.items()
     }
