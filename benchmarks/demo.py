@@ -96,41 +96,22 @@ def run_demo(a: DemoArgs) -> dict:
         frames = T.load_frames(data, horizon=policy.host_config("pi05_mini").horizon)
     print(f"training frames: {len(frames['state'])}")
     common = dict(runs_dir=runs, data=data, batch_size=a.batch_size, overwrite=True)
+    def stage_config(preset: str, exp_name: str, steps: int, **kw):
+        """A training preset run for `steps` updates on the demo's data, its schedule fitted to them."""
+        cfg = T.get_preset(preset)
+        return dataclasses.replace(cfg, exp_name=exp_name, steps=steps, **common, **kw,
+                                   optimizer=_schedule(cfg.optimizer, steps))
+
     with clock.stage("train_base"):
-        base = T.get_preset("pi05_mini_base")
-        base = dataclasses.replace(
-            base,
-            exp_name="base",
-            steps=a.base_steps,
-            **common,
-            optimizer=_schedule(base.optimizer, a.base_steps),
-        )
-        b = T.train(base, frames)
+        b = T.train(stage_config("pi05_mini_base", "base", a.base_steps), frames)
     with clock.stage("taps"):  # the frozen backbone runs once per training frame
         taps = policy.precompute_taps(backbone, frames["rgb"])
     with clock.stage("train_graft"):
-        g_cfg = T.get_preset("pi05_mini_graft")
-        g_cfg = dataclasses.replace(
-            g_cfg,
-            exp_name="graft",
-            steps=a.graft_steps,
-            init_from=b["run_dir"],
-            graft_warmup_steps=a.graft_warmup_steps,
-            backbone=a.backbone,
-            **common,
-            optimizer=_schedule(g_cfg.optimizer, a.graft_steps),
-        )
+        g_cfg = stage_config("pi05_mini_graft", "graft", a.graft_steps, init_from=b["run_dir"],
+                             graft_warmup_steps=a.graft_warmup_steps, backbone=a.backbone)
         g = T.train(g_cfg, frames, backbone=backbone, taps=taps)
     with clock.stage("train_fair_base"):
-        f_cfg = T.get_preset("pi05_mini_base_fair")
-        f_cfg = dataclasses.replace(
-            f_cfg,
-            exp_name="base_fair",
-            steps=a.graft_steps,
-            init_from=b["run_dir"],
-            **common,
-            optimizer=_schedule(f_cfg.optimizer, a.graft_steps),
-        )
+        f_cfg = stage_config("pi05_mini_base_fair", "base_fair", a.graft_steps, init_from=b["run_dir"])
         f = T.train(f_cfg, frames)
     n_frames = len(frames["state"])
     del frames, taps
