@@ -64,7 +64,7 @@ def collect(args: CollectArgs) -> dict:
     from tqdm import tqdm
 
     from benchmarks.sim import env as E
-    from benchmarks.sim import gym_env
+    from benchmarks.sim import gym_env, sim_jit
     from graft_jax import geometry
 
     if args.episodes < 1 or args.batch < 1:
@@ -89,7 +89,7 @@ def collect(args: CollectArgs) -> dict:
         rec["anchors"] = geometry.wrist_anchors(rec["T_cam_to_world"], (1, 2))
         return s, rec, plan
 
-    reset, run_chunk = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(chunk))
+    reset, run_chunk = sim_jit(jax.vmap(env.reset)), sim_jit(jax.vmap(chunk))
     n_chunks = -(-env.episode_steps // args.expert_exec)
     seeds = _training_seeds(args.task, args.config, args.seed_start, args.episodes)
     meta = {"format": FORMAT, "task": args.task, "config": args.config, "instruction": env.instruction,

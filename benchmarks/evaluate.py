@@ -171,13 +171,14 @@ def rollout(
 @functools.lru_cache(maxsize=16)
 def env_fns(task: str, config: str, image_hw: tuple[int, int], n_exec: int):
     """(env, reset, observe, execute) jitted over a batch of worlds; cached so every mode reuses them."""
+    from benchmarks.sim import sim_jit
     from benchmarks.sim.env import execute_chunk, make_env
     from benchmarks.sim.gym_env import make_observe
 
     env = make_env(task, config)
-    observe = jax.jit(jax.vmap(make_observe(env, images=True, height=image_hw[0], width=image_hw[1])))
-    reset = jax.jit(jax.vmap(env.reset))
-    execute = jax.jit(jax.vmap(lambda s, c: execute_chunk(env, s, c, n_exec)[0]))
+    observe = sim_jit(jax.vmap(make_observe(env, images=True, height=image_hw[0], width=image_hw[1])))
+    reset = sim_jit(jax.vmap(env.reset))
+    execute = sim_jit(jax.vmap(lambda s, c: execute_chunk(env, s, c, n_exec)[0]))
     return env, reset, observe, execute
 
 

@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import os
 
-import jax
 import numpy as np
 import pytest
 from test_render import make_scene, to_mjx
 
 from benchmarks import collect, data
-from benchmarks.sim import render
+from benchmarks.sim import render, sim_jit
 
 H, W, HORIZON = 24, 32, 4
 
@@ -23,7 +22,7 @@ H, W, HORIZON = 24, 32, 4
 @pytest.fixture(scope="module")
 def views():
     model, d = make_scene(1)
-    fn = jax.jit(render.render_views, static_argnames=("height", "width"))
+    fn = sim_jit(render.render_views, static_argnames=("height", "width"))
     v = fn(*to_mjx(model, d), height=H, width=W)
     K, T = render.camera_calibration(model, d, height=H, width=W)
     return np.asarray(v.rgb), np.asarray(v.depth_mm), np.asarray(K), np.asarray(T)

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import os
 
-import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
 
-from benchmarks.sim import render
+from benchmarks.sim import render, sim_jit
 from graft_jax import geometry
 
 H, W = render.HEIGHT, render.WIDTH
@@ -90,7 +89,7 @@ def _random_quat(rng) -> list[float]:
 
 @pytest.fixture(scope="module")
 def jit_render():
-    return jax.jit(render.render_views, static_argnames=("height", "width", "method"))
+    return sim_jit(render.render_views, static_argnames=("height", "width", "method"))
 
 
 def test_backprojected_depth_reproduces_ray_hits(jit_render):
@@ -139,7 +138,7 @@ def test_exclude_bodies_hides_their_geoms():
     model, data = make_scene(2)
     m, d = to_mjx(model, data)
     body = int(model.geom_bodyid[model.geom("obj0_geom").id])
-    fn = jax.jit(render.render_views, static_argnames=("height", "width", "exclude_bodies"))
+    fn = sim_jit(render.render_views, static_argnames=("height", "width", "exclude_bodies"))
     a = fn(m, d, height=24, width=32)
     b = fn(m, d, height=24, width=32, exclude_bodies=((body,), (), ()))
     g = model.geom("obj0_geom").id
@@ -220,3 +219,61 @@ def _gl_renderer_or_skip():
         pytest.skip(f"no OpenGL (MUJOCO_GL={os.environ['MUJOCO_GL']}): {type(e).__name__}: {e}; "
                     "install Debian libegl1 libegl-mesa0 (egl) or libosmesa6 (osmesa)")
     return mujoco.Renderer
+
+
+def _shade_reference(model, data, cam, seg, depth) -> np.ndarray:
+    """float64 NumPy colour of every pixel of one camera: geom rgb x (headlight + model lights).
+
+    The renderer's shading model (module docstring): ambient 0.1 + diffuse 0.4 |cos| along the view
+    ray, plus each light's diffuse (channel mean) x max(n . to_light, 0) and its ambient, with n the
+    analytic outward normal of the hit geom turned to face the camera.
+    """
+    K, T = (np.asarray(x, np.float64) for x in render.camera_calibration(model, data))
+    v, u = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
+    ray_cam = np.stack([(u - K[cam, 0, 2]) / K[cam, 0, 0], (v - K[cam, 1, 2]) / K[cam, 1, 1], np.ones_like(u)], -1)
+    ray = ray_cam @ T[cam, :3, :3].T  # world, camera-frame z = 1
+    hit = T[cam, :3, 3] + depth[..., None] * ray
+    out = np.zeros((H, W, 3))
+    for (r, c), g in np.ndenumerate(seg):
+        if g < 0:
+            continue
+        R, x = data.geom_xmat[g].reshape(3, 3), data.geom_xpos[g]
+        size, local = model.geom_size[g], R.T @ (hit[r, c] - x)
+        kind = model.geom_type[g]
+        if kind == mujoco.mjtGeom.mjGEOM_PLANE:
+            n = np.array([0.0, 0.0, 1.0])
+        elif kind == mujoco.mjtGeom.mjGEOM_BOX:
+            q = np.abs(local) / size
+            n = np.where(q >= q.max(), np.sign(local), 0.0)
+        elif kind == mujoco.mjtGeom.mjGEOM_CAPSULE:
+            n = local - np.array([0, 0, np.clip(local[2], -size[1], size[1])])
+        elif kind == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+            n = local / size**2
+        else:  # sphere
+            n = local
+        n = R @ n
+        n /= np.linalg.norm(n)
+        d = ray[r, c] / np.linalg.norm(ray[r, c])
+        if n @ d > 0:
+            n = -n
+        light = 0.1 + 0.4 * abs(n @ d)
+        for k in range(model.nlight):
+            to = -model.light_dir[k] if model.light_type[k] == mujoco.mjtLightType.mjLIGHT_DIRECTIONAL \
+                else model.light_pos[k] - hit[r, c]
+            light += model.light_diffuse[k].mean() * max(n @ to / np.linalg.norm(to), 0.0)
+            light += model.light_ambient[k].mean()
+        out[r, c] = np.clip(model.geom_rgba[g, :3] * light, 0, 1) * 255
+    return out
+
+
+def test_rgb_matches_float64_shading_reference(jit_render):
+    """Colour of every hit pixel within 1 level (uint8 rounding) of the float64 reference on >= 99.5% of
+    pixels (box edges may pick a neighbouring face), misses black; for all three cameras."""
+    model, data = make_scene(11)
+    views = jit_render(*to_mjx(model, data))
+    for cam in range(3):
+        seg, depth = np.asarray(views.seg[cam]), np.asarray(views.depth[cam], np.float64)
+        ref = _shade_reference(model, data, cam, seg, depth)
+        diff = np.abs(np.asarray(views.rgb[cam], np.float64) - ref).max(-1)
+        assert (diff <= 1.0).mean() >= 0.995, (cam, np.sort(diff.ravel())[-10:])
+        assert np.all(np.asarray(views.rgb[cam])[seg < 0] == 0)

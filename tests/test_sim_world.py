@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from benchmarks.sim import env as E
+from benchmarks.sim import sim_jit
 from benchmarks.sim import world as W
 from benchmarks.tasks import TASKS
 
@@ -18,8 +19,8 @@ def place_env():
     """place_relative, clean, with its compiled batched reset and 5-step chunk executor (shared: compiles
     dominate this file's time)."""
     env = E.make_env("place_relative", "clean")
-    resets = jax.jit(jax.vmap(env.reset))
-    run = jax.jit(lambda s, c: E.execute_chunk(env, s, c, 5))
+    resets = sim_jit(jax.vmap(env.reset))
+    run = sim_jit(lambda s, c: E.execute_chunk(env, s, c, 5))
     return env, resets, run
 
 
@@ -67,7 +68,7 @@ def test_randomized_changes_table_camera_colours_and_clean_does_not(place_env):
             env, resets, _ = place_env
         else:
             env = E.make_env("place_relative", config)
-            resets = jax.jit(jax.vmap(env.reset))
+            resets = sim_jit(jax.vmap(env.reset))
         s = resets(keys)
         w = env.world
         table_top = np.asarray(s.data.mocap_pos[:, w.table_mocap, 2]) + W.TABLE_HALF[2]
@@ -149,3 +150,31 @@ def test_speed_limit_and_workspace_clip(place_env):
         E.execute_chunk(env, s2, jnp.zeros((4, 7)), 2)
     with pytest.raises(ValueError, match="task"):
         E.make_env("no_such_task")
+
+
+_BATCH64_STEP = """
+import jax, numpy as np
+from benchmarks.sim import env as E, sim_jit
+env = E.make_env("touch_top", "randomized")
+s = sim_jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 64))
+step = sim_jit(jax.vmap(lambda s: env.step(s, s.obs["state"] + 0.01)))
+for _ in range(2):
+    s = step(s)
+print("ok", int(s.t.min()), bool(np.isfinite(np.asarray(s.data.qpos)).all()))
+"""
+
+
+def test_batch64_step_returns_under_sim_jit():
+    """jit(vmap(env.step)) over 64 worlds runs: plain jax.jit compiled it, then slept forever on this
+    2-core CPU (XLA:CPU YNNPACK fusions; benchmarks.sim.sim_jit turns them off). A subprocess, so a
+    regression fails on the timeout instead of hanging the suite."""
+    import os
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": root}
+    out = subprocess.run([sys.executable, "-c", _BATCH64_STEP], env=env, capture_output=True, text=True,
+                         timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[-3:] == ["ok", "2", "True"]

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from benchmarks.sim import env as E
+from benchmarks.sim import sim_jit
 from benchmarks.sim import world as W
 from benchmarks.tasks import TASKS, pick_place, success_table, touch
 
@@ -49,7 +50,7 @@ _JIT: dict = {}
 
 def _jitted(env, name, fn):
     """One compiled function per (env, name): eager MJX kinematics would compile op by op."""
-    return _JIT.setdefault((id(env), name), jax.jit(fn))
+    return _JIT.setdefault((id(env), name), sim_jit(fn))
 
 
 def test_touch_top_threshold_1cm():

@@ -8,7 +8,8 @@ medians over repeats of a jit-compiled, vmapped call with block_until_ready (com
 On a CPU shared with other processes, wall-clock time understates the machine, so CPU runs also
 report frames per CPU-second x cores ("cpu_equiv"): what an unshared machine would give if the work
 scales over its cores. Both renderer drivers are timed at one batch ("analytic", the default, vs
-`mjx.ray` per pixel). Writes benchmarks/results/sim_bench_<device>.json (command, device, versions,
+`mjx.ray` per pixel), and on CPU the analytic one also under plain `jax.jit` (what sim_jit's
+CPU_COMPILER_OPTIONS change). Writes benchmarks/results/sim_bench_<device>.json (command, device, versions,
 date). Imports benchmarks.sim and jax (never hosts).
 """
 
@@ -32,15 +33,13 @@ class BenchArgs:
     config: str = "randomized"  # distractors on: the most geoms a view has to test
     quick: bool = False  # CPU smoke run (< 3 min on 2 cores)
     batches: tuple[int, ...] | None = None  # default: CPU (1, 16, 64), GPU (1, 64, 256, 1024, 4096)
-    # env steps are timed at these batches only (default: CPU (1, 16), GPU = batches): on this 2-core
-    # CPU (jax 0.10.2, mujoco 3.17) vmap(env.step) at batch 64 compiles but never returns (all XLA
-    # threads asleep on a futex), so the CPU default leaves it out; reported to the env owner.
-    step_batches: tuple[int, ...] | None = None
+    step_batches: tuple[int, ...] | None = None  # env steps timed at these (default: = batches)
     repeats: int = 5
     out_dir: str = os.path.join(os.path.dirname(os.path.dirname(__file__)), "results")
 
 
 def run(args: BenchArgs) -> dict:
+    from benchmarks.sim import CPU_COMPILER_OPTIONS, sim_jit
     from benchmarks.sim import env as E
     from benchmarks.sim import render as R
     from benchmarks.sim import world as W
@@ -48,16 +47,16 @@ def run(args: BenchArgs) -> dict:
     dev = jax.devices()[0]
     on_cpu = dev.platform == "cpu"
     batches = args.batches or ((1, 16, 64) if on_cpu else (1, 64, 256, 1024, 4096))
-    step_batches = args.step_batches or ((1, 16) if on_cpu else batches)
+    step_batches = args.step_batches or batches
     repeats = 3 if args.quick else args.repeats
     env = E.make_env(args.task, args.config)
     m0 = env.world.mjx_model
-    reset = jax.jit(jax.vmap(env.reset))
+    reset = sim_jit(jax.vmap(env.reset))
 
-    def renderer(method):
-        return jax.jit(jax.vmap(lambda s: R.render_views(W.model_for(m0, s.params), s.data, method=method)))
+    def renderer(method, jit=sim_jit):
+        return jit(jax.vmap(lambda s: R.render_views(W.model_for(m0, s.params), s.data, method=method)))
 
-    step = jax.jit(jax.vmap(lambda s: env.step(s, s.obs["state"])))  # hold still: a valid action
+    step = sim_jit(jax.vmap(lambda s: env.step(s, s.obs["state"])))  # hold still: a valid action
     render = renderer("analytic")
     rows = []
     for b in batches:
@@ -78,7 +77,10 @@ def run(args: BenchArgs) -> dict:
     b = batches[min(1, len(batches) - 1)]
     state = reset(jax.random.split(jax.random.PRNGKey(0), b))
     drivers = {}
-    for method, fn in (("analytic", render), ("mjx_ray", renderer("mjx_ray"))):  # analytic: compiled
+    variants = [("analytic", render), ("mjx_ray", renderer("mjx_ray"))]  # analytic: compiled already
+    if on_cpu:  # what sim_jit's CPU_COMPILER_OPTIONS buy: the same renderer under plain jax.jit
+        variants.append(("analytic_plain_jit", renderer("analytic", jax.jit)))
+    for method, fn in variants:
         t = _time(fn, state, repeats)
         drivers[method] = {"batch": b, "frames_per_s": 3 * b / t["wall"],
                            "frames_per_s_cpu_equiv": 3 * b / t["cpu"] * os.cpu_count() if on_cpu else None}
@@ -91,7 +93,8 @@ def run(args: BenchArgs) -> dict:
                   timespec="seconds"), "versions": {"jax": jax.__version__, "mujoco": mujoco.__version__,
                                                     "python": sys.version.split()[0]},
               "task": args.task, "config": args.config, "image_hw": [R.HEIGHT, R.WIDTH], "cameras": 3,
-              "ngeom": int(m0.ngeom), "rows": rows, "drivers": drivers}
+              "ngeom": int(m0.ngeom), "compiler_options": CPU_COMPILER_OPTIONS if on_cpu else {},
+              "rows": rows, "drivers": drivers}
     os.makedirs(args.out_dir, exist_ok=True)
     name = "cpu" if on_cpu else dev.device_kind.lower().replace(" ", "_")
     path = os.path.join(args.out_dir, f"sim_bench_{name}.json")

@@ -1,1 +1,25 @@
-"""MJX tabletop world, functional env core, gymnasium wrappers (and the renderer, by the render agent)."""
+"""MJX tabletop world, raycast RGB-D cameras, the functional env and its gymnasium wrappers.
+
+Compile simulator code with `sim_jit` (not bare `jax.jit`): on XLA:CPU it turns off the YNNPACK
+fusions of jaxlib 0.10.2+, which deadlock `jit(vmap(env.step))` at batch 64 on a 2-core machine
+(compiles, then every XLA thread sleeps at 0 % CPU; jax-ml/jax#39257 reports a hang in the same
+fusion) and slow the renderer (benchmarks/perf/sim_bench.py times it both ways). Policy code keeps
+them: the pi05 host's matrix products ran slower without them here. Other backends compile exactly
+as with `jax.jit`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+
+# An empty type list = no YNN fusion kinds (a DebugOptions field; accepted per compilation).
+CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+def sim_jit(fun, **kwargs: Any):
+    """jax.jit(fun, **kwargs) plus CPU_COMPILER_OPTIONS when JAX's default backend is the CPU."""
+    if jax.default_backend() == "cpu":
+        kwargs["compiler_options"] = {**CPU_COMPILER_OPTIONS, **kwargs.get("compiler_options", {})}
+    return jax.jit(fun, **kwargs)

@@ -22,6 +22,7 @@ from gymnasium import spaces
 
 from benchmarks.sim import env as E
 from benchmarks.sim import render as R
+from benchmarks.sim import sim_jit
 from benchmarks.sim import world as W
 from benchmarks.tasks import TASKS
 
@@ -89,9 +90,9 @@ class SpatialGraftEnv(gym.Env):
         self.task_id = TASK_IDS[task]
         self.observation_space = observation_space(images, height, width)
         self.action_space = action_space()
-        self._reset = jax.jit(self.core.reset)
-        self._step = jax.jit(self.core.step)
-        self._observe = jax.jit(make_observe(self.core, images, height, width))
+        self._reset = sim_jit(self.core.reset)
+        self._step = sim_jit(self.core.step)
+        self._observe = sim_jit(make_observe(self.core, images, height, width))
         self._state = None
 
     def _obs(self) -> dict:
@@ -152,8 +153,8 @@ class SpatialGraftVectorEnv(gym.vector.VectorEnv):
             s = jax.vmap(core.reset)(keys)
             return s, jax.vmap(observe)(s)
 
-        self._step = jax.jit(jax.vmap(step))
-        self._reset = jax.jit(reset)
+        self._step = sim_jit(jax.vmap(step))
+        self._reset = sim_jit(reset)
         self._key = jax.random.PRNGKey(0)
         self._state = None
 

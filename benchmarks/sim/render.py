@@ -8,8 +8,9 @@ two drivers compute the same hits:
     then a min-reduce over geoms. Measured faster (benchmarks/perf/sim_bench.py).
   - "mjx_ray": `mjx.ray` vmapped over pixels (the reference; tests check both agree).
 Cost: every visible geom is tested against every ray (H*W*3 rays per world, ~11 geoms in the
-benchmark world), so time is linear in geoms x pixels; the arithmetic of the box slab test (3
-divides per geom and ray) dominates on CPU, then the per-pixel shading (~20 %).
+benchmark world), so time is linear in geoms x pixels: on the 2-core CPU about half is the box slab
+tests (3 divides per geom and ray), the rest the per-pixel shading and image packing. The layout is
+chosen for XLA's loop fusion (each step below says why); benchmarks/perf/sim_bench.py measures it.
 
 Camera convention (graft_jax.geometry, /work/CONTRACT.md): OpenCV camera frame, x right, y down,
 z forward along the optical axis. MuJoCo cameras look along their -z with y up, so
@@ -101,17 +102,19 @@ def render_views(
     alpha_ok = rgba[:, 3] != 0
     if method == "analytic":
         pix = jnp.asarray(dirs_cam.T[:2])  # [2, p] (u - cx, v - cy), shared by every camera
-        t, gid = jax.vmap(lambda o, a, k: _cast_analytic(m, d, vis, o, a, pix, k, alpha_ok))(
-            origin, rot * scale[:, None, :], jnp.asarray(keep))
+        # A scan over cameras, not a vmap: its loop boundary makes XLA store the hits once, where
+        # otherwise it re-fuses the whole cast into each of the shading loops that read t and gid.
+        def cast(_, cam):
+            return None, _cast_analytic(m, d, vis, cam[0], cam[1], pix, cam[2], alpha_ok)
+
+        _, (t, gid) = jax.lax.scan(cast, None, (origin, rot * scale[:, None, :], jnp.asarray(keep)))
     else:
         t, gid = _cast_mjx(m, d, origin, dirs, geomgroup, exclude_bodies, rgba)
     valid = (gid >= 0) & jnp.isfinite(t) & (t > 0) & (t <= max_depth)
     t = jnp.where(valid, t, 0.0)
     gid = jnp.where(valid, gid, -1)
-    shade = jax.vmap(lambda o, r, tt, g: _shade(m, d, o, r, tt, g))(origin, dirs, t, gid)
-    colour = rgba[:, :3].T[:, jnp.maximum(gid, 0)] * shade[:, None]  # [3, v, p] (pixels innermost)
-    rgb = jnp.where(valid[None], jnp.round(jnp.clip(colour, 0, 1) * 255), 0).astype(jnp.uint8)
-    rgb = jnp.moveaxis(rgb, 0, -1)
+    colour = jax.vmap(lambda o, r, tt, g: _shade(m, d, vis, rgba, o, r, tt, g))(origin, dirs, t, gid)
+    rgb = _pack_rgb(jnp.where(valid[:, None], jnp.round(jnp.clip(colour, 0, 1) * 255), 0))  # [v, p, 3]
     depth_mm = to_depth_mm(t, max_depth)  # t is 0 where invalid, which encodes as 0
     shape = (len(cam_ids), height, width)
     return Views(rgb=rgb.reshape(*shape, 3), depth_mm=depth_mm.reshape(shape),
@@ -224,31 +227,31 @@ def _pixel_rays(height: int, width: int) -> jax.Array:
 def _cast_analytic(m, d, vis, origin, cam, pix, keep, alpha_ok):
     """Nearest hit of P rays from one origin: every visible geom vs every ray, min over geoms.
 
-    Same closed forms as mjx.ray's per-type functions, written on [g, p] component arrays so XLA
-    fuses the whole intersection + min-reduce into one loop (vmapping mjx's per-ray functions
-    materialises [g, p, 6] face arrays and was ~2x slower, sim_bench.py).
+    Same closed forms as mjx.ray's per-type functions, written on [g, p] arrays, one per vector
+    component (tuples, never stacked: a stacked [3, g, p] array or a reduce over its axis makes
+    XLA:CPU materialise it between loops), so each geom type's intersection and its (min, argmin)
+    reduce over geoms compile to one fused loop. vmapping mjx's per-ray functions materialises
+    [g, p, 6] face arrays and ran ~2x slower (sim_bench.py).
     cam [3, 3] = R_opencv diag(1/f, 1/f, 1), so the world ray of pixel offset (u', v') is cam @ [u', v', 1].
     """
-    dists, ids = [], []
+    best = (jnp.full(pix.shape[1:], jnp.inf), jnp.full(pix.shape[1:], -1, jnp.int32))
     for gtype, gids in vis.items():
         rot = d.geom_xmat[gids]  # [g, 3, 3]
-        o = jnp.einsum("gji,gj->ig", rot, origin - d.geom_xpos[gids])[:, :, None]  # [3, g, 1]
-        # Local ray R_g^T cam [u', v', 1] = A [u', v', 1] with A = R_g^T cam per geom: two multiply-adds
-        # per component and pixel, as broadcasts ([3, g, p]; a K=3 dot_general is far slower on
+        o_local = jnp.einsum("gji,gj->ig", rot, origin - d.geom_xpos[gids])  # [3, g]
+        # Local ray R_g^T cam [u', v', 1] = A [u', v', 1] with A = R_g^T cam per geom: two
+        # multiply-adds per component and pixel, as broadcasts (a K=3 dot_general is far slower on
         # XLA:CPU and does not fuse into the intersection).
         A = jnp.einsum("gji,jk->gik", rot, cam)
-        v = jnp.stack([pix[0][None] * A[:, i, 0:1] + pix[1][None] * A[:, i, 1:2] + A[:, i, 2:3]
-                       for i in range(3)])
-        size = m.geom_size[gids].T[:, :, None]  # [3, g, 1]
+        v = tuple(pix[0][None] * A[:, i, 0:1] + pix[1][None] * A[:, i, 1:2] + A[:, i, 2:3] for i in range(3))
+        o = tuple(o_local[i][:, None] for i in range(3))  # each [g, 1]
+        size = tuple(m.geom_size[gids][:, i][:, None] for i in range(3))
         dist = _INTERSECT[gtype](size, o, v)
         dist = jnp.where((keep[gids] & alpha_ok[gids])[:, None], dist, jnp.inf)
-        dists.append(dist)
-        ids.append(gids)
-    dist = jnp.concatenate(dists)
-    gid = jnp.broadcast_to(jnp.asarray(np.concatenate(ids), jnp.int32)[:, None], dist.shape)
-    # One variadic reduce for (min, argmin): separate min and argmin would each recompute the fused
-    # intersection arithmetic.
-    t, g = jax.lax.reduce((dist, gid), (jnp.inf, jnp.int32(-1)), _min_pair, (0,))
+        gid = jnp.broadcast_to(jnp.asarray(gids, jnp.int32)[:, None], dist.shape)
+        # One variadic (min, argmin) reduce per geom type; the types then merge elementwise
+        # (concatenating every type's [g, p] distances first made XLA materialise them).
+        best = _min_pair(best, jax.lax.reduce((dist, gid), (jnp.inf, jnp.int32(-1)), _min_pair, (0,)))
+    t, g = best
     return t, jnp.where(jnp.isinf(t), -1, g)
 
 
@@ -261,12 +264,15 @@ def _first_root(a, b, c):
     """Smallest non-negative root of a x^2 + 2 b x + c = 0 (inf if none), as mjx's _ray_quad."""
     det = b * b - a * c
     sq = jnp.sqrt(jnp.maximum(det, 0.0))
-    a = jnp.where(jnp.abs(a) < mujoco.mjMINVAL, mujoco.mjMINVAL, a)
-    x0, x1 = (-b - sq) / a, (-b + sq) / a
+    inv_a = 1.0 / jnp.where(jnp.abs(a) < mujoco.mjMINVAL, mujoco.mjMINVAL, a)  # one divide, not two
+    x0, x1 = (-b - sq) * inv_a, (-b + sq) * inv_a
     ok = det >= mujoco.mjMINVAL
     x0 = jnp.where(ok & (x0 >= 0), x0, jnp.inf)
     x1 = jnp.where(ok & (x1 >= 0), x1, jnp.inf)
     return x0, x1
+
+
+# Intersections: size, o, v are tuples of three arrays (x, y, z components, geom-local frame).
 
 
 def _hit_plane(size, o, v):
@@ -283,8 +289,9 @@ def _hit_sphere(size, o, v):
 
 
 def _hit_ellipsoid(size, o, v):
-    s = 1.0 / size**2
-    x0, x1 = _first_root(_dot(s * v, v), _dot(s * v, o), _dot(s * o, o) - 1.0)
+    sv = tuple(v[i] / size[i] ** 2 for i in range(3))
+    so = tuple(o[i] / size[i] ** 2 for i in range(3))
+    x0, x1 = _first_root(_dot(sv, v), _dot(sv, o), _dot(so, o) - 1.0)
     return jnp.minimum(x0, x1)
 
 
@@ -304,10 +311,11 @@ def _hit_capsule(size, o, v):
 
 def _hit_box(size, o, v):
     """Slab test: entry distance (exit if the origin is inside), as mjx's face-by-face test."""
-    inv = 1.0 / jnp.where(jnp.abs(v) < 1e-12, 1e-12, v)  # one divide per axis, not two
-    a, b = (-size - o) * inv, (size - o) * inv
-    near = jnp.max(jnp.minimum(a, b), axis=0)
-    far = jnp.min(jnp.maximum(a, b), axis=0)
+    near, far = -jnp.inf, jnp.inf
+    for i in range(3):
+        inv = 1.0 / jnp.where(jnp.abs(v[i]) < 1e-12, 1e-12, v[i])  # one divide per axis, not two
+        a, b = (-size[i] - o[i]) * inv, (size[i] - o[i]) * inv
+        near, far = jnp.maximum(near, jnp.minimum(a, b)), jnp.minimum(far, jnp.maximum(a, b))
     x = jnp.where(near >= 0, near, far)
     return jnp.where((near <= far) & (far >= 0), x, jnp.inf)
 
@@ -334,28 +342,36 @@ def _cast_mjx(m, d, origin, dirs, geomgroup, exclude_bodies, rgba):
     return jnp.stack(out_t), jnp.stack(out_g)
 
 
-def _shade(m, d, origin, dirs, t, gid):
-    """Lambertian factor per pixel from the surface normal of the hit geom (0 where no hit).
+def _shade(m, d, vis, rgba, origin, dirs, t, gid):
+    """Colour [3, p]: the hit geom's rgb times Lambertian shading from its surface normal (0 at a miss).
 
-    Structure of arrays: dirs [3, p]; each vector below is a tuple of three [p] arrays.
+    Structure of arrays: dirs [3, p]; each vector below is a tuple of three [p] arrays. The hit
+    geom's pose, size, type and colour come from one one-hot matrix product ([k, g] @ [g, p], exact
+    at HIGHEST precision): XLA:CPU runs a gather from a small table as one scalar pass per row.
+    Only the normal formulas of the geom types present (`vis`) are compiled in.
     """
-    # One gather of a packed per-geom table (pose, size, type) along the pixel axis.
-    table = jnp.concatenate([d.geom_xpos, d.geom_xmat.reshape(-1, 9), m.geom_size,
-                             jnp.asarray(m.geom_type, jnp.float32)[:, None]], -1).T  # [16, g]
-    row = table[:, jnp.maximum(gid, 0)]  # [16, p]
-    pos, rot, size, gtype = row[0:3], row[3:12], row[12:15], row[15]
+    table = jnp.concatenate([d.geom_xpos, d.geom_xmat.reshape(-1, 9), 1.0 / jnp.maximum(m.geom_size, 1e-9),
+                             m.geom_size[:, 1:2], jnp.asarray(m.geom_type, jnp.float32)[:, None],
+                             rgba[:, :3]], -1).T  # [20, g]
+    one_hot = (gid[None] == jnp.arange(m.ngeom)[:, None]).astype(table.dtype)  # [g, p]; a miss: zeros
+    row = jnp.dot(table, one_hot, precision=jax.lax.Precision.HIGHEST)
+    pos, rot, inv_s, size_z, gtype, albedo = row[0:3], row[3:12], row[12:15], row[15], row[16], row[17:20]
     hit = [origin[i] + t * dirs[i] for i in range(3)]
     rel = [hit[i] - pos[i] for i in range(3)]
     local = [sum(rot[3 * j + i] * rel[j] for j in range(3)) for i in range(3)]  # R^T (h - x)
-    q = [jnp.abs(local[i]) / jnp.maximum(size[i], 1e-9) for i in range(3)]
-    qmax = jnp.maximum(jnp.maximum(q[0], q[1]), q[2])
-    n_box = [jnp.where(q[i] >= qmax, jnp.sign(local[i]), 0.0) for i in range(3)]
-    n_cap = [local[0], local[1], local[2] - jnp.clip(local[2], -size[1], size[1])]
-    n_ell = [local[i] / jnp.maximum(size[i], 1e-9) ** 2 for i in range(3)]
-    n_plane = [0.0 * t, 0.0 * t, 1.0 + 0.0 * t]
-    conds = [gtype == int(GeomType.PLANE), gtype == int(GeomType.BOX), gtype == int(GeomType.CAPSULE),
-             gtype == int(GeomType.ELLIPSOID)]
-    n_local = [jnp.select(conds, [n_plane[i], n_box[i], n_cap[i], n_ell[i]], local[i])  # sphere: local
+    normals = {}  # local-frame normal per present geom type (sphere: local itself)
+    if int(GeomType.BOX) in vis:
+        q = [jnp.abs(local[i]) * inv_s[i] for i in range(3)]
+        qmax = jnp.maximum(jnp.maximum(q[0], q[1]), q[2])
+        normals[int(GeomType.BOX)] = [jnp.where(q[i] >= qmax, jnp.sign(local[i]), 0.0) for i in range(3)]
+    if int(GeomType.CAPSULE) in vis:
+        normals[int(GeomType.CAPSULE)] = [local[0], local[1], local[2] - jnp.clip(local[2], -size_z, size_z)]
+    if int(GeomType.ELLIPSOID) in vis:
+        normals[int(GeomType.ELLIPSOID)] = [local[i] * inv_s[i] ** 2 for i in range(3)]
+    if int(GeomType.PLANE) in vis:
+        normals[int(GeomType.PLANE)] = [0.0 * t, 0.0 * t, 1.0 + 0.0 * t]
+    conds = [gtype == k for k in normals]
+    n_local = [jnp.select(conds, [nl[i] for nl in normals.values()], local[i]) if conds else local[i]
                for i in range(3)]
     n = [sum(rot[3 * i + j] * n_local[j] for j in range(3)) for i in range(3)]  # R n_local
     inv_n = jax.lax.rsqrt(jnp.maximum(sum(c * c for c in n), 1e-18))
@@ -373,9 +389,15 @@ def _shade(m, d, origin, dirs, t, gid):
             inv = jax.lax.rsqrt(jnp.maximum(sum(c * c for c in to), 1e-18))
             light = light + diffuse[k] * jnp.maximum(sum(n[i] * to[i] for i in range(3)) * inv, 0.0)
         light = light + jnp.sum(active * jnp.mean(m.light_ambient, -1))
-    return jnp.where(gid >= 0, light, 0.0)
+    return albedo * jnp.where(gid >= 0, light, 0.0)
 
 
-def _matvec(mat, vec):
-    """mat @ vec over leading dims, as broadcast multiply-adds (fuses; tiny dot_generals do not)."""
-    return jnp.sum(mat * vec[..., None, :], -1)
+def _pack_rgb(channels: Float[Array, "v 3 p"]) -> UInt8[Array, "v p 3"]:
+    """0..255 floats [v, 3, p] -> uint8 [v, p, 3], through one uint32 per pixel.
+
+    XLA fuses the shading into the loop that writes the image; writing three uint8 channels made
+    that loop compute the whole shading once per channel, one uint32 per pixel computes it once.
+    """
+    c = channels.astype(jnp.uint32)
+    word = c[:, 0] | (c[:, 1] << 8) | (c[:, 2] << 16)  # little-endian: bytes r, g, b, 0
+    return jax.lax.bitcast_convert_type(word, jnp.uint8)[..., :3]

@@ -23,10 +23,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks.sim import env as E
+from benchmarks.sim import sim_jit
 from benchmarks.tasks import TASKS
 
 CHUNK, EXECUTE = 32, 24
-BATCH = 10  # worlds per compiled call
+BATCH = 40  # worlds per compiled call: the expert and the random policy on 20 seeds at once
 SEEDS_PATH = os.path.join(os.path.dirname(__file__), "seeds.json")
 OUT_PATH = os.path.join(os.path.dirname(__file__), "..", "results", "expert_success.json")
 
@@ -53,9 +54,8 @@ def evaluate(task: str, config: str, seeds: list[int]) -> tuple[np.ndarray, np.n
 
     keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds] * 2)
     expert = jnp.arange(2 * len(seeds)) < len(seeds)
-    # fixed-size batches (padded): one compile; a single vmap over 40 worlds hung (futex wait, 0 % CPU)
-    # in stack_on / rank_by_size randomized on the 2-core CPU, batches of <= 10 did not
-    fn, n = jax.jit(jax.vmap(run)), keys.shape[0]
+    # fixed-size batches (padded): one compile, bounded memory
+    fn, n = sim_jit(jax.vmap(run)), keys.shape[0]
     pad = -n % BATCH
     keys = jnp.concatenate([keys, jnp.repeat(keys[:1], pad, 0)])
     expert = jnp.concatenate([expert, jnp.zeros(pad, bool)])
