@@ -230,7 +230,8 @@ def _shade_reference(model, data, cam, seg, depth) -> np.ndarray:
     """
     K, T = (np.asarray(x, np.float64) for x in render.camera_calibration(model, data))
     v, u = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
-    ray_cam = np.stack([(u - K[cam, 0, 2]) / K[cam, 0, 0], (v - K[cam, 1, 2]) / K[cam, 1, 1], np.ones_like(u)], -1)
+    ray_cam = np.stack([(u - K[cam, 0, 2]) / K[cam, 0, 0], (v - K[cam, 1, 2]) / K[cam, 1, 1],
+                        np.ones_like(u)], -1)
     ray = ray_cam @ T[cam, :3, :3].T  # world, camera-frame z = 1
     hit = T[cam, :3, 3] + depth[..., None] * ray
     out = np.zeros((H, W, 3))
