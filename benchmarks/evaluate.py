@@ -67,7 +67,7 @@ class LoadedPolicy:
 
 def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedPolicy:
     """Strictly restore a benchmarks.train run (every group of the host it was trained as)."""
-    from graft_jax.train.checkpoint import config_from_dict
+    from graft_jax.config import config_from_dict
     from hosts.pi05.config import HostConfig
 
     ckpt = CheckpointManager(os.path.join(run_dir, "checkpoints"))

@@ -32,12 +32,12 @@ import numpy as np
 
 from benchmarks import policy
 from benchmarks.data import BatchSampler
+from graft_jax.config import config_to_dict
 from graft_jax.train import (
     CheckpointManager,
     MetricsLog,
     OptimizerConfig,
     Progress,
-    config_to_dict,
     fsdp_sharding,
     init_train_state,
     make_mesh,

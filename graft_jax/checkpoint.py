@@ -9,7 +9,6 @@ Must not import hosts, benchmarks, mujoco or rerun.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import pathlib
 
@@ -18,7 +17,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
-from graft_jax.config import BankConfig, GraftConfig
+from graft_jax.config import GraftConfig, config_from_dict, config_to_dict
 from graft_jax.geometry import FrameParams
 from graft_jax.graft import Graft
 
@@ -44,7 +43,7 @@ def load_graft(directory, *, dtype=jnp.float32) -> tuple[Graft, GraftConfig, Fra
         if not (path / name).exists():
             what = "frame params" if name == "frame.json" else name
             raise ValueError(f"checkpoint {path}: missing {what} ({name})")
-    cfg = config_from_dict(json.loads((path / "config.json").read_text()))
+    cfg = config_from_dict(GraftConfig, json.loads((path / "config.json").read_text()))
     frame = FrameParams.from_json((path / "frame.json").read_text())
     saved = ocp.PyTreeCheckpointer().restore(path / "params")
     abstract = nnx.eval_shape(lambda: Graft(cfg, rngs=nnx.Rngs(0), dtype=dtype))
@@ -65,25 +64,6 @@ def load_graft(directory, *, dtype=jnp.float32) -> tuple[Graft, GraftConfig, Fra
     _assign(pure, {k: jnp.asarray(saved[k], want[k].dtype) for k in want})
     nnx.replace_by_pure_dict(state, pure)
     return nnx.merge(graphdef, state), cfg, frame
-
-
-def config_to_dict(cfg: GraftConfig) -> dict:
-    return dataclasses.asdict(cfg)
-
-
-def config_from_dict(data: dict) -> GraftConfig:
-    """Strict inverse of config_to_dict: unknown or missing fields are a ValueError naming them."""
-    bank = _strict_fields(BankConfig, dict(data.get("bank", {})), "config.bank")
-    top = _strict_fields(GraftConfig, {k: v for k, v in data.items() if k != "bank"}, "config", skip={"bank"})
-    return GraftConfig(bank=BankConfig(**bank), **top)
-
-
-def _strict_fields(cls, data: dict, where: str, skip=frozenset()) -> dict:
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in skip}
-    unknown, missing = sorted(set(data) - set(fields)), sorted(set(fields) - set(data))
-    if unknown or missing:
-        raise ValueError(f"{where}: unknown fields {unknown}, missing fields {missing}")
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
 
 
 def _flatten(tree, prefix: str = "") -> dict:

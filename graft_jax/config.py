@@ -8,7 +8,10 @@ Imports nothing of hosts, benchmarks or mujoco.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+import types
+import typing
+from collections.abc import Mapping
+from typing import Any, Literal
 
 Mode = Literal["strict", "paper"]
 
@@ -99,3 +102,57 @@ def preset(name: str, **overrides) -> GraftConfig:
     if name not in PRESETS:
         raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {name!r}")
     return dataclasses.replace(PRESETS[name], **overrides)
+
+
+# ----------------------------------------------------------------------------- JSON round trip
+
+
+def config_to_dict(cfg: Any) -> Any:
+    """Frozen dataclass config -> JSON-able dict (tuples become lists, NumPy scalars Python ones)."""
+    return _jsonable(dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else cfg)
+
+
+def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
+    """Strict inverse of config_to_dict for nested frozen dataclasses (the type hints rebuild tuples
+    and nested configs): an unknown or a missing field is a ValueError naming it."""
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown, missing = sorted(set(data) - names), sorted(names - set(data))
+    if unknown or missing:
+        raise ValueError(f"{cls.__name__}: unknown config fields {unknown}, missing config fields {missing}")
+    hints = typing.get_type_hints(cls)
+    return cls(**{k: _from_json(hints[k], v) for k, v in data.items()})
+
+
+def _from_json(tp: Any, v: Any) -> Any:
+    if v is None:
+        return None
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp) or dataclasses.is_dataclass(origin):
+        return config_from_dict(tp if dataclasses.is_dataclass(tp) else origin, v)
+    if origin in (typing.Union, types.UnionType):
+        for arg in typing.get_args(tp):
+            if arg is type(None):
+                continue
+            try:
+                return _from_json(arg, v)
+            except (TypeError, ValueError):
+                continue
+        return v
+    if origin is tuple or tp is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_from_json(args[0], x) for x in v)
+        if args:
+            return tuple(_from_json(a, x) for a, x in zip(args, v, strict=True))
+        return tuple(v)
+    return v
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if getattr(x, "ndim", None) == 0:  # NumPy / JAX scalars
+        return x.item()
+    return x

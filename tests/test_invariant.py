@@ -99,5 +99,5 @@ def test_checkpoint_roundtrip_and_strict_loading(tmp_path):
         load_graft(variant("fewer_blocks", one))
     with pytest.raises(ValueError, match=r"missing frame params \(frame\.json\)"):
         load_graft(variant("no_frame", drop="frame.json"))
-    with pytest.raises(ValueError, match=r"config: unknown fields \['spatial_no_bias'\]"):
+    with pytest.raises(ValueError, match=r"GraftConfig: unknown config fields \['spatial_no_bias'\]"):
         load_graft(variant("bad_field", bad_field))

@@ -5,12 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from graft_jax.config import config_from_dict, config_to_dict
 from graft_jax.train import (
     CheckpointManager,
     OptimizerConfig,
     clip_global_norm,
-    config_from_dict,
-    config_to_dict,
     fsdp_sharding,
     init_train_state,
     lr_schedule,
@@ -163,6 +162,9 @@ def test_config_dict_roundtrip():
     assert config_from_dict(Outer, config_to_dict(c)) == c
     with pytest.raises(ValueError, match="unknown config fields \\['zzz'\\]"):
         config_from_dict(Outer, {"zzz": 1})
+    partial = {k: v for k, v in config_to_dict(c).items() if k != "init"}
+    with pytest.raises(ValueError, match="missing config fields \\['init'\\]"):  # no silent defaults
+        config_from_dict(Outer, partial)
 
 
 def test_mesh_and_fsdp_sharding():

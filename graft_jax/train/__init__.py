@@ -4,12 +4,7 @@ with strict loading, data-parallel/FSDP sharding, JSONL metrics and progress.
 Imports nothing of hosts, benchmarks, mujoco or rerun.
 """
 
-from graft_jax.train.checkpoint import (
-    CheckpointManager,
-    check_params_match,
-    config_from_dict,
-    config_to_dict,
-)
+from graft_jax.train.checkpoint import CheckpointManager, check_params_match
 from graft_jax.train.metrics import MetricsLog, Progress
 from graft_jax.train.optimizer import (
     OptimizerConfig,
@@ -29,8 +24,6 @@ __all__ = [
     "TrainState",
     "check_params_match",
     "clip_global_norm",
-    "config_from_dict",
-    "config_to_dict",
     "data_sharding",
     "fsdp_sharding",
     "global_norm",

@@ -10,10 +10,7 @@ Imports nothing of hosts, benchmarks, mujoco or rerun.
 
 from __future__ import annotations
 
-import dataclasses
 import os
-import types
-import typing
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -135,58 +132,6 @@ def check_params_match(saved: Any, expected: Any, where: str) -> None:
         if shapes:
             parts.append(f"shape mismatches ({len(shapes)}): {'; '.join(shapes)}")
         raise ValueError(f"{where}: strict load failed: " + " | ".join(parts))
-
-
-def config_to_dict(cfg: Any) -> Any:
-    """Frozen dataclass config -> JSON-able dict (tuples become lists)."""
-    return _jsonable(dataclasses.asdict(cfg)) if dataclasses.is_dataclass(cfg) else _jsonable(cfg)
-
-
-def config_from_dict(cls: type, d: Mapping[str, Any]) -> Any:
-    """Inverse of config_to_dict for nested frozen dataclasses; unknown keys are an error."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown = set(d) - names
-    if unknown:
-        raise ValueError(f"{cls.__name__}: unknown config fields {sorted(unknown)}")
-    return cls(**{k: _from_json(hints[k], v) for k, v in d.items()})
-
-
-def _from_json(tp: Any, v: Any) -> Any:
-    if v is None:
-        return None
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        return config_from_dict(tp, v)
-    if origin in (typing.Union, types.UnionType):
-        for arg in typing.get_args(tp):
-            if arg is type(None):
-                continue
-            try:
-                return _from_json(arg, v)
-            except (TypeError, ValueError):
-                continue
-        return v
-    if origin is tuple or tp is tuple:
-        args = typing.get_args(tp)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_from_json(args[0], x) for x in v)
-        if args:
-            return tuple(_from_json(a, x) for a, x in zip(args, v, strict=True))
-        return tuple(v)
-    if dataclasses.is_dataclass(origin):
-        return config_from_dict(origin, v)
-    return v
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.generic,)):
-        return x.item()
-    return x
 
 
 def _check_meta(meta: dict[str, Any], where: str) -> None:
