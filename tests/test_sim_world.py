@@ -156,10 +156,12 @@ _BATCH64_STEP = """
 import jax, numpy as np
 from benchmarks.sim import env as E, sim_jit
 env = E.make_env("touch_top", "randomized")
-s = sim_jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 64))
+s = jax.block_until_ready(sim_jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 64)))
+print("reset", flush=True)
 step = sim_jit(jax.vmap(lambda s: env.step(s, s.obs["state"] + 0.01)))
-for _ in range(2):
-    s = step(s)
+for i in range(2):
+    s = jax.block_until_ready(step(s))
+    print("step", i, flush=True)
 print("ok", int(s.t.min()), bool(np.isfinite(np.asarray(s.data.qpos)).all()))
 """
 
@@ -167,14 +169,18 @@ print("ok", int(s.t.min()), bool(np.isfinite(np.asarray(s.data.qpos)).all()))
 def test_batch64_step_returns_under_sim_jit():
     """jit(vmap(env.step)) over 64 worlds runs: plain jax.jit compiled it, then slept forever on this
     2-core CPU (XLA:CPU YNNPACK fusions; benchmarks.sim.sim_jit turns them off). A subprocess, so a
-    regression fails on the timeout instead of hanging the suite."""
+    regression fails on the timeout (saying the last stage reached) instead of hanging the suite."""
     import os
     import subprocess
     import sys
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": root}
-    out = subprocess.run([sys.executable, "-c", _BATCH64_STEP], env=env, capture_output=True, text=True,
-                         timeout=240)
+    try:
+        out = subprocess.run([sys.executable, "-c", _BATCH64_STEP], env=env, capture_output=True, text=True,
+                             timeout=240)
+    except subprocess.TimeoutExpired as e:
+        reached = (e.stdout or b"").decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+        pytest.fail(f"batch-64 reset/step did not return in 240 s; output so far: {reached[-500:]!r}")
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split()[-3:] == ["ok", "2", "True"]
