@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)
 # Fewer threads fight over 2 CI cores; XLA's CPU client is used everywhere here.
 export JAX_PLATFORMS ?= cpu
 
-.PHONY: setup demo test test-slow bench notebooks lint invariant cost
+.PHONY: setup demo experiment base test test-slow bench notebooks lint invariant cost
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,14 @@ setup: $(VENV)/.installed
 demo: setup
 	$(PY) -m benchmarks.demo
 
+# The paper's protocol on the whole suite (<= 3 h on the 2-core CPU, resumable; `gpu` preset for one GPU).
+experiment: setup
+	$(PY) -m benchmarks.experiment cpu
+
+# Rebuild the shipped base (benchmarks/assets/pi05_mini_base): hours on the 2-core CPU, resumable.
+base: setup
+	$(PY) -m benchmarks.base_asset cpu
+
 test: setup
 	$(PY) -m pytest -q
 
@@ -30,6 +38,7 @@ bench: setup
 	$(PY) -m benchmarks.perf.graft_bench --quick
 	$(PY) -m benchmarks.perf.host_latency --quick
 	$(PY) -m benchmarks.perf.sim_bench --quick
+	$(PY) -m benchmarks.perf.train_step
 
 notebooks: setup
 	$(PY) -m pytest -q tests/test_notebooks.py

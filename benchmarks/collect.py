@@ -184,9 +184,13 @@ def write_meta(out: str, meta: Mapping) -> None:
 
 def _training_seeds(task: str, config: str, start: int, n: int) -> list[int]:
     """start, start+1, ... skipping the committed evaluation seeds of (task, config)."""
-    path = os.path.join(os.path.dirname(__file__), "tasks", "seeds.json")
-    with open(path) as f:
+    from benchmarks.tasks.seeds import FIRST_EVAL_SEED, SEEDS_PATH
+
+    with open(SEEDS_PATH) as f:
         held_out = set(json.load(f)["seeds"].get(task, {}).get(config, []))
+    if start + n > FIRST_EVAL_SEED:  # a generous bound: skipped committed seeds only lower the top
+        raise ValueError(f"seed_start + episodes: demonstrations must stay below the evaluation seed ranges "
+                         f"({FIRST_EVAL_SEED}), got {start} + {n}")
     seeds, s = [], start
     while len(seeds) < n:
         if s not in held_out:

@@ -26,10 +26,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import policy, report
+from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, load_seeds, resolve_seeds  # noqa: F401
 from graft_jax.train import CheckpointManager
 from graft_jax.train.normalize import NormStats
-
-SEEDS_PATH = os.path.join(os.path.dirname(__file__), "tasks", "seeds.json")
 
 
 @dataclasses.dataclass
@@ -87,12 +86,6 @@ def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedP
     return LoadedPolicy(graphdef, params, host_cfg, norm, meta, backbone)
 
 
-def load_seeds(task: str, config: str, path: str = SEEDS_PATH) -> list[int]:
-    with open(path) as f:
-        seeds = json.load(f)["seeds"]
-    if task not in seeds or config not in seeds[task]:
-        raise ValueError(f"seeds: no committed seeds for task {task!r} config {config!r} in {path}")
-    return list(seeds[task][config])
 
 
 def evaluate(
@@ -101,28 +94,33 @@ def evaluate(
     tasks: Sequence[str],
     configs: Sequence[str],
     *,
+    seeds: str = "committed",
     num_seeds: int | None = None,
     num_steps: int | None = None,
     n_exec: int | None = None,
     seed: int = 0,
     record_to: str | None = None,
 ) -> dict[str, Any]:
-    """raw[config]["per_task"][task] = {"successes", "n", "seeds", "success"} for one mode."""
+    """raw[config]["per_task"][task] = {"successes", "n", "seeds", "success"} for one mode.
+
+    seeds: "committed" or "START:COUNT" (resolve_seeds); num_seeds keeps the first that many of them.
+    """
     _check_mode(pol, mode)
     n_exec = n_exec or max(pol.host_cfg.horizon // 2, 1)
     out: dict[str, Any] = {}
     for config in configs:
         per_task = {}
         for task in tasks:
-            seeds = load_seeds(task, config)[: num_seeds or None]
+            task_seeds = resolve_seeds(task, config, seeds)[: num_seeds or None]
             rec = record_to if (record_to and config == configs[0] and task == tasks[0]) else None
             success = rollout(
-                pol, mode, task, config, seeds, num_steps=num_steps, n_exec=n_exec, seed=seed, record_to=rec
+                pol, mode, task, config, task_seeds, num_steps=num_steps, n_exec=n_exec, seed=seed,
+                record_to=rec,
             )
             per_task[task] = {
                 "successes": int(success.sum()),
-                "n": len(seeds),
-                "seeds": seeds,
+                "n": len(task_seeds),
+                "seeds": task_seeds,
                 "success": success.astype(int).tolist(),
             }
         out[config] = {"per_task": per_task}
@@ -335,7 +333,8 @@ class EvalArgs:
     mode: Literal["graft", "bank_off", "bank_shuffle", "base"] = "graft"
     tasks: tuple[str, ...] = ("touch_top",)
     config: Literal["clean", "randomized", "both"] = "both"
-    num_seeds: int | None = None  # None: all committed seeds (20)
+    seeds: str = "committed"  # "committed" (seeds.json, 20 per task per config) or "START:COUNT" (>= 3000000)
+    num_seeds: int | None = None  # keep the first that many seeds; None: all
     num_steps: int | None = None  # sampler steps; None: the host's default (paper: 30 for pi0.5)
     n_exec: int | None = None  # executed prefix of each chunk; None: horizon // 2
     out: str | None = None  # JSON path; default: <checkpoint>/eval_<mode>.json
@@ -352,6 +351,7 @@ def main() -> None:
         args.mode,
         args.tasks,
         configs,
+        seeds=args.seeds,
         num_seeds=args.num_seeds,
         num_steps=args.num_steps,
         n_exec=args.n_exec,

@@ -60,6 +60,68 @@ def summarize_all(raw: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> dict[st
     return out
 
 
+def pooled_diff_se(a: Mapping[str, Any], b: Mapping[str, Any]) -> float:
+    """SE (points) of avg(a) - avg(b) for two summarize() results over the same tasks.
+
+    Per task the pooled two-proportion SE sqrt(p (1 - p) (1/n_a + 1/n_b)), p pooled over both arms,
+    then combined as the averages are (sqrt of the summed variances / T). Unlike the plug-in SE it is
+    not 0 when one arm sits at 0% or 100%.
+    """
+    if set(a["per_task"]) != set(b["per_task"]):
+        raise ValueError(f"pooled_diff_se: tasks differ: {sorted(a['per_task'])} vs {sorted(b['per_task'])}")
+    var = 0.0
+    for task, ta in a["per_task"].items():
+        tb = b["per_task"][task]
+        p = (ta["successes"] + tb["successes"]) / (ta["n"] + tb["n"])
+        var += (100.0**2) * p * (1.0 - p) * (1.0 / ta["n"] + 1.0 / tb["n"])
+    return math.sqrt(var) / len(a["per_task"])
+
+
+def claims(summary: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The paper's claims on a base/graft/bank-off/bank-shuffle run, each checked: holds True/False/None.
+
+    1-2. graft - base >= 2 pooled SE on the Clean and on the Randomized average;
+    3. bank-off below graft and 4. bank-shuffle below bank-off (each config's average, both configs);
+    5. the graft narrows the Clean - Randomized gap. None: the modes it needs were not evaluated.
+    """
+    m = summary["modes"]
+    out = []
+    for cfg in CONFIGS:
+        text = f"graft - base >= 2 pooled SE on the {cfg} average"
+        if "graft" in m and "base" in m and cfg in m["graft"] and cfg in m["base"]:
+            d = m["graft"][cfg]["avg"] - m["base"][cfg]["avg"]
+            se = pooled_diff_se(m["graft"][cfg], m["base"][cfg])
+            out.append({"claim": text, "holds": bool(se > 0 and d >= 2 * se),
+                        "detail": f"{d:+.1f} points, pooled SE {se:.1f} ({d / se if se else 0:+.1f} SE)"})
+        else:
+            out.append({"claim": text, "holds": None, "detail": "not evaluated"})
+    for lo, hi in (("bank_off", "graft"), ("bank_shuffle", "bank_off")):
+        text = f"{LABELS[lo]} below {LABELS[hi]} (both configs)"
+        if lo in m and hi in m:
+            ds = {c: m[hi][c]["avg"] - m[lo][c]["avg"] for c in CONFIGS if c in m[lo] and c in m[hi]}
+            detail = ", ".join(f"{c}: {LABELS[hi]} - {LABELS[lo]} = {d:+.1f} (pooled SE "
+                               f"{pooled_diff_se(m[hi][c], m[lo][c]):.1f})" for c, d in ds.items())
+            holds = bool(ds) and all(d > 0 for d in ds.values())
+            out.append({"claim": text, "holds": holds, "detail": detail})
+        else:
+            out.append({"claim": text, "holds": None, "detail": "not evaluated"})
+    text = "the graft narrows the Clean - Randomized gap"
+    if "gap" in m.get("graft", {}) and "gap" in m.get("base", {}):
+        gb, gg = m["base"]["gap"], m["graft"]["gap"]
+        detail = f"gap {gb:.1f} (base) -> {gg:.1f} (graft)"
+        out.append({"claim": text, "holds": bool(gg < gb), "detail": detail})
+    else:
+        out.append({"claim": text, "holds": None, "detail": "not evaluated"})
+    return out
+
+
+def claims_markdown(rows: list[dict[str, Any]]) -> str:
+    word = {True: "holds", False: "**fails**", None: "not checked"}
+    lines = ["| claim | result | numbers |", "|---|---|---|"]
+    lines += [f"| {r['claim']} | {word[r['holds']]} | {r['detail']} |" for r in rows]
+    return "\n".join(lines)
+
+
 def table_markdown(summary: Mapping[str, Any]) -> str:
     """The paper's Table libero-robotwin row (base -> graft with signed change) + ablations + gap."""
     modes = summary["modes"]
@@ -166,7 +228,7 @@ def write_report(
         "figure": os.path.join(run_dir, "ablations.png"),
     }
     with open(paths["results"], "w") as f:
-        json.dump({"info": info, "raw": raw, "summary": summary}, f, indent=1)
+        json.dump({"info": info, "raw": raw, "summary": summary, "claims": claims(summary)}, f, indent=1)
     bar_chart(summary, paths["figure"], title=str(info.get("title", "")))
     md = [f"# {info.get('title', 'spatial-graft run')}", ""]
     for k, v in info.items():
@@ -183,6 +245,10 @@ def write_report(
         per_task_markdown(summary),
         "",
         "![ablations](ablations.png)",
+        "",
+        "## The claims, checked",
+        "",
+        claims_markdown(claims(summary)),
         "",
     ]
     with open(paths["report"], "w") as f:

@@ -86,6 +86,7 @@ class TrainConfig:
     save_interval: int = 200
     keep: int = 2
     resume: bool = False  # continue from the latest checkpoint of runs_dir/exp_name
+    stop_after_s: float | None = None  # save and stop once this much wall time has passed (--resume goes on)
     overwrite: bool = False  # delete runs_dir/exp_name first
     progress: bool = True
 
@@ -94,7 +95,10 @@ class TrainConfig:
         return os.path.join(self.runs_dir, self.exp_name)
 
 
+SUITE_TASKS = ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
+SUITE_DATA = DataConfig(root="data/suite", tasks=SUITE_TASKS)
 _MINI_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4)
+_SUITE_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=3000, decay_lr=5e-5)
 _GPU_OPT = OptimizerConfig(peak_lr=3e-4, warmup_steps=500, decay_steps=20_000, decay_lr=3e-5)
 PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "pi05_mini_base": (
@@ -104,6 +108,16 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
             "measured)."
         ),
         TrainConfig(host="pi05_mini_base", steps=400, optimizer=_MINI_OPT, backbone=None),
+    ),
+    "pi05_mini_suite_base": (
+        (
+            "The shipped base (benchmarks/assets/pi05_mini_base, python -m benchmarks.base_asset): pi05_mini "
+            "from scratch on all 5 tasks, Clean and Randomized, 3k steps x batch 32 (2-core CPU, background)."
+        ),
+        TrainConfig(
+            host="pi05_mini_base", data=SUITE_DATA, steps=3000, optimizer=_SUITE_OPT, backbone=None,
+            save_interval=250, log_interval=25,
+        ),
     ),
     "pi05_mini_graft": (
         (
@@ -284,6 +298,7 @@ def train(
     start = int(state.step)
     bar = Progress(cfg.steps, start, desc=cfg.exp_name, disable=not cfg.progress)
     losses, t0 = {}, time.perf_counter()
+    stop = cfg.steps
     for i in range(start, cfg.steps):
         idx = sampler.indices(i)
         raw = {k: v[idx] for k, v in frames.items() if k != "instruction"}
@@ -302,10 +317,16 @@ def train(
             }
             losses[i + 1] = rec["loss"]
             log.write(rec)
-        if (i + 1) % cfg.save_interval == 0 or i + 1 == cfg.steps:
+        out_of_time = cfg.stop_after_s is not None and time.perf_counter() - t0 > cfg.stop_after_s
+        if (i + 1) % cfg.save_interval == 0 or i + 1 == cfg.steps or out_of_time:
             ckpt.save(state, {**meta, "data_position": i + 1})
+        if out_of_time:
+            stop = i + 1
+            print(f"stop_after_s={cfg.stop_after_s}: saved step {stop} of {cfg.steps}; --resume continues")
+            break
     bar.close()
-    out = {"run_dir": cfg.run_dir, "step": int(state.step), "losses": losses, "invariant": None}
+    out = {"run_dir": cfg.run_dir, "step": int(state.step), "losses": losses, "invariant": None,
+           "finished": stop == cfg.steps}
     if grafted:
         out["invariant"] = _invariant(graphdef, state.params, host_cfg)
         log.write(

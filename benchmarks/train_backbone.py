@@ -115,7 +115,7 @@ def main(
 def render_scenes(tasks: tuple[str, ...], n: int, seed0: int, chunk: int = 32) -> dict[str, np.ndarray]:
     """Single views of n random scenes per task and config: rgb uint8 [N, H, W, 3], depth metres
     on the grid [N, gh, gw] (0 = invalid), view and config ids [N]."""
-    from benchmarks.tasks.success_table import SEEDS_PATH
+    from benchmarks.tasks.seeds import SEEDS_PATH
 
     seeds = json.loads(Path(SEEDS_PATH).read_text())["seeds"]
     used = {s for t in seeds.values() for c in t.values() for s in c}

@@ -85,6 +85,15 @@ def test_resume_continues_with_the_same_losses(runs):
     assert len(meta["norm_stats"]["actions"]["q01"]) == 8 and meta["config"]["host"] == "pi05_tiny_base"
 
 
+def test_stop_after_s_saves_and_resume_finishes_bitwise(runs):
+    tmp, frames, full, *_ = runs
+    stopped = T.train(tiny(tmp, "timed", stop_after_s=0.0), frames)  # out of time after the first step
+    assert stopped["step"] == 1 and not stopped["finished"]
+    assert CheckpointManager(tmp / "timed" / "checkpoints").latest_step() == 1
+    done = T.train(tiny(tmp, "timed", resume=True), frames)
+    assert done["finished"] and [done["losses"][k] for k in (2, 3, 4)] == [full["losses"][k] for k in (2, 3, 4)]
+
+
 def test_existing_run_needs_resume_or_overwrite(runs):
     tmp, frames, *_ = runs
     with pytest.raises(ValueError, match="--resume or --overwrite"):

@@ -163,35 +163,54 @@ def _time(fn, reps: int, *args) -> float:
     return statistics.median(ts)
 
 
+def host_flops(cfg, b: int, c: dict) -> dict[str, float]:
+    """Forward FLOPs at batch b, counted analytically: 2 per weight per token it acts on, plus attention.
+
+    prefix: image encoder + trunk over the S prefix tokens; step_base: one expert pass over the H action
+    tokens (attending to S + H keys); graft_step: the injection blocks on those tokens; bank_build: the
+    bank builder over every grid cell plus the bank K/V projections (bank_kv, also given alone).
+    c: hosts.pi05.model.count_params(cfg). A training step is ~3x the forward (forward + backward).
+    """
+    t, e, im = cfg.trunk, cfg.expert, cfg.image
+    S, H, v, n_img = cfg.prefix_len, cfg.horizon, cfg.num_views, cfg.image_tokens
+    ada = e.depth * 2 * (3 * e.width * e.width + 3 * e.width) + 3 * e.width * e.width  # per row, not token
+    out = {
+        "prefix": 2 * c["image_encoder"] * b * v * n_img
+        + 4 * b * v * n_img**2 * im.width * im.depth
+        + 2 * (c["trunk"] - c["embedding"]) * b * S
+        + 4 * b * S * S * t.num_heads * t.head_dim * t.depth,
+        "step_base": 2 * (c["expert"] - ada + c["heads"]) * b * H
+        + 2 * ada * b
+        + 4 * b * H * (S + H) * e.num_heads * e.head_dim * e.depth,
+        "graft_step": 0.0,
+        "bank_build": 0.0,
+        "bank_kv": 0.0,
+    }
+    if cfg.graft is not None:
+        g = cfg.graft
+        P, d, M = g.bank.num_tokens, g.width, g.num_blocks
+        bank = _bank_params(c, cfg)
+        out["bank_kv"] = 2 * M * b * v * P * d * d * 2  # W_K, W_V of every block and view
+        out["graft_step"] = 2 * (c["graft"] - bank) * b * H + 4 * b * H * v * P * d * M
+        out["bank_build"] = 2 * bank * b * v * P + out["bank_kv"]
+    return out
+
+
 def _floors(cfg, b: int, n: int, isz: int, c: dict) -> dict:
     """Roofline floor (ms) of each measurement: max(FLOPs / PEAK, bytes / HBM), weights read once."""
-    t, e, im, g = cfg.trunk, cfg.expert, cfg.image, cfg.graft
-    S, H, v = cfg.prefix_len, cfg.horizon, cfg.num_views
-    n_img = cfg.image_tokens
+    e, g = cfg.expert, cfg.graft
+    S, v = cfg.prefix_len, cfg.num_views
     P, d, M = g.bank.num_tokens, g.width, g.num_blocks
     trunk_stack = c["trunk"] - c["embedding"]
-    ada = (
-        e.depth * 2 * (3 * e.width * e.width + 3 * e.width) + 3 * e.width * e.width
-    )  # act on b rows, not tokens
     kv_bytes = e.depth * b * S * e.num_kv_heads * e.head_dim * 2 * isz
     bank_kv_bytes = M * b * v * P * d * 2 * isz
-    bank_kv_flops = 2 * M * b * v * P * d * d * 2  # W_K, W_V of every block and view
-    prefix_f = (
-        2 * c["image_encoder"] * b * v * n_img
-        + 4 * b * v * n_img**2 * im.width * im.depth
-        + 2 * trunk_stack * b * S
-        + 4 * b * S * S * t.num_heads * t.head_dim * t.depth
+    f = host_flops(cfg, b, c)
+    prefix_f, step_f, graft_f, bank_f, bank_kv_flops = (
+        f["prefix"], f["step_base"], f["graft_step"], f["bank_build"], f["bank_kv"]
     )
     prefix_b = (c["image_encoder"] + trunk_stack) * isz + kv_bytes
-    step_f = (
-        2 * (c["expert"] - ada + c["heads"]) * b * H
-        + 2 * ada * b
-        + 4 * b * H * (S + H) * e.num_heads * e.head_dim * e.depth
-    )
     step_b = (c["expert"] + c["heads"]) * isz + kv_bytes
     inj = c["graft"] - _bank_params(c, cfg)  # injection blocks: queries/outputs act on the b*H action tokens
-    graft_f = 2 * inj * b * H + 4 * b * H * v * P * d * M
-    bank_f = 2 * _bank_params(c, cfg) * b * v * P + bank_kv_flops
     bank_b = c["graft"] * isz + b * v * P * (sum(g.bank.tap_channels) + d) * isz + bank_kv_bytes
 
     def fl(flops, byts):

@@ -25,16 +25,11 @@ import numpy as np
 from benchmarks.sim import env as E
 from benchmarks.sim import sim_jit
 from benchmarks.tasks import TASKS
+from benchmarks.tasks.seeds import load_seeds
 
 CHUNK, EXECUTE = 32, 24
 BATCH = 40  # worlds per compiled call: the expert and the random policy on 20 seeds at once
-SEEDS_PATH = os.path.join(os.path.dirname(__file__), "seeds.json")
 OUT_PATH = os.path.join(os.path.dirname(__file__), "..", "results", "expert_success.json")
-
-
-def load_seeds(task: str, config: str) -> list[int]:
-    with open(SEEDS_PATH) as f:
-        return json.load(f)["seeds"][task][config]
 
 
 def evaluate(task: str, config: str, seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:

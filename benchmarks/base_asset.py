@@ -1,0 +1,246 @@
+"""Build the shipped base policy, benchmarks/assets/pi05_mini_base: collect, train, export, score.
+
+    setsid nohup python -m benchmarks.base_asset cpu > base_asset.log 2>&1 &   # 2-core CPU, hours
+    python -m benchmarks.base_asset gpu                                       # one GPU, minutes
+    python -m benchmarks.base_asset cpu --stage export                        # re-export a finished run
+
+Stages (each resumable; `--stage` runs one): `collect` the scripted demonstrations of all 5 tasks,
+Clean and Randomized (benchmarks.collect, kept when present); `train` the pi05_mini base from scratch
+on them (benchmarks.train preset pi05_mini_suite_base, orbax checkpoints, `--resume` after a kill);
+`export` its host weights without optimizer state, stored in bfloat16 so the asset stays under 10 MB
+(`--init-from benchmarks/assets/pi05_mini_base` and `benchmarks.evaluate` read it as any run);
+`score` the exported weights per task on the validation seeds (benchmarks.tasks.seeds). The asset's
+base.json records the command, commit, machine, wall time, loss curve and per-task success.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from typing import Literal
+
+from benchmarks import train as T
+from benchmarks.tasks.seeds import VALIDATION_SEEDS
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ASSET = "benchmarks/assets/pi05_mini_base"
+
+
+@dataclasses.dataclass(frozen=True)
+class BaseAssetArgs:
+    train: T.TrainConfig = T.get_preset("pi05_mini_suite_base")
+    episodes: int = 64  # scripted demonstrations per task per config
+    out: str = ASSET
+    stage: Literal["all", "collect", "train", "export", "score"] = "all"
+    seeds: str = VALIDATION_SEEDS  # the per-task score of the asset (never the test seeds)
+    num_steps: int = 10  # sampler steps when scoring
+    n_exec: int = 12  # executed prefix of each 16-action chunk when scoring
+    collect_batch: int = 16  # worlds per collection rollout
+
+
+PRESETS = {
+    "cpu": (
+        "2-core CPU, in the background: 3k steps x batch 32 (hours).",
+        BaseAssetArgs(train=dataclasses.replace(T.get_preset("pi05_mini_suite_base"), exp_name="suite_base")),
+    ),
+    "gpu": (
+        "one GPU: 20k steps x batch 128 (the same host; minutes).",
+        BaseAssetArgs(
+            train=dataclasses.replace(
+                T.get_preset("pi05_mini_suite_base"),
+                exp_name="suite_base_gpu",
+                steps=20_000,
+                batch_size=128,
+                save_interval=1000,
+                log_interval=100,
+                optimizer=dataclasses.replace(T.get_preset("pi05_mini_suite_base").optimizer,
+                                              warmup_steps=500, decay_steps=20_000),
+            ),
+            collect_batch=64,
+        ),
+    ),
+    "smoke": (
+        "seconds-scale plumbing check (tests): tiny data and steps; the numbers mean nothing.",
+        BaseAssetArgs(
+            train=dataclasses.replace(
+                T.get_preset("pi05_mini_suite_base"),
+                exp_name="suite_base_smoke",
+                host="pi05_tiny_base",
+                data=T.DataConfig(root="data/suite_smoke", tasks=("touch_top",)),
+                steps=4,
+                batch_size=4,
+                save_interval=2,
+                log_interval=1,
+                optimizer=T.OptimizerConfig(peak_lr=1e-3, warmup_steps=1, decay_steps=4),
+                progress=False,
+            ),
+            episodes=2,
+            out="runs/base_asset_smoke",
+            seeds="3000000:2",
+            num_steps=2,
+            n_exec=4,
+            collect_batch=2,
+        ),
+    ),
+}
+
+
+def build(a: BaseAssetArgs) -> dict:
+    cfg = a.train
+    t0 = time.perf_counter()
+    if a.stage in ("all", "collect"):
+        collect_suite(cfg.data.root, cfg.data.tasks, cfg.data.configs, a.episodes, a.collect_batch,
+                      image_hw=_host_image_hw(cfg.host))
+    if a.stage in ("all", "train"):
+        resume = os.path.isdir(os.path.join(cfg.run_dir, "checkpoints"))
+        out = T.train(dataclasses.replace(cfg, resume=resume))
+        if not out["finished"]:
+            print(f"train: stopped at step {out['step']} of {cfg.steps}; run the same command to continue")
+            return {"finished": False, "step": out["step"]}
+    record = None
+    if a.stage in ("all", "export"):
+        record = export(cfg.run_dir, a.out, build_s=time.perf_counter() - t0)
+    if a.stage in ("all", "score"):
+        record = score(a.out, a.seeds, a.num_steps, a.n_exec)
+    return record or {}
+
+
+def collect_suite(root: str, tasks, configs, episodes: int, batch: int, image_hw=(72, 96)) -> None:
+    """Demonstrations per task and config, each collected once (a data dir holding them is reused)."""
+    for task in tasks:
+        for config in configs:
+            out = os.path.join(root, task, config)
+            if os.path.exists(os.path.join(out, "meta.json")):
+                print(f"demonstrations: reusing {out}")
+                continue
+            shards = -(-episodes // batch)  # equal shards: one compiled batch shape
+            cmd = [sys.executable, "-m", "benchmarks.collect", "--task", task, "--config", config,
+                   "--out", out, "--episodes", str(episodes), "--batch", str(-(-episodes // shards)),
+                   "--height", str(image_hw[0]), "--width", str(image_hw[1])]
+            print("+", " ".join(cmd[1:]), flush=True)
+            subprocess.run(cmd, check=True, env=dict(os.environ, PYTHONPATH=ROOT))
+
+
+def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
+    """The run's final host weights (bfloat16, no optimizer state) as a checkpoint at `out`, + base.json."""
+    import jax
+    import jax.numpy as jnp
+
+    from graft_jax.train import CheckpointManager, MetricsLog
+    from graft_jax.train.state import TrainState
+
+    src = CheckpointManager(os.path.join(run_dir, "checkpoints"))
+    step = src.latest_step()
+    meta = src.read_meta(step)
+    from benchmarks import evaluate as E
+
+    pol = E.load_policy(run_dir)
+    params = dict(pol.params)  # the host's weights in bf16; frame params and the rest stay exact
+    params["host"] = jax.tree.map(
+        lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, params["host"]
+    )
+    state = TrainState(step=jnp.asarray(step, jnp.int32), params=params, opt_state={},
+                       rng=jax.random.PRNGKey(0))
+    if os.path.exists(out):
+        import shutil
+
+        shutil.rmtree(out)
+    CheckpointManager(os.path.join(out, "checkpoints"), max_to_keep=1).save(
+        state, {**meta, "exported_from": os.path.relpath(run_dir, ROOT), "stored_dtype": "bfloat16"}
+    )
+    log = MetricsLog(os.path.join(run_dir, "metrics.jsonl")).read()
+    curve = [[r["step"], round(r["loss"], 5)] for r in log if "loss" in r]
+    record = {
+        "what": "pi05_mini base trained from scratch on the 5-task suite, Clean and Randomized "
+                "(host weights only, stored in bfloat16; evaluated as stored)",
+        "command": "python -m benchmarks.base_asset " + " ".join(sys.argv[1:]),
+        "train_config": meta["config"],
+        "step": int(step),
+        "commit": _git_commit(),
+        "machine": _machine(),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "train_wall_s": round(max((r.get("wall_s", 0.0) for r in log), default=0.0), 1),
+        "build_wall_s": None if build_s is None else round(build_s, 1),
+        "loss_curve": curve,
+        "size_bytes": _dir_bytes(out),
+    }
+    _write_record(out, record)
+    print(f"exported step {step} of {run_dir} -> {out} ({record['size_bytes'] / 1e6:.1f} MB)")
+    return record
+
+
+def score(out: str, seeds: str, num_steps: int, n_exec: int) -> dict:
+    """Per-task success of the exported base on `seeds`, written into base.json."""
+    from benchmarks import evaluate as E
+    from benchmarks import report
+
+    pol = E.load_policy(out)
+    meta_cfg = pol.meta["config"]
+    tasks, configs = tuple(meta_cfg["data"]["tasks"]), tuple(meta_cfg["data"]["configs"])
+    raw = E.evaluate(pol, "base", tasks, configs, seeds=seeds, num_steps=num_steps, n_exec=n_exec)
+    summary = {c: report.summarize(r["per_task"]) for c, r in raw.items()}
+    record = _read_record(out)
+    record["score"] = {
+        "seeds": seeds, "num_steps": num_steps, "n_exec": n_exec,
+        "per_config": {c: {"avg": round(s["avg"], 1), "avg_se": round(s["avg_se"], 1),
+                           "per_task": {t: {k: round(v, 1) if isinstance(v, float) else v
+                                            for k, v in r.items()} for t, r in s["per_task"].items()}}
+                       for c, s in summary.items()},
+        "machine": _machine(),
+    }
+    _write_record(out, record)
+    for c, s in summary.items():
+        rates = ", ".join(f"{t} {r['rate']:.0f}%" for t, r in s["per_task"].items())
+        print(f"base {c}: avg {s['avg']:.1f}% +- {s['avg_se']:.1f} ({rates})")
+    return record
+
+
+def _host_image_hw(host: str) -> tuple[int, int]:
+    from benchmarks import policy
+
+    return tuple(policy.host_config(host).image_hw)
+
+
+def _read_record(out: str) -> dict:
+    with open(os.path.join(out, "base.json")) as f:
+        return json.load(f)
+
+
+def _write_record(out: str, record: dict) -> None:
+    with open(os.path.join(out, "base.json"), "w") as f:
+        json.dump(record, f, indent=1)
+
+
+def _dir_bytes(path: str) -> int:
+    return sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(path) for f in fs)
+
+
+def _git_commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=ROOT,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def _machine() -> str:
+    import jax
+
+    dev = jax.devices()[0]
+    return f"{platform.node() or 'host'}: {os.cpu_count()} CPUs, {dev.platform} {dev.device_kind}"
+
+
+def main() -> None:
+    import tyro
+
+    build(tyro.extras.overridable_config_cli(PRESETS))
+
+
+if __name__ == "__main__":
+    main()

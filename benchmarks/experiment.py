@@ -1,0 +1,300 @@
+"""`make experiment`: the paper's protocol on our suite: graft vs a fair base from one trained base.
+
+    python -m benchmarks.experiment cpu      # 2-core CPU, resumable (run it again after a kill)
+    python -m benchmarks.experiment gpu      # one GPU
+    python -m benchmarks.experiment cpu --seeds 5000000:100   # check the result on other seeds
+
+From the base at `--base` (default: the shipped benchmarks/assets/pi05_mini_base, post-trained on the
+suite as the paper's WAM hosts are; point it at a generic base for the paper's pi0.5 protocol), the
+graft (graft-only warmup, then full fine-tuning, p_drop 0.1) and the fair base (the base continued)
+train for the same steps on the same data; then base, graft, bank-off (the trained graft with zero
+banks) and bank-shuffle (another episode's banks) are evaluated on the same seeds (default: the test
+range of benchmarks.tasks.seeds, which nothing is tuned on). Writes benchmarks/results/<run>/:
+report.md (the paper-style table, per task, the claims checked), results.json, ablations.png.
+Every stage is kept on disk: a finished training run or evaluated mode is not redone.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import os
+import resource
+import sys
+import time
+
+from benchmarks import report
+from benchmarks import train as T
+from benchmarks.base_asset import ASSET, collect_suite
+from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+MODES = ("base", "graft", "bank_off", "bank_shuffle")
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentArgs:
+    run: str = "experiment_cpu"  # results: benchmarks/results/<run>/, checkpoints: runs/<run>/
+    base: str = ASSET  # the trained base both arms start from (a benchmarks.train run dir)
+    data: T.DataConfig = T.SUITE_DATA
+    episodes: int = 64  # demonstrations per task per config, collected when missing
+    backbone: str = "benchmarks/assets/minirecon_cpu"
+    steps: int = 600  # training steps of each arm (graft and fair base)
+    graft_warmup_steps: int = 100  # of the graft's steps: graft only, the host held fixed
+    batch_size: int = 32
+    peak_lr: float = 3e-4
+    eval_tasks: tuple[str, ...] | None = None  # None: every task of the data
+    seeds: str = TEST_SEEDS  # "committed" or "START:COUNT" (benchmarks.tasks.seeds)
+    num_steps: int = 10  # sampler (Euler) steps at evaluation
+    n_exec: int = 12  # executed prefix of each 16-action chunk
+    modes: tuple[str, ...] = MODES
+    dtype: str = "float32"
+    collect_batch: int = 16  # worlds per collection rollout
+    record: bool = False  # episode.rrd of the first graft episode (rerun-sdk, optional)
+
+
+PRESETS = {
+    "cpu": ("2-core CPU (<= 3 h, resumable): 5 tasks x 2 configs x 100 test seeds.", ExperimentArgs()),
+    "gpu": (
+        "one GPU (<= 25 min): 5 tasks x 2 configs x 100 test seeds, longer training.",
+        ExperimentArgs(run="experiment_gpu", steps=3000, graft_warmup_steps=300, batch_size=128),
+    ),
+    "validation": (
+        "the CPU protocol on the validation seeds: where recipe choices are made.",
+        ExperimentArgs(run="experiment_validation", seeds=VALIDATION_SEEDS),
+    ),
+}
+
+
+def run_experiment(a: ExperimentArgs, clock=None) -> dict:
+    """Train both arms (kept when finished), evaluate every mode (kept), write the report."""
+    from benchmarks import evaluate as E
+    from benchmarks import policy
+    from graft_jax.backbone import load_backbone
+
+    if not os.path.isdir(os.path.join(a.base, "checkpoints")):
+        raise FileNotFoundError(
+            f"base: no trained base at {a.base!r}; build the shipped one with "
+            "`python -m benchmarks.base_asset cpu` (hours, in the background) or pass --base RUN_DIR"
+        )
+    clock = clock or StageClock()
+    _enable_compile_cache(os.path.join("runs", "jax_cache"))
+    runs = os.path.join("runs", a.run)
+    out_dir = os.path.join(ROOT, "benchmarks", "results", a.run)
+    os.makedirs(out_dir, exist_ok=True)
+    with clock.stage("collect"):
+        collect_suite(a.data.root, a.data.tasks, a.data.configs, a.episodes, a.collect_batch)
+    with clock.stage("load_frames"):
+        frames = T.load_frames(a.data, horizon=policy.host_config(_base_host(a.base)).horizon)
+    print(f"training frames: {len(frames['state'])}")
+    backbone = load_backbone(a.backbone)
+    arms = {
+        "graft": _arm(a, "pi05_mini_graft", "graft", runs, graft_warmup_steps=a.graft_warmup_steps,
+                      backbone=a.backbone),
+        "base": _arm(a, "pi05_mini_base_fair", "base_fair", runs),
+    }
+    trained = {}
+    for name, cfg in arms.items():
+        kw = {}
+        if name == "graft" and not _finished(cfg):
+            with clock.stage("taps"):  # the frozen backbone runs once per training frame
+                kw = {"backbone": backbone, "taps": policy.precompute_taps(backbone, frames["rgb"])}
+        with clock.stage(f"train_{name}"):
+            trained[name] = _train_once(cfg, frames, **kw)
+        kw = {}
+    del frames
+    raw = {}
+    tasks = a.eval_tasks or a.data.tasks
+    record_to = None
+    if a.record:
+        from benchmarks.record import rerun_available
+
+        record_to = os.path.join(out_dir, "episode.rrd") if rerun_available() else None
+        if record_to is None:
+            print("rerun is not installed: skipping episode.rrd (pip install rerun-sdk)")
+    ev = dict(seeds=a.seeds, num_steps=a.num_steps, n_exec=a.n_exec)
+    for mode in a.modes:
+        path = os.path.join(out_dir, f"eval_{mode}.json")
+        if os.path.exists(path):
+            with open(path) as fh:
+                saved = json.load(fh)
+            if saved.get("eval") == {**ev, "tasks": list(tasks), "configs": list(a.data.configs)}:
+                raw[mode] = saved["raw"]
+                continue
+        with clock.stage(f"eval_{mode}"):
+            run_dir = trained["base" if mode == "base" else "graft"]
+            pol = E.load_policy(run_dir, backbone=backbone if mode != "base" else None)
+            rec = record_to if mode == "graft" else None
+            raw[mode] = E.evaluate(pol, mode, tasks, a.data.configs, record_to=rec, **ev)
+        with open(path, "w") as fh:
+            json.dump({"eval": {**ev, "tasks": list(tasks), "configs": list(a.data.configs)},
+                       "raw": raw[mode]}, fh)
+    summary = report.summarize_all(raw)
+    info = {
+        "title": f"spatial-graft experiment ({a.run})",
+        "command": "python -m benchmarks.experiment " + " ".join(sys.argv[1:]),
+        "args": dataclasses.asdict(a),
+        "base": f"{a.base}, continued for {a.steps} steps on the same data (the fair base)",
+        "seeds": a.seeds,
+            "machine": _machine(),
+    }
+    if record_to:
+        info["episode_rrd"] = os.path.relpath(record_to, ROOT)
+    info |= {"verdict": verdict(summary), "stages": clock.rows, "total_wall_s": round(clock.total_wall(), 1),
+             "total_cpu_s": round(clock.total_cpu(), 1)}
+    paths = write_outputs(out_dir, raw, info)
+    print(report.table_markdown(summary))
+    print(report.claims_markdown(report.claims(summary)))
+    print(info["verdict"])
+    print(stage_table(clock.rows))
+    print(f"report: {paths['report']}")
+    return {"paths": paths, "summary": summary, "raw": raw, "runs": trained}
+
+
+def _arm(a: ExperimentArgs, preset: str, name: str, runs: str, **kw) -> T.TrainConfig:
+    """One arm: the preset's recipe on the base's host (grafted for the graft arm), a's steps and data."""
+    cfg = T.get_preset(preset)
+    base_host = _base_host(a.base)
+    host = base_host.removesuffix("_base") if name == "graft" else base_host  # the same host, grafted
+    warm = min(cfg.optimizer.warmup_steps, a.steps // 10)
+    opt = dataclasses.replace(cfg.optimizer, peak_lr=a.peak_lr, warmup_steps=warm, decay_steps=a.steps,
+                              decay_lr=a.peak_lr / 10)
+    return dataclasses.replace(cfg, host=host, exp_name=name, runs_dir=runs, data=a.data, steps=a.steps,
+                               batch_size=a.batch_size, init_from=a.base, optimizer=opt, dtype=a.dtype,
+                               save_interval=max(a.steps // 4, 1), **kw)
+
+
+def _base_host(base: str) -> str:
+    from graft_jax.train import CheckpointManager
+
+    return CheckpointManager(os.path.join(base, "checkpoints")).read_meta()["config"]["host"]
+
+
+def _finished(cfg: T.TrainConfig) -> bool:
+    from graft_jax.train import CheckpointManager
+
+    ckpt = os.path.join(cfg.run_dir, "checkpoints")
+    return os.path.isdir(ckpt) and CheckpointManager(ckpt).latest_step() == cfg.steps
+
+
+def _train_once(cfg: T.TrainConfig, frames, **kw) -> str:
+    """The run dir of cfg, trained to its last step (resumed when a kill left it part-way)."""
+    if not _finished(cfg):
+        resume = os.path.isdir(os.path.join(cfg.run_dir, "checkpoints"))
+        T.train(dataclasses.replace(cfg, resume=resume, overwrite=False), frames, **kw)
+    return cfg.run_dir
+
+
+def verdict(summary: dict) -> str:
+    """Plain words on graft vs base per config: separated only when |delta| >= 2 SE of the difference
+    (report.pooled_diff_se: the pooled two-proportion SE, averaged over tasks as the table is)."""
+    modes = summary["modes"]
+    if "base" not in modes or "graft" not in modes:
+        return "no base/graft pair evaluated"
+    out = []
+    for cfg in report.CONFIGS:
+        if cfg not in modes["graft"] or cfg not in modes["base"]:
+            continue
+        g, b = modes["graft"][cfg], modes["base"][cfg]
+        d = g["avg"] - b["avg"]
+        se = report.pooled_diff_se(g, b)
+        n = sum(t["n"] for t in g["per_task"].values())
+        if se == 0.0:
+            word = "not separated (both arms at the same bound, 0% or 100%)"
+        elif abs(d) >= 2.0 * se:
+            word = f"separated ({'graft above' if d > 0 else 'graft below'} base by more than 2 SE)"
+        else:
+            word = "not separated (|difference| < 2 SE): this run cannot tell graft from base"
+        out.append(
+            f"- {cfg}: graft - base = {d:+.1f} points, pooled SE of the difference {se:.1f} "
+            f"(n = {n} episodes per arm): {word}."
+        )
+    return "\n".join(out)
+
+
+def write_outputs(out_dir: str, raw: dict, info: dict) -> dict[str, str]:
+    """report.write_report (results.json, report.md, ablations.png) plus the demo's own sections:
+    the verdict and the stage table go to the end of report.md and into results.json's info."""
+    extra = {k: info[k] for k in ("verdict", "stages") if k in info}
+    paths = report.write_report(out_dir, raw, {k: v for k, v in info.items() if k not in extra})
+    with open(paths["results"]) as fh:
+        res = json.load(fh)
+    res["info"].update(extra)
+    with open(paths["results"], "w") as fh:
+        json.dump(res, fh, indent=1)
+    with open(paths["report"], "a") as fh:
+        fh.write("\n## Verdict (graft vs base)\n\n" + extra.get("verdict", "") + "\n")
+        if "stages" in extra:
+            cpu = sum(r["cpu_s"] for r in extra["stages"])
+            fh.write(
+                "\n## Stages (seconds)\n\n" + stage_table(extra["stages"]) + "\n\n"
+                "CPU seconds are user + sys of the demo and its subprocesses. A quiet 2-core machine needs "
+                f"about CPU / 2 = {cpu / 120:.1f} min for the parallel XLA work; compiles and Python use one "
+                "core, so expect somewhat more. The wall column is this run's (`machine` above: its load).\n"
+            )
+    return paths
+
+
+def stage_table(rows: list[dict]) -> str:
+    """Markdown table of StageClock rows with a total line."""
+    lines = ["| stage | wall s | cpu s |", "|---|---|---|"]
+    lines += [f"| {r['stage']} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} |" for r in rows]
+    lines.append(f"| total | {sum(r['wall_s'] for r in rows):.0f} | {sum(r['cpu_s'] for r in rows):.0f} |")
+    return "\n".join(lines)
+
+
+class StageClock:
+    """Wall and CPU seconds (user + sys of this process and its finished subprocesses) per stage."""
+
+    def __init__(self):
+        self.rows: list[dict] = []
+
+    @contextlib.contextmanager
+    def stage(self, name: str):
+        w0, c0 = time.perf_counter(), _cpu_s()
+        print(f"== {name}", flush=True)
+        yield
+        row = {"stage": name, "wall_s": round(time.perf_counter() - w0, 1), "cpu_s": round(_cpu_s() - c0, 1)}
+        self.rows.append(row)
+        print(f"== {name}: wall {row['wall_s']:.0f} s, cpu {row['cpu_s']:.0f} s", flush=True)
+
+    def total_wall(self) -> float:
+        return sum(r["wall_s"] for r in self.rows)
+
+    def total_cpu(self) -> float:
+        return sum(r["cpu_s"] for r in self.rows)
+
+
+def _cpu_s() -> float:
+    s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+
+
+def _enable_compile_cache(path: str) -> None:
+    """Persistent XLA cache: a second run skips most compiles."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", os.path.abspath(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+
+def _machine() -> str:
+    import platform
+
+    import jax
+
+    d = jax.devices()[0]
+    load = os.getloadavg()
+    return (f"{platform.node() or 'host'}: {os.cpu_count()} CPUs, {d.platform} {d.device_kind}, "
+            f"load average at the end {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f}")
+
+
+def main() -> None:
+    import tyro
+
+    run_experiment(tyro.extras.overridable_config_cli(PRESETS))
+
+
+if __name__ == "__main__":
+    main()

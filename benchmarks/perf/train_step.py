@@ -1,0 +1,155 @@
+"""The trainer's step against its FLOP floor (issue 12, "Training speed"): where the time goes.
+
+    python -m benchmarks.perf.train_step                       # pi05_mini_base, batch 32, this machine
+    python -m benchmarks.perf.train_step --host pi05_mini --batch 32
+
+Floor = 3 x the forward FLOPs (forward + backward), counted analytically
+(benchmarks.perf.host_latency.host_flops; XLA's own count is printed beside it), divided by the
+matmul rate measured here on a large float32 matmul. Timed, side by side in one run: the jitted
+step alone on a device-resident batch, and the trainer's whole iteration (benchmarks.train: sample
+indices, build the batch on the host, copy it in, step).
+JSON: benchmarks/results/train_step_<device>_<host>.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import re
+import statistics
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from benchmarks import policy
+from benchmarks.data import BatchSampler
+from benchmarks.perf.host_latency import host_flops
+from benchmarks.perf.scaling import synthetic_frames
+from graft_jax.train import init_train_state, make_optimizer, make_train_step
+from graft_jax.train.normalize import fit_norm_stats
+from hosts.pi05.model import count_params
+
+
+def matmul_rate(n: int = 1024, reps: int = 20) -> float:
+    """float32 FLOP/s of an n x n x n matmul (the rate the floor assumes every FLOP could run at)."""
+    a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n)), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    f(a).block_until_ready()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        f(a).block_until_ready()
+        ts.append(time.perf_counter() - t0)
+    return 2 * n**3 / statistics.median(ts)
+
+
+def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
+    from benchmarks import train as T
+
+    tcfg = T.get_preset("pi05_mini_graft" if host == "pi05_mini" else "pi05_mini_base")
+    cfg = policy.host_config(host, tap_channels=(96,) * 4 if host == "pi05_mini" else None)
+    probe = cfg if cfg.graft is not None else policy.host_config("pi05_mini")
+    frames = synthetic_frames(probe, n_frames, 0)
+    norm = fit_norm_stats(frames["state"], frames["actions"])
+    frame = policy.fit_frame_from(frames, probe.graft.bank.grid_hw, max_depth=10.0)
+    taps = None
+    if cfg.graft is not None:
+        rng = np.random.default_rng(1)
+        taps = tuple(rng.standard_normal((n_frames, cfg.num_views, cfg.graft.bank.num_tokens, ch))
+                     .astype(np.float16) for ch in cfg.graft.bank.tap_channels)
+    graphdef, params = policy.init_params(cfg, frame, 0)
+    groups = ("graft", "host") if cfg.graft is not None else ("host",)
+    opts = {g: make_optimizer(tcfg.optimizer) for g in groups}
+
+    def loss(p, b, key):  # benchmarks.train's loss closure
+        from hosts.pi05.flow import loss_fn
+
+        return loss_fn(policy.merge(graphdef, p), b, key, train=True)
+
+    step = jax.jit(make_train_step(loss, opts, groups, 1.0), donate_argnums=0)
+    state = init_train_state(params, opts, 0)
+    sampler = BatchSampler(n_frames, batch, 0)
+
+    def host_batch(i):  # the trainer's per-step batch assembly (benchmarks.train.train)
+        idx = sampler.indices(i)
+        raw = {k: v[idx] for k, v in frames.items() if k != "instruction"}
+        raw["instruction"] = [frames["instruction"][j] for j in idx]
+        return policy.to_batch(raw, cfg, norm, None if taps is None else tuple(t[idx] for t in taps))
+
+    t0 = time.perf_counter()
+    compiled = step.lower(state, host_batch(0)).compile()
+    compile_s = time.perf_counter() - t0
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    xla_flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+
+    resident = jax.device_put(host_batch(0))
+    state, m = compiled(state, resident)
+    jax.block_until_ready(m)
+    step_s, loop_s, assemble_s = [], [], []
+    for i in range(steps):  # interleaved: both see the same machine load
+        t0 = time.perf_counter()
+        state, m = compiled(state, resident)
+        jax.block_until_ready(m)
+        step_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        b = host_batch(i + 1)
+        assemble_s.append(time.perf_counter() - t0)
+        state, m = compiled(state, b)
+        float(m["loss"])  # the trainer reads the loss back when it logs
+        loop_s.append(time.perf_counter() - t0)
+    rate = matmul_rate()
+    counts = count_params(cfg)
+    f = host_flops(cfg, batch, counts)
+    fwd = f["prefix"] + f["step_base"] + f["graft_step"] + f["bank_build"]
+    train_flops = 3.0 * fwd
+    floor_s = train_flops / rate
+    med_step, med_loop = statistics.median(step_s), statistics.median(loop_s)
+    dev = jax.devices()[0]
+    return {
+        "command": "python -m benchmarks.perf.train_step " + " ".join(sys.argv[1:]),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "device": {"platform": dev.platform, "kind": dev.device_kind, "cpus": os.cpu_count(),
+                   "machine": platform.machine(), "load_avg_end": list(os.getloadavg())},
+        "versions": {"python": platform.python_version(), "jax": jax.__version__},
+        "host": host, "batch": batch, "steps_timed": steps, "params": counts,
+        "flops_analytic": train_flops, "flops_xla": xla_flops,
+        "matmul_flops_per_s": rate, "floor_s": floor_s, "compile_s": compile_s,
+        "step_s_median": med_step, "trainer_iteration_s_median": med_loop,
+        "batch_assembly_s_median": statistics.median(assemble_s),
+        "step_over_floor": med_step / floor_s, "trainer_over_floor": med_loop / floor_s,
+        "step_s": step_s, "trainer_iteration_s": loop_s,
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--host", default="pi05_mini_base", choices=["pi05_mini_base", "pi05_mini"])
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--out", default=None)
+    a = ap.parse_args(argv)
+    rec = run(a.host, a.batch, a.steps)
+    kind = re.sub(r"[^a-z0-9]+", "_", rec["device"]["platform"]).strip("_")
+    path = a.out or os.path.join("benchmarks", "results", f"train_step_{kind}_{a.host}.json")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump(rec, fh, indent=1)
+    print(f"{'host':16} {'batch':>5} {'GFLOP':>7} {'XLA GFLOP':>9} {'matmul GF/s':>11} {'floor s':>8} "
+          f"{'step s':>7} {'x floor':>7} {'trainer s':>9} {'x floor':>7} {'compile s':>9}")
+    print(f"{a.host:16} {a.batch:>5} {rec['flops_analytic'] / 1e9:>7.1f} {rec['flops_xla'] / 1e9:>9.1f} "
+          f"{rec['matmul_flops_per_s'] / 1e9:>11.1f} {rec['floor_s']:>8.3f} {rec['step_s_median']:>7.3f} "
+          f"{rec['step_over_floor']:>7.2f} {rec['trainer_iteration_s_median']:>9.3f} "
+          f"{rec['trainer_over_floor']:>7.2f} {rec['compile_s']:>9.1f}")
+    print(f"wrote {path}")
+    return rec
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,120 @@
+"""benchmarks.experiment and benchmarks.base_asset at smoke size, on the tiny host and synthetic demos.
+
+The demonstrations are well-formed synthetic shards (benchmarks.collect's writer), the base a 2-step
+tiny run; what is checked is the plumbing: the exported base (bf16 host, exact frame params) is what
+both arms start from, finished stages are kept, evaluation seeds come from the command line, and
+the report's claims and pooled SEs equal closed forms of the per-task counts.
+"""
+
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from benchmarks import base_asset, collect, report
+from benchmarks import experiment as X
+from benchmarks import train as T
+from tests.test_train import synth_frames, tiny, use_compile_cache
+
+
+def write_demos(root: str, task: str, config: str, n_frames: int = 8) -> None:
+    f = synth_frames(n_frames, horizon=1)
+    rec = {k: f[k][None] for k in ("rgb", "depth_mm", "K", "T_cam_to_world", "state")}
+    rec |= {"anchors": f["T_cam_to_world"][None, :, 1:, :3, 3], "action": f["actions"][None, :, 0],
+            "done": np.zeros((1, n_frames), bool)}
+    arrays = collect.episodes_to_shard(rec, np.zeros((1, 1, 4, 8), np.float32), np.ones(1, bool), [7],
+                                       f["instruction"][0], task)
+    out = os.path.join(root, task, config)
+    os.makedirs(out, exist_ok=True)
+    collect.write_shard(os.path.join(out, "shard_00000.npz"), arrays)
+    collect.write_meta(out, {"format": collect.FORMAT, "shards": [{"file": "shard_00000.npz"}]})
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    from flax import nnx
+
+    from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
+
+    tmp = tmp_path_factory.mktemp("experiment")
+    use_compile_cache(tmp_path_factory)
+    for c in ("clean", "randomized"):
+        write_demos(str(tmp / "data"), "touch_top", c)
+    data = T.DataConfig(root=str(tmp / "data"), tasks=("touch_top",))
+    run = T.train(tiny(tmp, "base", steps=2, data=data))
+    asset = str(tmp / "asset")
+    record = base_asset.export(run["run_dir"], asset)
+    bb = MiniRecon(MiniReconConfig(width=16, num_blocks=2, num_heads=2, tap_layers=(0, 1), head_width=16),
+                   rngs=nnx.Rngs(0))
+    save_backbone(tmp / "backbone", bb)
+    return tmp, data, run, asset, record
+
+
+def test_export_is_the_trained_host_in_bf16(setup):
+    import jax
+
+    from benchmarks import evaluate as E
+
+    tmp, data, run, asset, record = setup
+    src, dst = E.load_policy(run["run_dir"]), E.load_policy(asset)
+    a, b = jax.tree.leaves(src.params["host"]), jax.tree.leaves(dst.params["host"])
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):  # bf16 rounding of every weight, nothing else
+        x = np.asarray(x, np.float32)
+        np.testing.assert_array_equal(np.asarray(y, np.float32), np.asarray(x.astype("bfloat16"), np.float32))
+    assert dst.meta["frame"] == src.meta["frame"] and dst.meta["norm_stats"] == src.meta["norm_stats"]
+    assert record["step"] == 2 and [s for s, _ in record["loss_curve"]] == [1, 2]
+    assert json.load(open(os.path.join(asset, "base.json")))["size_bytes"] == record["size_bytes"]
+
+
+def test_experiment_smoke_keeps_stages_and_reports_claims(setup, monkeypatch):
+    tmp, data, run, asset, _ = setup
+    monkeypatch.chdir(tmp)  # runs/<run> and its compile cache land in tmp
+    monkeypatch.setattr(X, "ROOT", str(tmp))
+    modes = ("base", "graft")  # bank-off / bank-shuffle rollouts: tests/test_evaluate.py
+    args = X.ExperimentArgs(run="smoke", base=asset, data=data, backbone=str(tmp / "backbone"), steps=2,
+                            graft_warmup_steps=1, batch_size=4, seeds="3000000:2", num_steps=2, n_exec=4,
+                            modes=modes)
+    out = X.run_experiment(args)
+    res = json.load(open(out["paths"]["results"]))
+    per = {m: res["raw"][m]["clean"]["per_task"]["touch_top"] for m in modes}
+    assert all(p["seeds"] == [3_000_000, 3_000_001] and p["n"] == 2 for p in per.values())
+    g, b = res["summary"]["modes"]["graft"]["clean"], res["summary"]["modes"]["base"]["clean"]
+    p = (per["graft"]["successes"] + per["base"]["successes"]) / 4
+    assert report.pooled_diff_se(g, b) == pytest.approx(100 * math.sqrt(p * (1 - p) * (1 / 2 + 1 / 2)))
+    claims = res["claims"]
+    assert claims[0]["claim"] == "graft - base >= 2 pooled SE on the clean average"
+    assert [c["holds"] for c in claims[2:4]] == [None, None]  # bank modes not evaluated here
+    assert "## The claims, checked" in open(out["paths"]["report"]).read()
+    results = tmp / "benchmarks" / "results" / "smoke"
+    mtimes = {m: os.path.getmtime(results / f"eval_{m}.json") for m in modes}
+    again = X.run_experiment(args)  # nothing retrained or re-evaluated
+    assert again["raw"] == out["raw"]
+    assert mtimes == {m: os.path.getmtime(results / f"eval_{m}.json") for m in modes}
+
+
+def test_claims_closed_form():
+    def mode(k_clean, k_rand, n=10):
+        return {c: {"per_task": {"t": {"successes": k, "n": n}}} for c, k in (("clean", k_clean),
+                                                                              ("randomized", k_rand))}
+
+    raw = {"base": mode(2, 1), "graft": mode(9, 8), "bank_off": mode(5, 3), "bank_shuffle": mode(5, 2)}
+    rows = report.claims(report.summarize_all(raw))
+    holds = [r["holds"] for r in rows]
+    # 70 points in each config, pooled p = 0.55 / 0.45: SE = 100 sqrt(.55 .45 .2) = 22.2, so 3.1 SE
+    assert holds == [True, True, True, False, False]  # bank-shuffle ties bank-off on clean; gap 10 -> 10
+    assert "22.2" in rows[0]["detail"]
+
+
+def test_seed_ranges():
+    from benchmarks.tasks.seeds import resolve_seeds
+
+    assert resolve_seeds("touch_top", "clean", "3000000:3") == [3_000_000, 3_000_001, 3_000_002]
+    assert len(resolve_seeds("touch_top", "clean")) == 20
+    for bad in ("12:3", "3000000", "3000000:0", "a:b"):
+        with pytest.raises(ValueError, match="seeds"):
+            resolve_seeds("touch_top", "clean", bad)
+    with pytest.raises(ValueError, match="seed_start"):
+        collect._training_seeds("touch_top", "clean", 2_999_990, 20)
