@@ -46,7 +46,7 @@ class BaseAssetArgs:
 
 PRESETS = {
     "cpu": (
-        "2-core CPU, in the background: 3k steps x batch 32 (hours).",
+        "2-core CPU, in the background: 2k steps x batch 32 (about an hour alone).",
         BaseAssetArgs(train=dataclasses.replace(T.get_preset("pi05_mini_suite_base"), exp_name="suite_base")),
     ),
     "gpu": (
@@ -116,7 +116,7 @@ def collect_suite(root: str, tasks, configs, episodes: int, batch: int, image_hw
     for task in tasks:
         for config in configs:
             out = os.path.join(root, task, config)
-            if os.path.exists(os.path.join(out, "meta.json")):
+            if _collected(out) >= episodes:
                 print(f"demonstrations: reusing {out}")
                 continue
             shards = -(-episodes // batch)  # equal shards: one compiled batch shape
@@ -125,6 +125,15 @@ def collect_suite(root: str, tasks, configs, episodes: int, batch: int, image_hw
                    "--height", str(image_hw[0]), "--width", str(image_hw[1])]
             print("+", " ".join(cmd[1:]), flush=True)
             subprocess.run(cmd, check=True, env=dict(os.environ, PYTHONPATH=ROOT))
+
+
+def _collected(out: str) -> int:
+    """Episodes attempted in a data dir; meta.json is rewritten per shard, so a killed run counts fewer."""
+    try:
+        with open(os.path.join(out, "meta.json")) as f:
+            return int(json.load(f)["n_attempted"])
+    except (OSError, KeyError, ValueError):
+        return 0
 
 
 def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
@@ -154,8 +163,7 @@ def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
     CheckpointManager(os.path.join(out, "checkpoints"), max_to_keep=1).save(
         state, {**meta, "exported_from": os.path.relpath(run_dir, ROOT), "stored_dtype": "bfloat16"}
     )
-    log = MetricsLog(os.path.join(run_dir, "metrics.jsonl")).read()
-    curve = [[r["step"], round(r["loss"], 5)] for r in log if "loss" in r]
+    curve, train_wall = _resumed_curve(MetricsLog(os.path.join(run_dir, "metrics.jsonl")).read())
     record = {
         "what": "pi05_mini base trained from scratch on the 5-task suite, Clean and Randomized "
                 "(host weights only, stored in bfloat16; evaluated as stored)",
@@ -165,7 +173,7 @@ def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
         "commit": _git_commit(),
         "machine": _machine(),
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "train_wall_s": round(max((r.get("wall_s", 0.0) for r in log), default=0.0), 1),
+        "train_wall_s": round(train_wall, 1),
         "build_wall_s": None if build_s is None else round(build_s, 1),
         "loss_curve": curve,
         "size_bytes": _dir_bytes(out),
@@ -173,6 +181,25 @@ def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
     _write_record(out, record)
     print(f"exported step {step} of {run_dir} -> {out} ({record['size_bytes'] / 1e6:.1f} MB)")
     return record
+
+
+def _resumed_curve(log: list[dict]) -> tuple[list[list], float]:
+    """(step, loss) pairs and the training wall time of a run that may have been killed and resumed.
+
+    Each process logs wall_s from its own start, and a resumed one restarts from its last checkpoint,
+    so steps a killed process logged past that checkpoint are dropped and the segments' walls summed.
+    """
+    curve, walls = [], [0.0]
+    for r in log:
+        if "loss" not in r:
+            continue
+        if curve and r["step"] <= curve[-1][0]:  # a resumed process: its steps replace the killed one's
+            curve = [c for c in curve if c[0] < r["step"]]
+        if r.get("wall_s", walls[-1]) < walls[-1]:  # a new process's clock
+            walls.append(0.0)
+        curve.append([r["step"], round(r["loss"], 5)])
+        walls[-1] = r.get("wall_s", walls[-1])
+    return curve, sum(walls)
 
 
 def score(out: str, seeds: str, num_steps: int, n_exec: int) -> dict:

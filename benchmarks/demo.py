@@ -9,9 +9,10 @@ The experiment (benchmarks.experiment) on a small slice, sized for <= 15 min on 
    `python -m benchmarks.base_asset cpu`): train the graft (graft-only warmup, then full fine-tuning,
    p_drop 0.1) and the fair base (the base continued) for the same steps on the same data;
 3. evaluate base, graft, bank-off and bank-shuffle on Clean and Randomized over the first seeds of the
-   test range; 4. write benchmarks/results/<run>/ report.md (table, per task, the claims, a plain
-   verdict with pooled SEs, the stage table with wall and CPU seconds), results.json, ablations.png
-   and episode.rrd (rerun, optional).
+   test range, and the diagnostics of the trained graft (benchmarks.diagnostics) on 8 validation
+   seeds; 4. write benchmarks/results/<run>/ report.md (table, per task, the claims, a plain verdict
+   with pooled SEs, the diagnostics, the stage table with wall and CPU seconds), results.json,
+   ablations.png, diagnostics.png and episode.rrd (rerun, optional).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ class DemoArgs:
     seeds: str = "4000000:30"  # the first 30 seeds of the test range (benchmarks.tasks.seeds)
     num_steps: int = 10  # sampler (Euler) steps at evaluation
     n_exec: int = 12  # executed prefix of each predicted chunk (horizon 16)
+    diagnostics_seeds: str | None = "3000000:8"  # validation seeds of benchmarks.diagnostics (None: skip)
     fast: bool = False  # a smoke run: few demos, steps and seeds (numbers are not meaningful)
     record: bool = True  # write episode.rrd when rerun is installed
 
@@ -48,12 +50,12 @@ def to_experiment(a: DemoArgs) -> ExperimentArgs:
     if a.fast:
         a = dataclasses.replace(a, episodes=2, steps=4, graft_warmup_steps=1, batch_size=4,
                                 seeds=f"{a.seeds.split(':')[0]}:2", num_steps=2,
-                                data_dir=f"{a.data_dir}_fast", tasks=a.tasks[:1])
+                                data_dir=f"{a.data_dir}_fast", tasks=a.tasks[:1], diagnostics_seeds=None)
     return ExperimentArgs(
         run=a.run, base=a.base, data=T.DataConfig(root=a.data_dir, tasks=a.tasks, configs=a.configs),
         episodes=a.episodes, backbone=a.backbone, steps=a.steps, graft_warmup_steps=a.graft_warmup_steps,
         batch_size=a.batch_size, seeds=a.seeds, num_steps=a.num_steps, n_exec=a.n_exec,
-        collect_batch=a.episodes, record=a.record,
+        collect_batch=a.episodes, record=a.record, diagnostics_seeds=a.diagnostics_seeds,
     )
 
 

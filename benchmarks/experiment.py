@@ -24,6 +24,8 @@ import resource
 import sys
 import time
 
+import numpy as np
+
 from benchmarks import report
 from benchmarks import train as T
 from benchmarks.base_asset import ASSET, collect_suite
@@ -44,6 +46,8 @@ class ExperimentArgs:
     graft_warmup_steps: int = 100  # of the graft's steps: graft only, the host held fixed
     batch_size: int = 32
     peak_lr: float = 3e-4
+    graft_lr_scale: float = 1.0  # the graft group's learning rate x peak_lr (an ablation arm when != 1)
+    graft_logit_scale: str = "cosine"  # or "sqrt_head_dim" (graft_jax GraftConfig.logit_scale)
     eval_tasks: tuple[str, ...] | None = None  # None: every task of the data
     seeds: str = TEST_SEEDS  # "committed" or "START:COUNT" (benchmarks.tasks.seeds)
     num_steps: int = 10  # sampler (Euler) steps at evaluation
@@ -51,6 +55,9 @@ class ExperimentArgs:
     modes: tuple[str, ...] = MODES
     dtype: str = "float32"
     collect_batch: int = 16  # worlds per collection rollout
+    # benchmarks.diagnostics of the trained graft (probe, ||Delta||/||H||, attention on the target) on
+    # these seeds (validation: never the test range); None skips them.
+    diagnostics_seeds: str | None = VALIDATION_SEEDS
     record: bool = False  # episode.rrd of the first graft episode (rerun-sdk, optional)
 
 
@@ -91,7 +98,8 @@ def run_experiment(a: ExperimentArgs, clock=None) -> dict:
     backbone = load_backbone(a.backbone)
     arms = {
         "graft": _arm(a, "pi05_mini_graft", "graft", runs, graft_warmup_steps=a.graft_warmup_steps,
-                      backbone=a.backbone),
+                      backbone=a.backbone, graft_lr_scale=a.graft_lr_scale,
+                      graft_logit_scale=a.graft_logit_scale, keep=4),  # 4 points of the Delta/H curve
         "base": _arm(a, "pi05_mini_base_fair", "base_fair", runs),
     }
     trained = {}
@@ -106,6 +114,7 @@ def run_experiment(a: ExperimentArgs, clock=None) -> dict:
     del frames
     raw = {}
     tasks = a.eval_tasks or a.data.tasks
+    diag = _diagnostics(a, trained["graft"], tasks, out_dir, clock)
     record_to = None
     if a.record:
         from benchmarks.record import rerun_available
@@ -141,6 +150,8 @@ def run_experiment(a: ExperimentArgs, clock=None) -> dict:
     }
     if record_to:
         info["episode_rrd"] = os.path.relpath(record_to, ROOT)
+    if diag is not None:
+        info["diagnostics"] = diagnostics_markdown(diag)
     info |= {"verdict": verdict(summary), "stages": clock.rows, "total_wall_s": round(clock.total_wall(), 1),
              "total_cpu_s": round(clock.total_cpu(), 1)}
     paths = write_outputs(out_dir, raw, info)
@@ -150,6 +161,45 @@ def run_experiment(a: ExperimentArgs, clock=None) -> dict:
     print(stage_table(clock.rows))
     print(f"report: {paths['report']}")
     return {"paths": paths, "summary": summary, "raw": raw, "runs": trained}
+
+
+def _diagnostics(a: ExperimentArgs, graft_run: str, tasks, out_dir: str, clock) -> dict | None:
+    """benchmarks.diagnostics of the trained graft, kept in out_dir/diagnostics.json (+ .png)."""
+    if not a.diagnostics_seeds:
+        return None
+    from benchmarks import diagnostics
+
+    path = os.path.join(out_dir, "diagnostics.json")
+    if os.path.exists(path):
+        with open(path) as fh:
+            diag = json.load(fh)
+        if diag.get("seeds") == a.diagnostics_seeds and diag.get("tasks") == list(tasks):
+            return diag
+    with clock.stage("diagnostics"):
+        return diagnostics.run(graft_run, path, tasks=tasks, configs=a.data.configs,
+                               seeds=a.diagnostics_seeds, num_steps=a.num_steps,
+                               command=f"benchmarks.experiment ({a.run})")
+
+
+def diagnostics_markdown(diag: dict) -> str:
+    """The three diagnostics in a few lines of report.md (the numbers of diagnostics.json)."""
+    ro, dr, at = diag["readout"], diag["delta_ratio"], diag["attention"]
+    lines = [f"On {diag['frames']} reset frames of the validation seeds {diag['seeds']} "
+             f"(diagnostics.json, diagnostics.png):",
+             f"- linear probe of target - end effector (held-out R^2): bank tokens {ro['bank']['r2']:.3f}, "
+             f"host prefix outputs {ro['prefix_out']['r2']:.3f}, "
+             f"prefix embeddings {ro['prefix_embed']['r2']:.3f}."]
+    curve = "; ".join(f"step {s}: " + ", ".join(f"{r:.3f}" for r in v) for s, v in dr["ratio"].items())
+    lines.append(f"- ||Delta||/||H|| per grafted block {dr['blocks']}: {curve} ({dr['note']}).")
+    if at["mass_3x3"] is not None:
+        m3 = np.mean(at["mass_3x3"], axis=1)
+        ent = np.mean(at["entropy"], axis=1)
+        lines.append(
+            f"- primary-view attention (step {at['step']}, {at['frames_in_view']} frames with the target in "
+            f"view), per block, mean over heads: mass on the target's 3x3 cells "
+            + ", ".join(f"{x:.3f}" for x in m3) + f" vs uniform {at['uniform_3x3']:.3f}; entropy "
+            + ", ".join(f"{x:.2f}" for x in ent) + f" vs ln P = {at['entropy_max']:.2f} nats.")
+    return "\n".join(lines)
 
 
 def _arm(a: ExperimentArgs, preset: str, name: str, runs: str, **kw) -> T.TrainConfig:
@@ -216,7 +266,7 @@ def verdict(summary: dict) -> str:
 def write_outputs(out_dir: str, raw: dict, info: dict) -> dict[str, str]:
     """report.write_report (results.json, report.md, ablations.png) plus the demo's own sections:
     the verdict and the stage table go to the end of report.md and into results.json's info."""
-    extra = {k: info[k] for k in ("verdict", "stages") if k in info}
+    extra = {k: info[k] for k in ("verdict", "stages", "diagnostics") if k in info}
     paths = report.write_report(out_dir, raw, {k: v for k, v in info.items() if k not in extra})
     with open(paths["results"]) as fh:
         res = json.load(fh)
@@ -225,6 +275,8 @@ def write_outputs(out_dir: str, raw: dict, info: dict) -> dict[str, str]:
         json.dump(res, fh, indent=1)
     with open(paths["report"], "a") as fh:
         fh.write("\n## Verdict (graft vs base)\n\n" + extra.get("verdict", "") + "\n")
+        if "diagnostics" in extra:
+            fh.write("\n## Diagnostics of the trained graft\n\n" + extra["diagnostics"] + "\n")
         if "stages" in extra:
             cpu = sum(r["cpu_s"] for r in extra["stages"])
             fh.write(

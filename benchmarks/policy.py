@@ -58,8 +58,10 @@ def host_config(
     out_init_std: float | None = None,
     lora_rank: int = 0,
     tap_channels: tuple[int, ...] | None = None,
+    logit_scale: str | None = None,
 ) -> HostConfig:
-    """A host preset with the run's graft switches (p_drop, output-projection init, LoRA, tap widths)."""
+    """A host preset with the run's graft switches (p_drop, output-projection init, LoRA, tap widths,
+    logit scale)."""
     if name not in HOSTS:
         raise ValueError(f"host: unknown preset {name!r}; known: {sorted(HOSTS)}")
     cfg = HOSTS[name].replace(lora_rank=lora_rank)
@@ -83,6 +85,7 @@ def host_config(
             bank=bank,
             p_drop=g.p_drop if p_drop is None else p_drop,
             out_init_std=g.out_init_std if out_init_std is None else out_init_std,
+            logit_scale=g.logit_scale if logit_scale is None else logit_scale,
         )
         cfg = cfg.replace(graft=g)
     return cfg

@@ -32,6 +32,7 @@ import numpy as np
 
 from benchmarks import policy
 from benchmarks.data import BatchSampler
+from benchmarks.sim import cpu_compiler_options
 from graft_jax.config import config_to_dict
 from graft_jax.train import (
     CheckpointManager,
@@ -75,7 +76,9 @@ class TrainConfig:
     lora_rank: int = 8  # used when finetune == "lora"
     p_drop: float = 0.1  # whole-graft dropout, one Bernoulli per sample shared by every grafted block
     graft_out_init_std: float = 1e-2  # graft output projections (W_O, W_merge, W_out) init std
+    graft_logit_scale: Literal["cosine", "sqrt_head_dim"] = "cosine"  # graft_jax GraftConfig.logit_scale
     batch_size: int = 32
+    graft_lr_scale: float = 1.0  # the graft group's peak and end learning rates, x the optimizer's
     optimizer: OptimizerConfig = OptimizerConfig(
         peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4
     )
@@ -98,7 +101,7 @@ class TrainConfig:
 SUITE_TASKS = ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
 SUITE_DATA = DataConfig(root="data/suite", tasks=SUITE_TASKS)
 _MINI_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4)
-_SUITE_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=3000, decay_lr=5e-5)
+_SUITE_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=2000, decay_lr=5e-5)
 _GPU_OPT = OptimizerConfig(peak_lr=3e-4, warmup_steps=500, decay_steps=20_000, decay_lr=3e-5)
 PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "pi05_mini_base": (
@@ -112,10 +115,10 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "pi05_mini_suite_base": (
         (
             "The shipped base (benchmarks/assets/pi05_mini_base, python -m benchmarks.base_asset): pi05_mini "
-            "from scratch on all 5 tasks, Clean and Randomized, 3k steps x batch 32 (2-core CPU, background)."
+            "from scratch on all 5 tasks, Clean and Randomized, 2k steps x batch 32 (2-core CPU, background)."
         ),
         TrainConfig(
-            host="pi05_mini_base", data=SUITE_DATA, steps=3000, optimizer=_SUITE_OPT, backbone=None,
+            host="pi05_mini_base", data=SUITE_DATA, steps=2000, optimizer=_SUITE_OPT, backbone=None,
             save_interval=250, log_interval=25,
         ),
     ),
@@ -223,6 +226,7 @@ def train(
         cfg.host,
         p_drop=cfg.p_drop,
         out_init_std=cfg.graft_out_init_std,
+        logit_scale=cfg.graft_logit_scale,
         lora_rank=cfg.lora_rank if cfg.finetune == "lora" else 0,
         tap_channels=None if taps is None else tuple(t.shape[-1] for t in taps),
     )
@@ -253,14 +257,7 @@ def train(
 
     stages = _stages(cfg, grafted)
     groups = sorted({g for s in stages.values() for g in s})
-    opts = {
-        g: make_optimizer(
-            dataclasses.replace(
-                cfg.optimizer, decay_steps=max(_group_steps(cfg, g, grafted), cfg.optimizer.warmup_steps + 1)
-            )
-        )
-        for g in groups
-    }
+    opts = {g: make_optimizer(_group_optimizer(cfg, g, grafted)) for g in groups}
     mesh = make_mesh(cfg.fsdp_devices)
     state = init_train_state(params, opts, cfg.seed)
     # fsdp_devices > 1 splits parameters and optimizer moments over "fsdp"; 1 replicates everything.
@@ -290,6 +287,7 @@ def train(
             make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm),
             out_shardings=(shardings, replicated(mesh)),
             donate_argnums=0,
+            compiler_options=cpu_compiler_options(),  # no YNNPACK fusions: faster (benchmarks.sim)
         )
         for name, trainable in stages.items()
     }
@@ -361,6 +359,13 @@ def _stages(cfg: TrainConfig, grafted: bool) -> dict[str, tuple[str, ...]]:
 def _group_steps(cfg: TrainConfig, group: str, grafted: bool) -> int:
     """Updates a group receives: the host/LoRA skip the warmup (their schedule starts after it)."""
     return cfg.steps if group == "graft" or not grafted else cfg.steps - cfg.graft_warmup_steps
+
+
+def _group_optimizer(cfg: TrainConfig, group: str, grafted: bool) -> OptimizerConfig:
+    """A group's schedule spans the steps it trains; the graft's rates are scaled by graft_lr_scale."""
+    o, scale = cfg.optimizer, cfg.graft_lr_scale if group == "graft" else 1.0
+    return dataclasses.replace(o, decay_steps=max(_group_steps(cfg, group, grafted), o.warmup_steps + 1),
+                               peak_lr=o.peak_lr * scale, decay_lr=o.decay_lr * scale)
 
 
 def _load_backbone(cfg: TrainConfig):

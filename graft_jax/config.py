@@ -56,6 +56,9 @@ class GraftConfig:
     logit_gain_init: float = 3.0
     logit_gain_max: float = 8.0
     qk_norm: bool = True
+    # With qk_norm, logits = gain * cos(q, k) ("cosine", the paper's reading: within +-3 at init), or
+    # gain * q.k / sqrt(head_dim) of the unit-RMS q, k ("sqrt_head_dim": sqrt(head_dim) times sharper).
+    logit_scale: Literal["cosine", "sqrt_head_dim"] = "cosine"
     p_drop: float = 0.1  # whole-graft dropout, one draw per sample
     out_init_std: float = 1e-2  # W_O and W_merge init
     mode: Mode = "strict"

@@ -29,6 +29,8 @@ Design decisions (documented because the paper leaves them open):
 
 Host use (CONTRACT.md): kv = graft.bank_kv(banks) once per observation; at grafted block i, before the
 block, H = H + kappa[:, None, None] * graft.delta(i, H, kv).
+Diagnostics: graft.primary_attention(i, H, kv) re-runs block i's primary queries
+and logits on a captured H and returns the softmax weights delta used.
 Must not import hosts, benchmarks, mujoco or rerun.
 """
 
@@ -93,6 +95,15 @@ class Graft(nnx.Module):
         check_states(H, self.cfg, batch=banks.shape[0])
         return self.blocks[i](H, *self.blocks[i].bank_kv(banks))
 
+    def primary_attention(self, i: int, H: Float[Array, "b t host"], kv: BankKV) -> Float[Array, "b h t p"]:
+        """Softmax weights of block i's primary-view (overhead) heads over its P bank tokens, float32.
+
+        The same queries and logits as delta (diagnostics: where the graft looks); rows sum to 1.
+        """
+        check_block_index(i, self.cfg)
+        check_states(H, self.cfg, batch=kv.k[i].shape[0])
+        return self.blocks[i].primary_attention(H, kv.k[i])
+
 
 def init_graft(cfg: GraftConfig, seed: int = 0, dtype=jnp.float32, param_dtype=jnp.float32) -> Graft:
     """Graft(cfg) built in one compiled call (eager init dispatches, and compiles, one op per parameter)."""
@@ -130,6 +141,8 @@ def check_config(cfg: GraftConfig) -> None:
         raise ValueError(f"mode: expected 'strict' or 'paper', got {cfg.mode!r}")
     if not 0.0 <= cfg.p_drop < 1.0:
         raise ValueError(f"p_drop: expected a probability in [0, 1), got {cfg.p_drop}")
+    if cfg.logit_scale not in ("cosine", "sqrt_head_dim"):
+        raise ValueError(f"logit_scale: expected 'cosine' or 'sqrt_head_dim', got {cfg.logit_scale!r}")
 
 
 def check_block_index(i, cfg: GraftConfig) -> None:
@@ -197,9 +210,7 @@ class InjectionBlock(nnx.Module):
         return k, v
 
     def __call__(self, H: Float[Array, "b t host"], k: Array, v: Array) -> Float[Array, "b t host"]:
-        x = H.astype(self.dtype)
-        if self.bridge_down is not None:
-            x = x @ self.bridge_down[...].astype(self.dtype)
+        x = self._down(H)
         delta = self.rho * self.primary(x[:, None], k[:, :1], v[:, :1])[:, 0]
         if self.aux is not None:
             hbar = x + delta
@@ -211,6 +222,15 @@ class InjectionBlock(nnx.Module):
             delta = delta @ self.bridge_up[...].astype(self.dtype)
         return delta
 
+    def primary_attention(self, H: Float[Array, "b t host"], k: Array) -> Float[Array, "b h t p"]:
+        return self.primary.attention(self._down(H)[:, None], k[:, :1])[:, 0]
+
+    def _down(self, H: Array) -> Array:
+        x = H.astype(self.dtype)
+        if self.bridge_down is not None:
+            x = x @ self.bridge_down[...].astype(self.dtype)
+        return x
+
 
 class CrossAttention(nnx.Module):
     """n independent cross-attentions (one per view, stacked on a leading axis) of Eq. crossattn."""
@@ -220,6 +240,7 @@ class CrossAttention(nnx.Module):
     ):
         d, h = cfg.width, cfg.num_heads
         self.heads, self.gain_max, self.qk_norm = h, cfg.logit_gain_max, cfg.qk_norm
+        self.logit_scale = cfg.logit_scale
         lecun = nnx.initializers.lecun_normal()
         ones = lambda *s: nnx.Param(jnp.ones(s, param_dtype))  # noqa: E731
         zeros = lambda *s: nnx.Param(jnp.zeros(s, param_dtype))  # noqa: E731
@@ -248,20 +269,26 @@ class CrossAttention(nnx.Module):
 
     def __call__(self, q: Float[Array, "b n t d"], k: Array, v: Array) -> Float[Array, "b n t d"]:
         dt = q.dtype
+        probs = self.attention(q, k).astype(dt)
+        out = jnp.einsum("bnhtp,bnphk->bnthk", probs, v)  # convex combination of values
+        out = out.reshape(*out.shape[:3], -1)
+        return _linear(out, self.w_o[...], _opt(self.b_o), dt)
+
+    def attention(self, q: Float[Array, "b n t d"], k: Array) -> Float[Array, "b n h t p"]:
+        """Softmax weights over the bank tokens, in float32 whatever the compute dtype."""
+        dt = q.dtype
         x = _layer_norm(q, self.q_ln_scale[...], self.q_ln_bias[...], dt)
         qh = _split_heads(_linear(x, self.w_q[...], None, dt), self.heads)  # [b n t h k]
         hd = qh.shape[-1]
-        if self.qk_norm:
-            qh, scale = _rms_heads(qh, self.q_head_scale[...]), 1.0 / hd
+        if self.qk_norm:  # unit-RMS q, k: q.k / hd is their cosine
+            qh = _rms_heads(qh, self.q_head_scale[...])
+            scale = 1.0 / hd if self.logit_scale == "cosine" else hd**-0.5
         else:
             scale = hd**-0.5
         gain = jnp.minimum(self.logit_gain[...].astype(jnp.float32), self.gain_max)  # [n h], clamped at 8
         logits = jnp.einsum("bnthk,bnphk->bnhtp", qh, k, preferred_element_type=jnp.float32)
         logits = logits * (scale * gain)[None, :, :, None, None]
-        probs = jax.nn.softmax(logits, axis=-1).astype(dt)  # over bank tokens
-        out = jnp.einsum("bnhtp,bnphk->bnthk", probs, v)  # convex combination of values
-        out = out.reshape(*out.shape[:3], -1)
-        return _linear(out, self.w_o[...], _opt(self.b_o), dt)
+        return jax.nn.softmax(logits, axis=-1)
 
 
 # ----------------------------------------------------------------------------- helpers

@@ -184,7 +184,9 @@ def test_jit_vmap_grad_and_stop_gradient(built):
     one = lambda t, d, k, tt: nnx.merge(graphdef, state)(tuple(x[None] for x in t), d[None], k[None],
                                                           tt[None], FRAME)[0]
     z_vmap = jax.jit(jax.vmap(one))(taps, depth, K, T)
-    np.testing.assert_allclose(np.asarray(z_vmap), np.asarray(z), atol=1e-5)
+    # float32 reorderings differ between the vmapped and batched programs; through a token's layer norm
+    # they reach ~7e-5 on some CPUs (AMD EPYC here), far below any batch mix-up (O(1) values).
+    np.testing.assert_allclose(np.asarray(z_vmap), np.asarray(z), atol=2e-4)
 
 
 def test_bfloat16_close_to_float32(built):

@@ -76,7 +76,7 @@ def test_experiment_smoke_keeps_stages_and_reports_claims(setup, monkeypatch):
     modes = ("base", "graft")  # bank-off / bank-shuffle rollouts: tests/test_evaluate.py
     args = X.ExperimentArgs(run="smoke", base=asset, data=data, backbone=str(tmp / "backbone"), steps=2,
                             graft_warmup_steps=1, batch_size=4, seeds="3000000:2", num_steps=2, n_exec=4,
-                            modes=modes)
+                            modes=modes, diagnostics_seeds="3000000:7")  # 14 frames: the probe's minimum
     out = X.run_experiment(args)
     res = json.load(open(out["paths"]["results"]))
     per = {m: res["raw"][m]["clean"]["per_task"]["touch_top"] for m in modes}
@@ -87,12 +87,17 @@ def test_experiment_smoke_keeps_stages_and_reports_claims(setup, monkeypatch):
     claims = res["claims"]
     assert claims[0]["claim"] == "graft - base >= 2 pooled SE on the clean average"
     assert [c["holds"] for c in claims[2:4]] == [None, None]  # bank modes not evaluated here
-    assert "## The claims, checked" in open(out["paths"]["report"]).read()
+    text = open(out["paths"]["report"]).read()
+    assert "## The claims, checked" in text and "## Diagnostics of the trained graft" in text
     results = tmp / "benchmarks" / "results" / "smoke"
-    mtimes = {m: os.path.getmtime(results / f"eval_{m}.json") for m in modes}
+    diag = json.load(open(results / "diagnostics.json"))
+    assert diag["frames"] == 14 and diag["delta_ratio"]["steps"] == [1, 2]  # every graft save kept
+    assert f"bank tokens {diag['readout']['bank']['r2']:.3f}" in text
+    kept = [results / f"eval_{m}.json" for m in modes] + [results / "diagnostics.json"]
+    mtimes = [os.path.getmtime(f) for f in kept]
     again = X.run_experiment(args)  # nothing retrained or re-evaluated
     assert again["raw"] == out["raw"]
-    assert mtimes == {m: os.path.getmtime(results / f"eval_{m}.json") for m in modes}
+    assert mtimes == [os.path.getmtime(f) for f in kept]
 
 
 def test_claims_closed_form():
@@ -118,3 +123,12 @@ def test_seed_ranges():
             resolve_seeds("touch_top", "clean", bad)
     with pytest.raises(ValueError, match="seed_start"):
         collect._training_seeds("touch_top", "clean", 2_999_990, 20)
+
+
+def test_resumed_curve_drops_replaced_steps_and_sums_walls():
+    log = [{"step": 1, "loss": 2.0, "wall_s": 5.0}, {"step": 2, "loss": 1.5, "wall_s": 9.0},
+           {"step": 3, "loss": 1.2, "wall_s": 12.0},  # killed after its step-2 checkpoint
+           {"step": 3, "loss": 1.1, "wall_s": 4.0}, {"step": 4, "loss": 1.0, "wall_s": 7.0},
+           {"step": 4, "invariant_passed": True}]
+    curve, wall = base_asset._resumed_curve(log)
+    assert curve == [[1, 2.0], [2, 1.5], [3, 1.1], [4, 1.0]] and wall == 12.0 + 7.0

@@ -156,7 +156,9 @@ def _ref_ca(p, j, q_in, bank, cfg):
     kb = _ref_ln(bank, g("kv_ln_scale"), g("kv_ln_bias"))
     k = rms(heads(kb @ g("w_k") + g("b_k")), g("k_head_scale"))
     v = heads(kb @ g("w_v") + g("b_v"))
-    logits = np.einsum("bthk,bphk->bhtp", q, k) / hd * np.minimum(g("logit_gain"), 8.0)[None, :, None, None]
+    scale = 1.0 / hd if cfg.logit_scale == "cosine" else hd**-0.5  # cos(q, k), or sqrt(hd) x cos
+    gain = np.minimum(g("logit_gain"), 8.0)[None, :, None, None]
+    logits = np.einsum("bthk,bphk->bhtp", q, k) * scale * gain
     w = np.exp(logits - logits.max(-1, keepdims=True))
     w /= w.sum(-1, keepdims=True)
     out = np.einsum("bhtp,bphk->bthk", w, v).reshape(*q_in.shape[:-1], cfg.width)
@@ -175,9 +177,13 @@ def _ref_delta(p, H, B, cfg):
     return delta @ p["bridge_up"] if "bridge_up" in p else delta
 
 
-@pytest.mark.parametrize("mode,host", [("strict", None), ("paper", 24)])
-def test_block_matches_float64_reference(mode, host):
-    cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=1, host=host, mode=mode), residual_scale=0.7)
+@pytest.mark.parametrize(
+    "mode,host,logit_scale",
+    [("strict", None, "cosine"), ("paper", 24, "cosine"), ("strict", None, "sqrt_head_dim")],
+)
+def test_block_matches_float64_reference(mode, host, logit_scale):
+    cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=1, host=host, mode=mode), residual_scale=0.7,
+                              logit_scale=logit_scale)
     g = random_graft(cfg, 1, std=0.2)  # nonzero biases in paper mode
     g.blocks[0].primary.logit_gain[...] = (
         g.blocks[0].primary.logit_gain[...].at[0, 0].set(10.0)

@@ -91,7 +91,8 @@ def test_stop_after_s_saves_and_resume_finishes_bitwise(runs):
     assert stopped["step"] == 1 and not stopped["finished"]
     assert CheckpointManager(tmp / "timed" / "checkpoints").latest_step() == 1
     done = T.train(tiny(tmp, "timed", resume=True), frames)
-    assert done["finished"] and [done["losses"][k] for k in (2, 3, 4)] == [full["losses"][k] for k in (2, 3, 4)]
+    assert done["finished"]
+    assert [done["losses"][k] for k in (2, 3, 4)] == [full["losses"][k] for k in (2, 3, 4)]
 
 
 def test_existing_run_needs_resume_or_overwrite(runs):

@@ -6,8 +6,9 @@
 Floor = 3 x the forward FLOPs (forward + backward), counted analytically
 (benchmarks.perf.host_latency.host_flops; XLA's own count is printed beside it), divided by the
 matmul rate measured here on a large float32 matmul. Timed, side by side in one run: the jitted
-step alone on a device-resident batch, and the trainer's whole iteration (benchmarks.train: sample
-indices, build the batch on the host, copy it in, step).
+step alone on a device-resident batch (compiled as the trainer does, and with XLA's default
+options), and the trainer's whole iteration (benchmarks.train: sample indices, build the batch on the
+host, copy it in, step).
 JSON: benchmarks/results/train_step_<device>_<host>.json.
 """
 
@@ -31,6 +32,7 @@ from benchmarks import policy
 from benchmarks.data import BatchSampler
 from benchmarks.perf.host_latency import host_flops
 from benchmarks.perf.scaling import synthetic_frames
+from benchmarks.sim import cpu_compiler_options
 from graft_jax.train import init_train_state, make_optimizer, make_train_step
 from graft_jax.train.normalize import fit_norm_stats
 from hosts.pi05.model import count_params
@@ -72,7 +74,7 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
 
         return loss_fn(policy.merge(graphdef, p), b, key, train=True)
 
-    step = jax.jit(make_train_step(loss, opts, groups, 1.0), donate_argnums=0)
+    train_step = make_train_step(loss, opts, groups, 1.0)
     state = init_train_state(params, opts, 0)
     sampler = BatchSampler(n_frames, batch, 0)
 
@@ -82,26 +84,32 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
         raw["instruction"] = [frames["instruction"][j] for j in idx]
         return policy.to_batch(raw, cfg, norm, None if taps is None else tuple(t[idx] for t in taps))
 
-    t0 = time.perf_counter()
-    compiled = step.lower(state, host_batch(0)).compile()
-    compile_s = time.perf_counter() - t0
-    cost = compiled.cost_analysis()
+    # The trainer compiles with benchmarks.sim.cpu_compiler_options (no YNNPACK fusions on the CPU);
+    # XLA's defaults are timed beside it.
+    variants = {"trainer": cpu_compiler_options(), "xla_default": None}
+    compiled, compile_s = {}, {}
+    for name, options in variants.items():
+        t0 = time.perf_counter()
+        compiled[name] = jax.jit(train_step, compiler_options=options).lower(state, host_batch(0)).compile()
+        compile_s[name] = time.perf_counter() - t0
+    cost = compiled["trainer"].cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     xla_flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
 
     resident = jax.device_put(host_batch(0))
-    state, m = compiled(state, resident)
-    jax.block_until_ready(m)
-    step_s, loop_s, assemble_s = [], [], []
-    for i in range(steps):  # interleaved: both see the same machine load
-        t0 = time.perf_counter()
-        state, m = compiled(state, resident)
-        jax.block_until_ready(m)
-        step_s.append(time.perf_counter() - t0)
+    for fn in compiled.values():
+        jax.block_until_ready(fn(state, resident))
+    step_s, loop_s, assemble_s = {n: [] for n in compiled}, [], []
+    for i in range(steps):  # interleaved: every variant sees the same machine load
+        for name, fn in compiled.items():
+            t0 = time.perf_counter()
+            out = fn(state, resident)  # not donated: each variant steps from the same state
+            jax.block_until_ready(out)
+            step_s[name].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         b = host_batch(i + 1)
         assemble_s.append(time.perf_counter() - t0)
-        state, m = compiled(state, b)
+        state, m = compiled["trainer"](state, b)
         float(m["loss"])  # the trainer reads the loss back when it logs
         loop_s.append(time.perf_counter() - t0)
     rate = matmul_rate()
@@ -110,7 +118,8 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
     fwd = f["prefix"] + f["step_base"] + f["graft_step"] + f["bank_build"]
     train_flops = 3.0 * fwd
     floor_s = train_flops / rate
-    med_step, med_loop = statistics.median(step_s), statistics.median(loop_s)
+    med = {n: statistics.median(v) for n, v in step_s.items()}
+    med_step, med_loop = med["trainer"], statistics.median(loop_s)
     dev = jax.devices()[0]
     return {
         "command": "python -m benchmarks.perf.train_step " + " ".join(sys.argv[1:]),
@@ -120,11 +129,13 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
         "host": host, "batch": batch, "steps_timed": steps, "params": counts,
         "flops_analytic": train_flops, "flops_xla": xla_flops,
-        "matmul_flops_per_s": rate, "floor_s": floor_s, "compile_s": compile_s,
+        "matmul_flops_per_s": rate, "floor_s": floor_s, "compile_s": compile_s["trainer"],
         "step_s_median": med_step, "trainer_iteration_s_median": med_loop,
         "batch_assembly_s_median": statistics.median(assemble_s),
         "step_over_floor": med_step / floor_s, "trainer_over_floor": med_loop / floor_s,
-        "step_s": step_s, "trainer_iteration_s": loop_s,
+        "xla_default_step_s_median": med["xla_default"],
+        "xla_default_over_trainer": med["xla_default"] / med_step,
+        "compile_s_by_variant": compile_s, "step_s": step_s, "trainer_iteration_s": loop_s,
     }
 
 
@@ -147,6 +158,8 @@ def main(argv: list[str] | None = None) -> dict:
           f"{rec['matmul_flops_per_s'] / 1e9:>11.1f} {rec['floor_s']:>8.3f} {rec['step_s_median']:>7.3f} "
           f"{rec['step_over_floor']:>7.2f} {rec['trainer_iteration_s_median']:>9.3f} "
           f"{rec['trainer_over_floor']:>7.2f} {rec['compile_s']:>9.1f}")
+    print(f"XLA default options (YNNPACK fusions on): step {rec['xla_default_step_s_median']:.3f} s, "
+          f"{rec['xla_default_over_trainer']:.2f}x the trainer's step")
     print(f"wrote {path}")
     return rec
 

@@ -115,8 +115,12 @@ def joint_velocity(
     t: Float[Array, " b"],
     graft_kv=None,
     kappa=None,
+    capture: list | None = None,
 ):
-    """One joint pass over [prefix | suffix] (as compute_loss): (v_t, prefix_out, suffix_out)."""
+    """One joint pass over [prefix | suffix] (as compute_loss): (v_t, prefix_out, suffix_out).
+
+    capture: a list that receives (H, Delta) of every grafted block in order (see _graft_hook).
+    """
     tokens, cond = embed_suffix(model, x_t, t)
     h = tokens.shape[1]
     input_mask = jnp.concatenate([prefix_mask, jnp.ones(tokens.shape[:2], bool)], axis=1)
@@ -128,7 +132,7 @@ def joint_velocity(
         make_attn_mask(input_mask, ar),
         positions,
         [None, cond],
-        hook=_graft_hook(model, graft_kv, kappa),
+        hook=_graft_hook(model, graft_kv, kappa, capture),
     )
     return model.action_out_proj(s_out[:, -h:]), p_out, s_out
 
@@ -151,8 +155,12 @@ def cached_velocity(
     t: Float[Array, " b"],
     graft_kv=None,
     kappa=None,
+    capture: list | None = None,
 ):
-    """One suffix step on the cached prefix K/V (as sample_actions' step): (v_t, suffix_out)."""
+    """One suffix step on the cached prefix K/V (as sample_actions' step): (v_t, suffix_out).
+
+    capture: a list that receives (H, Delta) of every grafted block in order (see _graft_hook).
+    """
     tokens, cond = embed_suffix(model, x_t, t)
     b, h = tokens.shape[:2]
     suffix_mask = jnp.ones((b, h), bool)
@@ -171,7 +179,7 @@ def cached_velocity(
         positions,
         [None, cond],
         kv_cache=kv_cache,
-        hook=_graft_hook(model, graft_kv, kappa),
+        hook=_graft_hook(model, graft_kv, kappa, capture),
     )
     return model.action_out_proj(s_out[:, -h:]), s_out
 
@@ -243,8 +251,12 @@ def graft_inputs(model: Pi05, obs: Observation, mode: Mode, kappa_key: Array | N
     return kv, kappa
 
 
-def _graft_hook(model: Pi05, graft_kv, kappa):
-    """H <- H + kappa * Delta_i before grafted block layer (only on the action states, expert 1)."""
+def _graft_hook(model: Pi05, graft_kv, kappa, capture: list | None = None):
+    """H <- H + kappa * Delta_i before grafted block layer (only on the action states, expert 1).
+
+    capture (diagnostics): (H, Delta_i) of each grafted block is appended, H the action states before
+    the block and Delta_i before kappa; traced arrays, so return them from the same jit trace.
+    """
     if graft_kv is None:
         return None
     blocks = model.cfg.grafted_blocks
@@ -253,6 +265,8 @@ def _graft_hook(model: Pi05, graft_kv, kappa):
         if layer in blocks and xs[1] is not None:
             H = xs[1]
             d = model.graft.delta(blocks.index(layer), H, graft_kv)
+            if capture is not None:
+                capture.append((H, d))
             xs = [xs[0], H + kappa[:, None, None].astype(H.dtype) * d.astype(H.dtype)]
         return xs
 

@@ -1,0 +1,486 @@
+"""Why (or whether) the graft helps: three diagnostics of a trained graft run, measured and plotted.
+
+    python -m benchmarks.diagnostics --run-dir runs/X [--seeds 3000000:50] [--tasks touch_top ...]
+        [--configs clean randomized] [--num-steps 10] [--out benchmarks/results/X/diagnostics.json]
+
+writes the JSON (command, device, date, numbers) and a three-panel PNG beside it. From Python, after
+training: ``run(run_dir, out_json)`` does the same; or ``diagnose(run_dir, probe_frames(tasks, configs,
+VALIDATION_SEEDS, image_hw))`` then ``plot(diag, png_path)``.
+
+Frames are episode resets (step 0) rendered from the MJX env on validation seeds (never TEST_SEEDS),
+with the privileged target of each task (TARGETS) and both end effectors; rel = target - acting EE.
+1. readout: held-out R^2 of a float64 ridge probe (linear_probe) of rel from the graft's bank tokens
+   vs from the host's prefix tokens (trunk outputs the action expert attends to, and the raw prefix
+   embeddings), all pooled alike (pool_tokens: mean and max over tokens, concatenated).
+2. delta_ratio: ||Delta|| / ||H|| per grafted block (H the action states entering the block, Delta the
+   graft's update before kappa), mean over action tokens, Euler steps and frames, for every checkpoint
+   benchmarks.train kept (its CheckpointManager keeps the last `keep` = 2 saves by default).
+3. attention_on_target: the primary-view (overhead) attention of each grafted block and head, re-run
+   by graft.primary_attention on the captured H: mass on the target's grid cell and its 3x3
+   neighbourhood vs the uniform baseline (cells / P), entropy vs ln P.
+H, Delta and the attention are taken along the host's own sampler: num_steps Euler steps from
+N(0, I) noise of a fixed key, kappa = 1 (evaluation), hosts.pi05.flow's prefix and bank K/V.
+Cost: one pass of the sampler per kept checkpoint over the frames, plus rendering them once. Measured on
+the loaded 2-core CPU box, pi05_mini, 10 Euler steps: ~30 s compile, then ~10 s per 32 frames and
+checkpoint (so ~5 min for 5 tasks x 2 configs x 50 seeds and 2 checkpoints), ~10 s per task and config
+to render.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import functools
+import json
+import os
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from benchmarks import policy
+from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ALPHAS = np.logspace(-8, 4, 25)  # ridge strengths per training sample, on standardised features
+
+
+def _first_object(env, state) -> Array:
+    return state.data.xpos[env.world.obj_body[0]]
+
+
+# task -> (target xyz of the object the instruction is about, acting arm at step 0; 0 = left).
+# Every expert starts with the left arm on object 0 (the box to touch, the cube to place or stack, the
+# first cube ranked, the block handed over); touch_top's target is the box's top centre it must touch.
+TARGETS: dict[str, tuple[Callable, int]] = {
+    "touch_top": (lambda env, s: env.task.top_centre(env.world, s), 0),
+    "place_relative": (_first_object, 0),
+    "stack_on": (_first_object, 0),
+    "rank_by_size": (_first_object, 0),
+    "handover": (_first_object, 0),
+}
+
+
+def probe_frames(
+    tasks: Sequence[str], configs: Sequence[str], seeds: str = VALIDATION_SEEDS, image_hw=(72, 96)
+) -> dict[str, Any]:
+    """Reset frames of every task x config x seed, in benchmarks.policy.to_batch layout plus privileged
+    geometry: target [N 3], ee [N 2 3] (left, right TCP), arm [N], rel [N 3] = target - ee[arm] (metres),
+    and task / config / seed per frame."""
+    from benchmarks.evaluate import env_fns  # the evaluation's own jitted reset/observe (cached)
+
+    test_lo, test_n = (int(x) for x in TEST_SEEDS.split(":"))
+    parts = []
+    for task in tasks:
+        if task not in TARGETS:
+            raise ValueError(f"tasks: no diagnostic target for {task!r}; known: {sorted(TARGETS)}")
+        target_fn, arm = TARGETS[task]
+        for config in configs:
+            s = resolve_seeds(task, config, seeds)
+            if any(test_lo <= x < test_lo + test_n for x in s):
+                raise ValueError(f"seeds: {seeds!r} reaches the test seeds {TEST_SEEDS}; use validation")
+            env, reset, observe, _ = env_fns(task, config, tuple(image_hw), 1)
+            state = reset(jnp.stack([jax.random.PRNGKey(x) for x in s]))
+            raw = {k: np.asarray(v) for k, v in observe(state).items()}
+            raw["depth_mm"] = raw.pop("depth")
+            target = np.asarray(jax.vmap(functools.partial(target_fn, env))(state), np.float64)
+            ee = np.stack([raw["state"][:, 0:3], raw["state"][:, 4:7]], 1).astype(np.float64)
+            n = len(s)
+            raw |= {"target": target, "ee": ee, "arm": np.full(n, arm), "rel": target - ee[:, arm],
+                    "seed": np.asarray(s), "instruction": [env.instruction] * n, "task": [task] * n,
+                    "config": [config] * n}
+            parts.append(raw)
+    return {k: _concat([p[k] for p in parts]) for k in parts[0]}
+
+
+def linear_probe(
+    features: Float[np.ndarray, "n f"],
+    targets: Float[np.ndarray, "n k"],
+    *,
+    test_fraction: float = 0.25,
+    folds: int = 5,
+    alphas: Sequence[float] = tuple(ALPHAS),
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Held-out R^2 of a float64 ridge regression features -> targets.
+
+    Deterministic split (a permutation of seed): test_fraction held out; the ridge strength (penalty
+    alpha * n_train * |W|^2 on features standardised with training statistics, intercept free) is the
+    alpha of least k-fold CV error on the training split only. r2 is the mean of the per-axis
+    1 - SSE / SST (SST about the held-out mean); coef [f k] and intercept [k] are in input units.
+    """
+    X, Y = np.asarray(features, np.float64), np.asarray(targets, np.float64)
+    if X.ndim != 2 or Y.ndim != 2 or len(X) != len(Y):
+        raise ValueError(f"features/targets: expected [n, f] and [n, k] with one n, got {X.shape}, {Y.shape}")
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Y))):
+        raise ValueError("features/targets: expected finite values, got NaN or inf")
+    if not 0.0 < test_fraction < 1.0:
+        raise ValueError(f"test_fraction: expected a fraction in (0, 1), got {test_fraction}")
+    n_test = int(round(len(X) * test_fraction))
+    if folds < 2 or n_test < 2 or len(X) - n_test < 2 * folds:
+        raise ValueError(f"features: {len(X)} samples are too few for {folds}-fold CV and a held-out split")
+    perm = np.random.default_rng(seed).permutation(len(X))
+    test, train = perm[:n_test], perm[n_test:]
+    fold = np.arange(len(train)) % folds
+    cv = np.zeros(len(alphas))
+    for f in range(folds):
+        fit, val = train[fold != f], train[fold == f]
+        for a, (W, b) in enumerate(_ridge(X[fit], Y[fit], alphas)):
+            cv[a] += np.sum(np.square(X[val] @ W + b - Y[val]))
+    best = int(np.argmin(cv))
+    W, b = _ridge(X[train], Y[train], [alphas[best]])[0]
+    res = np.sum(np.square(X[test] @ W + b - Y[test]), axis=0)
+    tot = np.sum(np.square(Y[test] - Y[test].mean(0)), axis=0)
+    r2 = 1.0 - res / tot
+    return {"r2": float(r2.mean()), "r2_axes": r2.tolist(), "alpha": float(alphas[best]),
+            "n_train": len(train), "n_test": n_test, "coef": W, "intercept": b}
+
+
+def pool_tokens(
+    tokens: Float[Array, "b t f"], mask: Bool[Array, "b t"] | None = None
+) -> Float[Array, "b 2f"]:
+    """[mean ; max] over the valid tokens: one fixed-size summary for banks and prefixes alike."""
+    x = tokens.astype(jnp.float32)
+    m = jnp.ones(x.shape[:2], bool) if mask is None else mask
+    mean = jnp.sum(jnp.where(m[..., None], x, 0.0), 1) / jnp.maximum(jnp.sum(m, 1), 1)[:, None]
+    return jnp.concatenate([mean, jnp.max(jnp.where(m[..., None], x, -jnp.inf), 1)], -1)
+
+
+def target_cells(
+    points: Float[np.ndarray, "n 3"],
+    K: Float[np.ndarray, "n 3 3"],
+    T_cam_to_world: Float[np.ndarray, "n 4 4"],
+    grid_hw: tuple[int, int],
+    image_hw: tuple[int, int],
+) -> dict[str, np.ndarray]:
+    """Grid cell (row-major index, -1 if outside the image or behind the camera) of world points.
+
+    float64 pinhole projection in the OpenCV frame; the pixel is the nearest one (integer coordinates at
+    pixel centres) and its cell the one whose rows/columns contain it (graft_jax.geometry's grid rule).
+    """
+    p, K, T = (np.asarray(a, np.float64) for a in (points, K, T_cam_to_world))
+    if p.ndim != 2 or p.shape[1] != 3 or K.shape != (len(p), 3, 3) or T.shape != (len(p), 4, 4):
+        raise ValueError(f"points/K/T_cam_to_world: expected [n 3], [n 3 3], [n 4 4], got {p.shape}, "
+                         f"{K.shape}, {T.shape}")
+    (gh, gw), (h, w) = grid_hw, image_hw
+    cam = np.einsum("nji,nj->ni", T[:, :3, :3], p - T[:, :3, 3])  # R^T (p - t)
+    z = cam[:, 2]
+    uv = np.einsum("nij,nj->ni", K, cam)[:, :2] / np.where(z > 0, z, 1.0)[:, None]
+    col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
+    ok = (z > 0) & (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    i, j = (np.where(ok, row, 0) * gh // h).astype(int), (np.where(ok, col, 0) * gw // w).astype(int)
+    return {"cell": np.where(ok, i * gw + j, -1), "row": i, "col": j, "uv": uv, "in_view": ok}
+
+
+def attention_stats(
+    probs: Float[Array, "b h t p"], cell: Int[Array, " b"], grid_hw: tuple[int, int]
+) -> tuple[Float[Array, "b h t"], Float[Array, "b h t"], Float[Array, "b h t"]]:
+    """(mass on the cell, mass on its 3x3 neighbourhood clipped to the grid, entropy in nats) per row."""
+    onehot, nbr = _cell_masks(cell, grid_hw)
+    mass = jnp.einsum("bhtp,bp->bht", probs, onehot)
+    mass_nbr = jnp.einsum("bhtp,bp->bht", probs, nbr)
+    ent = -jnp.sum(jnp.where(probs > 0, probs * jnp.log(jnp.where(probs > 0, probs, 1.0)), 0.0), -1)
+    return mass, mass_nbr, ent
+
+
+def delta_ratio(run_dir: str, frames: Mapping[str, Any], **kw) -> dict[str, Any]:
+    """{"steps": kept checkpoint steps, "ratio": {step: [M] per grafted block}, "blocks", "note"}."""
+    return diagnose(run_dir, frames, parts=("delta_ratio",), **kw)["delta_ratio"]
+
+
+def attention_on_target(run_dir: str, frames: Mapping[str, Any], **kw) -> dict[str, Any]:
+    """Primary-view attention on the target cell vs uniform, per grafted block and head (last checkpoint)."""
+    return diagnose(run_dir, frames, parts=("attention",), **kw)["attention"]
+
+
+def readout(run_dir: str, frames: Mapping[str, Any], **kw) -> dict[str, Any]:
+    """linear_probe of frames["rel"] from pooled bank / prefix tokens of the last checkpoint."""
+    return diagnose(run_dir, frames, parts=("readout",), **kw)["readout"]
+
+
+def diagnose(
+    run_dir: str,
+    frames: Mapping[str, Any],
+    *,
+    parts: Sequence[str] = ("readout", "delta_ratio", "attention"),
+    num_steps: int | None = None,
+    batch_size: int = 32,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The three diagnostics of a grafted run on frames (probe_frames), one sampler pass per checkpoint."""
+    from benchmarks.evaluate import load_policy
+    from graft_jax.train import CheckpointManager
+
+    ckpt = CheckpointManager(os.path.join(run_dir, "checkpoints"))
+    steps = ckpt.all_steps() if "delta_ratio" in parts else [ckpt.latest_step()]
+    last = load_policy(run_dir)
+    if not last.grafted:
+        raise ValueError(f"run_dir: {run_dir} is an ungrafted base; the diagnostics need a graft run")
+    pols = [load_policy(run_dir, s, backbone=last.backbone) for s in steps[:-1]] + [last]
+    per = measure(pols, frames, num_steps=num_steps, batch_size=batch_size, seed=seed)
+    g = last.host_cfg.graft
+    blocks = list(last.host_cfg.grafted_blocks)
+    out: dict[str, Any] = {"run_dir": run_dir, "frames": len(frames["rel"]), "blocks": blocks,
+                           "num_steps": num_steps or last.host_cfg.num_steps}
+    if "readout" in parts:
+        rel = frames["rel"]
+        out["readout"] = {"target": "target - acting end effector, xyz (m)",
+                          **{k: _public(linear_probe(per[-1][k], rel, seed=seed))
+                             for k in ("bank", "prefix_out", "prefix_embed")}}
+    if "delta_ratio" in parts:
+        cfg = last.meta["config"]
+        note = (f"checkpoints kept: {steps} (benchmarks.train keeps the last {cfg.get('keep')} saves, one "
+                f"every {cfg.get('save_interval')} steps)")
+        if len(steps) == 1:
+            note += "; only the last is kept, so the curve is one point"
+        ratio = {str(s): p["ratio"].mean(0).tolist() for s, p in zip(steps, per, strict=True)}
+        out["delta_ratio"] = {"steps": steps, "blocks": blocks, "note": note, "ratio": ratio}
+    if "attention" in parts:
+        cells = target_cells(frames["target"], frames["K"][:, 0], frames["T_cam_to_world"][:, 0],
+                             g.bank.grid_hw, last.host_cfg.image_hw)
+        ok, p_tok = cells["in_view"], g.bank.num_tokens
+        nbr = np.asarray(_cell_masks(jnp.asarray(cells["cell"]), g.bank.grid_hw)[1], np.float64).sum(1)
+        mean = lambda x: (x[ok].mean(0).tolist() if ok.any() else None)  # over frames in view: [M, h]
+        out["attention"] = {
+            "step": steps[-1], "blocks": blocks, "num_tokens": p_tok, "frames_in_view": int(ok.sum()),
+            "mass_cell": mean(per[-1]["mass_cell"]), "mass_3x3": mean(per[-1]["mass_3x3"]),
+            "uniform_cell": 1.0 / p_tok, "uniform_3x3": float(nbr[ok].mean() / p_tok) if ok.any() else None,
+            "entropy": mean(per[-1]["entropy"]), "entropy_max": float(np.log(p_tok)),
+        }
+    return out
+
+
+def measure(
+    pols: Sequence[Any],
+    frames: Mapping[str, Any],
+    *,
+    num_steps: int | None = None,
+    batch_size: int = 32,
+    seed: int = 0,
+    states: bool = False,
+) -> list[dict[str, np.ndarray]]:
+    """Per frame, for each LoadedPolicy (checkpoints of one run): ratio [N M], mass_cell / mass_3x3 /
+    entropy [N M h] (means over Euler steps and action tokens), pooled bank / prefix_out / prefix_embed
+    features; states=True adds the captured H and delta [S M N t D] (small N only)."""
+    cfg = pols[0].host_cfg
+    steps = num_steps or cfg.num_steps
+    n = len(frames["rel"])
+    cells = target_cells(frames["target"], frames["K"][:, 0], frames["T_cam_to_world"][:, 0],
+                         cfg.graft.bank.grid_hw, cfg.image_hw)["cell"]
+    key = jax.random.PRNGKey(seed)
+    outs: list[list[dict]] = [[] for _ in pols]
+    for b0 in range(0, n, batch_size):
+        idx = np.minimum(np.arange(b0, b0 + batch_size), n - 1)  # pad with the last frame: one shape
+        raw = {k: (np.asarray(v)[idx] if not isinstance(v, list) else [v[i] for i in idx])
+               for k, v in frames.items()}
+        taps = pols[0].taps(raw["rgb"])  # the frozen backbone is shared by every checkpoint
+        noise = jax.random.normal(jax.random.fold_in(key, b0), (len(idx), cfg.horizon, cfg.action_dim))
+        for out, pol in zip(outs, pols, strict=True):
+            obs, _ = policy.to_batch(raw, cfg, pol.norm, taps)
+            res = _measure_batch(pol.graphdef, pol.params, obs, noise, jnp.asarray(cells[idx]), steps)
+            keep = min(batch_size, n - b0)
+            out.append({k: np.asarray(v)[:, :, :keep] if k in ("H", "delta") else np.asarray(v)[:keep]
+                        for k, v in res.items() if states or k not in ("H", "delta")})
+    return [{k: np.concatenate([r[k] for r in out], axis=2 if k in ("H", "delta") else 0) for k in out[0]}
+            for out in outs]
+
+
+@functools.partial(jax.jit, static_argnums=(0, 5))
+def _measure_batch(graphdef, params, obs, noise, cells, num_steps: int):
+    """The host's Euler sampler with the graft's (H, Delta) captured before every grafted block.
+
+    H and Delta always come back (one compile; a batch's are small), measure keeps them on request."""
+    from hosts.pi05.flow import cached_velocity, embed_prefix, make_banks, prefix_cache
+
+    model = policy.merge(graphdef, params)
+    grid = model.cfg.graft.bank.grid_hw
+    embs, mask = embed_prefix(model, obs)
+    banks = make_banks(model, obs, "graft")
+    kv = model.graft.bank_kv(banks)
+    cache, p_out = prefix_cache(model, embs, mask)
+    b = noise.shape[0]
+    kappa, dt = jnp.ones((b,), jnp.float32), -1.0 / num_steps
+
+    def step(carry, _):  # one step of hosts.pi05.flow.sample_from_prefix's loop
+        x, t = carry
+        cap: list = []
+        v, _ = cached_velocity(model, cache, mask, x, jnp.broadcast_to(t, (b,)), kv, kappa, capture=cap)
+        H, D = jnp.stack([c[0] for c in cap]), jnp.stack([c[1] for c in cap])  # [M b t D]
+        att = [attention_stats(model.graft.primary_attention(i, c[0], kv), cells, grid)
+               for i, c in enumerate(cap)]
+        stats = [jnp.stack([a[k] for a in att]).mean(-1) for k in range(3)]  # [M b h], mean over tokens
+        return (x + dt * v.astype(x.dtype), t + dt), (H, D, *stats)
+
+    _, (H, D, mass, mass_nbr, ent) = jax.lax.scan(step, (noise, jnp.float32(1.0)), None, length=num_steps)
+    f32 = lambda x: x.astype(jnp.float32)
+    ratio = jnp.linalg.norm(f32(D), axis=-1) / jnp.linalg.norm(f32(H), axis=-1)  # [S M b t]
+    swap = lambda x: jnp.moveaxis(f32(x).mean(0), 1, 0)  # [S M b ...] -> [b M ...], mean over steps
+    out = {
+        "ratio": swap(ratio.mean(-1)), "mass_cell": swap(mass), "mass_3x3": swap(mass_nbr),
+        "entropy": swap(ent),
+        "bank": pool_tokens(banks.reshape(b, -1, banks.shape[-1])),
+        "prefix_out": pool_tokens(p_out, mask), "prefix_embed": pool_tokens(embs, mask),
+        "H": f32(H), "delta": f32(D),
+    }
+    return out
+
+
+def plot(diag: Mapping[str, Any], path: str) -> str | None:
+    """One PNG, three panels: probe R^2 bank vs prefix; ||Delta||/||H|| over training; attention on target."""
+    try:
+        import matplotlib
+    except ImportError:
+        print("plot: matplotlib is not installed (a dev dependency); skipped", path)
+        return None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), dpi=130)
+    ax = axes[0]
+    ro = diag["readout"]
+    labels = ["x", "y", "z", "mean"]
+    for k, (name, colour) in enumerate((("bank", "#5a9e6f"), ("prefix_out", "#c8674a"),
+                                        ("prefix_embed", "#d9a38f"))):
+        vals = [*ro[name]["r2_axes"], ro[name]["r2"]]
+        ax.bar(np.arange(4) + (k - 1) * 0.27, vals, width=0.27, color=colour, label=name)
+    ax.axhline(0.0, color="k", lw=0.6)
+    ax.set_xticks(range(4), labels)
+    ax.set_ylabel("held-out R$^2$")
+    ax.set_title("readout of target - EE (ridge probe)", fontsize=9)
+    ax.legend(frameon=False, fontsize=7)
+    ax = axes[1]
+    dr = diag["delta_ratio"]
+    for i, blk in enumerate(dr["blocks"]):
+        ax.plot(dr["steps"], [dr["ratio"][str(s)][i] for s in dr["steps"]], "o-", label=f"block {blk}")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("||Δ|| / ||H||")
+    ax.set_title(f"graft update size ({len(dr['steps'])} kept checkpoints)", fontsize=9)
+    ax.legend(frameon=False, fontsize=7)
+    ax = axes[2]
+    at = diag["attention"]
+    if at["mass_cell"] is None:
+        ax.text(0.5, 0.5, "target never in the overhead view", ha="center", transform=ax.transAxes)
+    else:
+        heads = len(at["mass_cell"][0])
+        names = [f"b{blk}h{h}" for blk in at["blocks"] for h in range(heads)]
+        x = np.arange(len(names))
+        for off, k, colour in ((-0.2, "3x3", "#5a9e6f"), (0.2, "cell", "#4a72b0")):
+            rel = np.ravel(at[f"mass_{k}"]) / at[f"uniform_{k}"]
+            ax.bar(x + off, rel, 0.4, color=colour, label=f"{k} mass")
+        ax.axhline(1.0, color="k", ls="--", lw=0.8)
+        ents = ", ".join(f"{e / at['entropy_max']:.2f}" for e in np.ravel(at["entropy"]))
+        ax.set_xticks(x, names, fontsize=7)
+        ax.set_xlabel(f"block / head (entropy / ln P: {ents})", fontsize=7)
+        ax.legend(frameon=False, fontsize=7)
+    ax.set_ylabel("attention mass / uniform")
+    ax.set_title(f"overhead attention on the target (step {at['step']})", fontsize=9)
+    for a in axes:
+        a.spines[["top", "right"]].set_visible(False)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------- helpers
+def _ridge(X: np.ndarray, Y: np.ndarray, alphas: Sequence[float]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(W [f k], b [k]) per alpha: one SVD of the standardised X serves every alpha."""
+    mu, sd = X.mean(0), X.std(0)
+    sd = np.where(sd > 0, sd, 1.0)  # a constant feature gets no weight either way
+    ym = Y.mean(0)
+    U, s, Vt = np.linalg.svd((X - mu) / sd, full_matrices=False)
+    UtY = U.T @ (Y - ym)
+    out = []
+    for a in alphas:
+        W = (Vt.T * (s / (s**2 + a * len(X)))) @ UtY / sd[:, None]
+        out.append((W, ym - mu @ W))
+    return out
+
+
+def _cell_masks(cell: Int[Array, " b"], grid_hw: tuple[int, int]) -> tuple[Array, Array]:
+    """[b P] indicator of the cell and of its 3x3 neighbourhood; a cell of -1 (not in view) gives zeros."""
+    gh, gw = grid_hw
+    rr, cc = jnp.divmod(jnp.arange(gh * gw), gw)
+    ci, cj = jnp.divmod(cell, gw)
+    valid = (cell >= 0)[:, None]
+    onehot = valid & (jnp.arange(gh * gw)[None] == cell[:, None])
+    nbr = valid & (jnp.abs(rr[None] - ci[:, None]) <= 1) & (jnp.abs(cc[None] - cj[:, None]) <= 1)
+    return onehot.astype(jnp.float32), nbr.astype(jnp.float32)
+
+
+def _public(probe: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in probe.items() if k not in ("coef", "intercept")}
+
+
+def _concat(xs: list) -> Any:
+    return sum(xs, []) if isinstance(xs[0], list) else np.concatenate(xs)
+
+
+@dataclasses.dataclass(frozen=True)
+class DiagArgs:
+    run_dir: str  # a benchmarks.train graft run (holds checkpoints/)
+    seeds: str = VALIDATION_SEEDS  # "START:COUNT" per task and config; never the test seeds
+    tasks: tuple[str, ...] | None = None  # None: the run's training tasks
+    configs: tuple[str, ...] | None = None  # None: the run's training configs
+    num_steps: int | None = None  # Euler steps; None: the host's default
+    batch_size: int = 32
+    seed: int = 0  # split of the probe and the sampler's noise
+    out: str | None = None  # JSON path (PNG beside it); default benchmarks/results/<run>/diagnostics.json
+
+
+def run(
+    run_dir: str,
+    out: str | None = None,
+    *,
+    tasks: Sequence[str] | None = None,
+    configs: Sequence[str] | None = None,
+    seeds: str = VALIDATION_SEEDS,
+    num_steps: int | None = None,
+    batch_size: int = 32,
+    seed: int = 0,
+    command: str | None = None,
+) -> dict[str, Any]:
+    """Render the frames, diagnose run_dir, write out (JSON) and the PNG beside it; returns the record.
+
+    tasks/configs None: the run's training tasks and configs; out None: benchmarks/results/<run>/."""
+    from graft_jax.train import CheckpointManager
+
+    meta = CheckpointManager(os.path.join(run_dir, "checkpoints")).read_meta()
+    data = meta["config"]["data"]
+    tasks, configs = tuple(tasks or data["tasks"]), tuple(configs or data["configs"])
+    frames = probe_frames(tasks, configs, seeds, tuple(meta["host_config"]["image_hw"]))
+    diag = diagnose(run_dir, frames, num_steps=num_steps, batch_size=batch_size, seed=seed)
+    name = os.path.basename(os.path.normpath(run_dir))
+    path = out or os.path.join(ROOT, "benchmarks", "results", name, "diagnostics.json")
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    diag["plot"] = plot(diag, os.path.splitext(path)[0] + ".png")
+    diag |= {"command": command or f"benchmarks.diagnostics.run({run_dir!r})",
+             "device": str(jax.devices()[0]), "date": datetime.datetime.now().isoformat(timespec="seconds"),
+             "seeds": seeds, "tasks": list(tasks), "configs": list(configs)}
+    with open(path, "w") as f:
+        json.dump(diag, f, indent=1)
+    ro, at = diag["readout"], diag["attention"]
+    print(f"readout R2 of target - EE: bank {ro['bank']['r2']:.3f}, prefix_out {ro['prefix_out']['r2']:.3f}, "
+          f"prefix_embed {ro['prefix_embed']['r2']:.3f}")
+    print(f"||delta||/||H|| per block {diag['blocks']}: {diag['delta_ratio']['ratio']}")
+    print(f"attention (step {at['step']}): 3x3 mass {at['mass_3x3']} vs uniform {at['uniform_3x3']}, "
+          f"entropy {at['entropy']} vs ln P {at['entropy_max']:.3f}")
+    print(f"wrote {path}")
+    return diag
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    import tyro
+
+    a = tyro.cli(DiagArgs, args=argv)
+    command = "python -m benchmarks.diagnostics " + " ".join(sys.argv[1:] if argv is None else argv)
+    return run(a.run_dir, a.out, tasks=a.tasks, configs=a.configs, seeds=a.seeds, num_steps=a.num_steps,
+               batch_size=a.batch_size, seed=a.seed, command=command)
+
+
+if __name__ == "__main__":
+    main()

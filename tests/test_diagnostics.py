@@ -1,0 +1,213 @@
+"""benchmarks.diagnostics: the ridge probe, the target-cell projection and the attention statistics
+against float64 closed forms, then delta_ratio / attention / the CLI on a tiny trained graft run.
+
+    JAX_PLATFORMS=cpu PYTHONPATH=. .venv/bin/python -m pytest tests/test_diagnostics.py -q
+
+The tiny run (a 2-step graft saved at both steps, from a random-weight base) and 16 rendered reset
+frames of touch_top dominate the time (compiles); the closed-form tests take milliseconds.
+"""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from benchmarks import diagnostics as D
+from benchmarks import train as T
+from graft_jax import geometry
+from tests.test_train import synth_frames, tiny, use_compile_cache
+
+GRID, IMAGE = (18, 24), (72, 96)
+P = GRID[0] * GRID[1]
+
+
+def test_linear_probe_recovers_a_known_linear_map():
+    """Noise-free Y = X W + b: the CV picks the weakest ridge, so R^2 = 1 and (W, b) come back."""
+    r = np.random.default_rng(0)
+    X = r.normal(size=(300, 6)) * np.array([1.0, 3.0, 0.1, 10.0, 1.0, 0.5]) + 2.0
+    W, b = r.normal(size=(6, 3)), r.normal(size=3)
+    out = D.linear_probe(X, X @ W + b)
+    assert out["alpha"] == D.ALPHAS[0] and (out["n_train"], out["n_test"]) == (225, 75)
+    np.testing.assert_allclose(out["r2_axes"], 1.0, atol=1e-9)
+    # ridge shrinks by alpha n / s^2 ~ 1e-8 relative: the fit is the float64 closed form W, b
+    np.testing.assert_allclose(out["coef"], W, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(out["intercept"], b, rtol=0, atol=1e-5)
+    again = D.linear_probe(X, X @ W + b)
+    assert again["r2_axes"] == out["r2_axes"] and again["alpha"] == out["alpha"]
+
+
+def test_linear_probe_on_independent_noise_reads_nothing():
+    """Targets independent of the features: held-out R^2 ~ 0 (predicting the training mean gives
+    -(1/(n_test - 1) + 1/n_train) ~ -0.01 on average), with a strong ridge chosen by CV."""
+    r = np.random.default_rng(1)
+    out = D.linear_probe(r.normal(size=(600, 8)), r.normal(size=(600, 3)))
+    assert -0.05 < out["r2"] < 0.02 and all(-0.08 < v < 0.03 for v in out["r2_axes"])
+    assert out["alpha"] >= 1.0
+
+
+def test_linear_probe_refuses_bad_input():
+    with pytest.raises(ValueError, match="features/targets"):
+        D.linear_probe(np.zeros((10, 2)), np.zeros((9, 3)))
+    with pytest.raises(ValueError, match="features/targets: expected finite"):
+        D.linear_probe(np.full((40, 2), np.nan), np.zeros((40, 3)))
+    with pytest.raises(ValueError, match="features: 12 samples are too few"):
+        D.linear_probe(np.zeros((12, 2)), np.zeros((12, 3)))
+
+
+def _camera(r, n):
+    """n random pinhole cameras (OpenCV frame) ~0.9 m above points near the origin, looking down."""
+    K = np.tile(np.array([[80.0, 0, 47.5], [0, 80.0, 35.5], [0, 0, 1]]), (n, 1, 1))
+    K[:, 0, 0] += r.uniform(-5, 5, n)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    for k in range(n):
+        a = r.uniform(-0.2, 0.2, 3)
+        Rx = np.array([[1, 0, 0], [0, np.cos(a[0]), -np.sin(a[0])], [0, np.sin(a[0]), np.cos(a[0])]])
+        Rz = np.array([[np.cos(a[2]), -np.sin(a[2]), 0], [np.sin(a[2]), np.cos(a[2]), 0], [0, 0, 1]])
+        T[k, :3, :3] = Rz @ Rx @ np.diag([1.0, -1.0, -1.0])  # z forward = world down
+        T[k, :3, 3] = [r.uniform(-0.1, 0.1), r.uniform(-0.1, 0.1), 0.9]
+    return K, T
+
+
+def test_target_cells_match_a_numpy_pinhole_and_the_bank_grid():
+    r = np.random.default_rng(2)
+    n = 200
+    K, T = _camera(r, n)
+    pts = np.concatenate([r.uniform(-0.4, 0.4, (n, 2)), r.uniform(0.0, 0.2, (n, 1))], 1)
+    got = D.target_cells(pts, K, T, GRID, IMAGE)
+    cam = np.stack([(np.linalg.inv(T[k]) @ np.append(pts[k], 1.0))[:3] for k in range(n)])
+    u = K[:, 0, 0] * cam[:, 0] / cam[:, 2] + K[:, 0, 2]
+    v = K[:, 1, 1] * cam[:, 1] / cam[:, 2] + K[:, 1, 2]
+    np.testing.assert_allclose(got["uv"], np.stack([u, v], 1), rtol=0, atol=1e-9)
+    col, row = np.rint(u), np.rint(v)  # the nearest pixel (no sample sits on a .5 tie)
+    inside = (row >= 0) & (row < IMAGE[0]) & (col >= 0) & (col < IMAGE[1])
+    assert 0 < inside.sum() < n and np.array_equal(got["in_view"], inside)
+    want = (row * GRID[0] // IMAGE[0]) * GRID[1] + col * GRID[1] // IMAGE[1]
+    np.testing.assert_array_equal(got["cell"], np.where(inside, want, -1))
+    # Round trip through the bank's own geometry: the point each cell back-projects to lies in that cell.
+    pix = geometry.grid_pixels(GRID, IMAGE)
+    depth = r.uniform(0.5, 1.2, P)
+    back = np.asarray(geometry.backproject(jnp.asarray(depth), jnp.asarray(K[0]), jnp.asarray(T[0]), pix)[0])
+    cells = D.target_cells(back, np.repeat(K[:1], P, 0), np.repeat(T[:1], P, 0), GRID, IMAGE)["cell"]
+    np.testing.assert_array_equal(cells, np.arange(P))
+    behind = D.target_cells(np.array([[0.0, 0.0, 2.0]]), K[:1], T[:1], GRID, IMAGE)
+    assert behind["cell"][0] == -1 and not behind["in_view"][0]
+
+
+def test_attention_stats_closed_forms():
+    """Uniform rows: cell mass 1/P, 3x3 mass 9/P (interior), 6/P (edge), 4/P (corner), entropy ln P;
+    a one-hot row on the cell: mass 1, entropy 0; a cell out of view (-1): no mass."""
+    cells = jnp.array([5 * 24 + 7, 0 * 24 + 7, 17 * 24 + 23, -1])
+    uniform = jnp.full((4, 2, 3, P), 1.0 / P)
+    mass, mass_nbr, ent = (np.asarray(x, np.float64) for x in D.attention_stats(uniform, cells, GRID))
+    np.testing.assert_allclose(mass[:3], 1.0 / P, rtol=1e-6)
+    np.testing.assert_allclose(mass_nbr[:, 0, 0], [9 / P, 6 / P, 4 / P, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(ent, np.log(P), rtol=1e-6)
+    assert np.all(mass[3] == 0.0)
+    onehot = jnp.broadcast_to(jnp.eye(P)[cells[:3]][:, None, None], (3, 2, 3, P))
+    mass, mass_nbr, ent = D.attention_stats(onehot, cells[:3], GRID)
+    assert np.all(np.asarray(mass) == 1.0) and np.all(np.asarray(mass_nbr) == 1.0)
+    assert np.all(np.asarray(ent) == 0.0)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return D.probe_frames(["touch_top"], ["clean"], "3000000:16", IMAGE)
+
+
+def test_probe_frames_target_geometry(frames):
+    """touch_top's target is the box's top centre: seen from overhead, the rendered depth at its
+    projected pixel is its optical-axis depth; rel = target - left TCP (the acting arm)."""
+    assert len(frames["rel"]) == 16 and frames["seed"].tolist() == list(range(3_000_000, 3_000_016))
+    np.testing.assert_array_equal(frames["arm"], 0)
+    np.testing.assert_allclose(frames["rel"], frames["target"] - frames["state"][:, 0:3], atol=1e-6)
+    K, T = frames["K"][:, 0].astype(np.float64), frames["T_cam_to_world"][:, 0].astype(np.float64)
+    c = D.target_cells(frames["target"], K, T, GRID, IMAGE)
+    assert c["in_view"].all()
+    z = np.einsum("nji,nj->ni", T[:, :3, :3], frames["target"] - T[:, :3, 3])[:, 2]
+    row, col = (np.floor(c["uv"][:, k] + 0.5).astype(int) for k in (1, 0))
+    seen = frames["depth_mm"][np.arange(16), 0, row, col] * 1e-3
+    assert np.abs(seen - z).max() < 0.002  # mm depth of the top face, up to its slope over one pixel
+    with pytest.raises(ValueError, match="test seeds"):
+        D.probe_frames(["touch_top"], ["clean"], "4000000:2", IMAGE)
+    with pytest.raises(ValueError, match="tasks"):
+        D.probe_frames(["no_such_task"], ["clean"], "3000000:2", IMAGE)
+
+
+@pytest.fixture(scope="module")
+def graft_run(tmp_path_factory):
+    from flax import nnx
+
+    from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
+
+    tmp = tmp_path_factory.mktemp("diag")
+    use_compile_cache(tmp_path_factory)
+    cfg = MiniReconConfig(width=16, num_blocks=2, num_heads=2, tap_layers=(0, 1), head_width=16)
+    make = lambda: MiniRecon(cfg, rngs=nnx.Rngs(0))  # built in one jit: eager init compiles op by op
+    bb = nnx.merge(nnx.graphdef(nnx.eval_shape(make)), jax.jit(lambda: nnx.state(make()))())
+    save_backbone(tmp / "backbone", bb)
+    data = synth_frames()
+    base = random_base(str(tmp / "base"), data)
+    run_cfg = tiny(tmp, "graft", steps=2, host="pi05_tiny", init_from=base, backbone=str(tmp / "backbone"),
+                   save_interval=1)  # keep 2: both steps stay
+    graft = T.train(run_cfg, data)
+    return tmp, graft["run_dir"]
+
+
+def random_base(run_dir: str, data: dict) -> str:
+    """A base checkpoint of random host weights, written with the trainer's CheckpointManager: the graft
+    run starts from it as from a trained base, and the test compiles no base training step."""
+    from benchmarks import policy
+    from graft_jax.train import CheckpointManager, TrainState
+    from graft_jax.train.normalize import fit_norm_stats
+
+    _, abstract = policy.abstract_params(policy.host_config("pi05_tiny_base"))
+    r = np.random.default_rng(0)
+    host = jax.tree.map(lambda x: jnp.asarray(0.05 * r.standard_normal(x.shape), x.dtype), abstract["host"])
+    frame = geometry.FrameParams(centre=np.zeros(3), scale=np.ones(()), hand_centres=np.zeros((2, 3)),
+                                 hand_scales=np.ones(2))
+    meta = {"config": {"host": "pi05_tiny_base"}, "frame": json.loads(frame.to_json()), "data_position": 0,
+            "norm_stats": fit_norm_stats(data["state"], data["actions"]).to_json()}
+    state = TrainState(step=jnp.zeros((), jnp.int32), params={"host": host}, opt_state={},
+                       rng=jax.random.PRNGKey(0))
+    CheckpointManager(os.path.join(run_dir, "checkpoints")).save(state, meta)
+    return run_dir
+
+
+def test_delta_ratio_and_attention_on_a_tiny_run(graft_run, frames):
+    from benchmarks.evaluate import load_policy
+
+    tmp, run = graft_run
+    diag = D.diagnose(run, frames, num_steps=2, batch_size=8)
+    dr = diag["delta_ratio"]
+    assert dr["steps"] == [1, 2] and dr["blocks"] == [2] and "keeps the last 2" in dr["note"]
+    for s in ("1", "2"):
+        assert len(dr["ratio"][s]) == 1 and np.isfinite(dr["ratio"][s][0]) and dr["ratio"][s][0] > 0
+    # The same number from the captured H and Delta, in float64 NumPy: mean over steps, tokens, frames.
+    pol = load_policy(run)
+    cap = D.measure([pol], frames, num_steps=2, batch_size=8, states=True)[0]
+    H, delta = cap["H"].astype(np.float64), cap["delta"].astype(np.float64)  # [S M N t D]
+    assert H.shape == (2, 1, 16, 8, 32)
+    want = (np.linalg.norm(delta, axis=-1) / np.linalg.norm(H, axis=-1)).mean(axis=(0, 2, 3))
+    np.testing.assert_allclose(dr["ratio"]["2"], want, rtol=1e-5)
+    at = diag["attention"]
+    assert at["step"] == 2 and at["frames_in_view"] == 16 and at["num_tokens"] == P
+    assert at["uniform_cell"] == 1 / P and 4 / P <= at["uniform_3x3"] <= 9 / P
+    m, m3, e = (np.asarray(at[k]) for k in ("mass_cell", "mass_3x3", "entropy"))
+    assert m.shape == (1, 2) and np.all((0 < m) & (m < m3) & (m3 < 1))
+    assert np.all((0 < e) & (e <= at["entropy_max"] + 1e-5)) and at["entropy_max"] == pytest.approx(np.log(P))
+    for k in ("bank", "prefix_out", "prefix_embed"):
+        assert len(diag["readout"][k]["r2_axes"]) == 3 and diag["readout"][k]["n_test"] == 4
+
+
+def test_cli_writes_json_and_png(graft_run):
+    tmp, run = graft_run
+    out = tmp / "res" / "diagnostics.json"
+    D.main(["--run-dir", run, "--seeds", "3000000:16", "--num-steps", "2", "--batch-size", "8",
+            "--tasks", "touch_top", "--configs", "clean", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert res["seeds"] == "3000000:16" and res["command"].startswith("python -m benchmarks.diagnostics")
+    assert set(res) >= {"readout", "delta_ratio", "attention", "device", "date"}
+    assert os.path.getsize(res["plot"]) > 10_000 and res["plot"].endswith("diagnostics.png")
