@@ -127,6 +127,9 @@ def evaluate(
     return out
 
 
+MAX_WORLDS = 10  # worlds per batched rollout (see rollout)
+
+
 def rollout(
     pol: LoadedPolicy,
     mode: str,
@@ -139,7 +142,25 @@ def rollout(
     seed: int = 0,
     record_to: str | None = None,
 ) -> np.ndarray:
-    """Success [n_seeds] bool of one batched rollout (every seed its own world, one vmap)."""
+    """Success [n_seeds] bool: every seed its own world, vmapped in equal batches of <= MAX_WORLDS.
+
+    Equal batches (the last padded with repeats of its final seed, dropped after) keep one compiled
+    shape per task and config. Why the cap: on the 2-core CPU, jit(vmap(execute)) at 50 worlds (and
+    collection at 16 worlds of rank_by_size randomized) hung with every XLA thread asleep, although
+    sim_jit had the YNNPACK fusions off; batches of 8-10 ran.
+    """
+    k = -(-len(seeds) // MAX_WORLDS)
+    size = -(-len(seeds) // k)
+    padded = list(seeds) + [seeds[-1]] * (k * size - len(seeds))
+    success = [
+        _rollout_batch(pol, mode, task, config, padded[i * size: (i + 1) * size], num_steps=num_steps,
+                       n_exec=n_exec, seed=seed, record_to=record_to if i == 0 else None)
+        for i in range(k)
+    ]
+    return np.concatenate(success)[: len(seeds)]
+
+
+def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, record_to) -> np.ndarray:
     env, reset, observe, execute = env_fns(task, config, tuple(pol.host_cfg.image_hw), n_exec)
     act = make_actor(pol, mode, num_steps)
     state = reset(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))

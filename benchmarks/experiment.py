@@ -146,6 +146,8 @@ def run_experiment(a: ExperimentArgs, clock=None) -> dict:
         "args": dataclasses.asdict(a),
         "base": f"{a.base}, continued for {a.steps} steps on the same data (the fair base)",
         "seeds": a.seeds,
+        "seed_ranges": (f"evaluated on {a.seeds}; recipe choices are made on the validation range "
+                        f"{VALIDATION_SEEDS}, never on the test range {TEST_SEEDS} (benchmarks.tasks.seeds)"),
             "machine": _machine(),
     }
     if record_to:
