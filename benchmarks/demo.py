@@ -18,6 +18,7 @@ The experiment (benchmarks.experiment) on a small slice, sized for <= 15 min on 
 from __future__ import annotations
 
 import dataclasses
+import sys
 
 from benchmarks import train as T
 from benchmarks.base_asset import ASSET
@@ -62,7 +63,8 @@ def to_experiment(a: DemoArgs) -> ExperimentArgs:
 def main() -> None:
     import tyro
 
-    run_experiment(to_experiment(tyro.cli(DemoArgs)))
+    run_experiment(to_experiment(tyro.cli(DemoArgs)),
+                   command="python -m benchmarks.demo " + " ".join(sys.argv[1:]))
 
 
 if __name__ == "__main__":

@@ -74,7 +74,7 @@ PRESETS = {
 }
 
 
-def run_experiment(a: ExperimentArgs, clock=None) -> dict:
+def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) -> dict:
     """Train both arms (kept when finished), evaluate every mode (kept), write the report."""
     from benchmarks import evaluate as E
     from benchmarks import policy
@@ -142,7 +142,7 @@ def run_experiment(a: ExperimentArgs, clock=None) -> dict:
     summary = report.summarize_all(raw)
     info = {
         "title": f"spatial-graft experiment ({a.run})",
-        "command": "python -m benchmarks.experiment " + " ".join(sys.argv[1:]),
+        "command": command or "python -m benchmarks.experiment " + " ".join(sys.argv[1:]),
         "args": dataclasses.asdict(a),
         "base": f"{a.base}, continued for {a.steps} steps on the same data (the fair base)",
         "seeds": a.seeds,

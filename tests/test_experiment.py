@@ -132,3 +132,20 @@ def test_resumed_curve_drops_replaced_steps_and_sums_walls():
            {"step": 4, "invariant_passed": True}]
     curve, wall = base_asset._resumed_curve(log)
     assert curve == [[1, 2.0], [2, 1.5], [3, 1.1], [4, 1.0]] and wall == 12.0 + 7.0
+
+
+def test_openloop_references_match_numpy(setup, tmp_path):
+    from benchmarks import data as reader
+    from benchmarks import openloop
+
+    _, data, run, _, _ = setup
+    out = openloop.run(openloop.OpenLoopArgs(run_dir=run["run_dir"], frames=4, num_steps=2,
+                                             out=str(tmp_path / "o.json")))
+    from benchmarks import policy
+
+    horizon = policy.host_config("pi05_tiny_base").horizon  # the tiny run's host (tests.test_train.tiny)
+    fr = reader.load_frames(data.root, tasks=("touch_top",), configs=("clean",), horizon=horizon)
+    idx = np.random.default_rng(0).choice(len(fr["state"]), 4, replace=False)
+    want = np.linalg.norm(fr["state"][idx, :3] - fr["actions"][idx, 0, :3], axis=1).mean() * 100
+    assert out["cm_to_expert"]["state"] == pytest.approx(want, rel=1e-6)
+    assert out["cm_moved"]["both"] > 0 and json.load(open(tmp_path / "o.json"))["args"]["frames"] == 4

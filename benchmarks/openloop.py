@@ -1,0 +1,82 @@
+"""Open loop on training frames: a policy's first action against the expert's, and which input moves it.
+
+    python -m benchmarks.openloop [--run-dir benchmarks/assets/pi05_mini_base] [--task touch_top]
+
+On `--frames` random frames of one task and config from the run's own training data: the Euclidean
+distance (cm) from the predicted first action's left-arm xyz to the expert's, beside two references
+(the current state, and another frame's expert action); then the same prediction with another frame's
+state, with another frame's images, and with both, and how far each moves it. A policy that reads its
+images moves when they change. JSON: benchmarks/results/openloop_<task>_<config>.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import sys
+
+import numpy as np
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@dataclasses.dataclass(frozen=True)
+class OpenLoopArgs:
+    run_dir: str = "benchmarks/assets/pi05_mini_base"
+    task: str = "touch_top"
+    config: str = "clean"
+    frames: int = 48
+    num_steps: int = 10  # sampler steps
+    seed: int = 0
+    out: str | None = None
+
+
+def run(a: OpenLoopArgs) -> dict:
+    import jax
+
+    from benchmarks import data as reader
+    from benchmarks import evaluate as E
+
+    pol = E.load_policy(a.run_dir)
+    root = pol.meta["config"]["data"]["root"]
+    fr = reader.load_frames(root, tasks=(a.task,), configs=(a.config,), horizon=pol.host_cfg.horizon)
+    idx = np.random.default_rng(a.seed).choice(len(fr["state"]), a.frames, replace=False)
+    other = np.roll(idx, 1)  # each frame paired with another one
+    act = E.make_actor(pol, "base" if not pol.grafted else "graft", a.num_steps)
+
+    def first_xyz(state_idx, image_idx):
+        raw = {k: fr[k][image_idx] for k in ("rgb", "depth_mm", "K", "T_cam_to_world")}
+        raw["state"], raw["instruction"] = fr["state"][state_idx], [fr["instruction"][j] for j in idx]
+        return act(raw, jax.random.PRNGKey(a.seed))[0][:, 0, :3]
+
+    cm = lambda x, y: float(np.linalg.norm(x - y, axis=1).mean() * 100)  # noqa: E731
+    expert = fr["actions"][idx][:, 0, :3]
+    own = first_xyz(idx, idx)
+    rec = {"command": "python -m benchmarks.openloop " + " ".join(sys.argv[1:]),
+           "args": dataclasses.asdict(a),
+           "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+           "device": str(jax.devices()[0]), "frames_available": int(len(fr["state"])),
+           "cm_to_expert": {"prediction": cm(own, expert), "state": cm(fr["state"][idx][:, :3], expert),
+                            "another_frames_expert": cm(fr["actions"][other][:, 0, :3], expert)},
+           "cm_moved": {}}
+    swaps = {"other_state": (other, idx), "other_images": (idx, other), "both": (other, other)}
+    for name, (s, i) in swaps.items():
+        rec["cm_moved"][name] = cm(first_xyz(s, i), own)
+    path = a.out or os.path.join(ROOT, "benchmarks", "results", f"openloop_{a.task}_{a.config}.json")
+    with open(path, "w") as f:
+        json.dump(rec, f, indent=1)
+    print(json.dumps({k: rec[k] for k in ("cm_to_expert", "cm_moved")}, indent=1))
+    print(f"wrote {path}")
+    return rec
+
+
+def main() -> None:
+    import tyro
+
+    run(tyro.cli(OpenLoopArgs))
+
+
+if __name__ == "__main__":
+    main()
