@@ -3,7 +3,7 @@
 A training sample is (observation at step t, action chunk of `horizon` actions from t): actions
 t..t+horizon-1 of the same episode; past the episode's end the chunk repeats its last action
 (openpi / LeRobot padding) and `action_is_pad` marks those entries. Keys of a sample dict follow the
-observation/action contract (/work/CONTRACT.md, benchmarks.policy.to_batch): rgb uint8 [v h w 3],
+observation/action contract (benchmarks.policy.to_batch): rgb uint8 [v h w 3],
 depth_mm uint16 [v h w] (0 = invalid), K [v 3 3], T_cam_to_world [v 4 4], anchors [2 3], state [8],
 actions [horizon 8], action_is_pad [horizon], instruction str, task str, plus episode/step ids.
 

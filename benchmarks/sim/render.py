@@ -12,7 +12,7 @@ benchmark world), so time is linear in geoms x pixels: on the 2-core CPU about h
 tests (3 divides per geom and ray), the rest the per-pixel shading and image packing. The layout is
 chosen for XLA's loop fusion (each step below says why); benchmarks/perf/sim_bench.py measures it.
 
-Camera convention (graft_jax.geometry, /work/CONTRACT.md): OpenCV camera frame, x right, y down,
+Camera convention (graft_jax.geometry): OpenCV camera frame, x right, y down,
 z forward along the optical axis. MuJoCo cameras look along their -z with y up, so
 R_opencv = cam_xmat @ diag(1, -1, -1). Pixel (u, v): u = column, v = row, integer coordinates at
 pixel centres; K = [[f, 0, (W-1)/2], [0, f, (H-1)/2], [0, 0, 1]] with f = (H/2) / tan(fovy/2)
