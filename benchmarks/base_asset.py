@@ -30,27 +30,30 @@ from benchmarks.tasks.seeds import VALIDATION_SEEDS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ASSET = "benchmarks/assets/pi05_mini_base"
+SUITE_EPISODES = 256  # scripted demonstrations per task per config (trained on at a frame stride of 4)
 
 
 @dataclasses.dataclass(frozen=True)
 class BaseAssetArgs:
     train: T.TrainConfig = T.get_preset("pi05_mini_suite_base")
-    episodes: int = 64  # scripted demonstrations per task per config
+    episodes: int = SUITE_EPISODES
     out: str = ASSET
     stage: Literal["all", "collect", "train", "export", "score"] = "all"
     seeds: str = VALIDATION_SEEDS  # the per-task score of the asset (never the test seeds)
     num_steps: int = 10  # sampler steps when scoring
     n_exec: int = 12  # executed prefix of each 16-action chunk when scoring
-    collect_batch: int = 16  # worlds per collection rollout
+    # worlds per collection rollout; on the 2-core CPU, 16 worlds of rank_by_size randomized hung with
+    # every XLA thread asleep (as 50-world evaluation did: benchmarks.evaluate.rollout), 8 run
+    collect_batch: int = 8
 
 
 PRESETS = {
     "cpu": (
-        "2-core CPU, in the background: 2k steps x batch 32 (about an hour alone).",
+        "2-core CPU, in the background: 4k steps x batch 32 (about 65 min alone).",
         BaseAssetArgs(train=dataclasses.replace(T.get_preset("pi05_mini_suite_base"), exp_name="suite_base")),
     ),
     "gpu": (
-        "one GPU: 20k steps x batch 128 (the same host; minutes).",
+        "one GPU: 256 demonstrations per task per config, 20k steps x batch 128 (the same host; minutes).",
         BaseAssetArgs(
             train=dataclasses.replace(
                 T.get_preset("pi05_mini_suite_base"),
@@ -111,8 +114,15 @@ def build(a: BaseAssetArgs) -> dict:
     return record or {}
 
 
-def collect_suite(root: str, tasks, configs, episodes: int, batch: int, image_hw=(72, 96)) -> None:
-    """Demonstrations per task and config, each collected once (a data dir holding them is reused)."""
+def collect_suite(root: str, tasks, configs, episodes: int, batch: int, image_hw=(72, 96),
+                  workers: int | None = None) -> None:
+    """Demonstrations per task and config, each collected once (a data dir holding them is reused).
+
+    Datasets are collected by `workers` processes at a time (default: one per CPU, at most 2): a
+    dataset's wall is mostly its single-threaded XLA compile, which a second process overlaps. Each
+    process logs to <dir>/collect.log; a finished run of more episodes continues the dir (collect).
+    """
+    pending = []
     for task in tasks:
         for config in configs:
             out = os.path.join(root, task, config)
@@ -120,11 +130,30 @@ def collect_suite(root: str, tasks, configs, episodes: int, batch: int, image_hw
                 print(f"demonstrations: reusing {out}")
                 continue
             shards = -(-episodes // batch)  # equal shards: one compiled batch shape
-            cmd = [sys.executable, "-m", "benchmarks.collect", "--task", task, "--config", config,
-                   "--out", out, "--episodes", str(episodes), "--batch", str(-(-episodes // shards)),
-                   "--height", str(image_hw[0]), "--width", str(image_hw[1])]
+            pending.append((out, [sys.executable, "-m", "benchmarks.collect", "--task", task, "--config",
+                                  config, "--out", out, "--episodes", str(episodes), "--batch",
+                                  str(-(-episodes // shards)), "--height", str(image_hw[0]), "--width",
+                                  str(image_hw[1])]))
+    workers = workers or min(2, os.cpu_count() or 1)
+    running: list[tuple[str, subprocess.Popen]] = []
+    while pending or running:
+        while pending and len(running) < workers:
+            out, cmd = pending.pop(0)
+            os.makedirs(out, exist_ok=True)
             print("+", " ".join(cmd[1:]), flush=True)
-            subprocess.run(cmd, check=True, env=dict(os.environ, PYTHONPATH=ROOT))
+            with open(os.path.join(out, "collect.log"), "a") as log:
+                running.append((out, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                                      env=dict(os.environ, PYTHONPATH=ROOT))))
+        time.sleep(0.5)
+        for out, proc in list(running):
+            if proc.poll() is None:
+                continue
+            running.remove((out, proc))
+            if proc.returncode:
+                for _, other in running:
+                    other.terminate()
+                raise RuntimeError(f"collect into {out} failed (exit {proc.returncode}); see its collect.log")
+            print(f"demonstrations: {out} ({_collected(out)} episodes)", flush=True)
 
 
 def _collected(out: str) -> int:

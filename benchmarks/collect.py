@@ -97,13 +97,16 @@ def collect(args: CollectArgs) -> dict:
             "control_hz": 1.0 / env.world.control_dt, "episode_steps": env.episode_steps,
             "expert_horizon": args.expert_horizon, "expert_exec": args.expert_exec,
             "depth_units": "uint16 millimetres, optical-axis depth, 0 = invalid/miss",
-            "observed": "every control step, before its action", "shards": [], "n_attempted": 0,
+            "observed": "every control step, before its action", "seed_start": args.seed_start,
+            "shards": [], "n_attempted": 0,
             "n_kept": 0, "command": " ".join(["python -m benchmarks.collect", *sys.argv[1:]]),
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "versions": _versions()}
     os.makedirs(args.out, exist_ok=True)
-    bar = tqdm(total=args.episodes, desc=f"collect {args.task}/{args.config}", unit="ep")
-    for shard_id, lo in enumerate(range(0, args.episodes, args.batch)):
+    meta = _resumed_meta(args, meta)
+    bar = tqdm(total=args.episodes, initial=meta["n_attempted"], desc=f"collect {args.task}/{args.config}",
+               unit="ep")
+    for lo in range(meta["n_attempted"], args.episodes, args.batch):
         batch_seeds = seeds[lo: lo + args.batch]
         state = reset(jax.vmap(jax.random.PRNGKey)(np.asarray(batch_seeds, np.uint32)))
         recs, plans = [], []
@@ -118,7 +121,7 @@ def collect(args: CollectArgs) -> dict:
                                    env.instruction, args.task)
         meta["n_attempted"] += len(batch_seeds)
         if arrays is not None:
-            name = f"shard_{shard_id:05d}.npz"
+            name = f"shard_{lo:05d}.npz"  # named by its first episode: unique whatever the batch
             write_shard(os.path.join(args.out, name), arrays)
             meta["shards"].append({"file": name, "episodes": int(arrays["ep_seed"].size),
                                    "frames": int(arrays["step"].size)})
@@ -130,6 +133,24 @@ def collect(args: CollectArgs) -> dict:
     print(f"{args.task}/{args.config}: kept {meta['n_kept']} of {meta['n_attempted']} expert episodes "
           f"(successful only) -> {args.out}")
     return meta
+
+
+def _resumed_meta(args: CollectArgs, fresh: dict) -> dict:
+    """The meta of an earlier run into the same dir (same task, config, seeds, image size, expert), whose
+    episodes are kept so collection continues after them; else `fresh`. A shard is written before the
+    meta that lists it, so an interrupted run resumes after its last listed shard."""
+    path = os.path.join(args.out, "meta.json")
+    if not os.path.exists(path):
+        return fresh
+    with open(path) as f:
+        old = json.load(f)
+    same = ("format", "task", "config", "image_hw", "expert_horizon", "expert_exec")
+    if any(old.get(k) != fresh[k] for k in same) or old.get("seed_start", 0) != args.seed_start:
+        return fresh  # a different collection: start over (its shards are overwritten or left unlisted)
+    if old["n_attempted"] >= args.episodes:
+        return fresh if old["n_attempted"] > args.episodes else old
+    print(f"{args.task}/{args.config}: continuing after {old['n_attempted']} episodes in {args.out}")
+    return dict(old, command=old["command"] + " ; " + fresh["command"])
 
 
 def episodes_to_shard(rec: Mapping[str, np.ndarray], plans: np.ndarray, success: np.ndarray, seeds,

@@ -45,17 +45,23 @@ def dataset_dirs(root: str, tasks: Sequence[str] | None = None,
 
 
 def load_frames(root: str, tasks: Sequence[str] | None = None, configs: Sequence[str] | None = None,
-                horizon: int = 32, max_frames: int | None = None, seed: int = 0) -> dict[str, np.ndarray]:
+                horizon: int = 32, max_frames: int | None = None, seed: int = 0,
+                frame_stride: int = 1) -> dict[str, np.ndarray]:
     """Every training sample of the datasets under root, in memory, as arrays with a leading frame axis.
 
     max_frames: keep a uniformly random subset of that many samples (seeded), in dataset order.
+    frame_stride: keep every frame_stride-th observation of each episode, at an offset of its seed
+    (neighbouring frames at 20 Hz are near copies, so more episodes at a stride fit the same memory);
+    the action chunks still hold every step.
     """
     if horizon < 1:
         raise ValueError(f"horizon: expected >= 1, got {horizon}")
+    if frame_stride < 1:
+        raise ValueError(f"frame_stride: expected >= 1, got {frame_stride}")
     parts = []
     for d in dataset_dirs(root, tasks, configs):
         for shard in read_meta(d)["shards"]:
-            parts.append(_samples(np.load(os.path.join(d, shard["file"])), horizon))
+            parts.append(_samples(np.load(os.path.join(d, shard["file"])), horizon, frame_stride))
     if not parts:
         raise ValueError(f"root: the datasets under {root!r} hold no kept episodes")
     frames = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -118,16 +124,18 @@ def read_meta(directory: str) -> dict:
     return meta
 
 
-def _samples(shard, horizon: int) -> dict[str, np.ndarray]:
-    """One shard's frames with their action chunks [N, horizon, 8] (padded past each episode's end)."""
+def _samples(shard, horizon: int, frame_stride: int = 1) -> dict[str, np.ndarray]:
+    """One shard's frames with their action chunks [N, horizon, 8] (padded past each episode's end),
+    every frame_stride-th frame of an episode kept (from an offset of its seed)."""
     start, length = shard["ep_start"], shard["ep_length"]
     episode, step = shard["episode"], shard["step"]
     last = start[episode] + length[episode] - 1  # [N] index of each frame's episode's last frame
     idx = np.arange(len(step))[:, None] + np.arange(horizon)[None]  # [N, horizon]
     is_pad = idx > last[:, None]
     actions = shard["action"][np.minimum(idx, last[:, None])]
-    out = {k: shard[k] for k in FRAME_KEYS}
-    out |= {"actions": actions.astype(np.float32), "action_is_pad": is_pad,
-            "episode_seed": shard["ep_seed"][episode],
-            "step": step, "instruction": shard["instruction"][episode], "task": shard["task"][episode]}
+    keep = (step + shard["ep_seed"][episode]) % frame_stride == 0
+    out = {k: shard[k][keep] for k in FRAME_KEYS}
+    out |= {"actions": actions[keep].astype(np.float32), "action_is_pad": is_pad[keep],
+            "episode_seed": shard["ep_seed"][episode][keep], "step": step[keep],
+            "instruction": shard["instruction"][episode][keep], "task": shard["task"][episode][keep]}
     return out

@@ -34,6 +34,7 @@ class DemoArgs:
     tasks: tuple[str, ...] = DEMO_TASKS
     configs: tuple[str, ...] = ("clean", "randomized")
     episodes: int = 8  # scripted demonstrations per task per config
+    frame_stride: int = 2  # every 2nd frame of them: the frozen taps are precomputed for half the frames
     data_dir: str = "data/demo"
     backbone: str = "benchmarks/assets/minirecon_cpu"
     steps: int = 120  # of each arm
@@ -53,7 +54,8 @@ def to_experiment(a: DemoArgs) -> ExperimentArgs:
                                 seeds=f"{a.seeds.split(':')[0]}:2", num_steps=2,
                                 data_dir=f"{a.data_dir}_fast", tasks=a.tasks[:1], diagnostics_seeds=None)
     return ExperimentArgs(
-        run=a.run, base=a.base, data=T.DataConfig(root=a.data_dir, tasks=a.tasks, configs=a.configs),
+        run=a.run, base=a.base, data=T.DataConfig(root=a.data_dir, tasks=a.tasks, configs=a.configs,
+                                          frame_stride=a.frame_stride),
         episodes=a.episodes, backbone=a.backbone, steps=a.steps, graft_warmup_steps=a.graft_warmup_steps,
         batch_size=a.batch_size, seeds=a.seeds, num_steps=a.num_steps, n_exec=a.n_exec,
         collect_batch=a.episodes, record=a.record, diagnostics_seeds=a.diagnostics_seeds,

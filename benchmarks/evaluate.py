@@ -127,7 +127,7 @@ def evaluate(
     return out
 
 
-MAX_WORLDS = 10  # worlds per batched rollout (see rollout)
+MAX_WORLDS = {"cpu": 10, "gpu": 128}  # worlds per batched rollout, per backend (see rollout)
 
 
 def rollout(
@@ -142,14 +142,14 @@ def rollout(
     seed: int = 0,
     record_to: str | None = None,
 ) -> np.ndarray:
-    """Success [n_seeds] bool: every seed its own world, vmapped in equal batches of <= MAX_WORLDS.
+    """Success [n_seeds] bool: every seed its own world, vmapped in equal batches of <= MAX_WORLDS[backend].
 
     Equal batches (the last padded with repeats of its final seed, dropped after) keep one compiled
     shape per task and config. Why the cap: on the 2-core CPU, jit(vmap(execute)) at 50 worlds (and
     collection at 16 worlds of rank_by_size randomized) hung with every XLA thread asleep, although
-    sim_jit had the YNNPACK fusions off; batches of 8-10 ran.
+    sim_jit had the YNNPACK fusions off; batches of 8-10 ran. A GPU runs a whole seed range at once.
     """
-    k = -(-len(seeds) // MAX_WORLDS)
+    k = -(-len(seeds) // MAX_WORLDS.get(jax.default_backend(), MAX_WORLDS["cpu"]))
     size = -(-len(seeds) // k)
     padded = list(seeds) + [seeds[-1]] * (k * size - len(seeds))
     success = [

@@ -28,7 +28,7 @@ import numpy as np
 
 from benchmarks import report
 from benchmarks import train as T
-from benchmarks.base_asset import ASSET, collect_suite
+from benchmarks.base_asset import ASSET, SUITE_EPISODES, collect_suite
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -40,7 +40,7 @@ class ExperimentArgs:
     run: str = "experiment_cpu"  # results: benchmarks/results/<run>/, checkpoints: runs/<run>/
     base: str = ASSET  # the trained base both arms start from (a benchmarks.train run dir)
     data: T.DataConfig = T.SUITE_DATA
-    episodes: int = 64  # demonstrations per task per config, collected when missing
+    episodes: int = SUITE_EPISODES  # demonstrations per task per config (the base's), collected when missing
     backbone: str = "benchmarks/assets/minirecon_cpu"
     steps: int = 600  # training steps of each arm (graft and fair base)
     graft_warmup_steps: int = 100  # of the graft's steps: graft only, the host held fixed
@@ -54,7 +54,7 @@ class ExperimentArgs:
     n_exec: int = 12  # executed prefix of each 16-action chunk
     modes: tuple[str, ...] = MODES
     dtype: str = "float32"
-    collect_batch: int = 16  # worlds per collection rollout
+    collect_batch: int = 8  # worlds per collection rollout (16 can hang on the 2-core CPU: base_asset)
     # benchmarks.diagnostics of the trained graft (probe, ||Delta||/||H||, attention on the target) on
     # these seeds (validation: never the test range); None skips them.
     diagnostics_seeds: str | None = VALIDATION_SEEDS

@@ -58,6 +58,7 @@ class DataConfig:
     tasks: tuple[str, ...] = ("touch_top",)
     configs: tuple[str, ...] = ("clean", "randomized")
     max_frames: int | None = None  # subsample the training frames (CPU budget); None = all
+    frame_stride: int = 1  # every frame_stride-th observation of an episode (benchmarks.data.load_frames)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,9 +100,12 @@ class TrainConfig:
 
 
 SUITE_TASKS = ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
-SUITE_DATA = DataConfig(root="data/suite", tasks=SUITE_TASKS)
+# 256 demonstrations per task and config (benchmarks.base_asset), every 4th frame: the frames of 64 whole
+# episodes in memory, 4x the scenes (held out, a from-scratch ViT localized touch_top's box 5.7 cm off
+# from 64 episodes and 3.8 cm from 256, at 600 steps)
+SUITE_DATA = DataConfig(root="data/suite", tasks=SUITE_TASKS, frame_stride=4)
 _MINI_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4)
-_SUITE_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=2000, decay_lr=5e-5)
+_SUITE_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=4000, decay_lr=5e-5)
 _GPU_OPT = OptimizerConfig(peak_lr=3e-4, warmup_steps=500, decay_steps=20_000, decay_lr=3e-5)
 PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "pi05_mini_base": (
@@ -115,10 +119,10 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     "pi05_mini_suite_base": (
         (
             "The shipped base (benchmarks/assets/pi05_mini_base, python -m benchmarks.base_asset): pi05_mini "
-            "from scratch on all 5 tasks, Clean and Randomized, 2k steps x batch 32 (2-core CPU, background)."
+            "from scratch on all 5 tasks, Clean and Randomized, 4k steps x batch 32 (2-core CPU, background)."
         ),
         TrainConfig(
-            host="pi05_mini_base", data=SUITE_DATA, steps=2000, optimizer=_SUITE_OPT, backbone=None,
+            host="pi05_mini_base", data=SUITE_DATA, steps=4000, optimizer=_SUITE_OPT, backbone=None,
             save_interval=250, log_interval=25,
         ),
     ),
@@ -342,7 +346,8 @@ def load_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
     from benchmarks import data as reader
 
     return reader.load_frames(
-        data.root, tasks=data.tasks, configs=data.configs, horizon=horizon, max_frames=data.max_frames
+        data.root, tasks=data.tasks, configs=data.configs, horizon=horizon, max_frames=data.max_frames,
+        frame_stride=data.frame_stride,
     )
 
 

@@ -105,6 +105,36 @@ def test_norm_stats_match_numpy(tmp_path, views):
     assert np.allclose(np.asarray(js["state"]["q01"]), np.quantile(states, 0.01, axis=0), atol=1e-5)
 
 
+def test_frame_stride_keeps_every_kth_step_from_the_seed_offset(tmp_path, views):
+    """Frames with (step + episode seed) % stride == 0, each with the same chunk as unstrided."""
+    _write(str(tmp_path), views, lengths=[5, 3, 6], success=[True, True, True])  # seeds 10, 11, 12
+    full = data.load_frames(str(tmp_path), horizon=HORIZON)
+    f = data.load_frames(str(tmp_path), horizon=HORIZON, frame_stride=2)
+    np.testing.assert_array_equal(f["episode_seed"], [10, 10, 10, 11, 12, 12, 12])
+    np.testing.assert_array_equal(f["step"], [0, 2, 4, 1, 0, 2, 4])
+    rows = [0, 2, 4, 6, 8, 10, 12]  # the same samples in the unstrided frames (5 + 3 + 6)
+    for k in ("actions", "action_is_pad", "state", "rgb"):
+        np.testing.assert_array_equal(f[k], full[k][rows])
+    with pytest.raises(ValueError, match="frame_stride"):
+        data.load_frames(str(tmp_path), horizon=HORIZON, frame_stride=0)
+
+
+def test_collection_resumes_only_the_same_collection(tmp_path):
+    args = collect.CollectArgs(task="touch_top", config="clean", episodes=8, out=str(tmp_path))
+    fresh = {"format": collect.FORMAT, "task": "touch_top", "config": "clean", "image_hw": [72, 96],
+             "expert_horizon": 32, "expert_exec": 24, "n_attempted": 0, "shards": [], "command": "b"}
+    assert collect._resumed_meta(args, fresh) is fresh  # nothing there yet
+    earlier = dict(fresh, n_attempted=4, shards=[{"file": "shard_00000.npz"}], command="a")
+    collect.write_meta(str(tmp_path), earlier)
+    got = collect._resumed_meta(args, fresh)
+    assert got["n_attempted"] == 4 and got["shards"] == earlier["shards"] and got["command"] == "a ; b"
+    for change in ({"config": "randomized"}, {"image_hw": [36, 48]}, {"seed_start": 5}):
+        collect.write_meta(str(tmp_path), dict(earlier, **change))
+        assert collect._resumed_meta(args, fresh) is fresh
+    collect.write_meta(str(tmp_path), dict(earlier, n_attempted=12))  # more than asked: start over
+    assert collect._resumed_meta(args, fresh) is fresh
+
+
 def test_reader_errors(tmp_path):
     with pytest.raises(ValueError, match="root"):
         data.load_frames(str(tmp_path))

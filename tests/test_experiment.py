@@ -149,3 +149,41 @@ def test_openloop_references_match_numpy(setup, tmp_path):
     want = np.linalg.norm(fr["state"][idx, :3] - fr["actions"][idx, 0, :3], axis=1).mean() * 100
     assert out["cm_to_expert"]["state"] == pytest.approx(want, rel=1e-6)
     assert out["cm_moved"]["both"] > 0 and json.load(open(tmp_path / "o.json"))["args"]["frames"] == 4
+
+
+def test_collect_suite_runs_at_most_workers_and_names_a_failed_dir(tmp_path, monkeypatch):
+    """Pending datasets run `workers` processes at a time; a complete one is reused; a failure names its dir."""
+    live, peak, started = [0], [0], []
+
+    class FakeCollect:  # finishes on its second poll and writes the meta a real collect would
+        def __init__(self, cmd, **kw):
+            self.out, self.n = cmd[cmd.index("--out") + 1], int(cmd[cmd.index("--episodes") + 1])
+            self.polls, self.returncode = 0, None
+            started.append(self.out)
+            live[0] += 1
+            peak[0] = max(peak[0], live[0])
+
+        def poll(self):
+            self.polls += 1
+            if self.polls < 2:
+                return None
+            if self.returncode is None:
+                live[0] -= 1
+                self.returncode = 1 if "handover" in self.out else 0
+                collect.write_meta(self.out, {"format": collect.FORMAT, "n_attempted": self.n, "shards": []})
+            return self.returncode
+
+        def terminate(self):
+            pass
+
+    monkeypatch.setattr(base_asset.subprocess, "Popen", FakeCollect)
+    monkeypatch.setattr(base_asset.time, "sleep", lambda s: None)
+    root = str(tmp_path)
+    os.makedirs(os.path.join(root, "touch_top", "clean"))
+    collect.write_meta(os.path.join(root, "touch_top", "clean"), {"format": collect.FORMAT, "n_attempted": 4})
+    base_asset.collect_suite(root, ("touch_top", "stack_on"), ("clean", "randomized"), 4, 2, workers=2)
+    assert sorted(os.path.relpath(s, root) for s in started) == [
+        "stack_on/clean", "stack_on/randomized", "touch_top/randomized"]
+    assert peak[0] == 2 and all(base_asset._collected(s) == 4 for s in started)
+    with pytest.raises(RuntimeError, match="handover/clean"):
+        base_asset.collect_suite(root, ("handover",), ("clean",), 4, 2, workers=2)
