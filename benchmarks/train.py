@@ -33,7 +33,7 @@ import numpy as np
 from benchmarks import policy
 from benchmarks.data import BatchSampler
 from benchmarks.sim import cpu_compiler_options
-from graft_jax.config import config_to_dict
+from graft_jax.config import config_to_dict, is_int, is_real, require, require_ints, require_literals
 from graft_jax.train import (
     CheckpointManager,
     MetricsLog,
@@ -59,6 +59,16 @@ class DataConfig:
     configs: tuple[str, ...] = ("clean", "randomized")
     max_frames: int | None = None  # subsample the training frames (CPU budget); None = all
     frame_stride: int = 1  # every frame_stride-th observation of an episode (benchmarks.data.load_frames)
+
+    def __post_init__(self):
+        require(isinstance(self.root, str) and self.root != "", "root", self.root, "a data directory path")
+        for name in ("tasks", "configs"):
+            v = getattr(self, name)
+            require(isinstance(v, (tuple, list)) and len(v) > 0 and all(isinstance(x, str) and x for x in v),
+                    name, v, "a non-empty tuple of names")
+        require(self.max_frames is None or is_int(self.max_frames), "max_frames", self.max_frames,
+                "None (all frames) or a positive int")
+        require_ints(self, "frame_stride")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,6 +103,26 @@ class TrainConfig:
     stop_after_s: float | None = None  # save and stop once this much wall time has passed (--resume goes on)
     overwrite: bool = False  # delete runs_dir/exp_name first
     progress: bool = True
+
+    def __post_init__(self):
+        require(isinstance(self.data, DataConfig), "data", self.data, "a DataConfig")
+        require(isinstance(self.optimizer, OptimizerConfig), "optimizer", self.optimizer,
+                "an OptimizerConfig")
+        require_ints(self, "steps", "batch_size", "fsdp_devices", "log_interval", "save_interval", "keep")
+        # The warmup is the graft-only head of the run: at least one step must be left for the full stage.
+        require(is_int(self.graft_warmup_steps, low=0) and self.graft_warmup_steps < self.steps,
+                "graft_warmup_steps", self.graft_warmup_steps, f"an int in [0, steps {self.steps})")
+        if self.finetune == "lora":
+            require_ints(self, "lora_rank")
+        require(is_real(self.p_drop) and 0 <= self.p_drop < 1, "p_drop", self.p_drop,
+                "a probability in [0, 1)")
+        require(is_real(self.graft_out_init_std) and self.graft_out_init_std >= 0, "graft_out_init_std",
+                self.graft_out_init_std, "a finite std >= 0")
+        require(is_real(self.graft_lr_scale) and self.graft_lr_scale > 0, "graft_lr_scale",
+                self.graft_lr_scale, "a finite factor > 0 (of the optimizer's learning rates)")
+        require(self.stop_after_s is None or (is_real(self.stop_after_s) and self.stop_after_s > 0),
+                "stop_after_s", self.stop_after_s, "None or seconds > 0")
+        require_literals(self)
 
     @property
     def run_dir(self) -> str:

@@ -82,7 +82,7 @@ class BankBuilder(nnx.Module):
         wrist_view_ids: tuple[int, ...] = (1, 2),
     ) -> Float[Array, "b v p d"]:
         """Banks B_v of every view (Alg. 1 lines 3-8). Checks inputs first when they are concrete."""
-        if _is_concrete((taps, depth, K, T_cam_to_world, frame)):
+        if geometry.is_concrete((taps, depth, K, T_cam_to_world, frame)):
             check_bank_inputs(taps, depth, K, T_cam_to_world, frame, self.cfg, wrist_view_ids)
         phi = self.appearance(taps)
         u = spatial_vector(depth, K, T_cam_to_world, frame, self.cfg, tuple(wrist_view_ids))
@@ -176,7 +176,7 @@ def check_bank_inputs(
     _expect(K, "K", (b, v, 3, 3), "b v 3 3")
     _expect(T_cam_to_world, "T_cam_to_world", (b, v, 4, 4), "b v 4 4")
     _check_intrinsics(np.asarray(K, np.float64), cfg.image_hw)
-    _check_rigid(np.asarray(T_cam_to_world, np.float64))
+    geometry.check_rigid(np.asarray(T_cam_to_world, np.float64))
     _check_frame(frame, cfg.num_anchors)
     ids = tuple(wrist_view_ids)
     if len(ids) != cfg.num_anchors:
@@ -223,19 +223,6 @@ def _check_intrinsics(K: np.ndarray, image_hw: tuple[int, int]) -> None:
                          f"[{cx.min():.1f}, {cx.max():.1f}], cy in [{cy.min():.1f}, {cy.max():.1f}]")
 
 
-def _check_rigid(T: np.ndarray, tol: float = 1e-4) -> None:
-    if not np.all(np.isfinite(T)):
-        raise ValueError("T_cam_to_world: expected finite transforms, got NaN/inf")
-    if np.max(np.abs(T[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0]))) > 1e-6:
-        raise ValueError("T_cam_to_world: expected last row [0, 0, 0, 1]")
-    R = T[..., :3, :3]
-    err = np.max(np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)))
-    det = np.linalg.det(R)
-    if err > tol or np.max(np.abs(det - 1)) > tol:
-        raise ValueError(f"T_cam_to_world: expected a rigid transform (R orthonormal, det +1 within {tol}), "
-                         f"got |R^T R - I| = {err:.2e}, det in [{det.min():.4f}, {det.max():.4f}]")
-
-
 def _check_frame(frame: FrameParams, num_anchors: int) -> None:
     if not isinstance(frame, FrameParams):
         got = type(frame).__name__
@@ -253,13 +240,3 @@ def _center_tokens(x: Float[Array, "... p d"]) -> Float[Array, "... p d"]:
     # Mean in float32 so bfloat16 banks are centred as well as their precision allows.
     mean = jnp.mean(x.astype(jnp.float32), axis=-2, keepdims=True)
     return (x.astype(jnp.float32) - mean).astype(x.dtype)
-
-
-def _is_concrete(tree) -> bool:
-    return not any(isinstance(x, _Tracer) for x in jax.tree.leaves(tree))
-
-
-try:  # public name in jax 0.10; guarded because jax.core keeps shrinking across releases
-    from jax.core import Tracer as _Tracer
-except ImportError:  # pragma: no cover
-    from jax._src.core import Tracer as _Tracer

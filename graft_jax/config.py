@@ -8,12 +8,70 @@ Imports nothing of hosts, benchmarks or mujoco.
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
+import numbers
 import types
 import typing
 from collections.abc import Mapping
 from typing import Any, Literal
 
 Mode = Literal["strict", "paper"]
+DepthSource = Literal["measured", "predicted"]
+LogitScale = Literal["cosine", "sqrt_head_dim"]
+
+
+# ----------------------------------------------------------------------------- validation
+# Every config dataclass checks its fields in __post_init__ (dataclasses.replace re-runs it) with these:
+# pure Python, no JAX, so a bad value fails where it is written and names itself, instead of failing as a
+# ZeroDivisionError or a broadcast error deep inside a module.
+
+
+def require(ok: bool, field: str, value: Any, expected: str) -> None:
+    """The one config check: ValueError "field: expected EXPECTED, got VALUE" unless ok."""
+    if not ok:
+        raise ValueError(f"{field}: expected {expected}, got {value!r}")
+
+
+def is_int(x: Any, low: int = 1) -> bool:
+    """An int (NumPy ints too, bools not) >= low."""
+    return isinstance(x, numbers.Integral) and not isinstance(x, bool) and x >= low
+
+
+def is_real(x: Any) -> bool:
+    """A finite real number (NaN and inf are refused, bools too)."""
+    return isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def is_ints(x: Any, n: int | None = None, low: int = 1) -> bool:
+    """A tuple (or list) of ints >= low: of length n, or non-empty when n is None."""
+    if not isinstance(x, (tuple, list)) or len(x) != (len(x) if n is None else n) or not x:
+        return False
+    return all(is_int(v, low) for v in x)
+
+
+def require_ints(cfg: Any, *names: str, low: int = 1) -> None:
+    """Each named field of cfg is an int >= low (sizes: low = 1)."""
+    for name in names:
+        v = getattr(cfg, name)
+        require(is_int(v, low), name, v, "a positive int" if low == 1 else f"an int >= {low}")
+
+
+def require_literals(cfg: Any) -> None:
+    """Each Literal-typed field of the dataclass cfg holds one of its allowed values."""
+    for name, allowed in _literal_fields(type(cfg)):
+        v = getattr(cfg, name)
+        require(v in allowed, name, v, f"one of {list(allowed)}")
+
+
+@functools.cache
+def _literal_fields(cls: type) -> tuple[tuple[str, tuple], ...]:
+    hints = typing.get_type_hints(cls)  # once per class: construction stays a few dict lookups
+    return tuple(
+        (f.name, typing.get_args(hints[f.name]))
+        for f in dataclasses.fields(cls)
+        if typing.get_origin(hints[f.name]) is Literal
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,7 +95,27 @@ class BankConfig:
     max_depth: float = 10.0  # metres; depth beyond is invalid (m = 0)
     # "measured": the sensor's (simulator's) depth; "predicted": the frozen backbone's own metric depth
     # (paper Sec. problem: D* "measured by the sensor or predicted by the same frozen reconstruction model").
-    depth_source: Literal["measured", "predicted"] = "measured"
+    depth_source: DepthSource = "measured"
+
+    def __post_init__(self):
+        require_ints(self, "width", "num_views")
+        require_ints(self, "num_anchors", "fourier_bands", low=0)  # E = 0: no hand frames; B = 0: x only
+        require(is_ints(self.tap_channels), "tap_channels", self.tap_channels,
+                "a non-empty tuple of positive ints (one width per tap)")
+        require(is_ints(self.image_hw, 2), "image_hw", self.image_hw, "(H, W) of positive ints")
+        # Each grid cell samples one image pixel (geometry.grid_indices), so the grid cannot be finer.
+        g, i = self.grid_hw, self.image_hw
+        require(is_ints(g, 2) and g[0] <= i[0] and g[1] <= i[1], "grid_hw", g,
+                f"(gh, gw) of positive ints, at most image_hw {tuple(i)}")
+        require(self.geometry_hidden is None or is_int(self.geometry_hidden), "geometry_hidden",
+                self.geometry_hidden, "None (= width) or a positive int")
+        for name in ("film_init_std", "out_init_std"):
+            v = getattr(self, name)
+            require(is_real(v) and v >= 0, name, v, "a finite std >= 0")
+        require(is_real(self.embed_scale), "embed_scale", self.embed_scale, "a finite float")
+        require(is_real(self.max_depth) and self.max_depth > 0, "max_depth", self.max_depth,
+                "a finite depth > 0 (metres)")
+        require_literals(self)
 
     @property
     def num_tokens(self) -> int:
@@ -58,10 +136,32 @@ class GraftConfig:
     qk_norm: bool = True
     # With qk_norm, logits = gain * cos(q, k) ("cosine", the paper's reading: within +-3 at init), or
     # gain * q.k / sqrt(head_dim) of the unit-RMS q, k ("sqrt_head_dim": sqrt(head_dim) times sharper).
-    logit_scale: Literal["cosine", "sqrt_head_dim"] = "cosine"
+    logit_scale: LogitScale = "cosine"
     p_drop: float = 0.1  # whole-graft dropout, one draw per sample
     out_init_std: float = 1e-2  # W_O and W_merge init
     mode: Mode = "strict"
+
+    def __post_init__(self):
+        require(isinstance(self.bank, BankConfig), "bank", self.bank, "a BankConfig")
+        require_ints(self, "num_blocks", "host_width")
+        d = self.bank.width
+        require(is_int(self.num_heads) and d % self.num_heads == 0, "num_heads", self.num_heads,
+                f"a positive divisor of width {d}")
+        require(self.host_width >= d, "host_width", self.host_width,
+                f">= bank.width {d} (a wider host gets bridges; a narrower one is not supported)")
+        require(is_real(self.residual_scale), "residual_scale", self.residual_scale, "a finite float")
+        # The learned gain is clamped at logit_gain_max (graft.py), so an init above it would start clamped.
+        require(is_real(self.logit_gain_max) and self.logit_gain_max > 0, "logit_gain_max",
+                self.logit_gain_max, "a finite float > 0")
+        require(is_real(self.logit_gain_init) and 0 < self.logit_gain_init <= self.logit_gain_max,
+                "logit_gain_init", self.logit_gain_init, f"in (0, logit_gain_max {self.logit_gain_max}]")
+        require(isinstance(self.qk_norm, bool), "qk_norm", self.qk_norm, "a bool")
+        # p_drop = 1 would never run the graft; draw_kappa refuses it too.
+        require(is_real(self.p_drop) and 0 <= self.p_drop < 1, "p_drop", self.p_drop,
+                "a probability in [0, 1)")
+        require(is_real(self.out_init_std) and self.out_init_std >= 0, "out_init_std", self.out_init_std,
+                "a finite std >= 0")
+        require_literals(self)
 
     @property
     def width(self) -> int:
@@ -134,7 +234,8 @@ def _from_json(tp: Any, v: Any) -> Any:
         return config_from_dict(tp if dataclasses.is_dataclass(tp) else origin, v)
     if origin in (typing.Union, types.UnionType):
         for arg in typing.get_args(tp):
-            if arg is type(None):
+            # A Literal arm takes only its own values, so HostConfig.grafted's list goes on to the tuple arm.
+            if arg is type(None) or (typing.get_origin(arg) is Literal and v not in typing.get_args(arg)):
                 continue
             try:
                 return _from_json(arg, v)

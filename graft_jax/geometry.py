@@ -67,8 +67,15 @@ def backproject(
 
     r = K^-1 x~ / |K^-1 x~|, p = R (D / r_z) r + t, q = R r. depth is optical-axis depth, so a ray whose
     unit direction has z-component r_z reaches depth D at distance D / r_z. No masking here: invalid
-    depth gives invalid points; `masked_geometry` is the safe entry point.
+    depth gives invalid points; `masked_geometry` is the safe entry point. Shapes are checked always
+    (they are static: at trace time under jit), the rigidity of T only when it is concrete.
     """
+    _expect_shape(K, "K", (3, 3), "the 3x3 pinhole matrix")
+    _expect_shape(pixels, "pixels", (None, 2), "(u, v) per pixel")
+    _expect_shape(depth, "depth", (np.shape(pixels)[0],), "one optical-axis depth per pixel")
+    _expect_shape(T_cam_to_world, "T_cam_to_world", (4, 4), "camera to world")
+    if is_concrete(T_cam_to_world):
+        check_rigid(np.asarray(T_cam_to_world, np.float64))
     dtype = jnp.result_type(depth.dtype, K.dtype, T_cam_to_world.dtype, jnp.float32)
     homog = jnp.concatenate([pixels.astype(dtype), jnp.ones_like(pixels[:, :1], dtype=dtype)], axis=-1)
     # K is upper triangular (pinhole, checked at the boundary): a triangular solve, not an inverse.
@@ -168,8 +175,20 @@ def fit_frame(
     scale is the largest half-extent max_axis (hi - lo) / 2, so all but ~percentile % of points per side
     and axis land inside [-1, 1]^3. The hand frame k applies the same rule to p - e_k (e_k of the same
     observation), which is why its centre differs from the workspace centre.
+    Shapes are checked always; a split with no valid point (the frame would be NaN) when concrete.
     """
+    _expect_shape(points, "points", (None, None, 3), "n observations x m cells x xyz")
+    n, m = np.shape(points)[:2]
+    _expect_shape(valid, "valid", (n, m), "one flag per point")
+    _expect_shape(anchors, "anchors", (n, None, 3), "n observations x e anchors x xyz")
+    if is_concrete(percentile):
+        p = float(percentile)
+        if not 0.0 <= p < 50.0:
+            raise ValueError(f"percentile: expected a percentile in [0, 50) (lo < hi), got {percentile}")
     valid = valid & jnp.all(jnp.isfinite(points), axis=-1)
+    if is_concrete(valid) and not bool(np.any(np.asarray(valid))):
+        raise ValueError(f"valid: expected at least one valid point with finite coordinates in the training "
+                         f"split, got none of {n} x {m}")
     centre, scale = _robust_box(points.reshape(-1, 3), valid.reshape(-1), percentile)
     rel = points[:, :, None, :] - anchors[:, None, :, :]  # [n m e 3]
     rel = jnp.moveaxis(rel, 2, 0).reshape(anchors.shape[1], -1, 3)
@@ -182,3 +201,44 @@ def _robust_box(points: Float[Array, "n 3"], valid: Bool[Array, " n"], percentil
     lo = jnp.nanpercentile(masked, percentile, axis=0)
     hi = jnp.nanpercentile(masked, 100.0 - percentile, axis=0)
     return (lo + hi) / 2, jnp.max(hi - lo) / 2
+
+
+# ----------------------------------------------------------------------------- input checks
+# Shape checks are static and run under jit too (at trace time); value checks need concrete arrays and
+# are skipped on tracers, so the jitted hot path has no host callback.
+
+
+def is_concrete(tree) -> bool:
+    """No leaf of tree is a JAX tracer (inside jit / vmap / grad the values are unknown)."""
+    return not any(isinstance(x, _Tracer) for x in jax.tree.leaves(tree))
+
+
+def check_rigid(T: np.ndarray, tol: float = 1e-4, name: str = "T_cam_to_world") -> None:
+    """T [..., 4, 4] (concrete): finite, last row [0, 0, 0, 1], R orthonormal with det +1 within tol."""
+    if not np.all(np.isfinite(T)):
+        raise ValueError(f"{name}: expected finite transforms, got NaN/inf")
+    rows = T[..., 3, :].reshape(-1, 4)
+    off = np.max(np.abs(rows - np.array([0.0, 0.0, 0.0, 1.0])), axis=-1)
+    if np.max(off) > 1e-6:
+        worst = np.round(rows[np.argmax(off)], 4).tolist()
+        raise ValueError(f"{name}: expected last row [0, 0, 0, 1], got {worst}")
+    R = T[..., :3, :3]
+    err = np.max(np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)))
+    det = np.linalg.det(R)
+    if err > tol or np.max(np.abs(det - 1)) > tol:
+        raise ValueError(f"{name}: expected a rigid transform (R orthonormal, det +1 within {tol}), "
+                         f"got |R^T R - I| = {err:.2e}, det in [{det.min():.4f}, {det.max():.4f}]")
+
+
+def _expect_shape(x, name: str, shape: tuple, layout: str) -> None:
+    """x has shape `shape` (None: any size there), else a ValueError naming the argument."""
+    got = tuple(np.shape(x))
+    if len(got) != len(shape) or any(e is not None and g != e for g, e in zip(got, shape, strict=True)):
+        want = str(tuple("*" if e is None else e for e in shape)).replace("'", "")  # (*, 2): any p
+        raise ValueError(f"{name}: expected shape {want} ({layout}), got {got}")
+
+
+try:  # public name in jax 0.10; guarded because jax.core keeps shrinking across releases
+    from jax.core import Tracer as _Tracer
+except ImportError:  # pragma: no cover
+    from jax._src.core import Tracer as _Tracer

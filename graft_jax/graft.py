@@ -131,18 +131,9 @@ def draw_kappa(key: Array, batch: int, p_drop: float) -> Float[Array, " b"]:
 
 # ----------------------------------------------------------------------------- validation (before jit)
 def check_config(cfg: GraftConfig) -> None:
-    if cfg.width % cfg.num_heads:
-        raise ValueError(f"num_heads: width {cfg.width} is not divisible by num_heads {cfg.num_heads}")
-    if cfg.num_blocks < 1 or cfg.num_views < 1:
-        raise ValueError(f"num_blocks/num_views: expected >= 1, got {cfg.num_blocks}/{cfg.num_views}")
-    if cfg.host_width < cfg.width:
-        raise ValueError(f"host_width: expected >= width {cfg.width}, got {cfg.host_width}")
-    if cfg.mode not in ("strict", "paper"):
-        raise ValueError(f"mode: expected 'strict' or 'paper', got {cfg.mode!r}")
-    if not 0.0 <= cfg.p_drop < 1.0:
-        raise ValueError(f"p_drop: expected a probability in [0, 1), got {cfg.p_drop}")
-    if cfg.logit_scale not in ("cosine", "sqrt_head_dim"):
-        raise ValueError(f"logit_scale: expected 'cosine' or 'sqrt_head_dim', got {cfg.logit_scale!r}")
+    # Field values are checked once, where they are written: GraftConfig.__post_init__ (and replace).
+    if not isinstance(cfg, GraftConfig):
+        raise ValueError(f"cfg: expected a GraftConfig, got {type(cfg).__name__}")
 
 
 def check_block_index(i, cfg: GraftConfig) -> None:

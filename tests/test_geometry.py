@@ -233,3 +233,92 @@ def test_fit_frame_matches_numpy_percentiles_over_observations():
         lo, hi = np.percentile(rel, 1, axis=0), np.percentile(rel, 99, axis=0)
         np.testing.assert_allclose(np.asarray(frame.hand_centres[k]), (lo + hi) / 2, atol=1e-5)
         np.testing.assert_allclose(float(frame.hand_scales[k]), np.max(hi - lo) / 2, atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- input checks (issue 14)
+def _good_backproject_args(p: int = 6):
+    rng = np.random.default_rng(8)
+    K, T = random_K(rng), rigid(random_rotation(rng), rng.uniform(-1, 1, 3))
+    pixels = rng.uniform(0, [W, H], size=(p, 2))
+    depth = rng.uniform(0.1, 4.0, p)
+    args = dict(depth=depth, K=K, T_cam_to_world=T, pixels=pixels)
+    return {k: jnp.asarray(v, jnp.float32) for k, v in args.items()}
+
+
+def _bad_backproject_cases():
+    ok = _good_backproject_args()
+    T = ok["T_cam_to_world"]
+    return [
+        ("K", dict(K=jnp.eye(4))),  # a 4x4 K
+        ("K", dict(K=jnp.stack([ok["K"]] * 2))),  # batched: one camera per call
+        ("pixels", dict(pixels=jnp.zeros((6, 3)))),  # [p, 3] pixels
+        ("pixels", dict(pixels=jnp.zeros(12))),
+        ("depth", dict(depth=ok["depth"][:5])),  # 5 depths for 6 pixels
+        ("depth", dict(depth=ok["depth"][:, None])),
+        ("T_cam_to_world", dict(T_cam_to_world=T[:3])),  # 3 x 4
+        ("T_cam_to_world", dict(T_cam_to_world=T.at[:3, :3].multiply(1.01))),  # scaled: not orthonormal
+        ("T_cam_to_world", dict(T_cam_to_world=T.at[:3, 0].multiply(-1.0))),  # a reflection (det -1)
+        ("T_cam_to_world", dict(T_cam_to_world=T.at[3, 0].set(0.5))),  # last row not [0, 0, 0, 1]
+        ("T_cam_to_world", dict(T_cam_to_world=T.at[0, 3].set(np.nan))),
+    ]
+
+
+BACKPROJECT_CASES = _bad_backproject_cases()
+
+
+@pytest.mark.parametrize(("arg", "override"), BACKPROJECT_CASES,
+                         ids=[f"{a}-{i}" for i, (a, _) in enumerate(BACKPROJECT_CASES)])
+def test_backproject_bad_inputs_raise_naming_the_argument(arg, override):
+    args = {**_good_backproject_args(), **override}
+    with pytest.raises(ValueError, match=f"^{arg}: expected"):
+        geometry.backproject(**args)
+    with pytest.raises(ValueError, match=f"^{arg}: expected"):  # the safe entry point forwards them
+        geometry.masked_geometry(args["depth"], args["K"], args["T_cam_to_world"], args["pixels"], 10.0)
+
+
+def _good_fit_frame_args(n: int = 3, m: int = 20, e: int = 2):
+    rng = np.random.default_rng(9)
+    return dict(points=jnp.asarray(rng.normal(size=(n, m, 3)), jnp.float32), valid=jnp.ones((n, m), bool),
+                anchors=jnp.asarray(rng.normal(size=(n, e, 3)), jnp.float32))
+
+
+FIT_FRAME_CASES = [
+    ("points", dict(points=jnp.zeros((3, 20, 2)))),
+    ("points", dict(points=jnp.zeros((60, 3)))),
+    ("valid", dict(valid=jnp.ones((3, 21), bool))),
+    ("valid", dict(valid=jnp.ones((60,), bool))),
+    ("anchors", dict(anchors=jnp.zeros((4, 2, 3)))),  # 4 observations of anchors, 3 of points
+    ("anchors", dict(anchors=jnp.zeros((3, 2, 2)))),
+    ("valid", dict(valid=jnp.zeros((3, 20), bool))),  # no valid point: the frame would be 12 NaNs
+    ("valid", dict(points=jnp.full((3, 20, 3), np.nan))),  # valid but none finite
+    ("percentile", dict(percentile=50.0)),
+]
+
+
+@pytest.mark.parametrize(("arg", "override"), FIT_FRAME_CASES,
+                         ids=[f"{a}-{i}" for i, (a, _) in enumerate(FIT_FRAME_CASES)])
+def test_fit_frame_bad_inputs_raise_naming_the_argument(arg, override):
+    with pytest.raises(ValueError, match=f"^{arg}: expected"):
+        geometry.fit_frame(**{**_good_fit_frame_args(), **override})
+
+
+def test_checks_keep_jit_working_without_host_callbacks():
+    args = _good_backproject_args()
+    eager = geometry.backproject(**args)
+    jitted = jax.jit(geometry.backproject)(**args)
+    for a, b in zip(eager, jitted, strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    fit = _good_fit_frame_args()
+    frame = jax.jit(geometry.fit_frame)(**fit)
+    assert np.all(np.isfinite(np.asarray(frame.hand_scales)))
+    for fn, kw in ((geometry.backproject, args), (geometry.fit_frame, fit)):
+        prims = {str(eqn.primitive) for eqn in jax.make_jaxpr(fn)(**kw).jaxpr.eqns}
+        assert not any("callback" in p for p in prims), prims
+    # Under jit the values are unknown: a non-rigid T is not refused there (the bank refuses it before jit),
+    # but shapes are static and still refused, naming the argument.
+    bad_T = args["T_cam_to_world"].at[:3, :3].multiply(1.01)
+    jax.jit(geometry.backproject)(**{**args, "T_cam_to_world": bad_T})
+    with pytest.raises(ValueError, match="^depth: expected"):
+        jax.jit(geometry.backproject)(**{**args, "depth": args["depth"][:5]})
+    with pytest.raises(ValueError, match="^anchors: expected"):
+        jax.jit(geometry.fit_frame)(**{**fit, "anchors": fit["anchors"][:2]})

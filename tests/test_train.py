@@ -125,9 +125,10 @@ def test_preset_registry_and_cli_overrides():
     g = T.get_preset("pi05_mini_graft")
     assert (g.p_drop, g.graft_out_init_std, g.finetune) == (0.1, 1e-2, "full") and g.graft_warmup_steps > 0
     assert T.get_preset("pi05_mini_base_fair").steps == g.steps  # the fair base matches the graft's steps
+    # 70 steps: more than the preset's graft-only warmup (TrainConfig refuses a run with no full stage)
     code = (
         "import tyro, benchmarks.train as T; c = tyro.extras.overridable_config_cli(T.PRESETS, "
-        "args=['pi05_mini_graft', '--exp-name', 'x', '--steps', '7', '--optimizer.peak-lr', '0.5']); "
+        "args=['pi05_mini_graft', '--exp-name', 'x', '--steps', '70', '--optimizer.peak-lr', '0.5']); "
         "print(c.exp_name, c.steps, c.optimizer.peak_lr, c.graft_warmup_steps)"
     )
     out = subprocess.run(
@@ -138,7 +139,7 @@ def test_preset_registry_and_cli_overrides():
         timeout=120,
         env=dict(os.environ, PYTHONPATH=ROOT),
     )
-    assert out.stdout.split() == ["x", "7", "0.5", str(g.graft_warmup_steps)]
+    assert out.stdout.split() == ["x", "70", "0.5", str(g.graft_warmup_steps)]
 
 
 TWO = textwrap.dedent("""

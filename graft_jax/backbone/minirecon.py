@@ -23,6 +23,8 @@ import numpy as np
 from flax import nnx
 from jaxtyping import Array, Float
 
+from graft_jax.config import is_ints, is_real, require, require_ints, require_literals
+
 Arch = Literal["vit", "conv"]
 
 
@@ -46,18 +48,28 @@ class MiniReconConfig:
     init_depth: float = 0.6  # metres: prediction at initialisation (bias of the log-depth output)
 
     def __post_init__(self):
-        h, w = self.image_hw
-        if h % self.patch or w % self.patch:
-            raise ValueError(f"image_hw {self.image_hw} must be divisible by patch {self.patch}")
-        if list(self.tap_layers) != sorted(set(self.tap_layers)) or not self.tap_layers:
-            raise ValueError(f"tap_layers must be strictly increasing and non-empty, got {self.tap_layers}")
+        require_literals(self)
+        require_ints(self, "patch", "width", "num_blocks", "num_heads", "mlp_ratio", "conv_blocks",
+                     "head_width")
+        require(is_ints(self.image_hw, 2) and self.image_hw[0] % self.patch == 0
+                and self.image_hw[1] % self.patch == 0, "image_hw", self.image_hw,
+                f"(H, W) of positive multiples of patch {self.patch}")
+        require(is_ints(self.conv_channels), "conv_channels", self.conv_channels,
+                "a non-empty tuple of positive ints")
         n = self.num_blocks if self.arch == "vit" else len(self.conv_channels)
-        if self.tap_layers[0] < 0 or self.tap_layers[-1] >= n:
-            raise ValueError(f"tap_layers {self.tap_layers} must lie in [0, {n}) for arch {self.arch!r}")
-        if self.width % self.num_heads:
-            raise ValueError(f"width {self.width} must be divisible by num_heads {self.num_heads}")
-        if self.arch == "conv" and 2 ** len(self.conv_channels) < self.patch:
-            raise ValueError("conv: the deepest stage must reach the grid stride (patch)")
+        t = self.tap_layers
+        require(is_ints(t, low=0) and list(t) == sorted(set(t)) and t[-1] < n, "tap_layers", t,
+                f"a non-empty, strictly increasing tuple of ids in [0, {n}) for arch {self.arch!r}")
+        require(self.width % self.num_heads == 0, "num_heads", self.num_heads,
+                f"a positive divisor of width {self.width}")
+        require(self.arch != "conv" or 2 ** len(self.conv_channels) >= self.patch, "conv_channels",
+                self.conv_channels, f"enough stages for the deepest one's stride to reach patch {self.patch}")
+        require(is_real(self.min_depth) and self.min_depth > 0, "min_depth", self.min_depth, "metres > 0")
+        require(is_real(self.max_depth) and self.max_depth > self.min_depth, "max_depth", self.max_depth,
+                f"metres > min_depth {self.min_depth}")
+        lo, hi = self.min_depth, self.max_depth
+        require(is_real(self.init_depth) and lo <= self.init_depth <= hi, "init_depth", self.init_depth,
+                f"metres in [min_depth {lo}, max_depth {hi}]")
 
     @property
     def grid_hw(self) -> tuple[int, int]:

@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import optax
 from jaxtyping import Array, Float
 
+from graft_jax.config import is_int, is_real, require, require_ints
+
 
 @dataclasses.dataclass(frozen=True)
 class OptimizerConfig:
@@ -31,20 +33,20 @@ class OptimizerConfig:
     clip_gradient_norm: float = 1.0
 
     def __post_init__(self):
-        if self.warmup_steps < 0 or self.decay_steps <= self.warmup_steps:
-            raise ValueError(
-                f"OptimizerConfig: expected 0 <= warmup_steps < decay_steps, got "
-                f"warmup_steps={self.warmup_steps}, decay_steps={self.decay_steps}"
-            )
-        if not self.peak_lr > 0 or self.decay_lr < 0:
-            raise ValueError(
-                f"OptimizerConfig: expected peak_lr > 0 and decay_lr >= 0, got {self.peak_lr}, "
-                f"{self.decay_lr}"
-            )
-        if not self.clip_gradient_norm > 0:
-            raise ValueError(
-                f"OptimizerConfig.clip_gradient_norm: expected > 0, got {self.clip_gradient_norm}"
-            )
+        require_ints(self, "warmup_steps", low=0)
+        require(is_int(self.decay_steps) and self.decay_steps > self.warmup_steps, "decay_steps",
+                self.decay_steps, f"an int > warmup_steps {self.warmup_steps} (it counts the warmup)")
+        require(is_real(self.peak_lr) and self.peak_lr > 0, "peak_lr", self.peak_lr, "a learning rate > 0")
+        require(is_real(self.decay_lr) and self.decay_lr >= 0, "decay_lr", self.decay_lr,
+                "a learning rate >= 0")
+        for name in ("b1", "b2"):
+            v = getattr(self, name)
+            require(is_real(v) and 0 <= v < 1, name, v, "an Adam decay rate in [0, 1)")
+        for name in ("eps", "weight_decay"):
+            v = getattr(self, name)
+            require(is_real(v) and v >= 0, name, v, "a finite float >= 0")
+        require(is_real(self.clip_gradient_norm) and self.clip_gradient_norm > 0, "clip_gradient_norm",
+                self.clip_gradient_norm, "a finite norm > 0")
 
 
 def lr_schedule(cfg: OptimizerConfig) -> optax.Schedule:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal
 
-from graft_jax.config import BankConfig, GraftConfig
+from graft_jax.config import BankConfig, GraftConfig, is_ints, require, require_ints
 from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
 
 Grafted = Literal["last_third", "all"] | tuple[int, ...]
@@ -25,6 +25,12 @@ class ImageEncoderConfig:
     depth: int
     mlp_dim: int
     num_heads: int
+
+    def __post_init__(self):
+        require_ints(self, "patch", "width", "depth", "mlp_dim", "num_heads")
+        # head dim = width / num_heads (encoders.py)
+        require(self.width % self.num_heads == 0, "num_heads", self.num_heads,
+                f"a positive divisor of width {self.width}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,29 +53,32 @@ class HostConfig:
     num_steps: int = 10  # Euler steps of sample_actions (openpi default)
 
     def __post_init__(self):
+        for name, cls in (("trunk", GemmaConfig), ("expert", GemmaConfig), ("image", ImageEncoderConfig)):
+            require(isinstance(getattr(self, name), cls), name, getattr(self, name), f"a {cls.__name__}")
         t, e = self.trunk, self.expert
-        if (t.depth, t.num_heads, t.num_kv_heads, t.head_dim) != (
-            e.depth,
-            e.num_heads,
-            e.num_kv_heads,
-            e.head_dim,
-        ):
-            raise ValueError(
-                f"trunk and expert must share depth/heads/kv heads/head dim (openpi): {t} vs {e}"
-            )
-        h, w = self.image_hw
-        if h % self.image.patch or w % self.image.patch:
-            raise ValueError(f"image_hw {self.image_hw} must be a multiple of patch {self.image.patch}")
+        shared = ("depth", "num_heads", "num_kv_heads", "head_dim")  # one joint attention per layer (openpi)
+        for name in shared:
+            require(getattr(e, name) == getattr(t, name), f"expert.{name}", getattr(e, name),
+                    f"the trunk's {name} {getattr(t, name)} (trunk and expert share {', '.join(shared)})")
+        require_ints(self, "num_views", "vocab_size", "max_text_tokens", "state_dim", "action_dim", "horizon",
+                     "num_steps")
+        require_ints(self, "lora_rank", low=0)
+        p = self.image.patch
+        require(is_ints(self.image_hw, 2) and self.image_hw[0] % p == 0 and self.image_hw[1] % p == 0,
+                "image_hw", self.image_hw, f"(H, W) of positive multiples of image.patch {p}")
+        L, gr = e.depth, self.grafted
+        ok = (gr in ("last_third", "all") if isinstance(gr, str)
+              else is_ints(gr, low=0) and list(gr) == sorted(set(gr)) and gr[-1] < L)
+        require(ok, "grafted", gr, f"'last_third', 'all' or increasing, distinct block ids in [0, {L})")
         blocks = self.grafted_blocks
         if self.graft is not None:
-            if self.graft.num_blocks != len(blocks):
-                raise ValueError(f"graft.num_blocks={self.graft.num_blocks} but grafted blocks are {blocks}")
-            if self.graft.host_width != e.width:
-                raise ValueError(f"graft.host_width={self.graft.host_width} but expert width is {e.width}")
-            if self.graft.num_views != self.num_views:
-                raise ValueError(
-                    f"graft.num_views={self.graft.num_views} but host has {self.num_views} views"
-                )
+            g = self.graft
+            require(isinstance(g, GraftConfig), "graft", g, "None (the base host) or a GraftConfig")
+            require(g.num_blocks == len(blocks), "graft.num_blocks", g.num_blocks,
+                    f"the number of grafted blocks {blocks}")
+            require(g.host_width == e.width, "graft.host_width", g.host_width, f"the expert width {e.width}")
+            require(g.num_views == self.num_views, "graft.num_views", g.num_views,
+                    f"the host's num_views {self.num_views}")
 
     @property
     def grafted_blocks(self) -> tuple[int, ...]:
@@ -79,10 +88,7 @@ class HostConfig:
             return tuple(range(L - L // 3, L))
         if self.grafted == "all":
             return tuple(range(L))
-        blocks = tuple(self.grafted)
-        if not blocks or any(not 0 <= b < L for b in blocks) or list(blocks) != sorted(set(blocks)):
-            raise ValueError(f"grafted must be increasing block ids in [0, {L}), got {blocks}")
-        return blocks
+        return tuple(self.grafted)
 
     @property
     def image_tokens(self) -> int:

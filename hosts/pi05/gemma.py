@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Callable, Sequence
 
 import jax
@@ -34,6 +35,17 @@ class GemmaConfig:
     num_heads: int
     num_kv_heads: int
     head_dim: int
+
+    def __post_init__(self):
+        # graft_jax.config.require's "field: expected ..., got ..." rule, written out: this module imports
+        # nothing of graft_jax. width need not be num_heads * head_dim (Gemma 2B: 2048 vs 8 x 256).
+        for name in ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+                raise ValueError(f"{name}: expected a positive int, got {v!r}")
+        if self.num_heads % self.num_kv_heads:  # grouped-query attention: num_heads / num_kv_heads per K/V
+            raise ValueError(f"num_kv_heads: expected a positive divisor of num_heads {self.num_heads}, "
+                             f"got {self.num_kv_heads}")
 
 
 GEMMA_VARIANTS = {

@@ -1,0 +1,187 @@
+"""Every config dataclass refuses a bad value at construction, naming the field (issue 14, item 1).
+
+One table: (constructor, field). Each bad value must be a ValueError "field: expected ..., got ...", raised
+by the config's __post_init__ (dataclasses.replace re-runs it), not an error deep inside a module. Then
+every registered preset must still construct and round-trip through config_to_dict / config_from_dict.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+
+import pytest
+
+import benchmarks.train as T
+import benchmarks.train_backbone as TB
+from benchmarks.policy import HOSTS
+from graft_jax import config as C
+from graft_jax.backbone.minirecon import PRESETS as RECON_PRESETS
+from graft_jax.backbone.minirecon import MiniReconConfig
+from graft_jax.config import BankConfig, GraftConfig, config_from_dict, config_to_dict
+from graft_jax.train.optimizer import OptimizerConfig
+from hosts.pi05.config import PRESETS as HOST_PRESETS
+from hosts.pi05.config import HostConfig, ImageEncoderConfig
+from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
+
+MINI = C.PRESETS["mini"]  # d = 64, 4 heads, 2 blocks, 6 x 8 grid
+HOST, BASE = HOST_PRESETS["pi05_mini"], HOST_PRESETS["pi05_mini_base"]  # expert depth 6, grafted (4, 5)
+GEMMA = GEMMA_VARIANTS["gemma_300m"]  # width 1024, 8 heads, 1 kv head
+IMAGE = BASE.image  # patch 12, width 128, 4 heads
+rep = dataclasses.replace
+
+CASES = [
+    # BankConfig: sizes, tap list, grid, anchors, bands, depth, depth source
+    (lambda: BankConfig(width=0), "width"),
+    (lambda: BankConfig(width=-64), "width"),
+    (lambda: BankConfig(width=64.0), "width"),  # a size is an int
+    (lambda: BankConfig(tap_channels=()), "tap_channels"),
+    (lambda: BankConfig(tap_channels=(32, 0)), "tap_channels"),
+    (lambda: BankConfig(grid_hw=(0, 8)), "grid_hw"),
+    (lambda: BankConfig(grid_hw=(18,)), "grid_hw"),
+    (lambda: BankConfig(grid_hw=(100, 24)), "grid_hw"),  # finer than the 72 x 96 image
+    (lambda: BankConfig(image_hw=(72, 0)), "image_hw"),
+    (lambda: BankConfig(num_views=0), "num_views"),
+    (lambda: BankConfig(num_anchors=-1), "num_anchors"),
+    (lambda: BankConfig(fourier_bands=-2), "fourier_bands"),
+    (lambda: BankConfig(geometry_hidden=0), "geometry_hidden"),
+    (lambda: BankConfig(max_depth=0.0), "max_depth"),
+    (lambda: BankConfig(max_depth=-1.0), "max_depth"),
+    (lambda: BankConfig(max_depth=math.nan), "max_depth"),
+    (lambda: BankConfig(depth_source="lidar"), "depth_source"),
+    (lambda: BankConfig(film_init_std=-0.1), "film_init_std"),
+    (lambda: BankConfig(embed_scale=math.inf), "embed_scale"),
+    (lambda: rep(MINI.bank, width=0), "width"),  # replace re-validates
+    # GraftConfig: heads, blocks, host width (bridges only widen), dropout, literals, gains
+    (lambda: GraftConfig(num_heads=0), "num_heads"),
+    (lambda: GraftConfig(num_heads=3), "num_heads"),  # 1024 % 3
+    (lambda: rep(MINI, num_heads=5), "num_heads"),  # 64 % 5
+    (lambda: GraftConfig(num_blocks=0), "num_blocks"),
+    (lambda: GraftConfig(host_width=512), "host_width"),  # narrower than bank.width 1024, no bridges
+    (lambda: GraftConfig(host_width=0), "host_width"),
+    (lambda: GraftConfig(p_drop=-0.1), "p_drop"),
+    (lambda: GraftConfig(p_drop=1.5), "p_drop"),
+    (lambda: GraftConfig(p_drop=1.0), "p_drop"),  # the graft would never run (draw_kappa refuses it too)
+    (lambda: GraftConfig(logit_scale="dot"), "logit_scale"),
+    (lambda: GraftConfig(mode="loose"), "mode"),
+    (lambda: GraftConfig(logit_gain_max=0.0), "logit_gain_max"),
+    (lambda: GraftConfig(logit_gain_init=9.0), "logit_gain_init"),  # above the clamp at 8
+    (lambda: GraftConfig(out_init_std=-1.0), "out_init_std"),
+    (lambda: GraftConfig(bank={"width": 64}), "bank"),
+    (lambda: C.preset("mini", p_drop=2.0), "p_drop"),
+    # GemmaConfig (width need not be heads x head_dim: Gemma 2B is 2048 with 8 x 256)
+    (lambda: rep(GEMMA, width=0), "width"),
+    (lambda: rep(GEMMA, depth=-1), "depth"),
+    (lambda: rep(GEMMA, head_dim=0), "head_dim"),
+    (lambda: rep(GEMMA, mlp_dim=0), "mlp_dim"),
+    (lambda: rep(GEMMA, num_heads=0), "num_heads"),
+    (lambda: rep(GEMMA, num_kv_heads=3), "num_kv_heads"),  # 8 query heads in 3 K/V groups
+    # ImageEncoderConfig
+    (lambda: ImageEncoderConfig(patch=0, width=128, depth=2, mlp_dim=256, num_heads=4), "patch"),
+    (lambda: rep(IMAGE, depth=0), "depth"),
+    (lambda: rep(IMAGE, num_heads=0), "num_heads"),
+    (lambda: rep(IMAGE, num_heads=5), "num_heads"),  # 128 % 5
+    # HostConfig: grafted blocks, sizes, the graft against the host
+    (lambda: BASE.replace(grafted=(4, 6)), "grafted"),  # block 6 of a 6-block expert
+    (lambda: BASE.replace(grafted=(-1, 5)), "grafted"),
+    (lambda: BASE.replace(grafted=(3, 3)), "grafted"),  # duplicated
+    (lambda: BASE.replace(grafted=(5, 4)), "grafted"),  # not increasing
+    (lambda: BASE.replace(grafted=()), "grafted"),
+    (lambda: BASE.replace(grafted="first_third"), "grafted"),
+    (lambda: HOST.replace(grafted=(3, 4, 5)), "graft.num_blocks"),  # the graft has 2 blocks
+    (lambda: HOST.replace(graft=rep(HOST.graft, host_width=256)), "graft.host_width"),  # expert is 128
+    (lambda: BASE.replace(num_views=2, graft=HOST.graft), "graft.num_views"),
+    (lambda: BASE.replace(expert=rep(BASE.expert, depth=4)), "expert.depth"),
+    (lambda: BASE.replace(trunk="gemma_2b"), "trunk"),
+    (lambda: BASE.replace(image_hw=(70, 96)), "image_hw"),  # patch 12
+    (lambda: BASE.replace(horizon=0), "horizon"),
+    (lambda: BASE.replace(action_dim=0), "action_dim"),
+    (lambda: BASE.replace(num_views=0), "num_views"),
+    (lambda: BASE.replace(num_steps=0), "num_steps"),
+    (lambda: BASE.replace(lora_rank=-1), "lora_rank"),
+    # OptimizerConfig: learning rates and steps
+    (lambda: OptimizerConfig(peak_lr=0.0), "peak_lr"),
+    (lambda: OptimizerConfig(peak_lr=-1e-3), "peak_lr"),
+    (lambda: OptimizerConfig(decay_lr=-1e-6), "decay_lr"),
+    (lambda: OptimizerConfig(warmup_steps=-1), "warmup_steps"),
+    (lambda: OptimizerConfig(decay_steps=0), "decay_steps"),
+    (lambda: OptimizerConfig(warmup_steps=10, decay_steps=10), "decay_steps"),
+    (lambda: OptimizerConfig(b1=1.0), "b1"),
+    (lambda: OptimizerConfig(eps=-1.0), "eps"),
+    (lambda: OptimizerConfig(clip_gradient_norm=0.0), "clip_gradient_norm"),
+    # TrainConfig (benchmarks.train)
+    (lambda: T.TrainConfig(steps=0), "steps"),
+    (lambda: T.TrainConfig(batch_size=0), "batch_size"),
+    (lambda: T.TrainConfig(graft_warmup_steps=-1), "graft_warmup_steps"),
+    (lambda: T.TrainConfig(steps=400, graft_warmup_steps=400), "graft_warmup_steps"),  # no full stage left
+    (lambda: rep(T.get_preset("pi05_mini_graft"), steps=50), "graft_warmup_steps"),  # its warmup is 60
+    (lambda: T.TrainConfig(log_interval=0), "log_interval"),
+    (lambda: T.TrainConfig(save_interval=0), "save_interval"),
+    (lambda: T.TrainConfig(keep=0), "keep"),
+    (lambda: T.TrainConfig(fsdp_devices=0), "fsdp_devices"),
+    (lambda: T.TrainConfig(finetune="lora", lora_rank=0), "lora_rank"),
+    (lambda: T.TrainConfig(p_drop=1.0), "p_drop"),
+    (lambda: T.TrainConfig(graft_lr_scale=0.0), "graft_lr_scale"),
+    (lambda: T.TrainConfig(graft_out_init_std=-0.01), "graft_out_init_std"),
+    (lambda: T.TrainConfig(stop_after_s=0.0), "stop_after_s"),
+    (lambda: T.TrainConfig(finetune="partial"), "finetune"),
+    (lambda: T.TrainConfig(graft_logit_scale="dot"), "graft_logit_scale"),
+    (lambda: T.TrainConfig(dtype="float16"), "dtype"),
+    (lambda: T.TrainConfig(optimizer=OptimizerConfig(peak_lr=0.0)), "peak_lr"),
+    # DataConfig
+    (lambda: T.DataConfig(frame_stride=0), "frame_stride"),
+    (lambda: T.DataConfig(max_frames=0), "max_frames"),
+    (lambda: T.DataConfig(tasks=()), "tasks"),
+    (lambda: T.DataConfig(tasks=("",)), "tasks"),
+    (lambda: T.DataConfig(configs=()), "configs"),
+    (lambda: T.DataConfig(root=""), "root"),
+    # MiniReconConfig (the in-project backbone)
+    (lambda: MiniReconConfig(arch="mlp"), "arch"),
+    (lambda: MiniReconConfig(patch=0), "patch"),
+    (lambda: MiniReconConfig(patch=5), "image_hw"),  # 72 x 96 is not a multiple of 5
+    (lambda: MiniReconConfig(width=0), "width"),
+    (lambda: MiniReconConfig(num_heads=5), "num_heads"),  # 96 % 5
+    (lambda: MiniReconConfig(tap_layers=()), "tap_layers"),
+    (lambda: MiniReconConfig(tap_layers=(2, 2, 3)), "tap_layers"),
+    (lambda: MiniReconConfig(tap_layers=(0, 6)), "tap_layers"),  # 6 blocks: ids 0..5
+    (lambda: MiniReconConfig(arch="conv", conv_channels=()), "conv_channels"),
+    (lambda: MiniReconConfig(min_depth=0.0), "min_depth"),
+    (lambda: MiniReconConfig(max_depth=0.01), "max_depth"),
+    (lambda: MiniReconConfig(init_depth=20.0), "init_depth"),
+]
+
+
+@pytest.mark.parametrize(("make", "field"), CASES, ids=[f"{i}-{f}" for i, (_, f) in enumerate(CASES)])
+def test_bad_config_raises_value_error_naming_the_field(make, field):
+    with pytest.raises(ValueError, match=rf"^{re.escape(field)}: expected .+, got "):
+        make()
+
+
+def test_message_names_field_value_and_what_is_allowed():
+    with pytest.raises(ValueError) as err:
+        GraftConfig(num_heads=0)
+    assert str(err.value) == "num_heads: expected a positive divisor of width 1024, got 0"
+    with pytest.raises(ValueError) as err:
+        BankConfig(depth_source="lidar")
+    assert str(err.value) == "depth_source: expected one of ['measured', 'predicted'], got 'lidar'"
+
+
+PRESETS = [
+    *((f"graft:{k}", GraftConfig, v) for k, v in C.PRESETS.items()),
+    *((f"host:{k}", HostConfig, v) for k, v in HOST_PRESETS.items()),
+    *((f"policy:{k}", HostConfig, v) for k, v in HOSTS.items()),
+    *((f"train:{k}", T.TrainConfig, v) for k, (_, v) in T.PRESETS.items()),
+    *((f"gemma:{k}", GemmaConfig, v) for k, v in GEMMA_VARIANTS.items()),
+    *((f"backbone:{k}", MiniReconConfig, v) for k, v in RECON_PRESETS.items()),
+    *((f"train_backbone:{k}", MiniReconConfig, v.model) for k, v in TB.PRESETS.items()),
+    ("data:suite", T.DataConfig, T.SUITE_DATA),
+]
+
+
+@pytest.mark.parametrize(("cls", "cfg"), [p[1:] for p in PRESETS], ids=[p[0] for p in PRESETS])
+def test_every_preset_constructs_and_round_trips(cls, cfg):
+    assert type(cfg) is cls
+    assert dataclasses.replace(cfg) == cfg  # __post_init__ re-run on the preset's own values
+    back = config_from_dict(cls, config_to_dict(cfg))
+    assert back == cfg and hash(back) == hash(cfg)  # tuples come back as tuples (pi05_full's grafted too)
