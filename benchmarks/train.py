@@ -131,8 +131,8 @@ class TrainConfig:
 
 SUITE_TASKS = ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
 # 256 demonstrations per task and config (benchmarks.base_asset), every 4th frame: the frames of 64 whole
-# episodes in memory, 4x the scenes (held out, a from-scratch ViT localized touch_top's box 5.7 cm off
-# from 64 episodes and 3.8 cm from 256, at 600 steps)
+# episodes in memory, 4x the scenes, which a from-scratch encoder lacks more than steps (its held-out
+# error of the target's place against the number of episodes: python -m benchmarks.localization_probe)
 SUITE_DATA = DataConfig(root="data/suite", tasks=SUITE_TASKS, frame_stride=4)
 _MINI_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4)
 _SUITE_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=4000, decay_lr=5e-5)
