@@ -457,7 +457,7 @@ def run(
     name = os.path.basename(os.path.normpath(run_dir))
     path = out or os.path.join(ROOT, "benchmarks", "results", name, "diagnostics.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    diag["plot"] = plot(diag, os.path.splitext(path)[0] + ".png")
+    diag["plot"] = os.path.relpath(plot(diag, os.path.splitext(path)[0] + ".png"), ROOT)  # no machine path
     diag |= {"command": command or f"benchmarks.diagnostics.run({run_dir!r})",
              "device": str(jax.devices()[0]), "date": datetime.datetime.now().isoformat(timespec="seconds"),
              "seeds": seeds, "tasks": list(tasks), "configs": list(configs)}

@@ -18,6 +18,7 @@ import dataclasses
 import functools
 import json
 import os
+import threading
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -108,6 +109,10 @@ def evaluate(
     _check_mode(pol, mode)
     n_exec = n_exec or max(pol.host_cfg.horizon // 2, 1)
     out: dict[str, Any] = {}
+    pairs = [(t, c) for c in configs for t in tasks]
+    sizes = [_batch_sizes(len(resolve_seeds(t, c, seeds)[: num_seeds or None])) for t, c in pairs]
+    hw, horizon = tuple(pol.host_cfg.image_hw), pol.host_cfg.horizon
+    ahead = precompile_env_fns(pairs[1:], sizes[1:], hw, n_exec, horizon)  # while earlier pairs roll out
     for config in configs:
         per_task = {}
         for task in tasks:
@@ -124,6 +129,7 @@ def evaluate(
                 "success": success.astype(int).tolist(),
             }
         out[config] = {"per_task": per_task}
+    ahead.join()  # done by now; no compile outlives the evaluation
     return out
 
 
@@ -149,8 +155,7 @@ def rollout(
     collection at 16 worlds of rank_by_size randomized) hung with every XLA thread asleep, although
     sim_jit had the YNNPACK fusions off; batches of 8-10 ran. A GPU runs a whole seed range at once.
     """
-    k = -(-len(seeds) // MAX_WORLDS.get(jax.default_backend(), MAX_WORLDS["cpu"]))
-    size = -(-len(seeds) // k)
+    k, size = _batch_sizes(len(seeds))
     padded = list(seeds) + [seeds[-1]] * (k * size - len(seeds))
     success = [
         _rollout_batch(pol, mode, task, config, padded[i * size: (i + 1) * size], num_steps=num_steps,
@@ -158,6 +163,39 @@ def rollout(
         for i in range(k)
     ]
     return np.concatenate(success)[: len(seeds)]
+
+
+def _batch_sizes(n: int) -> tuple[int, int]:
+    """(batches, worlds per batch) of n seeds: equal batches of <= MAX_WORLDS[backend]."""
+    k = -(-n // MAX_WORLDS.get(jax.default_backend(), MAX_WORLDS["cpu"]))
+    return k, -(-n // k)
+
+
+def precompile_env_fns(pairs, sizes, image_hw: tuple[int, int], n_exec: int,
+                       horizon: int) -> threading.Thread:
+    """Compile the env functions of the (task, config) pairs ahead of their rollouts, in a background thread.
+
+    An env's reset/observe/execute compile (tens of seconds each on the CPU, mostly single-threaded XLA)
+    would otherwise stall its first rollout; compiled here while earlier pairs roll out, they land in
+    jit's cache (an ahead-of-time compile is what a later call with the same shapes reuses). A failure
+    here only means that pair compiles on first use.
+    """
+
+    def work():
+        for (task, config), (_, size) in zip(pairs, sizes, strict=True):
+            try:
+                _, reset, observe, execute = env_fns(task, config, image_hw, n_exec)
+                keys = jax.ShapeDtypeStruct((size, 2), jnp.uint32)
+                state = jax.eval_shape(reset, keys)
+                reset.lower(keys).compile()
+                observe.lower(state).compile()
+                execute.lower(state, jax.ShapeDtypeStruct((size, horizon, 8), jnp.float32)).compile()
+            except Exception as e:  # noqa: BLE001 - best effort: the rollout compiles on demand
+                print(f"precompile {task}/{config}: {type(e).__name__}: {e}")
+
+    thread = threading.Thread(target=work, name="precompile_env_fns", daemon=True)
+    thread.start()
+    return thread
 
 
 def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, record_to) -> np.ndarray:

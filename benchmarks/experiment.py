@@ -85,6 +85,9 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
             f"base: no trained base at {a.base!r}; build the shipped one with "
             "`python -m benchmarks.base_asset cpu` (hours, in the background) or pass --base RUN_DIR"
         )
+    if a.data.max_frames is None:  # both arms train on the same steps x batch frames, each seen once, so the
+        a = dataclasses.replace(  # frozen taps are computed for no frame that no arm trains on
+            a, data=dataclasses.replace(a.data, max_frames=a.steps * a.batch_size))
     clock = clock or StageClock()
     _enable_compile_cache(os.path.join("runs", "jax_cache"))
     runs = os.path.join("runs", a.run)

@@ -210,4 +210,5 @@ def test_cli_writes_json_and_png(graft_run):
     res = json.loads(out.read_text())
     assert res["seeds"] == "3000000:16" and res["command"].startswith("python -m benchmarks.diagnostics")
     assert set(res) >= {"readout", "delta_ratio", "attention", "device", "date"}
-    assert os.path.getsize(res["plot"]) > 10_000 and res["plot"].endswith("diagnostics.png")
+    assert not os.path.isabs(res["plot"]) and res["plot"].endswith("diagnostics.png")  # repo-relative
+    assert os.path.getsize(os.path.join(D.ROOT, res["plot"])) > 10_000

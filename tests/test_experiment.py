@@ -69,7 +69,7 @@ def test_export_is_the_trained_host_in_bf16(setup):
     assert json.load(open(os.path.join(asset, "base.json")))["size_bytes"] == record["size_bytes"]
 
 
-def test_experiment_smoke_keeps_stages_and_reports_claims(setup, monkeypatch):
+def test_experiment_smoke_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     tmp, data, run, asset, _ = setup
     monkeypatch.chdir(tmp)  # runs/<run> and its compile cache land in tmp
     monkeypatch.setattr(X, "ROOT", str(tmp))
@@ -78,6 +78,7 @@ def test_experiment_smoke_keeps_stages_and_reports_claims(setup, monkeypatch):
                             graft_warmup_steps=1, batch_size=4, seeds="3000000:2", num_steps=2, n_exec=4,
                             modes=modes, diagnostics_seeds="3000000:7")  # 14 frames: the probe's minimum
     out = X.run_experiment(args)
+    assert "precompile" not in capsys.readouterr().out  # randomized's env fns compiled ahead, no error
     res = json.load(open(out["paths"]["results"]))
     per = {m: res["raw"][m]["clean"]["per_task"]["touch_top"] for m in modes}
     assert all(p["seeds"] == [3_000_000, 3_000_001] and p["n"] == 2 for p in per.values())
