@@ -108,7 +108,8 @@ def build(a: BaseAssetArgs) -> dict:
             return {"finished": False, "step": out["step"]}
     record = None
     if a.stage in ("all", "export"):
-        record = export(cfg.run_dir, a.out, build_s=time.perf_counter() - t0)
+        # the whole build's wall only when this process ran it all (a staged build: train_wall_s)
+        record = export(cfg.run_dir, a.out, build_s=time.perf_counter() - t0 if a.stage == "all" else None)
     if a.stage in ("all", "score"):
         record = score(a.out, a.seeds, a.num_steps, a.n_exec)
     return record or {}
@@ -196,7 +197,7 @@ def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
     record = {
         "what": "pi05_mini base trained from scratch on the 5-task suite, Clean and Randomized "
                 "(host weights only, stored in bfloat16; evaluated as stored)",
-        "command": "python -m benchmarks.base_asset " + " ".join(sys.argv[1:]),
+        "command": _build_command(sys.argv[1:]),
         "train_config": meta["config"],
         "step": int(step),
         "commit": _git_commit(),
@@ -210,6 +211,17 @@ def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
     _write_record(out, record)
     print(f"exported step {step} of {run_dir} -> {out} ({record['size_bytes'] / 1e6:.1f} MB)")
     return record
+
+
+def _build_command(argv: list[str]) -> str:
+    """The command that builds the asset: argv without `--stage X` (stages of one build share it)."""
+    keep, skip = [], False
+    for arg in argv:
+        if skip or arg.startswith("--stage"):
+            skip = arg == "--stage"  # "--stage X" is two words, "--stage=X" one
+            continue
+        keep.append(arg)
+    return " ".join(["python -m benchmarks.base_asset", *keep])
 
 
 def _resumed_curve(log: list[dict]) -> tuple[list[list], float]:

@@ -188,3 +188,9 @@ def test_collect_suite_runs_at_most_workers_and_names_a_failed_dir(tmp_path, mon
     assert peak[0] == 2 and all(base_asset._collected(s) == 4 for s in started)
     with pytest.raises(RuntimeError, match="handover/clean"):
         base_asset.collect_suite(root, ("handover",), ("clean",), 4, 2, workers=2)
+
+
+def test_build_command_drops_the_stage():
+    assert base_asset._build_command(["cpu", "--stage", "export"]) == "python -m benchmarks.base_asset cpu"
+    assert base_asset._build_command(["gpu", "--stage=train", "--seeds", "1:2"]) == (
+        "python -m benchmarks.base_asset gpu --seeds 1:2")
