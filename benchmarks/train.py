@@ -120,8 +120,8 @@ class TrainConfig:
                 self.graft_out_init_std, "a finite std >= 0")
         require(is_real(self.graft_lr_scale) and self.graft_lr_scale > 0, "graft_lr_scale",
                 self.graft_lr_scale, "a finite factor > 0 (of the optimizer's learning rates)")
-        require(self.stop_after_s is None or (is_real(self.stop_after_s) and self.stop_after_s > 0),
-                "stop_after_s", self.stop_after_s, "None or seconds > 0")
+        require(self.stop_after_s is None or (is_real(self.stop_after_s) and self.stop_after_s >= 0),
+                "stop_after_s", self.stop_after_s, "None or seconds >= 0 (0: stop after the first step)")
         require_literals(self)
 
     @property
