@@ -153,7 +153,7 @@ def test_openloop_references_match_numpy(setup, tmp_path):
 
 
 def test_collect_suite_runs_at_most_workers_and_names_a_failed_dir(tmp_path, monkeypatch):
-    """Pending datasets run `workers` processes at a time; a complete one is reused; a failure names its dir."""
+    """Pending datasets run `workers` processes at a time; a complete one is reused; a failure names it."""
     live, peak, started = [0], [0], []
 
     class FakeCollect:  # finishes on its second poll and writes the meta a real collect would
