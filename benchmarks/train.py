@@ -131,8 +131,8 @@ class TrainConfig:
 
 SUITE_TASKS = ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
 # 256 demonstrations per task and config (benchmarks.base_asset), every 4th frame: the frames of 64 whole
-# episodes in memory, 4x the scenes, which a from-scratch encoder lacks more than steps (its held-out
-# error of the target's place against the number of episodes: python -m benchmarks.localization_probe)
+# episodes in memory, 4x the scenes, which a from-scratch encoder lacks more than steps (python -m
+# benchmarks.localization_probe: touch_top's box placed 5.5 cm off held out from 64 episodes, 3.7 from 256)
 SUITE_DATA = DataConfig(root="data/suite", tasks=SUITE_TASKS, frame_stride=4)
 _MINI_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4)
 _SUITE_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=4000, decay_lr=5e-5)
