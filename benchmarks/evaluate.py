@@ -49,6 +49,11 @@ class LoadedPolicy:
     def grafted(self) -> bool:
         return self.host_cfg.graft is not None
 
+    @property
+    def delta_actions(self) -> bool:
+        """Whether the policy's chunks are relative to the state (benchmarks.train DataConfig)."""
+        return bool(self.meta["config"]["data"].get("delta_actions", False))  # older runs: absolute
+
     def taps(self, rgb: np.ndarray):
         """Frozen backbone taps of uint8 views [b v h w 3] (one jitted function per policy)."""
         if "taps" not in self._cache:
@@ -102,7 +107,8 @@ def evaluate(
     seed: int = 0,
     record_to: str | None = None,
 ) -> dict[str, Any]:
-    """raw[config]["per_task"][task] = {"successes", "n", "seeds", "success"} for one mode.
+    """raw[config]["per_task"][task] = {"successes", "n", "seeds", "success", "goal_error_cm",
+    "median_goal_error_cm"} for one mode.
 
     seeds: "committed" or "START:COUNT" (resolve_seeds); num_seeds keeps the first that many of them.
     """
@@ -118,7 +124,7 @@ def evaluate(
         for task in tasks:
             task_seeds = resolve_seeds(task, config, seeds)[: num_seeds or None]
             rec = record_to if (record_to and config == configs[0] and task == tasks[0]) else None
-            success = rollout(
+            success, error = rollout(
                 pol, mode, task, config, task_seeds, num_steps=num_steps, n_exec=n_exec, seed=seed,
                 record_to=rec,
             )
@@ -127,6 +133,8 @@ def evaluate(
                 "n": len(task_seeds),
                 "seeds": task_seeds,
                 "success": success.astype(int).tolist(),
+                "goal_error_cm": np.round(error * 100, 2).tolist(),  # Task.goal_error at the episode's end
+                "median_goal_error_cm": round(float(np.median(error)) * 100, 2),
             }
         out[config] = {"per_task": per_task}
     ahead.join()  # done by now; no compile outlives the evaluation
@@ -147,8 +155,9 @@ def rollout(
     n_exec: int = 8,
     seed: int = 0,
     record_to: str | None = None,
-) -> np.ndarray:
-    """Success [n_seeds] bool: every seed its own world, vmapped in equal batches of <= MAX_WORLDS[backend].
+) -> tuple[np.ndarray, np.ndarray]:
+    """(success [n_seeds] bool, final goal error [n_seeds] metres): every seed its own world, vmapped in
+    equal batches of <= MAX_WORLDS[backend].
 
     Equal batches (the last padded with repeats of its final seed, dropped after) keep one compiled
     shape per task and config. Why the cap: on the 2-core CPU, jit(vmap(execute)) at 50 worlds (and
@@ -157,12 +166,12 @@ def rollout(
     """
     k, size = _batch_sizes(len(seeds))
     padded = list(seeds) + [seeds[-1]] * (k * size - len(seeds))
-    success = [
+    batches = [
         _rollout_batch(pol, mode, task, config, padded[i * size: (i + 1) * size], num_steps=num_steps,
                        n_exec=n_exec, seed=seed, record_to=record_to if i == 0 else None)
         for i in range(k)
     ]
-    return np.concatenate(success)[: len(seeds)]
+    return tuple(np.concatenate([b[j] for b in batches])[: len(seeds)] for j in range(2))
 
 
 def _batch_sizes(n: int) -> tuple[int, int]:
@@ -198,7 +207,7 @@ def precompile_env_fns(pairs, sizes, image_hw: tuple[int, int], n_exec: int,
     return thread
 
 
-def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, record_to) -> np.ndarray:
+def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, record_to):
     env, reset, observe, execute = env_fns(task, config, tuple(pol.host_cfg.image_hw), n_exec)
     act = make_actor(pol, mode, num_steps)
     state = reset(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
@@ -222,7 +231,16 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
         from benchmarks.record import record_episode
 
         record_episode(record_to, frames)
-    return np.asarray(state.success, bool)
+    return np.asarray(state.success, bool), np.asarray(goal_error_fn(task, config)(state), np.float64)
+
+
+@functools.lru_cache(maxsize=16)
+def goal_error_fn(task: str, config: str):
+    """Jitted batch of states -> Task.goal_error [b] metres."""
+    from benchmarks.sim.env import make_env
+
+    env = make_env(task, config)
+    return jax.jit(jax.vmap(lambda st: env.task.goal_error(env.world, st)))
 
 
 @functools.lru_cache(maxsize=16)
@@ -255,7 +273,8 @@ def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
         obs, _ = policy.to_batch(raw, pol.host_cfg, pol.norm, taps)
         a = run(pol.params, obs, key)
         banks = pol.banks(obs, host_mode) if with_banks and pol.grafted else None
-        return pol.norm.actions.unnormalize(np.asarray(a, np.float32)), banks
+        a = pol.norm.actions.unnormalize(np.asarray(a, np.float32))
+        return (policy.absolute_actions(a, raw["state"]) if pol.delta_actions else a), banks
 
     return act
 

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+from jaxtyping import Float
 
 from graft_jax import geometry
 from graft_jax.train.normalize import NormStats
@@ -27,6 +28,9 @@ from hosts.pi05.gemma import GemmaConfig
 from hosts.pi05.model import GRAFT, HOST, LORA, Actions, Observation, Pi05
 
 GROUPS = ("graft", "lora", "host", "frozen")  # nnx.split order: first matching filter wins
+# openpi's DeltaActions / AbsoluteActions: each arm's xyz target relative to its TCP in the state at the
+# chunk's start (state and action layout: benchmarks/README.md); the two gripper commands stay absolute.
+DELTA_MASK = np.array([True, True, True, False, True, True, True, False])
 
 _GPU_GEMMA = GemmaConfig(width=512, depth=12, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=64)
 _GPU = HostConfig(  # one GPU, bf16; grafted on blocks 8-11 (the last third)
@@ -158,6 +162,20 @@ def to_batch(
             raise ValueError(f"actions: expected [b, >= {cfg.horizon}, {cfg.action_dim}], got {a.shape}")
         acts = Actions(actions=norm.actions.normalize(a[:, : cfg.horizon]).astype(np.float32))
     return obs, acts
+
+
+def delta_actions(
+    actions: Float[np.ndarray, "*b h 8"], state: Float[np.ndarray, "*b 8"]
+) -> Float[np.ndarray, "*b h 8"]:
+    """World-frame action chunks -> chunks relative to the state they start from (DELTA_MASK dims)."""
+    return np.asarray(actions, np.float32) - np.where(DELTA_MASK, state, 0.0)[..., None, :].astype(np.float32)
+
+
+def absolute_actions(
+    actions: Float[np.ndarray, "*b h 8"], state: Float[np.ndarray, "*b 8"]
+) -> Float[np.ndarray, "*b h 8"]:
+    """The inverse of delta_actions."""
+    return np.asarray(actions, np.float32) + np.where(DELTA_MASK, state, 0.0)[..., None, :].astype(np.float32)
 
 
 def make_tap_fn(backbone):

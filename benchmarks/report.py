@@ -37,6 +37,8 @@ def summarize(per_task: Mapping[str, Mapping[str, int]]) -> dict[str, Any]:
     for task, r in per_task.items():
         k, n = int(r["successes"]), int(r["n"])
         tasks[task] = {"successes": k, "n": n, "rate": 100.0 * k / n, "se": binomial_se(k, n)}
+        if "median_goal_error_cm" in r:  # how near the failures came (benchmarks.evaluate)
+            tasks[task]["median_goal_error_cm"] = float(r["median_goal_error_cm"])
     T = len(tasks)
     avg = sum(t["rate"] for t in tasks.values()) / T
     avg_se = math.sqrt(sum(t["se"] ** 2 for t in tasks.values())) / T
@@ -145,7 +147,7 @@ def table_markdown(summary: Mapping[str, Any]) -> str:
 
 
 def per_task_markdown(summary: Mapping[str, Any]) -> str:
-    """One row per task: rate ± SE for every mode and config."""
+    """One row per task: rate ± SE (successes/n, median final goal error) for every mode and config."""
     modes = [m for m in MODES if m in summary["modes"]]
     first = summary["modes"][modes[0]]
     tasks = list(first[CONFIGS[0]]["per_task"])
@@ -156,7 +158,8 @@ def per_task_markdown(summary: Mapping[str, Any]) -> str:
         for m in modes:
             for c in CONFIGS:
                 r = summary["modes"][m][c]["per_task"][t]
-                cells.append(f"{r['rate']:.0f} ± {r['se']:.0f} ({r['successes']}/{r['n']})")
+                err = f", {r['median_goal_error_cm']:.1f} cm" if "median_goal_error_cm" in r else ""
+                cells.append(f"{r['rate']:.0f} ± {r['se']:.0f} ({r['successes']}/{r['n']}{err})")
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -59,6 +59,9 @@ class DataConfig:
     configs: tuple[str, ...] = ("clean", "randomized")
     max_frames: int | None = None  # subsample the training frames (CPU budget); None = all
     frame_stride: int = 1  # every frame_stride-th observation of an episode (benchmarks.data.load_frames)
+    # openpi's delta actions (benchmarks.policy.DELTA_MASK): the arms' targets relative to the state the
+    # chunk starts from. A run from init_from always takes its base's choice (with its norm stats).
+    delta_actions: bool = True
 
     def __post_init__(self):
         require(isinstance(self.root, str) and self.root != "", "root", self.root, "a data directory path")
@@ -69,6 +72,7 @@ class DataConfig:
         require(self.max_frames is None or is_int(self.max_frames), "max_frames", self.max_frames,
                 "None (all frames) or a positive int")
         require_ints(self, "frame_stride")
+        require(isinstance(self.delta_actions, bool), "delta_actions", self.delta_actions, "a bool")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -271,10 +275,18 @@ def train(
         )
     dtype = jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
 
-    # Frame + normalisation: inherited from init_from (the host was trained with them), else fitted here.
+    # Action space, frame and normalisation: inherited from init_from (the host was trained with them),
+    # else fitted here.
     base_meta = None
     if cfg.init_from:
         base_meta = CheckpointManager(os.path.join(cfg.init_from, "checkpoints")).read_meta()
+        base_delta = bool(base_meta["config"]["data"].get("delta_actions", False))  # older runs: absolute
+        if base_delta != cfg.data.delta_actions:
+            print(f"data.delta_actions: {base_delta}, as the base {cfg.init_from} was trained")
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, delta_actions=base_delta))
+    if cfg.data.delta_actions:
+        frames = dict(frames, actions=policy.delta_actions(frames["actions"], frames["state"]))
+    if base_meta is not None:
         norm = NormStats.from_json(base_meta["norm_stats"])
         frame = policy.frame_from_meta(base_meta, f"init_from {cfg.init_from}")
     else:

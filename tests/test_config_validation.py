@@ -136,6 +136,7 @@ CASES = [
     (lambda: T.DataConfig(tasks=("",)), "tasks"),
     (lambda: T.DataConfig(configs=()), "configs"),
     (lambda: T.DataConfig(root=""), "root"),
+    (lambda: T.DataConfig(delta_actions="yes"), "delta_actions"),
     # MiniReconConfig (the in-project backbone)
     (lambda: MiniReconConfig(arch="mlp"), "arch"),
     (lambda: MiniReconConfig(patch=0), "patch"),

@@ -107,11 +107,12 @@ def test_rollout_splits_seeds_into_equal_capped_batches(monkeypatch):
 
     def fake_batch(pol, mode, task, config, seeds, **kw):
         calls.append((list(seeds), kw["record_to"]))
-        return np.asarray([s % 3 == 0 for s in seeds])
+        return np.asarray([s % 3 == 0 for s in seeds]), np.asarray(seeds, float)
 
     monkeypatch.setattr(E, "_rollout_batch", fake_batch)
     seeds = list(range(100, 123))  # 23 seeds, cap 10: 3 batches of 8, the last padded with seed 122
     got = E.rollout(None, "base", "touch_top", "clean", seeds, record_to="x.rrd")
     assert [len(s) for s, _ in calls] == [8, 8, 8] and calls[2][0] == [*range(116, 123), 122]
     assert [r for _, r in calls] == ["x.rrd", None, None]  # only the first batch records
-    np.testing.assert_array_equal(got, [s % 3 == 0 for s in seeds])
+    np.testing.assert_array_equal(got[0], [s % 3 == 0 for s in seeds])
+    np.testing.assert_array_equal(got[1], seeds)  # the goal errors stay with their seeds

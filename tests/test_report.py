@@ -51,6 +51,15 @@ def test_summary_averages_and_gap():
     assert "| bank-shuffle | 25.0 ±" in table
 
 
+def test_per_task_cells_carry_the_median_goal_error_when_evaluated():
+    raw = _raw()
+    raw["base"]["clean"]["per_task"]["touch_top"]["median_goal_error_cm"] = 3.46
+    s = report.summarize_all(raw)
+    assert s["modes"]["base"]["clean"]["per_task"]["touch_top"]["median_goal_error_cm"] == 3.46
+    rows = report.per_task_markdown(s)
+    assert "50 ± 11 (10/20, 3.5 cm)" in rows and "(14/20)" in rows  # stack_on has none: no distance
+
+
 def test_write_report_files(tmp_path):
     paths = report.write_report(str(tmp_path / "run"), _raw(), {"title": "test run", "wall_s": 1.0})
     data = json.loads(open(paths["results"]).read())

@@ -45,6 +45,10 @@ def _ok(env, s):
     return bool(_jitted(env, "success", lambda st: env.task.success(env.world, st))(s))
 
 
+def _err(env, s):
+    return float(_jitted(env, "goal_error", lambda st: env.task.goal_error(env.world, st))(s))
+
+
 _JIT: dict = {}
 
 
@@ -64,6 +68,8 @@ def test_touch_top_threshold_1cm():
                       ((0, 0, 0.0105), False)):
         pos = s.data.mocap_pos.at[env.world.palm_mocap[0]].set(jnp.asarray(top + off, jnp.float32))
         assert _ok(env, s.replace(data=s.data.replace(mocap_pos=pos))) is want, off
+        assert _err(env, s.replace(data=s.data.replace(mocap_pos=pos))) == pytest.approx(np.linalg.norm(off),
+                                                                                      abs=1e-6)
     assert touch.TOL == 0.01
 
 
@@ -73,6 +79,7 @@ def test_place_relative_threshold_2cm():
     tgt = np.asarray(s.data.xpos[env.world.obj_body[1], :2]) + pick_place.OFFSET
     on = lambda dx, dz=0.0: [tgt[0] + dx, tgt[1], half + dz]  # noqa: E731
     assert _ok(env, _place(env, s, {0: on(0.019)}))
+    assert _err(env, _place(env, s, {0: on(0.019, 0.02)})) == pytest.approx(0.019, abs=1e-6)  # xy only
     assert not _ok(env, _place(env, s, {0: on(0.021)}))
     assert not _ok(env, _place(env, s, {0: on(0.0, 0.02)}))  # hovering, not on the table
     assert not _ok(env, _place(env, s, {0: on(0.0)}, held={0: 0}))  # still in the gripper
@@ -86,6 +93,8 @@ def test_stack_on_footprint_and_height():
     top = b[2] + size[1, 2] + size[0, 2]
     assert _ok(env, _place(env, s, {0: [b[0], b[1], top]}))
     assert _ok(env, _place(env, s, {0: [b[0] + size[1, 0] - 1e-3, b[1], top + 0.009]}))
+    off = _err(env, _place(env, s, {0: [b[0] + size[1, 0] - 1e-3, b[1], top + 0.009]}))
+    assert off == pytest.approx(np.hypot(size[1, 0] - 1e-3, 0.009), abs=1e-6)
     assert not _ok(env, _place(env, s, {0: [b[0] + size[1, 0] + 1e-3, b[1], top]}))
     assert not _ok(env, _place(env, s, {0: [b[0], b[1] - size[1, 1] - 1e-3, top]}))
     assert not _ok(env, _place(env, s, {0: [b[0], b[1], top + 0.011]}))
@@ -98,6 +107,11 @@ def test_rank_by_size_order_line_gap():
     ys = {int(order[k]): 0.15 - 0.07 * k for k in range(3)}
     line = {i: [-0.1, ys[i], half[i]] for i in range(3)}
     assert _ok(env, _place(env, s, line))
+    slots = {int(order[k]): [pick_place.RANK_SLOTS_X, pick_place.RANK_SLOTS_Y[k], half[order[k]]]
+             for k in range(3)}
+    want = np.mean([np.linalg.norm(np.subtract(line[i], slots[i])) for i in range(3)])
+    assert _err(env, _place(env, s, line)) == pytest.approx(want, abs=1e-6)
+    assert _err(env, _place(env, s, slots)) == pytest.approx(0.0, abs=1e-6)  # the expert's line
     swapped = dict(line)
     swapped[int(order[0])], swapped[int(order[2])] = ([-0.1, ys[int(order[2])], half[order[0]]],
                                                       [-0.1, ys[int(order[0])], half[order[2]]])
@@ -115,6 +129,8 @@ def test_handover_target_square():
     half = float(s.info["obj_size"][0, 2])
     tgt = np.asarray(s.data.mocap_pos[env.world.marker_mocap[0], :2])
     assert _ok(env, _place(env, s, {0: [tgt[0] + 0.024, tgt[1] - 0.024, half]}))
+    assert _err(env, _place(env, s, {0: [tgt[0] + 0.024, tgt[1] - 0.024, half]})) == pytest.approx(
+        0.024 * np.sqrt(2), abs=1e-6)
     assert not _ok(env, _place(env, s, {0: [tgt[0] + 0.026, tgt[1], half]}))
     assert not _ok(env, _place(env, s, {0: [tgt[0], tgt[1], half]}, held={0: 1}))
 

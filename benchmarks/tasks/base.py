@@ -3,8 +3,9 @@ scripted-expert plans (timed per-arm waypoint segments re-targeted from privileg
 and success helpers in metres. Imports benchmarks.sim (world, env constants) and jax only.
 
 A task supplies: world_spec(randomized), sample(key, table_z) -> Layout, success(world, state) -> bool,
-plan(world, state) -> (left segments, right segments); each segment list is (targets [K, 4] = xyz + grip,
-ends [K] step index at which the segment ends). expert_chunk turns the plan into actions for steps t..t+h-1.
+goal_error(world, state) -> metres, plan(world, state) -> (left segments, right segments); each segment
+list is (targets [K, 4] = xyz + grip, ends [K] step index at which the segment ends). expert_chunk turns
+the plan into actions for steps t..t+h-1.
 """
 
 from __future__ import annotations
@@ -55,6 +56,11 @@ class Task:
         raise NotImplementedError
 
     def plan(self, world: W.World, state):
+        raise NotImplementedError
+
+    def goal_error(self, world: W.World, state) -> jax.Array:
+        """Metres from the state to the task's goal (the quantity its success predicate thresholds, or the
+        expert's placement): how near a failed episode came, which the binary success rate cannot show."""
         raise NotImplementedError
 
     def expert_chunk(self, world: W.World, state, horizon: int) -> jax.Array:

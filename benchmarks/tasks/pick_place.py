@@ -69,10 +69,13 @@ class PlaceRelative(base.Task):
         ref = state.data.xpos[world.obj_body[1]]
         return ref[:2] + jnp.array(OFFSET)
 
+    def goal_error(self, world, state):
+        return jnp.linalg.norm(state.data.xpos[world.obj_body[0], :2] - self.target(world, state))
+
     def success(self, world, state):
         p = state.data.xpos[world.obj_body[0]]
         half = state.info["obj_size"][0, 2]
-        near = jnp.linalg.norm(p[:2] - self.target(world, state)) < PLACE_TOL
+        near = self.goal_error(world, state) < PLACE_TOL
         return near & _on_table(state, p, half) & base.resting(world, state.data, 0)
 
     def plan(self, world, state):
@@ -107,6 +110,13 @@ class StackOn(base.Task):
         return base.Layout(
             obj_pos=pos, obj_size=jnp.stack([cube, blk]), marker_xy=jnp.zeros((0, 2)), keepout=xy, info={}
         )
+
+    def goal_error(self, world, state):
+        """The cube's bottom centre to the base block's top centre."""
+        d, size = state.data, state.info["obj_size"]
+        up = jnp.array([0.0, 0.0, 1.0])
+        p, q = d.xpos[world.obj_body[0]] - up * size[0, 2], d.xpos[world.obj_body[1]] + up * size[1, 2]
+        return jnp.linalg.norm(p - q)
 
     def success(self, world, state):
         d, size = state.data, state.info["obj_size"]
@@ -157,6 +167,17 @@ class RankBySize(base.Task):
             info={},
         )
 
+    def slots(self, state) -> jax.Array:
+        """[3, 3] the expert's resting place of each cube (its size rank's slot)."""
+        half = state.info["obj_size"][:, 2]
+        rank = jnp.argsort(jnp.argsort(half))  # 0 = smallest
+        y = jnp.array(RANK_SLOTS_Y)[rank]
+        return jnp.stack([jnp.full(3, RANK_SLOTS_X), y, state.info["table_z"] + half], -1)
+
+    def goal_error(self, world, state):
+        """Mean over the cubes of the distance to the expert's slot for its size (one line of many)."""
+        return jnp.mean(jnp.linalg.norm(state.data.xpos[world.obj_body] - self.slots(state), axis=-1))
+
     def success(self, world, state):
         d, half = state.data, state.info["obj_size"][:, 2]
         p = d.xpos[world.obj_body]
@@ -169,14 +190,10 @@ class RankBySize(base.Task):
         return ordered & line & rest
 
     def plan(self, world, state):
-        half = state.info["obj_size"][:, 2]
-        rank = jnp.argsort(jnp.argsort(half))  # 0 = smallest
+        slots = self.slots(state)
         plans = []
         for i in range(3):  # cube i -> the slot of its rank, one after the other
-            slot = jnp.stack(
-                [jnp.float32(RANK_SLOTS_X), jnp.array(RANK_SLOTS_Y)[rank[i]], state.info["table_z"] + half[i]]
-            )
-            plans.append(base.pick_place(world, state, 0, i, slot, t0=i * base.PICK_PLACE_STEPS))
+            plans.append(base.pick_place(world, state, 0, i, slots[i], t0=i * base.PICK_PLACE_STEPS))
         return base.concat(*plans), base.hold(state.data.mocap_pos[world.palm_mocap[1]])
 
 
@@ -208,6 +225,10 @@ class Handover(base.Task):
             keepout=jnp.stack([xy, tgt]),
             info={},
         )
+
+    def goal_error(self, world, state):
+        d = state.data
+        return jnp.linalg.norm(d.xpos[world.obj_body[0], :2] - d.mocap_pos[world.marker_mocap[0], :2])
 
     def success(self, world, state):
         d = state.data

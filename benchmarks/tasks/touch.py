@@ -43,9 +43,12 @@ class TouchTop(base.Task):
         b = world.obj_body[0]
         return d.xpos[b] + d.xmat[b] @ jnp.array([0.0, 0.0, state.params.geom_size[world.obj_geom[0], 2]])
 
-    def success(self, world: W.World, state) -> jax.Array:
+    def goal_error(self, world: W.World, state) -> jax.Array:
         tcp = state.data.mocap_pos[world.palm_mocap[0]]
-        return jnp.linalg.norm(tcp - self.top_centre(world, state)) < TOL
+        return jnp.linalg.norm(tcp - self.top_centre(world, state))
+
+    def success(self, world: W.World, state) -> jax.Array:
+        return self.goal_error(world, state) < TOL
 
     def plan(self, world: W.World, state):
         top = self.top_centre(world, state)
