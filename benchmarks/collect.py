@@ -63,8 +63,8 @@ def collect(args: CollectArgs) -> dict:
     import jax
     from tqdm import tqdm
 
-    from benchmarks.sim import env as E
     from benchmarks.sim import gym_env, sim_jit
+    from benchmarks.tasks import make_env
     from graft_jax import geometry
 
     if args.episodes < 1 or args.batch < 1:
@@ -72,7 +72,7 @@ def collect(args: CollectArgs) -> dict:
     if not 1 <= args.expert_exec <= args.expert_horizon:
         raise ValueError(f"expert_exec: expected 1 <= expert_exec <= expert_horizon ({args.expert_horizon}), "
                          f"got {args.expert_exec}")
-    env = E.make_env(args.task, args.config)
+    env = make_env(args.task, args.config)
     observe = gym_env.make_observe(env, height=args.height, width=args.width)
 
     def chunk(state):  # unbatched: one expert chunk, observing before every executed action

@@ -237,7 +237,7 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
 @functools.lru_cache(maxsize=16)
 def goal_error_fn(task: str, config: str):
     """Jitted batch of states -> Task.goal_error [b] metres."""
-    from benchmarks.sim.env import make_env
+    from benchmarks.tasks import make_env
 
     env = make_env(task, config)
     return jax.jit(jax.vmap(lambda st: env.task.goal_error(env.world, st)))
@@ -247,8 +247,9 @@ def goal_error_fn(task: str, config: str):
 def env_fns(task: str, config: str, image_hw: tuple[int, int], n_exec: int):
     """(env, reset, observe, execute) jitted over a batch of worlds; cached so every mode reuses them."""
     from benchmarks.sim import sim_jit
-    from benchmarks.sim.env import execute_chunk, make_env
+    from benchmarks.sim.env import execute_chunk
     from benchmarks.sim.gym_env import make_observe
+    from benchmarks.tasks import make_env
 
     env = make_env(task, config)
     observe = sim_jit(jax.vmap(make_observe(env, images=True, height=image_hw[0], width=image_hw[1])))

@@ -243,14 +243,15 @@ def _renderer(task: str, config: str):
     from benchmarks.sim import env as E
     from benchmarks.sim import world as W
     from benchmarks.sim.gym_env import make_observe
+    from benchmarks.tasks import make_env
 
-    env = E.make_env(task, config)
+    env = make_env(task, config)
     observe = make_observe(env)
 
     def scene(key):
         k_reset, k_tcp = jax.random.split(key)
         s = env.reset(k_reset)
-        lo, hi = E._workspace(s.info["table_z"])
+        lo, hi = E.workspace(s.info["table_z"])
         tcp = jax.random.uniform(k_tcp, (2, 3), minval=lo, maxval=hi)
         off = jnp.array([W.FINGER_OPEN, -W.FINGER_OPEN])[None, :, None] * jnp.array([0.0, 1.0, 0.0])
         w = env.world

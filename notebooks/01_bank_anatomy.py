@@ -32,8 +32,8 @@ from flax import nnx
 
 from benchmarks import policy
 from benchmarks.record import pca_colors
-from benchmarks.sim.env import make_env
 from benchmarks.sim.gym_env import make_observe
+from benchmarks.tasks import make_env
 from graft_jax import geometry
 from graft_jax.backbone import MiniRecon, MiniReconConfig, load_backbone
 from graft_jax.bank import BankBuilder

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from benchmarks.sim import env as E
 from benchmarks.sim import gym_env
+from benchmarks.sim import world as W
 from benchmarks.tasks import TASKS
 
 CAMEL = ("TouchTop", "PlaceRelative", "StackOn", "RankBySize", "Handover")
@@ -63,7 +63,7 @@ def test_vector_env_steps_and_autoresets():
     assert isinstance(venv, gym_env.SpatialGraftVectorEnv)
     obs, _ = venv.reset(seed=1)
     assert obs["state"].shape == (2, 8) and obs["K"].shape == (2, 3, 3, 3)
-    home = np.concatenate([E.HOME[0], [0.0], E.HOME[1], [0.0]])
+    home = np.concatenate([W.HOME[0], [0.0], W.HOME[1], [0.0]])
     np.testing.assert_allclose(obs["state"], np.broadcast_to(home, (2, 8)), atol=1e-6)
     hold = np.broadcast_to(home, (2, 8)).astype(np.float32)
     ends = []

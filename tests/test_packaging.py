@@ -1,10 +1,13 @@
-"""Dependency direction (DESIGN.md): graft_jax and hosts import without mujoco or rerun installed."""
+"""Dependency direction (docs/architecture.md): graft_jax and hosts import without mujoco or rerun installed,
+and no module of graft_jax, hosts or benchmarks takes part in an import cycle."""
 
 from __future__ import annotations
 
+import ast
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -32,3 +35,91 @@ def test_graft_jax_and_hosts_import_without_mujoco_rerun_or_benchmarks():
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert int(out.stdout.strip().splitlines()[-1]) >= 15  # every module of both packages was imported
+
+
+PACKAGES = ("graft_jax", "hosts", "benchmarks")
+
+
+def _module_name(path: Path, root: Path) -> str:
+    parts = path.relative_to(root).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph(root: Path = Path(ROOT), packages=PACKAGES) -> dict[str, set[str]]:
+    """module -> the project modules its execution imports (in functions too), parents of targets included.
+
+    Importing a.b.c runs a/__init__ and a/b/__init__ first, so those count as targets too, except the
+    importer's own packages (already running by the time the importer runs).
+    """
+    files = {_module_name(p, root): p for pkg in packages for p in (root / pkg).rglob("*.py")}
+    graph = {}
+    for mod, path in files.items():
+        own = {".".join(mod.split(".")[:i]) for i in range(1, mod.count(".") + 2)}
+        is_pkg = path.name == "__init__.py"
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:  # relative import
+                    anchor = mod.split(".")[: len(mod.split(".")) - node.level + is_pkg]
+                    base = ".".join(anchor + ([base] if base else []))
+                names = [base] + [f"{base}.{a.name}" for a in node.names]
+            else:
+                continue
+            for name in names:
+                parts = name.split(".")
+                targets |= {".".join(parts[:i]) for i in range(1, len(parts) + 1)}
+        graph[mod] = {t for t in targets if t in files and t not in own}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan), each sorted."""
+    index, low, stack, on, out = {}, {}, [], set(), []
+
+    def visit(v):
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_cycle_finder_finds_a_package_init_cycle(tmp_path):
+    """The shape of the old sim <-> tasks cycle: a.x imports a.y.z, whose package a.y imports a.x."""
+    (tmp_path / "a" / "y").mkdir(parents=True)
+    (tmp_path / "a" / "__init__.py").write_text("")
+    (tmp_path / "a" / "x.py").write_text("def f():\n    from a.y import z\n")
+    (tmp_path / "a" / "y" / "__init__.py").write_text("from a import x\n")
+    (tmp_path / "a" / "y" / "z.py").write_text("from . import w\n")
+    (tmp_path / "a" / "y" / "w.py").write_text("import numpy\n")
+    graph = import_graph(tmp_path, ("a",))
+    assert graph["a.y.z"] == {"a.y.w"}  # the relative import resolved; its own package a.y is not an edge
+    assert cycles(graph) == [["a.x", "a.y"]]
+
+
+def test_no_import_cycles():
+    graph = import_graph()
+    assert len(graph) >= 50  # every module of the three packages was parsed
+    assert cycles(graph) == []

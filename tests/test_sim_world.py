@@ -11,14 +11,14 @@ import pytest
 from benchmarks.sim import env as E
 from benchmarks.sim import sim_jit
 from benchmarks.sim import world as W
-from benchmarks.tasks import TASKS
+from benchmarks.tasks import TASKS, make_env
 
 
 @pytest.fixture(scope="module")
 def place_env():
     """place_relative, clean, with its compiled batched reset and 5-step chunk executor (shared: compiles
     dominate this file's time)."""
-    env = E.make_env("place_relative", "clean")
+    env = make_env("place_relative", "clean")
     resets = sim_jit(jax.vmap(env.reset))
     run = sim_jit(lambda s, c: E.execute_chunk(env, s, c, 5))
     return env, resets, run
@@ -67,7 +67,7 @@ def test_randomized_changes_table_camera_colours_and_clean_does_not(place_env):
         if config == "clean":
             env, resets, _ = place_env
         else:
-            env = E.make_env("place_relative", config)
+            env = make_env("place_relative", config)
             resets = sim_jit(jax.vmap(env.reset))
         s = resets(keys)
         w = env.world
@@ -149,13 +149,19 @@ def test_speed_limit_and_workspace_clip(place_env):
     with pytest.raises(ValueError, match="chunk"):
         E.execute_chunk(env, s2, jnp.zeros((4, 7)), 2)
     with pytest.raises(ValueError, match="task"):
-        E.make_env("no_such_task")
+        make_env("no_such_task")
+    with pytest.raises(ValueError, match="config"):
+        make_env("touch_top", "dirty")
+    # the registry's default config (each task's default_config) is the clean one for every task
+    assert {t.default_config for t in TASKS.values()} == {"clean"}
+    assert make_env("touch_top").randomized is False
 
 
 _BATCH64_STEP = """
 import jax, numpy as np
 from benchmarks.sim import env as E, sim_jit
-env = E.make_env("touch_top", "randomized")
+from benchmarks.tasks import make_env
+env = make_env("touch_top", "randomized")
 s = jax.block_until_ready(sim_jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 64)))
 print("reset", flush=True)
 step = sim_jit(jax.vmap(lambda s: env.step(s, s.obs["state"] + 0.01)))

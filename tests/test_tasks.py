@@ -10,7 +10,7 @@ import pytest
 from benchmarks.sim import env as E
 from benchmarks.sim import sim_jit
 from benchmarks.sim import world as W
-from benchmarks.tasks import TASKS, pick_place, success_table, touch
+from benchmarks.tasks import TASKS, make_env, pick_place, success_table, touch
 
 _ENVS: dict = {}
 
@@ -18,7 +18,7 @@ _ENVS: dict = {}
 def _env(task, config="clean"):
     """One env per (task, config) for the whole file, so each compiled reset / success is reused."""
     if (task, config) not in _ENVS:
-        _ENVS[task, config] = E.make_env(task, config)
+        _ENVS[task, config] = make_env(task, config)
     return _ENVS[task, config]
 
 

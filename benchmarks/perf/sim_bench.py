@@ -40,16 +40,16 @@ class BenchArgs:
 
 def run(args: BenchArgs) -> dict:
     from benchmarks.sim import CPU_COMPILER_OPTIONS, sim_jit
-    from benchmarks.sim import env as E
     from benchmarks.sim import render as R
     from benchmarks.sim import world as W
+    from benchmarks.tasks import make_env
 
     dev = jax.devices()[0]
     on_cpu = dev.platform == "cpu"
     batches = args.batches or ((1, 16, 64) if on_cpu else (1, 64, 256, 1024, 4096))
     step_batches = args.step_batches or batches
     repeats = 3 if args.quick else args.repeats
-    env = E.make_env(args.task, args.config)
+    env = make_env(args.task, args.config)
     m0 = env.world.mjx_model
     reset = sim_jit(jax.vmap(env.reset))
 

@@ -2,11 +2,11 @@
 
 Unbatched and jit-able; batch with `jax.vmap(env.reset)` / `jax.vmap(env.step)` or `BatchedEnv`. Domain
 randomisation (randomized config) happens inside reset. The env holds no learnable state. Imports mujoco,
-jax, flax.struct and benchmarks.sim.world / benchmarks.tasks only (never hosts or graft_jax models).
+jax, flax.struct and benchmarks.sim (world, task) only (never benchmarks.tasks, hosts or graft_jax models).
 
 Action a (float32 [8], world frame, metres): [left_xyz, left_grip, right_xyz, right_grip]. xyz is the
 target TCP position; the TCP moves towards it at <= MAX_SPEED (m/s), clipped to the arm's workspace
-(WORKSPACE, relative to the table top; left y >= -0.05, right y <= 0.05 so a handover needs both arms).
+(world.workspace_bounds, relative to the table top; a handover needs both arms).
 grip >= 0.5 commands closed. Control at 1 / world.control_dt = 20 Hz (5 MJX steps of 10 ms).
 Observation state s (float32 [8]): [left_tcp_xyz, left_grip, right_tcp_xyz, right_grip], grip in [0, 1]
 (1 = closed; it moves by GRIP_RATE per control step). Rendered views come from benchmarks.sim.render
@@ -27,13 +27,11 @@ from jaxtyping import Array, Float
 from mujoco import mjx
 
 from benchmarks.sim import world as W
+from benchmarks.sim.task import Task, initial_world
 
 MAX_SPEED = 0.5  # m/s: 2.5 cm per control step
 GRIP_RATE = 0.5  # grip state change per control step: open -> closed in 2 steps
 CAPTURE = (0.025, 0.035, 0.03)  # |object centre - TCP| bounds (x, y, z) for a grasp to take
-WORKSPACE_LO = (-0.3, -0.05, 0.005)  # left arm, relative to the table top (z); right arm mirrors y
-WORKSPACE_HI = (0.3, 0.4, 0.4)
-HOME = ((-0.15, 0.2, 0.25), (-0.15, -0.2, 0.25))  # TCP start, relative to the table top (z)
 
 
 @struct.dataclass
@@ -51,9 +49,9 @@ class State:
 
 @dataclasses.dataclass(frozen=True, eq=False)  # identity hash: holds arrays
 class Env:
-    """One task in one config. Build with make_env(task_name, config)."""
+    """One task in one config. Build with benchmarks.tasks.make_env(task_name, config)."""
 
-    task: Any  # benchmarks.tasks.base.Task
+    task: Task
     randomized: bool
     world: W.World
 
@@ -66,9 +64,7 @@ class Env:
         return self.task.instruction
 
     def reset(self, key: jax.Array) -> State:
-        from benchmarks.tasks import base  # tasks import env's constants; import here to avoid a cycle
-
-        data, params, info = base.initial_world(self.task, self.world, key, self.randomized)
+        data, params, info = initial_world(self.task, self.world, key, self.randomized)
         m = W.model_for(self.world.mjx_model, params)
         data = poses(m, data)
         state = State(
@@ -88,7 +84,7 @@ class Env:
         w, m = self.world, W.model_for(self.world.mjx_model, state.params)
         d = state.data
         a = jnp.asarray(action, jnp.float32).reshape(2, 4)
-        lo, hi = _workspace(state.info["table_z"])
+        lo, hi = workspace(state.info["table_z"])
         target = jnp.clip(a[:, :3], lo, hi)
         cmd = (a[:, 3] >= 0.5).astype(jnp.float32)
         grip = jnp.clip(state.grip + jnp.clip(cmd - state.grip, -GRIP_RATE, GRIP_RATE), 0.0, 1.0)
@@ -135,19 +131,6 @@ class Env:
         return {"state": s}
 
 
-def make_env(task_name: str, config: str = "clean") -> Env:
-    """The env of a registered task (benchmarks.tasks.TASKS) in config 'clean' or 'randomized'."""
-    from benchmarks.tasks import TASKS
-
-    if task_name not in TASKS:
-        raise ValueError(f"task: expected one of {sorted(TASKS)}, got {task_name!r}")
-    if config not in ("clean", "randomized"):
-        raise ValueError(f"config: expected 'clean' or 'randomized', got {config!r}")
-    task = TASKS[task_name]
-    randomized = config == "randomized"
-    return Env(task=task, randomized=randomized, world=W.build(task.world_spec(randomized)))
-
-
 def execute_chunk(env: Env, state: State, chunk: Float[Array, "h 8"], n_exec: int) -> tuple[State, dict]:
     """Execute the first n_exec actions of chunk (paper: predict 32, execute 24); frozen once done.
 
@@ -188,9 +171,9 @@ def poses(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     return mjx.camlight(m, mjx.com_pos(m, mjx.kinematics(m, d)))
 
 
-def _workspace(table_z):
-    lo = jnp.array([WORKSPACE_LO, (WORKSPACE_LO[0], -WORKSPACE_HI[1], WORKSPACE_LO[2])])
-    hi = jnp.array([WORKSPACE_HI, (WORKSPACE_HI[0], -WORKSPACE_LO[1], WORKSPACE_HI[2])])
+def workspace(table_z) -> tuple[Float[Array, "2 3"], Float[Array, "2 3"]]:
+    """(lo, hi) TCP bounds of the (left, right) arm in the world frame at table height table_z."""
+    lo, hi = (jnp.array(b, jnp.float32) for b in W.workspace_bounds())
     up = jnp.array([0.0, 0.0, 1.0]) * table_z
     return lo + up, hi + up
 

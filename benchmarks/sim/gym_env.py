@@ -24,7 +24,7 @@ from benchmarks.sim import env as E
 from benchmarks.sim import render as R
 from benchmarks.sim import sim_jit
 from benchmarks.sim import world as W
-from benchmarks.tasks import TASKS
+from benchmarks.tasks import TASKS, make_env
 
 TASK_IDS = {name: i for i, name in enumerate(TASKS)}
 CHARSET = frozenset(string.ascii_letters + string.digits + " ,.-'")
@@ -51,12 +51,11 @@ def observation_space(images: bool = True, height: int = R.HEIGHT, width: int = 
 
 def action_space() -> spaces.Box:
     """Per-arm targets in the world frame (the env clips to each arm's workspace), grip in [0, 1]."""
-    lo_l, hi_l = np.array(E.WORKSPACE_LO), np.array(E.WORKSPACE_HI)
-    lo_r, hi_r = np.array([lo_l[0], -hi_l[1], lo_l[2]]), np.array([hi_l[0], -lo_l[1], hi_l[2]])
+    lo, hi = W.workspace_bounds()
     dz = np.array([0.0, 0.0, 0.05])  # the table top moves +-5 cm in the randomized config
-    lo_l, hi_l, lo_r, hi_r = lo_l - dz, hi_l + dz, lo_r - dz, hi_r + dz
-    lo = np.concatenate([lo_l, [0.0], lo_r, [0.0]]).astype(np.float32)
-    hi = np.concatenate([hi_l, [1.0], hi_r, [1.0]]).astype(np.float32)
+    lo, hi = lo - dz, hi + dz
+    lo = np.concatenate([lo[0], [0.0], lo[1], [0.0]]).astype(np.float32)
+    hi = np.concatenate([hi[0], [1.0], hi[1], [1.0]]).astype(np.float32)
     return spaces.Box(lo, hi, dtype=np.float32)
 
 
@@ -86,7 +85,7 @@ class SpatialGraftEnv(gym.Env):
         height: int = R.HEIGHT,
         width: int = R.WIDTH,
     ):
-        self.core = E.make_env(task, config)
+        self.core = make_env(task, config)
         self.task_id = TASK_IDS[task]
         self.observation_space = observation_space(images, height, width)
         self.action_space = action_space()
@@ -133,7 +132,7 @@ class SpatialGraftVectorEnv(gym.vector.VectorEnv):
         height: int = R.HEIGHT,
         width: int = R.WIDTH,
     ):
-        self.core = E.make_env(task, config)
+        self.core = make_env(task, config)
         self.num_envs = num_envs
         self.task_id = TASK_IDS[task]
         self.single_observation_space = observation_space(images, height, width)

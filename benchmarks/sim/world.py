@@ -57,6 +57,11 @@ PALM_Z = 0.063  # palm centre above the TCP
 PARK = (0.0, 0.0, -2.0)  # where inactive distractors wait (below the table, out of every view)
 DISTRACTOR_SHAPES = ("box", "sphere", "capsule")  # slot i has shape i % 3 (geom types are per model)
 TOP_DOWN_QUAT = (np.sqrt(0.5), 0.0, 0.0, -np.sqrt(0.5))  # camera x = -y world (image right = right arm)
+# Arm workspace (the env clips TCP targets to it): left arm, relative to the table top (z); the right arm
+# mirrors y. Left y >= -0.05, right y <= 0.05, so a handover needs both arms.
+WORKSPACE_LO = (-0.3, -0.05, 0.005)
+WORKSPACE_HI = (0.3, 0.4, 0.4)
+HOME = ((-0.15, 0.2, 0.25), (-0.15, -0.2, 0.25))  # TCP start per arm, relative to the table top (z)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -183,6 +188,13 @@ def build(spec: WorldSpec) -> World:
         camera_ids=np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in CAMERAS], np.int32),
         data0=mjx.make_data(mj_model),
     )
+
+
+def workspace_bounds() -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi), each [2, 3] (left, right arm): TCP bounds relative to the table top (add table_z to z)."""
+    lo = np.array([WORKSPACE_LO, (WORKSPACE_LO[0], -WORKSPACE_HI[1], WORKSPACE_LO[2])])
+    hi = np.array([WORKSPACE_HI, (WORKSPACE_HI[0], -WORKSPACE_LO[1], WORKSPACE_HI[2])])
+    return lo, hi
 
 
 def default_params(world: World) -> WorldParams:

@@ -1,6 +1,25 @@
-"""The precision task suite: TASKS maps a task name to its Task (see benchmarks/tasks/base.py)."""
+"""The precision task suite: TASKS maps a task name to its Task (benchmarks.sim.task); make_env builds one.
 
+As MuJoCo Playground's registry: `make_env(name)` gives the task in its default config, `make_env(name,
+config)` in 'clean' or 'randomized'. Imports benchmarks.sim; benchmarks.sim never imports this package.
+"""
+
+from benchmarks.sim import world as W
+from benchmarks.sim.env import Env
 from benchmarks.tasks.pick_place import Handover, PlaceRelative, RankBySize, StackOn
 from benchmarks.tasks.touch import TouchTop
 
 TASKS = {t.name: t for t in (TouchTop(), PlaceRelative(), StackOn(), RankBySize(), Handover())}
+CONFIGS = ("clean", "randomized")
+
+
+def make_env(task_name: str, config: str | None = None) -> Env:
+    """The env of a registered task in config 'clean' or 'randomized' (None: the task's default_config)."""
+    if task_name not in TASKS:
+        raise ValueError(f"task: expected one of {sorted(TASKS)}, got {task_name!r}")
+    task = TASKS[task_name]
+    config = task.default_config if config is None else config
+    if config not in CONFIGS:
+        raise ValueError(f"config: expected 'clean' or 'randomized', got {config!r}")
+    randomized = config == "randomized"
+    return Env(task=task, randomized=randomized, world=W.build(task.world_spec(randomized)))

@@ -1,6 +1,7 @@
 """Pick-and-place tasks: place_relative, stack_on, rank_by_size, handover. Success predicates in metres.
 
-Left means +y (the left arm's side), front means -x (towards the robot). Imports benchmarks.tasks.base only.
+Left means +y (the left arm's side), front means -x (towards the robot). Imports benchmarks.sim (world,
+task) and benchmarks.tasks.base only.
 """
 
 from __future__ import annotations
@@ -10,8 +11,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from benchmarks.sim import env as E
 from benchmarks.sim import world as W
+from benchmarks.sim.task import Layout, Task
 from benchmarks.tasks import base
 
 PLACE_TOL = 0.02  # place_relative: xy distance to the stated target
@@ -33,7 +34,7 @@ def _on_table(state, obj_pos, half_h, tol=0.005):
 
 
 @dataclasses.dataclass(frozen=True)
-class PlaceRelative(base.Task):
+class PlaceRelative(Task):
     name: str = "place_relative"
     instruction: str = "place the cube 10 cm to the left of the large box"
     episode_steps: int = base.PICK_PLACE_STEPS + 10
@@ -57,7 +58,7 @@ class PlaceRelative(base.Task):
         )
         pos = jnp.stack([jnp.append(xy[0], table_z + cube[2]), jnp.append(ref_xy, table_z + ref[2])])
         target = ref_xy + jnp.array(OFFSET)
-        return base.Layout(
+        return Layout(
             obj_pos=pos,
             obj_size=jnp.stack([cube, ref]),
             marker_xy=jnp.zeros((0, 2)),
@@ -87,7 +88,7 @@ class PlaceRelative(base.Task):
 
 
 @dataclasses.dataclass(frozen=True)
-class StackOn(base.Task):
+class StackOn(Task):
     name: str = "stack_on"
     instruction: str = "stack the cube on top of the other block"
     episode_steps: int = base.PICK_PLACE_STEPS + 10
@@ -107,7 +108,7 @@ class StackOn(base.Task):
         )
         xy = base.grid_positions(k3, 2, [-0.1, 0.02, 0.14], [0.06, 0.18, 0.3])
         pos = jnp.stack([jnp.append(xy[0], table_z + cube[2]), jnp.append(xy[1], table_z + blk[2])])
-        return base.Layout(
+        return Layout(
             obj_pos=pos, obj_size=jnp.stack([cube, blk]), marker_xy=jnp.zeros((0, 2)), keepout=xy, info={}
         )
 
@@ -135,7 +136,7 @@ class StackOn(base.Task):
 
 
 @dataclasses.dataclass(frozen=True)
-class RankBySize(base.Task):
+class RankBySize(Task):
     name: str = "rank_by_size"
     instruction: str = (
         "line up the three cubes in a row from the smallest on the left to the largest on the right"
@@ -159,7 +160,7 @@ class RankBySize(base.Task):
         xy = jnp.stack([xs, ys], -1) + jax.random.uniform(kj, (3, 2), minval=-0.015, maxval=0.015)
         pos = jnp.concatenate([xy, (table_z + half)[:, None]], -1)
         slots = jnp.stack([jnp.full(3, RANK_SLOTS_X), jnp.array(RANK_SLOTS_Y)], -1)
-        return base.Layout(
+        return Layout(
             obj_pos=pos,
             obj_size=jnp.repeat(half[:, None], 3, 1),
             marker_xy=jnp.zeros((0, 2)),
@@ -198,7 +199,7 @@ class RankBySize(base.Task):
 
 
 @dataclasses.dataclass(frozen=True)
-class Handover(base.Task):
+class Handover(Task):
     name: str = "handover"
     instruction: str = (
         "pick up the block with the left arm, hand it to the right arm and put it in the square"
@@ -218,7 +219,7 @@ class Handover(base.Task):
         half = jnp.full(3, jax.random.uniform(k1, (), minval=0.015, maxval=0.02))
         xy = jax.random.uniform(k2, (2,), minval=jnp.array([-0.1, 0.15]), maxval=jnp.array([0.2, 0.3]))
         tgt = jax.random.uniform(k3, (2,), minval=jnp.array([-0.1, -0.3]), maxval=jnp.array([0.2, -0.15]))
-        return base.Layout(
+        return Layout(
             obj_pos=jnp.append(xy, table_z + half[2])[None],
             obj_size=half[None],
             marker_xy=tgt[None],
@@ -256,7 +257,7 @@ class Handover(base.Task):
                 (meet + off[0], 1, 14),
                 (meet + off[0], 1, 9),
                 (meet + off[0], 0, 3),
-                (jnp.array(E.HOME[0]) + up * z, 0, 100),
+                (jnp.array(W.HOME[0]) + up * z, 0, 100),
             ]
         )
         grab = meet + jnp.array([0.0, -0.015, 0.0])  # where the block will be; inside the capture region

@@ -24,7 +24,7 @@ import numpy as np
 
 from benchmarks.sim import env as E
 from benchmarks.sim import sim_jit
-from benchmarks.tasks import TASKS
+from benchmarks.tasks import TASKS, make_env
 from benchmarks.tasks.seeds import load_seeds
 
 CHUNK, EXECUTE = 32, 24
@@ -34,7 +34,7 @@ OUT_PATH = os.path.join(os.path.dirname(__file__), "..", "results", "expert_succ
 
 def evaluate(task: str, config: str, seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
     """Per-seed episode success (bool [n]) of the expert and of the random policy, in one vmapped batch."""
-    env = E.make_env(task, config)
+    env = make_env(task, config)
     lo, hi = _action_bounds()
     n_chunks = -(-env.episode_steps // EXECUTE)
 

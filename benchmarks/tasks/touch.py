@@ -1,6 +1,6 @@
 """touch_top: put the left gripper's TCP on the top centre of a box of random size, within 1 cm.
 
-The fast-to-learn task of the CPU demo. Imports benchmarks.tasks.base only.
+The fast-to-learn task of the CPU demo. Imports benchmarks.sim (world, task) and benchmarks.tasks.base only.
 """
 
 from __future__ import annotations
@@ -11,13 +11,14 @@ import jax
 import jax.numpy as jnp
 
 from benchmarks.sim import world as W
+from benchmarks.sim.task import Layout, Task
 from benchmarks.tasks import base
 
 TOL = 0.01  # metres, 3-D distance TCP -> top centre
 
 
 @dataclasses.dataclass(frozen=True)
-class TouchTop(base.Task):
+class TouchTop(Task):
     name: str = "touch_top"
     instruction: str = "touch the centre of the top of the box with the left gripper"
     episode_steps: int = 50
@@ -26,7 +27,7 @@ class TouchTop(base.Task):
         box = W.ObjectSpec("box", "box", (0.04, 0.04, 0.05), (0.85, 0.2, 0.15, 1.0), graspable=False)
         return W.WorldSpec(objects=(box,), num_distractors=3 if randomized else 0)
 
-    def sample(self, key, table_z) -> base.Layout:
+    def sample(self, key, table_z) -> Layout:
         k_pos, k_size = jax.random.split(key)
         # half sizes: footprint 3-8 cm, height 2-10 cm; the box sits in the left arm's workspace
         size = jax.random.uniform(
@@ -34,7 +35,7 @@ class TouchTop(base.Task):
         )
         xy = jax.random.uniform(k_pos, (2,), minval=jnp.array([-0.12, 0.02]), maxval=jnp.array([0.2, 0.3]))
         pos = jnp.array([xy[0], xy[1], table_z + size[2]])
-        return base.Layout(
+        return Layout(
             obj_pos=pos[None], obj_size=size[None], marker_xy=jnp.zeros((0, 2)), keepout=xy[None], info={}
         )
 
