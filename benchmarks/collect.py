@@ -66,6 +66,7 @@ def collect(args: CollectArgs) -> dict:
     from benchmarks.sim import gym_env, sim_jit
     from benchmarks.tasks import make_env
     from graft_jax import geometry
+    from graft_jax.contract import VIEW_NAMES, WRIST_VIEW_IDS
 
     if args.episodes < 1 or args.batch < 1:
         raise ValueError(f"episodes, batch: expected >= 1, got {args.episodes}, {args.batch}")
@@ -82,18 +83,18 @@ def collect(args: CollectArgs) -> dict:
             o = observe(s)
             nxt = env.step(s, a)
             nxt = jax.tree.map(lambda x, y: jax.numpy.where(s.done, x, y), s, nxt)  # frozen once done
-            return nxt, {"rgb": o["rgb"], "depth_mm": o["depth"], "K": o["K"], "T_cam_to_world":
+            return nxt, {"rgb": o["rgb"], "depth_mm": o["depth_mm"], "K": o["K"], "T_cam_to_world":
                          o["T_cam_to_world"], "state": o["state"], "action": a, "done": s.done}
 
         s, rec = jax.lax.scan(body, state, plan[: args.expert_exec])
-        rec["anchors"] = geometry.wrist_anchors(rec["T_cam_to_world"], (1, 2))
+        rec["anchors"] = geometry.wrist_anchors(rec["T_cam_to_world"], WRIST_VIEW_IDS)
         return s, rec, plan
 
     reset, run_chunk = sim_jit(jax.vmap(env.reset)), sim_jit(jax.vmap(chunk))
     n_chunks = -(-env.episode_steps // args.expert_exec)
     seeds = _training_seeds(args.task, args.config, args.seed_start, args.episodes)
     meta = {"format": FORMAT, "task": args.task, "config": args.config, "instruction": env.instruction,
-            "image_hw": [args.height, args.width], "camera_names": ["overhead", "left_wrist", "right_wrist"],
+            "image_hw": [args.height, args.width], "camera_names": list(VIEW_NAMES),
             "control_hz": 1.0 / env.world.control_dt, "episode_steps": env.episode_steps,
             "expert_horizon": args.expert_horizon, "expert_exec": args.expert_exec,
             "depth_units": "uint16 millimetres, optical-axis depth, 0 = invalid/miss",
@@ -205,10 +206,9 @@ def write_meta(out: str, meta: Mapping) -> None:
 
 def _training_seeds(task: str, config: str, start: int, n: int) -> list[int]:
     """start, start+1, ... skipping the committed evaluation seeds of (task, config)."""
-    from benchmarks.tasks.seeds import FIRST_EVAL_SEED, SEEDS_PATH
+    from benchmarks.tasks.seeds import FIRST_EVAL_SEED, committed_seeds
 
-    with open(SEEDS_PATH) as f:
-        held_out = set(json.load(f)["seeds"].get(task, {}).get(config, []))
+    held_out = set(committed_seeds().get(task, {}).get(config, []))
     if start + n > FIRST_EVAL_SEED:  # a generous bound: skipped committed seeds only lower the top
         raise ValueError(f"seed_start + episodes: demonstrations must stay below the evaluation seed ranges "
                          f"({FIRST_EVAL_SEED}), got {start} + {n}")

@@ -86,7 +86,6 @@ def probe_frames(
             env, reset, observe, _ = env_fns(task, config, tuple(image_hw), 1)
             state = reset(jnp.stack([jax.random.PRNGKey(x) for x in s]))
             raw = {k: np.asarray(v) for k, v in observe(state).items()}
-            raw["depth_mm"] = raw.pop("depth")
             target = np.asarray(jax.vmap(functools.partial(target_fn, env))(state), np.float64)
             ee = np.stack([raw["state"][:, 0:3], raw["state"][:, 4:7]], 1).astype(np.float64)
             n = len(s)

@@ -28,6 +28,8 @@ import numpy as np
 
 from benchmarks import policy, report
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, load_seeds, resolve_seeds  # noqa: F401
+from graft_jax import geometry
+from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.train import CheckpointManager
 from graft_jax.train.normalize import NormStats
 
@@ -217,7 +219,6 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
     n_chunks = -(-env.episode_steps // n_exec)
     for c in range(n_chunks):
         raw = {k: np.asarray(v) for k, v in observe(state).items()}
-        raw["depth_mm"] = raw.pop("depth")
         raw["instruction"] = instruction
         if c == 0:
             preflight(pol, mode, raw, n_exec, table_z=np.asarray(state.info["table_z"]))
@@ -282,14 +283,8 @@ def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
 
 def preflight(pol: LoadedPolicy, mode: str, raw: dict[str, Any], n_exec: int, table_z: np.ndarray) -> None:
     """The evaluation contract, checked on the first observation batch; RuntimeError on any breach."""
-    from benchmarks.sim.render import CAMERA_NAMES
-
     errs = []
     cfg = pol.host_cfg
-    if tuple(CAMERA_NAMES) != ("overhead", "left_wrist", "right_wrist"):
-        errs.append(
-            f"view order: renderer cameras {CAMERA_NAMES}, expected overhead, left_wrist, right_wrist"
-        )
     rgb = raw["rgb"]
     if rgb.dtype != np.uint8 or rgb.shape[1:] != (cfg.num_views, *cfg.image_hw, 3):
         errs.append(
@@ -317,8 +312,11 @@ def preflight(pol: LoadedPolicy, mode: str, raw: dict[str, Any], n_exec: int, ta
     ):
         errs.append("calibration: T_cam_to_world not rigid or K not a pinhole matrix")
     # overhead: back-projected pixels at the table must have z = table height (calibration + depth units).
-    pts = _backproject_np(d[:, ::6, ::6], K[:, 0], T[:, 0])
-    z_err = np.abs(np.median(pts[..., 2].reshape(len(d), -1), axis=1) - table_z)
+    grid = geometry.resample_depth_nearest(jnp.asarray(d), (d.shape[1] // 6, d.shape[2] // 6))[:, None]
+    K0, T0 = jnp.asarray(K[:, :1]), jnp.asarray(T[:, :1])
+    pts, _, valid = geometry.grid_geometry(grid, K0, T0, d.shape[1:], MAX_DEPTH)
+    z = np.where(np.asarray(valid), np.asarray(pts[..., 2]), np.nan)[:, 0]  # [b p], NaN = no depth
+    z_err = np.abs(np.nanmedian(z, axis=1) - table_z)
     if z_err.max() > 0.02:
         errs.append(
             f"calibration: overhead back-projection median z differs from the table height by "
@@ -326,7 +324,7 @@ def preflight(pol: LoadedPolicy, mode: str, raw: dict[str, Any], n_exec: int, ta
         )
     # wrist views: their optical centres must sit at the matching arm (left view 1, right view 2).
     tcp = np.stack([raw["state"][:, 0:3], raw["state"][:, 4:7]], 1)  # [b 2 3]
-    cam = T[:, 1:3, :3, 3]
+    cam = T[..., :3, 3][:, list(WRIST_VIEW_IDS)]  # [b e 3] optical centres of the wrist views
     same = np.linalg.norm(cam - tcp, axis=-1)
     swapped = np.linalg.norm(cam - tcp[:, ::-1], axis=-1)
     if not np.all(same < swapped):
@@ -355,47 +353,23 @@ def preflight(pol: LoadedPolicy, mode: str, raw: dict[str, Any], n_exec: int, ta
         raise RuntimeError("evaluation preflight failed:\n  " + "\n  ".join(errs))
 
 
-def _backproject_np(depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """float64 back-projection of pixels (every 6th) of depth [b h w]; pixel = 6 * index (centres)."""
-    b, h, w = depth.shape
-    v, u = np.meshgrid(np.arange(h) * 6.0, np.arange(w) * 6.0, indexing="ij")
-    x = np.stack([u, v, np.ones_like(u)], -1).reshape(-1, 3)
-    rays = np.einsum("bij,pj->bpi", np.linalg.inv(K.astype(np.float64)), x)  # z = 1: depth scales directly
-    cam = rays * depth.reshape(b, -1, 1)
-    pts = np.einsum("bij,bpj->bpi", T[:, :3, :3], cam) + T[:, None, :3, 3]
-    valid = depth.reshape(b, -1) > 0
-    return np.where(valid[..., None], pts, np.nan)
-
-
 def _frame(pol: LoadedPolicy, raw, chunk, banks) -> dict[str, np.ndarray]:
     """First episode of the batch, for the rerun recording."""
-    from graft_jax import geometry
-
     fr = {
         "rgb": raw["rgb"][0],
-        "depth": raw["depth_mm"][0].astype(np.float32) * 1e-3,
+        "depth": depth_mm_to_m(raw["depth_mm"][0]),
         "K": raw["K"][0],
         "T_cam_to_world": raw["T_cam_to_world"][0],
         "chunk": chunk[0],
-        "anchors": raw["T_cam_to_world"][0][1:3, :3, 3],
+        "anchors": raw["T_cam_to_world"][0][..., :3, 3][list(WRIST_VIEW_IDS)],
     }
     if banks is not None:
-        grid = pol.host_cfg.graft.bank.grid_hw
-        d = np.asarray(geometry.resample_depth_nearest(jnp.asarray(fr["depth"]), grid)).reshape(3, -1)
-        pix = geometry.grid_pixels(grid, pol.host_cfg.image_hw)
-        pts = [
-            np.asarray(
-                geometry.masked_geometry(
-                    jnp.asarray(d[v]),
-                    jnp.asarray(fr["K"][v]),
-                    jnp.asarray(fr["T_cam_to_world"][v]),
-                    pix,
-                    10.0,
-                )[0]
-            )
-            for v in range(3)
-        ]
-        fr.update(bank_points=np.stack(pts), bank_valid=d > 0, bank_tokens=np.asarray(banks[0], np.float32))
+        d = geometry.resample_depth_nearest(jnp.asarray(fr["depth"]), pol.host_cfg.graft.bank.grid_hw)
+        pts, _, valid = geometry.grid_geometry(
+            d, jnp.asarray(fr["K"]), jnp.asarray(fr["T_cam_to_world"]), pol.host_cfg.image_hw, MAX_DEPTH
+        )
+        fr.update(bank_points=np.asarray(pts), bank_valid=np.asarray(valid),
+                  bank_tokens=np.asarray(banks[0], np.float32))
     return fr
 
 

@@ -20,6 +20,7 @@ from flax import nnx
 from jaxtyping import Float
 
 from graft_jax import geometry
+from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.train.normalize import NormStats
 from hosts.pi05.config import PRESETS as HOST_PRESETS
 from hosts.pi05.config import HostConfig, ImageEncoderConfig, graft_config_for
@@ -150,7 +151,7 @@ def to_batch(
         state=norm.state.normalize(np.asarray(raw["state"], np.float32)).astype(np.float32),
         tokens=tokens,
         token_mask=tmask,
-        depth=depth.astype(np.float32) * 1e-3,  # mm -> m; 0 stays 0 = invalid (masked in the bank)
+        depth=depth_mm_to_m(depth),  # 0 stays 0 = invalid (masked in the bank)
         K=np.asarray(raw["K"], np.float32),
         T_cam_to_world=np.asarray(raw["T_cam_to_world"], np.float32),
         taps=None if taps is None else tuple(np.asarray(t, np.float32) for t in taps),
@@ -210,20 +211,19 @@ def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "tap
 def fit_frame_from(
     raw: Mapping[str, np.ndarray],
     grid_hw: tuple[int, int],
-    max_depth: float,
-    wrist_view_ids=(1, 2),
+    max_depth: float = MAX_DEPTH,
+    wrist_view_ids: tuple[int, ...] = WRIST_VIEW_IDS,
     max_frames: int = 512,
     seed: int = 0,
 ) -> geometry.FrameParams:
     """Workspace and hand frames from back-projected grid depth of (a subsample of) training frames."""
     n = len(raw["depth_mm"])
     idx = np.sort(np.random.default_rng(seed).permutation(n)[: min(n, max_frames)])
-    depth = geometry.resample_depth_nearest(jnp.asarray(raw["depth_mm"][idx], jnp.float32) * 1e-3, grid_hw)
+    depth = geometry.resample_depth_nearest(depth_mm_to_m(jnp.asarray(raw["depth_mm"][idx])), grid_hw)
     K = jnp.asarray(raw["K"][idx], jnp.float32)
     T = jnp.asarray(raw["T_cam_to_world"][idx], jnp.float32)
-    pixels = geometry.grid_pixels(grid_hw, raw["depth_mm"].shape[-2:])
-    geo = jax.vmap(jax.vmap(lambda d, k, t: geometry.masked_geometry(d.reshape(-1), k, t, pixels, max_depth)))
-    points, _, valid = geo(depth, K, T)  # [n v p 3], [n v p]
+    image_hw = raw["depth_mm"].shape[-2:]
+    points, _, valid = geometry.grid_geometry(depth, K, T, image_hw, max_depth)  # [n v p 3], [n v p]
     anchors = geometry.wrist_anchors(T, tuple(wrist_view_ids))  # [n e 3]
     m = points.shape[1] * points.shape[2]
     return geometry.fit_frame(points.reshape(len(idx), m, 3), valid.reshape(len(idx), m), anchors)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-VIEW_NAMES = ("overhead", "left_wrist", "right_wrist")
+from graft_jax.contract import VIEW_NAMES
 
 
 def rerun_available() -> bool:

@@ -292,7 +292,7 @@ def train(
     else:
         norm = fit_norm_stats(frames["state"], frames["actions"])
         grid = (host_cfg.graft or policy.HOSTS["pi05_mini"].graft).bank.grid_hw
-        frame = policy.fit_frame_from(frames, grid, max_depth=10.0)
+        frame = policy.fit_frame_from(frames, grid)
 
     graphdef, params = policy.init_params(host_cfg, frame, cfg.seed, dtype)
     if cfg.init_from:

@@ -35,7 +35,8 @@ from tqdm import tqdm
 
 from graft_jax import geometry
 from graft_jax.backbone import PRESETS as MODELS
-from graft_jax.backbone import VIEW_NAMES, MiniRecon, MiniReconConfig, save_backbone
+from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
+from graft_jax.contract import VIEW_NAMES, depth_mm_to_m
 
 CONFIGS = ("clean", "randomized")
 GRID_HW = (18, 24)
@@ -115,9 +116,9 @@ def main(
 def render_scenes(tasks: tuple[str, ...], n: int, seed0: int, chunk: int = 32) -> dict[str, np.ndarray]:
     """Single views of n random scenes per task and config: rgb uint8 [N, H, W, 3], depth metres
     on the grid [N, gh, gw] (0 = invalid), view and config ids [N]."""
-    from benchmarks.tasks.seeds import SEEDS_PATH
+    from benchmarks.tasks.seeds import committed_seeds
 
-    seeds = json.loads(Path(SEEDS_PATH).read_text())["seeds"]
+    seeds = committed_seeds()
     used = {s for t in seeds.values() for c in t.values() for s in c}
     if used & set(range(seed0, seed0 + n)):
         raise ValueError("scene seeds overlap the evaluation seeds of benchmarks/tasks/seeds.json")
@@ -130,7 +131,7 @@ def render_scenes(tasks: tuple[str, ...], n: int, seed0: int, chunk: int = 32) -
                 keys = jnp.stack([jax.random.PRNGKey(s) for s in _pad(np.array(seeds), chunk)])  # one compile
                 rgb, depth_mm = (np.asarray(x)[: len(seeds)] for x in fn(keys))
                 out["rgb"].append(rgb.reshape(-1, *rgb.shape[2:]))
-                metres = depth_mm.astype(np.float32) / 1000.0
+                metres = depth_mm_to_m(depth_mm)
                 d = np.asarray(geometry.resample_depth_nearest(metres, GRID_HW))
                 out["depth"].append(d.reshape(-1, *d.shape[2:]))
                 out["view"].append(np.tile(np.arange(rgb.shape[1]), rgb.shape[0]))
@@ -259,7 +260,7 @@ def _renderer(task: str, config: str):
             (tcp[:, None, :] + off).reshape(-1, 3))
         m = W.model_for(w.mjx_model, s.params)
         o = observe(s.replace(data=E.poses(m, s.data.replace(mocap_pos=pos))))
-        return o["rgb"], o["depth"]
+        return o["rgb"], o["depth_mm"]
 
     return jax.jit(jax.vmap(scene))
 

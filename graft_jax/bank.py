@@ -20,6 +20,7 @@ from jaxtyping import Array, Float
 
 from graft_jax import geometry
 from graft_jax.config import BankConfig
+from graft_jax.contract import WRIST_VIEW_IDS
 from graft_jax.geometry import FrameParams
 
 
@@ -79,7 +80,7 @@ class BankBuilder(nnx.Module):
         K: Float[Array, "b v 3 3"],
         T_cam_to_world: Float[Array, "b v 4 4"],
         frame: FrameParams,
-        wrist_view_ids: tuple[int, ...] = (1, 2),
+        wrist_view_ids: tuple[int, ...] = WRIST_VIEW_IDS,
     ) -> Float[Array, "b v p d"]:
         """Banks B_v of every view (Alg. 1 lines 3-8). Checks inputs first when they are concrete."""
         if geometry.is_concrete((taps, depth, K, T_cam_to_world, frame)):
@@ -131,11 +132,9 @@ def spatial_vector(
     that into noise. rel_k_hat = clip((p - e_k - hand_centre_k) / hand_scale_k, -1, 1).
     """
     ftype = jnp.result_type(depth.dtype, K.dtype, T_cam_to_world.dtype, jnp.float32)
-    b, v = depth.shape[:2]
-    pixels = geometry.grid_pixels(cfg.grid_hw, cfg.image_hw)
-    per_view = lambda dd, kk, tt: geometry.masked_geometry(dd, kk, tt, pixels, cfg.max_depth)
-    points, dirs, m = jax.vmap(jax.vmap(per_view))(
-        depth.reshape(b, v, -1).astype(ftype), K.astype(ftype), T_cam_to_world.astype(ftype)
+    _expect(depth, "depth", (None, None, *cfg.grid_hw), "b v gh gw (metres, already on the grid)")  # jit too
+    points, dirs, m = geometry.grid_geometry(
+        depth.astype(ftype), K.astype(ftype), T_cam_to_world.astype(ftype), cfg.image_hw, cfg.max_depth
     )
     anchors = geometry.wrist_anchors(T_cam_to_world.astype(ftype), wrist_view_ids)  # [b e 3]
     p_hat = geometry.normalize(points, jnp.asarray(frame.centre, ftype), jnp.asarray(frame.scale, ftype))
@@ -157,7 +156,7 @@ def check_bank_inputs(
     T_cam_to_world: Float[Array, "b v 4 4"],
     frame: FrameParams,
     cfg: BankConfig,
-    wrist_view_ids: Sequence[int] = (1, 2),
+    wrist_view_ids: Sequence[int] = WRIST_VIEW_IDS,
 ) -> None:
     """Refuse malformed bank inputs with a ValueError naming the field (host side, before jit).
 
@@ -199,7 +198,7 @@ def _expect(x, name: str, shape: tuple, layout: str) -> None:
         want = tuple("b" if e is None else e for e in shape)
         raise ValueError(f"{name}: expected shape {want} ({layout}), got {got}")
     if not jnp.issubdtype(x.dtype, jnp.floating):
-        hint = " (depth is metres: convert uint16 mm with / 1000)" if name == "depth" else ""
+        hint = " (depth is metres: convert uint16 mm with contract.depth_mm_to_m)" if name == "depth" else ""
         raise ValueError(f"{name}: expected a floating dtype{hint}, got {x.dtype}")
 
 

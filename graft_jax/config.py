@@ -16,6 +16,8 @@ import typing
 from collections.abc import Mapping
 from typing import Any, Literal
 
+from graft_jax.contract import MAX_DEPTH
+
 Mode = Literal["strict", "paper"]
 DepthSource = Literal["measured", "predicted"]
 LogitScale = Literal["cosine", "sqrt_head_dim"]
@@ -92,7 +94,7 @@ class BankConfig:
     center_taps: bool = True
     center_fused: bool = True
     center_sample: bool = True
-    max_depth: float = 10.0  # metres; depth beyond is invalid (m = 0)
+    max_depth: float = MAX_DEPTH  # metres; depth beyond is invalid (m = 0)
     # "measured": the sensor's (simulator's) depth; "predicted": the frozen backbone's own metric depth
     # (paper Sec. problem: D* "measured by the sensor or predicted by the same frozen reconstruction model").
     depth_source: DepthSource = "measured"

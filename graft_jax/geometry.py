@@ -106,6 +106,25 @@ def masked_geometry(
     return jnp.where(m[:, None], points, 0.0), jnp.where(m[:, None], dirs, 0.0), m
 
 
+def grid_geometry(
+    depth: Float[Array, "*b v gh gw"],
+    K: Float[Array, "*b v 3 3"],
+    T_cam_to_world: Float[Array, "*b v 4 4"],
+    image_hw: tuple[int, int],
+    max_depth: float,
+) -> tuple[Float[Array, "*b v p 3"], Float[Array, "*b v p 3"], Bool[Array, "*b v p"]]:
+    """masked_geometry of every view of grid depth: (points, dirs, m), cells in row-major order.
+
+    depth is already on the grid (`resample_depth_nearest`); image_hw is the image it was sampled from,
+    which fixes the pixel each cell stands for (`grid_pixels`). One vmap per leading axis.
+    """
+    pixels = grid_pixels(tuple(depth.shape[-2:]), image_hw)
+    fn = lambda d, k, t: masked_geometry(d.reshape(-1), k, t, pixels, max_depth)
+    for _ in range(depth.ndim - 2):
+        fn = jax.vmap(fn)
+    return fn(depth, K, T_cam_to_world)
+
+
 def normalize(
     p: Float[Array, "... 3"], centre: Float[Array, "... 3"], scale: Float[Array, "..."]
 ) -> Float[Array, "... 3"]:

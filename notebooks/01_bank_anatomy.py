@@ -38,6 +38,7 @@ from graft_jax import geometry
 from graft_jax.backbone import MiniRecon, MiniReconConfig, load_backbone
 from graft_jax.bank import BankBuilder
 from graft_jax.config import BankConfig, GraftConfig
+from graft_jax.contract import MAX_DEPTH, VIEW_NAMES, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.graft import Graft
 from graft_jax.invariant import check_invariant
 
@@ -49,10 +50,11 @@ env = make_env("touch_top", "randomized")
 state = jax.jit(env.reset)(jax.random.PRNGKey(0))
 obs = {k: np.asarray(v)[None] for k, v in jax.jit(make_observe(env))(state).items()}
 fig, axes = plt.subplots(2, 3, figsize=(9, 4))
-for v, name in enumerate(("overhead", "left wrist", "right wrist")):
+for v, name in enumerate(VIEW_NAMES):
     axes[0, v].imshow(obs["rgb"][0, v])
     axes[0, v].set_title(name, fontsize=8)
-    axes[1, v].imshow(np.where(obs["depth"][0, v] > 0, obs["depth"][0, v] * 1e-3, np.nan), cmap="viridis")
+    metres = depth_mm_to_m(obs["depth_mm"][0, v])
+    axes[1, v].imshow(np.where(metres > 0, metres, np.nan), cmap="viridis")
 for a in axes.ravel():
     a.axis("off")
 plt.tight_layout()
@@ -68,16 +70,16 @@ print("backbone:", ASSET if os.path.isdir(ASSET) else "random MiniRecon (no trai
 taps = policy.make_tap_fn(backbone)(obs["rgb"])
 taps = tuple(jnp.asarray(t, jnp.float32) for t in taps)
 grid = backbone.grid_hw
-raw = {"depth_mm": obs["depth"], "K": obs["K"], "T_cam_to_world": obs["T_cam_to_world"]}
-frame = policy.fit_frame_from(raw, grid, max_depth=10.0)
+raw = {"depth_mm": obs["depth_mm"], "K": obs["K"], "T_cam_to_world": obs["T_cam_to_world"]}
+frame = policy.fit_frame_from(raw, grid)
 print("frame: centre", np.asarray(frame.centre).round(3), "scale", float(frame.scale))
 
 cfg = BankConfig(width=64, tap_channels=tuple(backbone.tap_channels), grid_hw=grid)
 bank = BankBuilder(cfg, rngs=nnx.Rngs(1))
-depth = geometry.resample_depth_nearest(jnp.asarray(obs["depth"], jnp.float32) * 1e-3, grid)
+depth = geometry.resample_depth_nearest(depth_mm_to_m(jnp.asarray(obs["depth_mm"])), grid)
 K, T = jnp.asarray(obs["K"]), jnp.asarray(obs["T_cam_to_world"])
 graphdef, bstate = nnx.split(bank)
-build = jax.jit(lambda s, taps, d, K, T: nnx.merge(graphdef, s)(taps, d, K, T, frame, (1, 2)))
+build = jax.jit(lambda s, taps, d, K, T: nnx.merge(graphdef, s)(taps, d, K, T, frame, WRIST_VIEW_IDS))
 banks = build(bstate, taps, depth, K, T)
 print("banks", banks.shape, "finite", bool(jnp.all(jnp.isfinite(banks))))
 
@@ -85,15 +87,14 @@ print("banks", banks.shape, "finite", bool(jnp.all(jnp.isfinite(banks))))
 # ## Back-projected grid points coloured by a PCA of their bank tokens
 
 # %%
-pix = geometry.grid_pixels(grid, obs["depth"].shape[-2:])
+points, _, valid = geometry.grid_geometry(depth, K, T, obs["depth_mm"].shape[-2:], MAX_DEPTH)
 fig = plt.figure(figsize=(6, 5))
 ax = fig.add_subplot(projection="3d")
 for v, marker in enumerate("o^s"):
-    pts, _, m = geometry.masked_geometry(depth[0, v].reshape(-1), K[0, v], T[0, v], pix, 10.0)
-    pts, m = np.asarray(pts), np.asarray(m)
+    pts, m = np.asarray(points[0, v]), np.asarray(valid[0, v])
     col = pca_colors(np.asarray(banks[0, v]), m)
     ax.scatter(*pts[m].T, c=col[m] / 255.0, s=4, marker=marker, label=("overhead", "left", "right")[v])
-anchors = np.asarray(geometry.wrist_anchors(T[0], (1, 2)))
+anchors = np.asarray(geometry.wrist_anchors(T[0], WRIST_VIEW_IDS))
 ax.scatter(*anchors.T, c="k", s=40, marker="x", label="anchors")
 ax.set_xlabel("x (m)")
 ax.set_ylabel("y (m)")

@@ -13,7 +13,6 @@ import pytest
 from flax import nnx
 
 from graft_jax.backbone import (
-    VIEW_NAMES,
     Backbone,
     MiniRecon,
     MiniReconConfig,
@@ -24,6 +23,7 @@ from graft_jax.backbone import (
     save_backbone,
     save_precomputed,
 )
+from graft_jax.contract import VIEW_NAMES
 
 # Small widths keep the test fast; layout (72x96 -> 18x24, 4 taps) is the real one.
 TINY = {

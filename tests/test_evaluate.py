@@ -86,7 +86,6 @@ def test_preflight_fails_loudly(checkpoints):
 
     state = reset(jnp.stack([jax.random.PRNGKey(s) for s in E.load_seeds("touch_top", "clean")[:2]]))
     raw = {k: np.asarray(v) for k, v in observe(state).items()}
-    raw["depth_mm"] = raw.pop("depth")
     raw["instruction"] = [env.instruction] * 2
     table_z = np.asarray(state.info["table_z"])
     E.preflight(pol, "graft", raw, 4, table_z)  # the real contract passes

@@ -176,6 +176,29 @@ def test_valid_depth_and_masked_geometry():
     np.testing.assert_allclose(np.asarray(q)[want], ref_q, atol=1e-6)
 
 
+def test_grid_geometry_is_the_float64_reference_at_grid_pixels():
+    """Every view of a [2 b, 3 v] batch of grid depth: Eq. world-point at grid_pixels, invalid cells 0."""
+    rng = np.random.default_rng(6)
+    K = np.stack([[random_K(rng) for _ in range(3)] for _ in range(2)])
+    T = np.stack([[rigid(random_rotation(rng), rng.uniform(-1, 1, 3)) for _ in range(3)] for _ in range(2)])
+    depth = rng.uniform(0.2, 3.0, size=(2, 3, *GRID))
+    depth[0, 1, 2, 3], depth[1, 2, 0, 0] = 0.0, 10.5  # a miss and a too-far cell (max_depth 10 m)
+    p, q, m = geometry.grid_geometry(jnp.asarray(depth, jnp.float32), jnp.asarray(K, jnp.float32),
+                                     jnp.asarray(T, jnp.float32), (H, W), 10.0)
+    assert p.shape == q.shape == (2, 3, GRID[0] * GRID[1], 3) and m.shape == (2, 3, GRID[0] * GRID[1])
+    pixels = np.asarray(geometry.grid_pixels(GRID, (H, W)), np.float64)
+    for b in range(2):
+        for v in range(3):
+            d = depth[b, v].reshape(-1)
+            ok = (d > 0) & (d <= 10.0)
+            np.testing.assert_array_equal(np.asarray(m[b, v]), ok)
+            ref_p, ref_q = reference_backproject(d, K[b, v], T[b, v], pixels)
+            np.testing.assert_allclose(np.asarray(p[b, v])[ok], ref_p[ok], atol=5e-5)
+            np.testing.assert_allclose(np.asarray(q[b, v])[ok], ref_q[ok], atol=1e-6)
+            assert np.all(np.asarray(p[b, v])[~ok] == 0)
+    assert (~np.asarray(m)).sum() == 2
+
+
 def test_wrist_anchors_are_optical_centres():
     rng = np.random.default_rng(5)
     T = np.stack([[rigid(random_rotation(rng), rng.uniform(-1, 1, 3)) for _ in range(3)] for _ in range(4)])

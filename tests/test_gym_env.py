@@ -36,13 +36,13 @@ def test_observation_shapes_and_values(image_env):
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         assert space.contains(obs)
         assert obs["rgb"].shape == (3, 72, 96, 3) and obs["rgb"].dtype == np.uint8
-        assert obs["depth"].shape == (3, 72, 96) and obs["depth"].dtype == np.uint16
+        assert obs["depth_mm"].shape == (3, 72, 96) and obs["depth_mm"].dtype == np.uint16
         for k in ("K", "T_cam_to_world", "state"):
             assert np.all(np.isfinite(obs[k]))
         R = obs["T_cam_to_world"][:, :3, :3].astype(np.float64)
         np.testing.assert_allclose(R @ np.swapaxes(R, 1, 2), np.broadcast_to(np.eye(3), (3, 3, 3)), atol=1e-5)
         # the clean table (0.95 m below the overhead camera) fills the whole overhead view
-        d = obs["depth"][0]
+        d = obs["depth_mm"][0]
         assert np.all((d > 0) & (d <= 951)) and np.median(d) == pytest.approx(950, abs=1)
         assert obs["instruction"] == TASKS["touch_top"].instruction and obs["task_id"] == 0
     np.testing.assert_allclose(obs["T_cam_to_world"][0, :3, 3], [0.0, 0.0, 0.95], atol=1e-6)
@@ -86,4 +86,4 @@ def test_every_env_jits_steps_keeps_shapes_no_nan(env_id):
         obs, *_ = env.step(env.action_space.sample())
         assert env.observation_space.contains(obs)
         assert all(np.all(np.isfinite(obs[k])) for k in ("K", "T_cam_to_world", "state"))
-        assert np.mean(obs["depth"][0] > 0) > 0.99  # the table fills the overhead view
+        assert np.mean(obs["depth_mm"][0] > 0) > 0.99  # the table fills the overhead view

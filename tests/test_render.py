@@ -17,6 +17,7 @@ from mujoco import mjx
 
 from benchmarks.sim import render, sim_jit
 from graft_jax import geometry
+from graft_jax.contract import VIEW_NAMES, depth_m_to_mm, depth_mm_to_m
 
 H, W = render.HEIGHT, render.WIDTH
 _SHAPES = (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
@@ -163,10 +164,10 @@ def test_calibration_closed_form():
 def test_depth_mm_round_trip_and_misses(jit_render):
     """uint16 mm: |m - round(m)| <= 0.5 mm; NaN, inf, <= 0, > max_depth all encode as 0."""
     x = jnp.array([0.0016, 0.7504, 1.2345, 9.999, np.nan, np.inf, -1.0, 0.0, 12.0])
-    mm = np.asarray(render.to_depth_mm(x))
+    mm = np.asarray(depth_m_to_mm(x))
     assert mm.dtype == np.uint16
     np.testing.assert_array_equal(mm, [2, 750, 1234, 9999, 0, 0, 0, 0, 0])
-    back = np.asarray(render.from_depth_mm(mm))
+    back = np.asarray(depth_mm_to_m(mm))
     assert np.all(np.abs(back[:4] - np.asarray(x[:4])) <= 5e-4 + 1e-7)
     # Sky pixels (no hit) are 0: look up from under the table edge.
     model, data = make_scene(0)
@@ -195,7 +196,7 @@ def test_matches_opengl(jit_render):
         views = jit_render(*to_mjx(model, data))
         with gl(model, H, W) as r:
             r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            for c, name in enumerate(render.CAMERA_NAMES):
+            for c, name in enumerate(VIEW_NAMES):
                 r.update_scene(data, camera=name)
                 r.enable_segmentation_rendering()
                 seg_gl = r.render()

@@ -12,6 +12,7 @@ from benchmarks.sim import env as E
 from benchmarks.sim import sim_jit
 from benchmarks.sim import world as W
 from benchmarks.tasks import TASKS, make_env
+from graft_jax.contract import VIEW_NAMES
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +36,7 @@ def test_world_structure(task):
         w = W.build(TASKS[task].world_spec(randomized))
         m = w.mj_model
         names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam)]
-        assert names == list(W.CAMERAS)
+        assert names == list(VIEW_NAMES)
         assert m.nmat == 1 and np.all(m.geom_matid == 0)
         allowed = {mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE}
         assert set(m.geom_type.tolist()) <= {int(g) for g in allowed}

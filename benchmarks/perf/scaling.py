@@ -230,7 +230,7 @@ class _Setup:
         self.opt_cfg = tcfg.optimizer
         fit = synthetic_frames(self.host_cfg, 32, cfg.seed)  # the "training split" of frame + norm fits
         self.norm = fit_norm_stats(fit["state"], fit["actions"])
-        frame = policy.fit_frame_from(fit, self.host_cfg.graft.bank.grid_hw, max_depth=10.0)
+        frame = policy.fit_frame_from(fit, self.host_cfg.graft.bank.grid_hw)
         self.graphdef, params = policy.init_params(self.host_cfg, frame, cfg.seed, jnp.dtype(self.dtype_name))
         pdt = jnp.dtype(self.param_dtype_name)
         for g in TRAINABLE:  # cast after init: policy.init_params initialises in float32

@@ -59,7 +59,7 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
     probe = cfg if cfg.graft is not None else policy.host_config("pi05_mini")
     frames = synthetic_frames(probe, n_frames, 0)
     norm = fit_norm_stats(frames["state"], frames["actions"])
-    frame = policy.fit_frame_from(frames, probe.graft.bank.grid_hw, max_depth=10.0)
+    frame = policy.fit_frame_from(frames, probe.graft.bank.grid_hw)
     taps = None
     if cfg.graft is not None:
         rng = np.random.default_rng(1)

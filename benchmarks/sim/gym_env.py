@@ -2,10 +2,10 @@
 
 Registered ids: SpatialGraft/<Task>-v0 (clean) and SpatialGraft/<Task>Randomized-v0, Task in CamelCase
 (TouchTop, PlaceRelative, StackOn, RankBySize, Handover). Observation (Dict): rgb uint8 [3, H, W, 3],
-depth uint16 mm [3, H, W] (0 = invalid), K float32 [3, 3, 3], T_cam_to_world float32 [3, 4, 4] (OpenCV
+depth_mm uint16 mm [3, H, W] (0 = invalid), K float32 [3, 3, 3], T_cam_to_world float32 [3, 4, 4] (OpenCV
 camera axes, metres), state float32 [8], instruction (Text), task_id (Discrete). Views in openpi order:
 overhead, left_wrist, right_wrist. Action: Box [8] (see benchmarks/sim/env.py). terminated = success,
-truncated = episode step limit. images=False drops rgb / depth (state-only, much faster).
+truncated = episode step limit. images=False drops rgb / depth_mm (state-only, much faster).
 Vector: gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point") -> SpatialGraftVectorEnv.
 Imports gymnasium, jax and benchmarks.sim only.
 """
@@ -45,7 +45,7 @@ def observation_space(images: bool = True, height: int = R.HEIGHT, width: int = 
     }
     if images:
         d["rgb"] = spaces.Box(0, 255, (3, height, width, 3), np.uint8)
-        d["depth"] = spaces.Box(0, 65535, (3, height, width), np.uint16)
+        d["depth_mm"] = spaces.Box(0, 65535, (3, height, width), np.uint16)
     return spaces.Dict(d)
 
 
@@ -68,7 +68,7 @@ def make_observe(env: E.Env, images: bool = True, height: int = R.HEIGHT, width:
         out = {"K": K, "T_cam_to_world": T, "state": state.obs["state"]}
         if images:
             v = R.render_views(m, state.data, height=height, width=width)
-            out["rgb"], out["depth"] = v.rgb, v.depth_mm
+            out["rgb"], out["depth_mm"] = v.rgb, v.depth_mm
         return out
 
     return observe

@@ -30,7 +30,7 @@ Visible geoms: groups in `geomgroup` (default 0, 1, 2 = MuJoCo's OpenGL default)
 types plane/sphere/capsule/ellipsoid/box (cylinder, mesh, hfield are refused: mjx.ray has no
 cylinder and this world uses none of the others).
 
-Imports mujoco/mjx and jax only; never imports hosts or the env (the env imports this).
+Imports mujoco/mjx, jax and graft_jax.contract only; never imports hosts or the env (the env imports this).
 """
 
 from __future__ import annotations
@@ -46,9 +46,9 @@ from jaxtyping import Array, Float, Int, UInt8, UInt16
 from mujoco import mjx
 from mujoco.mjx._src.types import GeomType
 
-CAMERA_NAMES = ("overhead", "left_wrist", "right_wrist")  # openpi view order (CONTRACT.md)
+from graft_jax.contract import MAX_DEPTH, VIEW_NAMES, depth_m_to_mm
+
 HEIGHT, WIDTH = 72, 96
-MAX_DEPTH = 10.0  # metres; farther hits are invalid (depth 0), as the tabletop spans ~2 m
 _HEADLIGHT_AMBIENT, _HEADLIGHT_DIFFUSE = 0.1, 0.4  # MuJoCo's default vis.headlight
 _SUPPORTED = (GeomType.PLANE, GeomType.SPHERE, GeomType.CAPSULE, GeomType.ELLIPSOID, GeomType.BOX)
 
@@ -67,7 +67,7 @@ def render_views(
     m: mjx.Model,
     d: mjx.Data,
     *,
-    cameras: Sequence[str] = CAMERA_NAMES,
+    cameras: Sequence[str] = VIEW_NAMES,
     height: int = HEIGHT,
     width: int = WIDTH,
     geom_rgba: Float[Array, "g 4"] | None = None,
@@ -115,7 +115,7 @@ def render_views(
     gid = jnp.where(valid, gid, -1)
     colour = jax.vmap(lambda o, r, tt, g: _shade(m, d, vis, rgba, o, r, tt, g))(origin, dirs, t, gid)
     rgb = _pack_rgb(jnp.where(valid[:, None], jnp.round(jnp.clip(colour, 0, 1) * 255), 0))  # [v, p, 3]
-    depth_mm = to_depth_mm(t, max_depth)  # t is 0 where invalid, which encodes as 0
+    depth_mm = depth_m_to_mm(t, max_depth)  # t is 0 where invalid, which encodes as 0
     shape = (len(cam_ids), height, width)
     return Views(rgb=rgb.reshape(*shape, 3), depth_mm=depth_mm.reshape(shape),
                  depth=t.reshape(shape).astype(jnp.float32), seg=gid.reshape(shape).astype(jnp.int32))
@@ -125,7 +125,7 @@ def camera_calibration(
     m: mjx.Model | mujoco.MjModel,
     d: mjx.Data | mujoco.MjData,
     *,
-    cameras: Sequence[str] = CAMERA_NAMES,
+    cameras: Sequence[str] = VIEW_NAMES,
     height: int = HEIGHT,
     width: int = WIDTH,
 ) -> tuple[Float[Array, "v 3 3"], Float[Array, "v 4 4"]]:
@@ -173,19 +173,6 @@ def camera_ids(m: mjx.Model | mujoco.MjModel, names: Sequence[str]) -> tuple[int
     if missing:
         raise ValueError(f"cameras: {missing} not in the model (has {sorted(table)})")
     return tuple(table[n] for n in names)
-
-
-def to_depth_mm(depth: Float[Array, "..."], max_depth: float = MAX_DEPTH) -> UInt16[Array, "..."]:
-    """Metres -> uint16 millimetres; NaN, inf, <= 0, > max_depth or > 65.535 m become 0."""
-    depth = jnp.asarray(depth)
-    mm = jnp.round(jnp.nan_to_num(depth, nan=0.0, posinf=0.0, neginf=0.0) * 1000.0)
-    ok = jnp.isfinite(depth) & (depth > 0) & (depth <= max_depth) & (mm <= 65535)
-    return jnp.where(ok, mm, 0).astype(jnp.uint16)
-
-
-def from_depth_mm(depth_mm: UInt16[Array, "..."]) -> Float[Array, "..."]:
-    """uint16 millimetres -> float32 metres (0 stays 0 = invalid)."""
-    return jnp.asarray(depth_mm).astype(jnp.float32) / 1000.0
 
 
 # ----------------------------------------------------------------------------- helpers

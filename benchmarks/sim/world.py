@@ -2,7 +2,8 @@
 
 Pieces: a table, task objects (box / sphere / capsule, free bodies), flat target markers, inactive-able
 distractors, two mocap-driven top-down end effectors with two visible box fingers each, one overhead camera
-and one wrist camera per end effector. Imports mujoco and jax only (never hosts, rerun, graft_jax models).
+and one wrist camera per end effector. Imports mujoco, jax and graft_jax.contract only (never hosts, rerun,
+graft_jax models).
 
 Frames and units (world frame, metres, z up): the robot sits at -x looking towards +x; the left arm works at
 +y, the right arm at -y. The nominal table top is z = 0 (randomised +-5 cm). The end-effector point (TCP) is
@@ -40,8 +41,9 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from graft_jax.contract import VIEW_NAMES
+
 Shape = Literal["box", "sphere", "capsule"]
-CAMERAS = ("overhead", "left_wrist", "right_wrist")
 ARMS = ("left", "right")
 
 TABLE_HALF = (0.6, 0.75, 0.02)  # half extents (x, y, thickness): fills every jittered overhead view
@@ -130,7 +132,7 @@ class World:
     marker_mocap: np.ndarray  # [n_markers]
     marker_geom: np.ndarray
     robot_geom: np.ndarray  # palm and finger geoms
-    camera_ids: np.ndarray  # [3] in CAMERAS order
+    camera_ids: np.ndarray  # [3] in VIEW_NAMES order
     data0: mjx.Data  # mjx.make_data of the model, made once (cheaper than inside every traced reset)
 
     @property
@@ -185,7 +187,9 @@ def build(spec: WorldSpec) -> World:
         marker_mocap=np.array([mocap(mk.name) for mk in spec.markers], np.int32),
         marker_geom=np.array([gid(mk.name) for mk in spec.markers], np.int32),
         robot_geom=np.array(robot, np.int32),
-        camera_ids=np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in CAMERAS], np.int32),
+        camera_ids=np.array(
+            [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in VIEW_NAMES], np.int32
+        ),
         data0=mjx.make_data(mj_model),
     )
 

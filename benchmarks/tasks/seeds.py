@@ -17,9 +17,14 @@ TEST_SEEDS = "4000000:100"
 FIRST_EVAL_SEED = 3_000_000
 
 
-def load_seeds(task: str, config: str, path: str = SEEDS_PATH) -> list[int]:
+def committed_seeds(path: str = SEEDS_PATH) -> dict[str, dict[str, list[int]]]:
+    """All committed evaluation seeds: {task: {config: [seed, ...]}} (the one reader of seeds.json)."""
     with open(path) as f:
-        seeds = json.load(f)["seeds"]
+        return json.load(f)["seeds"]
+
+
+def load_seeds(task: str, config: str, path: str = SEEDS_PATH) -> list[int]:
+    seeds = committed_seeds(path)
     if task not in seeds or config not in seeds[task]:
         raise ValueError(f"seeds: no committed seeds for task {task!r} config {config!r} in {path}")
     return list(seeds[task][config])

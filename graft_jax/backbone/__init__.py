@@ -26,11 +26,10 @@ from graft_jax.backbone.minirecon import (
     load_backbone,
     save_backbone,
 )
-from graft_jax.backbone.precomputed import VIEW_NAMES, PrecomputedTaps, save_precomputed
+from graft_jax.backbone.precomputed import PrecomputedTaps, save_precomputed
 
 __all__ = [
     "PRESETS",
-    "VIEW_NAMES",
     "Backbone",
     "MiniRecon",
     "MiniReconConfig",

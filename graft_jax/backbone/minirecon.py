@@ -24,6 +24,7 @@ from flax import nnx
 from jaxtyping import Array, Float
 
 from graft_jax.config import is_ints, is_real, require, require_ints, require_literals
+from graft_jax.contract import MAX_DEPTH
 
 Arch = Literal["vit", "conv"]
 
@@ -44,7 +45,7 @@ class MiniReconConfig:
     conv_blocks: int = 2  # conv: residual blocks per stage
     head_width: int = 64
     min_depth: float = 0.02  # metres; the output is clipped to [min_depth, max_depth]
-    max_depth: float = 10.0
+    max_depth: float = MAX_DEPTH
     init_depth: float = 0.6  # metres: prediction at initialisation (bias of the log-depth output)
 
     def __post_init__(self):

@@ -11,7 +11,7 @@ saved per (episode, step) with this schema (version 1), as .npz or .safetensors:
     depth         [N, V, gh, gw]   optional float32, metric depth in metres (<= 0 or non-finite = invalid)
   metadata (npz: 0-d/1-d arrays of these names; safetensors: the header's string metadata, JSON)
     schema_version 1; layer_ids [L] ints; grid_hw [2] ints; view_names [V] strings
-    ("overhead", "left_wrist", "right_wrist"); dtype (string, as above); source (free text)
+    (graft_jax.contract.VIEW_NAMES); dtype (string, as above); source (free text)
 
 The reader validates everything at open, against what the caller expects, with ValueErrors that
 name the field. It exposes the Backbone attributes (tap_layers, tap_channels, grid_hw); taps come by
@@ -26,7 +26,8 @@ from pathlib import Path
 import ml_dtypes
 import numpy as np
 
-VIEW_NAMES = ("overhead", "left_wrist", "right_wrist")  # openpi order: base_0, left wrist, right wrist
+from graft_jax.contract import VIEW_NAMES
+
 DTYPES = {"float16": np.float16, "float32": np.float32, "bfloat16": ml_dtypes.bfloat16}
 SCHEMA_VERSION = 1
 

@@ -15,6 +15,7 @@ import numpy as np
 from flax import nnx, struct
 from jaxtyping import Array, Bool, Float, Int
 
+from graft_jax.contract import WRIST_VIEW_IDS
 from hosts.pi05.config import HostConfig
 from hosts.pi05.encoders import MIN_VOCAB, ImageEncoder
 from hosts.pi05.gemma import Expert
@@ -37,7 +38,7 @@ class Observation:
     K: Float[Array, "b v 3 3"] | None = None
     T_cam_to_world: Float[Array, "b v 4 4"] | None = None
     taps: tuple[Float[Array, "b v p c"], ...] | None = None  # precomputed backbone taps (else backbone.taps)
-    wrist_view_ids: tuple[int, ...] = struct.field(pytree_node=False, default=(1, 2))
+    wrist_view_ids: tuple[int, ...] = struct.field(pytree_node=False, default=WRIST_VIEW_IDS)
 
 
 @struct.dataclass
