@@ -20,13 +20,22 @@ import datetime
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 import time
 from typing import Literal
 
+import jax
+import jax.numpy as jnp
+import tyro
+
+from benchmarks import evaluate as E
+from benchmarks import policy, report
 from benchmarks import train as T
 from benchmarks.tasks.seeds import VALIDATION_SEEDS
+from graft_jax.train import CheckpointManager, MetricsLog
+from graft_jax.train.state import TrainState
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ASSET = "benchmarks/assets/pi05_mini_base"
@@ -168,16 +177,9 @@ def _collected(out: str) -> int:
 
 def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
     """The run's final host weights (bfloat16, no optimizer state) as a checkpoint at `out`, + base.json."""
-    import jax
-    import jax.numpy as jnp
-
-    from graft_jax.train import CheckpointManager, MetricsLog
-    from graft_jax.train.state import TrainState
-
     src = CheckpointManager(os.path.join(run_dir, "checkpoints"))
     step = src.latest_step()
     meta = src.read_meta(step)
-    from benchmarks import evaluate as E
 
     pol = E.load_policy(run_dir)
     params = dict(pol.params)  # the host's weights in bf16; frame params and the rest stay exact
@@ -187,8 +189,6 @@ def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
     state = TrainState(step=jnp.asarray(step, jnp.int32), params=params, opt_state={},
                        rng=jax.random.PRNGKey(0))
     if os.path.exists(out):
-        import shutil
-
         shutil.rmtree(out)
     CheckpointManager(os.path.join(out, "checkpoints"), max_to_keep=1).save(
         state, {**meta, "exported_from": os.path.relpath(run_dir, ROOT), "stored_dtype": "bfloat16"}
@@ -245,9 +245,6 @@ def _resumed_curve(log: list[dict]) -> tuple[list[list], float]:
 
 def score(out: str, seeds: str, num_steps: int, n_exec: int) -> dict:
     """Per-task success of the exported base on `seeds`, written into base.json."""
-    from benchmarks import evaluate as E
-    from benchmarks import report
-
     pol = E.load_policy(out)
     meta_cfg = pol.meta["config"]
     tasks, configs = tuple(meta_cfg["data"]["tasks"]), tuple(meta_cfg["data"]["configs"])
@@ -270,8 +267,6 @@ def score(out: str, seeds: str, num_steps: int, n_exec: int) -> dict:
 
 
 def _host_image_hw(host: str) -> tuple[int, int]:
-    from benchmarks import policy
-
     return tuple(policy.host_config(host).image_hw)
 
 
@@ -298,15 +293,11 @@ def _git_commit() -> str | None:
 
 
 def _machine() -> str:
-    import jax
-
     dev = jax.devices()[0]
     return f"{platform.node() or 'host'}: {os.cpu_count()} CPUs, {dev.platform} {dev.device_kind}"
 
 
 def main() -> None:
-    import tyro
-
     build(tyro.extras.overridable_config_cli(PRESETS))
 
 

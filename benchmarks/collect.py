@@ -39,7 +39,17 @@ import os
 import sys
 from collections.abc import Mapping
 
+import jax
+import mujoco
 import numpy as np
+import tyro
+from tqdm import tqdm
+
+from benchmarks.sim import gym_env, sim_jit
+from benchmarks.tasks import make_env
+from benchmarks.tasks.seeds import FIRST_EVAL_SEED, committed_seeds
+from graft_jax import geometry
+from graft_jax.contract import VIEW_NAMES, WRIST_VIEW_IDS
 
 FORMAT = "spatial-graft-demos/1"
 
@@ -60,14 +70,6 @@ class CollectArgs:
 
 def collect(args: CollectArgs) -> dict:
     """Run the expert, write kept episodes shard by shard; returns meta (also written as meta.json)."""
-    import jax
-    from tqdm import tqdm
-
-    from benchmarks.sim import gym_env, sim_jit
-    from benchmarks.tasks import make_env
-    from graft_jax import geometry
-    from graft_jax.contract import VIEW_NAMES, WRIST_VIEW_IDS
-
     if args.episodes < 1 or args.batch < 1:
         raise ValueError(f"episodes, batch: expected >= 1, got {args.episodes}, {args.batch}")
     if not 1 <= args.expert_exec <= args.expert_horizon:
@@ -206,8 +208,6 @@ def write_meta(out: str, meta: Mapping) -> None:
 
 def _training_seeds(task: str, config: str, start: int, n: int) -> list[int]:
     """start, start+1, ... skipping the committed evaluation seeds of (task, config)."""
-    from benchmarks.tasks.seeds import FIRST_EVAL_SEED, committed_seeds
-
     held_out = set(committed_seeds().get(task, {}).get(config, []))
     if start + n > FIRST_EVAL_SEED:  # a generous bound: skipped committed seeds only lower the top
         raise ValueError(f"seed_start + episodes: demonstrations must stay below the evaluation seed ranges "
@@ -221,16 +221,11 @@ def _training_seeds(task: str, config: str, start: int, n: int) -> list[int]:
 
 
 def _versions() -> dict[str, str]:
-    import jax
-    import mujoco
-
     return {"python": sys.version.split()[0], "jax": jax.__version__, "mujoco": mujoco.__version__,
             "numpy": np.__version__}
 
 
 def main() -> None:
-    import tyro
-
     collect(tyro.cli(CollectArgs))
 
 

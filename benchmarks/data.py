@@ -20,6 +20,8 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 
+from graft_jax.train.normalize import fit_norm_stats
+
 FORMAT = "spatial-graft-demos/1"
 FRAME_KEYS = ("rgb", "depth_mm", "K", "T_cam_to_world", "anchors", "state")
 
@@ -110,8 +112,6 @@ class BatchSampler:
 def norm_stats(root: str, tasks: Sequence[str] | None = None, configs: Sequence[str] | None = None,
                horizon: int = 32):
     """State/action normalisation statistics (graft_jax.train.normalize.NormStats) of the datasets."""
-    from graft_jax.train.normalize import fit_norm_stats
-
     frames = load_frames(root, tasks, configs, horizon=horizon)
     return fit_norm_stats(frames["state"], frames["actions"])
 

@@ -20,6 +20,8 @@ from __future__ import annotations
 import dataclasses
 import sys
 
+import tyro
+
 from benchmarks import train as T
 from benchmarks.base_asset import ASSET
 from benchmarks.experiment import ExperimentArgs, run_experiment
@@ -63,8 +65,6 @@ def to_experiment(a: DemoArgs) -> ExperimentArgs:
 
 
 def main() -> None:
-    import tyro
-
     run_experiment(to_experiment(tyro.cli(DemoArgs)),
                    command="python -m benchmarks.demo " + " ".join(sys.argv[1:]))
 

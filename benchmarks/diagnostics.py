@@ -40,10 +40,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 from jaxtyping import Array, Bool, Float, Int
 
 from benchmarks import policy
+from benchmarks.evaluate import env_fns, load_policy
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
+from graft_jax.train import CheckpointManager
+from hosts.pi05.flow import cached_velocity, embed_prefix, make_banks, prefix_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALPHAS = np.logspace(-8, 4, 25)  # ridge strengths per training sample, on standardised features
@@ -71,8 +75,6 @@ def probe_frames(
     """Reset frames of every task x config x seed, in benchmarks.policy.to_batch layout plus privileged
     geometry: target [N 3], ee [N 2 3] (left, right TCP), arm [N], rel [N 3] = target - ee[arm] (metres),
     and task / config / seed per frame."""
-    from benchmarks.evaluate import env_fns  # the evaluation's own jitted reset/observe (cached)
-
     test_lo, test_n = (int(x) for x in TEST_SEEDS.split(":"))
     parts = []
     for task in tasks:
@@ -211,9 +213,6 @@ def diagnose(
     seed: int = 0,
 ) -> dict[str, Any]:
     """The three diagnostics of a grafted run on frames (probe_frames), one sampler pass per checkpoint."""
-    from benchmarks.evaluate import load_policy
-    from graft_jax.train import CheckpointManager
-
     ckpt = CheckpointManager(os.path.join(run_dir, "checkpoints"))
     steps = ckpt.all_steps() if "delta_ratio" in parts else [ckpt.latest_step()]
     last = load_policy(run_dir)
@@ -293,8 +292,6 @@ def _measure_batch(graphdef, params, obs, noise, cells, num_steps: int):
     """The host's Euler sampler with the graft's (H, Delta) captured before every grafted block.
 
     H and Delta always come back (one compile; a batch's are small), measure keeps them on request."""
-    from hosts.pi05.flow import cached_velocity, embed_prefix, make_banks, prefix_cache
-
     model = policy.merge(graphdef, params)
     grid = model.cfg.graft.bank.grid_hw
     embs, mask = embed_prefix(model, obs)
@@ -336,7 +333,7 @@ def plot(diag: Mapping[str, Any], path: str) -> str | None:
         print("plot: matplotlib is not installed (a dev dependency); skipped", path)
         return None
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: optional dependency
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6), dpi=130)
     ax = axes[0]
@@ -446,8 +443,6 @@ def run(
     """Render the frames, diagnose run_dir, write out (JSON) and the PNG beside it; returns the record.
 
     tasks/configs None: the run's training tasks and configs; out None: benchmarks/results/<run>/."""
-    from graft_jax.train import CheckpointManager
-
     meta = CheckpointManager(os.path.join(run_dir, "checkpoints")).read_meta()
     data = meta["config"]["data"]
     tasks, configs = tuple(tasks or data["tasks"]), tuple(configs or data["configs"])
@@ -473,8 +468,6 @@ def run(
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    import tyro
-
     a = tyro.cli(DiagArgs, args=argv)
     command = "python -m benchmarks.diagnostics " + " ".join(sys.argv[1:] if argv is None else argv)
     return run(a.run_dir, a.out, tasks=a.tasks, configs=a.configs, seeds=a.seeds, num_steps=a.num_steps,

@@ -25,13 +25,23 @@ from typing import Any, Literal
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 
 from benchmarks import policy, report
+from benchmarks.record import record_episode
+from benchmarks.sim import sim_jit
+from benchmarks.sim.env import execute_chunk
+from benchmarks.sim.gym_env import make_observe
+from benchmarks.tasks import make_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, load_seeds, resolve_seeds  # noqa: F401
 from graft_jax import geometry
+from graft_jax.backbone import load_backbone
+from graft_jax.config import config_from_dict
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.train import CheckpointManager
 from graft_jax.train.normalize import NormStats
+from hosts.pi05.config import HostConfig
+from hosts.pi05.flow import make_banks, sample_actions
 
 
 @dataclasses.dataclass
@@ -64,8 +74,6 @@ class LoadedPolicy:
 
     def banks(self, obs, mode: str) -> np.ndarray:
         """The banks the host builds for obs in mode (jitted once per mode)."""
-        from hosts.pi05.flow import make_banks
-
         key = ("banks", mode)
         if key not in self._cache:
             self._cache[key] = jax.jit(lambda p, o: make_banks(policy.merge(self.graphdef, p), o, mode))
@@ -74,9 +82,6 @@ class LoadedPolicy:
 
 def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedPolicy:
     """Strictly restore a benchmarks.train run (every group of the host it was trained as)."""
-    from graft_jax.config import config_from_dict
-    from hosts.pi05.config import HostConfig
-
     ckpt = CheckpointManager(os.path.join(run_dir, "checkpoints"))
     meta = ckpt.read_meta(step)
     host_cfg = config_from_dict(HostConfig, meta["host_config"])
@@ -86,8 +91,6 @@ def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedP
     params = jax.tree.map(jnp.asarray, params)
     norm = NormStats.from_json(meta["norm_stats"])
     if host_cfg.graft is not None and backbone is None:
-        from graft_jax.backbone import load_backbone
-
         if not meta.get("backbone"):
             raise ValueError(f"checkpoint {run_dir}: grafted, but no backbone path in its metadata")
         backbone = load_backbone(meta["backbone"])
@@ -229,8 +232,6 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
         if bool(np.all(np.asarray(state.done))):
             break
     if record_to:
-        from benchmarks.record import record_episode
-
         record_episode(record_to, frames)
     return np.asarray(state.success, bool), np.asarray(goal_error_fn(task, config)(state), np.float64)
 
@@ -238,8 +239,6 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
 @functools.lru_cache(maxsize=16)
 def goal_error_fn(task: str, config: str):
     """Jitted batch of states -> Task.goal_error [b] metres."""
-    from benchmarks.tasks import make_env
-
     env = make_env(task, config)
     return jax.jit(jax.vmap(lambda st: env.task.goal_error(env.world, st)))
 
@@ -247,11 +246,6 @@ def goal_error_fn(task: str, config: str):
 @functools.lru_cache(maxsize=16)
 def env_fns(task: str, config: str, image_hw: tuple[int, int], n_exec: int):
     """(env, reset, observe, execute) jitted over a batch of worlds; cached so every mode reuses them."""
-    from benchmarks.sim import sim_jit
-    from benchmarks.sim.env import execute_chunk
-    from benchmarks.sim.gym_env import make_observe
-    from benchmarks.tasks import make_env
-
     env = make_env(task, config)
     observe = sim_jit(jax.vmap(make_observe(env, images=True, height=image_hw[0], width=image_hw[1])))
     reset = sim_jit(jax.vmap(env.reset))
@@ -261,8 +255,6 @@ def env_fns(task: str, config: str, image_hw: tuple[int, int], n_exec: int):
 
 def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
     """raw observation batch -> (action chunk [b h 8] in world units, banks or None); one jit per mode."""
-    from hosts.pi05.flow import sample_actions
-
     steps = num_steps or pol.host_cfg.num_steps
     host_mode = "base" if not pol.grafted else mode
 
@@ -394,8 +386,6 @@ class EvalArgs:
 
 
 def main() -> None:
-    import tyro
-
     args = tyro.cli(EvalArgs)
     pol = load_policy(args.checkpoint)
     configs = ("clean", "randomized") if args.config == "both" else (args.config,)

@@ -20,16 +20,23 @@ import contextlib
 import dataclasses
 import json
 import os
+import platform
 import resource
 import sys
 import time
 
+import jax
 import numpy as np
+import tyro
 
-from benchmarks import report
+from benchmarks import diagnostics, policy, report
+from benchmarks import evaluate as E
 from benchmarks import train as T
 from benchmarks.base_asset import ASSET, SUITE_EPISODES, collect_suite
+from benchmarks.record import rerun_available
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
+from graft_jax.backbone import load_backbone
+from graft_jax.train import CheckpointManager
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODES = ("base", "graft", "bank_off", "bank_shuffle")
@@ -76,10 +83,6 @@ PRESETS = {
 
 def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) -> dict:
     """Train both arms (kept when finished), evaluate every mode (kept), write the report."""
-    from benchmarks import evaluate as E
-    from benchmarks import policy
-    from graft_jax.backbone import load_backbone
-
     if not os.path.isdir(os.path.join(a.base, "checkpoints")):
         raise FileNotFoundError(
             f"base: no trained base at {a.base!r}; build the shipped one with "
@@ -120,8 +123,6 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     diag = _diagnostics(a, trained["graft"], tasks, out_dir, clock)
     record_to = None
     if a.record:
-        from benchmarks.record import rerun_available
-
         record_to = os.path.join(out_dir, "episode.rrd") if rerun_available() else None
         if record_to is None:
             print("rerun is not installed: skipping episode.rrd (pip install rerun-sdk)")
@@ -172,7 +173,6 @@ def _diagnostics(a: ExperimentArgs, graft_run: str, tasks, out_dir: str, clock) 
     """benchmarks.diagnostics of the trained graft, kept in out_dir/diagnostics.json (+ .png)."""
     if not a.diagnostics_seeds:
         return None
-    from benchmarks import diagnostics
 
     path = os.path.join(out_dir, "diagnostics.json")
     if os.path.exists(path):
@@ -221,14 +221,10 @@ def _arm(a: ExperimentArgs, preset: str, name: str, runs: str, **kw) -> T.TrainC
 
 
 def _base_host(base: str) -> str:
-    from graft_jax.train import CheckpointManager
-
     return CheckpointManager(os.path.join(base, "checkpoints")).read_meta()["config"]["host"]
 
 
 def _finished(cfg: T.TrainConfig) -> bool:
-    from graft_jax.train import CheckpointManager
-
     ckpt = os.path.join(cfg.run_dir, "checkpoints")
     return os.path.isdir(ckpt) and CheckpointManager(ckpt).latest_step() == cfg.steps
 
@@ -330,17 +326,11 @@ def _cpu_s() -> float:
 
 def _enable_compile_cache(path: str) -> None:
     """Persistent XLA cache: a second run skips most compiles."""
-    import jax
-
     jax.config.update("jax_compilation_cache_dir", os.path.abspath(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
 def _machine() -> str:
-    import platform
-
-    import jax
-
     d = jax.devices()[0]
     load = os.getloadavg()
     return (f"{platform.node() or 'host'}: {os.cpu_count()} CPUs, {d.platform} {d.device_kind}, "
@@ -348,8 +338,6 @@ def _machine() -> str:
 
 
 def main() -> None:
-    import tyro
-
     run_experiment(tyro.extras.overridable_config_cli(PRESETS))
 
 

@@ -23,7 +23,15 @@ import platform
 import sys
 import time
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+import optax
+from flax import nnx
+
+from benchmarks import data as reader
+from benchmarks import policy
+from hosts.pi05.encoders import ImageEncoder
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -44,8 +52,6 @@ class ProbeArgs:
 
 def load(root: str, task: str, config: str, episodes: int):
     """(rgb [n v h w 3] uint8, target [n 3], episode seed [n]) of the first `episodes` demonstrations."""
-    from benchmarks import data as reader
-
     fr = reader.load_frames(os.path.join(root, task, config), horizon=1)
     seeds = np.unique(fr["episode_seed"])[:episodes]
     if len(seeds) < episodes:
@@ -57,13 +63,6 @@ def load(root: str, task: str, config: str, episodes: int):
 
 
 def probe(a: ProbeArgs, episodes: int) -> dict:
-    import jax.numpy as jnp
-    import optax
-    from flax import nnx
-
-    from benchmarks import policy
-    from hosts.pi05.encoders import ImageEncoder
-
     rgb, target, seed = load(a.root, a.task, a.config, episodes)
     test = np.isin(seed, np.unique(seed)[::5])
     tr, te = np.nonzero(~test)[0], np.nonzero(test)[0]
@@ -113,8 +112,6 @@ def probe(a: ProbeArgs, episodes: int) -> dict:
 
 
 def main(a: ProbeArgs) -> dict:
-    import jax
-
     runs = [probe(a, n) for n in a.episodes]
     rec = {"command": "python -m benchmarks.localization_probe " + " ".join(sys.argv[1:]),
            "args": dataclasses.asdict(a),

@@ -17,7 +17,12 @@ import json
 import os
 import sys
 
+import jax
 import numpy as np
+import tyro
+
+from benchmarks import data as reader
+from benchmarks import evaluate as E
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -34,11 +39,6 @@ class OpenLoopArgs:
 
 
 def run(a: OpenLoopArgs) -> dict:
-    import jax
-
-    from benchmarks import data as reader
-    from benchmarks import evaluate as E
-
     pol = E.load_policy(a.run_dir)
     root = pol.meta["config"]["data"]["root"]
     fr = reader.load_frames(root, tasks=(a.task,), configs=(a.config,), horizon=pol.host_cfg.horizon)
@@ -73,8 +73,6 @@ def run(a: OpenLoopArgs) -> dict:
 
 
 def main() -> None:
-    import tyro
-
     run(tyro.cli(OpenLoopArgs))
 
 

@@ -10,17 +10,19 @@ taps), fitting the frame on training frames, and loading a checkpoint back into 
 from __future__ import annotations
 
 import dataclasses
+import json
 from collections.abc import Mapping
 from typing import Any
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 from jaxtyping import Float
+from tqdm.auto import tqdm
 
 from graft_jax import geometry
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
+from graft_jax.nnx_utils import jit_init, jit_split
 from graft_jax.train.normalize import NormStats
 from hosts.pi05.config import PRESETS as HOST_PRESETS
 from hosts.pi05.config import HostConfig, ImageEncoderConfig, graft_config_for
@@ -102,8 +104,7 @@ def init_params(cfg: HostConfig, frame: geometry.FrameParams | None, seed: int, 
     def make():
         return Pi05(cfg, rngs=nnx.Rngs(seed), frame=frame, dtype=dtype)
 
-    graphdef = nnx.graphdef(nnx.eval_shape(make))
-    states = jax.jit(lambda: nnx.split(make(), GRAFT, LORA, HOST, ...)[1:])()
+    graphdef, *states = jit_init(make, GRAFT, LORA, HOST, ...)
     return graphdef, dict(zip(GROUPS, states, strict=True))
 
 
@@ -181,20 +182,15 @@ def absolute_actions(
 
 def make_tap_fn(backbone):
     """Jitted images uint8 [b v h w 3] -> taps on the grid, cast to float16 for storage."""
-    graphdef, state = nnx.split(backbone)
-
-    @jax.jit
-    def run(state, rgb):
-        bb = nnx.merge(graphdef, state)
-        return tuple(t.astype(jnp.float16) for t in bb.taps(rgb.astype(jnp.float32) / 127.5 - 1.0))
-
+    run, state = jit_split(
+        lambda bb, rgb: tuple(t.astype(jnp.float16) for t in bb.taps(rgb.astype(jnp.float32) / 127.5 - 1.0)),
+        backbone,
+    )
     return lambda rgb: run(state, rgb)
 
 
 def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "taps") -> tuple[np.ndarray, ...]:
     """Frozen taps of every frame (float16): the backbone never trains, so it runs once per frame."""
-    from tqdm.auto import tqdm
-
     fn = make_tap_fn(backbone)
     n = len(rgb)
     outs: list[list[np.ndarray]] = []
@@ -230,8 +226,6 @@ def fit_frame_from(
 
 
 def frame_from_meta(meta: Mapping[str, Any], where: str) -> geometry.FrameParams:
-    import json
-
     f = meta.get("frame")
     if not f:
         raise ValueError(f"{where}: frame params missing from the checkpoint metadata")

@@ -50,7 +50,7 @@ def record_episode(path: str, frames: Sequence[Mapping[str, Any]], app_id: str =
     rgb [v h w 3] uint8, depth [v h w] metres, K [v 3 3], T_cam_to_world [v 4 4],
     bank_points [v p 3], bank_valid [v p], bank_tokens [v p d], anchors [e 3], chunk [h 8];
     missing keys are skipped. Raises ImportError when rerun is not installed."""
-    import rerun as rr
+    import rerun as rr  # lazy: optional dependency
 
     rec = rr.RecordingStream(app_id)
     rec.save(path)

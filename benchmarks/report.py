@@ -168,10 +168,10 @@ def bar_chart(summary: Mapping[str, Any], path: str, title: str = "") -> str:
     """Figure ablations (a): reference graft, base, bank-off, bank-shuffle; equal-width Clean (green)
     and Randomized (terracotta) bars overlapping at each configuration, on a shared baseline
     (the paper's 25%, lowered to 0 when a rate falls below it)."""
-    import matplotlib
+    import matplotlib  # lazy: optional dependency
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # lazy: optional dependency
 
     modes = [m for m in ("graft", "base", "bank_off", "bank_shuffle") if m in summary["modes"]]
     vals = {c: [summary["modes"][m][c]["avg"] for m in modes] for c in CONFIGS}

@@ -29,11 +29,15 @@ from typing import Any, Literal
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 
+from benchmarks import data as reader
 from benchmarks import policy
 from benchmarks.data import BatchSampler
 from benchmarks.sim import cpu_compiler_options
+from graft_jax.backbone import load_backbone
 from graft_jax.config import config_to_dict, is_int, is_real, require, require_ints, require_literals
+from graft_jax.invariant import check_invariant
 from graft_jax.train import (
     CheckpointManager,
     MetricsLog,
@@ -48,6 +52,7 @@ from graft_jax.train import (
     shard_batch,
 )
 from graft_jax.train.normalize import NormStats, fit_norm_stats
+from hosts.pi05.flow import loss_fn
 
 
 @dataclasses.dataclass(frozen=True)
@@ -324,8 +329,6 @@ def train(
         meta["data_position"] = saved["data_position"]
 
     def loss(p, batch, key):
-        from hosts.pi05.flow import loss_fn
-
         return loss_fn(policy.merge(graphdef, p), batch, key, train=True)
 
     steps = {
@@ -385,8 +388,6 @@ def train(
 
 def load_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
     """Every training frame of data.tasks x data.configs in memory, with its action chunk of `horizon`."""
-    from benchmarks import data as reader
-
     return reader.load_frames(
         data.root, tasks=data.tasks, configs=data.configs, horizon=horizon, max_frames=data.max_frames,
         frame_stride=data.frame_stride,
@@ -416,8 +417,6 @@ def _group_optimizer(cfg: TrainConfig, group: str, grafted: bool) -> OptimizerCo
 
 
 def _load_backbone(cfg: TrainConfig):
-    from graft_jax.backbone import load_backbone
-
     if not cfg.backbone:
         raise ValueError("backbone: a grafted host needs a MiniRecon checkpoint dir (--backbone DIR)")
     return load_backbone(cfg.backbone)
@@ -425,8 +424,6 @@ def _load_backbone(cfg: TrainConfig):
 
 def _invariant(graphdef, params, host_cfg) -> dict[str, Any]:
     """Proposition 1 on the final weights (strict: zero banks give Delta == 0 bitwise at every block)."""
-    from graft_jax.invariant import check_invariant
-
     model = policy.merge(graphdef, params)
     rep = check_invariant(model.graft, host_cfg.graft, jax.random.PRNGKey(0))
     print(rep.table())
@@ -434,8 +431,6 @@ def _invariant(graphdef, params, host_cfg) -> dict[str, Any]:
 
 
 def main() -> None:
-    import tyro
-
     cfg = tyro.extras.overridable_config_cli({k: v for k, v in PRESETS.items()})
     out = train(cfg)
     print(json.dumps({k: v for k, v in out.items() if k != "losses"}, indent=1))

@@ -33,10 +33,16 @@ import tyro
 from flax import nnx
 from tqdm import tqdm
 
+from benchmarks.sim import env as E
+from benchmarks.sim import world as W
+from benchmarks.sim.gym_env import make_observe
+from benchmarks.tasks import make_env
+from benchmarks.tasks.seeds import committed_seeds
 from graft_jax import geometry
 from graft_jax.backbone import PRESETS as MODELS
 from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
 from graft_jax.contract import VIEW_NAMES, depth_mm_to_m
+from graft_jax.nnx_utils import jit_split
 
 CONFIGS = ("clean", "randomized")
 GRID_HW = (18, 24)
@@ -116,8 +122,6 @@ def main(
 def render_scenes(tasks: tuple[str, ...], n: int, seed0: int, chunk: int = 32) -> dict[str, np.ndarray]:
     """Single views of n random scenes per task and config: rgb uint8 [N, H, W, 3], depth metres
     on the grid [N, gh, gw] (0 = invalid), view and config ids [N]."""
-    from benchmarks.tasks.seeds import committed_seeds
-
     seeds = committed_seeds()
     used = {s for t in seeds.values() for c in t.values() for s in c}
     if used & set(range(seed0, seed0 + n)):
@@ -241,11 +245,6 @@ def print_table(result: dict) -> None:
 def _renderer(task: str, config: str):
     """jit(vmap(key -> (rgb [3, H, W, 3], depth_mm [3, H, W]))): a reset, then both TCPs at random
     workspace points (so the wrist views vary). Cached: one compile per task and config."""
-    from benchmarks.sim import env as E
-    from benchmarks.sim import world as W
-    from benchmarks.sim.gym_env import make_observe
-    from benchmarks.tasks import make_env
-
     env = make_env(task, config)
     observe = make_observe(env)
 
@@ -266,8 +265,7 @@ def _renderer(task: str, config: str):
 
 
 def _batched(model: MiniRecon, rgb: np.ndarray, what: str, chunk: int = 64):
-    graphdef, state = nnx.split(model)
-    fn = jax.jit(lambda s, x: getattr(nnx.merge(graphdef, s), what)(to_model_images(x)))
+    fn, state = jit_split(lambda m, x: getattr(m, what)(to_model_images(x)), model)
     outs = [jax.tree.map(np.asarray, fn(state, _pad(rgb[i:i + chunk], chunk)))
             for i in range(0, len(rgb), chunk)]
     n = len(rgb)

@@ -34,6 +34,7 @@ import jax
 from flax import nnx
 
 from graft_jax.config import PRESETS, GraftConfig, preset
+from graft_jax.graft import Graft
 
 # Table param-cost of the paper, in millions: (grafted blocks, bank builder, injection, bridges, total)
 PAPER_TABLE: dict[str, tuple[int, float, float, float, float]] = {
@@ -74,8 +75,6 @@ def bridge_formula(num_blocks: int, host_width: int, width: int) -> int:
 
 def count_params(cfg: GraftConfig) -> ParamCount:
     """Count by building Graft(cfg) under nnx.eval_shape: nothing is allocated, any size works on a laptop."""
-    from graft_jax.graft import Graft  # late: keeps `cost` importable for its formulas alone
-
     abstract = nnx.eval_shape(lambda: Graft(cfg, rngs=nnx.Rngs(0)))
     totals = {"bank": 0, "injection": 0, "norms": 0, "bridges": 0}
     for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(abstract, nnx.Param)):

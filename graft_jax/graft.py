@@ -43,6 +43,7 @@ from jaxtyping import Array, Float
 
 from graft_jax.bank import BankBuilder
 from graft_jax.config import GraftConfig
+from graft_jax.nnx_utils import jit_init
 
 _LN_EPS = 1e-6
 _RMS_EPS = 1e-6
@@ -108,8 +109,7 @@ class Graft(nnx.Module):
 def init_graft(cfg: GraftConfig, seed: int = 0, dtype=jnp.float32, param_dtype=jnp.float32) -> Graft:
     """Graft(cfg) built in one compiled call (eager init dispatches, and compiles, one op per parameter)."""
     make = lambda: Graft(cfg, rngs=nnx.Rngs(seed), dtype=dtype, param_dtype=param_dtype)  # noqa: E731
-    graphdef = nnx.graphdef(nnx.eval_shape(make))
-    return nnx.merge(graphdef, jax.jit(lambda: nnx.state(make()))())
+    return nnx.merge(*jit_init(make))
 
 
 def zero_banks(cfg: GraftConfig, batch: int, dtype=jnp.float32) -> Float[Array, "b v p d"]:

@@ -22,8 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from graft_jax.checkpoint import load_graft
 from graft_jax.config import PRESETS, GraftConfig, preset
 from graft_jax.graft import Graft, init_graft, zero_banks
+from graft_jax.nnx_utils import jit_split
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,7 +89,7 @@ def check_invariant(
     if isinstance(graft, nnx.State):
         graphdef = nnx.graphdef(nnx.eval_shape(lambda: Graft(cfg, rngs=nnx.Rngs(0))))
         graft = nnx.merge(graphdef, graft)
-    graphdef, state = nnx.split(graft)
+    run, state = jit_split(_all_deltas, graft)
     seed = key if isinstance(key, int) else int(np.asarray(jax.random.key_data(key)).ravel()[-1])
     rng = np.random.default_rng(seed)  # host RNG: no PRNG kernels to compile for a one-off check
     dt = graft.dtype
@@ -95,7 +97,6 @@ def check_invariant(
     banks = jnp.asarray(
         rng.standard_normal((batch, cfg.num_views, cfg.bank.num_tokens, cfg.width), np.float32)
     )
-    run = jax.jit(lambda s, H, b: _all_deltas(nnx.merge(graphdef, s), H, b))
     zero = np.asarray(run(state, H, zero_banks(cfg, batch, dt)).astype(jnp.float32))
     nonzero = np.asarray(run(state, H, banks.astype(dt)).astype(jnp.float32))
     rows = tuple(
@@ -167,8 +168,6 @@ def main(argv=None) -> int:
     ap.add_argument("--tokens", type=int, default=8)
     args = ap.parse_args(argv)
     if args.checkpoint:
-        from graft_jax.checkpoint import load_graft
-
         graft, cfg, _ = load_graft(args.checkpoint)
         source = f"checkpoint {args.checkpoint} (mode {cfg.mode}, {cfg.num_blocks} blocks)"
     else:

@@ -41,6 +41,7 @@ from graft_jax.config import BankConfig, GraftConfig
 from graft_jax.contract import MAX_DEPTH, VIEW_NAMES, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.graft import Graft
 from graft_jax.invariant import check_invariant
+from graft_jax.nnx_utils import jit_split
 
 # %% [markdown]
 # ## One observation: three views in openpi order (overhead, left wrist, right wrist)
@@ -78,8 +79,7 @@ cfg = BankConfig(width=64, tap_channels=tuple(backbone.tap_channels), grid_hw=gr
 bank = BankBuilder(cfg, rngs=nnx.Rngs(1))
 depth = geometry.resample_depth_nearest(depth_mm_to_m(jnp.asarray(obs["depth_mm"])), grid)
 K, T = jnp.asarray(obs["K"]), jnp.asarray(obs["T_cam_to_world"])
-graphdef, bstate = nnx.split(bank)
-build = jax.jit(lambda s, taps, d, K, T: nnx.merge(graphdef, s)(taps, d, K, T, frame, WRIST_VIEW_IDS))
+build, bstate = jit_split(lambda b, taps, d, K, T: b(taps, d, K, T, frame, WRIST_VIEW_IDS), bank)
 banks = build(bstate, taps, depth, K, T)
 print("banks", banks.shape, "finite", bool(jnp.all(jnp.isfinite(banks))))
 

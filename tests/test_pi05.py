@@ -38,7 +38,6 @@ from hosts.pi05 import (
     sample_actions,
     sample_from_prefix,
     tokenize,
-    trainable,
 )
 from hosts.pi05.__main__ import main as count_main
 from hosts.pi05.model import count_params
@@ -347,8 +346,6 @@ def test_lora_and_partitions():
     assert count_params(cfg)["lora"] == want
     n = lambda f: sum(x.size for x in jax.tree.leaves(nnx.state(m, f)))  # noqa: E731
     assert n(LORA) == want and n(nnx.Param) == n(HOST) + n(GRAFT) + n(LORA) + n(nnx.PathContains("backbone"))
-    assert n(trainable("lora")) == want + n(GRAFT) and n(trainable("graft")) == n(GRAFT)
-    assert n(trainable("full")) == n(HOST) + n(GRAFT)
     real = create_host(cfg.replace(graft=None), seed=0)
     _perturb(real, 0.05, 7)  # B != 0 now: the adapters change the weight by (A B) exactly
     ex = real.expert

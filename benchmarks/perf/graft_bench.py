@@ -35,6 +35,7 @@ from flax import nnx
 from graft_jax.config import preset
 from graft_jax.geometry import FrameParams
 from graft_jax.invariant import random_graft
+from graft_jax.nnx_utils import jit_split
 
 TOKENS = 50
 GPU_PEAKS = {"bfloat16": 800e12, "float32": 400e12}
@@ -97,7 +98,7 @@ def main(argv=None) -> int:
 
 
 def bench_one(graft, cfg, dt, b: int, repeats: int, peak_flops: float, peak_bw: float) -> list[dict]:
-    graphdef, state = nnx.split(graft)
+    state = nnx.state(graft)
     rng = np.random.default_rng(0)
     n, p = cfg.num_views, cfg.bank.num_tokens
     taps = tuple(
@@ -119,10 +120,10 @@ def bench_one(graft, cfg, dt, b: int, repeats: int, peak_flops: float, peak_bw: 
     )
     H = jnp.asarray(rng.standard_normal((b, TOKENS, cfg.host_width), np.float32).astype(dt))
 
-    bank_fn = jax.jit(lambda s, *a: nnx.merge(graphdef, s).bank(*a))
-    kv_fn = jax.jit(lambda s, banks: nnx.merge(graphdef, s).bank_kv(banks))
-    cached_fn = jax.jit(lambda s, H, kv: nnx.merge(graphdef, s).delta(0, H, kv))
-    uncached_fn = jax.jit(lambda s, H, banks: nnx.merge(graphdef, s).delta_from_banks(0, H, banks))
+    bank_fn = jit_split(lambda g, *a: g.bank(*a), graft)[0]
+    kv_fn = jit_split(lambda g, banks: g.bank_kv(banks), graft)[0]
+    cached_fn = jit_split(lambda g, H, kv: g.delta(0, H, kv), graft)[0]
+    uncached_fn = jit_split(lambda g, H, banks: g.delta_from_banks(0, H, banks), graft)[0]
     banks = bank_fn(state, taps, depth, K, T, frame)
     kv = kv_fn(state, banks)
     isz = jnp.dtype(dt).itemsize

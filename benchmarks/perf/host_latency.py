@@ -32,6 +32,7 @@ import numpy as np
 from flax import nnx
 
 from graft_jax.bank import BankBuilder
+from graft_jax.nnx_utils import jit_split
 from hosts.pi05 import (
     PRESETS,
     Observation,
@@ -108,14 +109,14 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 def _bench_batch(model, cfg, b: int, num_steps: int, reps: int, dtype, counts) -> dict:
-    graphdef, state = nnx.split(model)
+    state = nnx.state(model)
     obs = _random_obs(cfg, b, dtype)
     x = jnp.zeros((b, cfg.horizon, cfg.action_dim), jnp.float32)
     t = jnp.full((b,), 0.5, jnp.float32)
     key = jax.random.key(0)
 
     def f(fn):
-        return jax.jit(lambda st, *a: fn(nnx.merge(graphdef, st), *a))
+        return jit_split(fn, model)[0]
 
     prefix = f(lambda m, o: prefix_cache(m, *embed_prefix(m, o)))
     kv, _ = prefix(state, obs)

@@ -43,6 +43,7 @@ for _k, _v in (
 import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import datetime  # noqa: E402
+import importlib.util  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 import re  # noqa: E402
@@ -50,10 +51,13 @@ import sys  # noqa: E402
 import time  # noqa: E402
 from typing import Any  # noqa: E402
 
+import flax  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import jaxlib  # noqa: E402
 import numpy as np  # noqa: E402
 
+import benchmarks.collect as collect  # noqa: E402
 from benchmarks import policy  # noqa: E402
 from benchmarks import train as train_cli  # noqa: E402
 from graft_jax.train import (  # noqa: E402
@@ -66,6 +70,8 @@ from graft_jax.train import (  # noqa: E402
     shard_batch,
 )
 from graft_jax.train.normalize import fit_norm_stats  # noqa: E402
+from hosts.pi05.flow import loss_fn  # noqa: E402
+from hosts.pi05.model import check_batch  # noqa: E402
 
 ENV_VARS = ("NCCL_NVLS_ENABLE", "TORCH_SYMM_MEM_DISABLE_MULTICAST", "NVSHMEM_DISABLE_NVLS", "XLA_FLAGS")
 TRAINABLE = ("graft", "host")  # benchmarks.train's main stage with finetune="full"
@@ -141,8 +147,6 @@ def run_scaling(cfg: ScalingConfig) -> dict[str, Any]:
 
 def collect_scaling(counts: list[int]) -> dict[str, Any]:
     """MJX demonstration collection sharded over devices, if benchmarks.collect exposes a batched rollout."""
-    import importlib.util
-
     if importlib.util.find_spec("benchmarks.collect") is None:
         msg = (
             "skipped: benchmarks/collect.py does not exist yet; sharded collection needs a jit-able "
@@ -150,7 +154,6 @@ def collect_scaling(counts: list[int]) -> dict[str, Any]:
         )
         print(msg)
         return {"skipped": msg, "device_counts": counts}
-    import benchmarks.collect as collect
 
     names = [n for n in dir(collect) if "rollout" in n.lower() and callable(getattr(collect, n))]
     msg = (
@@ -244,8 +247,6 @@ class _Setup:
         graphdef = self.graphdef
 
         def loss(p, batch, key):  # benchmarks.train's loss closure
-            from hosts.pi05.flow import loss_fn
-
             return loss_fn(policy.merge(graphdef, p), batch, key, train=True)
 
         self.step_fn = make_train_step(loss, self.opts, TRAINABLE, self.opt_cfg.clip_gradient_norm)
@@ -269,7 +270,6 @@ class _Setup:
                 )
                 pool.append(policy.to_batch(raw, self.host_cfg, self.norm, taps))
             if not self._checked:  # refuse a malformed batch before jit (the host's own check)
-                from hosts.pi05.model import check_batch
 
                 check_batch(self.host_cfg, pool[0], policy.merge(self.graphdef, self.params))
                 self._checked = True
@@ -344,7 +344,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         param_dtype=a.param_dtype, fsdp_min_mbytes=a.fsdp_min_mbytes, check_steps=a.check_steps,
         seed=a.seed, collect=a.collect,
     )  # fmt: skip
-    import flax
 
     dev = jax.devices()[0]
     meta = {
@@ -411,8 +410,6 @@ def _compiled_memory(compiled) -> dict[str, int] | None:
 
 
 def _jaxlib_version() -> str:
-    import jaxlib
-
     return jaxlib.__version__
 
 

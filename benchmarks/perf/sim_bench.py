@@ -24,7 +24,14 @@ import time
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
+import tyro
+
+from benchmarks.sim import CPU_COMPILER_OPTIONS, sim_jit
+from benchmarks.sim import render as R
+from benchmarks.sim import world as W
+from benchmarks.tasks import make_env
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,11 +46,6 @@ class BenchArgs:
 
 
 def run(args: BenchArgs) -> dict:
-    from benchmarks.sim import CPU_COMPILER_OPTIONS, sim_jit
-    from benchmarks.sim import render as R
-    from benchmarks.sim import world as W
-    from benchmarks.tasks import make_env
-
     dev = jax.devices()[0]
     on_cpu = dev.platform == "cpu"
     batches = args.batches or ((1, 16, 64) if on_cpu else (1, 64, 256, 1024, 4096))
@@ -85,7 +87,6 @@ def run(args: BenchArgs) -> dict:
         drivers[method] = {"batch": b, "frames_per_s": 3 * b / t["wall"],
                            "frames_per_s_cpu_equiv": 3 * b / t["cpu"] * os.cpu_count() if on_cpu else None}
         print(f"driver {method:8s} batch {b}: {drivers[method]['frames_per_s']:.0f} frames/s wall")
-    import mujoco
 
     record = {"command": " ".join(["python -m benchmarks.perf.sim_bench", *sys.argv[1:]]),
               "device": f"{dev.platform}:{dev.device_kind}", "cpu_count": os.cpu_count(),
@@ -127,8 +128,6 @@ def _print_row(r: dict) -> None:
 
 
 def main() -> None:
-    import tyro
-
     jnp.zeros(())  # initialise the backend before timing
     run(tyro.cli(BenchArgs))
 

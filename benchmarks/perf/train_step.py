@@ -29,12 +29,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import policy
+from benchmarks import train as T
 from benchmarks.data import BatchSampler
 from benchmarks.perf.host_latency import host_flops
 from benchmarks.perf.scaling import synthetic_frames
 from benchmarks.sim import cpu_compiler_options
 from graft_jax.train import init_train_state, make_optimizer, make_train_step
 from graft_jax.train.normalize import fit_norm_stats
+from hosts.pi05.flow import loss_fn
 from hosts.pi05.model import count_params
 
 
@@ -52,8 +54,6 @@ def matmul_rate(n: int = 1024, reps: int = 20) -> float:
 
 
 def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
-    from benchmarks import train as T
-
     tcfg = T.get_preset("pi05_mini_graft" if host == "pi05_mini" else "pi05_mini_base")
     cfg = policy.host_config(host, tap_channels=(96,) * 4 if host == "pi05_mini" else None)
     probe = cfg if cfg.graft is not None else policy.host_config("pi05_mini")
@@ -70,8 +70,6 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
     opts = {g: make_optimizer(tcfg.optimizer) for g in groups}
 
     def loss(p, b, key):  # benchmarks.train's loss closure
-        from hosts.pi05.flow import loss_fn
-
         return loss_fn(policy.merge(graphdef, p), b, key, train=True)
 
     train_step = make_train_step(loss, opts, groups, 1.0)

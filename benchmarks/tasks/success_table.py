@@ -24,6 +24,7 @@ import numpy as np
 
 from benchmarks.sim import env as E
 from benchmarks.sim import sim_jit
+from benchmarks.sim.gym_env import action_space
 from benchmarks.tasks import TASKS, make_env
 from benchmarks.tasks.seeds import load_seeds
 
@@ -61,8 +62,6 @@ def evaluate(task: str, config: str, seeds: list[int]) -> tuple[np.ndarray, np.n
 
 
 def _action_bounds():
-    from benchmarks.sim.gym_env import action_space  # gymnasium only needed for its bounds
-
     space = action_space()
     return jnp.asarray(space.low), jnp.asarray(space.high)
 

@@ -20,6 +20,7 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 from flax import nnx
 from jaxtyping import Array, Float
 
@@ -161,8 +162,6 @@ class MiniRecon(nnx.Module):
 
 def save_backbone(directory: str | Path, model: MiniRecon, *, metadata: dict | None = None) -> Path:
     """Write config.json (config + metadata) and the orbax params of `model` under `directory`."""
-    import orbax.checkpoint as ocp
-
     directory = Path(directory).absolute()
     directory.mkdir(parents=True, exist_ok=True)
     meta = {"config": json.loads(model.cfg.to_json()), **(metadata or {})}
@@ -176,8 +175,6 @@ def save_backbone(directory: str | Path, model: MiniRecon, *, metadata: dict | N
 
 def load_backbone(directory: str | Path, *, dtype=jnp.float32) -> MiniRecon:
     """Restore a MiniRecon written by `save_backbone` (strict: shapes must match the config)."""
-    import orbax.checkpoint as ocp
-
     directory = Path(directory).absolute()
     if not (directory / "config.json").is_file() or not (directory / "params").is_dir():
         raise ValueError(f"checkpoint dir {directory}: expected config.json and params/ (from save_backbone)")

@@ -53,7 +53,7 @@ def save_precomputed(
     meta = {"schema_version": SCHEMA_VERSION, "layer_ids": layer_ids, "grid_hw": list(grid_hw),
             "view_names": list(view_names), "dtype": dtype, "source": source}
     if path.suffix == ".safetensors":
-        from safetensors.numpy import save_file
+        from safetensors.numpy import save_file  # lazy: optional dependency
 
         save_file(arrays, str(path), metadata={k: json.dumps(v) for k, v in meta.items()})
     elif path.suffix == ".npz":

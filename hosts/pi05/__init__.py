@@ -8,7 +8,7 @@ before each grafted block (default: the last third). Loading openpi weights: hos
 
 API (stable; the trainer codes against it)::
 
-    from hosts.pi05 import PRESETS, create_host, Observation, Actions, loss_fn, sample_actions, trainable
+    from hosts.pi05 import PRESETS, create_host, Observation, Actions, loss_fn, sample_actions
     cfg = PRESETS["pi05_mini"]                      # HostConfig; "pi05_mini_base" has no graft
     model = create_host(cfg, seed=0, backbone=recon, frame=fitted_frame,   # frame: graft_jax FrameParams
                         dtype=jnp.float32, param_dtype=jnp.float32)        # bf16 on GPU
@@ -23,13 +23,12 @@ API (stable; the trainer codes against it)::
 
 * ``mode``: "graft" (normal), "bank_off" (zero banks), "bank_shuffle" (banks rolled by one sample
   across the batch), "base" (graft skipped). kappa = draw_kappa(key, b, p_drop) only when train=True.
-* Jit over nnx.split state: ``graphdef, state = nnx.split(model)``; inside ``jax.jit``
-  ``nnx.merge(graphdef, state)``. ``jit_sampler(model, num_steps, mode)`` returns fn(state, obs, key).
+* Jit over nnx.split state with graft_jax.nnx_utils: ``fn, state = jit_split(sample_actions, model)``,
+  then ``fn(state, obs, key)`` (``jit_init`` builds a module inside one jit).
 * Parameter partitions (nnx filters): ``GRAFT`` (graft + bank builder), ``HOST`` (everything of the
   policy except graft, backbone and LoRA adapters), ``LORA`` (adapters, cfg.lora_rank > 0),
   ``BACKBONE`` (frozen; never give it to an optimizer; the host stop-gradients its taps).
-  ``trainable(stage)``: "graft" (warmup, host fixed), "full" (host + graft), "lora" (LoRA + graft,
-  host base frozen), "host" (ungrafted baseline). E.g. ``nnx.split(model, trainable("graft"), ...)``.
+  What each training stage updates is benchmarks.train's choice (graft_jax.train groups these).
 * LoRA: ``cfg.replace(lora_rank=r)`` adds rank-r adapters (B = 0 at init) on q/kv/attn_vec/gating/linear
   einsums of the action expert.
 * Frame: ``model.set_frame(frame)`` stores the fitted workspace frame as ``FrameVar`` variables (not
@@ -50,7 +49,6 @@ from hosts.pi05.flow import (
     cached_velocity,
     embed_prefix,
     graft_inputs,
-    jit_sampler,
     joint_velocity,
     loss_fn,
     make_banks,
@@ -69,7 +67,6 @@ from hosts.pi05.model import (
     Pi05,
     check_batch,
     create_host,
-    trainable,
 )
 
 __all__ = [
@@ -93,7 +90,6 @@ __all__ = [
     "get_preset",
     "graft_config_for",
     "graft_inputs",
-    "jit_sampler",
     "joint_velocity",
     "loss_fn",
     "make_banks",
@@ -101,5 +97,4 @@ __all__ = [
     "sample_actions",
     "sample_from_prefix",
     "tokenize",
-    "trainable",
 ]

@@ -14,9 +14,11 @@ from typing import Literal
 
 import jax
 import jax.numpy as jnp
-from flax import nnx
 from jaxtyping import Array, Bool, Float
 
+from graft_jax.backbone import frozen_depth, frozen_taps
+from graft_jax.geometry import resample_depth_nearest
+from graft_jax.graft import draw_kappa, zero_banks
 from hosts.pi05.encoders import image_token_mask, state_tokens
 from hosts.pi05.gemma import forward, make_attn_mask
 from hosts.pi05.model import Actions, Observation, Pi05
@@ -57,18 +59,6 @@ def sample_actions(
     embs, mask = embed_prefix(model, obs)
     gkv, kappa = graft_inputs(model, obs, mode, None)
     return sample_from_prefix(model, embs, mask, noise, num_steps or cfg.num_steps, gkv, kappa)
-
-
-def jit_sampler(model: Pi05, num_steps: int | None = None, mode: Mode = "graft"):
-    """fn(state, obs, key) -> actions: sample_actions jitted over nnx.split state (graphdef static)."""
-    _check_mode(model, mode)
-    graphdef, _ = nnx.split(model)
-
-    @jax.jit
-    def fn(state, obs: Observation, key: Array):
-        return sample_actions(nnx.merge(graphdef, state), obs, key, num_steps, mode)
-
-    return fn
 
 
 def embed_prefix(model: Pi05, obs: Observation) -> tuple[Float[Array, "b s d"], Bool[Array, "b s"]]:
@@ -210,10 +200,6 @@ def sample_from_prefix(
 def make_banks(model: Pi05, obs: Observation, mode: Mode = "graft") -> Float[Array, "b v p d"]:
     """Banks of a batch: built from stop-gradient taps and grid depth; zero (bank_off) or rolled by one
     sample across the batch (bank_shuffle, so every sample reads another sample's banks)."""
-    from graft_jax.backbone import frozen_depth, frozen_taps
-    from graft_jax.geometry import resample_depth_nearest
-    from graft_jax.graft import zero_banks
-
     gcfg = model.cfg.graft
     b = obs.images.shape[0]
     if mode == "bank_off":
@@ -241,7 +227,6 @@ def graft_inputs(model: Pi05, obs: Observation, mode: Mode, kappa_key: Array | N
     """(bank K/V, kappa) of a batch; (None, None) for the base host. kappa: draw_kappa in training, else 1."""
     if model.graft is None or mode == "base":
         return None, None
-    from graft_jax.graft import draw_kappa
 
     b = obs.images.shape[0]
     kv = model.graft.bank_kv(make_banks(model, obs, mode))

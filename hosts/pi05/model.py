@@ -15,7 +15,11 @@ import numpy as np
 from flax import nnx, struct
 from jaxtyping import Array, Bool, Float, Int
 
+from graft_jax.bank import check_bank_inputs
 from graft_jax.contract import WRIST_VIEW_IDS
+from graft_jax.geometry import FrameParams
+from graft_jax.graft import Graft
+from graft_jax.nnx_utils import jit_init
 from hosts.pi05.config import HostConfig
 from hosts.pi05.encoders import MIN_VOCAB, ImageEncoder
 from hosts.pi05.gemma import Expert
@@ -83,8 +87,6 @@ class Pi05(nnx.Module):
         _check_backbone(cfg, backbone)
         self.graft = nnx.data(None)
         if cfg.graft is not None:
-            from graft_jax.graft import Graft  # the host works without graft_jax.graft when ungrafted
-
             self.graft = nnx.data(Graft(cfg.graft, **kw))
             e = cfg.graft.bank.num_anchors
             f = frame if frame is not None else _unit_frame(e)
@@ -96,8 +98,6 @@ class Pi05(nnx.Module):
 
     def frame(self):
         """The bank's FrameParams (graft_jax.geometry) from the stored variables."""
-        from graft_jax.geometry import FrameParams
-
         return FrameParams(
             centre=self.frame_centre[...],
             scale=self.frame_scale[...],
@@ -115,8 +115,6 @@ class Pi05(nnx.Module):
 
 def _unit_frame(num_anchors: int):
     """Identity frame (centre 0, scale 1): for parameter counts and tests only; fit the real one."""
-    from graft_jax.geometry import FrameParams
-
     return FrameParams(
         centre=np.zeros(3),
         scale=np.ones(()),
@@ -147,8 +145,6 @@ def check_batch(cfg: HostConfig, batch, model: Pi05 | None = None) -> None:
     if actions is not None:
         _expect(actions.actions, "actions", (b, cfg.horizon, cfg.action_dim), "floating")
     if model is not None and model.graft is not None:
-        from graft_jax.bank import check_bank_inputs
-
         g = cfg.graft.bank
         if obs.depth is None or obs.K is None or obs.T_cam_to_world is None:
             raise ValueError("depth/K/T_cam_to_world: a grafted host needs all three (got None)")
@@ -200,21 +196,6 @@ HOST = nnx.All(
     nnx.Param,
     nnx.Not(nnx.Any(nnx.PathContains("graft"), nnx.PathContains("backbone"), nnx.OfType(nnx.LoRAParam))),
 )
-TRAINABLE = {  # stage -> filter of what the optimizer updates
-    "graft": GRAFT,  # graft-only warmup (paper: the host is held fixed briefly)
-    "full": nnx.Any(HOST, GRAFT),  # host + graft finetuning (the paper's recipe)
-    "lora": nnx.Any(LORA, GRAFT),  # the LoRA ablation: host base frozen, adapters + graft trained
-    "host": HOST,  # the ungrafted baseline
-}
-
-
-def trainable(stage: str):
-    """The nnx filter of the parameters trained in ``stage`` ('graft', 'full', 'lora', 'host')."""
-    if stage not in TRAINABLE:
-        raise ValueError(f"stage must be one of {sorted(TRAINABLE)}, got {stage!r}")
-    return TRAINABLE[stage]
-
-
 def create_host(
     cfg: HostConfig, *, seed: int = 0, backbone=None, frame=None, dtype=jnp.float32, param_dtype=jnp.float32
 ) -> Pi05:
@@ -225,9 +206,7 @@ def create_host(
         rngs = nnx.Rngs(params=jax.random.key(seed, impl="rbg"))
         return Pi05(cfg, rngs=rngs, frame=frame, dtype=dtype, param_dtype=param_dtype)
 
-    graphdef, _ = nnx.split(nnx.eval_shape(make))
-    state = jax.jit(lambda: nnx.split(make())[1])()
-    model = nnx.merge(graphdef, state)
+    model = nnx.merge(*jit_init(make))
     _check_backbone(cfg, backbone)
     model.backbone = nnx.data(backbone)
     return model
