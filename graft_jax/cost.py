@@ -25,12 +25,13 @@ Must not import hosts, benchmarks, mujoco or rerun.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
+from typing import Annotated, Literal
 
 import jax
+import tyro
 from flax import nnx
 
 from graft_jax.config import PRESETS, GraftConfig, preset
@@ -145,14 +146,19 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+@dataclasses.dataclass(frozen=True)
+class CostArgs:
+    """Parameter cost of the graft (paper Table param-cost)."""
+
+    json: bool = False
+    """print JSON instead of the table"""
+    mode: Literal["strict", "paper"] = "strict"
+    preset: Annotated[tuple[Literal[tuple(sorted(PRESETS))], ...], tyro.conf.UseAppendAction] = ()  # type: ignore[valid-type]
+    """repeatable; default: the table"""
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--json", action="store_true", help="print JSON instead of the table")
-    ap.add_argument("--mode", choices=("strict", "paper"), default="strict")
-    ap.add_argument(
-        "--preset", action="append", choices=sorted(PRESETS), help="repeatable; default: the table"
-    )
-    args = ap.parse_args(argv)
+    args = tyro.cli(CostArgs, args=argv, description=__doc__.split("\n")[0])
     rows = cost_table(tuple(args.preset or PAPER_TABLE), mode=args.mode)
     print(json.dumps(rows, indent=2) if args.json else format_table(rows))
     return 0

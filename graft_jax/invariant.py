@@ -14,12 +14,13 @@ Python API: check_invariant (used by tests and training). Must not import hosts,
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 from flax import nnx
 
 from graft_jax.checkpoint import load_graft
@@ -152,21 +153,24 @@ def _all_deltas(graft: Graft, H, banks) -> jax.Array:
     return jnp.stack([graft.delta(i, H, kv) for i in range(graft.cfg.num_blocks)])
 
 
+@dataclasses.dataclass(frozen=True)
+class InvariantArgs:
+    """Check the bank-only invariant (Proposition 1) block by block."""
+
+    preset: Literal[tuple(sorted(PRESETS))] = "pi05"  # type: ignore[valid-type]
+    mode: Literal["strict", "paper"] | None = None
+    """fresh params: architecture and criterion (default strict); checkpoint: criterion only"""
+    checkpoint: str | None = None
+    """directory written by graft_jax.checkpoint.save_graft"""
+    perturb: float = 0.0
+    """add N(0, STD^2) to every parameter first"""
+    seed: int = 0
+    batch: int = 2
+    tokens: int = 8
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="Check the bank-only invariant (Proposition 1) block by block.")
-    ap.add_argument("--preset", default="pi05", choices=sorted(PRESETS))
-    ap.add_argument(
-        "--mode",
-        choices=("strict", "paper"),
-        default=None,
-        help="fresh params: architecture and criterion (default strict); checkpoint: criterion only",
-    )
-    ap.add_argument("--checkpoint", default=None, help="directory written by graft_jax.checkpoint.save_graft")
-    ap.add_argument("--perturb", type=float, default=0.0, help="add N(0, STD^2) to every parameter first")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--batch", type=int, default=2)
-    ap.add_argument("--tokens", type=int, default=8)
-    args = ap.parse_args(argv)
+    args = tyro.cli(InvariantArgs, args=argv)
     if args.checkpoint:
         graft, cfg, _ = load_graft(args.checkpoint)
         source = f"checkpoint {args.checkpoint} (mode {cfg.mode}, {cfg.num_blocks} blocks)"

@@ -17,7 +17,7 @@ CPU, or --peak-flops/--peak-bw. JSON goes to benchmarks/results/graft_bench_<dev
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import datetime
 import json
 import platform
@@ -30,6 +30,7 @@ import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 from flax import nnx
 
 from graft_jax.config import preset
@@ -42,16 +43,22 @@ GPU_PEAKS = {"bfloat16": 800e12, "float32": 400e12}
 GPU_BW = 3.0e12
 
 
+@dataclasses.dataclass(frozen=True)
+class BenchArgs:
+    quick: bool = False
+    """batch 1 only, 3 repeats (the CPU run)"""
+    batches: tuple[int, ...] | None = None
+    dtypes: tuple[str, ...] = ("float32", "bfloat16")
+    repeats: int | None = None
+    peak_flops: float | None = None
+    """FLOP/s for the floor (default: see doc)"""
+    peak_bw: float | None = None
+    """bytes/s for the floor (default: see doc)"""
+    out: str | None = None
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="batch 1 only, 3 repeats (the CPU run)")
-    ap.add_argument("--batches", type=int, nargs="+", default=None)
-    ap.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
-    ap.add_argument("--repeats", type=int, default=None)
-    ap.add_argument("--peak-flops", type=float, default=None, help="FLOP/s for the floor (default: see doc)")
-    ap.add_argument("--peak-bw", type=float, default=None, help="bytes/s for the floor (default: see doc)")
-    ap.add_argument("--out", default=None)
-    args = ap.parse_args(argv)
+    args = tyro.cli(BenchArgs, args=argv, description=__doc__.split("\n")[0])
     batches = args.batches or ([1] if args.quick else [1, 16])
     repeats = args.repeats or (3 if args.quick else 10)
     dev = jax.devices()[0]

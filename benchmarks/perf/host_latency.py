@@ -15,7 +15,7 @@ H100). JSON under benchmarks/results/ with the command, device, versions and dat
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -24,11 +24,13 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Literal
 
 import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 from flax import nnx
 
 from graft_jax.bank import BankBuilder
@@ -47,26 +49,29 @@ from hosts.pi05.model import count_params
 
 HBM_BYTES_S = 3.0e12
 PEAK_FLOPS = 800e12
+GRAFTED = tuple(k for k in PRESETS if PRESETS[k].graft is not None)  # the presets this CLI times
+
+
+@dataclasses.dataclass(frozen=True)
+class LatencyArgs:
+    preset: Literal[GRAFTED] | None = None  # type: ignore[valid-type]
+    """default: pi05_full on a GPU, pi05_mini elsewhere"""
+    batch: tuple[int, ...] = (1, 16)
+    num_steps: int = 10
+    dtype: Literal["bfloat16", "float32"] | None = None
+    """default: bf16 GPU, f32 CPU"""
+    reps: int = 20
+    quick: bool = False
+    """3 reps, for the CPU"""
+    out: str | None = None
+    """JSON path (default benchmarks/results/host_latency_<preset>_<dev>.json)"""
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument(
-        "--preset",
-        default="pi05_full" if jax.default_backend() == "gpu" else "pi05_mini",
-        choices=[k for k in PRESETS if PRESETS[k].graft is not None],
-    )
-    ap.add_argument("--batch", type=int, nargs="+", default=[1, 16])
-    ap.add_argument("--num-steps", type=int, default=10)
-    ap.add_argument(
-        "--dtype", choices=["bfloat16", "float32"], default=None, help="default: bf16 GPU, f32 CPU"
-    )
-    ap.add_argument("--reps", type=int, default=20)
-    ap.add_argument("--quick", action="store_true", help="3 reps, for the CPU")
-    ap.add_argument(
-        "--out", default=None, help="JSON path (default benchmarks/results/host_latency_<preset>_<dev>.json)"
-    )
-    args = ap.parse_args(argv)
+    args = tyro.cli(LatencyArgs, args=argv, description=__doc__.splitlines()[0])
+    if args.preset is None:
+        default = "pi05_full" if jax.default_backend() == "gpu" else "pi05_mini"
+        args = dataclasses.replace(args, preset=default)
     dtype = jnp.dtype(args.dtype or ("bfloat16" if jax.default_backend() == "gpu" else "float32"))
     reps = 3 if args.quick else args.reps
     cfg = PRESETS[args.preset]

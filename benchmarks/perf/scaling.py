@@ -40,7 +40,6 @@ for _k, _v in (
 ):
     os.environ.setdefault(_k, _v)  # before jax initialises its backends
 
-import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import datetime  # noqa: E402
 import importlib.util  # noqa: E402
@@ -49,13 +48,14 @@ import platform  # noqa: E402
 import re  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from typing import Any  # noqa: E402
+from typing import Any, Literal  # noqa: E402
 
 import flax  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import jaxlib  # noqa: E402
 import numpy as np  # noqa: E402
+import tyro  # noqa: E402
 
 import benchmarks.collect as collect  # noqa: E402
 from benchmarks import policy  # noqa: E402
@@ -318,25 +318,30 @@ class _Setup:
         return out
 
 
+@dataclasses.dataclass(frozen=True)
+class ScalingArgs:
+    preset: Literal[tuple(sorted(PRESETS))] = "pi05_mini"  # type: ignore[valid-type]
+    devices: str = "1,2,4,8"
+    """comma-separated device counts"""
+    strategy: Literal["dp", "fsdp", "both"] = "both"
+    steps: int = 20
+    warmup: int = 2
+    batch_per_device: int | None = None
+    """weak scaling (default)"""
+    global_batch: int | None = None
+    """strong scaling: a fixed global batch"""
+    dtype: Literal["float32", "bfloat16"] | None = None
+    param_dtype: Literal["float32", "bfloat16"] | None = None
+    fsdp_min_mbytes: float | None = None
+    check_steps: int = 3
+    seed: int = 0
+    collect: bool = False
+    out: str | None = None
+    """JSON path (default benchmarks/results/scaling_<kind>_<preset>.json)"""
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--preset", default="pi05_mini", choices=sorted(PRESETS))
-    p.add_argument("--devices", default="1,2,4,8", help="comma-separated device counts")
-    p.add_argument("--strategy", default="both", choices=("dp", "fsdp", "both"))
-    p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--warmup", type=int, default=2)
-    p.add_argument("--batch-per-device", type=int, default=None, help="weak scaling (default)")
-    p.add_argument("--global-batch", type=int, default=None, help="strong scaling: a fixed global batch")
-    p.add_argument("--dtype", choices=("float32", "bfloat16"), default=None)
-    p.add_argument("--param-dtype", choices=("float32", "bfloat16"), default=None)
-    p.add_argument("--fsdp-min-mbytes", type=float, default=None)
-    p.add_argument("--check-steps", type=int, default=3)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--collect", action="store_true")
-    p.add_argument(
-        "--out", default=None, help="JSON path (default benchmarks/results/scaling_<kind>_<preset>.json)"
-    )
-    a = p.parse_args(argv)
+    a = tyro.cli(ScalingArgs, args=argv, description=__doc__.split("\n")[0])
     cfg = ScalingConfig(
         preset=a.preset, devices=tuple(int(x) for x in a.devices.split(",") if x.strip()),
         strategies=STRATEGIES if a.strategy == "both" else (a.strategy,), steps=a.steps, warmup=a.warmup,

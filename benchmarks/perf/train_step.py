@@ -14,7 +14,7 @@ JSON: benchmarks/results/train_step_<device>_<host>.json.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -23,10 +23,12 @@ import re
 import statistics
 import sys
 import time
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 
 from benchmarks import policy
 from benchmarks import train as T
@@ -137,13 +139,16 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
     }
 
 
+@dataclasses.dataclass(frozen=True)
+class StepArgs:
+    host: Literal["pi05_mini_base", "pi05_mini"] = "pi05_mini_base"
+    batch: int = 32
+    steps: int = 10
+    out: str | None = None
+
+
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--host", default="pi05_mini_base", choices=["pi05_mini_base", "pi05_mini"])
-    ap.add_argument("--batch", type=int, default=32)
-    ap.add_argument("--steps", type=int, default=10)
-    ap.add_argument("--out", default=None)
-    a = ap.parse_args(argv)
+    a = tyro.cli(StepArgs, args=argv, description=__doc__.splitlines()[0])
     rec = run(a.host, a.batch, a.steps)
     kind = re.sub(r"[^a-z0-9]+", "_", rec["device"]["platform"]).strip("_")
     path = a.out or os.path.join("benchmarks", "results", f"train_step_{kind}_{a.host}.json")

@@ -11,7 +11,7 @@ Imports benchmarks.sim and benchmarks.tasks only.
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import datetime
 import json
 import os
@@ -21,6 +21,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+import tyro
 
 from benchmarks.sim import env as E
 from benchmarks.sim import sim_jit
@@ -81,14 +82,18 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+@dataclasses.dataclass(frozen=True)
+class TableArgs:
+    tasks: tuple[str, ...] = tuple(TASKS)
+    configs: tuple[str, ...] = ("clean", "randomized")
+    num_seeds: int = 20
+    out: str = OUT_PATH
+    merge: bool = False
+    """update the rows of an existing --out file"""
+
+
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="*", default=list(TASKS))
-    p.add_argument("--configs", nargs="*", default=["clean", "randomized"])
-    p.add_argument("--num-seeds", type=int, default=20)
-    p.add_argument("--out", default=OUT_PATH)
-    p.add_argument("--merge", action="store_true", help="update the rows of an existing --out file")
-    a = p.parse_args(argv)
+    a = tyro.cli(TableArgs, args=argv, description=__doc__.splitlines()[0])
     rows: list[dict] = []
     for task in a.tasks:
         for config in a.configs:

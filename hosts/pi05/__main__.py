@@ -8,21 +8,31 @@ depth 27, mlp 4304, patch 14, 224x224) plus a 1152->2048 projection, standing in
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
+from typing import Literal
+
+import tyro
 
 from hosts.pi05.config import PRESETS, get_preset
 from hosts.pi05.model import OPENPI_EXPERT, OPENPI_TOTAL, count_params
 
 
+@dataclasses.dataclass(frozen=True)
+class CountArgs:
+    """Parameter counts of a host preset (eval_shape)."""
+
+    preset: Literal[tuple(sorted(PRESETS))] = "pi05_mini"  # type: ignore[valid-type]
+    count: bool = False
+    """print parameter counts (the only action)"""
+    json: bool = False
+    """print JSON instead of a table"""
+
+
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(prog="python -m hosts.pi05", description=__doc__.splitlines()[0])
-    ap.add_argument("--preset", default="pi05_mini", choices=sorted(PRESETS))
-    ap.add_argument("--count", action="store_true", help="print parameter counts (the only action)")
-    ap.add_argument("--json", action="store_true", help="print JSON instead of a table")
-    args = ap.parse_args(argv)
+    args = tyro.cli(CountArgs, args=argv, prog="python -m hosts.pi05", description=__doc__.splitlines()[0])
     if not args.count:
-        ap.error("nothing to do: pass --count")
+        raise ValueError("count: nothing to do: pass --count")
     counts = count_params(get_preset(args.preset))
     report = {
         "preset": args.preset,
