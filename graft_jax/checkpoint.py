@@ -1,7 +1,8 @@
 """Save and strictly load a graft: orbax parameters, config JSON and frame parameters in one directory.
 
 Layout of DIR: params/ (orbax PyTree, a flat dict keyed "blocks.0.primary.w_q"), config.json (GraftConfig),
-frame.json (FrameParams: the frame the graft reasons in, DESIGN.md: loading a graft without it is an error).
+frame.json (FrameParams: the frame the graft reasons in; loading a graft without it is an error, see
+docs/architecture.md).
 Loading is strict: a missing or extra parameter, a shape mismatch, an unknown config field or a missing
 frame file is a ValueError naming it (paper "Architectural verification": strict checkpoint loading).
 Must not import hosts, benchmarks, mujoco or rerun.

@@ -27,8 +27,8 @@ Design decisions (documented because the paper leaves them open):
 - Bridges (host_width > width): bias-free down (host -> d) and up (d -> host) per grafted block; the block
   runs in the injection width on down(H) and returns up(Delta).
 
-Host use (CONTRACT.md): kv = graft.bank_kv(banks) once per observation; at grafted block i, before the
-block, H = H + kappa[:, None, None] * graft.delta(i, H, kv).
+Host use (docs/architecture.md): kv = graft.bank_kv(banks) once per observation; at grafted block i,
+before the block, H = H + kappa[:, None, None] * graft.delta(i, H, kv).
 Diagnostics: graft.primary_attention(i, H, kv) re-runs block i's primary queries
 and logits on a captured H and returns the softmax weights delta used.
 Must not import hosts, benchmarks, mujoco or rerun.

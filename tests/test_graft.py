@@ -111,7 +111,7 @@ def test_kappa_one_draw_per_sample_shared_and_unscaled():
     se = np.sqrt(0.9 * 0.1 / 10_000)
     assert abs(kappa.mean() - 0.9) < 3 * se
     # one draw shared by every grafted block: a dropped sample is untouched by all M blocks, a kept one gets
-    # exactly H + Delta_1 then + Delta_2 (host update of CONTRACT.md)
+    # exactly H + Delta_1 then + Delta_2 (the host update of docs/architecture.md)
     cfg = small_cfg(m=2)
     graphdef, state = nnx.split(graft_for(cfg))
     H, banks = _inputs(cfg, 3, b=8)

@@ -1,6 +1,6 @@
 """hosts/pi05 speaks openpi (issue 8): openpi's pi0.5 parameters load into the host and reproduce openpi.
 
-Reference numbers: tests/reference/openpi_pi05_dummy.npz, produced by openpi's own code
+Reference numbers: tests/data/openpi_pi05_dummy.npz, produced by openpi's own code
 (dummy Gemma, f32). Tolerance 1e-5 as its README suggests for an f32 reimplementation (1e-4 for
 the sincos embedding, whose argument reaches ~1300 rad).
 """
@@ -22,7 +22,7 @@ from hosts.pi05.gemma import GEMMA_VARIANTS, make_attn_mask
 from hosts.pi05.model import Pi05, create_host
 from hosts.pi05.openpi_params import load_openpi, openpi_shapes, to_openpi
 
-REF = Path(__file__).resolve().parent / "reference" / "openpi_pi05_dummy.npz"  # vendored: reference/README.md
+REF = Path(__file__).resolve().parent / "data" / "openpi_pi05_dummy.npz"  # vendored: data/README.md
 TOL = 1e-5
 _G = GEMMA_VARIANTS["dummy"]
 DUMMY = HostConfig(

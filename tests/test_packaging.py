@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -123,3 +124,46 @@ def test_no_import_cycles():
     graph = import_graph()
     assert len(graph) >= 50  # every module of the three packages was parsed
     assert cycles(graph) == []
+
+
+# Pieces joined at run time so this file does not match itself.
+_MACHINE_PATH = re.compile(
+    "|".join(
+        [
+            "/" + "work/",  # this development machine's checkouts
+            "/" + "home/[A-Za-z0-9_.-]+/",
+            "/" + "root/",
+            "/" + "Users/[A-Za-z0-9_.-]+/",
+            r"[A-Z]:\\" + r"\\Users",
+            r"\.\./" + "shared",  # the folder beside the development checkout, absent in a clone
+        ]
+    )
+)
+_SOURCE_SUFFIXES = (".py", ".md", ".toml", ".sh", ".cfg", ".ini", ".yaml", ".yml")
+_SOURCE_DIRS = ("graft_jax", "hosts", "benchmarks", "tests", "notebooks", "docs", ".ci")
+
+
+def machine_paths(root: Path) -> list[str]:
+    """'file:line: text' of every source, test or doc line that names a path of one machine."""
+    files = [root / n for n in ("Makefile", "pyproject.toml", "README.md") if (root / n).exists()]
+    for d in _SOURCE_DIRS:
+        files += [p for p in (root / d).rglob("*") if p.suffix in _SOURCE_SUFFIXES or p.name == "run"]
+    hits = []
+    for path in sorted(files):
+        for i, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+            if _MACHINE_PATH.search(line):
+                hits.append(f"{path.relative_to(root)}:{i}: {line.strip()}")
+    return hits
+
+
+def test_machine_path_finder_flags_absolute_and_sibling_paths(tmp_path):
+    (tmp_path / "tests").mkdir()
+    bad = ["/" + "work/main/x.npz", "/" + "home/alice/ckpt", "../" + "shared/reference/a.npz"]
+    text = "\n".join(f"P = {p!r}" for p in bad) + "\nQ = 'tests/data/a.npz'\n"  # repo-relative: fine
+    (tmp_path / "tests" / "t.py").write_text(text)
+    assert [h.split(":")[1] for h in machine_paths(tmp_path)] == ["1", "2", "3"]
+
+
+def test_no_source_or_test_file_names_a_machine_path():
+    """The repository stands on its own: a clone anywhere, with nothing beside it, runs its tests."""
+    assert machine_paths(Path(ROOT)) == []

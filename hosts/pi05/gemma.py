@@ -4,7 +4,7 @@ Two experts share one attention per layer: expert 0 (the prefix trunk, plain RMS
 (the action expert, adaptive RMSNorm conditioned on the flow time). Parameters are stored stacked over
 depth with openpi's einsum layouts (q [L,N,D,Hd], kv [L,2,K,D,Hd], attn_vec [L,N,Hd,D], gating
 [L,2,D,F], linear [L,F,D]), so loading an openpi tree is a rename (hosts/pi05/openpi_params.py).
-The math follows tests/reference/README.md line by line; comments cite it.
+The math follows tests/data/README.md line by line; comments cite it.
 
 ``forward`` takes a ``hook(layer, xs) -> xs`` called BEFORE every block: the host uses it to add the
 graft residual to the action states of grafted blocks. Imports nothing of graft_jax or benchmarks.

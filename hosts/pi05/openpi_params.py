@@ -1,7 +1,7 @@
 """openpi pi0.5 parameters <-> this host's parameters, for any Gemma sizes (dummy, gemma_300m, gemma_2b).
 
 openpi's tree is addressed by its flat NNX state paths joined with '/' (the keys of
-tests/reference/openpi_pi05_dummy.npz): ``PaliGemma/llm/layers/...`` stacked over depth on
+tests/data/openpi_pi05_dummy.npz): ``PaliGemma/llm/layers/...`` stacked over depth on
 axis 0, suffix ``_1`` for expert 1 (the action expert), and the top-level ``action_in_proj``,
 ``time_mlp_in``, ``time_mlp_out``, ``action_out_proj``. The host stores the same stacked einsum
 layouts, so the mapping is a rename; ``load_openpi`` refuses a tree with missing, extra or misshaped
