@@ -45,7 +45,8 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from benchmarks.sim import gym_env, sim_jit
+from benchmarks.sim import sim_jit
+from benchmarks.sim.observe import make_observe
 from benchmarks.tasks import make_env
 from benchmarks.tasks.seeds import FIRST_EVAL_SEED, committed_seeds
 from graft_jax import geometry
@@ -76,7 +77,7 @@ def collect(args: CollectArgs) -> dict:
         raise ValueError(f"expert_exec: expected 1 <= expert_exec <= expert_horizon ({args.expert_horizon}), "
                          f"got {args.expert_exec}")
     env = make_env(args.task, args.config)
-    observe = gym_env.make_observe(env, height=args.height, width=args.width)
+    observe = make_observe(env, height=args.height, width=args.width)
 
     def chunk(state):  # unbatched: one expert chunk, observing before every executed action
         plan = env.expert(state, args.expert_horizon)

@@ -31,7 +31,7 @@ from benchmarks import policy, report
 from benchmarks.record import record_episode
 from benchmarks.sim import sim_jit
 from benchmarks.sim.env import execute_chunk
-from benchmarks.sim.gym_env import make_observe
+from benchmarks.sim.observe import make_observe
 from benchmarks.tasks import make_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, load_seeds, resolve_seeds  # noqa: F401
 from graft_jax import geometry

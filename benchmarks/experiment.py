@@ -158,13 +158,13 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
         info["episode_rrd"] = os.path.relpath(record_to, ROOT)
     if diag is not None:
         info["diagnostics"] = diagnostics_markdown(diag)
-    info |= {"verdict": verdict(summary), "stages": clock.rows, "total_wall_s": round(clock.total_wall(), 1),
-             "total_cpu_s": round(clock.total_cpu(), 1)}
+    info |= {"verdict": report.verdict(summary), "stages": clock.rows,
+             "total_wall_s": round(clock.total_wall(), 1), "total_cpu_s": round(clock.total_cpu(), 1)}
     paths = write_outputs(out_dir, raw, info)
     print(report.table_markdown(summary))
     print(report.claims_markdown(report.claims(summary)))
     print(info["verdict"])
-    print(stage_table(clock.rows))
+    print(report.stage_table(clock.rows))
     print(f"report: {paths['report']}")
     return {"paths": paths, "summary": summary, "raw": raw, "runs": trained}
 
@@ -237,64 +237,25 @@ def _train_once(cfg: T.TrainConfig, frames, **kw) -> str:
     return cfg.run_dir
 
 
-def verdict(summary: dict) -> str:
-    """Plain words on graft vs base per config: separated only when |delta| >= 2 SE of the difference
-    (report.pooled_diff_se: the pooled two-proportion SE, averaged over tasks as the table is)."""
-    modes = summary["modes"]
-    if "base" not in modes or "graft" not in modes:
-        return "no base/graft pair evaluated"
-    out = []
-    for cfg in report.CONFIGS:
-        if cfg not in modes["graft"] or cfg not in modes["base"]:
-            continue
-        g, b = modes["graft"][cfg], modes["base"][cfg]
-        d = g["avg"] - b["avg"]
-        se = report.pooled_diff_se(g, b)
-        n = sum(t["n"] for t in g["per_task"].values())
-        if se == 0.0:
-            word = "not separated (both arms at the same bound, 0% or 100%)"
-        elif abs(d) >= 2.0 * se:
-            word = f"separated ({'graft above' if d > 0 else 'graft below'} base by more than 2 SE)"
-        else:
-            word = "not separated (|difference| < 2 SE): this run cannot tell graft from base"
-        out.append(
-            f"- {cfg}: graft - base = {d:+.1f} points, pooled SE of the difference {se:.1f} "
-            f"(n = {n} episodes per arm): {word}."
-        )
-    return "\n".join(out)
-
-
 def write_outputs(out_dir: str, raw: dict, info: dict) -> dict[str, str]:
-    """report.write_report (results.json, report.md, ablations.png) plus the demo's own sections:
-    the verdict and the stage table go to the end of report.md and into results.json's info."""
+    """report.write_report (results.json, report.md, ablations.png) with the experiment's own sections:
+    the verdict, the diagnostics and the stage table end report.md and join results.json's info."""
     extra = {k: info[k] for k in ("verdict", "stages", "diagnostics") if k in info}
-    paths = report.write_report(out_dir, raw, {k: v for k, v in info.items() if k not in extra})
-    with open(paths["results"]) as fh:
-        res = json.load(fh)
-    res["info"].update(extra)
-    with open(paths["results"], "w") as fh:
-        json.dump(res, fh, indent=1)
-    with open(paths["report"], "a") as fh:
-        fh.write("\n## Verdict (graft vs base)\n\n" + extra.get("verdict", "") + "\n")
-        if "diagnostics" in extra:
-            fh.write("\n## Diagnostics of the trained graft\n\n" + extra["diagnostics"] + "\n")
-        if "stages" in extra:
-            cpu = sum(r["cpu_s"] for r in extra["stages"])
-            fh.write(
-                "\n## Stages (seconds)\n\n" + stage_table(extra["stages"]) + "\n\n"
-                "CPU seconds are user + sys of the demo and its subprocesses. A quiet 2-core machine needs "
-                f"about CPU / 2 = {cpu / 120:.1f} min for the parallel XLA work; compiles and Python use one "
-                "core, so expect somewhat more. The wall column is this run's (`machine` above: its load).\n"
-            )
-    return paths
-
-
-def stage_table(rows: list[dict]) -> str:
-    """Markdown table of StageClock rows with a total line."""
-    lines = ["| stage | wall s | cpu s |", "|---|---|---|"]
-    lines += [f"| {r['stage']} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} |" for r in rows]
-    lines.append(f"| total | {sum(r['wall_s'] for r in rows):.0f} | {sum(r['cpu_s'] for r in rows):.0f} |")
-    return "\n".join(lines)
+    sections = [("Verdict (graft vs base)", extra.get("verdict", ""))]
+    if "diagnostics" in extra:
+        sections.append(("Diagnostics of the trained graft", extra["diagnostics"]))
+    if "stages" in extra:
+        cpu = sum(r["cpu_s"] for r in extra["stages"])
+        sections.append((
+            "Stages (seconds)",
+            report.stage_table(extra["stages"]) + "\n\n"
+            "CPU seconds are user + sys of the demo and its subprocesses. A quiet 2-core machine needs "
+            f"about CPU / 2 = {cpu / 120:.1f} min for the parallel XLA work; compiles and Python use one "
+            "core, so expect somewhat more. The wall column is this run's (`machine` above: its load).",
+        ))
+    return report.write_report(
+        out_dir, raw, {k: v for k, v in info.items() if k not in extra}, sections=sections, extra_info=extra
+    )
 
 
 class StageClock:

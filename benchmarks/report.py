@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 MODES = ("base", "graft", "bank_off", "bank_shuffle")
@@ -219,9 +219,17 @@ def bar_chart(summary: Mapping[str, Any], path: str, title: str = "") -> str:
 
 
 def write_report(
-    run_dir: str, raw: Mapping[str, Any], info: Mapping[str, Any] | None = None
+    run_dir: str,
+    raw: Mapping[str, Any],
+    info: Mapping[str, Any] | None = None,
+    sections: Sequence[tuple[str, str]] = (),
+    extra_info: Mapping[str, Any] | None = None,
 ) -> dict[str, str]:
-    """results.json, report.md and ablations.png under run_dir; returns their paths."""
+    """results.json, report.md and ablations.png under run_dir, each written once; returns their paths.
+
+    info becomes report.md's header list and results.json's info; sections (title, markdown) end
+    report.md; extra_info joins results.json's info only (after info's keys).
+    """
     os.makedirs(run_dir, exist_ok=True)
     summary = summarize_all(raw)
     info = dict(info or {})
@@ -231,7 +239,8 @@ def write_report(
         "figure": os.path.join(run_dir, "ablations.png"),
     }
     with open(paths["results"], "w") as f:
-        json.dump({"info": info, "raw": raw, "summary": summary, "claims": claims(summary)}, f, indent=1)
+        json.dump({"info": {**info, **dict(extra_info or {})}, "raw": raw, "summary": summary,
+                   "claims": claims(summary)}, f, indent=1)
     bar_chart(summary, paths["figure"], title=str(info.get("title", "")))
     md = [f"# {info.get('title', 'spatial-graft run')}", ""]
     for k, v in info.items():
@@ -254,6 +263,43 @@ def write_report(
         claims_markdown(claims(summary)),
         "",
     ]
+    for title, body in sections:
+        md += [f"## {title}", "", body, ""]
     with open(paths["report"], "w") as f:
         f.write("\n".join(md))
     return paths
+
+
+def verdict(summary: dict) -> str:
+    """Plain words on graft vs base per config: separated only when |delta| >= 2 SE of the difference
+    (pooled_diff_se: the pooled two-proportion SE, averaged over tasks as the table is)."""
+    modes = summary["modes"]
+    if "base" not in modes or "graft" not in modes:
+        return "no base/graft pair evaluated"
+    out = []
+    for cfg in CONFIGS:
+        if cfg not in modes["graft"] or cfg not in modes["base"]:
+            continue
+        g, b = modes["graft"][cfg], modes["base"][cfg]
+        d = g["avg"] - b["avg"]
+        se = pooled_diff_se(g, b)
+        n = sum(t["n"] for t in g["per_task"].values())
+        if se == 0.0:
+            word = "not separated (both arms at the same bound, 0% or 100%)"
+        elif abs(d) >= 2.0 * se:
+            word = f"separated ({'graft above' if d > 0 else 'graft below'} base by more than 2 SE)"
+        else:
+            word = "not separated (|difference| < 2 SE): this run cannot tell graft from base"
+        out.append(
+            f"- {cfg}: graft - base = {d:+.1f} points, pooled SE of the difference {se:.1f} "
+            f"(n = {n} episodes per arm): {word}."
+        )
+    return "\n".join(out)
+
+
+def stage_table(rows: list[dict]) -> str:
+    """Markdown table of StageClock rows with a total line."""
+    lines = ["| stage | wall s | cpu s |", "|---|---|---|"]
+    lines += [f"| {r['stage']} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} |" for r in rows]
+    lines.append(f"| total | {sum(r['wall_s'] for r in rows):.0f} | {sum(r['cpu_s'] for r in rows):.0f} |")
+    return "\n".join(lines)

@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from benchmarks.sim import env as E
 from benchmarks.sim import world as W
-from benchmarks.sim.gym_env import make_observe
+from benchmarks.sim.observe import make_observe
 from benchmarks.tasks import make_env
 from benchmarks.tasks.seeds import committed_seeds
 from graft_jax import geometry

@@ -32,7 +32,7 @@ from flax import nnx
 
 from benchmarks import policy
 from benchmarks.record import pca_colors
-from benchmarks.sim.gym_env import make_observe
+from benchmarks.sim.observe import make_observe
 from benchmarks.tasks import make_env
 from graft_jax import geometry
 from graft_jax.backbone import MiniRecon, MiniReconConfig, load_backbone

@@ -12,11 +12,14 @@ from benchmarks.sim import world as W
 from benchmarks.tasks import TASKS
 
 CAMEL = ("TouchTop", "PlaceRelative", "StackOn", "RankBySize", "Handover")
+gym_env.register_all()
 
 
 def test_all_ids_registered():
     ids = {f"SpatialGraft/{c}{s}-v0" for c in CAMEL for s in ("", "Randomized")}
     assert ids <= set(gym.registry) and len(ids) == 2 * len(TASKS)
+    gym_env.register_all()  # idempotent
+    assert sum(k.startswith("SpatialGraft/") for k in gym.registry) == 2 * len(TASKS)
 
 
 @pytest.fixture(scope="module")

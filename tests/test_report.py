@@ -69,3 +69,29 @@ def test_write_report_files(tmp_path):
     assert "50.0 -> **80.0** (+30.0)" in md and "| touch_top |" in md
     with open(paths["figure"], "rb") as f:
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_sections_end_the_report_and_extra_info_joins_results_only(tmp_path):
+    rows = [{"stage": "train", "wall_s": 3.0, "cpu_s": 5.0}]
+    paths = report.write_report(str(tmp_path / "run"), _raw(), {"title": "t", "wall_s": 1.0},
+                                sections=[("Verdict", "- v"), ("Stages", report.stage_table(rows))],
+                                extra_info={"stages": rows})
+    md = open(paths["report"]).read()
+    assert md.endswith("\n## Verdict\n\n- v\n\n## Stages\n\n| stage | wall s | cpu s |\n|---|---|---|\n"
+                       "| train | 3 | 5 |\n| total | 3 | 5 |\n")
+    assert "- stages:" not in md  # extra_info is not a header line
+    info = json.loads(open(paths["results"]).read())["info"]
+    assert list(info) == ["title", "wall_s", "stages"] and info["stages"] == rows
+
+
+def test_verdict_separates_only_beyond_two_pooled_se():
+    """_raw(): graft - base = +30 points on randomized; the pooled SE decides the words."""
+    s = report.summarize_all(_raw())
+    lines = report.verdict(s).splitlines()
+    assert [ln.split(":")[0] for ln in lines] == ["- clean", "- randomized"]
+    for ln in lines:
+        cfg = ln.split(":")[0][2:]
+        g, b = s["modes"]["graft"][cfg], s["modes"]["base"][cfg]
+        se = report.pooled_diff_se(g, b)
+        assert ("separated (graft above" in ln) == (g["avg"] - b["avg"] >= 2 * se > 0)
+    assert report.verdict({"modes": {"graft": {}}}) == "no base/graft pair evaluated"

@@ -10,7 +10,7 @@ target TCP position; the TCP moves towards it at <= MAX_SPEED (m/s), clipped to 
 grip >= 0.5 commands closed. Control at 1 / world.control_dt = 20 Hz (5 MJX steps of 10 ms).
 Observation state s (float32 [8]): [left_tcp_xyz, left_grip, right_tcp_xyz, right_grip], grip in [0, 1]
 (1 = closed; it moves by GRIP_RATE per control step). Rendered views come from benchmarks.sim.render
-through `observe` (gym_env) on (world.model_for(m, state.params), state.data).
+through benchmarks.sim.observe.make_observe on (world.model_for(m, state.params), state.data).
 Episode: done when the task's success predicate holds (success = 1, reward = 1) or after
 task.episode_steps control steps. `execute_chunk` runs a prefix of an action chunk (paper: 32 / 24).
 """

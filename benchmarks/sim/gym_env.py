@@ -1,13 +1,14 @@
 """gymnasium wrappers over the functional core: SpatialGraftEnv (one world) and SpatialGraftVectorEnv (vmap).
 
-Registered ids: SpatialGraft/<Task>-v0 (clean) and SpatialGraft/<Task>Randomized-v0, Task in CamelCase
-(TouchTop, PlaceRelative, StackOn, RankBySize, Handover). Observation (Dict): rgb uint8 [3, H, W, 3],
-depth_mm uint16 mm [3, H, W] (0 = invalid), K float32 [3, 3, 3], T_cam_to_world float32 [3, 4, 4] (OpenCV
-camera axes, metres), state float32 [8], instruction (Text), task_id (Discrete). Views in openpi order:
-overhead, left_wrist, right_wrist. Action: Box [8] (see benchmarks/sim/env.py). terminated = success,
-truncated = episode step limit. images=False drops rgb / depth_mm (state-only, much faster).
+A thin adapter over benchmarks.sim.env and benchmarks.sim.observe. `register_all()` registers the ids
+(importing this module registers nothing): SpatialGraft/<Task>-v0 (clean) and
+SpatialGraft/<Task>Randomized-v0, Task in CamelCase (TouchTop, PlaceRelative, StackOn, RankBySize,
+Handover). Observation (Dict): benchmarks.sim.observe's dict (rgb, depth_mm uint16 mm, K, T_cam_to_world,
+state) plus instruction (Text) and task_id (Discrete). Action: Box [8] (see benchmarks/sim/env.py).
+terminated = success, truncated = episode step limit. images=False drops rgb / depth_mm (state-only,
+much faster).
 Vector: gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point") -> SpatialGraftVectorEnv.
-Imports gymnasium, jax and benchmarks.sim only.
+Imports gymnasium, jax, benchmarks.sim and benchmarks.tasks (the registry) only.
 """
 
 from __future__ import annotations
@@ -20,10 +21,10 @@ import jax.numpy as jnp
 import numpy as np
 from gymnasium import spaces
 
-from benchmarks.sim import env as E
 from benchmarks.sim import render as R
 from benchmarks.sim import sim_jit
 from benchmarks.sim import world as W
+from benchmarks.sim.observe import make_observe
 from benchmarks.tasks import TASKS, make_env
 
 TASK_IDS = {name: i for i, name in enumerate(TASKS)}
@@ -57,21 +58,6 @@ def action_space() -> spaces.Box:
     lo = np.concatenate([lo[0], [0.0], lo[1], [0.0]]).astype(np.float32)
     hi = np.concatenate([hi[0], [1.0], hi[1], [1.0]]).astype(np.float32)
     return spaces.Box(lo, hi, dtype=np.float32)
-
-
-def make_observe(env: E.Env, images: bool = True, height: int = R.HEIGHT, width: int = R.WIDTH):
-    """observe(state) -> dict of arrays (unbatched, jit-able; vmap for a batch): what a policy sees."""
-
-    def observe(state: E.State) -> dict:
-        m = W.model_for(env.world.mjx_model, state.params)
-        K, T = R.camera_calibration(m, state.data, height=height, width=width)
-        out = {"K": K, "T_cam_to_world": T, "state": state.obs["state"]}
-        if images:
-            v = R.render_views(m, state.data, height=height, width=width)
-            out["rgb"], out["depth_mm"] = v.rgb, v.depth_mm
-        return out
-
-    return observe
 
 
 class SpatialGraftEnv(gym.Env):
@@ -187,6 +173,7 @@ class SpatialGraftVectorEnv(gym.vector.VectorEnv):
 
 
 def register_all() -> None:
+    """Register SpatialGraft/<Task>[Randomized]-v0 with gymnasium (idempotent; import registers nothing)."""
     for name in TASKS:
         for config, suffix in (("clean", ""), ("randomized", "Randomized")):
             env_id = f"SpatialGraft/{_camel(name)}{suffix}-v0"
@@ -199,6 +186,3 @@ def register_all() -> None:
                     max_episode_steps=None,
                     disable_env_checker=True,
                 )
-
-
-register_all()

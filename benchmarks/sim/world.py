@@ -18,7 +18,7 @@ What the renderer reads (contract with benchmarks/sim/render.py):
 - Per-world *model* fields live in WorldParams (env State.params): geom_size (random object sizes),
   geom_rgba (colours), light_dir / light_diffuse (lighting), eq_data (weld relposes). `model_for(m, params)`
   returns the mjx.Model of one world; call the renderer under vmap on (model_for(m, p), d) pairs
-  (benchmarks.sim.gym_env.make_observe does this). One material for all geoms (mjx.ray needs one);
+  (benchmarks.sim.observe.make_observe does this). One material for all geoms (mjx.ray needs one);
   colour is per-geom rgba.
 - Cameras (MuJoCo convention: looks along -z of its frame, y up): `overhead` (primary view, id 0),
   `left_wrist` (1), `right_wrist` (2); fovy in m.cam_fovy. The wrist camera's optical centre is the
