@@ -190,9 +190,13 @@ def fit_frame(
         raise ValueError(f"valid: expected at least one valid point with finite coordinates in the training "
                          f"split, got none of {n} x {m}")
     centre, scale = _robust_box(points.reshape(-1, 3), valid.reshape(-1), percentile)
-    rel = points[:, :, None, :] - anchors[:, None, :, :]  # [n m e 3]
-    rel = jnp.moveaxis(rel, 2, 0).reshape(anchors.shape[1], -1, 3)
-    hand_centres, hand_scales = jax.vmap(lambda r: _robust_box(r, valid.reshape(-1), percentile))(rel)
+    e = anchors.shape[1]
+    if e == 0:  # no hand frames (BankConfig.num_anchors = 0): reshape(0, -1) is undefined
+        hand_centres, hand_scales = jnp.zeros((0, 3), centre.dtype), jnp.zeros((0,), scale.dtype)
+    else:
+        rel = points[:, :, None, :] - anchors[:, None, :, :]  # [n m e 3]
+        rel = jnp.moveaxis(rel, 2, 0).reshape(e, -1, 3)
+        hand_centres, hand_scales = jax.vmap(lambda r: _robust_box(r, valid.reshape(-1), percentile))(rel)
     return FrameParams(centre=centre, scale=scale, hand_centres=hand_centres, hand_scales=hand_scales)
 
 
