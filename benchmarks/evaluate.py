@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
 import os
 import threading
@@ -53,6 +54,16 @@ class LoadedPolicy:
     def delta_actions(self) -> bool:
         """Whether the policy's chunks are relative to the state (benchmarks.train DataConfig)."""
         return bool(self.meta["config"]["data"].get("delta_actions", False))  # older runs: absolute
+
+    @functools.cached_property
+    def fingerprint(self) -> str:
+        """sha256 of the weights (names, dtypes, shapes, bytes): which policy a saved partial result is of."""
+        h = hashlib.sha256()
+        for path, leaf in sorted(jax.tree_util.tree_leaves_with_path(self.params), key=lambda x: str(x[0])):
+            arr = np.asarray(leaf)
+            h.update(f"{jax.tree_util.keystr(path)}:{arr.dtype}:{arr.shape}".encode())
+            h.update(arr.tobytes())
+        return h.hexdigest()
 
     def taps(self, rgb: np.ndarray):
         """Frozen backbone taps of uint8 views [b v h w 3] (one jitted function per policy)."""
@@ -106,22 +117,34 @@ def evaluate(
     n_exec: int | None = None,
     seed: int = 0,
     record_to: str | None = None,
+    partial: str | None = None,
 ) -> dict[str, Any]:
     """raw[config]["per_task"][task] = {"successes", "n", "seeds", "success", "goal_error_cm",
     "median_goal_error_cm"} for one mode.
 
     seeds: "committed" or "START:COUNT" (resolve_seeds); num_seeds keeps the first that many of them.
+    partial: a JSON file that keeps every finished (config, task) as it finishes (written atomically),
+    so a killed evaluation resumes with the pairs left. Its entries are reused only for the same
+    weights (LoadedPolicy.fingerprint), mode and evaluation settings; every pair rolls out from its
+    own keys, so a resumed result equals an uninterrupted one. The caller deletes it once the whole
+    result is written: a partial file is never a result.
     """
     _check_mode(pol, mode)
     n_exec = n_exec or max(pol.host_cfg.horizon // 2, 1)
+    key = {"policy": pol.fingerprint if partial else None, "mode": mode, "seeds": seeds,
+           "num_seeds": num_seeds, "num_steps": num_steps, "n_exec": n_exec, "seed": seed}
+    done = _read_partial(partial, key)
     out: dict[str, Any] = {}
-    pairs = [(t, c) for c in configs for t in tasks]
+    pairs = [(t, c) for c in configs for t in tasks if t not in done.get(c, {})]
     sizes = [_batch_sizes(len(resolve_seeds(t, c, seeds)[: num_seeds or None])) for t, c in pairs]
     hw, horizon = tuple(pol.host_cfg.image_hw), pol.host_cfg.horizon
     ahead = precompile_env_fns(pairs[1:], sizes[1:], hw, n_exec, horizon)  # while earlier pairs roll out
     for config in configs:
         per_task = {}
         for task in tasks:
+            if task in done.get(config, {}):
+                per_task[task] = done[config][task]
+                continue
             task_seeds = resolve_seeds(task, config, seeds)[: num_seeds or None]
             rec = record_to if (record_to and config == configs[0] and task == tasks[0]) else None
             success, error = rollout(
@@ -136,9 +159,33 @@ def evaluate(
                 "goal_error_cm": np.round(error * 100, 2).tolist(),  # Task.goal_error at the episode's end
                 "median_goal_error_cm": round(float(np.median(error)) * 100, 2),
             }
+            if partial:
+                done.setdefault(config, {})[task] = per_task[task]
+                write_json_atomic(partial, {"key": key, "done": done})
         out[config] = {"per_task": per_task}
     ahead.join()  # done by now; no compile outlives the evaluation
     return out
+
+
+def _read_partial(path: str | None, key: dict) -> dict[str, dict[str, Any]]:
+    """The finished pairs a killed evaluation with the same key left in path ({} if none)."""
+    if not path or not os.path.exists(path):
+        return {}
+    with open(path) as f:
+        saved = json.load(f)
+    if saved.get("key") != key:
+        print(f"{path}: another policy or settings; evaluating from the start")
+        return {}
+    print(f"{path}: resuming after " + ", ".join(f"{c}/{t}" for c, d in saved["done"].items() for t in d))
+    return saved["done"]
+
+
+def write_json_atomic(path: str, obj: Any) -> None:
+    """json.dump to a temporary file, then os.replace: a reader sees the old file or the new, never half."""
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=1)
+    os.replace(tmp, path)
 
 
 MAX_WORLDS = {"cpu": 10, "gpu": 128}  # worlds per batched rollout, per backend (see rollout)
@@ -424,6 +471,7 @@ def main() -> None:
     args = tyro.cli(EvalArgs)
     pol = load_policy(args.checkpoint)
     configs = ("clean", "randomized") if args.config == "both" else (args.config,)
+    path = args.out or os.path.join(args.checkpoint, f"eval_{args.mode}.json")
     raw = evaluate(
         pol,
         args.mode,
@@ -433,14 +481,14 @@ def main() -> None:
         num_seeds=args.num_seeds,
         num_steps=args.num_steps,
         n_exec=args.n_exec,
+        partial=f"{path}.partial",  # a killed run continues with the pairs it had left
     )
     summary = {c: report.summarize(r["per_task"]) for c, r in raw.items()}
     for c, s in summary.items():
         rates = ", ".join(f"{t} {r['rate']:.0f}% ± {r['se']:.0f}" for t, r in s["per_task"].items())
         print(f"{args.mode} {c}: avg {s['avg']:.1f}% ± {s['avg_se']:.1f} ({rates})")
-    path = args.out or os.path.join(args.checkpoint, f"eval_{args.mode}.json")
-    with open(path, "w") as f:
-        json.dump({"mode": args.mode, "raw": raw, "summary": summary}, f, indent=1)
+    write_json_atomic(path, {"mode": args.mode, "raw": raw, "summary": summary})
+    os.remove(f"{path}.partial")
     print(f"wrote {path}")
 
 

@@ -138,10 +138,13 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
             run_dir = trained["base" if mode == "base" else "graft"]
             pol = E.load_policy(run_dir, backbone=backbone if mode != "base" else None)
             rec = record_to if mode == "graft" else None
-            raw[mode] = E.evaluate(pol, mode, tasks, a.data.configs, record_to=rec, **ev)
-        with open(path, "w") as fh:
-            json.dump({"eval": {**ev, "tasks": list(tasks), "configs": list(a.data.configs)},
-                       "raw": raw[mode]}, fh)
+            # A kill mid-mode keeps its finished task/config pairs in the .partial file (resumed here);
+            # eval_<mode>.json, which the report reads, appears only once the mode is complete.
+            raw[mode] = E.evaluate(pol, mode, tasks, a.data.configs, record_to=rec, partial=f"{path}.partial",
+                                   **ev)
+        E.write_json_atomic(path, {"eval": {**ev, "tasks": list(tasks), "configs": list(a.data.configs)},
+                                   "raw": raw[mode]})
+        os.remove(f"{path}.partial")
     summary = report.summarize_all(raw)
     info = {
         "title": f"spatial-graft experiment ({a.run})",

@@ -2,6 +2,12 @@
 the preflight contract, and the report files with the table's numbers."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -116,3 +122,72 @@ def test_rollout_splits_seeds_into_equal_capped_batches(monkeypatch):
     assert [r for _, r in calls] == ["x.rrd", None, None]  # only the first batch records
     np.testing.assert_array_equal(got[0], [s % 3 == 0 for s in seeds])
     np.testing.assert_array_equal(got[1], seeds)  # the goal errors stay with their seeds
+
+
+def _no_precompile(*args, **kwargs):
+    thread = threading.Thread(target=lambda: None)
+    thread.start()
+    return thread
+
+
+def test_a_killed_evaluation_resumes_with_the_pairs_it_had_left(checkpoints, monkeypatch, tmp_path):
+    """evaluate(partial=...) keeps each finished (config, task); a rerun evaluates only the rest and
+    returns what an uninterrupted run does; other weights or settings start from scratch."""
+    _, base, graft = checkpoints
+    pol = E.load_policy(base["run_dir"])
+    calls, kill_at = [], [None]
+
+    def fake_rollout(pol, mode, task, config, seeds, **kw):
+        calls.append((config, task))
+        if len(calls) == kill_at[0]:
+            raise KeyboardInterrupt  # the process dies mid-pair
+        s = np.asarray(seeds)
+        return s % 2 == 0, (s % 7) / 100.0
+
+    monkeypatch.setattr(E, "rollout", fake_rollout)
+    monkeypatch.setattr(E, "precompile_env_fns", _no_precompile)
+    args = (pol, "base", ["touch_top", "stack_on"], ["clean", "randomized"])
+    full = E.evaluate(*args, num_seeds=3)
+    assert len(calls) == 4
+    partial = str(tmp_path / "eval_base.json.partial")
+    calls.clear()
+    kill_at[0] = 3
+    with pytest.raises(KeyboardInterrupt):
+        E.evaluate(*args, num_seeds=3, partial=partial)
+    saved = json.loads(open(partial).read())["done"]
+    assert {c: sorted(d) for c, d in saved.items()} == {"clean": ["stack_on", "touch_top"]}
+    calls.clear()
+    kill_at[0] = None
+    assert E.evaluate(*args, num_seeds=3, partial=partial) == full
+    assert calls == [("randomized", "touch_top"), ("randomized", "stack_on")]  # only the pairs left
+    calls.clear()
+    E.evaluate(*args, num_seeds=3, num_steps=2, partial=partial)  # other settings: from the start
+    assert len(calls) == 4
+    other = E.load_policy(graft["run_dir"])
+    assert other.fingerprint != pol.fingerprint
+    assert pol.fingerprint == E.load_policy(base["run_dir"]).fingerprint  # a function of the weights
+
+
+@pytest.mark.slow
+def test_evaluate_cli_killed_mid_run_finishes_the_remaining_seeds(checkpoints, tmp_path):
+    """SIGKILL `python -m benchmarks.evaluate` after its first task: no result file, the finished task
+    kept; the rerun writes the result an uninterrupted in-process evaluation gives, and no partial."""
+    _, base, _ = checkpoints
+    out, root = tmp_path / "e.json", os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cmd = [sys.executable, "-m", "benchmarks.evaluate", "--checkpoint", base["run_dir"], "--mode", "base",
+           "--tasks", "touch_top", "stack_on", "--config", "clean", "--num-seeds", "2", "--num-steps", "2",
+           "--out", str(out)]
+    env = dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen(cmd, env=env, cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    partial = tmp_path / "e.json.partial"
+    while not partial.exists() and proc.poll() is None:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not out.exists()
+    assert list(json.loads(partial.read_text())["done"]["clean"]) == ["touch_top"]
+    subprocess.run(cmd, env=env, cwd=root, check=True, capture_output=True)
+    assert not partial.exists()
+    want = E.evaluate(E.load_policy(base["run_dir"]), "base", ["touch_top", "stack_on"], ["clean"],
+                      num_seeds=2, num_steps=2)
+    assert json.loads(out.read_text())["raw"] == want
