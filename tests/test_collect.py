@@ -8,6 +8,10 @@ collection through the world's env is marked slow (its jit of env.step + render 
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -156,3 +160,32 @@ def test_collect_end_to_end(tmp_path):
     np.testing.assert_allclose(f["anchors"], f["T_cam_to_world"][:, 1:, :3, 3], atol=1e-6)
     assert np.all(f["step"][f["episode_seed"] == f["episode_seed"][0]] == np.arange(
         np.sum(f["episode_seed"] == f["episode_seed"][0])))
+
+
+@pytest.mark.slow
+def test_collect_killed_mid_run_resumes_without_losing_or_repeating_an_episode(tmp_path):
+    """SIGKILL `python -m benchmarks.collect` after its first shard; the rerun of the same command keeps
+    that shard, collects the rest, and holds exactly the episodes of an uninterrupted collection."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu")
+
+    def cmd(out):
+        return [sys.executable, "-m", "benchmarks.collect", "--task", "touch_top", "--config", "clean",
+                "--episodes", "6", "--batch", "2", "--height", str(H), "--width", str(W), "--out", str(out)]
+
+    killed, whole = tmp_path / "killed", tmp_path / "whole"
+    proc = subprocess.Popen(cmd(killed), env=env, cwd=root, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    while not list(killed.glob("shard_*.npz")) and proc.poll() is None:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    first = sorted(p.name for p in killed.glob("shard_*.npz"))
+    assert len(first) == 1 and not list(killed.glob("*.tmp"))  # nothing half-written is left
+    subprocess.run(cmd(killed), env=env, cwd=root, check=True, capture_output=True)
+    subprocess.run(cmd(whole), env=env, cwd=root, check=True, capture_output=True)
+    a, b = (data.load_frames(str(d), horizon=HORIZON) for d in (killed, whole))
+    assert first[0] in {p.name for p in killed.glob("shard_*.npz")}  # the shard from before the kill
+    np.testing.assert_array_equal(a["episode_seed"], b["episode_seed"])  # none lost, none twice
+    np.testing.assert_array_equal(a["state"], b["state"])
+    np.testing.assert_array_equal(a["rgb"], b["rgb"])
