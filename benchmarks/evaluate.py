@@ -65,7 +65,7 @@ class LoadedPolicy:
     @property
     def delta_actions(self) -> bool:
         """Whether the policy's chunks are relative to the state (benchmarks.train DataConfig)."""
-        return bool(self.meta["config"]["data"].get("delta_actions", False))  # older runs: absolute
+        return bool(self.meta["config"].get("data", {}).get("delta_actions", False))  # older runs: absolute
 
     @functools.cached_property
     def fingerprint(self) -> str:

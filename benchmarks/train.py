@@ -285,7 +285,7 @@ def train(
     base_meta = None
     if cfg.init_from:
         base_meta = CheckpointManager(os.path.join(cfg.init_from, "checkpoints")).read_meta()
-        base_delta = bool(base_meta["config"]["data"].get("delta_actions", False))  # older runs: absolute
+        base_delta = bool(base_meta["config"].get("data", {}).get("delta_actions", False))  # older: absolute
         if base_delta != cfg.data.delta_actions:
             print(f"data.delta_actions: {base_delta}, as the base {cfg.init_from} was trained")
             cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, delta_actions=base_delta))
