@@ -125,7 +125,7 @@ def evaluate(
     partial: str | None = None,
 ) -> dict[str, Any]:
     """raw[config]["per_task"][task] = {"successes", "n", "seeds", "success", "goal_error_cm",
-    "median_goal_error_cm"} for one mode.
+    "median_goal_error_cm", "start_goal_error_cm"} for one mode.
 
     seeds: "committed" or "START:COUNT" (resolve_seeds); num_seeds keeps the first that many of them.
     partial: a JSON file that keeps every finished (config, task) as it finishes (written atomically),
@@ -152,7 +152,7 @@ def evaluate(
                 continue
             task_seeds = resolve_seeds(task, config, seeds)[: num_seeds or None]
             rec = record_to if (record_to and config == configs[0] and task == tasks[0]) else None
-            success, error = rollout(
+            success, error, start = rollout(
                 pol, mode, task, config, task_seeds, num_steps=num_steps, n_exec=n_exec, seed=seed,
                 record_to=rec,
             )
@@ -163,6 +163,7 @@ def evaluate(
                 "success": success.astype(int).tolist(),
                 "goal_error_cm": np.round(error * 100, 2).tolist(),  # Task.goal_error at the episode's end
                 "median_goal_error_cm": round(float(np.median(error)) * 100, 2),
+                "start_goal_error_cm": np.round(start * 100, 2).tolist(),  # at reset: the distance to close
             }
             if partial:
                 done.setdefault(config, {})[task] = per_task[task]
@@ -207,9 +208,9 @@ def rollout(
     n_exec: int = 8,
     seed: int = 0,
     record_to: str | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(success [n_seeds] bool, final goal error [n_seeds] metres): every seed its own world, vmapped in
-    equal batches of <= MAX_WORLDS[backend].
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(success [n_seeds] bool, goal error at the end [n_seeds] m, goal error at reset [n_seeds] m): every
+    seed its own world, vmapped in equal batches of <= MAX_WORLDS[backend].
 
     Equal batches (the last padded with repeats of its final seed, dropped after) keep one compiled
     shape per task and config. Why the cap: on the 2-core CPU, jit(vmap(execute)) at 50 worlds (and
@@ -223,7 +224,7 @@ def rollout(
                        n_exec=n_exec, seed=seed, record_to=record_to if i == 0 else None)
         for i in range(k)
     ]
-    return tuple(np.concatenate([b[j] for b in batches])[: len(seeds)] for j in range(2))
+    return tuple(np.concatenate([b[j] for b in batches])[: len(seeds)] for j in range(3))
 
 
 def _batch_sizes(n: int) -> tuple[int, int]:
@@ -263,6 +264,7 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
     env, reset, observe, execute = env_fns(task, config, tuple(pol.host_cfg.image_hw), n_exec)
     act = make_actor(pol, mode, num_steps)
     state = reset(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
+    start = np.asarray(goal_error_fn(task, config)(state), np.float64)
     instruction = [env.instruction] * len(seeds)
     key = jax.random.PRNGKey(seed)
     frames = []
@@ -280,7 +282,7 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
             break
     if record_to:
         record_episode(record_to, frames)
-    return np.asarray(state.success, bool), np.asarray(goal_error_fn(task, config)(state), np.float64)
+    return np.asarray(state.success, bool), np.asarray(goal_error_fn(task, config)(state), np.float64), start
 
 
 @functools.lru_cache(maxsize=16)

@@ -4,15 +4,21 @@ Results schema (what `benchmarks.evaluate` writes and this module reads), per mo
   {"per_task": {task: {"successes": k, "n": n}}}   -> rate, binomial SE, averages.
 Rates are in percent. The average over tasks weighs tasks equally (as the paper's averages) and
 its SE is sqrt(sum_t SE_t^2) / T (independent tasks). matplotlib is imported only when plotting.
+
+    python -m benchmarks.report --results benchmarks/results/<run>   # a run's eval files: tables, goal errors
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from typing import Any
+
+import numpy as np
 
 MODES = ("base", "graft", "bank_off", "bank_shuffle")
 CONFIGS = ("clean", "randomized")
@@ -240,7 +246,7 @@ def write_report(
     }
     with open(paths["results"], "w") as f:
         json.dump({"info": {**info, **dict(extra_info or {})}, "raw": raw, "summary": summary,
-                   "claims": claims(summary)}, f, indent=1)
+                   "claims": claims(summary), "goal_error": goal_error(raw)}, f, indent=1)
     bar_chart(summary, paths["figure"], title=str(info.get("title", "")))
     md = [f"# {info.get('title', 'spatial-graft run')}", ""]
     for k, v in info.items():
@@ -262,12 +268,87 @@ def write_report(
         "",
         claims_markdown(claims(summary)),
         "",
+        "## Distance to the goal (Task.goal_error, cm at the episode's end)",
+        "",
+        goal_error_markdown(goal_error(raw)),
+        "",
     ]
     for title, body in sections:
         md += [f"## {title}", "", body, ""]
     with open(paths["report"], "w") as f:
         f.write("\n".join(md))
     return paths
+
+
+def goal_error(raw: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """The continuous companion of the success table: Task.goal_error (cm) at each episode's end.
+
+    Per config and mode: mean ± SE and median over every (task, seed) episode; the distance at reset
+    (the same for every mode: same seeds) where the evaluation stored it; and the paired differences
+    graft - X (X = base, bank-off, bank-shuffle) over the same (task, seed) episodes, mean ± SE of the
+    per-episode difference. Pairing removes the scene-to-scene spread both arms share, so it resolves
+    differences that a success rate stuck at 0 cannot.
+    """
+    out: dict[str, Any] = {}
+    for cfg in CONFIGS:
+        errors = {m: _episode_values(r[cfg]["per_task"], "goal_error_cm") for m, r in raw.items() if cfg in r}
+        errors = {m: e for m, e in errors.items() if e is not None}
+        if not errors:
+            continue
+        row: dict[str, Any] = {"modes": {m: _mean_se_median(list(e.values())) for m, e in errors.items()}}
+        starts = (_episode_values(r[cfg]["per_task"], "start_goal_error_cm") for r in raw.values()
+                  if cfg in r)
+        start = next((s for s in starts if s is not None), None)
+        if start is not None:
+            row["start"] = _mean_se_median(list(start.values()))
+        if "graft" in errors:
+            g, row["paired"] = errors["graft"], {}
+            for m in ("base", "bank_off", "bank_shuffle"):
+                if m in errors and errors[m].keys() == g.keys() and len(g) > 1:
+                    d = np.array([g[k] - errors[m][k] for k in sorted(g)])
+                    row["paired"][m] = {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))),
+                                        "n": len(d), "graft_closer": int(np.sum(d < 0))}
+        out[cfg] = row
+    return out
+
+
+def goal_error_markdown(ge: Mapping[str, Any]) -> str:
+    """goal_error(raw) as a table: cm from the goal (mean ± SE, median); the graft's paired differences."""
+    if not ge:
+        return "No goal errors stored (evaluations made before Task.goal_error)."
+    cfgs = list(ge)
+    lines = ["| cm from the goal | " + " | ".join(cfgs) + " |", "|---|" + "---|" * len(cfgs)]
+
+    def stat(s):
+        return "" if s is None else f"{s['mean']:.2f} ± {s['se']:.2f} (median {s['median']:.2f})"
+
+    if any("start" in ge[c] for c in cfgs):
+        lines.append("| at reset | " + " | ".join(stat(ge[c].get("start")) for c in cfgs) + " |")
+    for m in MODES:
+        if any(m in ge[c]["modes"] for c in cfgs):
+            lines.append(f"| {LABELS[m]} | " + " | ".join(stat(ge[c]["modes"].get(m)) for c in cfgs) + " |")
+    for m in ("base", "bank_off", "bank_shuffle"):
+        cells = [ge[c].get("paired", {}).get(m) for c in cfgs]
+        if any(cells):
+            lines.append(f"| graft - {LABELS[m]}, paired | " + " | ".join(
+                "" if p is None else f"{p['mean']:+.2f} ± {p['se']:.2f} "
+                f"({p['mean'] / max(p['se'], 1e-12):+.1f} SE; graft closer in {p['graft_closer']}/{p['n']})"
+                for p in cells) + " |")
+    return "\n".join(lines)
+
+
+def _episode_values(per_task: Mapping[str, Mapping[str, Any]], key: str) -> dict[tuple, float] | None:
+    """{(task, seed): value} of a per-episode list, or None when any task lacks it."""
+    if not per_task or not all(key in t for t in per_task.values()):
+        return None
+    return {(task, s): float(v) for task, t in per_task.items()
+            for s, v in zip(t["seeds"], t[key], strict=True)}
+
+
+def _mean_se_median(values: Sequence[float]) -> dict[str, float]:
+    x = np.asarray(values, np.float64)
+    se = float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
+    return {"mean": float(x.mean()), "se": se, "median": float(np.median(x)), "n": len(x)}
 
 
 def verdict(summary: dict) -> str:
@@ -303,3 +384,36 @@ def stage_table(rows: list[dict]) -> str:
     lines += [f"| {r['stage']} | {r['wall_s']:.0f} | {r['cpu_s']:.0f} |" for r in rows]
     lines.append(f"| total | {sum(r['wall_s'] for r in rows):.0f} | {sum(r['cpu_s'] for r in rows):.0f} |")
     return "\n".join(lines)
+
+
+@dataclasses.dataclass(frozen=True)
+class ReportArgs:
+    """Re-read an experiment's results dir (its eval_<mode>.json files): success table and goal errors."""
+
+    results: str  # e.g. benchmarks/results/experiment_cpu
+    out: str | None = None  # goal-error JSON; default RESULTS/goal_error.json
+
+
+def main() -> None:
+    import tyro
+
+    args = tyro.cli(ReportArgs)
+    raw = {}
+    for mode in MODES:
+        path = os.path.join(args.results, f"eval_{mode}.json")
+        if os.path.exists(path):
+            with open(path) as f:
+                raw[mode] = json.load(f)["raw"]
+    if not raw:
+        raise ValueError(f"results: no eval_<mode>.json under {args.results!r}")
+    ge = goal_error(raw)
+    print(table_markdown(summarize_all(raw)), goal_error_markdown(ge), sep="\n\n")
+    out = args.out or os.path.join(args.results, "goal_error.json")
+    with open(out, "w") as f:
+        json.dump({"command": "python -m benchmarks.report " + " ".join(sys.argv[1:]), "goal_error": ge}, f,
+                  indent=1)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -71,6 +71,8 @@ def test_all_modes_on_two_seeds_and_report(checkpoints):
     raw["base"] = E.evaluate(
         E.load_policy(base["run_dir"]), "base", ["touch_top"], ["clean"], num_seeds=2, num_steps=2
     )
+    starts = [raw[m]["clean"]["per_task"]["touch_top"]["start_goal_error_cm"] for m in raw]
+    assert all(s == starts[0] for s in starts) and min(starts[0]) > 1.0  # same seeds, same reset scene
     assert (tmp / "episode.rrd").stat().st_size > 10_000
     for m in raw:  # the report needs both configs; reuse clean as randomized for the file check
         raw[m]["randomized"] = raw[m]["clean"]
@@ -112,7 +114,7 @@ def test_rollout_splits_seeds_into_equal_capped_batches(monkeypatch):
 
     def fake_batch(pol, mode, task, config, seeds, **kw):
         calls.append((list(seeds), kw["record_to"]))
-        return np.asarray([s % 3 == 0 for s in seeds]), np.asarray(seeds, float)
+        return np.asarray([s % 3 == 0 for s in seeds]), np.asarray(seeds, float), -np.asarray(seeds, float)
 
     monkeypatch.setattr(E, "_rollout_batch", fake_batch)
     seeds = list(range(100, 123))  # 23 seeds, cap 10: 3 batches of 8, the last padded with seed 122
@@ -121,6 +123,7 @@ def test_rollout_splits_seeds_into_equal_capped_batches(monkeypatch):
     assert [r for _, r in calls] == ["x.rrd", None, None]  # only the first batch records
     np.testing.assert_array_equal(got[0], [s % 3 == 0 for s in seeds])
     np.testing.assert_array_equal(got[1], seeds)  # the goal errors stay with their seeds
+    np.testing.assert_array_equal(got[2], -np.asarray(seeds))
 
 
 def _no_precompile(*args, **kwargs):
@@ -141,7 +144,7 @@ def test_a_killed_evaluation_resumes_with_the_pairs_it_had_left(checkpoints, mon
         if len(calls) == kill_at[0]:
             raise KeyboardInterrupt  # the process dies mid-pair
         s = np.asarray(seeds)
-        return s % 2 == 0, (s % 7) / 100.0
+        return s % 2 == 0, (s % 7) / 100.0, (s % 5) / 10.0
 
     monkeypatch.setattr(E, "rollout", fake_rollout)
     monkeypatch.setattr(E, "precompile_env_fns", _no_precompile)

@@ -95,3 +95,45 @@ def test_verdict_separates_only_beyond_two_pooled_se():
         se = report.pooled_diff_se(g, b)
         assert ("separated (graft above" in ln) == (g["avg"] - b["avg"] >= 2 * se > 0)
     assert report.verdict({"modes": {"graft": {}}}) == "no base/graft pair evaluated"
+
+
+def test_goal_error_pairs_episodes_by_task_and_seed():
+    """Paired graft - X over (task, seed): mean and SE of the per-episode differences (closed form); the
+    reset distance is read from whichever mode stored it; an old evaluation without errors is skipped."""
+    def per_task(errs, start=None):
+        out = {}
+        for task, e in errs.items():
+            out[task] = {"successes": 0, "n": len(e), "seeds": [1, 2, 3], "goal_error_cm": e}
+            if start is not None:
+                out[task]["start_goal_error_cm"] = start[task]
+        return {"clean": {"per_task": out}}
+
+    graft = {"touch_top": [1.0, 2.0, 3.0], "stack_on": [4.0, 4.0, 4.0]}
+    base = {"touch_top": [2.0, 4.0, 3.0], "stack_on": [5.0, 7.0, 4.0]}  # graft - base: -1 -2 0 -1 -3 0
+    start = {"touch_top": [10.0, 20.0, 30.0], "stack_on": [40.0, 50.0, 60.0]}
+    raw = {"base": per_task(base, start), "graft": per_task(graft),
+           "bank_off": {"clean": {"per_task": {"touch_top": {"successes": 0, "n": 3}}}}}  # before goal_error
+    ge = report.goal_error(raw)["clean"]
+    d = [-1.0, -2.0, 0.0, -1.0, -3.0, 0.0]
+    mean = sum(d) / 6
+    se = math.sqrt(sum((x - mean) ** 2 for x in d) / 5) / math.sqrt(6)
+    p = ge["paired"]["base"]
+    assert p["mean"] == pytest.approx(-7 / 6) and p["se"] == pytest.approx(se) and p["graft_closer"] == 4
+    assert ge["modes"]["graft"]["mean"] == pytest.approx(3.0) and ge["modes"]["graft"]["median"] == 3.5
+    assert ge["start"]["mean"] == pytest.approx(35.0) and "bank_off" not in ge["modes"]
+    md = report.goal_error_markdown(report.goal_error(raw))
+    assert "| graft - base, paired | -1.17 ± " in md and "| at reset | 35.00 ± " in md
+    with pytest.raises(ValueError):  # pairs are by seed: a different seed list cannot be zipped
+        report.goal_error({"graft": per_task({"touch_top": [1.0, 2.0]})})
+
+
+def test_report_cli_rereads_eval_files(tmp_path, monkeypatch, capsys):
+    for mode, raw in _raw().items():
+        (tmp_path / f"eval_{mode}.json").write_text(json.dumps({"eval": {}, "raw": raw}))
+    monkeypatch.setattr("sys.argv", ["report", "--results", str(tmp_path)])
+    report.main()
+    assert "| graft | 85.0 ± " in capsys.readouterr().out  # (16 + 18) / 40 on clean
+    assert json.loads((tmp_path / "goal_error.json").read_text())["goal_error"] == {}  # no errors stored
+    monkeypatch.setattr("sys.argv", ["report", "--results", str(tmp_path / "none")])
+    with pytest.raises(ValueError, match="results"):
+        report.main()
