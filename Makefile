@@ -29,7 +29,7 @@ base: setup
 	$(PY) -m benchmarks.base_asset cpu
 
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 test-slow: setup
 	$(PY) -m pytest -q -m slow

@@ -424,6 +424,7 @@ def _check_mode(pol: LoadedPolicy, mode: str) -> None:
 @dataclasses.dataclass(frozen=True)
 class EvalArgs:
     checkpoint: str  # a benchmarks.train run dir (holds checkpoints/)
+    step: int | None = None  # which saved step; None: the latest
     mode: Literal["graft", "bank_off", "bank_shuffle", "base"] = "graft"
     tasks: tuple[str, ...] = ("touch_top",)
     config: Literal["clean", "randomized", "both"] = "both"
@@ -436,7 +437,7 @@ class EvalArgs:
 
 def main() -> None:
     args = tyro.cli(EvalArgs)
-    pol = load_policy(args.checkpoint)
+    pol = load_policy(args.checkpoint, step=args.step)
     configs = ("clean", "randomized") if args.config == "both" else (args.config,)
     path = args.out or os.path.join(args.checkpoint, f"eval_{args.mode}.json")
     raw = evaluate(

@@ -119,7 +119,8 @@ def main(a: ProbeArgs) -> dict:
            "device": f"{platform.node() or 'host'}: {os.cpu_count()} CPUs, {jax.devices()[0].device_kind}",
            "versions": {"python": platform.python_version(), "jax": jax.__version__},
            "runs": runs}
-    name = f"localization_probe_{a.task}_{a.config}.json"
+    host = "" if a.host == ProbeArgs.host else f"_{a.host}"  # the default host keeps its original file
+    name = f"localization_probe_{a.task}_{a.config}{host}.json"
     out = a.out or os.path.join(ROOT, "benchmarks", "results", name)
     os.makedirs(os.path.dirname(out), exist_ok=True)
     with open(out, "w") as f:

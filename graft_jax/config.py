@@ -219,9 +219,12 @@ def config_to_dict(cfg: Any) -> Any:
 
 def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
     """Strict inverse of config_to_dict for nested frozen dataclasses (the type hints rebuild tuples
-    and nested configs): an unknown or a missing field is a ValueError naming it."""
+    and nested configs): an unknown or a missing field is a ValueError naming it. A field the class lists
+    in its ClassVar ADDED_FIELDS (added after checkpoints were written) may be absent: it takes its
+    default, which must be the behaviour from before it existed."""
     names = {f.name for f in dataclasses.fields(cls) if f.init}
-    unknown, missing = sorted(set(data) - names), sorted(names - set(data))
+    added = set(getattr(cls, "ADDED_FIELDS", ()))
+    unknown, missing = sorted(set(data) - names), sorted(names - set(data) - added)
     if unknown or missing:
         raise ValueError(f"{cls.__name__}: unknown config fields {unknown}, missing config fields {missing}")
     hints = typing.get_type_hints(cls)

@@ -82,6 +82,9 @@ CASES = [
     (lambda: rep(IMAGE, depth=0), "depth"),
     (lambda: rep(IMAGE, num_heads=0), "num_heads"),
     (lambda: rep(IMAGE, num_heads=5), "num_heads"),  # 128 % 5
+    (lambda: rep(IMAGE, stem_strides=(2, 2, 2)), "stem_strides"),  # 8 != patch 12
+    (lambda: rep(IMAGE, stem_strides=(12, 0)), "stem_strides"),
+    (lambda: rep(IMAGE, width=4, num_heads=1, stem_strides=(1, 1, 1, 2, 2, 3)), "stem_strides"),  # 4 / 2**5
     # HostConfig: grafted blocks, sizes, the graft against the host
     (lambda: BASE.replace(grafted=(4, 6)), "grafted"),  # block 6 of a 6-block expert
     (lambda: BASE.replace(grafted=(-1, 5)), "grafted"),
@@ -186,3 +189,14 @@ def test_every_preset_constructs_and_round_trips(cls, cfg):
     assert dataclasses.replace(cfg) == cfg  # __post_init__ re-run on the preset's own values
     back = config_from_dict(cls, config_to_dict(cfg))
     assert back == cfg and hash(back) == hash(cfg)  # tuples come back as tuples (pi05_full's grafted too)
+
+
+def test_only_added_fields_may_be_absent_from_an_older_config():
+    """A host config written before ImageEncoderConfig.stem_strides existed loads as linear patchify;
+    any other missing field is still refused by name."""
+    old = config_to_dict(BASE)
+    del old["image"]["stem_strides"]
+    assert config_from_dict(HostConfig, old).image.stem_strides == ()
+    del old["image"]["depth"]
+    with pytest.raises(ValueError, match=r"missing config fields \['depth'\]"):
+        config_from_dict(HostConfig, old)

@@ -40,6 +40,7 @@ from hosts.pi05 import (
     tokenize,
 )
 from hosts.pi05.__main__ import main as count_main
+from hosts.pi05.encoders import ImageEncoder
 from hosts.pi05.model import count_params
 
 _G = GemmaConfig(width=32, depth=3, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
@@ -397,3 +398,46 @@ def test_predicted_depth_mode_reads_the_backbone_depth():
     measured = create_host(TINY, seed=0, backbone=bb)
     assert np.max(np.abs(np.asarray(make_banks(measured, moved, "graft"))
                          - np.asarray(make_banks(measured, obs, "graft")))) > 1e-4
+
+
+def _np_gelu_tanh(x):
+    return 0.5 * x * (1.0 + np.tanh(np.sqrt(2.0 / np.pi) * (x + 0.044715 * x**3)))
+
+
+def _np_conv_same(x, k, stride):
+    """float64 NHWC x HWIO convolution with XLA's SAME padding (low side gets the smaller half)."""
+    n, h, w, _ = x.shape
+    kh, kw, _, cout = k.shape
+    oh, ow = -(-h // stride), -(-w // stride)
+    ph, pw = max((oh - 1) * stride + kh - h, 0), max((ow - 1) * stride + kw - w, 0)
+    xp = np.pad(x, ((0, 0), (ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2), (0, 0)))
+    out = np.zeros((n, oh, ow, cout))
+    for i in range(kh):
+        for j in range(kw):
+            patch = xp[:, i : i + stride * oh : stride, j : j + stride * ow : stride]
+            out += patch @ k[i, j]
+    return out
+
+
+@pytest.mark.parametrize("strides", [(), (2, 3)])
+def test_image_stem_matches_numpy(strides):
+    """The patch embeddings of both stems against a float64 NumPy forward (random weights and biases)."""
+    cfg = ImageEncoderConfig(patch=6, width=16, depth=1, mlp_dim=32, num_heads=2, stem_strides=strides)
+    enc = ImageEncoder(cfg, (12, 18), 16, rngs=nnx.Rngs(0))
+    r = np.random.default_rng(1)
+    for _, v in nnx.state(enc, nnx.Param).flat_state():  # nonzero biases too
+        v.value = jnp.asarray(r.normal(size=v.value.shape) * 0.3, jnp.float32)
+    x = r.uniform(-1, 1, size=(2, 12, 18, 3))
+    got = np.asarray(enc.embed_patches(jnp.asarray(x, jnp.float32)), np.float64)
+    h = x
+    if strides:
+        for i, s in enumerate(strides):
+            k = np.asarray(getattr(enc, f"stem{i}_kernel")[...], np.float64)
+            bias = np.asarray(getattr(enc, f"stem{i}_bias")[...], np.float64)
+            h = _np_gelu_tanh(_np_conv_same(h, k, s) + bias)
+        h = h.reshape(2, -1, h.shape[-1])  # row-major over the 2 x 3 token grid
+    else:
+        h = h.reshape(2, 2, 6, 3, 6, 3).transpose(0, 1, 3, 2, 4, 5).reshape(2, 6, 108)
+    want = h @ np.asarray(enc.patch_kernel[...], np.float64) + np.asarray(enc.patch_bias[...], np.float64)
+    assert got.shape == (2, 6, 16)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)

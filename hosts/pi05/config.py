@@ -8,7 +8,9 @@ action chunk, the grafted blocks and the graft's own config. Imports nothing of 
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import ClassVar, Literal
+
+import numpy as np
 
 from graft_jax.config import BankConfig, GraftConfig, is_ints, require, require_ints
 from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
@@ -18,16 +20,31 @@ Grafted = Literal["last_third", "all"] | tuple[int, ...]
 
 @dataclasses.dataclass(frozen=True)
 class ImageEncoderConfig:
-    """Patchify + pre-LN transformer per view (shared weights across views), projected to the trunk."""
+    """Patchify + pre-LN transformer per view (shared weights across views), projected to the trunk.
+
+    stem_strides: () patchifies linearly (SigLIP's). Otherwise a convolutional stem (Xiao et al. 2021,
+    "Early convolutions help transformers see better"): one 3x3 conv + GELU per stride, channels
+    doubling up to `width` at the last, whose strides multiply to `patch`; the same tokens come out.
+    Measured by benchmarks.localization_probe (touch_top, 256 scenes, 600 steps, one seed): the box top
+    placed to 3.20 cm held-out with the conv stem, 3.66 cm with patchify (benchmarks/results/).
+    """
 
     patch: int
     width: int
     depth: int
     mlp_dim: int
     num_heads: int
+    stem_strides: tuple[int, ...] = ()
+    # absent from configs written before it existed (the shipped base): those are linear patchify
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("stem_strides",)
 
     def __post_init__(self):
         require_ints(self, "patch", "width", "depth", "mlp_dim", "num_heads")
+        s = self.stem_strides
+        ok = (isinstance(s, (tuple, list)) and len(s) == 0) or (is_ints(s) and int(np.prod(s)) == self.patch)
+        require(ok, "stem_strides", s, f"() or positive strides whose product is patch {self.patch}")
+        require(self.width % 2 ** max(len(s) - 1, 0) == 0, "stem_strides", s,
+                f"no more strides than width {self.width} halves into (stem channels double per stride)")
         # head dim = width / num_heads (encoders.py)
         require(self.width % self.num_heads == 0, "num_heads", self.num_heads,
                 f"a positive divisor of width {self.width}")
@@ -143,10 +160,15 @@ _FULL = HostConfig(  # openpi pi0.5 sizes: Gemma-2B trunk, Gemma-300M expert, So
     grafted=(12, 13, 14, 15, 16, 17),
 )
 
+# the mini host with a convolutional stem (the same 48 tokens per view): 72x96 -> 36x48 -> 18x24 -> 6x8
+_MINI_CONV = _MINI.replace(image=dataclasses.replace(_MINI.image, stem_strides=(2, 2, 3)))
+
 PRESETS: dict[str, HostConfig] = {
     # CPU demo host, grafted on its last 2 of 6 blocks; a 18x24 bank of the in-project backbone's taps.
     "pi05_mini": _MINI.replace(graft=graft_config_for(_MINI, tap_channels=(96,) * 4)),  # MiniRecon vit taps
     "pi05_mini_base": _MINI,  # the same host without a graft (the baseline of every ablation)
+    "pi05_mini_conv": _MINI_CONV.replace(graft=graft_config_for(_MINI_CONV, tap_channels=(96,) * 4)),
+    "pi05_mini_conv_base": _MINI_CONV,
     # openpi's pi0.5 (3.3B) with the paper's graft on blocks 12-17 (DA3-Giant taps, 4 x 1536 channels).
     "pi05_full": _FULL.replace(graft=graft_config_for(_FULL, tap_channels=(1536,) * 4)),
     "pi05_full_base": _FULL,

@@ -94,6 +94,12 @@ class ImageEncoder(nnx.Module):
         def const(shape, v):
             return nnx.Param(jnp.full(shape, v, param_dtype))
 
+        cin = 3
+        for i in range(len(cfg.stem_strides)):  # conv stem: channels double up to W at the last stride
+            cout = W // 2 ** (len(cfg.stem_strides) - 1 - i)
+            setattr(self, f"stem{i}_kernel", w((3, 3, cin, cout), 9 * cin))
+            setattr(self, f"stem{i}_bias", const((cout,), 0.0))
+            cin = pin = cout
         self.patch_kernel, self.patch_bias = w((pin, W), pin), const((W,), 0.0)
         self.pos_embed = nnx.Param((0.02 * jax.random.normal(rngs.params(), (n, W))).astype(param_dtype))
         self.ln1_scale, self.ln1_bias = const((L, W), 1.0), const((L, W), 0.0)
@@ -105,12 +111,28 @@ class ImageEncoder(nnx.Module):
         self.norm_scale, self.norm_bias = const((W,), 1.0), const((W,), 0.0)
         self.proj_kernel, self.proj_bias = w((W, out_width), W), const((out_width,), 0.0)
 
-    def __call__(self, images: Float[Array, "*lead h w 3"]) -> Float[Array, "*lead p d"]:
+    def embed_patches(self, images: Float[Array, "n h w 3"]) -> Float[Array, "n p width"]:
+        """Patch embeddings before the position embedding: a linear patchify or the conv stem."""
         p, dt = self.cfg.patch, self.dtype
+        n, h, w, c = images.shape
+        if self.cfg.stem_strides:
+            x = images.astype(dt)
+            for i, stride in enumerate(self.cfg.stem_strides):
+                k = getattr(self, f"stem{i}_kernel")[...].astype(dt)
+                x = jax.lax.conv_general_dilated(
+                    x, k, (stride, stride), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
+                )
+                x = jax.nn.gelu(x + getattr(self, f"stem{i}_bias")[...].astype(dt), approximate=True)
+            x = x.reshape(n, (h // p) * (w // p), x.shape[-1])
+        else:
+            x = images.reshape(n, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5)
+            x = x.reshape(n, (h // p) * (w // p), p * p * c).astype(dt)
+        return x @ self.patch_kernel[...].astype(dt) + self.patch_bias[...].astype(dt)
+
+    def __call__(self, images: Float[Array, "*lead h w 3"]) -> Float[Array, "*lead p d"]:
+        dt = self.dtype
         *lead, h, w, c = images.shape
-        x = images.reshape(-1, h // p, p, w // p, p, c).transpose(0, 1, 3, 2, 4, 5)
-        x = x.reshape(x.shape[0], (h // p) * (w // p), p * p * c).astype(dt)
-        x = x @ self.patch_kernel[...].astype(dt) + self.patch_bias[...].astype(dt)
+        x = self.embed_patches(images.reshape(-1, h, w, c))
         x = x + self.pos_embed[...].astype(dt)
         names = (
             "ln1_scale",
