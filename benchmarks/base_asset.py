@@ -33,6 +33,7 @@ import tyro
 from benchmarks import evaluate as E
 from benchmarks import policy, report
 from benchmarks import train as T
+from benchmarks.fileio import write_json
 from benchmarks.tasks.seeds import VALIDATION_SEEDS
 from graft_jax.train import CheckpointManager, MetricsLog
 from graft_jax.train.state import TrainState
@@ -276,8 +277,7 @@ def _read_record(out: str) -> dict:
 
 
 def _write_record(out: str, record: dict) -> None:
-    with open(os.path.join(out, "base.json"), "w") as f:
-        json.dump(record, f, indent=1)
+    write_json(os.path.join(out, "base.json"), record)
 
 
 def _dir_bytes(path: str) -> int:

@@ -11,8 +11,8 @@ jax.random.PRNGKey(seed_start + i), skipping the task's committed evaluation see
 
 On-disk format (NumPy only: np.load(path) without pickle, json):
   OUT/meta.json    format "spatial-graft-demos/1"; task, config, instruction, image_hw, camera_names,
-                   control_hz, depth_units, shards: [{file, episodes, frames}], n_attempted, n_kept,
-                   command, date, versions.
+                   control_hz, depth_units, shards: [{file, episodes, frames, sha256}], n_attempted,
+                   n_kept, command, date, versions (sha256: of the shard file; benchmarks.data checks it).
   OUT/shard_XXXXX.npz, frames of its kept episodes concatenated along axis 0 (N frames, E episodes):
     rgb            uint8   [N, 3, H, W, 3]   views overhead, left_wrist, right_wrist
     depth_mm       uint16  [N, 3, H, W]      optical-axis depth, millimetres, 0 = invalid / miss
@@ -26,7 +26,8 @@ On-disk format (NumPy only: np.load(path) without pickle, json):
     ep_seed int64 [E], ep_start int64 [E], ep_length int32 [E], ep_success bool [E],
     ep_expert_chunks float32 [E, C, h, 8]    every expert chunk predicted (C chunks of h actions)
     instruction <U [E], task <U [E]
-Shards are written to a temporary name and os.replace'd, so an interrupted run leaves no partial shard.
+Shards and meta.json are written atomically (benchmarks.fileio: a temporary name, then os.replace), so an
+interrupted run leaves no partial file; a shard is written before the meta that lists it.
 Imports benchmarks.sim/tasks, graft_jax.geometry, jax, numpy, tqdm, tyro (never hosts).
 """
 
@@ -45,6 +46,7 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
+from benchmarks.fileio import atomic_open, file_sha256, write_json
 from benchmarks.sim import sim_jit
 from benchmarks.sim.observe import make_observe
 from benchmarks.tasks import make_env
@@ -126,9 +128,7 @@ def collect(args: CollectArgs) -> dict:
         meta["n_attempted"] += len(batch_seeds)
         if arrays is not None:
             name = f"shard_{lo:05d}.npz"  # named by its first episode: unique whatever the batch
-            write_shard(os.path.join(args.out, name), arrays)
-            meta["shards"].append({"file": name, "episodes": int(arrays["ep_seed"].size),
-                                   "frames": int(arrays["step"].size)})
+            meta["shards"].append(write_shard(os.path.join(args.out, name), arrays))
             meta["n_kept"] += int(arrays["ep_seed"].size)
         write_meta(args.out, meta)
         bar.update(len(batch_seeds))
@@ -188,23 +188,17 @@ def episodes_to_shard(rec: Mapping[str, np.ndarray], plans: np.ndarray, success:
     return out
 
 
-def write_shard(path: str, arrays: Mapping[str, np.ndarray]) -> None:
-    """np.savez to a temporary file, then os.replace: a reader never sees a partial shard."""
-    tmp = f"{path}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+def write_shard(path: str, arrays: Mapping[str, np.ndarray]) -> dict:
+    """np.savez, atomically (a reader never sees a partial shard); returns its meta.json entry
+    {file, episodes, frames, sha256}."""
+    with atomic_open(path, "wb") as f:
+        np.savez(f, **arrays)
+    return {"file": os.path.basename(path), "episodes": int(np.asarray(arrays["ep_seed"]).size),
+            "frames": int(np.asarray(arrays["step"]).size), "sha256": file_sha256(path)}
 
 
 def write_meta(out: str, meta: Mapping) -> None:
-    path = os.path.join(out, "meta.json")
-    with open(f"{path}.tmp", "w") as f:
-        json.dump(meta, f, indent=1)
-    os.replace(f"{path}.tmp", path)
+    write_json(os.path.join(out, "meta.json"), meta)
 
 
 def _training_seeds(task: str, config: str, start: int, n: int) -> list[int]:

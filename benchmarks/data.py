@@ -7,8 +7,13 @@ observation/action contract (benchmarks.policy.to_batch): rgb uint8 [v h w 3],
 depth_mm uint16 [v h w] (0 = invalid), K [v 3 3], T_cam_to_world [v 4 4], anchors [2 3], state [8],
 actions [horizon 8], action_is_pad [horizon], instruction str, task str, plus episode/step ids.
 
+A shard is read whole and checked before any of it is used (read_shard): it must open as a complete
+.npz without pickle, hold every array the reader needs with one frame count, match the frames and
+sha256 that meta.json lists for it (when listed: older datasets have no sha256), else it is refused by
+name. A truncated or half-written shard is never trained on.
+
 NumPy only (no jax, never hosts or graft_jax models); normalisation statistics reuse
-graft_jax.train.normalize.fit_norm_stats (imported lazily).
+graft_jax.train.normalize.fit_norm_stats.
 """
 
 from __future__ import annotations
@@ -16,14 +21,18 @@ from __future__ import annotations
 import itertools
 import json
 import os
-from collections.abc import Iterator, Sequence
+import zipfile
+from collections.abc import Iterator, Mapping, Sequence
 
 import numpy as np
 
+from benchmarks.fileio import file_sha256
 from graft_jax.train.normalize import fit_norm_stats
 
 FORMAT = "spatial-graft-demos/1"
 FRAME_KEYS = ("rgb", "depth_mm", "K", "T_cam_to_world", "anchors", "state")
+PER_FRAME = (*FRAME_KEYS, "action", "step", "episode")  # [N, ...]: one row per frame
+PER_EPISODE = ("ep_seed", "ep_start", "ep_length", "instruction", "task")  # [E]: one row per episode
 
 
 def dataset_dirs(root: str, tasks: Sequence[str] | None = None,
@@ -63,7 +72,7 @@ def load_frames(root: str, tasks: Sequence[str] | None = None, configs: Sequence
     parts = []
     for d in dataset_dirs(root, tasks, configs):
         for shard in read_meta(d)["shards"]:
-            parts.append(_samples(np.load(os.path.join(d, shard["file"])), horizon, frame_stride))
+            parts.append(_samples(read_shard(d, shard), horizon, frame_stride))
     if not parts:
         raise ValueError(f"root: the datasets under {root!r} hold no kept episodes")
     frames = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -122,6 +131,34 @@ def read_meta(directory: str) -> dict:
     if meta.get("format") != FORMAT:
         raise ValueError(f"meta.json format: expected {FORMAT!r}, got {meta.get('format')!r} in {directory}")
     return meta
+
+
+def read_shard(directory: str, entry: Mapping) -> dict[str, np.ndarray]:
+    """Every array of the shard that meta.json's `entry` ({file, frames?, sha256?}) lists, checked whole.
+
+    A missing, truncated, half-written or altered shard is a ValueError naming it: the bytes must hash
+    to entry["sha256"] (when given), open as a complete .npz (zip CRCs checked, no pickle), hold
+    PER_FRAME and PER_EPISODE arrays, and have entry["frames"] frames (when given).
+    """
+    path = os.path.join(directory, entry["file"])
+    if not os.path.isfile(path):
+        raise ValueError(f"shard {path}: listed in meta.json but missing")
+    if "sha256" in entry and file_sha256(path) != entry["sha256"]:
+        raise ValueError(f"shard {path}: sha256 differs from meta.json's (truncated, half-written or changed "
+                         "after it was listed)")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}  # every member read: a bad CRC or a short member raises
+    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
+        raise ValueError(f"shard {path}: unreadable, truncated or half-written ({err})") from err
+    missing = [k for k in (*PER_FRAME, *PER_EPISODE) if k not in arrays]
+    if missing:
+        raise ValueError(f"shard {path}: missing arrays {missing}")
+    frames = {k: len(arrays[k]) for k in PER_FRAME}
+    if len(set(frames.values())) != 1 or frames["step"] != entry.get("frames", frames["step"]):
+        raise ValueError(f"shard {path}: frame counts {frames}, expected one count "
+                         f"(meta.json: {entry.get('frames')})")
+    return arrays
 
 
 def _samples(shard, horizon: int, frame_stride: int = 1) -> dict[str, np.ndarray]:

@@ -31,7 +31,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import functools
-import json
 import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -45,6 +44,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from benchmarks import policy
 from benchmarks.evaluate import env_fns, load_policy
+from benchmarks.fileio import write_json
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
 from graft_jax.train import CheckpointManager
 from hosts.pi05.flow import cached_velocity, embed_prefix, make_banks, prefix_cache
@@ -455,8 +455,7 @@ def run(
     diag |= {"command": command or f"benchmarks.diagnostics.run({run_dir!r})",
              "device": str(jax.devices()[0]), "date": datetime.datetime.now().isoformat(timespec="seconds"),
              "seeds": seeds, "tasks": list(tasks), "configs": list(configs)}
-    with open(path, "w") as f:
-        json.dump(diag, f, indent=1)
+    write_json(path, diag)
     ro, at = diag["readout"], diag["attention"]
     print(f"readout R2 of target - EE: bank {ro['bank']['r2']:.3f}, prefix_out {ro['prefix_out']['r2']:.3f}, "
           f"prefix_embed {ro['prefix_embed']['r2']:.3f}")

@@ -29,6 +29,7 @@ import numpy as np
 import tyro
 
 from benchmarks import policy, report
+from benchmarks.fileio import write_json
 from benchmarks.record import record_episode
 from benchmarks.sim import sim_jit
 from benchmarks.sim.env import execute_chunk
@@ -167,7 +168,7 @@ def evaluate(
             }
             if partial:
                 done.setdefault(config, {})[task] = per_task[task]
-                write_json_atomic(partial, {"key": key, "done": done})
+                write_json(partial, {"key": key, "done": done})
         out[config] = {"per_task": per_task}
     ahead.join()  # done by now; no compile outlives the evaluation
     return out
@@ -184,14 +185,6 @@ def _read_partial(path: str | None, key: dict) -> dict[str, dict[str, Any]]:
         return {}
     print(f"{path}: resuming after " + ", ".join(f"{c}/{t}" for c, d in saved["done"].items() for t in d))
     return saved["done"]
-
-
-def write_json_atomic(path: str, obj: Any) -> None:
-    """json.dump to a temporary file, then os.replace: a reader sees the old file or the new, never half."""
-    tmp = f"{path}.tmp"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
 
 
 MAX_WORLDS = {"cpu": 10, "gpu": 128}  # worlds per batched rollout, per backend (see rollout)
@@ -454,7 +447,7 @@ def main() -> None:
     for c, s in summary.items():
         rates = ", ".join(f"{t} {r['rate']:.0f}% ± {r['se']:.0f}" for t, r in s["per_task"].items())
         print(f"{args.mode} {c}: avg {s['avg']:.1f}% ± {s['avg_se']:.1f} ({rates})")
-    write_json_atomic(path, {"mode": args.mode, "raw": raw, "summary": summary})
+    write_json(path, {"mode": args.mode, "raw": raw, "summary": summary})
     os.remove(f"{path}.partial")
     print(f"wrote {path}")
 

@@ -33,6 +33,7 @@ from benchmarks import diagnostics, policy, report
 from benchmarks import evaluate as E
 from benchmarks import train as T
 from benchmarks.base_asset import ASSET, SUITE_EPISODES, collect_suite
+from benchmarks.fileio import write_json
 from benchmarks.record import rerun_available
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
@@ -143,8 +144,8 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
             # eval_<mode>.json, which the report reads, appears only once the mode is complete.
             raw[mode] = E.evaluate(pol, mode, tasks, a.data.configs, record_to=rec, partial=f"{path}.partial",
                                    **ev)
-        E.write_json_atomic(path, {"eval": {**ev, "tasks": list(tasks), "configs": list(a.data.configs)},
-                                   "raw": raw[mode]})
+        write_json(path, {"eval": {**ev, "tasks": list(tasks), "configs": list(a.data.configs)},
+                          "raw": raw[mode]})
         os.remove(f"{path}.partial")
     summary = report.summarize_all(raw)
     info = {

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import os
 import platform
 import sys
@@ -31,6 +30,7 @@ from flax import nnx
 
 from benchmarks import data as reader
 from benchmarks import policy
+from benchmarks.fileio import write_json
 from hosts.pi05.encoders import ImageEncoder
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -122,8 +122,7 @@ def main(a: ProbeArgs) -> dict:
     name = f"localization_probe_{a.task}_{a.config}.json"
     out = a.out or os.path.join(ROOT, "benchmarks", "results", name)
     os.makedirs(os.path.dirname(out), exist_ok=True)
-    with open(out, "w") as f:
-        json.dump(rec, f, indent=1)
+    write_json(out, rec)
     print("| episodes | train frames | train cm | held-out cm | mean predictor cm |\n|---|---|---|---|---|")
     for r in runs:
         print(f"| {r['episodes']} | {r['frames_train']} | {r['train_cm']} | {r['heldout_cm']} | "

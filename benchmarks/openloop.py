@@ -23,6 +23,7 @@ import tyro
 
 from benchmarks import data as reader
 from benchmarks import evaluate as E
+from benchmarks.fileio import write_json
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -65,8 +66,7 @@ def run(a: OpenLoopArgs) -> dict:
     for name, (s, i) in swaps.items():
         rec["cm_moved"][name] = cm(first_xyz(s, i), own)
     path = a.out or os.path.join(ROOT, "benchmarks", "results", f"openloop_{a.task}_{a.config}.json")
-    with open(path, "w") as f:
-        json.dump(rec, f, indent=1)
+    write_json(path, rec)
     print(json.dumps({k: rec[k] for k in ("cm_to_expert", "cm_moved")}, indent=1))
     print(f"wrote {path}")
     return rec

@@ -20,6 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.fileio import write_json, write_text
+
 MODES = ("base", "graft", "bank_off", "bank_shuffle")
 CONFIGS = ("clean", "randomized")
 LABELS = {"base": "base", "graft": "graft", "bank_off": "bank-off", "bank_shuffle": "bank-shuffle"}
@@ -244,9 +246,8 @@ def write_report(
         "report": os.path.join(run_dir, "report.md"),
         "figure": os.path.join(run_dir, "ablations.png"),
     }
-    with open(paths["results"], "w") as f:
-        json.dump({"info": {**info, **dict(extra_info or {})}, "raw": raw, "summary": summary,
-                   "claims": claims(summary), "goal_error": goal_error(raw)}, f, indent=1)
+    write_json(paths["results"], {"info": {**info, **dict(extra_info or {})}, "raw": raw, "summary": summary,
+                                  "claims": claims(summary), "goal_error": goal_error(raw)})
     bar_chart(summary, paths["figure"], title=str(info.get("title", "")))
     md = [f"# {info.get('title', 'spatial-graft run')}", ""]
     for k, v in info.items():
@@ -275,8 +276,7 @@ def write_report(
     ]
     for title, body in sections:
         md += [f"## {title}", "", body, ""]
-    with open(paths["report"], "w") as f:
-        f.write("\n".join(md))
+    write_text(paths["report"], "\n".join(md))
     return paths
 
 
@@ -409,9 +409,7 @@ def main() -> None:
     ge = goal_error(raw)
     print(table_markdown(summarize_all(raw)), goal_error_markdown(ge), sep="\n\n")
     out = args.out or os.path.join(args.results, "goal_error.json")
-    with open(out, "w") as f:
-        json.dump({"command": "python -m benchmarks.report " + " ".join(sys.argv[1:]), "goal_error": ge}, f,
-                  indent=1)
+    write_json(out, {"command": "python -m benchmarks.report " + " ".join(sys.argv[1:]), "goal_error": ge})
     print(f"wrote {out}")
 
 

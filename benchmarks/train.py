@@ -427,7 +427,8 @@ def _invariant(graphdef, params, host_cfg) -> dict[str, Any]:
     model = policy.merge(graphdef, params)
     rep = check_invariant(model.graft, host_cfg.graft, jax.random.PRNGKey(0))
     print(rep.table())
-    return {"passed": bool(rep.passed), "drift": float(rep.drift), "criterion": rep.criterion}
+    return {"passed": bool(rep.passed), "drift": float(rep.drift), "criterion": rep.criterion,
+            "dtype": rep.dtype}
 
 
 def main() -> None:

@@ -33,6 +33,7 @@ import tyro
 from flax import nnx
 from tqdm import tqdm
 
+from benchmarks.fileio import write_json
 from benchmarks.sim import env as E
 from benchmarks.sim import world as W
 from benchmarks.sim.observe import make_observe
@@ -114,7 +115,7 @@ def main(
         "depth": depth, "probe_r2": probe, "checkpoint": str(out),
     }
     results_dir.mkdir(parents=True, exist_ok=True)
-    (results_dir / f"backbone_{preset}.json").write_text(json.dumps(result, indent=2))
+    write_json(results_dir / f"backbone_{preset}.json", result, indent=2)
     print_table(result)
     return result
 

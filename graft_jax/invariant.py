@@ -4,10 +4,13 @@ Feeds zero banks and random nonzero banks, with random action states, through ev
   strict: zero banks must give Delta == 0.0 bitwise and nonzero banks Delta != 0, else a violation;
   paper:  the same numbers are reported as drift (a trained bias can emit a bank-independent constant).
 
-    python -m graft_jax.invariant [--preset NAME] [--mode strict|paper] [--checkpoint DIR] [--perturb STD]
+    python -m graft_jax.invariant [--preset NAME] [--mode strict|paper] [--perturb STD]
+    python -m graft_jax.invariant --checkpoint RUN_DIR [--step N] [--mode strict|paper]
 
-prints a per-block table and exits 1 on a violation under the strict criterion. With --checkpoint the
-architecture comes from the checkpoint and --mode picks only the criterion (default: the checkpoint's mode).
+prints a per-block table and exits 1 on a violation under the strict criterion. --checkpoint reads the
+graft of a training run (python -m benchmarks.train; graft_jax.train.checkpoint.load_graft): its
+architecture and dtype come from the checkpoint, and --mode picks only the criterion (default: the
+checkpoint's mode). The check runs in the graft's own dtype (bank and action-state inputs too).
 --perturb adds N(0, STD^2) noise to every parameter, standing in for trained weights.
 Python API: check_invariant (used by tests and training). Must not import hosts, benchmarks, mujoco or rerun.
 """
@@ -23,10 +26,10 @@ import numpy as np
 import tyro
 from flax import nnx
 
-from graft_jax.checkpoint import load_graft
 from graft_jax.config import PRESETS, GraftConfig, preset
 from graft_jax.graft import Graft, init_graft, zero_banks
 from graft_jax.nnx_utils import jit_split
+from graft_jax.train.checkpoint import load_graft
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +48,7 @@ class BlockReport:
 class InvariantReport:
     criterion: str  # "strict" (violations fail) or "paper" (drift reported)
     blocks: tuple[BlockReport, ...]
+    dtype: str  # the graft's compute dtype, which the states and banks fed to it were cast to
 
     @property
     def passed(self) -> bool:
@@ -66,7 +70,8 @@ class InvariantReport:
                 f"{b.min_norm_nonzero:>27.3e}  {status}"
             )
         verdict = "PASS" if self.passed else "FAIL"
-        lines.append(f"criterion {self.criterion}: {verdict} (max drift with zero banks {self.drift:.3e})")
+        drift = f"max drift with zero banks {self.drift:.3e}"
+        lines.append(f"criterion {self.criterion}: {verdict} ({drift}) in {self.dtype}")
         return "\n".join(lines)
 
 
@@ -81,14 +86,20 @@ def check_invariant(
 ) -> InvariantReport:
     """Per grafted block: max |Delta| with zero banks and min ||Delta|| with random banks.
 
-    graft is a Graft or the nnx.State of one built from cfg; key (a PRNG key or an int) seeds the random
-    states and banks; criterion defaults to cfg.mode.
+    graft is a Graft or the nnx.State of one built from cfg (it then computes in its parameters' dtype);
+    key (a PRNG key or an int) seeds the random states and banks; criterion defaults to cfg.mode. The
+    states and banks are drawn in float32 and cast to the graft's compute dtype.
     """
     criterion = criterion or cfg.mode
     if criterion not in ("strict", "paper"):
         raise ValueError(f"criterion: expected 'strict' or 'paper', got {criterion!r}")
     if isinstance(graft, nnx.State):
-        graphdef = nnx.graphdef(nnx.eval_shape(lambda: Graft(cfg, rngs=nnx.Rngs(0))))
+        dtypes = sorted({np.dtype(x.dtype).name for x in jax.tree.leaves(graft)})
+        if len(dtypes) != 1:
+            raise ValueError(f"graft: a state whose parameters share one dtype, got {dtypes}")
+        pd = jnp.dtype(dtypes[0])
+        make = lambda: Graft(cfg, rngs=nnx.Rngs(0), dtype=pd, param_dtype=pd)  # noqa: E731
+        graphdef = nnx.graphdef(nnx.eval_shape(make))
         graft = nnx.merge(graphdef, graft)
     run, state = jit_split(_all_deltas, graft)
     seed = key if isinstance(key, int) else int(np.asarray(jax.random.key_data(key)).ravel()[-1])
@@ -109,7 +120,7 @@ def check_invariant(
         )
         for i in range(cfg.num_blocks)
     )
-    return InvariantReport(criterion=criterion, blocks=rows)
+    return InvariantReport(criterion=criterion, blocks=rows, dtype=jnp.dtype(dt).name)
 
 
 def perturb_params(graft: Graft, seed: int, std: float) -> Graft:
@@ -161,7 +172,9 @@ class InvariantArgs:
     mode: Literal["strict", "paper"] | None = None
     """fresh params: architecture and criterion (default strict); checkpoint: criterion only"""
     checkpoint: str | None = None
-    """directory written by graft_jax.checkpoint.save_graft"""
+    """run directory of a grafted training run (holding checkpoints/, as benchmarks.train writes)"""
+    step: int | None = None
+    """checkpoint step of the run (default: its latest)"""
     perturb: float = 0.0
     """add N(0, STD^2) to every parameter first"""
     seed: int = 0
@@ -172,9 +185,14 @@ class InvariantArgs:
 def main(argv=None) -> int:
     args = tyro.cli(InvariantArgs, args=argv)
     if args.checkpoint:
-        graft, cfg, _ = load_graft(args.checkpoint)
-        source = f"checkpoint {args.checkpoint} (mode {cfg.mode}, {cfg.num_blocks} blocks)"
+        graft, cfg, _ = load_graft(args.checkpoint, args.step)
+        step = "latest step" if args.step is None else f"step {args.step}"
+        params = jnp.dtype(jax.tree.leaves(nnx.state(graft, nnx.Param))[0].dtype).name
+        source = (f"checkpoint {args.checkpoint}, {step} (mode {cfg.mode}, {cfg.num_blocks} blocks, "
+                  f"{params} params)")
     else:
+        if args.step is not None:
+            raise ValueError("step: only with --checkpoint RUN_DIR")
         cfg = preset(args.preset, mode=args.mode or "strict")
         graft = init_graft(cfg, seed=args.seed)
         source = f"fresh params, preset {args.preset} (mode {cfg.mode})"

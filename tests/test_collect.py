@@ -7,7 +7,9 @@ collection through the world's env is marked slow (its jit of env.step + render 
 
 from __future__ import annotations
 
+import hashlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -49,8 +51,8 @@ def _write(out, views, lengths, success):
     arrays = collect.episodes_to_shard(rec, np.zeros((len(lengths), 2, 3, 8)), np.asarray(success),
                                        [10 + i for i in range(len(lengths))], "touch it", "touch_top")
     os.makedirs(out, exist_ok=True)
-    collect.write_shard(os.path.join(out, "shard_00000.npz"), arrays)
-    collect.write_meta(out, {"format": collect.FORMAT, "shards": [{"file": "shard_00000.npz"}]})
+    entry = collect.write_shard(os.path.join(out, "shard_00000.npz"), arrays)
+    collect.write_meta(out, {"format": collect.FORMAT, "shards": [entry]})
     return rec
 
 
@@ -87,6 +89,46 @@ def test_interrupted_write_leaves_no_shard(tmp_path, views, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         collect.write_shard(str(tmp_path / "shard_00000.npz"), arrays)
     assert os.listdir(tmp_path) == []
+
+
+def test_shard_entry_and_broken_shards_are_refused_by_name(tmp_path, views):
+    """meta.json lists each shard's frames and sha256; a truncated, missing, altered or miscounted shard
+    is a ValueError naming it, whether or not its entry has a sha256 (older datasets have none)."""
+    _write(str(tmp_path), views, lengths=[5, 3, 6], success=[True, False, True])
+    meta = data.read_meta(str(tmp_path))
+    path = tmp_path / "shard_00000.npz"
+    raw = path.read_bytes()
+    assert meta["shards"] == [{"file": "shard_00000.npz", "episodes": 2, "frames": 11,
+                               "sha256": hashlib.sha256(raw).hexdigest()}]
+    name = re.escape(str(path))
+    old = [{"file": "shard_00000.npz"}]  # an entry of a dataset collected before sha256 and frames
+
+    def refused(shards, match, content=None):
+        if content is not None:
+            path.write_bytes(content)
+        collect.write_meta(str(tmp_path), dict(meta, shards=shards))
+        with pytest.raises(ValueError, match=f"shard {name}: {match}"):
+            data.load_frames(str(tmp_path), horizon=HORIZON)
+
+    half = raw[: len(raw) // 2]  # a shard cut off mid-write
+    refused(meta["shards"], "sha256 differs from meta.json's", half)
+    refused(old, r"unreadable, truncated or half-written", half)
+    i = raw.index(b"depth_mm.npy") + 4096  # a byte inside the depth member: its zip CRC fails
+    flipped = raw[:i] + bytes([raw[i] ^ 1]) + raw[i + 1:]
+    refused(old, r"unreadable, truncated or half-written \(Bad CRC-32", flipped)
+    refused([dict(meta["shards"][0], frames=12)], r"frame counts \{.*'step': 11.*\}, expected one count", raw)
+    path.unlink()
+    refused(meta["shards"], "listed in meta.json but missing")
+
+
+def test_shards_load_without_pickle(tmp_path, views, no_pickle):
+    _write(str(tmp_path), views, lengths=[5, 3], success=[True, True])
+    with no_pickle():
+        f = data.load_frames(str(tmp_path), horizon=HORIZON)
+        assert len(f["state"]) == 8 and f["instruction"].dtype.kind == "U"  # strings without pickle
+        np.savez(tmp_path / "obj.npz", x=np.array([{"a": 1}], dtype=object))
+        with pytest.raises(AssertionError, match="pickle"):  # the guard itself: an object array is refused
+            np.load(tmp_path / "obj.npz", allow_pickle=True)
 
 
 def test_batches_deterministic_per_seed_and_cover_epoch(tmp_path, views):

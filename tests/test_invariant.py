@@ -1,11 +1,13 @@
-"""graft_jax.invariant and graft_jax.checkpoint: the checker's numbers, its CLI on fresh params and on
-checkpoints (strict passes, paper drift is reported, a biased graft under the strict criterion exits 1),
-and strict checkpoint loading."""
+"""graft_jax.invariant and the graft of a checkpoint (graft_jax.train.load_graft): the checker's numbers, its
+CLI on fresh params and on checkpoints of the one (training-run) format: strict passes, paper drift is
+reported, a biased graft under the strict criterion exits 1, a bfloat16 graft is checked in bfloat16, a
+run trained by benchmarks.train is read as it was written; and strict loading of the graft."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 
 import jax
 import jax.numpy as jnp
@@ -13,10 +15,10 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from graft_jax.checkpoint import load_graft, save_graft
-from graft_jax.config import preset
+from graft_jax.config import config_to_dict, preset
 from graft_jax.geometry import FrameParams
 from graft_jax.invariant import check_invariant, main, random_graft
+from graft_jax.train import CheckpointManager, TrainState, load_graft
 
 MINI = preset("mini")
 FRAME = FrameParams(
@@ -27,12 +29,24 @@ FRAME = FrameParams(
 )
 
 
+def save_run(run_dir, graft, cfg, *, graft_cfg=None, config=None) -> str:
+    """A run dir whose checkpoint holds only the "graft" group (the Graft under the host's `graft` key,
+    as hosts.pi05 stores it) and the meta the invariant reads; written by the trainer's manager."""
+    params = {"graft": {"graft": nnx.state(graft, nnx.Param)}}
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state={}, rng=jax.random.PRNGKey(0))
+    graft_cfg = config_to_dict(cfg) if graft_cfg is None else graft_cfg
+    meta = {"config": config or {}, "host_config": {"graft": graft_cfg}, "frame": json.loads(FRAME.to_json()),
+            "norm_stats": {}, "data_position": 0}
+    CheckpointManager(os.path.join(run_dir, "checkpoints")).save(state, meta)
+    return str(run_dir)
+
+
 def test_check_invariant_numbers_on_random_strict_weights():
     report = check_invariant(random_graft(MINI, 0), MINI, jax.random.key(0), batch=3, tokens=4)
     assert report.criterion == "strict" and report.passed and len(report.blocks) == MINI.num_blocks
     for b in report.blocks:
         assert b.max_abs_zero == 0.0 and b.bitwise_zero and b.min_norm_nonzero > 1e-3
-    assert report.drift == 0.0
+    assert report.drift == 0.0 and report.dtype == "float32"
 
 
 def test_check_invariant_accepts_a_state_and_fails_on_biases():
@@ -50,54 +64,111 @@ def test_cli_fresh_params(mode, capsys):
     """Fresh (initialised) params: both modes give Delta == 0 with zero banks (paper biases init at 0)."""
     assert main(["--preset", "mini", "--mode", mode, "--tokens", "4"]) == 0
     out = capsys.readouterr().out
-    assert f"criterion {mode}: PASS (max drift with zero banks 0.000e+00)" in out
+    assert f"criterion {mode}: PASS (max drift with zero banks 0.000e+00) in float32" in out
     assert out.count(" ok") == MINI.num_blocks
 
 
 def test_cli_checkpoints_strict_paper_and_broken(tmp_path, capsys):
-    strict_dir, paper_dir = tmp_path / "strict", tmp_path / "paper"
-    save_graft(strict_dir, random_graft(MINI, 2), MINI, FRAME)
+    strict_dir = save_run(tmp_path / "strict", random_graft(MINI, 2), MINI)
     paper_cfg = dataclasses.replace(MINI, mode="paper")
-    save_graft(paper_dir, random_graft(paper_cfg, 3), paper_cfg, FRAME)  # nonzero biases
+    paper_dir = save_run(tmp_path / "paper", random_graft(paper_cfg, 3), paper_cfg)  # nonzero biases
 
-    assert main(["--checkpoint", str(strict_dir)]) == 0
-    assert "criterion strict: PASS" in capsys.readouterr().out
-    assert main(["--checkpoint", str(paper_dir)]) == 0  # drift reported, exit 0
+    assert main(["--checkpoint", strict_dir, "--step", "0"]) == 0
+    out = capsys.readouterr().out
+    assert "step 0 (mode strict, 2 blocks, float32 params)" in out and "criterion strict: PASS" in out
+    assert main(["--checkpoint", paper_dir]) == 0  # drift reported, exit 0
     out = capsys.readouterr().out
     drift = float(out.split("max drift with zero banks ")[1].split(")")[0])
     assert "criterion paper: PASS" in out and out.count(" drift\n") == MINI.num_blocks and drift > 1e-3
-    assert main(["--checkpoint", str(paper_dir), "--mode", "strict"]) == 1  # a violation is reachable
+    assert main(["--checkpoint", paper_dir, "--mode", "strict"]) == 1  # a violation is reachable
     assert "VIOLATION" in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"step 3 not found \(steps: \[0\]\)"):
+        main(["--checkpoint", strict_dir, "--step", "3"])
 
 
-def test_checkpoint_roundtrip_and_strict_loading(tmp_path):
+def test_bfloat16_graft_is_checked_in_bfloat16(tmp_path, capsys):
+    """The saved dtype drives the graft's dtype and its inputs: bf16 weights are checked in bf16 (not
+    upcast to f32), and f32 weights of a run that computed in bf16 (meta config dtype) in bf16."""
+    g = random_graft(MINI, 5, dtype=jnp.bfloat16)
+    loaded, _, _ = load_graft(save_run(tmp_path / "bf16", g, MINI))
+    assert loaded.dtype == jnp.bfloat16
+    assert {x.dtype for x in jax.tree.leaves(nnx.state(loaded))} == {jnp.dtype(jnp.bfloat16)}
+    rep = check_invariant(loaded, MINI, 0)
+    assert rep.dtype == "bfloat16" and rep.passed
+    assert all(b.max_abs_zero == 0.0 and b.bitwise_zero for b in rep.blocks)  # exact in bf16 too
+    # The same weights upcast and computed in f32 give other norms: the check above ran in bf16.
+    f32 = check_invariant(jax.tree.map(lambda x: x.astype(jnp.float32), nnx.state(g)), MINI, 0)
+    bf, ff = (np.array([b.min_norm_nonzero for b in r.blocks]) for r in (rep, f32))
+    assert f32.dtype == "float32" and not np.array_equal(bf, ff)
+    np.testing.assert_allclose(bf, ff, rtol=0.05)  # bf16 rounding (8 mantissa bits), nothing else
+    assert main(["--checkpoint", str(tmp_path / "bf16")]) == 0
+    out = capsys.readouterr().out
+    assert "bfloat16 params" in out and "PASS (max drift with zero banks 0.000e+00) in bfloat16" in out
+
+    mixed_run = save_run(tmp_path / "mixed", random_graft(MINI, 5), MINI, config={"dtype": "bfloat16"})
+    mixed, _, _ = load_graft(mixed_run)
+    assert mixed.dtype == jnp.bfloat16 and jax.tree.leaves(nnx.state(mixed))[0].dtype == jnp.float32
+
+
+def test_load_graft_roundtrip_and_strict_loading(tmp_path):
     g = random_graft(MINI, 4)
-    path = save_graft(tmp_path / "ok", g, MINI, FRAME)
-    g2, cfg2, frame2 = load_graft(path)
-    assert cfg2 == MINI
-    np.testing.assert_array_equal(np.asarray(frame2.centre), np.asarray(FRAME.centre))
+    g2, cfg2, frame2 = load_graft(save_run(tmp_path / "ok", g, MINI))
+    assert cfg2 == MINI and g2.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(frame2.centre), np.asarray(FRAME.centre, np.float32))
     for a, b in zip(jax.tree.leaves(nnx.state(g)), jax.tree.leaves(nnx.state(g2)), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    with pytest.raises(ValueError, match="already holds a checkpoint"):
-        save_graft(path, g, MINI, FRAME)
 
-    def variant(name, cfg_json=None, drop=None):
-        d = tmp_path / name
-        save_graft(d, g, MINI, FRAME)
-        if cfg_json is not None:
-            (d / "config.json").write_text(json.dumps(cfg_json))
-        if drop:
-            (d / drop).unlink()
-        return d
+    cfg_json = config_to_dict(MINI)
+    variants = {
+        "more_blocks": (cfg_json | {"num_blocks": 3}, r"missing parameters \(\d+\): graft/graft/blocks/2/"),
+        "fewer_blocks": (cfg_json | {"num_blocks": 1}, r"extra parameters \(\d+\): graft/graft/blocks/1/"),
+        "bad_field": (cfg_json | {"spatial_no_bias": True}, r"unknown config fields \['spatial_no_bias'\]"),
+    }
+    for name, (bad, match) in variants.items():
+        with pytest.raises(ValueError, match=match):
+            load_graft(save_run(tmp_path / name, g, MINI, graft_cfg=bad))
+    ungrafted = edit_meta(save_run(tmp_path / "ungrafted", g, MINI), host_config={"graft": None})
+    with pytest.raises(ValueError, match=r"meta\['host_config'\]\['graft'\] is None, expected the graft"):
+        load_graft(ungrafted)
+    with pytest.raises(ValueError, match="run_dir: expected a training run holding checkpoints/"):
+        load_graft(tmp_path / "nothing")
+    # Meta edited to drop the frame (not an array: no checksum covers it) is refused by name.
+    with pytest.raises(ValueError, match=r"frame params missing"):
+        load_graft(edit_meta(str(tmp_path / "ok"), frame=None))
 
-    three = json.loads((path / "config.json").read_text()) | {"num_blocks": 3}
-    one = json.loads((path / "config.json").read_text()) | {"num_blocks": 1}
-    bad_field = json.loads((path / "config.json").read_text()) | {"spatial_no_bias": True}
-    with pytest.raises(ValueError, match=r"missing parameter\(s\) \['blocks\.2\."):
-        load_graft(variant("more_blocks", three))
-    with pytest.raises(ValueError, match=r"unexpected parameter\(s\) \['blocks\.1\."):
-        load_graft(variant("fewer_blocks", one))
-    with pytest.raises(ValueError, match=r"missing frame params \(frame\.json\)"):
-        load_graft(variant("no_frame", drop="frame.json"))
-    with pytest.raises(ValueError, match=r"GraftConfig: unknown config fields \['spatial_no_bias'\]"):
-        load_graft(variant("bad_field", bad_field))
+
+def edit_meta(run_dir: str, **changes) -> str:
+    """Rewrite fields of the JSON meta of a run's step 0 in place (orbax's meta/metadata file)."""
+    path = os.path.join(run_dir, "checkpoints", "0", "meta", "metadata")
+    with open(path) as f:
+        meta = json.load(f)
+    with open(path, "w") as f:
+        json.dump(meta | changes, f)
+    return run_dir
+
+
+def test_cli_reads_a_run_trained_by_benchmarks_train(tmp_path_factory, capsys):
+    """benchmarks.train's own checkpoint (tiny grafted host, 2 steps from a random-weight base) passes the
+    CLI, at the latest step and by number, with the trainer's own verdict. The run is tests/test_diagnostics'
+    graft run (same config and tap shapes: one train-step compile per session through the shared cache)."""
+    from benchmarks import policy
+    from benchmarks import train as T
+    from tests.test_diagnostics import random_base
+    from tests.test_train import synth_frames, tiny, use_compile_cache
+
+    tmp = tmp_path_factory.mktemp("inv_run")
+    use_compile_cache(tmp_path_factory)
+    frames = synth_frames()
+    base = random_base(str(tmp / "base"), frames)
+    r = np.random.default_rng(0)
+    taps = tuple(r.standard_normal((8, 3, 432, 16)).astype(np.float16) for _ in range(2))  # 2 taps, 18x24
+    cfg = tiny(tmp, "graft", host="pi05_tiny", steps=2, init_from=base, save_interval=1)  # both saves kept
+    run = T.train(cfg, frames, taps=taps)
+    assert run["invariant"] == {"passed": True, "drift": 0.0, "criterion": "strict", "dtype": "float32"}
+    blocks = policy.host_config("pi05_tiny").graft.num_blocks
+    capsys.readouterr()  # the trainer's own table
+    for argv in ([], ["--step", "1"]):  # latest (2) and the first save
+        assert main(["--checkpoint", run["run_dir"], *argv]) == 0
+        out = capsys.readouterr().out
+        assert f"(mode strict, {blocks} blocks, float32 params)" in out and out.count(" ok\n") == blocks
+        assert "criterion strict: PASS (max drift with zero banks 0.000e+00) in float32" in out

@@ -33,8 +33,16 @@ DUMMY_GRAFTED = DUMMY.replace(graft=graft_config_for(DUMMY, tap_channels=(8,), g
 
 @pytest.fixture(scope="module")
 def ref():
-    data = np.load(REF)
-    return {k: data[k] for k in data.files}
+    with np.load(REF, allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_reference_arrays_load_without_pickle(no_pickle):
+    """The vendored reference is plain arrays: it loads with pickle forbidden, none of object dtype."""
+    with no_pickle(), np.load(REF) as data:
+        arrays = {k: data[k] for k in data.files}
+    assert len(arrays) > 10 and all(a.dtype != object for a in arrays.values())
+    assert arrays["x_t"].dtype == np.float32
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,11 @@
-"""graft_jax.train: openpi's schedule and clipping, grouped steps, strict checkpoints, sharding."""
+"""graft_jax.train: openpi's schedule and clipping, grouped steps, strict and checksummed checkpoints
+(corrupt files and swapped metadata refused by entry, no pickle), sharding."""
+
+import hashlib
+import json
+import os
+import re
+import shutil
 
 import jax
 import jax.numpy as jnp
@@ -177,3 +184,108 @@ def test_mesh_and_fsdp_sharding():
     sh = fsdp_sharding({"big": jax.ShapeDtypeStruct((1024, 2048), jnp.float32)}, mesh, min_size_mbytes=1)
     if len(jax.devices()) == 1:  # fsdp size 1: everything replicated (the split is checked on 2 devices)
         assert sh["big"].spec == jax.sharding.PartitionSpec()
+
+
+def _saved(tmp_path, name: str, seed: int = 0):
+    """A step-0 checkpoint whose one large array, params/host/w (64 x 64 random f32), fills the largest
+    orbax data file (arrays under 1 KiB are inlined in its index)."""
+    r = np.random.default_rng(seed)
+    params = {"host": {"w": jnp.asarray(r.standard_normal((64, 64)), jnp.float32), "b": jnp.ones(3)}}
+    opts = {"host": make_optimizer(OptimizerConfig(peak_lr=1e-2, warmup_steps=1, decay_steps=10))}
+    st = init_train_state(params, opts, 0)
+    CheckpointManager(tmp_path / name).save(st, META)
+    return st
+
+
+def _largest_array_file(ckpt_dir):
+    return max((ckpt_dir / "0" / "state").rglob("ocdbt.process_0/d/*"), key=lambda f: f.stat().st_size)
+
+
+def test_checksums_are_the_sha256_of_every_saved_array(tmp_path):
+    st = _saved(tmp_path, "ck")
+    sums = CheckpointManager(tmp_path / "ck").read_meta()["checksums"]
+    leaves = jax.tree_util.tree_leaves_with_path(st.to_dict())
+    assert len(sums) == len(leaves) == 10  # step, rng, 2 params, their Adam mu and nu, 2 step counts
+    w = np.asarray(st.params["host"]["w"])
+    assert sums["params/host/w"] == hashlib.sha256(w.tobytes()).hexdigest()
+    assert sums["step"] == hashlib.sha256(np.int32(0).tobytes()).hexdigest()
+
+
+# orbax reads the arrays concurrently: the reads left when the first one fails end unawaited, warning.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_corrupt_checkpoints_are_refused_by_entry(tmp_path):
+    """A flipped byte, a truncated or a missing array file, or another checkpoint's meta: a ValueError
+    naming the checkpoint and the entry, from restore and restore_groups alike."""
+    st = _saved(tmp_path, "ref")
+    _saved(tmp_path, "other", seed=1)  # same structure and step, other weights
+
+    def flip(f):
+        b = bytearray(f.read_bytes())
+        b[len(b) // 2] ^= 0xFF  # inside w's zstd block: it decodes, to other numbers
+        f.write_bytes(bytes(b))
+
+    def swap_meta(_):
+        shutil.copy(tmp_path / "other" / "0" / "meta" / "metadata", tmp_path / "swap_meta" / "0" / "meta")
+
+    cases = {
+        "flip": (flip, r"integrity check failed: checksum mismatch \(1\): params/host/w \(the array files"),
+        "truncate": (lambda f: f.write_bytes(f.read_bytes()[: f.stat().st_size // 2]),
+                     r"cannot read its arrays \(entry params/host/w\): a file is missing, truncated"),
+        "missing": (lambda f: f.unlink(), r"cannot read its arrays \(entry params/host/w\)"),
+        "swap_meta": (swap_meta, r"checksum mismatch \(1\): params/host/w"),
+    }
+    for name, (corrupt, match) in cases.items():
+        d = tmp_path / name
+        shutil.copytree(tmp_path / "ref", d)
+        corrupt(_largest_array_file(d))
+        ck = CheckpointManager(d)
+        where = re.escape(f"checkpoint {d} step 0: ")
+        with pytest.raises(ValueError, match=where + ".*" + match):
+            ck.restore(st)
+        with pytest.raises(ValueError, match=where + ".*" + match):
+            ck.restore_groups(["host"], st.params)
+
+
+def test_checkpoint_without_checksums_loads_unverified(tmp_path):
+    """A checkpoint written before checksums (the shipped base's format until they were added) loads."""
+    st = _saved(tmp_path, "old")
+    path = tmp_path / "old" / "0" / "meta" / "metadata"
+    meta = json.loads(path.read_text())
+    path.write_text(json.dumps({k: v for k, v in meta.items() if k != "checksums"}))
+    back, meta = CheckpointManager(tmp_path / "old").restore(st)
+    assert "checksums" not in meta
+    np.testing.assert_array_equal(np.asarray(back.params["host"]["w"]), np.asarray(st.params["host"]["w"]))
+
+
+def test_restore_casts_after_verifying_in_the_saved_dtype(tmp_path):
+    st = _saved(tmp_path, "ck")
+    target = st.replace(params={"host": jax.tree.map(lambda x: x.astype(jnp.bfloat16), st.params["host"])})
+    back, _ = CheckpointManager(tmp_path / "ck").restore(target)  # checksums of the f32 bytes still match
+    w = back.params["host"]["w"]
+    assert w.dtype == jnp.bfloat16
+    np.testing.assert_array_equal(np.asarray(w), np.asarray(st.params["host"]["w"].astype(jnp.bfloat16)))
+
+
+def test_checkpoint_loads_without_pickle(tmp_path, no_pickle):
+    st = _saved(tmp_path, "ck")
+    ck = CheckpointManager(tmp_path / "ck")
+    with no_pickle():
+        back, meta = ck.restore(st)
+        host, _ = ck.restore_groups(["host"], st.params)
+    assert meta["data_position"] == 3
+    np.testing.assert_array_equal(host["host"]["w"], np.asarray(st.params["host"]["w"]))
+    np.testing.assert_array_equal(np.asarray(back.params["host"]["w"]), np.asarray(st.params["host"]["w"]))
+
+
+def test_shipped_base_checkpoint_carries_and_passes_its_checksums():
+    """benchmarks/assets/pi05_mini_base: saved before checksums existed, given them later (base.json's
+    note); every one of its arrays verifies on restore."""
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks", "assets")
+    ck = CheckpointManager(os.path.join(root, "pi05_mini_base", "checkpoints"))
+    saved = ck.saved_tree()["params"]
+    target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype), saved)
+    params, meta = ck.restore_groups(["host"], target)  # verifies all arrays, not only the host's
+    assert ck.latest_step() == 4000 and len(meta["checksums"]) == 49
+    w = params["host"]["action_out_proj"]["kernel"]["value"]
+    assert w.dtype == jnp.bfloat16 and meta["checksums"]["params/host/action_out_proj/kernel/value"] == (
+        hashlib.sha256(np.asarray(w).tobytes()).hexdigest())

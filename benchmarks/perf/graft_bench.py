@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import platform
 import statistics
 import sys
@@ -33,6 +32,7 @@ import numpy as np
 import tyro
 from flax import nnx
 
+from benchmarks.fileio import write_json
 from graft_jax.config import preset
 from graft_jax.geometry import FrameParams
 from graft_jax.invariant import random_graft
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     )
     out = Path(args.out or f"benchmarks/results/graft_bench_{dev.platform}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
+    write_json(out, report, indent=2)
     print(f"wrote {out}")
     return 0
 

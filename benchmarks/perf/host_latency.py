@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import os
 import platform
 import statistics
@@ -33,6 +32,7 @@ import numpy as np
 import tyro
 from flax import nnx
 
+from benchmarks.fileio import write_json
 from graft_jax.bank import BankBuilder
 from graft_jax.nnx_utils import jit_split
 from hosts.pi05 import (
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> dict:
     }
     out = Path(args.out or f"benchmarks/results/host_latency_{args.preset}_{dev.platform}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
+    write_json(out, report, indent=2)
     _print(report)
     print(f"wrote {out}")
     return report

@@ -43,7 +43,6 @@ for _k, _v in (
 import dataclasses  # noqa: E402
 import datetime  # noqa: E402
 import importlib.util  # noqa: E402
-import json  # noqa: E402
 import platform  # noqa: E402
 import re  # noqa: E402
 import sys  # noqa: E402
@@ -58,7 +57,7 @@ import numpy as np  # noqa: E402
 import tyro  # noqa: E402
 
 import benchmarks.collect as collect  # noqa: E402
-from benchmarks import policy  # noqa: E402
+from benchmarks import fileio, policy  # noqa: E402
 from benchmarks import train as train_cli  # noqa: E402
 from graft_jax.train import (  # noqa: E402
     fsdp_sharding,
@@ -193,8 +192,7 @@ def write_json(record: dict[str, Any], out: str | None = None) -> str:
     kind = re.sub(r"[^a-z0-9]+", "_", record["device"]["kind"].lower()).strip("_")
     path = out or os.path.join("benchmarks", "results", f"scaling_{kind}_{record['preset']}.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(record, f, indent=1)
+    fileio.write_json(path, record)
     return path
 
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import os
 import sys
 import time
@@ -28,6 +27,7 @@ import mujoco
 import numpy as np
 import tyro
 
+from benchmarks.fileio import write_json
 from benchmarks.sim import CPU_COMPILER_OPTIONS, sim_jit
 from benchmarks.sim import render as R
 from benchmarks.sim import world as W
@@ -99,8 +99,7 @@ def run(args: BenchArgs) -> dict:
     os.makedirs(args.out_dir, exist_ok=True)
     name = "cpu" if on_cpu else dev.device_kind.lower().replace(" ", "_")
     path = os.path.join(args.out_dir, f"sim_bench_{name}.json")
-    with open(path, "w") as f:
-        json.dump(record, f, indent=1)
+    write_json(path, record)
     print(f"wrote {path}")
     return record
 

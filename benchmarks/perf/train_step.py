@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import json
 import os
 import platform
 import re
@@ -33,6 +32,7 @@ import tyro
 from benchmarks import policy
 from benchmarks import train as T
 from benchmarks.data import BatchSampler
+from benchmarks.fileio import write_json
 from benchmarks.perf.host_latency import host_flops
 from benchmarks.perf.scaling import synthetic_frames
 from benchmarks.sim import cpu_compiler_options
@@ -153,8 +153,7 @@ def main(argv: list[str] | None = None) -> dict:
     kind = re.sub(r"[^a-z0-9]+", "_", rec["device"]["platform"]).strip("_")
     path = a.out or os.path.join("benchmarks", "results", f"train_step_{kind}_{a.host}.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as fh:
-        json.dump(rec, fh, indent=1)
+    write_json(path, rec)
     print(f"{'host':16} {'batch':>5} {'GFLOP':>7} {'XLA GFLOP':>9} {'matmul GF/s':>11} {'floor s':>8} "
           f"{'step s':>7} {'x floor':>7} {'trainer s':>9} {'x floor':>7} {'compile s':>9}")
     print(f"{a.host:16} {a.batch:>5} {rec['flops_analytic'] / 1e9:>7.1f} {rec['flops_xla'] / 1e9:>9.1f} "

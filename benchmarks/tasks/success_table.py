@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
+from benchmarks.fileio import write_json
 from benchmarks.sim import env as E
 from benchmarks.sim import sim_jit
 from benchmarks.sim.gym_env import action_space
@@ -143,10 +144,7 @@ def _write(a, argv, rows: list[dict]) -> dict:
         "rows": rows,
     }
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-    tmp = a.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(result, f, indent=1)
-    os.replace(tmp, a.out)
+    write_json(a.out, result)
     return result
 
 

@@ -1,10 +1,11 @@
 """Host-agnostic training parts: openpi's optimizer, grouped train state/step, orbax checkpoints
-with strict loading, data-parallel/FSDP sharding, JSONL metrics and progress.
+(the one format: strict, checksummed loading; a run's graft by load_graft), data-parallel/FSDP
+sharding, JSONL metrics and progress.
 
 Imports nothing of hosts, benchmarks, mujoco or rerun.
 """
 
-from graft_jax.train.checkpoint import CheckpointManager, check_params_match
+from graft_jax.train.checkpoint import CheckpointManager, check_params_match, load_graft
 from graft_jax.train.metrics import MetricsLog, Progress
 from graft_jax.train.optimizer import (
     OptimizerConfig,
@@ -28,6 +29,7 @@ __all__ = [
     "fsdp_sharding",
     "global_norm",
     "init_train_state",
+    "load_graft",
     "lr_schedule",
     "make_mesh",
     "make_optimizer",

@@ -1,26 +1,42 @@
-"""orbax checkpoints of a TrainState plus its JSON metadata, loaded strictly.
+"""The one checkpoint format: orbax steps of a TrainState and its JSON metadata, loaded strictly, verified.
+
+    python -m graft_jax.invariant --checkpoint RUN_DIR [--step N]   # the graft of a run, via load_graft
 
 A checkpoint step holds `state` (params of every group, optimizer states, step, base RNG) and
-`meta` (the config, frame params, action/state normalisation stats, the data iterator position).
+`meta` (the config, frame params, action/state normalisation stats, the data iterator position, and
+`checksums`: the sha256 of every saved array's bytes, keyed by its path, e.g. "params/host/w").
 Loading compares the saved parameter paths and shapes with what the caller's model expects and
-names every missing or extra parameter, and refuses a checkpoint without frame params (the
-graft's frame is fitted on the training split; a graft without it is meaningless).
+names every missing or extra parameter, refuses a checkpoint without frame params (the graft's frame
+is fitted on the training split; a graft without it is meaningless), and checks every restored array
+against its checksum: a changed byte, a truncated or missing array file, or the meta of another
+checkpoint is a ValueError naming the checkpoint and the entry. A checkpoint written before checksums
+(no `checksums` in meta) loads unverified. Nothing on these paths unpickles (orbax: tensorstore + JSON).
+A bare graft is read from a run by `load_graft` (its config from meta["host_config"]["graft"]).
 Imports nothing of hosts, benchmarks, mujoco or rerun.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from flax import nnx
 
+from graft_jax.config import GraftConfig, config_from_dict
+from graft_jax.geometry import FrameParams
+from graft_jax.graft import Graft
 from graft_jax.train.state import TrainState
 
 REQUIRED_META = ("config", "frame", "norm_stats", "data_position")
+CHECKSUMS = "checksums"  # meta key: {array path: sha256 hex of its C-order bytes}, written by save
 
 
 class CheckpointManager:
@@ -42,14 +58,14 @@ class CheckpointManager:
         return list(self._mngr.all_steps())
 
     def save(self, state: TrainState, meta: Mapping[str, Any]) -> int:
-        """Blocking save at state.step; meta must carry REQUIRED_META (JSON-serialisable)."""
+        """Blocking save at state.step; meta must carry REQUIRED_META (JSON-serialisable). The array
+        checksums are computed here and stored in meta (any `checksums` the caller passes are replaced)."""
         _check_meta(dict(meta), f"save to {self.directory}")
         step = int(jax.device_get(state.step))
+        tree = state.to_dict()
+        meta = {**meta, CHECKSUMS: array_checksums(tree)}
         self._mngr.save(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state.to_dict()), meta=ocp.args.JsonSave(dict(meta))
-            ),
+            step, args=ocp.args.Composite(state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)),
             force=True,
         )
         self._mngr.wait_until_finished()
@@ -57,22 +73,37 @@ class CheckpointManager:
 
     def read_meta(self, step: int | None = None) -> dict[str, Any]:
         step = self._resolve(step)
-        meta = self._mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-        _check_meta(meta, f"checkpoint {self.directory} step {step}")
+        meta = self._read(step, "metadata", meta=ocp.args.JsonRestore())["meta"]
+        _check_meta(meta, self._where(step))
         return meta
 
+    def saved_tree(self, step: int | None = None) -> Any:
+        """The saved state's tree of orbax ArrayMetadata (shape, dtype); no array is read."""
+        step = self._resolve(step)
+        try:
+            saved = self._mngr.item_metadata(step)["state"]
+        except Exception as err:  # noqa: BLE001 (orbax and tensorstore raise bare Exception)
+            raise _unreadable(self._where(step), "array metadata", err) from err
+        return getattr(saved, "tree", saved)  # orbax TreeMetadata (0.12) or the bare tree
+
     def restore(self, target: TrainState, step: int | None = None) -> tuple[TrainState, dict[str, Any]]:
-        """Strict restore into the structure (and shardings) of `target` (arrays or ShapeDtypeStructs)."""
+        """Strict, verified restore into the structure (and shardings) of `target` (arrays or
+        ShapeDtypeStructs); arrays are read in their saved dtype (what the checksums are of), then cast."""
         step = self._resolve(step)
         meta = self.read_meta(step)
-        check_params_match(
-            self._saved_tree(step)["params"], target.params, f"checkpoint {self.directory} step {step}"
-        )
-        abstract = jax.tree.map(_abstract, target.to_dict())
-        restored = self._mngr.restore(
-            step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
+        where = self._where(step)
+        saved = self.saved_tree(step)
+        check_params_match(saved["params"], target.params, where)
+        saved_dtype = {k: x.dtype for k, x in _flat_paths(saved)}
+        flat, treedef = jax.tree_util.tree_flatten_with_path(target.to_dict())
+        abstract = [_abstract(x, saved_dtype.get(_path_str(p))) for p, x in flat]
+        restored = self._read(
+            step, "arrays", state=ocp.args.StandardRestore(jax.tree_util.tree_unflatten(treedef, abstract))
         )["state"]
-        return TrainState.from_dict(restored), meta
+        verify_checksums(restored, meta, where)
+        cast = [x if x.dtype == t.dtype else x.astype(t.dtype) for x, t in
+                zip(jax.tree.leaves(restored), (x for _, x in flat), strict=True)]
+        return TrainState.from_dict(jax.tree_util.tree_unflatten(treedef, cast)), meta
 
     def restore_groups(
         self, groups: Sequence[str], target_params: Mapping[str, Any], step: int | None = None
@@ -80,15 +111,15 @@ class CheckpointManager:
         """Only some parameter groups (e.g. the base's "host" to start a graft), strictly per group."""
         step = self._resolve(step)
         meta = self.read_meta(step)
-        saved_tree = self._saved_tree(step)
-        where = f"checkpoint {self.directory} step {step}"
-        saved_groups = saved_tree["params"] or {}
+        where = self._where(step)
+        saved_groups = self.saved_tree(step)["params"] or {}
         wanted = {g: target_params[g] for g in groups}
         # An absent group is an empty one (orbax drops empty subtrees): its parameters are named missing.
         check_params_match({g: saved_groups.get(g) or {} for g in groups}, wanted, where)
-        # Restore the whole saved params tree as numpy, then keep the wanted groups (orbax needs
+        # Restore the whole saved state as saved, verify it, then keep the wanted groups (orbax needs
         # the full structure; the unwanted groups are small next to a training run).
-        full = self._mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore()))["state"]
+        full = self._read(step, "arrays", state=ocp.args.StandardRestore())["state"]
+        verify_checksums(full, meta, where)
         out = {}
         for g in groups:
             flat_t, treedef = jax.tree_util.tree_flatten_with_path(wanted[g])
@@ -97,9 +128,15 @@ class CheckpointManager:
             out[g] = jax.tree_util.tree_unflatten(treedef, leaves)
         return out, meta
 
-    def _saved_tree(self, step: int) -> Any:
-        saved = self._mngr.item_metadata(step)["state"]
-        return getattr(saved, "tree", saved)  # orbax TreeMetadata (0.12) or the bare tree
+    def _read(self, step: int, what: str, **items) -> Any:
+        """orbax restore of some items; a missing, truncated or undecodable file is a ValueError."""
+        try:
+            return self._mngr.restore(step, args=ocp.args.Composite(**items))
+        except Exception as err:  # noqa: BLE001 (tensorstore raises bare Exception on a bad file)
+            raise _unreadable(self._where(step), what, err) from err
+
+    def _where(self, step: int) -> str:
+        return f"checkpoint {self.directory} step {step}"
 
     def _resolve(self, step: int | None) -> int:
         steps = self.all_steps()
@@ -110,6 +147,66 @@ class CheckpointManager:
         if step not in steps:
             raise ValueError(f"checkpoint {self.directory}: step {step} not found (steps: {steps})")
         return step
+
+
+def array_checksums(tree: Any) -> dict[str, str]:
+    """{path: sha256 hex of the array's C-order bytes} of every array leaf (device arrays are fetched)."""
+    host = jax.device_get(tree)
+    return {k: hashlib.sha256(np.ascontiguousarray(x).tobytes()).hexdigest() for k, x in _flat_paths(host)}
+
+
+def verify_checksums(restored: Any, meta: Mapping[str, Any], where: str) -> None:
+    """ValueError naming every restored array whose checksum differs from meta's, or that one lacks."""
+    want = meta.get(CHECKSUMS)
+    if want is None:
+        return  # written before checksums were stored: nothing to verify against
+    got = array_checksums(restored)
+    changed = sorted(k for k in set(want) & set(got) if want[k] != got[k])
+    unlisted, unread = sorted(set(got) - set(want)), sorted(set(want) - set(got))
+    parts = [f"{what} ({len(ks)}): {', '.join(ks)}" for what, ks in
+             (("checksum mismatch", changed), ("not in meta's checksums", unlisted),
+              ("in meta's checksums but not restored", unread)) if ks]
+    if parts:
+        raise ValueError(f"{where}: integrity check failed: " + " | ".join(parts) + " (the array files "
+                         "changed after saving, or the metadata is another checkpoint's)")
+
+
+def load_graft(run_dir: str | os.PathLike, step: int | None = None) -> tuple[Graft, GraftConfig, FrameParams]:
+    """The graft of a training run (RUN_DIR/checkpoints, e.g. of benchmarks.train), strictly and verified.
+
+    Config: meta["host_config"]["graft"]. Weights: the "graft" parameter group, which holds the host's
+    Graft under one key (hosts.pi05: its `graft` attribute). Dtypes: the parameters stay in their saved
+    dtype; the graft computes in the narrower of that and the run's meta["config"]["dtype"] (the
+    trainer's compute dtype; float32 when absent), so a bfloat16 run is checked in bfloat16.
+    """
+    directory = os.path.join(os.path.abspath(os.fspath(run_dir)), "checkpoints")
+    if not os.path.isdir(directory):
+        raise ValueError(f"run_dir: expected a training run holding checkpoints/, got {run_dir}")
+    ckpt = CheckpointManager(directory)
+    step = ckpt._resolve(step)
+    where = ckpt._where(step)
+    meta = ckpt.read_meta(step)
+    graft_dict = (meta.get("host_config") or {}).get("graft")
+    if not isinstance(graft_dict, Mapping):
+        raise ValueError(f"{where}: meta['host_config']['graft'] is {graft_dict!r}, expected the graft "
+                         "config of a grafted run")
+    cfg = config_from_dict(GraftConfig, graft_dict)
+    saved = (ckpt.saved_tree(step)["params"] or {}).get("graft") or {}
+    if len(saved) != 1:
+        raise ValueError(f"{where}: the 'graft' parameter group holds {sorted(saved)}, expected one key "
+                         "(the host's Graft)")
+    (key,) = saved
+    dtypes = sorted({np.dtype(x.dtype).name for _, x in _flat_paths(saved)})
+    if len(dtypes) != 1:
+        raise ValueError(f"{where}: graft parameters in {dtypes}, expected one dtype")
+    param_dtype = jnp.dtype(dtypes[0])
+    run_dtype = jnp.dtype(meta["config"].get("dtype") or "float32")
+    dtype = min(param_dtype, run_dtype, key=lambda d: d.itemsize)
+    abstract = nnx.eval_shape(lambda: Graft(cfg, rngs=nnx.Rngs(0), dtype=dtype, param_dtype=param_dtype))
+    graphdef, state = nnx.split(abstract)
+    params, _ = ckpt.restore_groups(["graft"], {"graft": {key: state}}, step)
+    graft = nnx.merge(graphdef, jax.tree.map(jnp.asarray, params["graft"][key]))
+    return graft, cfg, FrameParams.from_json(_json_frame(meta["frame"]))
 
 
 def check_params_match(saved: Any, expected: Any, where: str) -> None:
@@ -145,10 +242,23 @@ def _check_meta(meta: dict[str, Any], where: str) -> None:
         )
 
 
-def _abstract(x: Any) -> Any:
-    if isinstance(x, jax.ShapeDtypeStruct):
-        return x
-    return jax.ShapeDtypeStruct(np.shape(x), x.dtype, sharding=getattr(x, "sharding", None))
+def _unreadable(where: str, what: str, err: BaseException) -> ValueError:
+    """A ValueError for an orbax read that failed, naming the entry when tensorstore's message does."""
+    text = f"{err} {err.__cause__ or ''}"
+    names = re.findall(r'reading "([^"/]+)/', text) or re.findall(r"'path': '([^'/]+)/'", text)
+    entry = f" (entry {names[0].replace('.', '/')})" if names else ""
+    first = (str(err.__cause__ or err).splitlines() or [type(err).__name__])[0][:300]
+    return ValueError(f"{where}: cannot read its {what}{entry}: a file is missing, truncated or corrupt "
+                      f"({first})")
+
+
+def _json_frame(frame: Any) -> str:
+    return frame if isinstance(frame, str) else json.dumps(frame)
+
+
+def _abstract(x: Any, dtype: Any = None) -> Any:
+    dtype = x.dtype if dtype is None else dtype
+    return jax.ShapeDtypeStruct(np.shape(x), dtype, sharding=getattr(x, "sharding", None))
 
 
 def _path_str(path) -> str:
