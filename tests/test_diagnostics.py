@@ -212,3 +212,18 @@ def test_cli_writes_json_and_png(graft_run):
     assert set(res) >= {"readout", "delta_ratio", "attention", "device", "date"}
     assert not os.path.isabs(res["plot"]) and res["plot"].endswith("diagnostics.png")  # repo-relative
     assert os.path.getsize(os.path.join(D.ROOT, res["plot"])) > 10_000
+
+
+def test_invariant_cli_reads_the_run_benchmarks_train_wrote(graft_run, capsys):
+    """python -m graft_jax.invariant --checkpoint on this module's trained graft run (benchmarks.train's own
+    checkpoint format), at the latest step and by number: strict, exactly zero drift with zero banks."""
+    from benchmarks import policy
+    from graft_jax.invariant import main as invariant_main
+
+    _, run_dir = graft_run
+    blocks = policy.host_config("pi05_tiny").graft.num_blocks
+    for argv in ([], ["--step", "1"]):  # latest (2) and the first save
+        assert invariant_main(["--checkpoint", run_dir, *argv]) == 0
+        out = capsys.readouterr().out
+        assert f"(mode strict, {blocks} blocks, float32 params)" in out and out.count(" ok\n") == blocks
+        assert "criterion strict: PASS (max drift with zero banks 0.000e+00) in float32" in out

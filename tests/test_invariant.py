@@ -145,30 +145,3 @@ def edit_meta(run_dir: str, **changes) -> str:
     with open(path, "w") as f:
         json.dump(meta | changes, f)
     return run_dir
-
-
-def test_cli_reads_a_run_trained_by_benchmarks_train(tmp_path_factory, capsys):
-    """benchmarks.train's own checkpoint (tiny grafted host, 2 steps from a random-weight base) passes the
-    CLI, at the latest step and by number, with the trainer's own verdict. The run is tests/test_diagnostics'
-    graft run (same config and tap shapes: one train-step compile per session through the shared cache)."""
-    from benchmarks import policy
-    from benchmarks import train as T
-    from tests.test_diagnostics import random_base
-    from tests.test_train import synth_frames, tiny, use_compile_cache
-
-    tmp = tmp_path_factory.mktemp("inv_run")
-    use_compile_cache(tmp_path_factory)
-    frames = synth_frames()
-    base = random_base(str(tmp / "base"), frames)
-    r = np.random.default_rng(0)
-    taps = tuple(r.standard_normal((8, 3, 432, 16)).astype(np.float16) for _ in range(2))  # 2 taps, 18x24
-    cfg = tiny(tmp, "graft", host="pi05_tiny", steps=2, init_from=base, save_interval=1)  # both saves kept
-    run = T.train(cfg, frames, taps=taps)
-    assert run["invariant"] == {"passed": True, "drift": 0.0, "criterion": "strict", "dtype": "float32"}
-    blocks = policy.host_config("pi05_tiny").graft.num_blocks
-    capsys.readouterr()  # the trainer's own table
-    for argv in ([], ["--step", "1"]):  # latest (2) and the first save
-        assert main(["--checkpoint", run["run_dir"], *argv]) == 0
-        out = capsys.readouterr().out
-        assert f"(mode strict, {blocks} blocks, float32 params)" in out and out.count(" ok\n") == blocks
-        assert "criterion strict: PASS (max drift with zero banks 0.000e+00) in float32" in out
