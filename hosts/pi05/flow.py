@@ -51,11 +51,20 @@ def loss_fn(
 def sample_actions(
     model: Pi05, obs: Observation, key: Array, num_steps: int | None = None, mode: Mode = "graft"
 ) -> Float[Array, "b horizon a"]:
-    """Euler from t = 1 (noise) to 0 (data); prefix K/V and bank K/V computed once before the lax loop."""
+    """Euler from t = 1 (noise) to 0 (data); prefix K/V and bank K/V computed once before the lax loop.
+
+    key: one raw key [2] for the whole batch, or one per sample [b 2]: then sample i's noise is
+    normal(key[i], (horizon, action_dim)) whatever the batch holds (a server batching requests needs that).
+    """
     _check_mode(model, mode)
     cfg = model.cfg
     b = obs.images.shape[0]
-    noise = jax.random.normal(key, (b, cfg.horizon, cfg.action_dim), jnp.float32)
+    if key.ndim == 2:
+        if key.shape[0] != b:
+            raise ValueError(f"key: expected one key [2] or one per sample [{b}, 2], got {key.shape}")
+        noise = jax.vmap(lambda k: jax.random.normal(k, (cfg.horizon, cfg.action_dim), jnp.float32))(key)
+    else:
+        noise = jax.random.normal(key, (b, cfg.horizon, cfg.action_dim), jnp.float32)
     embs, mask = embed_prefix(model, obs)
     gkv, kappa = graft_inputs(model, obs, mode, None)
     return sample_from_prefix(model, embs, mask, noise, num_steps or cfg.num_steps, gkv, kappa)
