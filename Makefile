@@ -38,6 +38,7 @@ bench: setup
 	$(PY) -m benchmarks.perf.graft_bench --quick
 	$(PY) -m benchmarks.perf.host_latency --quick
 	$(PY) -m benchmarks.perf.sim_bench --quick
+	$(PY) -m benchmarks.perf.serve_latency --quick
 	$(PY) -m benchmarks.perf.train_step
 
 notebooks: setup

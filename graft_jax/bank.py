@@ -174,7 +174,7 @@ def check_bank_inputs(
     _expect(depth, "depth", (b, v, gh, gw), "b v gh gw (metres, already on the grid)")
     _expect(K, "K", (b, v, 3, 3), "b v 3 3")
     _expect(T_cam_to_world, "T_cam_to_world", (b, v, 4, 4), "b v 4 4")
-    _check_intrinsics(np.asarray(K, np.float64), cfg.image_hw)
+    geometry.check_intrinsics(np.asarray(K, np.float64), cfg.image_hw)
     geometry.check_rigid(np.asarray(T_cam_to_world, np.float64))
     _check_frame(frame, cfg.num_anchors)
     ids = tuple(wrist_view_ids)
@@ -200,26 +200,6 @@ def _expect(x, name: str, shape: tuple, layout: str) -> None:
     if not jnp.issubdtype(x.dtype, jnp.floating):
         hint = " (depth is metres: convert uint16 mm with contract.depth_mm_to_m)" if name == "depth" else ""
         raise ValueError(f"{name}: expected a floating dtype{hint}, got {x.dtype}")
-
-
-def _check_intrinsics(K: np.ndarray, image_hw: tuple[int, int]) -> None:
-    if not np.all(np.isfinite(K)):
-        raise ValueError("K: expected finite intrinsics, got NaN/inf")
-    flat = K.reshape(-1, 3, 3)
-    off = np.abs(flat[:, [1, 2, 2], [0, 0, 1]]).max(-1) + np.abs(flat[:, 2, 2] - 1)
-    if np.max(off) > 1e-6:
-        bad = np.round(flat[np.argmax(off)], 4).tolist()
-        raise ValueError(f"K: expected pinhole [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {bad}")
-    if np.min(K[..., 0, 0]) <= 0 or np.min(K[..., 1, 1]) <= 0:
-        raise ValueError(f"K: singular or flipped, expected fx, fy > 0, got min fx {K[..., 0, 0].min()}, "
-                         f"min fy {K[..., 1, 1].min()}")
-    # K must be of the image the grid cells sample (cfg.image_hw); a K of another resolution would
-    # silently pair each cell's depth with the wrong ray. Its principal point is a cheap witness.
-    h, w = image_hw
-    cx, cy = K[..., 0, 2], K[..., 1, 2]
-    if cx.min() < 0 or cx.max() > w or cy.min() < 0 or cy.max() > h:
-        raise ValueError(f"K: principal point outside the cfg.image_hw = {tuple(image_hw)} image, got cx in "
-                         f"[{cx.min():.1f}, {cx.max():.1f}], cy in [{cy.min():.1f}, {cy.max():.1f}]")
 
 
 def _check_frame(frame: FrameParams, num_anchors: int) -> None:

@@ -253,6 +253,28 @@ def check_rigid(T: np.ndarray, tol: float = 1e-4, name: str = "T_cam_to_world") 
                          f"got |R^T R - I| = {err:.2e}, det in [{det.min():.4f}, {det.max():.4f}]")
 
 
+def check_intrinsics(K: np.ndarray, image_hw: tuple[int, int], name: str = "K") -> None:
+    """K [..., 3, 3] (concrete): finite pinhole [[fx, s, cx], [0, fy, cy], [0, 0, 1]], fx, fy > 0, and its
+    principal point inside the image_hw (H, W) image."""
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"{name}: expected finite intrinsics, got NaN/inf")
+    flat = K.reshape(-1, 3, 3)
+    off = np.abs(flat[:, [1, 2, 2], [0, 0, 1]]).max(-1) + np.abs(flat[:, 2, 2] - 1)
+    if np.max(off) > 1e-6:
+        bad = np.round(flat[np.argmax(off)], 4).tolist()
+        raise ValueError(f"{name}: expected pinhole [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {bad}")
+    if np.min(K[..., 0, 0]) <= 0 or np.min(K[..., 1, 1]) <= 0:
+        raise ValueError(f"{name}: singular or flipped, expected fx, fy > 0, got min fx "
+                         f"{K[..., 0, 0].min()}, min fy {K[..., 1, 1].min()}")
+    # K must be of the image the grid cells sample; a K of another resolution would silently pair each
+    # cell's depth with the wrong ray. Its principal point is a cheap witness.
+    h, w = image_hw
+    cx, cy = K[..., 0, 2], K[..., 1, 2]
+    if cx.min() < 0 or cx.max() > w or cy.min() < 0 or cy.max() > h:
+        raise ValueError(f"{name}: principal point outside the {tuple(image_hw)} (H, W) image, got cx in "
+                         f"[{cx.min():.1f}, {cx.max():.1f}], cy in [{cy.min():.1f}, {cy.max():.1f}]")
+
+
 def _expect_shape(x, name: str, shape: tuple, layout: str) -> None:
     """x has shape `shape` (None: any size there), else a ValueError naming the argument."""
     got = tuple(np.shape(x))
