@@ -1,4 +1,5 @@
-"""Shared pytest set-up: CPU JAX, a deterministic hypothesis profile, the no_pickle fixture."""
+"""Shared pytest set-up: CPU JAX, a deterministic hypothesis profile, the no_pickle fixture, and the tiny
+trained checkpoints of test_evaluate and test_serve."""
 
 import contextlib
 import os
@@ -40,3 +41,38 @@ def no_pickle(monkeypatch):
             yield
 
     return forbid
+
+
+@pytest.fixture(scope="session")
+def checkpoints(tmp_path_factory):
+    """(tmp, base, graft): a tiny trained base and a graft on it (2 steps each), shared by test_evaluate
+    and test_serve (one session fixture: each would otherwise train its own)."""
+    from flax import nnx
+
+    from benchmarks import train as T
+    from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
+    from tests.test_train import synth_frames, tiny, use_compile_cache
+
+    tmp = tmp_path_factory.mktemp("eval")
+    use_compile_cache(tmp_path_factory)
+    bb = MiniRecon(
+        MiniReconConfig(width=16, num_blocks=2, num_heads=2, tap_layers=(0, 1), head_width=16),
+        rngs=nnx.Rngs(0),
+    )
+    save_backbone(tmp / "backbone", bb)
+    frames = synth_frames()
+    base = T.train(tiny(tmp, "base", steps=2), frames)
+    graft = T.train(
+        tiny(
+            tmp,
+            "graft",
+            steps=2,
+            host="pi05_tiny",
+            init_from=base["run_dir"],
+            backbone=str(tmp / "backbone"),
+            graft_warmup_steps=1,
+        ),
+        frames,
+    )
+    assert graft["invariant"]["passed"] and graft["invariant"]["drift"] == 0.0
+    return tmp, base, graft

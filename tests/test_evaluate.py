@@ -14,39 +14,6 @@ import pytest
 
 from benchmarks import evaluate as E
 from benchmarks import report
-from benchmarks import train as T
-from tests.test_train import synth_frames, tiny, use_compile_cache
-
-
-@pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory):
-    from flax import nnx
-
-    from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
-
-    tmp = tmp_path_factory.mktemp("eval")
-    use_compile_cache(tmp_path_factory)
-    bb = MiniRecon(
-        MiniReconConfig(width=16, num_blocks=2, num_heads=2, tap_layers=(0, 1), head_width=16),
-        rngs=nnx.Rngs(0),
-    )
-    save_backbone(tmp / "backbone", bb)
-    frames = synth_frames()
-    base = T.train(tiny(tmp, "base", steps=2), frames)
-    graft = T.train(
-        tiny(
-            tmp,
-            "graft",
-            steps=2,
-            host="pi05_tiny",
-            init_from=base["run_dir"],
-            backbone=str(tmp / "backbone"),
-            graft_warmup_steps=1,
-        ),
-        frames,
-    )
-    assert graft["invariant"]["passed"] and graft["invariant"]["drift"] == 0.0
-    return tmp, base, graft
 
 
 def test_all_modes_on_two_seeds_and_report(checkpoints):

@@ -29,7 +29,6 @@ import pytest
 
 from benchmarks import evaluate as E
 from benchmarks import serve, wire
-from tests.test_evaluate import checkpoints  # noqa: F401 - the tiny trained base and graft
 from tests.test_train import synth_frames
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -51,7 +50,7 @@ class Compiles:
 
 
 @pytest.fixture(scope="module")
-def served(checkpoints):  # noqa: F811
+def served(checkpoints):
     """A PolicyServer on the tiny graft in a background thread: (server, port, policy, compiles)."""
     _, _, graft = checkpoints
     pol = E.load_policy(graft["run_dir"])
@@ -227,7 +226,7 @@ def test_every_bad_request_gets_its_error_and_the_connection_keeps_serving(serve
     client.close()
 
 
-def test_server_refuses_bad_settings(checkpoints):  # noqa: F811
+def test_server_refuses_bad_settings(checkpoints):
     _, base, graft = checkpoints
     pol = E.load_policy(graft["run_dir"])
     with pytest.raises(ValueError, match="batch_sizes: expected positive ints"):
@@ -256,7 +255,7 @@ def start_server(run_dir: str, *extra: str) -> tuple[subprocess.Popen, int]:
 
 
 @pytest.mark.slow
-def test_sigterm_answers_queued_requests_then_closes_and_exits_0(checkpoints):  # noqa: F811
+def test_sigterm_answers_queued_requests_then_closes_and_exits_0(checkpoints):
     _, _, graft = checkpoints
     proc, port = start_server(graft["run_dir"], "--batch-sizes", "1")
     client = wire.Client("127.0.0.1", port)
@@ -275,7 +274,7 @@ def test_sigterm_answers_queued_requests_then_closes_and_exits_0(checkpoints):  
 
 
 @pytest.mark.slow
-def test_openpi_client_drives_a_full_episode_equal_to_in_process_sampling(checkpoints, openpi_client_path,  # noqa: F811
+def test_openpi_client_drives_a_full_episode_equal_to_in_process_sampling(checkpoints, openpi_client_path,
                                                                           tmp_path):
     """openpi-client in its own process runs touch_top (clean, first committed seed) through the CLI server
     for a whole episode; the same episode rolled out here with the evaluation's actor and the server's
