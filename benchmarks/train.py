@@ -64,9 +64,12 @@ class DataConfig:
     configs: tuple[str, ...] = ("clean", "randomized")
     max_frames: int | None = None  # subsample the training frames (CPU budget); None = all
     frame_stride: int = 1  # every frame_stride-th observation of an episode (benchmarks.data.load_frames)
-    # openpi's delta actions (benchmarks.policy.DELTA_MASK): the arms' targets relative to the state the
-    # chunk starts from. A run from init_from always takes its base's choice (with its norm stats).
-    delta_actions: bool = True
+    # True: openpi's delta actions (benchmarks.policy.DELTA_MASK), the arms' targets relative to the state
+    # the chunk starts from. Off by default: this suite's targets are places in the world, and a delta
+    # policy that reads its state badly (discrete tokens learnt from scratch) drifts off when closed-loop,
+    # ending 10-12 cm further from the goal on the validation seeds (benchmarks/results/stem_touch_top).
+    # A run from init_from always takes its base's choice (with its norm stats).
+    delta_actions: bool = False
 
     def __post_init__(self):
         require(isinstance(self.root, str) and self.root != "", "root", self.root, "a data directory path")

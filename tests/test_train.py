@@ -124,17 +124,19 @@ def test_delta_actions_are_relative_to_the_state_and_inherited_from_the_base(run
     np.testing.assert_allclose(rel[..., 0:3], a[..., 0:3] - s[:, None, 0:3], atol=1e-6)
     np.testing.assert_allclose(rel[..., 4:7], a[..., 4:7] - s[:, None, 4:7], atol=1e-6)
     np.testing.assert_allclose(policy.absolute_actions(rel, s), a, atol=1e-6)
-    # The default run fits its action normalisation on the relative chunks (float64 percentiles).
+    # The default run (absolute targets) fits its action normalisation on the world-frame chunks.
+    pct = lambda x: np.percentile(x.reshape(-1, 8).astype(np.float64), 1, axis=0)  # noqa: E731  float64 q01
     meta = CheckpointManager(tmp / "full" / "checkpoints").read_meta()
-    q01 = np.percentile(rel.reshape(-1, 8).astype(np.float64), 1, axis=0)
-    np.testing.assert_allclose(meta["norm_stats"]["actions"]["q01"], q01, rtol=1e-5, atol=1e-6)
-    assert evaluate.load_policy(str(tmp / "full")).delta_actions
-    # A run from an absolute-action base keeps the base's action space (its norm stats are of it).
-    T.train(tiny(tmp, "absolute", steps=1, data=T.DataConfig(delta_actions=False)), frames)
-    cont = T.train(tiny(tmp, "from_absolute", steps=1, init_from=str(tmp / "absolute")), frames)
-    cont_meta = CheckpointManager(tmp / "from_absolute" / "checkpoints").read_meta()
-    assert cont["step"] == 1 and cont_meta["config"]["data"]["delta_actions"] is False
-    assert not evaluate.load_policy(str(tmp / "from_absolute")).delta_actions
+    np.testing.assert_allclose(meta["norm_stats"]["actions"]["q01"], pct(a), rtol=1e-5, atol=1e-6)
+    assert not evaluate.load_policy(str(tmp / "full")).delta_actions
+    # A delta run fits it on the relative chunks, and a run from it keeps that action space.
+    T.train(tiny(tmp, "delta", steps=1, data=T.DataConfig(delta_actions=True)), frames)
+    delta_meta = CheckpointManager(tmp / "delta" / "checkpoints").read_meta()
+    np.testing.assert_allclose(delta_meta["norm_stats"]["actions"]["q01"], pct(rel), rtol=1e-5, atol=1e-6)
+    cont = T.train(tiny(tmp, "from_delta", steps=1, init_from=str(tmp / "delta")), frames)
+    cont_meta = CheckpointManager(tmp / "from_delta" / "checkpoints").read_meta()
+    assert cont["step"] == 1 and cont_meta["config"]["data"]["delta_actions"] is True
+    assert evaluate.load_policy(str(tmp / "from_delta")).delta_actions
 
 
 def test_graft_needs_the_base(runs):
