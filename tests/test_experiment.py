@@ -69,6 +69,9 @@ def test_export_is_the_trained_host_in_bf16(setup):
     assert json.load(open(os.path.join(asset, "base.json")))["size_bytes"] == record["size_bytes"]
 
 
+# 567 s of a 2,070 s fresh-clone suite (2-core CPU, 2026-12-17): slow until it is seconds-sized; the
+# claims, seed ranges, curve merging and collection workers keep their fast tests below.
+@pytest.mark.slow
 def test_experiment_smoke_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     tmp, data, run, asset, _ = setup
     monkeypatch.chdir(tmp)  # runs/<run> and its compile cache land in tmp
