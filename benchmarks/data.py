@@ -12,7 +12,9 @@ A shard is read whole and checked before any of it is used (read_shard): it must
 sha256 that meta.json lists for it (when listed: older datasets have no sha256), else it is refused by
 name. A truncated or half-written shard is never trained on.
 
-NumPy only (no jax, never hosts or graft_jax models); normalisation statistics reuse
+A dataset directory may also be a LeRobot v2.1 export of the shards (meta/info.json; written and read
+back exactly by benchmarks.lerobot, which needs pyarrow and opencv): the same samples come out.
+NumPy only otherwise (no jax, never hosts or graft_jax models); normalisation statistics reuse
 graft_jax.train.normalize.fit_norm_stats.
 """
 
@@ -37,22 +39,39 @@ PER_EPISODE = ("ep_seed", "ep_start", "ep_length", "instruction", "task")  # [E]
 
 def dataset_dirs(root: str, tasks: Sequence[str] | None = None,
                  configs: Sequence[str] | None = None) -> list[str]:
-    """Dataset directories (those holding meta.json): root itself, or root/<task>/<config>."""
-    if os.path.exists(os.path.join(root, "meta.json")):
+    """Dataset directories: root itself, or root/<task>/<config>, each holding our shards (meta.json) or a
+    LeRobot v2.1 export of them (meta/info.json, benchmarks.lerobot)."""
+    if is_dataset(root):
         return [root]
     tasks = sorted(os.listdir(root)) if tasks is None else list(tasks)
     dirs = []
     for t in tasks:
         for c in (("clean", "randomized") if configs is None else configs):
             d = os.path.join(root, t, c)
-            if os.path.exists(os.path.join(d, "meta.json")):
+            if is_dataset(d):
                 dirs.append(d)
             elif tasks is not None and configs is not None:
-                raise ValueError(f"root: no dataset (meta.json) at {d}; run python -m benchmarks.collect "
-                                 f"--task {t} --config {c} --out {d}")
+                raise ValueError(f"root: no dataset (meta.json or meta/info.json) at {d}; run python -m "
+                                 f"benchmarks.collect --task {t} --config {c} --out {d}")
     if not dirs:
-        raise ValueError(f"root: no dataset (meta.json) under {root!r}")
+        raise ValueError(f"root: no dataset (meta.json or meta/info.json) under {root!r}")
     return dirs
+
+
+def is_dataset(directory: str) -> bool:
+    return any(os.path.isfile(os.path.join(directory, *p)) for p in (("meta.json",), ("meta", "info.json")))
+
+
+def read_dataset(directory: str) -> Iterator[dict[str, np.ndarray]]:
+    """The shards of one dataset directory, one at a time, each checked whole (read_shard), or those of its
+    LeRobot v2.1 export (benchmarks.lerobot_format.read_shards: the same arrays, exactly)."""
+    if os.path.isfile(os.path.join(directory, "meta.json")):
+        for entry in read_meta(directory)["shards"]:
+            yield read_shard(directory, entry)
+    else:
+        from benchmarks import lerobot_format  # pyarrow and opencv: only for LeRobot datasets
+
+        yield from lerobot_format.read_shards(directory)
 
 
 def load_frames(root: str, tasks: Sequence[str] | None = None, configs: Sequence[str] | None = None,
@@ -71,8 +90,8 @@ def load_frames(root: str, tasks: Sequence[str] | None = None, configs: Sequence
         raise ValueError(f"frame_stride: expected >= 1, got {frame_stride}")
     parts = []
     for d in dataset_dirs(root, tasks, configs):
-        for shard in read_meta(d)["shards"]:
-            parts.append(_samples(read_shard(d, shard), horizon, frame_stride))
+        for shard in read_dataset(d):
+            parts.append(_samples(shard, horizon, frame_stride))
     if not parts:
         raise ValueError(f"root: the datasets under {root!r} hold no kept episodes")
     frames = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
