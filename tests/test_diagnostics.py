@@ -212,6 +212,10 @@ def test_cli_writes_json_and_png(graft_run):
     assert set(res) >= {"readout", "delta_ratio", "attention", "device", "date"}
     assert not os.path.isabs(res["plot"]) and res["plot"].endswith("diagnostics.png")  # repo-relative
     assert os.path.getsize(os.path.join(D.ROOT, res["plot"])) > 10_000
+    from benchmarks.experiment import diagnostics_markdown  # report.md's lines read this very file
+
+    text = diagnostics_markdown(res)
+    assert f"bank tokens {res['readout']['bank']['r2']:.3f}" in text and f"block {res['blocks']}" in text
 
 
 def test_invariant_cli_reads_the_run_benchmarks_train_wrote(graft_run, capsys):

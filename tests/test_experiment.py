@@ -6,6 +6,7 @@ both arms start from, finished stages are kept, evaluation seeds come from the c
 the report's claims and pooled SEs equal closed forms of the per-task counts.
 """
 
+import dataclasses
 import json
 import math
 import os
@@ -16,6 +17,7 @@ import pytest
 from benchmarks import base_asset, collect, report
 from benchmarks import experiment as X
 from benchmarks import train as T
+from graft_jax.train import CheckpointManager
 from tests.test_train import synth_frames, tiny, use_compile_cache
 
 
@@ -29,7 +31,8 @@ def write_demos(root: str, task: str, config: str, n_frames: int = 8) -> None:
     out = os.path.join(root, task, config)
     os.makedirs(out, exist_ok=True)
     collect.write_shard(os.path.join(out, "shard_00000.npz"), arrays)
-    collect.write_meta(out, {"format": collect.FORMAT, "shards": [{"file": "shard_00000.npz"}]})
+    collect.write_meta(out, {"format": collect.FORMAT, "shards": [{"file": "shard_00000.npz"}],
+                             "n_attempted": 1})  # base_asset.collect_suite reuses the dir, collects nothing
 
 
 @pytest.fixture(scope="module")
@@ -69,39 +72,72 @@ def test_export_is_the_trained_host_in_bf16(setup):
     assert json.load(open(os.path.join(asset, "base.json")))["size_bytes"] == record["size_bytes"]
 
 
-# 567 s of a 2,070 s fresh-clone suite (2-core CPU, 2026-12-17): slow until it is seconds-sized; the
-# claims, seed ranges, curve merging and collection workers keep their fast tests below.
-@pytest.mark.slow
-def test_experiment_smoke_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
+# The rollouts and the diagnostics are replaced by recorders: their numbers are tested where they are computed
+# (tests/test_evaluate.py, tests/test_diagnostics.py); here the experiment's own plumbing is, with both arms
+# trained for real (it took 567 s with real rollouts and an unnoticed real collection; the graft arm here
+# skips its graft-only stage, whose own compile tests/conftest.py's graft run covers).
+COUNTS = {"base": {"clean": 1, "randomized": 0}, "graft": {"clean": 5, "randomized": 3},
+          "bank_off": {"clean": 2, "randomized": 1}, "bank_shuffle": {"clean": 2, "randomized": 2}}
+DIAG = os.path.join(X.ROOT, "benchmarks", "results", "screen_touch_top", "diagnostics.json")  # a real one
+
+
+def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     tmp, data, run, asset, _ = setup
     monkeypatch.chdir(tmp)  # runs/<run> and its compile cache land in tmp
     monkeypatch.setattr(X, "ROOT", str(tmp))
-    modes = ("base", "graft")  # bank-off / bank-shuffle rollouts: tests/test_evaluate.py
+    monkeypatch.setattr(X, "_enable_compile_cache", lambda path: None)  # the session's cache
+    evaluated, diagnosed = [], []
+
+    def fake_evaluate(pol, mode, tasks, configs, *, seeds, num_steps, n_exec, record_to=None, partial=None):
+        evaluated.append((pol.meta["config"]["exp_name"], mode, tuple(tasks), seeds, num_steps, n_exec))
+        task_seeds = list(range(3_000_000, 3_000_006))
+        open(partial, "w").close()  # as E.evaluate leaves it after its first pair (the experiment removes it)
+        return {c: {"per_task": {t: {"successes": COUNTS[mode][c], "n": 6, "seeds": task_seeds}
+                                 for t in tasks}} for c in configs}
+
+    def fake_diagnostics(run_dir, out, *, tasks, configs, seeds, num_steps, command):
+        diagnosed.append((os.path.basename(run_dir), seeds))
+        diag = json.load(open(DIAG)) | {"seeds": seeds, "tasks": list(tasks), "configs": list(configs)}
+        with open(out, "w") as fh:
+            json.dump(diag, fh)
+        return diag
+
+    monkeypatch.setattr(X.E, "evaluate", fake_evaluate)
+    monkeypatch.setattr(X.diagnostics, "run", fake_diagnostics)
     args = X.ExperimentArgs(run="smoke", base=asset, data=data, backbone=str(tmp / "backbone"), steps=2,
-                            graft_warmup_steps=1, batch_size=4, seeds="3000000:2", num_steps=2, n_exec=4,
-                            modes=modes, diagnostics_seeds="3000000:7")  # 14 frames: the probe's minimum
+                            graft_warmup_steps=0, batch_size=4, seeds="3000000:6", num_steps=2, n_exec=4,
+                            episodes=1)  # write_demos' one episode per dir: reused, nothing collected
     out = X.run_experiment(args)
-    assert "precompile" not in capsys.readouterr().out  # randomized's env fns compiled ahead, no error
+    printed = capsys.readouterr().out
+    assert printed.count("demonstrations: reusing") == 2 and "benchmarks.collect" not in printed
+    # Each mode scored once, on the command line's seeds, by its own arm (trained from the shipped base).
+    assert evaluated == [("base_fair" if m == "base" else "graft", m, ("touch_top",), "3000000:6", 2, 4)
+                         for m in X.MODES]
+    assert diagnosed == [("graft", args.diagnostics_seeds)]
+    for arm in ("graft", "base_fair"):
+        meta = CheckpointManager(str(tmp / "runs" / "smoke" / arm / "checkpoints")).read_meta()
+        assert meta["config"]["init_from"] == asset and meta["config"]["steps"] == 2
+        assert meta["config"]["optimizer"]["decay_steps"] == 2 and meta["config"]["batch_size"] == 4
     res = json.load(open(out["paths"]["results"]))
-    per = {m: res["raw"][m]["clean"]["per_task"]["touch_top"] for m in modes}
-    assert all(p["seeds"] == [3_000_000, 3_000_001] and p["n"] == 2 for p in per.values())
+    # Claims as closed forms of the counts (n = 6 per arm): clean 5 vs 1, pooled p = 1/2, SE = 100 sqrt(1/12)
     g, b = res["summary"]["modes"]["graft"]["clean"], res["summary"]["modes"]["base"]["clean"]
-    p = (per["graft"]["successes"] + per["base"]["successes"]) / 4
-    assert report.pooled_diff_se(g, b) == pytest.approx(100 * math.sqrt(p * (1 - p) * (1 / 2 + 1 / 2)))
+    assert report.pooled_diff_se(g, b) == pytest.approx(100 * math.sqrt(0.5 * 0.5 * (1 / 6 + 1 / 6)))
     claims = res["claims"]
     assert claims[0]["claim"] == "graft - base >= 2 pooled SE on the clean average"
-    assert [c["holds"] for c in claims[2:4]] == [None, None]  # bank modes not evaluated here
+    # clean +66.7 / 28.9 = 2.3 SE holds; randomized +50 / sqrt(.25 .75 / 3) 25 = 2.0 SE (50 / 25 exactly)
+    assert [c["holds"] for c in claims] == [True, True, True, False, False]
     text = open(out["paths"]["report"]).read()
-    assert "## The claims, checked" in text and "## Diagnostics of the trained graft" in text
+    ro = json.load(open(DIAG))["readout"]
+    assert "## The claims, checked" in text and f"bank tokens {ro['bank']['r2']:.3f}" in text
     results = tmp / "benchmarks" / "results" / "smoke"
-    diag = json.load(open(results / "diagnostics.json"))
-    assert diag["frames"] == 14 and diag["delta_ratio"]["steps"] == [1, 2]  # every graft save kept
-    assert f"bank tokens {diag['readout']['bank']['r2']:.3f}" in text
-    kept = [results / f"eval_{m}.json" for m in modes] + [results / "diagnostics.json"]
+    kept = [results / f"eval_{m}.json" for m in X.MODES] + [results / "diagnostics.json"]
     mtimes = [os.path.getmtime(f) for f in kept]
-    again = X.run_experiment(args)  # nothing retrained or re-evaluated
-    assert again["raw"] == out["raw"]
+    again = X.run_experiment(args)  # nothing retrained, re-evaluated or re-diagnosed
+    assert again["raw"] == out["raw"] and len(evaluated) == len(X.MODES) and len(diagnosed) == 1
     assert mtimes == [os.path.getmtime(f) for f in kept]
+    # A new seed range is a new evaluation: every mode again, the trained arms kept.
+    X.run_experiment(dataclasses.replace(args, seeds="3000006:6"))
+    assert [e[3] for e in evaluated[len(X.MODES):]] == ["3000006:6"] * len(X.MODES)
 
 
 def test_claims_closed_form():
