@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import tyro
 
 from benchmarks import evaluate as E
-from benchmarks import policy, report
+from benchmarks import report
 from benchmarks import train as T
 from benchmarks.fileio import write_json
 from benchmarks.tasks.seeds import VALIDATION_SEEDS
@@ -109,7 +109,7 @@ def build(a: BaseAssetArgs) -> dict:
     t0 = time.perf_counter()
     if a.stage in ("all", "collect"):
         collect_suite(cfg.data.root, cfg.data.tasks, cfg.data.configs, a.episodes, a.collect_batch,
-                      image_hw=_host_image_hw(cfg.host))
+                      image_hw=tuple(cfg.host_config().image_hw))
     if a.stage in ("all", "train"):
         resume = os.path.isdir(os.path.join(cfg.run_dir, "checkpoints"))
         out = T.train(dataclasses.replace(cfg, resume=resume))
@@ -265,10 +265,6 @@ def score(out: str, seeds: str, num_steps: int, n_exec: int) -> dict:
         rates = ", ".join(f"{t} {r['rate']:.0f}%" for t, r in s["per_task"].items())
         print(f"base {c}: avg {s['avg']:.1f}% +- {s['avg_se']:.1f} ({rates})")
     return record
-
-
-def _host_image_hw(host: str) -> tuple[int, int]:
-    return tuple(policy.host_config(host).image_hw)
 
 
 def _read_record(out: str) -> dict:

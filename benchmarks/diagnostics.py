@@ -47,7 +47,7 @@ from benchmarks.evaluate import env_fns, load_policy
 from benchmarks.fileio import write_json
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
 from graft_jax.train import CheckpointManager
-from hosts.pi05.flow import cached_velocity, embed_prefix, make_banks, prefix_cache
+from hosts.pi05 import cached_velocity, embed_prefix, make_banks, prefix_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALPHAS = np.logspace(-8, 4, 25)  # ridge strengths per training sample, on standardised features

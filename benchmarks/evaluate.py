@@ -42,8 +42,7 @@ from graft_jax.config import config_from_dict
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.train import CheckpointManager
 from graft_jax.train.normalize import NormStats
-from hosts.pi05.config import HostConfig
-from hosts.pi05.flow import make_banks, sample_actions
+from hosts.pi05 import HostConfig, make_banks, sample_actions
 
 
 @dataclasses.dataclass

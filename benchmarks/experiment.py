@@ -37,7 +37,9 @@ from benchmarks.fileio import write_json
 from benchmarks.record import rerun_available
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
+from graft_jax.config import config_from_dict
 from graft_jax.train import CheckpointManager
+from hosts.pi05 import HostOverrides
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODES = ("base", "graft", "bank_off", "bank_shuffle")
@@ -92,23 +94,24 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     if a.data.max_frames is None:  # both arms train on the same steps x batch frames, each seen once, so the
         a = dataclasses.replace(  # frozen taps are computed for no frame that no arm trains on
             a, data=dataclasses.replace(a.data, max_frames=a.steps * a.batch_size))
-    clock = clock or StageClock()
-    _enable_compile_cache(os.path.join("runs", "jax_cache"))
     runs = os.path.join("runs", a.run)
-    out_dir = os.path.join(ROOT, "benchmarks", "results", a.run)
-    os.makedirs(out_dir, exist_ok=True)
-    with clock.stage("collect"):
-        collect_suite(a.data.root, a.data.tasks, a.data.configs, a.episodes, a.collect_batch)
-    with clock.stage("load_frames"):
-        frames = T.load_frames(a.data, horizon=policy.host_config(_base_host(a.base)).horizon)
-    print(f"training frames: {len(frames['state'])}")
-    backbone = load_backbone(a.backbone)
     arms = {
         "graft": _arm(a, "pi05_mini_graft", "graft", runs, graft_warmup_steps=a.graft_warmup_steps,
                       backbone=a.backbone, graft_lr_scale=a.graft_lr_scale,
                       graft_logit_scale=a.graft_logit_scale, keep=4),  # 4 points of the Delta/H curve
         "base": _arm(a, "pi05_mini_base_fair", "base_fair", runs),
     }
+    clock = clock or StageClock()
+    _enable_compile_cache(os.path.join("runs", "jax_cache"))
+    out_dir = os.path.join(ROOT, "benchmarks", "results", a.run)
+    os.makedirs(out_dir, exist_ok=True)
+    with clock.stage("collect"):
+        collect_suite(a.data.root, a.data.tasks, a.data.configs, a.episodes, a.collect_batch)
+    with clock.stage("load_frames"):
+        horizon = max(cfg.host_config().horizon for cfg in arms.values())  # every arm's chunks
+        frames = T.load_frames(a.data, horizon=horizon)
+    print(f"training frames: {len(frames['state'])}")
+    backbone = load_backbone(a.backbone)
     trained = {}
     for name, cfg in arms.items():
         kw = {}
@@ -212,20 +215,24 @@ def diagnostics_markdown(diag: dict) -> str:
 
 
 def _arm(a: ExperimentArgs, preset: str, name: str, runs: str, **kw) -> T.TrainConfig:
-    """One arm: the preset's recipe on the base's host (grafted for the graft arm), a's steps and data."""
+    """One arm: the preset's recipe on the base's host (grafted for the graft arm: the same host and host
+    overrides), a's steps and data."""
     cfg = T.get_preset(preset)
-    base_host = _base_host(a.base)
+    base_host, overrides = _base_host(a.base)
     host = base_host.removesuffix("_base") if name == "graft" else base_host  # the same host, grafted
     warm = min(cfg.optimizer.warmup_steps, a.steps // 10)
     opt = dataclasses.replace(cfg.optimizer, peak_lr=a.peak_lr, warmup_steps=warm, decay_steps=a.steps,
                               decay_lr=a.peak_lr / 10)
-    return dataclasses.replace(cfg, host=host, exp_name=name, runs_dir=runs, data=a.data, steps=a.steps,
-                               batch_size=a.batch_size, init_from=a.base, optimizer=opt, dtype=a.dtype,
-                               save_interval=max(a.steps // 4, 1), **kw)
+    return dataclasses.replace(cfg, host=host, host_overrides=overrides, exp_name=name, runs_dir=runs,
+                               data=a.data, steps=a.steps, batch_size=a.batch_size, init_from=a.base,
+                               optimizer=opt, dtype=a.dtype, save_interval=max(a.steps // 4, 1), **kw)
 
 
-def _base_host(base: str) -> str:
-    return CheckpointManager(os.path.join(base, "checkpoints")).read_meta()["config"]["host"]
+def _base_host(base: str) -> tuple[str, HostOverrides]:
+    """The host preset name and host overrides of the base's TrainConfig (older runs: none)."""
+    cfg = CheckpointManager(os.path.join(base, "checkpoints")).read_meta()["config"]
+    overrides = cfg.get("host_overrides")
+    return cfg["host"], HostOverrides() if overrides is None else config_from_dict(HostOverrides, overrides)
 
 
 def _finished(cfg: T.TrainConfig) -> bool:

@@ -31,7 +31,7 @@ from flax import nnx
 from benchmarks import data as reader
 from benchmarks import policy
 from benchmarks.fileio import write_json
-from hosts.pi05.encoders import ImageEncoder
+from hosts.pi05 import ImageEncoder
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

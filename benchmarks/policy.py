@@ -1,7 +1,7 @@
 """The pi0.5-like host as a trainable/evaluable policy of the MJX benchmark: build, split, feed, load.
 
-Shared by benchmarks.train and benchmarks.evaluate (one way to do each thing): the host presets
-(hosts.pi05 plus the GPU training size), the nnx split into the trainer's parameter groups
+Shared by benchmarks.train and benchmarks.evaluate (one way to do each thing): a host preset of the one
+registry (hosts.pi05.PRESETS) with a run's switches, the nnx split into the trainer's parameter groups
 (graft / lora / host / frozen), raw benchmark frames -> hosts.pi05 Observation/Actions (RGB to
 [-1, 1], depth mm -> m, quantile-normalised state/actions, instruction tokens, precomputed frozen
 taps), fitting the frame on training frames, and loading a checkpoint back into a model.
@@ -22,68 +22,45 @@ from tqdm.auto import tqdm
 
 from graft_jax import geometry
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
-from graft_jax.nnx_utils import jit_init, jit_split
+from graft_jax.nnx_utils import jit_split
 from graft_jax.train.normalize import NormStats
-from hosts.pi05.config import PRESETS as HOST_PRESETS
-from hosts.pi05.config import HostConfig, ImageEncoderConfig, graft_config_for
-from hosts.pi05.encoders import tokenize
-from hosts.pi05.gemma import GemmaConfig
-from hosts.pi05.model import GRAFT, HOST, LORA, Actions, Observation, Pi05
+from hosts.pi05 import (
+    GRAFT,
+    HOST,
+    LORA,
+    Actions,
+    HostConfig,
+    HostOverrides,
+    Observation,
+    Pi05,
+    get_preset,
+    init_split,
+    refit,
+    tokenize,
+)
 
 GROUPS = ("graft", "lora", "host", "frozen")  # nnx.split order: first matching filter wins
 # openpi's DeltaActions / AbsoluteActions: each arm's xyz target relative to its TCP in the state at the
 # chunk's start (state and action layout: benchmarks/README.md); the two gripper commands stay absolute.
 DELTA_MASK = np.array([True, True, True, False, True, True, True, False])
 
-_GPU_GEMMA = GemmaConfig(width=512, depth=12, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=64)
-_GPU = HostConfig(  # one GPU, bf16; grafted on blocks 8-11 (the last third)
-    trunk=_GPU_GEMMA,
-    expert=_GPU_GEMMA,
-    image=ImageEncoderConfig(patch=6, width=256, depth=4, mlp_dim=1024, num_heads=8),
-    horizon=16,
-)
-_TINY_GEMMA = GemmaConfig(width=32, depth=3, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
-_TINY = HostConfig(  # tests only: compiles in seconds; grafted on its last block
-    trunk=_TINY_GEMMA,
-    expert=_TINY_GEMMA,
-    image=ImageEncoderConfig(patch=12, width=32, depth=1, mlp_dim=64, num_heads=2),
-    horizon=8,
-)
-HOSTS: dict[str, HostConfig] = {
-    **HOST_PRESETS,
-    "pi05_tiny": _TINY.replace(graft=graft_config_for(_TINY, tap_channels=(16,) * 2, num_heads=2)),
-    "pi05_tiny_base": _TINY,
-    "pi05_gpu": _GPU.replace(graft=graft_config_for(_GPU, tap_channels=(96,) * 4)),
-    "pi05_gpu_base": _GPU,
-}
-
 
 def host_config(
     name: str,
     *,
+    overrides: HostOverrides | None = None,
     p_drop: float | None = None,
     out_init_std: float | None = None,
     lora_rank: int = 0,
     tap_channels: tuple[int, ...] | None = None,
     logit_scale: str | None = None,
 ) -> HostConfig:
-    """A host preset with the run's graft switches (p_drop, output-projection init, LoRA, tap widths,
-    logit scale)."""
-    if name not in HOSTS:
-        raise ValueError(f"host: unknown preset {name!r}; known: {sorted(HOSTS)}")
-    cfg = HOSTS[name].replace(lora_rank=lora_rank)
+    """A host preset (hosts.pi05.PRESETS; ValueError naming `host` for another name) with a run's host
+    fields replaced (`overrides`) and its graft switches (p_drop, output-projection init, LoRA, tap widths,
+    logit scale). benchmarks.train's TrainConfig.host_config calls it with the run's fields."""
+    cfg = refit(get_preset(name, overrides), tap_channels, lora_rank=lora_rank)
     if cfg.graft is not None:
         g = cfg.graft
-        if tap_channels is not None and tuple(tap_channels) != tuple(g.bank.tap_channels):
-            g = graft_config_for(
-                cfg,
-                tap_channels=tuple(tap_channels),
-                grid_hw=g.bank.grid_hw,
-                num_heads=g.num_heads,
-                p_drop=g.p_drop,
-                out_init_std=g.out_init_std,
-                mode=g.mode,
-            )
         bank = dataclasses.replace(
             g.bank, out_init_std=out_init_std if out_init_std is not None else g.bank.out_init_std
         )
@@ -99,12 +76,9 @@ def host_config(
 
 
 def init_params(cfg: HostConfig, frame: geometry.FrameParams | None, seed: int, dtype=jnp.float32):
-    """(graphdef, {group: nnx.State}) of a fresh host, initialised inside jit (one compile, no eager ops)."""
-
-    def make():
-        return Pi05(cfg, rngs=nnx.Rngs(seed), frame=frame, dtype=dtype)
-
-    graphdef, *states = jit_init(make, GRAFT, LORA, HOST, ...)
+    """(graphdef, {group: nnx.State}) of a fresh host: hosts.pi05.init_split (create_host's weights for the
+    same seed), split into GROUPS."""
+    graphdef, *states = init_split(cfg, GRAFT, LORA, HOST, ..., seed=seed, frame=frame, dtype=dtype)
     return graphdef, dict(zip(GROUPS, states, strict=True))
 
 

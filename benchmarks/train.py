@@ -5,15 +5,17 @@
     python -m benchmarks.train pi05_mini_graft --exp-name demo_graft --resume   # continue the latest step
 
 Presets (PRESETS below) are frozen TrainConfigs; every field can be overridden on the command line
-(tyro). The paper's recipe, each switch a field: the host's own flow-matching loss with the banks in
-its conditioning, no auxiliary loss; the graft starts from the trained base (`init_from`); graft
-output projections at std 1e-2 (`graft_out_init_std`); a graft-only warmup with the host fixed
-(`graft_warmup_steps`), then full fine-tuning (or LoRA, `finetune="lora"`, the ablation); whole-graft
-dropout (`p_drop` 0.1); openpi's AdamW + warmup/cosine + global-norm clipping. The frozen backbone
-never trains: its taps are computed once per frame. The fair base (`*_base_fair`) continues the base
-for the graft run's number of steps on the same data. Frame params and action/state normalisation
-are fitted on the training split before training (or inherited from `init_from`) and stored in
-every checkpoint with the optimizer state, step, RNG, config and data position (= step).
+(tyro): the host by name (`--host pi05_mini_conv_base`, a hosts.pi05.PRESETS preset) and its fields over
+that (`--host-overrides.horizon 8`; TrainConfig.host_config resolves both). The paper's recipe, each
+switch a field: the host's own flow-matching loss with the banks in its conditioning, no auxiliary loss;
+the graft starts from the trained base (`init_from`); graft output projections at std 1e-2
+(`graft_out_init_std`); a graft-only warmup with the host fixed (`graft_warmup_steps`), then full
+fine-tuning (or LoRA, `finetune="lora"`, the ablation); whole-graft dropout (`p_drop` 0.1); openpi's
+AdamW + warmup/cosine + global-norm clipping. The frozen backbone never trains: its taps are computed
+once per frame. The fair base (`*_base_fair`) continues the base for the graft run's number of steps on
+the same data. Frame params and action/state normalisation are fitted on the training split before
+training (or inherited from `init_from`) and stored in every checkpoint with the optimizer state, step,
+RNG, config and data position (= step).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import os
 import shutil
 import time
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import jax
 import jax.numpy as jnp
@@ -52,7 +54,8 @@ from graft_jax.train import (
     shard_batch,
 )
 from graft_jax.train.normalize import NormStats, fit_norm_stats
-from hosts.pi05.flow import loss_fn
+from hosts.pi05 import PRESETS as HOST_PRESETS
+from hosts.pi05 import HostConfig, HostOverrides, loss_fn
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +73,8 @@ class DataConfig:
     # ending 10-12 cm further from the goal on the validation seeds (benchmarks/results/stem_touch_top).
     # A run from init_from always takes its base's choice (with its norm stats).
     delta_actions: bool = False
+    # absent from configs written before it existed (the shipped base): those trained on absolute actions
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("delta_actions",)
 
     def __post_init__(self):
         require(isinstance(self.root, str) and self.root != "", "root", self.root, "a data directory path")
@@ -85,7 +90,9 @@ class DataConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    host: str = "pi05_mini"  # benchmarks.policy.HOSTS preset; a *_base preset is the ungrafted host
+    host: str = "pi05_mini"  # a hosts.pi05.PRESETS name (stored by name); a *_base preset is ungrafted
+    # host fields replaced over the preset (--host-overrides.horizon 8); resolved by host_config()
+    host_overrides: HostOverrides = HostOverrides()
     exp_name: str = ""  # the run directory is runs_dir/exp_name
     runs_dir: str = "runs"
     data: DataConfig = DataConfig()
@@ -115,8 +122,13 @@ class TrainConfig:
     stop_after_s: float | None = None  # save and stop once this much wall time has passed (--resume goes on)
     overwrite: bool = False  # delete runs_dir/exp_name first
     progress: bool = True
+    # absent from configs written before it existed (the shipped base): those ran their preset as it is
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("host_overrides",)
 
     def __post_init__(self):
+        require(self.host in HOST_PRESETS, "host", self.host, f"a hosts.pi05 preset: {sorted(HOST_PRESETS)}")
+        require(isinstance(self.host_overrides, HostOverrides), "host_overrides", self.host_overrides,
+                "a hosts.pi05 HostOverrides")
         require(isinstance(self.data, DataConfig), "data", self.data, "a DataConfig")
         require(isinstance(self.optimizer, OptimizerConfig), "optimizer", self.optimizer,
                 "an OptimizerConfig")
@@ -135,10 +147,25 @@ class TrainConfig:
         require(self.stop_after_s is None or (is_real(self.stop_after_s) and self.stop_after_s >= 0),
                 "stop_after_s", self.stop_after_s, "None or seconds >= 0 (0: stop after the first step)")
         require_literals(self)
+        self.host_config()  # the overrides fit the preset (HostConfig names the field that does not)
 
     @property
     def run_dir(self) -> str:
         return os.path.join(self.runs_dir, self.exp_name)
+
+    def host_config(self, tap_channels: tuple[int, ...] | None = None) -> HostConfig:
+        """The run's host, resolved in this one place: the preset `host` with `host_overrides` and the
+        run's graft switches (p_drop, output-projection init, logit scale, the LoRA rank when finetune is
+        "lora"); tap_channels: the widths of the backbone's taps (None: the preset's)."""
+        return policy.host_config(
+            self.host,
+            overrides=self.host_overrides,
+            p_drop=self.p_drop,
+            out_init_std=self.graft_out_init_std,
+            logit_scale=self.graft_logit_scale,
+            lora_rank=self.lora_rank if self.finetune == "lora" else 0,
+            tap_channels=tap_channels,
+        )
 
 
 SUITE_TASKS = ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
@@ -262,20 +289,14 @@ def train(
     ckpt = CheckpointManager(os.path.join(cfg.run_dir, "checkpoints"), max_to_keep=cfg.keep)
     if ckpt.latest_step() is not None and not cfg.resume:
         raise ValueError(f"run dir {cfg.run_dir} already has checkpoints; pass --resume or --overwrite")
-    host_probe = policy.host_config(cfg.host)
-    frames = load_frames(cfg.data, host_probe.horizon) if frames is None else frames
-    grafted = host_probe.graft is not None
+    host_cfg = cfg.host_config()
+    frames = load_frames(cfg.data, host_cfg.horizon) if frames is None else frames
+    grafted = host_cfg.graft is not None
     if grafted and taps is None:
         backbone = backbone if backbone is not None else _load_backbone(cfg)
         taps = policy.precompute_taps(backbone, frames["rgb"])
-    host_cfg = policy.host_config(
-        cfg.host,
-        p_drop=cfg.p_drop,
-        out_init_std=cfg.graft_out_init_std,
-        logit_scale=cfg.graft_logit_scale,
-        lora_rank=cfg.lora_rank if cfg.finetune == "lora" else 0,
-        tap_channels=None if taps is None else tuple(t.shape[-1] for t in taps),
-    )
+    if taps is not None:  # the graft reads the taps it is given
+        host_cfg = cfg.host_config(tap_channels=tuple(t.shape[-1] for t in taps))
     if grafted and not cfg.init_from:
         raise ValueError(
             "init_from: a graft starts from the trained base checkpoint (the paper's recipe); "
@@ -299,7 +320,7 @@ def train(
         frame = policy.frame_from_meta(base_meta, f"init_from {cfg.init_from}")
     else:
         norm = fit_norm_stats(frames["state"], frames["actions"])
-        grid = (host_cfg.graft or policy.HOSTS["pi05_mini"].graft).bank.grid_hw
+        grid = (host_cfg.graft or HOST_PRESETS["pi05_mini"].graft).bank.grid_hw
         frame = policy.fit_frame_from(frames, grid)
 
     graphdef, params = policy.init_params(host_cfg, frame, cfg.seed, dtype)

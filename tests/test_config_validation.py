@@ -9,22 +9,23 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 
 import pytest
 
 import benchmarks.train as T
 import benchmarks.train_backbone as TB
-from benchmarks.policy import HOSTS
 from graft_jax import config as C
 from graft_jax.backbone.minirecon import PRESETS as RECON_PRESETS
 from graft_jax.backbone.minirecon import MiniReconConfig
 from graft_jax.config import BankConfig, GraftConfig, config_from_dict, config_to_dict
+from graft_jax.train import CheckpointManager
 from graft_jax.train.optimizer import OptimizerConfig
-from hosts.pi05.config import PRESETS as HOST_PRESETS
-from hosts.pi05.config import HostConfig, ImageEncoderConfig
-from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
+from hosts.pi05 import GEMMA_VARIANTS, GemmaConfig, HostConfig, HostOverrides, ImageEncoderConfig
+from hosts.pi05 import PRESETS as HOST_PRESETS
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MINI = C.PRESETS["mini"]  # d = 64, 4 heads, 2 blocks, 6 x 8 grid
 HOST, BASE = HOST_PRESETS["pi05_mini"], HOST_PRESETS["pi05_mini_base"]  # expert depth 6, grafted (4, 5)
 GEMMA = GEMMA_VARIANTS["gemma_300m"]  # width 1024, 8 heads, 1 kv head
@@ -132,6 +133,14 @@ CASES = [
     (lambda: T.TrainConfig(graft_logit_scale="dot"), "graft_logit_scale"),
     (lambda: T.TrainConfig(dtype="float16"), "dtype"),
     (lambda: T.TrainConfig(optimizer=OptimizerConfig(peak_lr=0.0)), "peak_lr"),
+    (lambda: T.TrainConfig(host="pi05_mini_bass"), "host"),  # one registry: hosts.pi05.PRESETS
+    (lambda: T.TrainConfig(host_overrides={"horizon": 8}), "host_overrides"),
+    # HostOverrides (hosts.pi05): its own sizes, then the host's checks on what it sets
+    (lambda: HostOverrides(horizon=0), "horizon"),
+    (lambda: HostOverrides(num_steps=2.5), "num_steps"),
+    (lambda: HostOverrides(stem_strides=(5,)).apply(BASE), "stem_strides"),  # product != patch 12
+    (lambda: HostOverrides(grafted=(6,)).apply(HOST), "grafted"),  # a 6-block expert
+    (lambda: T.TrainConfig(host_overrides=HostOverrides(stem_strides=(2, 2))), "stem_strides"),  # at once
     # DataConfig
     (lambda: T.DataConfig(frame_stride=0), "frame_stride"),
     (lambda: T.DataConfig(max_frames=0), "max_frames"),
@@ -174,8 +183,10 @@ def test_message_names_field_value_and_what_is_allowed():
 PRESETS = [
     *((f"graft:{k}", GraftConfig, v) for k, v in C.PRESETS.items()),
     *((f"host:{k}", HostConfig, v) for k, v in HOST_PRESETS.items()),
-    *((f"policy:{k}", HostConfig, v) for k, v in HOSTS.items()),
     *((f"train:{k}", T.TrainConfig, v) for k, (_, v) in T.PRESETS.items()),
+    ("train:host_overrides", T.TrainConfig,
+     T.TrainConfig(host_overrides=HostOverrides(horizon=8, num_steps=4, grafted=(3, 4, 5),
+                                                stem_strides=(6, 2)))),
     *((f"gemma:{k}", GemmaConfig, v) for k, v in GEMMA_VARIANTS.items()),
     *((f"backbone:{k}", MiniReconConfig, v) for k, v in RECON_PRESETS.items()),
     *((f"train_backbone:{k}", MiniReconConfig, v.model) for k, v in TB.PRESETS.items()),
@@ -200,3 +211,24 @@ def test_only_added_fields_may_be_absent_from_an_older_config():
     del old["image"]["depth"]
     with pytest.raises(ValueError, match=r"missing config fields \['depth'\]"):
         config_from_dict(HostConfig, old)
+
+
+def test_host_overrides_replace_fields_and_the_graft_follows():
+    """--host-overrides: the set fields replace the preset's; the graft is re-derived for the new blocks
+    and keeps every other field; unset overrides give the preset itself."""
+    assert HostOverrides().apply(HOST) is HOST
+    cfg = T.TrainConfig(host="pi05_mini", host_overrides=HostOverrides(grafted=(3, 4, 5), horizon=8))
+    host = cfg.host_config()
+    assert host.grafted_blocks == (3, 4, 5) and host.graft.num_blocks == 3 and host.horizon == 8
+    assert rep(host.graft, num_blocks=2) == T.TrainConfig(host="pi05_mini").host_config().graft  # only that
+    conv = T.TrainConfig(host="pi05_mini_base", host_overrides=HostOverrides(stem_strides=(2, 2, 3)))
+    assert conv.host_config() == HOST_PRESETS["pi05_mini_conv_base"]
+
+
+def test_shipped_base_config_resolves_to_its_stored_host():
+    """The shipped base stores its host by name (and no host_overrides, delta_actions: written before
+    them): its TrainConfig loads, and resolving it gives the host config its checkpoint holds."""
+    meta = CheckpointManager(os.path.join(ROOT, "benchmarks/assets/pi05_mini_base/checkpoints")).read_meta()
+    assert meta["config"]["host"] == "pi05_mini_base" and "host_overrides" not in meta["config"]
+    cfg = config_from_dict(T.TrainConfig, meta["config"])
+    assert cfg.host_config() == config_from_dict(HostConfig, meta["host_config"])  # (stem_strides: added)

@@ -1,5 +1,6 @@
 """Dependency direction (docs/architecture.md): graft_jax and hosts import without mujoco or rerun installed,
-and no module of graft_jax, hosts or benchmarks takes part in an import cycle."""
+no module of graft_jax, hosts or benchmarks takes part in an import cycle, and benchmarks import a host
+only through its public API (hosts.pi05, never hosts.pi05.flow or another submodule)."""
 
 from __future__ import annotations
 
@@ -124,6 +125,29 @@ def test_no_import_cycles():
     graph = import_graph()
     assert len(graph) >= 50  # every module of the three packages was parsed
     assert cycles(graph) == []
+
+
+def private_imports(graph: dict[str, set[str]], importer: str = "benchmarks", package: str = "hosts.pi05"):
+    """'module -> target' for each module of `importer` that imports a submodule of `package`."""
+    return sorted(f"{m} -> {t}" for m, targets in graph.items() if m.split(".")[0] == importer
+                  for t in targets if t.startswith(package + "."))
+
+
+def test_private_import_finder_flags_every_form(tmp_path):
+    (tmp_path / "hosts" / "pi05").mkdir(parents=True)
+    (tmp_path / "benchmarks").mkdir()
+    for f in ("hosts/__init__.py", "hosts/pi05/__init__.py", "hosts/pi05/flow.py", "benchmarks/__init__.py"):
+        (tmp_path / f).write_text("")
+    (tmp_path / "benchmarks" / "a.py").write_text("from hosts.pi05.flow import loss_fn\n")
+    (tmp_path / "benchmarks" / "b.py").write_text("from hosts.pi05 import flow\n")
+    (tmp_path / "benchmarks" / "c.py").write_text("def f():\n    import hosts.pi05.flow\n")
+    (tmp_path / "benchmarks" / "d.py").write_text("from hosts.pi05 import loss_fn\nimport hosts.pi05\n")
+    graph = import_graph(tmp_path, ("hosts", "benchmarks"))
+    assert private_imports(graph) == [f"benchmarks.{m} -> hosts.pi05.flow" for m in "abc"]
+
+
+def test_benchmarks_use_only_the_public_api_of_hosts_pi05():
+    assert private_imports(import_graph()) == []
 
 
 # Pieces joined at run time so this file does not match itself.

@@ -43,10 +43,7 @@ from hosts.pi05.__main__ import main as count_main
 from hosts.pi05.encoders import ImageEncoder
 from hosts.pi05.model import count_params
 
-_G = GemmaConfig(width=32, depth=3, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
-_BASE = HostConfig(
-    trunk=_G,
-    expert=_G,
+_BASE = PRESETS["pi05_tiny_base"].replace(  # the registry's tiny host on 16 x 16 images (TinyTaps: 4 x 4)
     image=ImageEncoderConfig(8, 16, 1, 32, 2),
     image_hw=(16, 16),
     max_text_tokens=4,

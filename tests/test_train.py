@@ -154,7 +154,11 @@ def test_preset_registry_and_cli_overrides():
     code = (
         "import tyro, benchmarks.train as T; c = tyro.extras.overridable_config_cli(T.PRESETS, "
         "args=['pi05_mini_graft', '--exp-name', 'x', '--steps', '70', '--optimizer.peak-lr', '0.5']); "
-        "print(c.exp_name, c.steps, c.optimizer.peak_lr, c.graft_warmup_steps)"
+        "print(c.exp_name, c.steps, c.optimizer.peak_lr, c.graft_warmup_steps); "
+        # the host by name, then typed host fields over it; the graft follows the grafted blocks
+        "c = tyro.extras.overridable_config_cli(T.PRESETS, args=['pi05_mini_base', '--host', "
+        "'pi05_mini_conv', '--host-overrides.horizon', '12', '--host-overrides.grafted', '3', '4', '5']); "
+        "h = c.host_config(); print(c.host, h.horizon, *h.image.stem_strides, h.graft.num_blocks)"
     )
     out = subprocess.run(
         [sys.executable, "-c", code],
@@ -164,7 +168,38 @@ def test_preset_registry_and_cli_overrides():
         timeout=120,
         env=dict(os.environ, PYTHONPATH=ROOT),
     )
-    assert out.stdout.split() == ["x", "70", "0.5", str(g.graft_warmup_steps)]
+    lines = out.stdout.splitlines()
+    assert lines[0].split() == ["x", "70", "0.5", str(g.graft_warmup_steps)]
+    assert lines[1].split() == ["pi05_mini_conv", "12", "2", "2", "3", "3"]
+
+
+def test_init_params_are_create_hosts_weights():
+    """The trainer's fresh host (policy.init_params) is hosts.pi05.create_host's for the same seed, leaf
+    for leaf bitwise (one construction, threefry keys); another seed draws every random leaf anew."""
+    from flax import nnx
+
+    from benchmarks import policy
+    from graft_jax.geometry import FrameParams
+    from hosts.pi05 import create_host
+
+    cfg = policy.host_config("pi05_tiny", lora_rank=2)  # every group: graft, lora, host, frame
+    frame = FrameParams(centre=np.array([0.1, -0.2, 0.4]), scale=np.array(0.7),
+                        hand_centres=np.array([[0.2, 0.1, 0.5], [-0.2, 0.1, 0.5]]),
+                        hand_scales=np.array([0.3, 0.4]))
+
+    def leaves(model, *filters):
+        return {jax.tree_util.keystr(k): np.asarray(v)
+                for k, v in jax.tree_util.tree_leaves_with_path(nnx.state(model, *filters))}
+
+    graphdef, params = policy.init_params(cfg, frame, 3)
+    fresh = policy.merge(graphdef, params)
+    trained, made = leaves(fresh), leaves(create_host(cfg, seed=3, frame=frame))
+    other = leaves(create_host(cfg, seed=4, frame=frame))
+    assert sorted(trained) == sorted(made) and set(params) == set(policy.GROUPS)
+    assert all(trained[k].dtype == made[k].dtype and np.array_equal(trained[k], made[k]) for k in trained)
+    drawn = [k for k, v in leaves(fresh, nnx.Param).items() if np.ptp(v) > 0]
+    assert len(drawn) > 20 and any("graft" in k for k in drawn) and any("lora_a" in k for k in drawn)
+    assert not any(np.array_equal(trained[k], other[k]) for k in drawn)
 
 
 TWO = textwrap.dedent("""

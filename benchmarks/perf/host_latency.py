@@ -38,14 +38,15 @@ from graft_jax.nnx_utils import jit_split
 from hosts.pi05 import (
     PRESETS,
     Observation,
+    cached_velocity,
+    count_params,
     create_host,
     embed_prefix,
     graft_inputs,
     make_banks,
+    prefix_cache,
     sample_actions,
 )
-from hosts.pi05.flow import cached_velocity, prefix_cache
-from hosts.pi05.model import count_params
 
 HBM_BYTES_S = 3.0e12
 PEAK_FLOPS = 800e12
@@ -175,7 +176,7 @@ def host_flops(cfg, b: int, c: dict) -> dict[str, float]:
     prefix: image encoder + trunk over the S prefix tokens; step_base: one expert pass over the H action
     tokens (attending to S + H keys); graft_step: the injection blocks on those tokens; bank_build: the
     bank builder over every grid cell plus the bank K/V projections (bank_kv, also given alone).
-    c: hosts.pi05.model.count_params(cfg). A training step is ~3x the forward (forward + backward).
+    c: hosts.pi05.count_params(cfg). A training step is ~3x the forward (forward + backward).
     """
     t, e, im = cfg.trunk, cfg.expert, cfg.image
     S, H, v, n_img = cfg.prefix_len, cfg.horizon, cfg.num_views, cfg.image_tokens

@@ -69,8 +69,7 @@ from graft_jax.train import (  # noqa: E402
     shard_batch,
 )
 from graft_jax.train.normalize import fit_norm_stats  # noqa: E402
-from hosts.pi05.flow import loss_fn  # noqa: E402
-from hosts.pi05.model import check_batch  # noqa: E402
+from hosts.pi05 import check_batch, loss_fn  # noqa: E402
 
 ENV_VARS = ("NCCL_NVLS_ENABLE", "TORCH_SYMM_MEM_DISABLE_MULTICAST", "NVSHMEM_DISABLE_NVLS", "XLA_FLAGS")
 TRAINABLE = ("graft", "host")  # benchmarks.train's main stage with finetune="full"

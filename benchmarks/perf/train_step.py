@@ -38,8 +38,7 @@ from benchmarks.perf.scaling import synthetic_frames
 from benchmarks.sim import cpu_compiler_options
 from graft_jax.train import init_train_state, make_optimizer, make_train_step
 from graft_jax.train.normalize import fit_norm_stats
-from hosts.pi05.flow import loss_fn
-from hosts.pi05.model import count_params
+from hosts.pi05 import count_params, loss_fn
 
 
 def matmul_rate(n: int = 1024, reps: int = 20) -> float:

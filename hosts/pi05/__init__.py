@@ -8,8 +8,9 @@ before each grafted block (default: the last third). Loading openpi weights: hos
 
 API (stable; the trainer codes against it)::
 
-    from hosts.pi05 import PRESETS, create_host, Observation, Actions, loss_fn, sample_actions
+    from hosts.pi05 import PRESETS, HostOverrides, get_preset, create_host, Observation, Actions, loss_fn
     cfg = PRESETS["pi05_mini"]                      # HostConfig; "pi05_mini_base" has no graft
+    cfg = get_preset("pi05_mini", HostOverrides(horizon=8))   # the one registry, fields replaced
     model = create_host(cfg, seed=0, backbone=recon, frame=fitted_frame,   # frame: graft_jax FrameParams
                         dtype=jnp.float32, param_dtype=jnp.float32)        # bf16 on GPU
     obs = Observation(images=[b,3,H,W,3] in [-1,1], image_masks=[b,3] bool, state=[b,s] in [-1,1],
@@ -37,13 +38,27 @@ API (stable; the trainer codes against it)::
   grid_hw=bb.grid_hw))``; create_host refuses a backbone whose taps do not match the graft.
 * openpi reference path (bypasses image encoder and embedder): ``joint_velocity``, ``prefix_cache``,
   ``cached_velocity``, ``sample_from_prefix`` on given prefix embeddings.
-* ``python -m hosts.pi05 --preset pi05_full --count --json``: parameter counts (jax.eval_shape).
+* Presets: ``PRESETS`` is the one registry (mini, conv-stem mini, tiny for tests, one-GPU, openpi's
+  full size; ``*_base`` without a graft); runs store the name. ``refit(cfg, tap_channels, **fields)``
+  replaces host fields and re-derives the graft for them; ``HostOverrides`` is the typed set a CLI takes.
+* Fresh weights: ``create_host(cfg, seed=s)`` and ``init_split(cfg, *filters, seed=s)`` (nnx.split by
+  the filters, e.g. GRAFT, LORA, HOST, ...) give the same leaves for the same seed (threefry keys).
+* ``python -m hosts.pi05 --preset pi05_full --count --json``: parameter counts (jax.eval_shape;
+  ``count_params(cfg)``).
 
 Imports nothing of benchmarks, mujoco or rerun.
 """
 
-from hosts.pi05.config import PRESETS, HostConfig, ImageEncoderConfig, get_preset, graft_config_for
-from hosts.pi05.encoders import tokenize
+from hosts.pi05.config import (
+    PRESETS,
+    HostConfig,
+    HostOverrides,
+    ImageEncoderConfig,
+    get_preset,
+    graft_config_for,
+    refit,
+)
+from hosts.pi05.encoders import ImageEncoder, tokenize
 from hosts.pi05.flow import (
     MODES,
     cached_velocity,
@@ -66,7 +81,9 @@ from hosts.pi05.model import (
     Observation,
     Pi05,
     check_batch,
+    count_params,
     create_host,
+    init_split,
 )
 
 __all__ = [
@@ -80,20 +97,25 @@ __all__ = [
     "Actions",
     "GemmaConfig",
     "HostConfig",
+    "HostOverrides",
+    "ImageEncoder",
     "ImageEncoderConfig",
     "Observation",
     "Pi05",
     "cached_velocity",
     "check_batch",
+    "count_params",
     "create_host",
     "embed_prefix",
     "get_preset",
     "graft_config_for",
     "graft_inputs",
+    "init_split",
     "joint_velocity",
     "loss_fn",
     "make_banks",
     "prefix_cache",
+    "refit",
     "sample_actions",
     "sample_from_prefix",
     "tokenize",

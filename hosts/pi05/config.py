@@ -12,7 +12,7 @@ from typing import ClassVar, Literal
 
 import numpy as np
 
-from graft_jax.config import BankConfig, GraftConfig, is_ints, require, require_ints
+from graft_jax.config import BankConfig, GraftConfig, is_int, is_ints, require, require_ints
 from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
 
 Grafted = Literal["last_third", "all"] | tuple[int, ...]
@@ -141,6 +141,47 @@ def graft_config_for(
     )
 
 
+def refit(cfg: HostConfig, tap_channels: tuple[int, ...] | None = None, **fields) -> HostConfig:
+    """cfg with host fields replaced (and the graft's tap widths, when given), its graft re-derived: the
+    fields graft_config_for takes from the host (widths, views, image size, number of grafted blocks)
+    follow it, every other graft field is kept. A base host (graft None) takes only the host fields."""
+    host = dataclasses.replace(cfg, graft=None, **fields)
+    g = cfg.graft
+    if g is None:
+        return host
+    e = host.expert
+    bank = dataclasses.replace(
+        g.bank, width=e.width, num_views=host.num_views, image_hw=host.image_hw,
+        tap_channels=g.bank.tap_channels if tap_channels is None else tuple(tap_channels),
+    )
+    return host.replace(graft=dataclasses.replace(g, bank=bank, num_blocks=len(host.grafted_blocks),
+                                                  host_width=e.width))
+
+
+@dataclasses.dataclass(frozen=True)
+class HostOverrides:
+    """Fields of a host preset that a run replaces; None keeps the preset's (benchmarks.train:
+    ``--host-overrides.horizon 8``, ``--host-overrides.stem-strides 2 2 3``). The graft follows (refit)."""
+
+    horizon: int | None = None
+    num_steps: int | None = None  # Euler steps of sample_actions
+    grafted: Grafted | None = None
+    stem_strides: tuple[int, ...] | None = None  # image.stem_strides: () patchifies
+
+    def __post_init__(self):
+        for name in ("horizon", "num_steps"):
+            v = getattr(self, name)
+            require(v is None or is_int(v), name, v, "None (the preset's) or a positive int")
+
+    def apply(self, cfg: HostConfig) -> HostConfig:
+        """cfg with every set field replaced (HostConfig's own checks name a value that does not fit)."""
+        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        fields = {k: v for k, v in fields.items() if v is not None}
+        if "stem_strides" in fields:
+            fields["image"] = dataclasses.replace(cfg.image, stem_strides=fields.pop("stem_strides"))
+        return refit(cfg, **fields) if fields else cfg
+
+
 _MINI_GEMMA = GemmaConfig(width=128, depth=6, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32)
 _MINI = HostConfig(  # 2-core CPU: ~1.6M host params; prefix 3*48 image + 16 text + 8 state = 168 tokens
     trunk=_MINI_GEMMA,
@@ -162,7 +203,22 @@ _FULL = HostConfig(  # openpi pi0.5 sizes: Gemma-2B trunk, Gemma-300M expert, So
 
 # the mini host with a convolutional stem (the same 48 tokens per view): 72x96 -> 36x48 -> 18x24 -> 6x8
 _MINI_CONV = _MINI.replace(image=dataclasses.replace(_MINI.image, stem_strides=(2, 2, 3)))
+_GPU_GEMMA = GemmaConfig(width=512, depth=12, mlp_dim=2048, num_heads=8, num_kv_heads=1, head_dim=64)
+_GPU = HostConfig(  # one GPU, bf16; grafted on blocks 8-11 (the last third)
+    trunk=_GPU_GEMMA,
+    expert=_GPU_GEMMA,
+    image=ImageEncoderConfig(patch=6, width=256, depth=4, mlp_dim=1024, num_heads=8),
+    horizon=16,
+)
+_TINY_GEMMA = GemmaConfig(width=32, depth=3, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
+_TINY = HostConfig(  # tests only: compiles in seconds; grafted on its last block
+    trunk=_TINY_GEMMA,
+    expert=_TINY_GEMMA,
+    image=ImageEncoderConfig(patch=12, width=32, depth=1, mlp_dim=64, num_heads=2),
+    horizon=8,
+)
 
+# The one registry of host presets (benchmarks.train's `--host`, stored by name in every run's config).
 PRESETS: dict[str, HostConfig] = {
     # CPU demo host, grafted on its last 2 of 6 blocks; a 18x24 bank of the in-project backbone's taps.
     "pi05_mini": _MINI.replace(graft=graft_config_for(_MINI, tap_channels=(96,) * 4)),  # MiniRecon vit taps
@@ -172,10 +228,16 @@ PRESETS: dict[str, HostConfig] = {
     # openpi's pi0.5 (3.3B) with the paper's graft on blocks 12-17 (DA3-Giant taps, 4 x 1536 channels).
     "pi05_full": _FULL.replace(graft=graft_config_for(_FULL, tap_channels=(1536,) * 4)),
     "pi05_full_base": _FULL,
+    # the training sizes of benchmarks.train: tests (tiny) and one GPU (width 512, 12 blocks)
+    "pi05_tiny": _TINY.replace(graft=graft_config_for(_TINY, tap_channels=(16,) * 2, num_heads=2)),
+    "pi05_tiny_base": _TINY,
+    "pi05_gpu": _GPU.replace(graft=graft_config_for(_GPU, tap_channels=(96,) * 4)),
+    "pi05_gpu_base": _GPU,
 }
 
 
-def get_preset(name: str) -> HostConfig:
+def get_preset(name: str, overrides: HostOverrides | None = None) -> HostConfig:
+    """PRESETS[name] (a ValueError naming `host` for another name), with `overrides` applied."""
     if name not in PRESETS:
-        raise ValueError(f"unknown preset {name!r}; known: {sorted(PRESETS)}")
-    return PRESETS[name]
+        raise ValueError(f"host: unknown preset {name!r}; known: {sorted(PRESETS)}")
+    return PRESETS[name] if overrides is None else overrides.apply(PRESETS[name])

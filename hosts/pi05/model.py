@@ -196,18 +196,32 @@ HOST = nnx.All(
     nnx.Param,
     nnx.Not(nnx.Any(nnx.PathContains("graft"), nnx.PathContains("backbone"), nnx.OfType(nnx.LoRAParam))),
 )
+
+
+def init_split(
+    cfg: HostConfig, *filters, seed: int = 0, frame=None, dtype=jnp.float32, param_dtype=jnp.float32
+) -> tuple:
+    """(graphdef, *states) of a fresh Pi05 split by nnx filters (none: one state), initialised inside one
+    jit (eager init compiles every shape; pi05_full initialises straight in param_dtype on the device).
+
+    The one construction of fresh weights (create_host and benchmarks.policy.init_params): the key is
+    jax.random.key(seed), JAX's default threefry, whose bits are the same on CPU, GPU and TPU (rbg's are
+    not, and compile ~2-4x faster on the CPU); every run of benchmarks.train was initialised with it.
+    """
+
+    def make():
+        return Pi05(cfg, rngs=nnx.Rngs(params=jax.random.key(seed)), frame=frame, dtype=dtype,
+                    param_dtype=param_dtype)
+
+    return jit_init(make, *filters)
+
+
 def create_host(
     cfg: HostConfig, *, seed: int = 0, backbone=None, frame=None, dtype=jnp.float32, param_dtype=jnp.float32
 ) -> Pi05:
-    """Build a Pi05 with its parameters initialised inside one jit (eager init compiles every shape;
-    pi05_full initialises straight in param_dtype on the device). The backbone is attached after."""
-
-    def make():  # rbg keys: XLA's RngBitGenerator compiles ~6x faster than threefry on the CPU
-        rngs = nnx.Rngs(params=jax.random.key(seed, impl="rbg"))
-        return Pi05(cfg, rngs=rngs, frame=frame, dtype=dtype, param_dtype=param_dtype)
-
-    model = nnx.merge(*jit_init(make))
+    """Build a Pi05 with fresh parameters (init_split's); the backbone is attached after."""
     _check_backbone(cfg, backbone)
+    model = nnx.merge(*init_split(cfg, seed=seed, frame=frame, dtype=dtype, param_dtype=param_dtype))
     model.backbone = nnx.data(backbone)
     return model
 
