@@ -20,7 +20,7 @@ from jaxtyping import Array, Float
 
 from graft_jax import geometry
 from graft_jax.config import BankConfig
-from graft_jax.contract import WRIST_VIEW_IDS
+from graft_jax.contract import WRIST_VIEW_IDS, expect_array
 from graft_jax.geometry import FrameParams
 
 
@@ -167,7 +167,7 @@ def check_bank_inputs(
         n = len(taps) if isinstance(taps, (tuple, list)) else type(taps).__name__
         want = len(cfg.tap_channels)
         raise ValueError(f"taps: expected a tuple of {want} arrays (cfg.tap_channels), got {n}")
-    first = _shape_of(taps[0], "taps[0]")
+    first = expect_array(taps[0], "taps[0]", None)
     b = first[0] if first else None
     for i, (tap, c) in enumerate(zip(taps, cfg.tap_channels, strict=True)):
         _expect(tap, f"taps[{i}]", (b, v, cfg.num_tokens, c), "b v p c_l")
@@ -186,20 +186,9 @@ def check_bank_inputs(
         raise ValueError(f"wrist_view_ids: expected distinct ids, got {ids}")
 
 
-def _shape_of(x, name: str) -> tuple[int, ...]:
-    if not hasattr(x, "shape") or not hasattr(x, "dtype"):
-        raise ValueError(f"{name}: expected an array, got {type(x).__name__}")
-    return tuple(x.shape)
-
-
 def _expect(x, name: str, shape: tuple, layout: str) -> None:
-    got = _shape_of(x, name)
-    if len(got) != len(shape) or any(e is not None and g != e for g, e in zip(got, shape, strict=True)):
-        want = tuple("b" if e is None else e for e in shape)
-        raise ValueError(f"{name}: expected shape {want} ({layout}), got {got}")
-    if not jnp.issubdtype(x.dtype, jnp.floating):
-        hint = " (depth is metres: convert uint16 mm with contract.depth_mm_to_m)" if name == "depth" else ""
-        raise ValueError(f"{name}: expected a floating dtype{hint}, got {x.dtype}")
+    hint = " (depth is metres: convert uint16 mm with contract.depth_mm_to_m)" if name == "depth" else ""
+    expect_array(x, name, shape, layout, kind="floating", hint=hint)
 
 
 def _check_frame(frame: FrameParams, num_anchors: int) -> None:

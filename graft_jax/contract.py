@@ -1,5 +1,6 @@
 """The observation contract every host, backbone and simulator shares: view names and order, which views are
-the wrist cameras, the depth range and the millimetre <-> metre conversion.
+the wrist cameras, the depth range and the millimetre <-> metre conversion; and the one argument check
+(`expect_array`) that geometry, the bank and every host raise their shape/dtype ValueErrors through.
 
 One definition each, so that a renderer, a dataset, a bank and a host cannot disagree. Benchmark-side facts
 have one home each too: the arm workspace and home pose in benchmarks.sim.world, the committed evaluation
@@ -36,3 +37,25 @@ def depth_mm_to_m(depth_mm: UInt16[Array, "..."]) -> Float[Array, "..."]:
     the rounding every shipped checkpoint was trained and evaluated with.
     """
     return depth_mm.astype(np.float32) * np.float32(1.0 / MM_PER_M)
+
+
+_DTYPE_KINDS = {"floating": jnp.floating, "bool": jnp.bool_, "integer": jnp.integer}
+
+
+def expect_array(x, name: str, shape: tuple | None, layout: str = "", kind: str | None = None, hint: str = "",
+                 array_like: bool = False) -> tuple[int, ...]:
+    """x's shape (returned) is `shape`, else a ValueError naming the argument; None in shape: any size
+    (shown as *); shape None: any shape. kind: 'floating', 'bool' or 'integer', checked too.
+    array_like: accept lists (np.shape); otherwise x must be an array (has shape and dtype)."""
+    if not array_like and not (hasattr(x, "shape") and hasattr(x, "dtype")):
+        raise ValueError(f"{name}: expected an array, got {type(x).__name__}")
+    got = tuple(np.shape(x))
+    if shape is not None and (len(got) != len(shape)
+                              or any(e is not None and g != e for g, e in zip(got, shape, strict=True))):
+        want = "(" + ", ".join("*" if e is None else str(e) for e in shape) + ")"
+        raise ValueError(f"{name}: expected shape {want}{f' ({layout})' if layout else ''}, got {got}")
+    if kind is not None:
+        dtype = np.asarray(x).dtype if array_like and not hasattr(x, "dtype") else x.dtype
+        if not jnp.issubdtype(dtype, _DTYPE_KINDS[kind]):
+            raise ValueError(f"{name}: expected a {kind} dtype{hint}, got {dtype}")
+    return got

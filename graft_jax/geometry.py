@@ -27,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from graft_jax.contract import expect_array
+
 
 def grid_pixels(grid_hw: tuple[int, int], image_hw: tuple[int, int]) -> Float[Array, "p 2"]:
     """(u, v) pixel coordinates of the pixel each grid cell samples, cells in row-major order."""
@@ -70,10 +72,10 @@ def backproject(
     depth gives invalid points; `masked_geometry` is the safe entry point. Shapes are checked always
     (they are static: at trace time under jit), the rigidity of T only when it is concrete.
     """
-    _expect_shape(K, "K", (3, 3), "the 3x3 pinhole matrix")
-    _expect_shape(pixels, "pixels", (None, 2), "(u, v) per pixel")
-    _expect_shape(depth, "depth", (np.shape(pixels)[0],), "one optical-axis depth per pixel")
-    _expect_shape(T_cam_to_world, "T_cam_to_world", (4, 4), "camera to world")
+    expect_array(K, "K", (3, 3), "the 3x3 pinhole matrix", array_like=True)
+    expect_array(pixels, "pixels", (None, 2), "(u, v) per pixel", array_like=True)
+    expect_array(depth, "depth", (np.shape(pixels)[0],), "one optical-axis depth per pixel", array_like=True)
+    expect_array(T_cam_to_world, "T_cam_to_world", (4, 4), "camera to world", array_like=True)
     if is_concrete(T_cam_to_world):
         check_rigid(np.asarray(T_cam_to_world, np.float64))
     dtype = jnp.result_type(depth.dtype, K.dtype, T_cam_to_world.dtype, jnp.float32)
@@ -196,10 +198,10 @@ def fit_frame(
     observation), which is why its centre differs from the workspace centre.
     Shapes are checked always; a split with no valid point (the frame would be NaN) when concrete.
     """
-    _expect_shape(points, "points", (None, None, 3), "n observations x m cells x xyz")
+    expect_array(points, "points", (None, None, 3), "n observations x m cells x xyz", array_like=True)
     n, m = np.shape(points)[:2]
-    _expect_shape(valid, "valid", (n, m), "one flag per point")
-    _expect_shape(anchors, "anchors", (n, None, 3), "n observations x e anchors x xyz")
+    expect_array(valid, "valid", (n, m), "one flag per point", array_like=True)
+    expect_array(anchors, "anchors", (n, None, 3), "n observations x e anchors x xyz", array_like=True)
     if is_concrete(percentile):
         p = float(percentile)
         if not 0.0 <= p < 50.0:
@@ -273,14 +275,6 @@ def check_intrinsics(K: np.ndarray, image_hw: tuple[int, int], name: str = "K") 
     if cx.min() < 0 or cx.max() > w or cy.min() < 0 or cy.max() > h:
         raise ValueError(f"{name}: principal point outside the {tuple(image_hw)} (H, W) image, got cx in "
                          f"[{cx.min():.1f}, {cx.max():.1f}], cy in [{cy.min():.1f}, {cy.max():.1f}]")
-
-
-def _expect_shape(x, name: str, shape: tuple, layout: str) -> None:
-    """x has shape `shape` (None: any size there), else a ValueError naming the argument."""
-    got = tuple(np.shape(x))
-    if len(got) != len(shape) or any(e is not None and g != e for g, e in zip(got, shape, strict=True)):
-        want = str(tuple("*" if e is None else e for e in shape)).replace("'", "")  # (*, 2): any p
-        raise ValueError(f"{name}: expected shape {want} ({layout}), got {got}")
 
 
 try:  # public name in jax 0.10; guarded because jax.core keeps shrinking across releases

@@ -345,3 +345,20 @@ def test_checks_keep_jit_working_without_host_callbacks():
         jax.jit(geometry.backproject)(**{**args, "depth": args["depth"][:5]})
     with pytest.raises(ValueError, match="^anchors: expected"):
         jax.jit(geometry.fit_frame)(**{**fit, "anchors": fit["anchors"][:2]})
+
+
+def test_expect_array_names_the_argument_and_what_was_expected():
+    from graft_jax.contract import expect_array
+
+    assert expect_array(np.zeros((2, 3)), "x", (None, 3)) == (2, 3)
+    assert expect_array([1.0, 2.0], "x", (2,), array_like=True) == (2,)
+    with pytest.raises(ValueError, match=r"^x: expected shape \(\*, 4\) \(rows x 4\), got \(2, 3\)$"):
+        expect_array(np.zeros((2, 3)), "x", (None, 4), "rows x 4")
+    with pytest.raises(ValueError, match=r"^x: expected shape \(2, 3, 1\), got \(2, 3\)$"):
+        expect_array(np.zeros((2, 3)), "x", (2, 3, 1))
+    with pytest.raises(ValueError, match=r"^x: expected an array, got list$"):
+        expect_array([1.0, 2.0], "x", (2,))
+    with pytest.raises(ValueError, match=r"^t: expected a floating dtype \(mm\?\), got int32$"):
+        expect_array(np.zeros(2, np.int32), "t", (2,), kind="floating", hint=" (mm?)")
+    with pytest.raises(ValueError, match=r"^t: expected a bool dtype, got int64$"):
+        expect_array([1, 2], "t", (2,), kind="bool", array_like=True)

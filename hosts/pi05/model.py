@@ -16,7 +16,7 @@ from flax import nnx, struct
 from jaxtyping import Array, Bool, Float, Int
 
 from graft_jax.bank import check_bank_inputs
-from graft_jax.contract import WRIST_VIEW_IDS
+from graft_jax.contract import WRIST_VIEW_IDS, expect_array
 from graft_jax.geometry import FrameParams
 from graft_jax.graft import Graft
 from graft_jax.nnx_utils import jit_init
@@ -127,13 +127,13 @@ def check_batch(cfg: HostConfig, batch, model: Pi05 | None = None) -> None:
     """Refuse a malformed (Observation, Actions) batch or a bare Observation before jit (ValueError
     naming the field, expected and received). With a grafted ``model`` the bank inputs are checked too."""
     obs, actions = batch if isinstance(batch, tuple) else (batch, None)
-    b = _shape(obs.images, "images")[0] if obs.images.ndim else None
+    b = expect_array(obs.images, "images", None)[0] if obs.images.ndim else None
     h, w = cfg.image_hw
-    _expect(obs.images, "images", (b, cfg.num_views, h, w, 3), "floating")
-    _expect(obs.image_masks, "image_masks", (b, cfg.num_views), "bool")
-    _expect(obs.state, "state", (b, cfg.state_dim), "floating")
-    _expect(obs.tokens, "tokens", (b, cfg.max_text_tokens), "integer")
-    _expect(obs.token_mask, "token_mask", (b, cfg.max_text_tokens), "bool")
+    expect_array(obs.images, "images", (b, cfg.num_views, h, w, 3), kind="floating")
+    expect_array(obs.image_masks, "image_masks", (b, cfg.num_views), kind="bool")
+    expect_array(obs.state, "state", (b, cfg.state_dim), kind="floating")
+    expect_array(obs.tokens, "tokens", (b, cfg.max_text_tokens), kind="integer")
+    expect_array(obs.token_mask, "token_mask", (b, cfg.max_text_tokens), kind="bool")
     images = _concrete(obs.images)
     if images is not None:  # value checks only on concrete arrays (not under jit / eval_shape)
         lo, hi = float(np.min(images)), float(np.max(images))
@@ -143,7 +143,7 @@ def check_batch(cfg: HostConfig, batch, model: Pi05 | None = None) -> None:
         if tok.size and (tok.min() < 0 or tok.max() >= cfg.vocab_size):
             raise ValueError(f"tokens: expected ids in [0, {cfg.vocab_size}), got [{tok.min()}, {tok.max()}]")
     if actions is not None:
-        _expect(actions.actions, "actions", (b, cfg.horizon, cfg.action_dim), "floating")
+        expect_array(actions.actions, "actions", (b, cfg.horizon, cfg.action_dim), kind="floating")
     if model is not None and model.graft is not None:
         g = cfg.graft.bank
         if obs.depth is None or obs.K is None or obs.T_cam_to_world is None:
@@ -170,21 +170,6 @@ def _concrete(x) -> np.ndarray | None:
         return np.asarray(x)
     except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
         return None
-
-
-def _shape(x, name):
-    if not hasattr(x, "shape") or not hasattr(x, "dtype"):
-        raise ValueError(f"{name}: expected an array, got {type(x).__name__}")
-    return tuple(x.shape)
-
-
-def _expect(x, name: str, shape: tuple, kind: str) -> None:
-    got = _shape(x, name)
-    if len(got) != len(shape) or any(e is not None and g != e for g, e in zip(got, shape, strict=True)):
-        raise ValueError(f"{name}: expected shape {tuple('b' if e is None else e for e in shape)}, got {got}")
-    ok = {"floating": jnp.floating, "bool": jnp.bool_, "integer": jnp.integer}[kind]
-    if not jnp.issubdtype(x.dtype, ok):
-        raise ValueError(f"{name}: expected a {kind} dtype, got {x.dtype}")
 
 
 # Parameter partitions (nnx filters). The trainer holds HOST fixed during the graft-only warmup and
