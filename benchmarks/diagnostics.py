@@ -19,7 +19,7 @@ with the privileged target of each task (TARGETS) and both end effectors; rel = 
    by graft.primary_attention on the captured H: mass on the target's grid cell and its 3x3
    neighbourhood vs the uniform baseline (cells / P), entropy vs ln P.
 H, Delta and the attention are taken along the host's own sampler: num_steps Euler steps from
-N(0, I) noise of a fixed key, kappa = 1 (evaluation), hosts.pi05.flow's prefix and bank K/V.
+N(0, I) noise of a fixed key, kappa = 1 (evaluation), the host's encode (hosts.encode) and bank K/V.
 Cost: one pass of the sampler per kept checkpoint over the frames, plus rendering them once. Measured on
 the loaded 2-core CPU box, pi05_mini, 10 Euler steps: ~30 s compile, then ~10 s per 32 frames and
 checkpoint (so ~5 min for 5 tasks x 2 configs x 50 seeds and 2 checkpoints), ~10 s per task and config
@@ -42,12 +42,12 @@ import numpy as np
 import tyro
 from jaxtyping import Array, Bool, Float, Int
 
+import hosts
 from benchmarks import policy
 from benchmarks.evaluate import env_fns, load_policy
 from benchmarks.fileio import write_json
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
 from graft_jax.train import CheckpointManager
-from hosts.pi05 import cached_velocity, embed_prefix, make_banks, prefix_cache
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALPHAS = np.logspace(-8, 4, 25)  # ridge strengths per training sample, on standardised features
@@ -294,17 +294,16 @@ def _measure_batch(graphdef, params, obs, noise, cells, num_steps: int):
     H and Delta always come back (one compile; a batch's are small), measure keeps them on request."""
     model = policy.merge(graphdef, params)
     grid = model.cfg.graft.bank.grid_hw
-    embs, mask = embed_prefix(model, obs)
-    banks = make_banks(model, obs, "graft")
+    ctx = hosts.encode(model, obs)
+    banks = hosts.make_banks(model, obs, "graft")
     kv = model.graft.bank_kv(banks)
-    cache, p_out = prefix_cache(model, embs, mask)
     b = noise.shape[0]
     kappa, dt = jnp.ones((b,), jnp.float32), -1.0 / num_steps
 
-    def step(carry, _):  # one step of hosts.pi05.flow.sample_from_prefix's loop
+    def step(carry, _):  # one step of the host's sampler (hosts.core.flow.euler)
         x, t = carry
         cap: list = []
-        v, _ = cached_velocity(model, cache, mask, x, jnp.broadcast_to(t, (b,)), kv, kappa, capture=cap)
+        v = hosts.velocity(model, ctx, x, jnp.broadcast_to(t, (b,)), kv, kappa, capture=cap)
         H, D = jnp.stack([c[0] for c in cap]), jnp.stack([c[1] for c in cap])  # [M b t D]
         att = [attention_stats(model.graft.primary_attention(i, c[0], kv), cells, grid)
                for i, c in enumerate(cap)]
@@ -319,7 +318,7 @@ def _measure_batch(graphdef, params, obs, noise, cells, num_steps: int):
         "ratio": swap(ratio.mean(-1)), "mass_cell": swap(mass), "mass_3x3": swap(mass_nbr),
         "entropy": swap(ent),
         "bank": pool_tokens(banks.reshape(b, -1, banks.shape[-1])),
-        "prefix_out": pool_tokens(p_out, mask), "prefix_embed": pool_tokens(embs, mask),
+        **{name: pool_tokens(tokens, mask) for name, (tokens, mask) in ctx.probes.items()},
         "H": f32(H), "delta": f32(D),
     }
     return out

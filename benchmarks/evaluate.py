@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
+import hosts
 from benchmarks import policy, report
 from benchmarks.fileio import write_json
 from benchmarks.record import record_episode
@@ -38,11 +39,10 @@ from benchmarks.tasks import make_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, load_seeds, resolve_seeds  # noqa: F401
 from graft_jax import geometry
 from graft_jax.backbone import load_backbone
-from graft_jax.config import config_from_dict
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.train import CheckpointManager
 from graft_jax.train.normalize import NormStats
-from hosts.pi05 import HostConfig, make_banks, sample_actions
+from hosts import make_banks
 
 
 @dataclasses.dataclass
@@ -95,7 +95,7 @@ def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedP
     """Strictly restore a benchmarks.train run (every group of the host it was trained as)."""
     ckpt = CheckpointManager(os.path.join(run_dir, "checkpoints"))
     meta = ckpt.read_meta(step)
-    host_cfg = config_from_dict(HostConfig, meta["host_config"])
+    host_cfg = policy.host_config_from_meta(meta)
     dtype = jnp.bfloat16 if meta["config"].get("dtype") == "bfloat16" else jnp.float32
     graphdef, abstract = policy.abstract_params(host_cfg, dtype)
     params, _ = ckpt.restore_groups(list(policy.GROUPS), abstract, step)
@@ -301,7 +301,8 @@ def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
 
     @jax.jit
     def run(params, obs, key):
-        return sample_actions(policy.merge(pol.graphdef, params), obs, key, num_steps=steps, mode=host_mode)
+        model = policy.merge(pol.graphdef, params)
+        return hosts.sample_actions(model, obs, key, num_steps=steps, mode=host_mode)
 
     def act(raw, key, with_banks: bool = False):
         taps = pol.taps(raw["rgb"]) if pol.grafted else None

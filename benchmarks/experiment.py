@@ -39,7 +39,7 @@ from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
 from graft_jax.config import config_from_dict
 from graft_jax.train import CheckpointManager
-from hosts.pi05 import HostOverrides
+from hosts import HostOverrides
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODES = ("base", "graft", "bank_off", "bank_shuffle")

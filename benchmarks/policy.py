@@ -1,10 +1,12 @@
-"""The pi0.5-like host as a trainable/evaluable policy of the MJX benchmark: build, split, feed, load.
+"""A host (any family of the hosts registry) as a trainable/evaluable policy of the MJX benchmark: build,
+split, feed, load.
 
 Shared by benchmarks.train and benchmarks.evaluate (one way to do each thing): a host preset of the one
-registry (hosts.pi05.PRESETS) with a run's switches, the nnx split into the trainer's parameter groups
-(graft / lora / host / frozen), raw benchmark frames -> hosts.pi05 Observation/Actions (RGB to
-[-1, 1], depth mm -> m, quantile-normalised state/actions, instruction tokens, precomputed frozen
-taps), fitting the frame on training frames, and loading a checkpoint back into a model.
+registry (hosts.PRESETS: pi05 and dit presets by name) with a run's switches, the nnx split into the
+trainer's parameter groups (graft / lora / host / frozen), raw benchmark frames -> hosts
+Observation/Actions (RGB to [-1, 1], depth mm -> m, quantile-normalised state/actions, instruction
+tokens, precomputed frozen taps), fitting the frame on training frames, and loading a checkpoint back
+into a model.
 """
 
 from __future__ import annotations
@@ -20,24 +22,13 @@ from flax import nnx
 from jaxtyping import Float
 from tqdm.auto import tqdm
 
+import hosts
 from graft_jax import geometry
+from graft_jax.config import config_from_dict
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.nnx_utils import jit_split
 from graft_jax.train.normalize import NormStats
-from hosts.pi05 import (
-    GRAFT,
-    HOST,
-    LORA,
-    Actions,
-    HostConfig,
-    HostOverrides,
-    Observation,
-    Pi05,
-    get_preset,
-    init_split,
-    refit,
-    tokenize,
-)
+from hosts import GRAFT, HOST, LORA, Actions, HostOverrides, Observation, tokenize
 
 GROUPS = ("graft", "lora", "host", "frozen")  # nnx.split order: first matching filter wins
 # openpi's DeltaActions / AbsoluteActions: each arm's xyz target relative to its TCP in the state at the
@@ -54,11 +45,11 @@ def host_config(
     lora_rank: int = 0,
     tap_channels: tuple[int, ...] | None = None,
     logit_scale: str | None = None,
-) -> HostConfig:
-    """A host preset (hosts.pi05.PRESETS; ValueError naming `host` for another name) with a run's host
+) -> Any:
+    """A host preset (hosts.PRESETS; ValueError naming `host` for another name) with a run's host
     fields replaced (`overrides`) and its graft switches (p_drop, output-projection init, LoRA, tap widths,
     logit scale). benchmarks.train's TrainConfig.host_config calls it with the run's fields."""
-    cfg = refit(get_preset(name, overrides), tap_channels, lora_rank=lora_rank)
+    cfg = hosts.get_preset(name, overrides).refit(tap_channels, lora_rank=lora_rank)
     if cfg.graft is not None:
         g = cfg.graft
         bank = dataclasses.replace(
@@ -75,27 +66,33 @@ def host_config(
     return cfg
 
 
-def init_params(cfg: HostConfig, frame: geometry.FrameParams | None, seed: int, dtype=jnp.float32):
-    """(graphdef, {group: nnx.State}) of a fresh host: hosts.pi05.init_split (create_host's weights for the
+def init_params(cfg: Any, frame: geometry.FrameParams | None, seed: int, dtype=jnp.float32):
+    """(graphdef, {group: nnx.State}) of a fresh host: hosts.init_split (create_host's weights for the
     same seed), split into GROUPS."""
-    graphdef, *states = init_split(cfg, GRAFT, LORA, HOST, ..., seed=seed, frame=frame, dtype=dtype)
+    graphdef, *states = hosts.init_split(cfg, GRAFT, LORA, HOST, ..., seed=seed, frame=frame, dtype=dtype)
     return graphdef, dict(zip(GROUPS, states, strict=True))
 
 
-def abstract_params(cfg: HostConfig, dtype=jnp.float32):
+def abstract_params(cfg: Any, dtype=jnp.float32):
     """(graphdef, {group: abstract nnx.State}) without allocating."""
-    m = nnx.eval_shape(lambda: Pi05(cfg, rngs=nnx.Rngs(0), dtype=dtype))
+    m = nnx.eval_shape(lambda: hosts.family(cfg).Model(cfg, rngs=nnx.Rngs(0), dtype=dtype))
     graphdef, *states = nnx.split(m, GRAFT, LORA, HOST, ...)
     return graphdef, dict(zip(GROUPS, states, strict=True))
 
 
-def merge(graphdef, params: Mapping[str, Any]) -> Pi05:
+def merge(graphdef, params: Mapping[str, Any]):
     return nnx.merge(graphdef, *(params[g] for g in GROUPS))
+
+
+def host_config_from_meta(meta: Mapping[str, Any]) -> Any:
+    """The resolved host config a run stored, read with its family's config class (the family of the
+    run's preset name; runs from before the dit host are pi05's)."""
+    return config_from_dict(hosts.family(meta["config"]["host"]).HostConfig, meta["host_config"])
 
 
 def to_batch(
     raw: Mapping[str, np.ndarray],
-    cfg: HostConfig,
+    cfg: Any,
     norm: NormStats,
     taps: tuple[np.ndarray, ...] | None = None,
 ) -> tuple[Observation, Actions | None]:

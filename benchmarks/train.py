@@ -1,21 +1,22 @@
-"""Train the pi0.5-like host, ungrafted or grafted, on MJX demonstrations (openpi-style CLI).
+"""Train a host (pi0.5-like or DiT), ungrafted or grafted, on MJX demonstrations (openpi-style CLI).
 
     python -m benchmarks.train pi05_mini_base --exp-name demo_base
     python -m benchmarks.train pi05_mini_graft --exp-name demo_graft --init-from runs/demo_base
     python -m benchmarks.train pi05_mini_graft --exp-name demo_graft --resume   # continue the latest step
 
 Presets (PRESETS below) are frozen TrainConfigs; every field can be overridden on the command line
-(tyro): the host by name (`--host pi05_mini_conv_base`, a hosts.pi05.PRESETS preset) and its fields over
-that (`--host-overrides.horizon 8`; TrainConfig.host_config resolves both). The paper's recipe, each
-switch a field: the host's own flow-matching loss with the banks in its conditioning, no auxiliary loss;
-the graft starts from the trained base (`init_from`); graft output projections at std 1e-2
-(`graft_out_init_std`); a graft-only warmup with the host fixed (`graft_warmup_steps`), then full
-fine-tuning (or LoRA, `finetune="lora"`, the ablation); whole-graft dropout (`p_drop` 0.1); openpi's
-AdamW + warmup/cosine + global-norm clipping. The frozen backbone never trains: its taps are computed
-once per frame. The fair base (`*_base_fair`) continues the base for the graft run's number of steps on
-the same data. Frame params and action/state normalisation are fitted on the training split before
-training (or inherited from `init_from`) and stored in every checkpoint with the optimizer state, step,
-RNG, config and data position (= step).
+(tyro): the host by name (`--host pi05_mini_conv_base`, `--host dit_mini`: a hosts.PRESETS preset) and
+its fields over that (`--host-overrides.horizon 8`; TrainConfig.host_config resolves both). The paper's
+recipe, each switch a field: the host's own flow-matching loss with the banks in its conditioning, no
+auxiliary loss; the graft starts from the trained base (`init_from`); graft output projections at std
+1e-2 (`graft_out_init_std`); a graft-only warmup with the host fixed (`graft_warmup_steps`), then full
+fine-tuning (or LoRA, `finetune="lora"`, the ablation; or the graft alone with the host frozen for the
+whole run, `finetune="graft_only"`, the paper's Fast-WAM recipe); whole-graft dropout (`p_drop` 0.1);
+openpi's AdamW + warmup/cosine + global-norm clipping. The frozen backbone never trains: its taps are
+computed once per frame. The fair base (`*_base_fair`) continues the base for the graft run's number of
+steps on the same data. Frame params and action/state normalisation are fitted on the training split
+before training (or inherited from `init_from`) and stored in every checkpoint with the optimizer state,
+step, RNG, config and data position (= step).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
+import hosts
 from benchmarks import data as reader
 from benchmarks import policy
 from benchmarks.data import BatchSampler
@@ -54,8 +56,8 @@ from graft_jax.train import (
     shard_batch,
 )
 from graft_jax.train.normalize import NormStats, fit_norm_stats
-from hosts.pi05 import PRESETS as HOST_PRESETS
-from hosts.pi05 import HostConfig, HostOverrides, loss_fn
+from hosts import PRESETS as HOST_PRESETS
+from hosts import HostOverrides
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,7 +92,7 @@ class DataConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    host: str = "pi05_mini"  # a hosts.pi05.PRESETS name (stored by name); a *_base preset is ungrafted
+    host: str = "pi05_mini"  # a hosts.PRESETS name (pi05_*, dit_*; stored by name); *_base is ungrafted
     # host fields replaced over the preset (--host-overrides.horizon 8); resolved by host_config()
     host_overrides: HostOverrides = HostOverrides()
     exp_name: str = ""  # the run directory is runs_dir/exp_name
@@ -102,7 +104,8 @@ class TrainConfig:
     )
     steps: int = 400
     graft_warmup_steps: int = 0  # first steps: only the graft trains, the host is held fixed
-    finetune: Literal["full", "lora"] = "full"  # after the warmup: host + graft, or LoRA adapters + graft
+    # after the warmup: host + graft, LoRA adapters + graft, or the graft alone (host frozen: Fast-WAM's)
+    finetune: Literal["full", "lora", "graft_only"] = "full"
     lora_rank: int = 8  # used when finetune == "lora"
     p_drop: float = 0.1  # whole-graft dropout, one Bernoulli per sample shared by every grafted block
     graft_out_init_std: float = 1e-2  # graft output projections (W_O, W_merge, W_out) init std
@@ -126,9 +129,9 @@ class TrainConfig:
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("host_overrides",)
 
     def __post_init__(self):
-        require(self.host in HOST_PRESETS, "host", self.host, f"a hosts.pi05 preset: {sorted(HOST_PRESETS)}")
+        require(self.host in HOST_PRESETS, "host", self.host, f"a hosts preset: {sorted(HOST_PRESETS)}")
         require(isinstance(self.host_overrides, HostOverrides), "host_overrides", self.host_overrides,
-                "a hosts.pi05 HostOverrides")
+                "a hosts HostOverrides")
         require(isinstance(self.data, DataConfig), "data", self.data, "a DataConfig")
         require(isinstance(self.optimizer, OptimizerConfig), "optimizer", self.optimizer,
                 "an OptimizerConfig")
@@ -153,7 +156,7 @@ class TrainConfig:
     def run_dir(self) -> str:
         return os.path.join(self.runs_dir, self.exp_name)
 
-    def host_config(self, tap_channels: tuple[int, ...] | None = None) -> HostConfig:
+    def host_config(self, tap_channels: tuple[int, ...] | None = None) -> Any:
         """The run's host, resolved in this one place: the preset `host` with `host_overrides` and the
         run's graft switches (p_drop, output-projection init, logit scale, the LoRA rank when finetune is
         "lora"); tap_channels: the widths of the backbone's taps (None: the preset's)."""
@@ -263,6 +266,24 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     ),
 }
 
+# The DiT host (hosts.dit) through the same recipes: the host preset is the only switch. dit_mini_graft_only
+# is the paper's Fast-WAM recipe: the graft alone trains, the host stays frozen for the whole run.
+_DIT = {
+    "dit_mini_base": ("CPU DiT base: dit_mini from scratch (the pi05_mini_base recipe).", "pi05_mini_base",
+                      "dit_mini_base"),
+    "dit_mini_graft": ("CPU DiT graft from the DiT base (the pi05_mini_graft recipe).", "pi05_mini_graft",
+                       "dit_mini"),
+    "dit_mini_base_fair": ("CPU DiT fair base: continues the DiT base for the graft's steps.",
+                           "pi05_mini_base_fair", "dit_mini_base"),
+}
+PRESETS.update({name: (doc, dataclasses.replace(PRESETS[recipe][1], host=host))
+                for name, (doc, recipe, host) in _DIT.items()})
+PRESETS["dit_mini_graft_only"] = (
+    "CPU DiT graft, Fast-WAM's recipe: from the DiT base, only the graft trains (host frozen), 300 steps.",
+    dataclasses.replace(PRESETS["pi05_mini_graft"][1], host="dit_mini", finetune="graft_only",
+                        graft_warmup_steps=0),
+)
+
 
 def get_preset(name: str) -> TrainConfig:
     if name not in PRESETS:
@@ -320,7 +341,7 @@ def train(
         frame = policy.frame_from_meta(base_meta, f"init_from {cfg.init_from}")
     else:
         norm = fit_norm_stats(frames["state"], frames["actions"])
-        grid = (host_cfg.graft or HOST_PRESETS["pi05_mini"].graft).bank.grid_hw
+        grid = (host_cfg.graft or HOST_PRESETS["pi05_mini"].graft).bank.grid_hw  # a base: the mini grid
         frame = policy.fit_frame_from(frames, grid)
 
     graphdef, params = policy.init_params(host_cfg, frame, cfg.seed, dtype)
@@ -353,7 +374,7 @@ def train(
         meta["data_position"] = saved["data_position"]
 
     def loss(p, batch, key):
-        return loss_fn(policy.merge(graphdef, p), batch, key, train=True)
+        return hosts.loss_fn(policy.merge(graphdef, p), batch, key, train=True)
 
     steps = {
         name: jax.jit(
@@ -376,7 +397,7 @@ def train(
         if "instruction" in frames:
             raw["instruction"] = [frames["instruction"][j] for j in idx]
         batch = policy.to_batch(raw, host_cfg, norm, None if taps is None else tuple(t[idx] for t in taps))
-        stage = "warmup" if grafted and i < cfg.graft_warmup_steps else "main"
+        stage = "warmup" if "warmup" in steps and i < cfg.graft_warmup_steps else "main"
         state, m = steps[stage](state, shard_batch(batch, mesh))
         if (i + 1) % cfg.log_interval == 0 or i + 1 == cfg.steps or i == start:
             rec = {
@@ -421,9 +442,9 @@ def load_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
 def _stages(cfg: TrainConfig, grafted: bool) -> dict[str, tuple[str, ...]]:
     if not grafted:
         return {"main": ("host",)}
-    main = ("graft", "host") if cfg.finetune == "full" else ("graft", "lora")
+    main = {"full": ("graft", "host"), "lora": ("graft", "lora"), "graft_only": ("graft",)}[cfg.finetune]
     stages = {"main": main}
-    if cfg.graft_warmup_steps > 0:
+    if cfg.graft_warmup_steps > 0 and main != ("graft",):  # graft_only: the whole run is the warmup's
         stages["warmup"] = ("graft",)
     return stages
 

@@ -1,6 +1,7 @@
 """Dependency direction (docs/architecture.md): graft_jax and hosts import without mujoco or rerun installed,
 no module of graft_jax, hosts or benchmarks takes part in an import cycle, and benchmarks import a host
-only through its public API (hosts.pi05, never hosts.pi05.flow or another submodule)."""
+only through the public API: the registry (hosts) or a family package (hosts.pi05, hosts.dit), never a
+submodule (hosts.pi05.flow) or the shared internals (hosts.core)."""
 
 from __future__ import annotations
 
@@ -127,26 +128,33 @@ def test_no_import_cycles():
     assert cycles(graph) == []
 
 
-def private_imports(graph: dict[str, set[str]], importer: str = "benchmarks", package: str = "hosts.pi05"):
-    """'module -> target' for each module of `importer` that imports a submodule of `package`."""
+def private_imports(graph: dict[str, set[str]], importer: str = "benchmarks", package: str = "hosts"):
+    """'module -> target' for each module of `importer` that imports a private module of `package`: a
+    submodule of a family (package.X.Y) or package.core."""
     return sorted(f"{m} -> {t}" for m, targets in graph.items() if m.split(".")[0] == importer
-                  for t in targets if t.startswith(package + "."))
+                  for t in targets if t.startswith(package + ".")
+                  and (t.count(".") >= 2 or t == package + ".core"))
 
 
 def test_private_import_finder_flags_every_form(tmp_path):
     (tmp_path / "hosts" / "pi05").mkdir(parents=True)
+    (tmp_path / "hosts" / "core").mkdir(parents=True)
     (tmp_path / "benchmarks").mkdir()
-    for f in ("hosts/__init__.py", "hosts/pi05/__init__.py", "hosts/pi05/flow.py", "benchmarks/__init__.py"):
+    for f in ("hosts/__init__.py", "hosts/pi05/__init__.py", "hosts/pi05/flow.py", "hosts/core/__init__.py",
+              "hosts/core/flow.py", "benchmarks/__init__.py"):
         (tmp_path / f).write_text("")
     (tmp_path / "benchmarks" / "a.py").write_text("from hosts.pi05.flow import loss_fn\n")
     (tmp_path / "benchmarks" / "b.py").write_text("from hosts.pi05 import flow\n")
     (tmp_path / "benchmarks" / "c.py").write_text("def f():\n    import hosts.pi05.flow\n")
-    (tmp_path / "benchmarks" / "d.py").write_text("from hosts.pi05 import loss_fn\nimport hosts.pi05\n")
+    (tmp_path / "benchmarks" / "d.py").write_text(
+        "from hosts.pi05 import loss_fn\nimport hosts.pi05\nimport hosts\n")
+    (tmp_path / "benchmarks" / "e.py").write_text("from hosts.core import flow\n")
     graph = import_graph(tmp_path, ("hosts", "benchmarks"))
-    assert private_imports(graph) == [f"benchmarks.{m} -> hosts.pi05.flow" for m in "abc"]
+    assert private_imports(graph) == [*(f"benchmarks.{m} -> hosts.pi05.flow" for m in "abc"),
+                                      "benchmarks.e -> hosts.core", "benchmarks.e -> hosts.core.flow"]
 
 
-def test_benchmarks_use_only_the_public_api_of_hosts_pi05():
+def test_benchmarks_use_only_the_public_api_of_hosts():
     assert private_imports(import_graph()) == []
 
 

@@ -40,7 +40,7 @@ from hosts.pi05 import (
     tokenize,
 )
 from hosts.pi05.__main__ import main as count_main
-from hosts.pi05.encoders import ImageEncoder
+from hosts.core.encoders import ImageEncoder
 from hosts.pi05.model import count_params
 
 _BASE = PRESETS["pi05_tiny_base"].replace(  # the registry's tiny host on 16 x 16 images (TinyTaps: 4 x 4)

@@ -239,3 +239,28 @@ def test_two_forced_host_devices_match_one_device(runs):
     # Later steps follow different all-reduce orders of the gradient, which Adam's per-coordinate
     # normalisation amplifies for near-zero coordinates (measured: <= 3e-5 relative after 3 updates).
     np.testing.assert_allclose(two_l, one_l, rtol=2e-4)
+
+
+def test_dit_host_trains_through_the_same_trainer_and_graft_only_keeps_the_host_frozen(runs):
+    """The DiT host by preset name alone (no host branch in benchmarks.train): a base, then the paper's
+    Fast-WAM recipe (finetune graft_only): the host's weights stay bitwise the base's, the graft's move, the
+    strict invariant holds on the checkpoint (graft_jax.invariant's CLI too), and evaluate reads it back."""
+    from benchmarks import evaluate, policy
+    from graft_jax import invariant
+
+    tmp, frames, *_ = runs
+    T.train(tiny(tmp, "dit_base", host="dit_tiny_base", steps=1), frames)
+    taps = tuple(np.random.default_rng(1).normal(size=(8, 3, 432, 16)).astype(np.float16) for _ in range(2))
+    out = T.train(tiny(tmp, "dit_graft", host="dit_tiny", steps=2, finetune="graft_only", p_drop=0.0,
+                       init_from=str(tmp / "dit_base")), frames, taps=taps)
+    assert out["invariant"]["passed"] and out["invariant"]["drift"] == 0.0
+    base = evaluate.load_policy(str(tmp / "dit_base"))
+    graft = evaluate.load_policy(str(tmp / "dit_graft"), backbone=object())  # trained on given taps
+    assert type(graft.host_cfg).__name__ == "DiTConfig" and graft.host_cfg.graft is not None
+    same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), base.params["host"], graft.params["host"])
+    assert all(jax.tree.leaves(same))  # the host never trained
+    _, fresh = policy.init_params(graft.host_cfg, policy.frame_from_meta(graft.meta, "graft"), seed=0)
+    moved = jax.tree.map(lambda a, b: float(np.abs(np.asarray(a) - np.asarray(b)).max()),
+                         graft.params["graft"], fresh["graft"])
+    assert max(jax.tree.leaves(moved)) > 2e-5  # the graft did: Adam moves ~lr a step (2.5e-5, 5e-5 in warmup)
+    assert invariant.main(["--checkpoint", str(tmp / "dit_graft")]) == 0

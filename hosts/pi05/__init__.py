@@ -39,8 +39,11 @@ API (stable; the trainer codes against it)::
 * openpi reference path (bypasses image encoder and embedder): ``joint_velocity``, ``prefix_cache``,
   ``cached_velocity``, ``sample_from_prefix`` on given prefix embeddings.
 * Presets: ``PRESETS`` is the one registry (mini, conv-stem mini, tiny for tests, one-GPU, openpi's
-  full size; ``*_base`` without a graft); runs store the name. ``refit(cfg, tap_channels, **fields)``
+  full size; ``*_base`` without a graft); runs store the name. ``cfg.refit(tap_channels, **fields)``
   replaces host fields and re-derives the graft for them; ``HostOverrides`` is the typed set a CLI takes.
+* Hosts' common API (hosts/__init__.py; hosts.dit has the same): ``Model``, ``encode(model, obs)`` ->
+  ObsContext and ``velocity(model, ctx, x_t, t, graft_kv, kappa, capture)``, beside loss_fn and
+  sample_actions. The pytrees, partitions, check_batch and the graft plumbing are hosts.core's.
 * Fresh weights: ``create_host(cfg, seed=s)`` and ``init_split(cfg, *filters, seed=s)`` (nnx.split by
   the filters, e.g. GRAFT, LORA, HOST, ...) give the same leaves for the same seed (threefry keys).
 * ``python -m hosts.pi05 --preset pi05_full --count --json``: parameter counts (jax.eval_shape;
@@ -49,20 +52,20 @@ API (stable; the trainer codes against it)::
 Imports nothing of benchmarks, mujoco or rerun.
 """
 
+from hosts.core.config import HostOverrides
+from hosts.core.encoders import ImageEncoder, ImageEncoderConfig, tokenize
+from hosts.core.model import ObsContext
 from hosts.pi05.config import (
     PRESETS,
     HostConfig,
-    HostOverrides,
-    ImageEncoderConfig,
     get_preset,
     graft_config_for,
-    refit,
 )
-from hosts.pi05.encoders import ImageEncoder, tokenize
 from hosts.pi05.flow import (
     MODES,
     cached_velocity,
     embed_prefix,
+    encode,
     graft_inputs,
     joint_velocity,
     loss_fn,
@@ -70,6 +73,7 @@ from hosts.pi05.flow import (
     prefix_cache,
     sample_actions,
     sample_from_prefix,
+    velocity,
 )
 from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
 from hosts.pi05.model import (
@@ -86,6 +90,8 @@ from hosts.pi05.model import (
     init_split,
 )
 
+Model = Pi05  # hosts' common API: the family's module class
+
 __all__ = [
     "BACKBONE",
     "GEMMA_VARIANTS",
@@ -100,6 +106,8 @@ __all__ = [
     "HostOverrides",
     "ImageEncoder",
     "ImageEncoderConfig",
+    "Model",
+    "ObsContext",
     "Observation",
     "Pi05",
     "cached_velocity",
@@ -107,6 +115,7 @@ __all__ = [
     "count_params",
     "create_host",
     "embed_prefix",
+    "encode",
     "get_preset",
     "graft_config_for",
     "graft_inputs",
@@ -115,8 +124,8 @@ __all__ = [
     "loss_fn",
     "make_banks",
     "prefix_cache",
-    "refit",
     "sample_actions",
     "sample_from_prefix",
     "tokenize",
+    "velocity",
 ]

@@ -8,46 +8,12 @@ action chunk, the grafted blocks and the graft's own config. Imports nothing of 
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar, Literal
 
-import numpy as np
-
-from graft_jax.config import BankConfig, GraftConfig, is_int, is_ints, require, require_ints
+from graft_jax.config import GraftConfig, is_ints, require, require_ints
+from hosts.core.config import Grafted, HostOverrides, check_grafted, grafted_blocks, refit_graft
+from hosts.core.config import graft_config_for as core_graft_config_for
+from hosts.core.encoders import ImageEncoderConfig
 from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
-
-Grafted = Literal["last_third", "all"] | tuple[int, ...]
-
-
-@dataclasses.dataclass(frozen=True)
-class ImageEncoderConfig:
-    """Patchify + pre-LN transformer per view (shared weights across views), projected to the trunk.
-
-    stem_strides: () patchifies linearly (SigLIP's). Otherwise a convolutional stem (Xiao et al. 2021,
-    "Early convolutions help transformers see better"): one 3x3 conv + GELU per stride, channels
-    doubling up to `width` at the last, whose strides multiply to `patch`; the same tokens come out.
-    Measured by benchmarks.localization_probe (touch_top, 256 scenes, 600 steps, one seed): the box top
-    placed to 3.20 cm held-out with the conv stem, 3.66 cm with patchify (benchmarks/results/).
-    """
-
-    patch: int
-    width: int
-    depth: int
-    mlp_dim: int
-    num_heads: int
-    stem_strides: tuple[int, ...] = ()
-    # absent from configs written before it existed (the shipped base): those are linear patchify
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("stem_strides",)
-
-    def __post_init__(self):
-        require_ints(self, "patch", "width", "depth", "mlp_dim", "num_heads")
-        s = self.stem_strides
-        ok = (isinstance(s, (tuple, list)) and len(s) == 0) or (is_ints(s) and int(np.prod(s)) == self.patch)
-        require(ok, "stem_strides", s, f"() or positive strides whose product is patch {self.patch}")
-        require(self.width % 2 ** max(len(s) - 1, 0) == 0, "stem_strides", s,
-                f"no more strides than width {self.width} halves into (stem channels double per stride)")
-        # head dim = width / num_heads (encoders.py)
-        require(self.width % self.num_heads == 0, "num_heads", self.num_heads,
-                f"a positive divisor of width {self.width}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,10 +49,7 @@ class HostConfig:
         p = self.image.patch
         require(is_ints(self.image_hw, 2) and self.image_hw[0] % p == 0 and self.image_hw[1] % p == 0,
                 "image_hw", self.image_hw, f"(H, W) of positive multiples of image.patch {p}")
-        L, gr = e.depth, self.grafted
-        ok = (gr in ("last_third", "all") if isinstance(gr, str)
-              else is_ints(gr, low=0) and list(gr) == sorted(set(gr)) and gr[-1] < L)
-        require(ok, "grafted", gr, f"'last_third', 'all' or increasing, distinct block ids in [0, {L})")
+        check_grafted(self.grafted, e.depth)
         blocks = self.grafted_blocks
         if self.graft is not None:
             g = self.graft
@@ -100,12 +63,7 @@ class HostConfig:
     @property
     def grafted_blocks(self) -> tuple[int, ...]:
         """Expert blocks that receive H <- H + kappa * Delta before them (default: the last third)."""
-        L = self.expert.depth
-        if self.grafted == "last_third":
-            return tuple(range(L - L // 3, L))
-        if self.grafted == "all":
-            return tuple(range(L))
-        return tuple(self.grafted)
+        return grafted_blocks(self.grafted, self.expert.depth)
 
     @property
     def image_tokens(self) -> int:
@@ -115,8 +73,20 @@ class HostConfig:
     def prefix_len(self) -> int:
         return self.num_views * self.image_tokens + self.max_text_tokens + self.state_dim
 
+    @property
+    def host_width(self) -> int:
+        """Width of the states H the graft reads and writes (the action expert's)."""
+        return self.expert.width
+
     def replace(self, **kw) -> HostConfig:
         return dataclasses.replace(self, **kw)
+
+    def refit(self, tap_channels: tuple[int, ...] | None = None, **fields) -> HostConfig:
+        """Host fields replaced (and the graft's tap widths, when given), the graft re-derived: the fields
+        graft_config_for takes from the host (widths, views, image size, number of grafted blocks) follow
+        it, every other graft field is kept. A base host (graft None) takes only the host fields."""
+        host = dataclasses.replace(self, graft=None, **fields)
+        return host if self.graft is None else host.replace(graft=refit_graft(self.graft, host, tap_channels))
 
 
 def graft_config_for(
@@ -126,60 +96,9 @@ def graft_config_for(
     num_heads: int | None = None,
     **kw,
 ) -> GraftConfig:
-    """The graft of a host: injection width = expert width, M = number of grafted blocks."""
-    e = host.expert
-    bank = BankConfig(
-        width=e.width, tap_channels=tuple(tap_channels), grid_hw=grid_hw, num_views=host.num_views,
-        image_hw=host.image_hw,  # K and the depth grid refer to the host's own image size
-    )
-    return GraftConfig(
-        bank=bank,
-        num_blocks=len(host.grafted_blocks),
-        host_width=e.width,
-        num_heads=num_heads or e.num_heads,
-        **kw,
-    )
-
-
-def refit(cfg: HostConfig, tap_channels: tuple[int, ...] | None = None, **fields) -> HostConfig:
-    """cfg with host fields replaced (and the graft's tap widths, when given), its graft re-derived: the
-    fields graft_config_for takes from the host (widths, views, image size, number of grafted blocks)
-    follow it, every other graft field is kept. A base host (graft None) takes only the host fields."""
-    host = dataclasses.replace(cfg, graft=None, **fields)
-    g = cfg.graft
-    if g is None:
-        return host
-    e = host.expert
-    bank = dataclasses.replace(
-        g.bank, width=e.width, num_views=host.num_views, image_hw=host.image_hw,
-        tap_channels=g.bank.tap_channels if tap_channels is None else tuple(tap_channels),
-    )
-    return host.replace(graft=dataclasses.replace(g, bank=bank, num_blocks=len(host.grafted_blocks),
-                                                  host_width=e.width))
-
-
-@dataclasses.dataclass(frozen=True)
-class HostOverrides:
-    """Fields of a host preset that a run replaces; None keeps the preset's (benchmarks.train:
-    ``--host-overrides.horizon 8``, ``--host-overrides.stem-strides 2 2 3``). The graft follows (refit)."""
-
-    horizon: int | None = None
-    num_steps: int | None = None  # Euler steps of sample_actions
-    grafted: Grafted | None = None
-    stem_strides: tuple[int, ...] | None = None  # image.stem_strides: () patchifies
-
-    def __post_init__(self):
-        for name in ("horizon", "num_steps"):
-            v = getattr(self, name)
-            require(v is None or is_int(v), name, v, "None (the preset's) or a positive int")
-
-    def apply(self, cfg: HostConfig) -> HostConfig:
-        """cfg with every set field replaced (HostConfig's own checks name a value that does not fit)."""
-        fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        fields = {k: v for k, v in fields.items() if v is not None}
-        if "stem_strides" in fields:
-            fields["image"] = dataclasses.replace(cfg.image, stem_strides=fields.pop("stem_strides"))
-        return refit(cfg, **fields) if fields else cfg
+    """The graft of a pi0.5 host: injection width = expert width, heads = the expert's (default)."""
+    return core_graft_config_for(host, tap_channels, num_heads=num_heads or host.expert.num_heads,
+                                 grid_hw=grid_hw, **kw)
 
 
 _MINI_GEMMA = GemmaConfig(width=128, depth=6, mlp_dim=256, num_heads=4, num_kv_heads=1, head_dim=32)

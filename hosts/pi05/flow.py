@@ -10,21 +10,28 @@ action states get ``H <- H + kappa * graft.delta(i, H, graft_kv)``. Imports noth
 
 from __future__ import annotations
 
-from typing import Literal
-
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from graft_jax.backbone import frozen_depth, frozen_taps
-from graft_jax.geometry import resample_depth_nearest
-from graft_jax.graft import draw_kappa, zero_banks
-from hosts.pi05.encoders import image_token_mask, state_tokens
+from hosts.core.encoders import image_token_mask, state_tokens
+from hosts.core.flow import (  # noqa: F401  (re-exported: the pi05 API keeps these names)
+    MODES,
+    Mode,
+    check_mode,
+    draw_noise,
+    euler,
+    flow_loss,
+    flow_pair,
+    graft_at,
+    graft_inputs,
+    make_banks,
+    sample_with,
+)
+from hosts.core.layers import posemb_sincos
+from hosts.core.model import Actions, ObsContext, Observation
 from hosts.pi05.gemma import forward, make_attn_mask
-from hosts.pi05.model import Actions, Observation, Pi05
-
-Mode = Literal["graft", "bank_off", "bank_shuffle", "base"]
-MODES = ("graft", "bank_off", "bank_shuffle", "base")
+from hosts.pi05.model import Pi05
 
 
 def loss_fn(
@@ -32,18 +39,11 @@ def loss_fn(
 ) -> tuple[Float[Array, ""], dict]:
     """openpi's flow-matching loss: t ~ Beta(1.5,1)*0.999+0.001, x_t = t eps + (1-t) A, MSE to eps - A."""
     obs, actions = batch
-    A = actions.actions
-    _check_mode(model, mode)
-    k_noise, k_time, k_kappa = jax.random.split(key, 3)
-    noise = jax.random.normal(k_noise, A.shape, A.dtype)
-    t = jax.random.beta(k_time, 1.5, 1.0, (A.shape[0],)) * 0.999 + 0.001
-    x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * A
-    u_t = noise - A
+    x_t, u_t, t, k_kappa = flow_pair(key, actions.actions)
     embs, mask = embed_prefix(model, obs)
     gkv, kappa = graft_inputs(model, obs, mode, k_kappa if train else None)
     v_t, _, _ = joint_velocity(model, embs, mask, x_t, t, gkv, kappa)
-    per_token = jnp.mean(jnp.square(v_t.astype(jnp.float32) - u_t), axis=-1)
-    loss = jnp.mean(per_token)
+    loss = flow_loss(v_t, u_t)
     metrics = {"loss": loss, "kappa": jnp.mean(kappa) if kappa is not None else jnp.zeros(())}
     return loss, metrics
 
@@ -56,18 +56,21 @@ def sample_actions(
     key: one raw key [2] for the whole batch, or one per sample [b 2]: then sample i's noise is
     normal(key[i], (horizon, action_dim)) whatever the batch holds (a server batching requests needs that).
     """
-    _check_mode(model, mode)
-    cfg = model.cfg
-    b = obs.images.shape[0]
-    if key.ndim == 2:
-        if key.shape[0] != b:
-            raise ValueError(f"key: expected one key [2] or one per sample [{b}, 2], got {key.shape}")
-        noise = jax.vmap(lambda k: jax.random.normal(k, (cfg.horizon, cfg.action_dim), jnp.float32))(key)
-    else:
-        noise = jax.random.normal(key, (b, cfg.horizon, cfg.action_dim), jnp.float32)
+    return sample_with(encode, velocity, model, obs, key, num_steps, mode)
+
+
+def encode(model: Pi05, obs: Observation) -> ObsContext:
+    """The per-observation part of sampling (hosts' common API): the prefix K/V and mask, and the
+    prefix tokens a linear probe reads (trunk outputs, raw embeddings)."""
     embs, mask = embed_prefix(model, obs)
-    gkv, kappa = graft_inputs(model, obs, mode, None)
-    return sample_from_prefix(model, embs, mask, noise, num_steps or cfg.num_steps, gkv, kappa)
+    kv, p_out = prefix_cache(model, embs, mask)
+    return ObsContext(cache=(kv, mask), probes={"prefix_out": (p_out, mask), "prefix_embed": (embs, mask)})
+
+
+def velocity(model: Pi05, ctx: ObsContext, x_t, t, graft_kv=None, kappa=None, capture: list | None = None):
+    """One denoising step's velocity on an encoded observation (hosts' common API): cached_velocity."""
+    kv, mask = ctx.cache
+    return cached_velocity(model, kv, mask, x_t, t, graft_kv, kappa, capture)[0]
 
 
 def embed_prefix(model: Pi05, obs: Observation) -> tuple[Float[Array, "b s d"], Bool[Array, "b s"]]:
@@ -96,14 +99,6 @@ def embed_suffix(model: Pi05, x_t: Float[Array, "b h a"], t: Float[Array, " b"])
     emb = posemb_sincos(t, model.cfg.expert.width).astype(model.dtype)
     cond = jax.nn.swish(model.time_mlp_out(jax.nn.swish(model.time_mlp_in(emb))))
     return tokens, cond
-
-
-def posemb_sincos(t: Float[Array, " b"], dim: int, min_period: float = 4e-3, max_period: float = 4.0):
-    """openpi's sincos embedding; arg = t * ((1/period) * 2pi) in this order (README)."""
-    fraction = jnp.linspace(0.0, 1.0, dim // 2)
-    period = min_period * (max_period / min_period) ** fraction
-    arg = jnp.einsum("i,j->ij", t, 1.0 / period * 2 * jnp.pi, precision=jax.lax.Precision.HIGHEST)
-    return jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], axis=-1)
 
 
 def joint_velocity(
@@ -194,85 +189,24 @@ def sample_from_prefix(
 ):
     """openpi's Euler loop: dt = -1/n, x <- x + dt v(x, t) while t >= -dt/2, prefix K/V cached once."""
     kv, _ = prefix_cache(model, prefix_embs, prefix_mask)
-    dt = -1.0 / num_steps
-    b = noise.shape[0]
+    def v(x, t):
+        return cached_velocity(model, kv, prefix_mask, x, t, graft_kv, kappa)[0]
 
-    def step(carry):
-        x, t = carry
-        v, _ = cached_velocity(model, kv, prefix_mask, x, jnp.broadcast_to(t, (b,)), graft_kv, kappa)
-        return x + dt * v.astype(x.dtype), t + dt
-
-    x0, _ = jax.lax.while_loop(lambda c: c[1] >= -dt / 2, step, (noise, jnp.asarray(1.0, jnp.float32)))
-    return x0
-
-
-def make_banks(model: Pi05, obs: Observation, mode: Mode = "graft") -> Float[Array, "b v p d"]:
-    """Banks of a batch: built from stop-gradient taps and grid depth; zero (bank_off) or rolled by one
-    sample across the batch (bank_shuffle, so every sample reads another sample's banks)."""
-    gcfg = model.cfg.graft
-    b = obs.images.shape[0]
-    if mode == "bank_off":
-        return zero_banks(gcfg, b).astype(model.dtype)
-    if obs.taps is not None:
-        taps = tuple(jax.lax.stop_gradient(x) for x in obs.taps)
-    elif model.backbone is not None:
-        taps = frozen_taps(model.backbone, obs.images)
-    else:
-        raise ValueError("a grafted host needs obs.taps or a backbone")
-    grid = gcfg.bank.grid_hw
-    if gcfg.bank.depth_source == "predicted":  # the backbone's own metric depth, already on the grid
-        if model.backbone is None:
-            raise ValueError("depth_source: 'predicted' needs a backbone with depth(images); got none")
-        depth = frozen_depth(model.backbone, obs.images)
-    elif obs.depth.shape[-2:] == grid:
-        depth = obs.depth
-    else:
-        depth = resample_depth_nearest(obs.depth, grid)
-    banks = model.graft.bank(taps, depth, obs.K, obs.T_cam_to_world, model.frame(), obs.wrist_view_ids)
-    return jnp.roll(banks, 1, axis=0) if mode == "bank_shuffle" else banks
-
-
-def graft_inputs(model: Pi05, obs: Observation, mode: Mode, kappa_key: Array | None):
-    """(bank K/V, kappa) of a batch; (None, None) for the base host. kappa: draw_kappa in training, else 1."""
-    if model.graft is None or mode == "base":
-        return None, None
-
-    b = obs.images.shape[0]
-    kv = model.graft.bank_kv(make_banks(model, obs, mode))
-    kappa = (
-        jnp.ones((b,), jnp.float32) if kappa_key is None else draw_kappa(kappa_key, b, model.cfg.graft.p_drop)
-    )
-    return kv, kappa
+    return euler(v, noise, num_steps)
 
 
 def _graft_hook(model: Pi05, graft_kv, kappa, capture: list | None = None):
-    """H <- H + kappa * Delta_i before grafted block layer (only on the action states, expert 1).
-
-    capture (diagnostics): (H, Delta_i) of each grafted block is appended, H the action states before
-    the block and Delta_i before kappa; traced arrays, so return them from the same jit trace.
-    """
+    """H <- H + kappa * Delta_i before grafted block layer (only on the action states, expert 1)."""
     if graft_kv is None:
         return None
-    blocks = model.cfg.grafted_blocks
 
     def hook(layer: int, xs: list) -> list:
-        if layer in blocks and xs[1] is not None:
-            H = xs[1]
-            d = model.graft.delta(blocks.index(layer), H, graft_kv)
-            if capture is not None:
-                capture.append((H, d))
-            xs = [xs[0], H + kappa[:, None, None].astype(H.dtype) * d.astype(H.dtype)]
-        return xs
+        if xs[1] is None:
+            return xs
+        return [xs[0], graft_at(model, layer, xs[1], graft_kv, kappa, capture)]
 
     return hook
 
 
 def _suffix_ar(h: int) -> Bool[Array, " h"]:
     return jnp.arange(h) == 0  # [True, False x (h-1)]: suffix sees the prefix and itself
-
-
-def _check_mode(model: Pi05, mode: str) -> None:
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    if mode in ("bank_off", "bank_shuffle") and model.graft is None:
-        raise ValueError(f"mode={mode!r} needs a grafted host (cfg.graft is None)")

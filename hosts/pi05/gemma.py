@@ -7,7 +7,8 @@ depth with openpi's einsum layouts (q [L,N,D,Hd], kv [L,2,K,D,Hd], attn_vec [L,N
 The math follows tests/data/README.md line by line; comments cite it.
 
 ``forward`` takes a ``hook(layer, xs) -> xs`` called BEFORE every block: the host uses it to add the
-graft residual to the action states of grafted blocks. Imports nothing of graft_jax or benchmarks.
+graft residual to the action states of grafted blocks. Imports nothing of graft_jax or benchmarks
+(hosts.core.layers holds the attention both hosts use).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
-BIG_NEG = -2.3819763e38  # openpi's mask value (README "Joint attention")
+from hosts.core.layers import attend
 
 
 @dataclasses.dataclass(frozen=True)
@@ -209,7 +210,7 @@ def forward(
         if kv_cache is not None:
             k = jnp.concatenate([kv_cache[0][layer].astype(k.dtype), k], axis=1)
             v = jnp.concatenate([kv_cache[1][layer].astype(v.dtype), v], axis=1)
-        enc = _attend(q, k, v, mask)
+        enc = attend(q, k, v, mask)
         start = 0
         for e in live:
             ex, t = experts[e], xs[e].shape[1]
@@ -226,21 +227,3 @@ def forward(
         for e in range(len(xs))
     ]
     return outs, (jnp.stack(ks_all), jnp.stack(vs_all))
-
-
-def _attend(q, k, v, mask):
-    """MQA with logits in f32; query head n uses KV head n // (N / K) (README "Joint attention").
-
-    The G = N / K query heads of a KV head are folded into the query axis, so each (batch, KV head)
-    is one [T*G, H] x [H, S] matmul: on the CPU this is a third faster than a G-batched product.
-    """
-    b, t, n, h = q.shape
-    s, kh = k.shape[1], k.shape[2]
-    g = n // kh
-    qf = q.reshape(b, t, kh, g, h).transpose(0, 2, 1, 3, 4).reshape(b, kh, t * g, h)
-    logits = jnp.einsum("BKQH,BSKH->BKQS", qf, k, preferred_element_type=jnp.float32)
-    logits = logits.reshape(b, kh, t, g, s)
-    logits = jnp.where(mask[:, None, :, None, :], logits, BIG_NEG)
-    probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype).reshape(b, kh, t * g, s)
-    enc = jnp.einsum("BKQS,BSKH->BKQH", probs, v).reshape(b, kh, t, g, h)
-    return enc.transpose(0, 2, 1, 3, 4).reshape(b, t, n, h)

@@ -1,4 +1,4 @@
-"""Prefix encoders of the pi0.5-like host: a per-view image encoder and the instruction/state tokeniser.
+"""Observation encoders every host shares: a per-view image encoder and the instruction/state tokeniser.
 
 The image encoder is a SigLIP stand-in (patchify, learned position embedding, pre-LN transformer,
 final LayerNorm, projection to the trunk width), applied to every view with shared weights, as
@@ -11,12 +11,14 @@ openpi applies one SigLIP to each camera. Tokenisation (numpy, outside jit):
   bins, ``np.digitize(s, linspace(-1, 1, 257)[:-1]) - 1`` as openpi, and becomes token
   ``STATE_OFFSET + bin``. The host does this inside jit (``state_tokens``), so batches carry floats.
 
-Imports nothing of graft_jax or benchmarks.
+Imports nothing of benchmarks (graft_jax only for the config checks).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +26,7 @@ import numpy as np
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
-from hosts.pi05.config import ImageEncoderConfig
+from graft_jax.config import is_ints, require, require_ints
 
 WORDS = tuple(
     dict.fromkeys(
@@ -44,6 +46,38 @@ STATE_OFFSET = WORD_OFFSET + len(WORDS)
 NUM_STATE_BINS = 256
 MIN_VOCAB = STATE_OFFSET + NUM_STATE_BINS
 _WORD_ID = {w: WORD_OFFSET + i for i, w in enumerate(WORDS)}
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageEncoderConfig:
+    """Patchify + pre-LN transformer per view (shared weights across views), projected to the trunk.
+
+    stem_strides: () patchifies linearly (SigLIP's). Otherwise a convolutional stem (Xiao et al. 2021,
+    "Early convolutions help transformers see better"): one 3x3 conv + GELU per stride, channels
+    doubling up to `width` at the last, whose strides multiply to `patch`; the same tokens come out.
+    Measured by benchmarks.localization_probe (touch_top, 256 scenes, 600 steps, one seed): the box top
+    placed to 3.20 cm held-out with the conv stem, 3.66 cm with patchify (benchmarks/results/).
+    """
+
+    patch: int
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    stem_strides: tuple[int, ...] = ()
+    # absent from configs written before it existed (the shipped base): those are linear patchify
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("stem_strides",)
+
+    def __post_init__(self):
+        require_ints(self, "patch", "width", "depth", "mlp_dim", "num_heads")
+        s = self.stem_strides
+        ok = (isinstance(s, (tuple, list)) and len(s) == 0) or (is_ints(s) and int(np.prod(s)) == self.patch)
+        require(ok, "stem_strides", s, f"() or positive strides whose product is patch {self.patch}")
+        require(self.width % 2 ** max(len(s) - 1, 0) == 0, "stem_strides", s,
+                f"no more strides than width {self.width} halves into (stem channels double per stride)")
+        # head dim = width / num_heads (encoders.py)
+        require(self.width % self.num_heads == 0, "num_heads", self.num_heads,
+                f"a positive divisor of width {self.width}")
 
 
 def tokenize(instructions: list[str] | str, max_tokens: int) -> tuple[np.ndarray, np.ndarray]:

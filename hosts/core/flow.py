@@ -1,0 +1,148 @@
+"""Flow matching and the graft's plumbing that every host shares.
+
+openpi's convention (``Pi0.compute_loss`` / ``sample_actions``): t ~ Beta(1.5, 1) * 0.999 + 0.001,
+x_t = t eps + (1 - t) A, the velocity target u_t = eps - A, and Euler from t = 1 (noise) to 0 (data) with
+dt = -1/n. A host supplies only its velocity v(x_t, t | observation); ``flow_pair``, ``flow_loss``,
+``draw_noise`` and ``euler`` do the rest. The graft enters through ``graft_inputs`` (bank K/V once per
+observation, kappa once per sample) and ``graft_at`` before every grafted block (graft_jax.host.inject).
+Imports nothing of benchmarks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from graft_jax.backbone import frozen_depth, frozen_taps
+from graft_jax.geometry import resample_depth_nearest
+from graft_jax.graft import draw_kappa, zero_banks
+from graft_jax.host import inject
+
+Mode = Literal["graft", "bank_off", "bank_shuffle", "base"]
+MODES = ("graft", "bank_off", "bank_shuffle", "base")
+
+
+def flow_pair(key: Array, A: Float[Array, "b h a"]):
+    """(x_t, u_t, t, kappa key) of one training batch: the noise, time and dropout keys split from key."""
+    k_noise, k_time, k_kappa = jax.random.split(key, 3)
+    noise = jax.random.normal(k_noise, A.shape, A.dtype)
+    t = jax.random.beta(k_time, 1.5, 1.0, (A.shape[0],)) * 0.999 + 0.001
+    x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * A
+    return x_t, noise - A, t, k_kappa
+
+
+def flow_loss(v_t: Float[Array, "b h a"], u_t: Float[Array, "b h a"]) -> Float[Array, ""]:
+    """openpi's loss: the mean over action dims, then over tokens and batch, of (v_t - u_t)^2 in float32."""
+    return jnp.mean(jnp.mean(jnp.square(v_t.astype(jnp.float32) - u_t), axis=-1))
+
+
+def draw_noise(key: Array, batch: int, horizon: int, action_dim: int) -> Float[Array, "b h a"]:
+    """N(0, I) start of the sampler. key: one raw key [2] for the batch, or one per sample [b 2]: then
+    sample i's noise is normal(key[i], (horizon, action_dim)) whatever the batch holds (a server batching
+    requests needs that)."""
+    if key.ndim == 2:
+        if key.shape[0] != batch:
+            raise ValueError(f"key: expected one key [2] or one per sample [{batch}, 2], got {key.shape}")
+        return jax.vmap(lambda k: jax.random.normal(k, (horizon, action_dim), jnp.float32))(key)
+    return jax.random.normal(key, (batch, horizon, action_dim), jnp.float32)
+
+
+def euler(
+    velocity: Callable[[Array, Array], Array], noise: Float[Array, "b h a"], num_steps: int
+) -> Float[Array, "b h a"]:
+    """openpi's Euler loop: dt = -1/n, x <- x + dt v(x, t) while t >= -dt/2; velocity(x, t [b])."""
+    dt = -1.0 / num_steps
+    b = noise.shape[0]
+
+    def step(carry):
+        x, t = carry
+        v = velocity(x, jnp.broadcast_to(t, (b,)))
+        return x + dt * v.astype(x.dtype), t + dt
+
+    x0, _ = jax.lax.while_loop(lambda c: c[1] >= -dt / 2, step, (noise, jnp.asarray(1.0, jnp.float32)))
+    return x0
+
+
+def make_banks(model, obs, mode: Mode = "graft") -> Float[Array, "b v p d"]:
+    """Banks of a batch: built from stop-gradient taps and grid depth; zero (bank_off) or rolled by one
+    sample across the batch (bank_shuffle, so every sample reads another sample's banks)."""
+    gcfg = model.cfg.graft
+    b = obs.images.shape[0]
+    if mode == "bank_off":
+        return zero_banks(gcfg, b).astype(model.dtype)
+    if obs.taps is not None:
+        taps = tuple(jax.lax.stop_gradient(x) for x in obs.taps)
+    elif model.backbone is not None:
+        taps = frozen_taps(model.backbone, obs.images)
+    else:
+        raise ValueError("a grafted host needs obs.taps or a backbone")
+    grid = gcfg.bank.grid_hw
+    if gcfg.bank.depth_source == "predicted":  # the backbone's own metric depth, already on the grid
+        if model.backbone is None:
+            raise ValueError("depth_source: 'predicted' needs a backbone with depth(images); got none")
+        depth = frozen_depth(model.backbone, obs.images)
+    elif obs.depth.shape[-2:] == grid:
+        depth = obs.depth
+    else:
+        depth = resample_depth_nearest(obs.depth, grid)
+    banks = model.graft.bank(taps, depth, obs.K, obs.T_cam_to_world, model.frame(), obs.wrist_view_ids)
+    return jnp.roll(banks, 1, axis=0) if mode == "bank_shuffle" else banks
+
+
+def graft_inputs(model, obs, mode: Mode, kappa_key: Array | None):
+    """(bank K/V, kappa) of a batch; (None, None) for the base host. kappa: draw_kappa in training, else 1."""
+    check_mode(model, mode)
+    if model.graft is None or mode == "base":
+        return None, None
+    b = obs.images.shape[0]
+    kv = model.graft.bank_kv(make_banks(model, obs, mode))
+    kappa = (
+        jnp.ones((b,), jnp.float32) if kappa_key is None else draw_kappa(kappa_key, b, model.cfg.graft.p_drop)
+    )
+    return kv, kappa
+
+
+def graft_at(model, layer: int, H: Array, graft_kv, kappa, capture: list | None = None) -> Array:
+    """H before host block `layer`: H + kappa * Delta if the layer is grafted (graft_jax.host.inject), else
+    H. capture (diagnostics): (H, Delta) of each grafted block is appended, Delta before kappa; traced
+    arrays, so return them from the same jit trace."""
+    blocks = model.grafted_blocks
+    if graft_kv is None or layer not in blocks:
+        return H
+    out, delta = inject(model.graft, blocks.index(layer), H, graft_kv, kappa)
+    if capture is not None:
+        capture.append((H, delta))
+    return out
+
+
+def check_mode(model, mode: str) -> None:
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode in ("bank_off", "bank_shuffle") and model.graft is None:
+        raise ValueError(f"mode={mode!r} needs a grafted host (cfg.graft is None)")
+
+
+def sample_with(encode: Callable, velocity: Callable, model, obs, key: Array, num_steps: int | None = None,
+                mode: Mode = "graft") -> Float[Array, "b horizon a"]:
+    """A host's sample_actions from its encode/velocity: the observation and the bank K/V encoded once,
+    then euler from draw_noise(key) (one key, or one per sample)."""
+    cfg = model.cfg
+    noise = draw_noise(key, obs.images.shape[0], cfg.horizon, cfg.action_dim)
+    ctx = encode(model, obs)
+    gkv, kappa = graft_inputs(model, obs, mode, None)
+    return euler(lambda x, t: velocity(model, ctx, x, t, gkv, kappa), noise, num_steps or cfg.num_steps)
+
+
+def loss_with(encode: Callable, velocity: Callable, model, batch, key: Array, train: bool = True,
+              mode: Mode = "graft") -> tuple[Float[Array, ""], dict]:
+    """A host's flow-matching loss from its encode/velocity (flow_pair, flow_loss); metrics loss, kappa."""
+    obs, actions = batch
+    x_t, u_t, t, k_kappa = flow_pair(key, actions.actions)
+    ctx = encode(model, obs)
+    gkv, kappa = graft_inputs(model, obs, mode, k_kappa if train else None)
+    loss = flow_loss(velocity(model, ctx, x_t, t, gkv, kappa), u_t)
+    return loss, {"loss": loss, "kappa": jnp.mean(kappa) if kappa is not None else jnp.zeros(())}

@@ -1,0 +1,43 @@
+"""Layers both hosts use: masked multi-/grouped-query attention and openpi's sincos time embedding.
+
+Imports nothing of graft_jax or benchmarks.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+BIG_NEG = -2.3819763e38  # openpi's mask value (tests/data/README.md "Joint attention")
+
+
+def posemb_sincos(t: Float[Array, " b"], dim: int, min_period: float = 4e-3, max_period: float = 4.0):
+    """openpi's sincos embedding; arg = t * ((1/period) * 2pi) in this order (tests/data/README.md)."""
+    fraction = jnp.linspace(0.0, 1.0, dim // 2)
+    period = min_period * (max_period / min_period) ** fraction
+    arg = jnp.einsum("i,j->ij", t, 1.0 / period * 2 * jnp.pi, precision=jax.lax.Precision.HIGHEST)
+    return jnp.concatenate([jnp.sin(arg), jnp.cos(arg)], axis=-1)
+
+
+def attend(
+    q: Float[Array, "b t n h"],
+    k: Float[Array, "b s kh h"],
+    v: Float[Array, "b s kh h"],
+    mask: Bool[Array, "b t s"],
+) -> Float[Array, "b t n h"]:
+    """MQA with logits in f32; query head n uses KV head n // (N / K) (README "Joint attention").
+
+    The G = N / K query heads of a KV head are folded into the query axis, so each (batch, KV head)
+    is one [T*G, H] x [H, S] matmul: on the CPU this is a third faster than a G-batched product.
+    """
+    b, t, n, h = q.shape
+    s, kh = k.shape[1], k.shape[2]
+    g = n // kh
+    qf = q.reshape(b, t, kh, g, h).transpose(0, 2, 1, 3, 4).reshape(b, kh, t * g, h)
+    logits = jnp.einsum("BKQH,BSKH->BKQS", qf, k, preferred_element_type=jnp.float32)
+    logits = logits.reshape(b, kh, t, g, s)
+    logits = jnp.where(mask[:, None, :, None, :], logits, BIG_NEG)
+    probs = jax.nn.softmax(logits, axis=-1).astype(k.dtype).reshape(b, kh, t * g, s)
+    enc = jnp.einsum("BKQS,BSKH->BKQH", probs, v).reshape(b, kh, t, g, h)
+    return enc.transpose(0, 2, 1, 3, 4).reshape(b, t, n, h)

@@ -1,0 +1,149 @@
+"""The DiT-style action expert as one NNX module (the paper's world-action-model side of the hosts).
+
+``DiT`` holds an observation encoder (the shared per-view image encoder, a learned view embedding, an
+instruction embedding table and a linear state token, then a LayerNorm), the action tokens' input
+projection and position embedding, the flow-time MLP, ``depth`` DiT blocks and the adaLN-Zero final
+layer; the graft (``graft``), its frame and the frozen backbone come from hosts.core.model.GraftedPolicy,
+under the same names as the pi05 host's. Each block (Peebles & Xie 2023, "Scalable Diffusion Models with
+Transformers", adaLN-Zero; cross-attention as PixArt-alpha's):
+
+    shift1, scale1, gate1, shift2, scale2, gate2 = W_ada silu(c)          (W_ada zero-initialised)
+    x = x + gate1 * SelfAttn(LN(x) (1 + scale1) + shift1)                   (action tokens, bidirectional)
+    x = x + CrossAttn(LN(x), observation tokens)
+    x = x + gate2 * MLP(LN(x) (1 + scale2) + shift2)
+
+with c = swish(W2 swish(W1 sincos(t))) (the pi05 host's time MLP). The zero-initialised adaLN and final
+projection make a fresh DiT output v = 0. The computation lives in hosts/dit/flow.py. Imports nothing of
+benchmarks.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from hosts.core import model as core
+from hosts.core.encoders import ImageEncoder
+from hosts.core.layers import attend
+from hosts.core.model import GraftedPolicy
+from hosts.dit.config import DiTConfig
+
+
+class DiTBlock(nnx.Module):
+    """One adaLN-Zero block with self-attention over the action tokens and cross-attention to the
+    observation tokens; its cross-attention K/V are projected once per observation (``obs_kv``)."""
+
+    def __init__(self, cfg: DiTConfig, *, rngs: nnx.Rngs, dtype, param_dtype):
+        W, F = cfg.width, cfg.mlp_dim
+        kw = dict(rngs=rngs, dtype=dtype, param_dtype=param_dtype)
+        zeros = nnx.initializers.zeros
+        self.heads = cfg.num_heads
+        self.ada = nnx.Linear(W, 6 * W, kernel_init=zeros, bias_init=zeros, **kw)
+        self.norm1 = nnx.LayerNorm(W, use_bias=False, use_scale=False, epsilon=1e-6, **kw)
+        self.qkv = nnx.Linear(W, 3 * W, **kw)
+        self.attn_out = nnx.Linear(W, W, **kw)
+        self.norm_ca = nnx.LayerNorm(W, epsilon=1e-6, **kw)
+        self.ca_q = nnx.Linear(W, W, **kw)
+        self.ca_kv = nnx.Linear(W, 2 * W, **kw)
+        self.ca_out = nnx.Linear(W, W, **kw)
+        self.norm2 = nnx.LayerNorm(W, use_bias=False, use_scale=False, epsilon=1e-6, **kw)
+        self.mlp_in = nnx.Linear(W, F, **kw)
+        self.mlp_out = nnx.Linear(F, W, **kw)
+
+    def obs_kv(self, obs_tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
+        k, v = jnp.split(self.ca_kv(obs_tokens), 2, axis=-1)
+        return self._heads(k), self._heads(v)
+
+    def __call__(self, x, cond, kv, obs_mask):
+        b, t, _ = x.shape
+        s1, c1, g1, s2, c2, g2 = jnp.split(self.ada(jax.nn.silu(cond))[:, None, :], 6, axis=-1)
+        h = self.norm1(x) * (1 + c1) + s1
+        q, k, v = (self._heads(a) for a in jnp.split(self.qkv(h), 3, axis=-1))
+        full = jnp.ones((b, t, t), bool)
+        hd = q.shape[-1]
+        x = x + g1 * self.attn_out(attend(q * hd**-0.5, k, v, full).reshape(b, t, -1))
+        q = self._heads(self.ca_q(self.norm_ca(x)))
+        mask = jnp.broadcast_to(obs_mask[:, None, :], (b, t, obs_mask.shape[1]))
+        x = x + self.ca_out(attend(q * hd**-0.5, *kv, mask).reshape(b, t, -1))
+        h = self.norm2(x) * (1 + c2) + s2
+        return x + g2 * self.mlp_out(jax.nn.gelu(self.mlp_in(h), approximate=True))
+
+    def _heads(self, x):
+        return x.reshape(*x.shape[:-1], self.heads, x.shape[-1] // self.heads)
+
+
+class DiT(GraftedPolicy):
+    """DiT-style flow-matching action expert (+ graft). See hosts/dit/__init__.py for the API."""
+
+    def __init__(
+        self,
+        cfg: DiTConfig,
+        *,
+        rngs: nnx.Rngs,
+        backbone=None,
+        frame=None,
+        dtype=jnp.float32,
+        param_dtype=jnp.float32,
+    ):
+        self.cfg, self.dtype = cfg, dtype
+        W = cfg.width
+        kw = dict(rngs=rngs, dtype=dtype, param_dtype=param_dtype)
+        normal = nnx.initializers.normal
+        self.image_encoder = ImageEncoder(cfg.image, cfg.image_hw, W, **kw)
+        self.view_embed = nnx.Param(normal(0.02)(rngs.params(), (cfg.num_views, W), param_dtype))
+        self.text_embed = nnx.Param(normal(0.02)(rngs.params(), (cfg.vocab_size, W), param_dtype))
+        self.state_proj = nnx.Linear(cfg.state_dim, W, **kw)
+        self.obs_norm = nnx.LayerNorm(W, epsilon=1e-6, **kw)
+        self.action_in_proj = nnx.Linear(cfg.action_dim, W, **kw)
+        self.action_pos = nnx.Param(normal(0.02)(rngs.params(), (cfg.horizon, W), param_dtype))
+        self.time_mlp_in = nnx.Linear(W, W, **kw)
+        self.time_mlp_out = nnx.Linear(W, W, **kw)
+        self.blocks = nnx.List([DiTBlock(cfg, **kw) for _ in range(cfg.depth)])
+        zeros = nnx.initializers.zeros
+        self.final_ada = nnx.Linear(W, 2 * W, kernel_init=zeros, bias_init=zeros, **kw)
+        self.final_norm = nnx.LayerNorm(W, use_bias=False, use_scale=False, epsilon=1e-6, **kw)
+        self.action_out_proj = nnx.Linear(W, cfg.action_dim, kernel_init=zeros, **kw)
+        self.attach_graft(cfg, backbone=backbone, frame=frame, **kw)
+
+
+def init_split(
+    cfg: DiTConfig, *filters, seed: int = 0, frame=None, dtype=jnp.float32, param_dtype=jnp.float32
+) -> tuple:
+    """(graphdef, *states) of a fresh DiT split by nnx filters: hosts.core.model.init_split."""
+    return core.init_split(DiT, cfg, *filters, seed=seed, frame=frame, dtype=dtype, param_dtype=param_dtype)
+
+
+def create_host(
+    cfg: DiTConfig, *, seed: int = 0, backbone=None, frame=None, dtype=jnp.float32, param_dtype=jnp.float32
+) -> DiT:
+    """Build a DiT with fresh parameters (init_split's); the backbone is attached after."""
+    return core.create_host(DiT, cfg, seed=seed, backbone=backbone, frame=frame, dtype=dtype,
+                            param_dtype=param_dtype)
+
+
+def count_params(cfg: DiTConfig) -> dict[str, int]:
+    """Parameter counts by building the module abstractly (jax.eval_shape; nothing is allocated).
+
+    expert = the DiT blocks and the adaLN-Zero final layer; heads = action in/out projections, action
+    position embedding and time MLP; obs_encoder = image encoder, view/instruction embeddings, state token
+    and its norm; host = expert + heads + obs_encoder; graft = bank builder + injection blocks (+ bridges);
+    total = host + graft.
+    """
+    m = nnx.eval_shape(lambda: DiT(cfg, rngs=nnx.Rngs(0)))
+
+    def n(*mods) -> int:
+        return int(sum(x.size for mod in mods for x in jax.tree.leaves(nnx.state(mod, nnx.Param))))
+
+    out = {
+        "expert": n(m.blocks, m.final_ada, m.final_norm),
+        "heads": n(m.action_in_proj, m.time_mlp_in, m.time_mlp_out, m.action_out_proj)
+        + int(m.action_pos.size),
+        "obs_encoder": n(m.image_encoder, m.state_proj, m.obs_norm)
+        + int(m.view_embed.size + m.text_embed.size),
+        "graft": n(m.graft) if m.graft is not None else 0,
+        "lora": 0,
+    }
+    out["host"] = out["expert"] + out["heads"] + out["obs_encoder"]
+    out["total"] = out["host"] + out["graft"]
+    return out

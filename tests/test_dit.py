@@ -1,0 +1,272 @@
+"""hosts.dit, the DiT-style action expert, and the host contract both hosts implement.
+
+- the DiT velocity against a float64 NumPy reference of the adaLN-Zero blocks, the time MLP and the final
+  layer, on perturbed (trained-like) weights; a fresh DiT outputs v = 0 (zero-initialised adaLN and head);
+- the observation tokens against their definition (image tokens + view embedding | text | state token);
+- the invariant on every host: with zero banks the grafted host's actions equal the ungrafted host's
+  bitwise, for the same weights and noise (pi05 and dit, with and without bridges), and the CLI;
+- the contract: both modules are graft_jax.host.GraftedHost, the graft sees H before each grafted block;
+- the full-size presets' grafts: Fast-WAM's blocks 20-29, the wide host's 62.9M of bridges (paper
+  Table param-cost);
+- the registry: names route to their family, bad input is a ValueError naming the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+import hosts
+from graft_jax.cost import bridge_formula, count_params, injection_formula
+from graft_jax.host import GraftedHost, check_host
+from graft_jax.invariant import perturb_params
+from graft_jax.nnx_utils import jit_split
+from hosts.core.encoders import tokenize
+from hosts.core.flow import graft_inputs
+from hosts.dit import DiT, embed_obs, encode, velocity
+
+
+@functools.cache
+def fresh(preset: str):
+    """(cfg, fresh host) of a preset, built once per test session."""
+    cfg = hosts.get_preset(preset)
+    return cfg, hosts.create_host(cfg, seed=0)
+
+
+def jitted(fn, model):
+    """fn(model, *args) compiled once over the model's state (graft_jax.nnx_utils.jit_split)."""
+    run, state = jit_split(fn, model)
+    return lambda *args: run(state, *args)
+
+
+def make_obs(cfg, b: int = 2, seed: int = 0) -> hosts.Observation:
+    r = np.random.default_rng(seed)
+    h, w = cfg.image_hw
+    v = cfg.num_views
+    tok, tmask = tokenize(["touch the top of the red box"] * b, cfg.max_text_tokens)
+    K = np.tile(np.array([[80, 0, w / 2], [0, 80, h / 2], [0, 0, 1]], np.float32), (b, v, 1, 1))
+    T = np.tile(np.eye(4, dtype=np.float32), (b, v, 1, 1))
+    T[..., 2, 3] = 0.9
+    g = cfg.graft.bank if cfg.graft is not None else None
+    taps = None if g is None else tuple(
+        r.normal(size=(b, v, g.num_tokens, c)).astype(np.float32) for c in g.tap_channels)
+    return hosts.Observation(
+        images=r.uniform(-1, 1, (b, v, h, w, 3)).astype(np.float32), image_masks=np.ones((b, v), bool),
+        state=r.uniform(-1, 1, (b, cfg.state_dim)).astype(np.float32), tokens=tok, token_mask=tmask,
+        depth=r.uniform(0.5, 0.9, (b, v, h, w)).astype(np.float32), K=K, T_cam_to_world=T, taps=taps)
+
+
+# ----------------------------------------------------------------------------- float64 reference
+def _p(x) -> np.ndarray:
+    return np.asarray(x[...], np.float64)
+
+
+def _ln(x, scale=None, bias=None, eps=1e-6):
+    y = (x - x.mean(-1, keepdims=True)) / np.sqrt(x.var(-1, keepdims=True) + eps)
+    return y * (1.0 if scale is None else scale) + (0.0 if bias is None else bias)
+
+
+def _lin(x, m):
+    return x @ _p(m.kernel) + (_p(m.bias) if m.bias is not None else 0.0)
+
+
+def _swish(x):
+    return x / (1 + np.exp(-x))
+
+
+def _mha(q, k, v, heads, key_mask=None):
+    b, t, d = q.shape
+    hd = d // heads
+    q, k, v = (a.reshape(a.shape[0], a.shape[1], heads, hd) for a in (q, k, v))
+    logits = np.einsum("bthd,bshd->bhts", q, k) / np.sqrt(hd)
+    if key_mask is not None:
+        logits = np.where(key_mask[:, None, None, :], logits, -np.inf)
+    p = np.exp(logits - logits.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    return np.einsum("bhts,bshd->bthd", p, v).reshape(b, t, d)
+
+
+def reference_velocity(model: DiT, tokens, mask, x_t, t):
+    """hosts.dit.model's docstring, line by line, in float64 (no graft)."""
+    W = model.cfg.width
+    frac = np.linspace(0.0, 1.0, W // 2)
+    period = 4e-3 * (4.0 / 4e-3) ** frac
+    arg = t[:, None] * (1.0 / period * 2 * np.pi)[None]
+    emb = np.concatenate([np.sin(arg), np.cos(arg)], -1)
+    cond = _swish(_lin(_swish(_lin(emb, model.time_mlp_in)), model.time_mlp_out))
+    x = _lin(x_t, model.action_in_proj) + _p(model.action_pos)[None]
+    for blk in model.blocks:
+        s1, c1, g1, s2, c2, g2 = np.split(_lin(cond / (1 + np.exp(-cond)), blk.ada)[:, None], 6, -1)
+        h = _ln(x) * (1 + c1) + s1
+        q, k, v = np.split(_lin(h, blk.qkv), 3, -1)
+        x = x + g1 * _lin(_mha(q, k, v, model.cfg.num_heads), blk.attn_out)
+        q = _lin(_ln(x, _p(blk.norm_ca.scale), _p(blk.norm_ca.bias)), blk.ca_q)
+        k, v = np.split(_lin(tokens, blk.ca_kv), 2, -1)
+        x = x + _lin(_mha(q, k, v, model.cfg.num_heads, mask), blk.ca_out)
+        h = _ln(x) * (1 + c2) + s2
+        a = _lin(h, blk.mlp_in)
+        gelu = 0.5 * a * (1 + np.tanh(np.sqrt(2 / np.pi) * (a + 0.044715 * a**3)))
+        x = x + g2 * _lin(gelu, blk.mlp_out)
+    shift, scale = np.split(_lin(_swish(cond), model.final_ada)[:, None], 2, -1)
+    return _lin(_ln(x) * (1 + scale) + shift, model.action_out_proj)
+
+
+@pytest.fixture(scope="module")
+def trained_like():
+    """dit_tiny_base with every parameter perturbed (adaLN gates and the head no longer zero)."""
+    cfg, model = fresh("dit_tiny_base")
+    return cfg, perturb_params(model, seed=1, std=0.2)
+
+
+def test_velocity_matches_a_float64_reference(trained_like):
+    cfg, model = trained_like
+    obs = make_obs(cfg)
+    obs = dataclasses.replace(obs, token_mask=_mask_tail(obs.token_mask))
+    ctx = encode(model, obs)
+    tokens, mask = ctx.probes["prefix_out"]
+    x_t = np.random.default_rng(3).normal(size=(2, cfg.horizon, cfg.action_dim)).astype(np.float32)
+    t = np.array([0.3, 0.9], np.float32)
+    got = np.asarray(velocity(model, ctx, jnp.asarray(x_t), jnp.asarray(t)), np.float64)
+    want = reference_velocity(model, np.asarray(tokens, np.float64), np.asarray(mask),
+                              x_t.astype(np.float64), t.astype(np.float64))
+    assert np.abs(want).max() > 1.0  # the perturbed gates and head make a non-trivial velocity
+    # float32 through 3 blocks of std-0.2 weights: |error| <= 3e-4 of |v| <= 4.2 (5e-7 with jax x64)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-4 * np.abs(want).max() * 10)
+
+
+def _mask_tail(mask: np.ndarray) -> np.ndarray:
+    mask = mask.copy()
+    mask[1, 3:] = False  # the second sample's text tokens past the third are padding
+    return mask
+
+
+def test_observation_tokens_are_their_definition(trained_like):
+    cfg, model = trained_like
+    obs = make_obs(cfg)
+    embs, mask = embed_obs(model, obs)
+    img = np.asarray(model.image_encoder(jnp.asarray(obs.images)), np.float64)
+    img = img + _p(model.view_embed)[None, :, None]
+    want = np.concatenate([img.reshape(2, -1, cfg.width), _p(model.text_embed)[obs.tokens],
+                           (np.asarray(obs.state, np.float64) @ _p(model.state_proj.kernel)
+                            + _p(model.state_proj.bias))[:, None]], axis=1)
+    assert embs.shape == (2, cfg.obs_len, cfg.width)
+    np.testing.assert_allclose(np.asarray(embs, np.float64), want, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(mask)[:, -1 - cfg.max_text_tokens:-1], obs.token_mask)
+
+
+def test_fresh_dit_outputs_zero_velocity():
+    cfg, model = fresh("dit_tiny_base")
+    v = jitted(lambda m, obs, x, t: velocity(m, encode(m, obs), x, t), model)(
+        make_obs(cfg), jnp.ones((2, cfg.horizon, cfg.action_dim)), jnp.array([0.5, 0.1]))
+    assert np.all(np.asarray(v) == 0.0)  # adaLN-Zero: the zero head (and zero gates) of DiT's init
+
+
+# ----------------------------------------------------------------------------- invariant on every host
+# CI runs the DiT; the bridged DiT and pi05 (whose velocity-level twin is test_pi05's) compile ~1-2 min each
+@pytest.mark.parametrize("grafted", ["dit_tiny", pytest.param("dit_tiny_wide", marks=pytest.mark.slow),
+                                     pytest.param("pi05_tiny", marks=pytest.mark.slow)])
+def test_zero_banks_give_the_ungrafted_hosts_actions_bitwise(grafted):
+    cfg, model = fresh(grafted)
+    model = perturb_params(model, seed=2, std=0.05)  # trained-like weights
+    base = perturb_params(fresh(grafted + "_base")[1], seed=9, std=0.05)  # other weights, then the host's
+    nnx.update(base, nnx.state(model, hosts.HOST))
+    obs = make_obs(cfg)
+    key = jax.random.key(7)
+
+    def sample(mode):
+        return lambda m, o, k: hosts.sample_actions(m, o, k, num_steps=3, mode=mode)
+
+    ungrafted = jitted(sample("graft"), base)(dataclasses.replace(obs, taps=None), key)
+    bank_off = jitted(sample("bank_off"), model)(obs, key)
+    graft = jitted(sample("graft"), model)(obs, key)
+    np.testing.assert_array_equal(np.asarray(bank_off), np.asarray(ungrafted))
+    assert np.abs(np.asarray(graft) - np.asarray(ungrafted)).max() > 1e-4  # the banks do reach the actions
+
+
+@pytest.mark.parametrize("preset", ["dit_tiny_wide", pytest.param("dit_tiny", marks=pytest.mark.slow),
+                                    pytest.param("pi05_tiny", marks=pytest.mark.slow)])
+def test_invariant_cli_passes_strictly_on_each_host_preset(preset, capsys):
+    from hosts.__main__ import main
+
+    report = main(["--preset", preset, "--invariant", "--json"])
+    assert report["invariant"]["passed"] and report["invariant"]["drift"] == 0.0
+    assert report["invariant"]["bridges"] == (preset == "dit_tiny_wide")
+    assert report["family"] == ("hosts.pi05" if preset.startswith("pi05") else "hosts.dit")
+
+
+# ----------------------------------------------------------------------------- the contract
+@pytest.mark.parametrize("preset", ["dit_tiny", "dit_tiny_wide", "pi05_tiny"])
+def test_both_hosts_implement_the_contract_and_the_graft_sees_h_before_its_blocks(preset):
+    cfg, model = fresh(preset)
+    assert isinstance(model, GraftedHost)
+    assert model.grafted_blocks == cfg.grafted_blocks and len(cfg.grafted_blocks) == cfg.graft.num_blocks
+    assert model.host_width == cfg.graft.host_width
+
+    def captured(m, obs):
+        kv, kappa = graft_inputs(m, obs, "graft", None)
+        cap: list = []
+        hosts.velocity(m, hosts.encode(m, obs), jnp.zeros((2, cfg.horizon, cfg.action_dim)),
+                       jnp.array([0.5, 0.5]), kv, kappa, capture=cap)
+        return cap
+
+    cap = jitted(captured, model)(make_obs(cfg))
+    assert len(cap) == len(cfg.grafted_blocks)
+    for H, delta in cap:
+        assert H.shape == delta.shape == (2, cfg.horizon, model.host_width)
+    with pytest.raises(ValueError, match="graft.num_blocks"):
+        check_host(model, dataclasses.replace(cfg.graft, num_blocks=cfg.graft.num_blocks + 1))
+
+
+def test_full_size_grafts_match_the_papers_table():
+    fastwam, wide = hosts.get_preset("dit_fastwam"), hosts.get_preset("dit_wide_full")
+    assert fastwam.grafted_blocks == tuple(range(20, 30)) == wide.grafted_blocks  # "attaches to blocks 20-29"
+    c = count_params(fastwam.graft)
+    assert c.bridges == 0 and c.injection == injection_formula(10, 3, 1024) == 167_772_160  # paper 168.0M
+    w = count_params(wide.graft)
+    assert w.bridges == bridge_formula(10, 3072, 1024) == 62_914_560  # paper: 62.9M (LingBot-VA)
+    assert w.injection == c.injection and w.bank == c.bank  # the identical graft, bridged
+    counts = hosts.count_params(fastwam)  # eval_shape: nothing allocated
+    assert counts["graft"] == c.total and counts["total"] == counts["host"] + counts["graft"]
+    assert counts["expert"] > 30 * 12 * 1024**2  # 30 blocks of qkv, out, ca q/kv/out, MLP 2 x 4d, adaLN 6d
+
+
+# ----------------------------------------------------------------------------- registry and bad input
+def test_registry_routes_names_configs_and_models_to_their_family():
+    assert hosts.family("dit_mini") is hosts.dit and hosts.family("pi05_mini") is hosts.pi05
+    assert hosts.family(hosts.PRESETS["dit_mini_base"]) is hosts.dit
+    with pytest.raises(ValueError, match="host: unknown preset 'dit_huge'"):
+        hosts.family("dit_huge")
+    cfg = hosts.get_preset("dit_mini", hosts.HostOverrides(horizon=8, grafted=(3, 4, 5)))
+    assert cfg.horizon == 8 and cfg.graft.num_blocks == 3
+    wide = hosts.get_preset("dit_mini_wide", hosts.HostOverrides(grafted="all"))
+    assert wide.graft.num_blocks == 6 and wide.graft.width == 128 and wide.graft.host_width == 256
+
+
+@pytest.mark.parametrize(
+    "make, field",
+    [
+        (lambda: hosts.PRESETS["dit_mini"].replace(num_heads=3), "num_heads"),
+        (lambda: hosts.PRESETS["dit_mini"].replace(lora_rank=8), "lora_rank"),
+        (lambda: hosts.PRESETS["dit_mini"].replace(grafted=(7,)), "grafted"),
+        (lambda: hosts.PRESETS["dit_mini"].replace(depth=9), "graft.num_blocks"),
+        (lambda: hosts.PRESETS["dit_mini"].replace(image_hw=(70, 96)), "image_hw"),
+    ],
+)
+def test_bad_dit_configs_name_the_field(make, field):
+    with pytest.raises(ValueError, match=f"^{field}: expected"):
+        make()
+
+
+def test_bad_batches_are_refused_by_name_before_jit():
+    cfg, model = fresh("dit_tiny")
+    obs = make_obs(cfg)
+    with pytest.raises(ValueError, match="state: expected shape"):
+        hosts.check_batch(cfg, dataclasses.replace(obs, state=np.zeros((2, 3), np.float32)), model)
+    with pytest.raises(ValueError, match="taps: a grafted host needs"):
+        hosts.check_batch(cfg, dataclasses.replace(obs, taps=None), model)
