@@ -1,14 +1,9 @@
 # Sourced by the one-command GPU scripts beside it (base_asset.sh, experiment.sh), with OUT set:
-# installs the carried wheels, logs to OUT/log.txt, and collects the 10 task/config datasets of the
-# shipped base (EPISODES demonstrations each, default 256 = the gpu preset's, seeds from 0) in parallel processes; sets T0 (start, s).
-# A dataset already complete on a warm machine (meta.json with EPISODES attempted) is kept, so a second
-# call goes straight to training.
-python3 -m pip install -q --no-index --no-deps --no-compile --target /tmp/site .whl/*.whl || exit 1
-export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
-exec > >(tee "$OUT/log.txt") 2>&1
-python3 -c "import jax, flax, optax, mujoco; print(jax.__version__, flax.__version__, optax.__version__, mujoco.__version__, jax.devices())"
-nvidia-smi --query-gpu=name,memory.total --format=csv
-T0=$(date +%s)
+# install.sh (the carried wheels, OUT/log.txt, versions; sets T0, start in s), then collects the 10
+# task/config datasets of the shipped base (EPISODES demonstrations each, default 256 = the gpu preset's,
+# seeds from 0) in parallel processes. A dataset already complete on a warm machine (meta.json with
+# EPISODES attempted) is kept, so a second call goes straight to training.
+source "$(dirname "${BASH_SOURCE[0]}")/install.sh"  # wheels, PYTHONPATH, log, versions (sets T0)
 EPISODES=${EPISODES:-256}
 for t in touch_top place_relative stack_on rank_by_size handover; do
   for c in clean randomized; do

@@ -7,7 +7,10 @@ Random weights; the backbone is outside the timed path (its taps are given as pr
 for DA3 features computed elsewhere), so "bank build" is the bank builder + bank K/V projection.
 Measured: prefix (image encoder + trunk -> prefix K/V); bank build; one expert step base / grafted
 with bank K/V cached / grafted with bank K/V recomputed in the step; the whole chunk (prefix [+ bank
-build] + num_steps Euler steps, one jit) base vs grafted, at batch 1 and 16. Floor = max(FLOPs / peak,
+build] + num_steps Euler steps, one jit) base vs grafted, at batch 1 and 16. The JSON is rewritten
+after every batch, so a run cut off at batch 16 keeps batch 1. `--trace-dir DIR` records one more call
+of the compiled grafted chunk at the first batch with jax.profiler (no Python tracer), after its
+timings are written. Floor = max(FLOPs / peak,
 bytes / HBM) from an analytic count: 2 FLOPs per weight per token it touches plus attention, and every
 weight, the prefix K/V and the bank K/V read once (HBM 3.0 TB/s, 800 TFLOP/s bf16: this workplace's
 H100). JSON under benchmarks/results/ with the command, device, versions and date.
@@ -66,6 +69,8 @@ class LatencyArgs:
     """3 reps, for the CPU"""
     out: str | None = None
     """JSON path (default benchmarks/results/host_latency_<preset>_<dev>.json)"""
+    trace_dir: str | None = None
+    """jax.profiler trace of one grafted chunk at the first batch (default: none)"""
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -80,9 +85,6 @@ def main(argv: list[str] | None = None) -> dict:
     model = create_host(cfg, seed=0, dtype=dtype, param_dtype=dtype)
     init_s = time.perf_counter() - t0
     counts = count_params(cfg)
-    rows = {}
-    for b in args.batch:
-        rows[str(b)] = _bench_batch(model, cfg, b, args.num_steps, reps, dtype, counts)
     dev = jax.devices()[0]
     report = {
         "command": "python -m benchmarks.perf.host_latency "
@@ -104,17 +106,22 @@ def main(argv: list[str] | None = None) -> dict:
         "init_seconds": init_s,
         "params": counts,
         "peak": {"hbm_bytes_s": HBM_BYTES_S, "flops_s": PEAK_FLOPS},
-        "batches": rows,
+        "batches": {},
     }
     out = Path(args.out or f"benchmarks/results/host_latency_{args.preset}_{dev.platform}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_json(out, report, indent=2)
+    for i, b in enumerate(args.batch):
+        report["batches"][str(b)], trace = _bench_batch(model, cfg, b, args.num_steps, reps, dtype, counts)
+        write_json(out, report, indent=2)  # after every batch: a run cut off keeps what it measured
+        if i == 0 and args.trace_dir:
+            trace(args.trace_dir)
     _print(report)
     print(f"wrote {out}")
     return report
 
 
-def _bench_batch(model, cfg, b: int, num_steps: int, reps: int, dtype, counts) -> dict:
+def _bench_batch(model, cfg, b: int, num_steps: int, reps: int, dtype, counts):
+    """(timings, floors and ratios of batch b; trace(dir): one more grafted chunk under the profiler)."""
     state = nnx.state(model)
     obs = _random_obs(cfg, b, dtype)
     x = jnp.zeros((b, cfg.horizon, cfg.action_dim), jnp.float32)
@@ -147,7 +154,7 @@ def _bench_batch(model, cfg, b: int, num_steps: int, reps: int, dtype, counts) -
         "chunk_graft": _time(chunk_graft, reps, state, obs, key),
     }
     floor = _floors(cfg, b, num_steps, jnp.dtype(dtype).itemsize, counts)
-    return {
+    row = {
         "ms": ms,
         "floor_ms": floor,
         "ratio_to_floor": {k: ms[k] / floor[k] for k in ms},
@@ -156,6 +163,7 @@ def _bench_batch(model, cfg, b: int, num_steps: int, reps: int, dtype, counts) -
             "chunk": ms["chunk_graft"] / ms["chunk_base"],
         },
     }
+    return row, lambda trace_dir: _trace(chunk_graft, trace_dir, state, obs, key)
 
 
 def _time(fn, reps: int, *args) -> float:
@@ -168,6 +176,20 @@ def _time(fn, reps: int, *args) -> float:
         jax.block_until_ready(fn(*args))
         ts.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(ts)
+
+
+def _trace(fn, trace_dir: str, *args) -> None:
+    """One call of a compiled fn under jax.profiler: device kernels and XLA's host ops, no Python events
+    (they would make most of a trace's size)."""
+    opts = jax.profiler.ProfileOptions()
+    opts.python_tracer_level, opts.host_tracer_level = 0, 1
+    try:
+        with jax.profiler.trace(trace_dir, profiler_options=opts):
+            jax.block_until_ready(fn(*args))
+    except Exception as e:  # noqa: BLE001 -- the timings are already written; say why there is no trace
+        print(f"trace failed: {type(e).__name__}: {e}")
+        return
+    print(f"trace of one grafted chunk in {trace_dir}")
 
 
 def host_flops(cfg, b: int, c: dict) -> dict[str, float]:

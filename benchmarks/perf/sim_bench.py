@@ -10,7 +10,7 @@ report frames per CPU-second x cores ("cpu_equiv"): what an unshared machine wou
 scales over its cores. Both renderer drivers are timed at one batch ("analytic", the default, vs
 `mjx.ray` per pixel), and on CPU the analytic one also under plain `jax.jit` (what sim_jit's
 CPU_COMPILER_OPTIONS change). Writes benchmarks/results/sim_bench_<device>.json (command, device, versions,
-date). Imports benchmarks.sim and jax (never hosts).
+date), rewritten after every batch. Imports benchmarks.sim and jax (never hosts).
 """
 
 from __future__ import annotations
@@ -60,7 +60,18 @@ def run(args: BenchArgs) -> dict:
 
     step = sim_jit(jax.vmap(lambda s: env.step(s, s.obs["state"])))  # hold still: a valid action
     render = renderer("analytic")
-    rows = []
+    rows, drivers = [], {}
+    record = {"command": " ".join(["python -m benchmarks.perf.sim_bench", *sys.argv[1:]]),
+              "device": f"{dev.platform}:{dev.device_kind}", "cpu_count": os.cpu_count(),
+              "load_avg_1min": os.getloadavg()[0], "date": datetime.datetime.now(datetime.UTC).isoformat(
+                  timespec="seconds"), "versions": {"jax": jax.__version__, "mujoco": mujoco.__version__,
+                                                    "python": sys.version.split()[0]},
+              "task": args.task, "config": args.config, "image_hw": [R.HEIGHT, R.WIDTH], "cameras": 3,
+              "ngeom": int(m0.ngeom), "compiler_options": CPU_COMPILER_OPTIONS if on_cpu else {},
+              "rows": rows, "drivers": drivers}
+    os.makedirs(args.out_dir, exist_ok=True)
+    name = "cpu" if on_cpu else dev.device_kind.lower().replace(" ", "_")
+    path = os.path.join(args.out_dir, f"sim_bench_{name}.json")
     for b in batches:
         try:
             state = reset(jax.random.split(jax.random.PRNGKey(0), b))
@@ -76,9 +87,9 @@ def run(args: BenchArgs) -> dict:
                      b / s["cpu"] * os.cpu_count() if on_cpu and s is not None else None,
                      "step_compile_s": None if s is None else s["compile"]})
         _print_row(rows[-1])
+        write_json(path, record)  # after every batch: a run cut off at the largest keeps the others
     b = batches[min(1, len(batches) - 1)]
     state = reset(jax.random.split(jax.random.PRNGKey(0), b))
-    drivers = {}
     variants = [("analytic", render), ("mjx_ray", renderer("mjx_ray"))]  # analytic: compiled already
     if on_cpu:  # what sim_jit's CPU_COMPILER_OPTIONS buy: the same renderer under plain jax.jit
         variants.append(("analytic_plain_jit", renderer("analytic", jax.jit)))
@@ -88,17 +99,6 @@ def run(args: BenchArgs) -> dict:
                            "frames_per_s_cpu_equiv": 3 * b / t["cpu"] * os.cpu_count() if on_cpu else None}
         print(f"driver {method:8s} batch {b}: {drivers[method]['frames_per_s']:.0f} frames/s wall")
 
-    record = {"command": " ".join(["python -m benchmarks.perf.sim_bench", *sys.argv[1:]]),
-              "device": f"{dev.platform}:{dev.device_kind}", "cpu_count": os.cpu_count(),
-              "load_avg_1min": os.getloadavg()[0], "date": datetime.datetime.now(datetime.UTC).isoformat(
-                  timespec="seconds"), "versions": {"jax": jax.__version__, "mujoco": mujoco.__version__,
-                                                    "python": sys.version.split()[0]},
-              "task": args.task, "config": args.config, "image_hw": [R.HEIGHT, R.WIDTH], "cameras": 3,
-              "ngeom": int(m0.ngeom), "compiler_options": CPU_COMPILER_OPTIONS if on_cpu else {},
-              "rows": rows, "drivers": drivers}
-    os.makedirs(args.out_dir, exist_ok=True)
-    name = "cpu" if on_cpu else dev.device_kind.lower().replace(" ", "_")
-    path = os.path.join(args.out_dir, f"sim_bench_{name}.json")
     write_json(path, record)
     print(f"wrote {path}")
     return record

@@ -2,13 +2,18 @@
 
     python -m benchmarks.perf.train_step                       # pi05_mini_base, batch 32, this machine
     python -m benchmarks.perf.train_step --host pi05_mini --batch 32
+    python -m benchmarks.perf.train_step --host pi05_gpu --steps 20  # one GPU: bf16, batch 128
 
 Floor = 3 x the forward FLOPs (forward + backward), counted analytically
 (benchmarks.perf.host_latency.host_flops; XLA's own count is printed beside it), divided by the
 matmul rate measured here on a large float32 matmul. Timed, side by side in one run: the jitted
 step alone on a device-resident batch (compiled as the trainer does, and with XLA's default
 options), and the trainer's whole iteration (benchmarks.train: sample indices, build the batch on the
-host, copy it in, step).
+host, copy it in, step; XLA's defaults only on the CPU, where the trainer's options differ). Throughput:
+samples/s of the step alone, MFU = analytic FLOPs / step time / peak (800 TFLOP/s bf16, an H100's
+nominal, on a GPU; the measured matmul rate on the CPU), and the device's peak memory
+(memory_stats()["peak_bytes_in_use"], None where the backend has none). Batch and dtype default to
+the host's benchmarks.train preset (HOST_PRESETS).
 JSON: benchmarks/results/train_step_<device>_<host>.json.
 """
 
@@ -54,10 +59,24 @@ def matmul_rate(n: int = 1024, reps: int = 20) -> float:
     return 2 * n**3 / statistics.median(ts)
 
 
-def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
-    tcfg = T.get_preset("pi05_mini_graft" if host == "pi05_mini" else "pi05_mini_base")
-    cfg = policy.host_config(host, tap_channels=(96,) * 4 if host == "pi05_mini" else None)
-    probe = cfg if cfg.graft is not None else policy.host_config("pi05_mini")
+# host -> the benchmarks.train preset whose optimizer, batch and dtype its step uses (pi05_tiny: tests and
+# the CPU dry run of benchmarks/perf/gpu_suite.sh)
+HOST_PRESETS = {
+    "pi05_mini_base": "pi05_mini_base",
+    "pi05_mini": "pi05_mini_graft",
+    "pi05_gpu_base": "pi05_gpu_base",
+    "pi05_gpu": "pi05_gpu_graft",
+    "pi05_tiny": "pi05_mini_graft",
+}
+GPU_PEAK_FLOPS = 800e12  # bf16 dense, an H100's nominal (benchmarks.perf.host_latency's PEAK_FLOPS)
+
+
+def run(host: str, batch: int | None, steps: int, n_frames: int = 256) -> dict:
+    tcfg = T.get_preset(HOST_PRESETS[host])
+    batch = batch or tcfg.batch_size
+    dtype = jnp.bfloat16 if tcfg.dtype == "bfloat16" else jnp.float32  # as benchmarks.train
+    cfg = policy.host_config(host)
+    probe = cfg if cfg.graft is not None else policy.host_config(host.removesuffix("_base"))
     frames = synthetic_frames(probe, n_frames, 0)
     norm = fit_norm_stats(frames["state"], frames["actions"])
     frame = policy.fit_frame_from(frames, probe.graft.bank.grid_hw)
@@ -66,7 +85,7 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
         rng = np.random.default_rng(1)
         taps = tuple(rng.standard_normal((n_frames, cfg.num_views, cfg.graft.bank.num_tokens, ch))
                      .astype(np.float16) for ch in cfg.graft.bank.tap_channels)
-    graphdef, params = policy.init_params(cfg, frame, 0)
+    graphdef, params = policy.init_params(cfg, frame, 0, dtype)
     groups = ("graft", "host") if cfg.graft is not None else ("host",)
     opts = {g: make_optimizer(tcfg.optimizer) for g in groups}
 
@@ -85,7 +104,8 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
 
     # The trainer compiles with benchmarks.sim.cpu_compiler_options (no YNNPACK fusions on the CPU);
     # XLA's defaults are timed beside it.
-    variants = {"trainer": cpu_compiler_options(), "xla_default": None}
+    on_cpu = jax.default_backend() == "cpu"
+    variants = {"trainer": cpu_compiler_options(), **({"xla_default": None} if on_cpu else {})}
     compiled, compile_s = {}, {}
     for name, options in variants.items():
         t0 = time.perf_counter()
@@ -112,6 +132,8 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
         float(m["loss"])  # the trainer reads the loss back when it logs
         loop_s.append(time.perf_counter() - t0)
     rate = matmul_rate()
+    peak, peak_source = (rate, "measured_cpu") if on_cpu else (GPU_PEAK_FLOPS, "h100_nominal")
+    mem = jax.devices()[0].memory_stats() or {}
     counts = count_params(cfg)
     f = host_flops(cfg, batch, counts)
     fwd = f["prefix"] + f["step_base"] + f["graft_step"] + f["bank_build"]
@@ -119,6 +141,7 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
     floor_s = train_flops / rate
     med = {n: statistics.median(v) for n, v in step_s.items()}
     med_step, med_loop = med["trainer"], statistics.median(loop_s)
+    xla_default = med.get("xla_default")
     dev = jax.devices()[0]
     return {
         "command": "python -m benchmarks.perf.train_step " + " ".join(sys.argv[1:]),
@@ -126,22 +149,27 @@ def run(host: str, batch: int, steps: int, n_frames: int = 256) -> dict:
         "device": {"platform": dev.platform, "kind": dev.device_kind, "cpus": os.cpu_count(),
                    "machine": platform.machine(), "load_avg_end": list(os.getloadavg())},
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
-        "host": host, "batch": batch, "steps_timed": steps, "params": counts,
+        "host": host, "train_preset": HOST_PRESETS[host], "batch": batch, "dtype": jnp.dtype(dtype).name,
+        "steps_timed": steps, "params": counts,
         "flops_analytic": train_flops, "flops_xla": xla_flops,
         "matmul_flops_per_s": rate, "floor_s": floor_s, "compile_s": compile_s["trainer"],
         "step_s_median": med_step, "trainer_iteration_s_median": med_loop,
         "batch_assembly_s_median": statistics.median(assemble_s),
         "step_over_floor": med_step / floor_s, "trainer_over_floor": med_loop / floor_s,
-        "xla_default_step_s_median": med["xla_default"],
-        "xla_default_over_trainer": med["xla_default"] / med_step,
+        "samples_per_s": batch / med_step, "trainer_samples_per_s": batch / med_loop,
+        "mfu": train_flops / med_step / peak, "mfu_peak_flops_s": peak, "mfu_peak_source": peak_source,
+        "peak_bytes_in_use": mem.get("peak_bytes_in_use"), "bytes_limit": mem.get("bytes_limit"),
+        "xla_default_step_s_median": xla_default,
+        "xla_default_over_trainer": None if xla_default is None else xla_default / med_step,
         "compile_s_by_variant": compile_s, "step_s": step_s, "trainer_iteration_s": loop_s,
     }
 
 
 @dataclasses.dataclass(frozen=True)
 class StepArgs:
-    host: Literal["pi05_mini_base", "pi05_mini"] = "pi05_mini_base"
-    batch: int = 32
+    host: Literal[tuple(HOST_PRESETS)] = "pi05_mini_base"  # type: ignore[valid-type]
+    batch: int | None = None
+    """default: the host's benchmarks.train preset's batch_size"""
     steps: int = 10
     out: str | None = None
 
@@ -159,8 +187,12 @@ def main(argv: list[str] | None = None) -> dict:
           f"{rec['matmul_flops_per_s'] / 1e9:>11.1f} {rec['floor_s']:>8.3f} {rec['step_s_median']:>7.3f} "
           f"{rec['step_over_floor']:>7.2f} {rec['trainer_iteration_s_median']:>9.3f} "
           f"{rec['trainer_over_floor']:>7.2f} {rec['compile_s']:>9.1f}")
-    print(f"XLA default options (YNNPACK fusions on): step {rec['xla_default_step_s_median']:.3f} s, "
-          f"{rec['xla_default_over_trainer']:.2f}x the trainer's step")
+    mem = "n/a" if rec["peak_bytes_in_use"] is None else f"{rec['peak_bytes_in_use'] / 2**30:.2f} GiB"
+    print(f"{rec['samples_per_s']:.1f} samples/s, MFU {rec['mfu']:.3f} of "
+          f"{rec['mfu_peak_flops_s'] / 1e12:.1f} TFLOP/s ({rec['mfu_peak_source']}), peak memory {mem}")
+    if rec["xla_default_step_s_median"] is not None:
+        print(f"XLA default options (YNNPACK fusions on): step {rec['xla_default_step_s_median']:.3f} s, "
+              f"{rec['xla_default_over_trainer']:.2f}x the trainer's step")
     print(f"wrote {path}")
     return rec
 
