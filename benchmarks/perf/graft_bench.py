@@ -10,9 +10,10 @@ Rows: `bank` = BankBuilder (taps + geometry -> banks), `bank_kv` = K/V of all M 
 observation), `block_cached` = Graft.delta(0, H, kv) (every denoising step), `block_uncached` =
 Graft.delta_from_banks(0, H, banks) (K/V projected inside). The floor per call is
 max(FLOPs / peak FLOP/s, minimal bytes / peak bandwidth), counted analytically (2 FLOPs per
-multiply-add, dense layers only; minimal bytes = weights read once + inputs + outputs). Peaks: H100
-defaults on GPU (3.0 TB/s; 800 TFLOP/s bf16, 400 TFLOP/s tf32 for f32), measured matmul and copy rates on
-CPU, or --peak-flops/--peak-bw. JSON goes to benchmarks/results/graft_bench_<device>.json.
+multiply-add, dense layers only; minimal bytes = weights read once + inputs + outputs). Peaks
+(benchmarks.perf.peaks): H100 nominal on GPU (3.0 TB/s; 800 TFLOP/s bf16, 400 TFLOP/s tf32 for f32),
+measured matmul and copy rates on CPU, or --peak-flops/--peak-bw. JSON goes to
+benchmarks/results/graft_bench_<device>.json.
 """
 
 from __future__ import annotations
@@ -20,9 +21,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import flax
@@ -33,14 +32,13 @@ import tyro
 from flax import nnx
 
 from benchmarks.fileio import write_json
+from benchmarks.perf import peaks as P
 from graft_jax.config import preset
 from graft_jax.geometry import FrameParams
 from graft_jax.invariant import random_graft
 from graft_jax.nnx_utils import jit_split
 
 TOKENS = 50
-GPU_PEAKS = {"bfloat16": 800e12, "float32": 400e12}
-GPU_BW = 3.0e12
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,7 +141,7 @@ def bench_one(graft, cfg, dt, b: int, repeats: int, peak_flops: float, peak_bw: 
     ]
     rows = []
     for name, fn in ops:
-        ms = _median_ms(fn, repeats)
+        ms = P.median_ms(fn, repeats)
         flops, nbytes = fl[name]
         floor = max(flops / peak_flops, nbytes / peak_bw) * 1e3
         rows.append(
@@ -197,30 +195,11 @@ def format_rows(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _median_ms(fn, repeats: int) -> float:
-    jax.block_until_ready(fn())  # warmup: compile
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
-
-
 def _peaks(dev, dt, args) -> tuple[float, float, str]:
     if args.peak_flops and args.peak_bw:
         return args.peak_flops, args.peak_bw, "flags"
-    if dev.platform == "gpu":
-        pf, pb, how = GPU_PEAKS[jnp.dtype(dt).name], GPU_BW, "H100 nominal"
-    else:  # CPU: measured 1024^3 matmul rate in this dtype and a 64 MB add (read + write)
-        a = jnp.ones((1024, 1024), dt)
-        mm = jax.jit(lambda x: x @ x)
-        pf = 2 * 1024**3 / (_median_ms(lambda: mm(a), 5) / 1e3)
-        x = jnp.ones((16 * 1024 * 1024,), jnp.float32)
-        add = jax.jit(lambda x: x + 1.0)
-        pb = 2 * x.nbytes / (_median_ms(lambda: add(x), 5) / 1e3)
-        how = "measured (matmul 1024^3, 64 MB add)"
-    return args.peak_flops or pf, args.peak_bw or pb, how
+    pk = P.peaks(dt, dev.platform)
+    return args.peak_flops or pk["flops_s"], args.peak_bw or pk["hbm_bytes_s"], pk["source"]
 
 
 if __name__ == "__main__":

@@ -3,17 +3,18 @@
     python -m benchmarks.perf.host_latency --preset pi05_full           # one GPU, bf16 (the lead runs it)
     python -m benchmarks.perf.host_latency --preset pi05_mini --quick   # the 2-core CPU, f32, ~2 min
 
-Random weights; the backbone is outside the timed path (its taps are given as precomputed inputs, as
-for DA3 features computed elsewhere), so "bank build" is the bank builder + bank K/V projection.
-Measured: prefix (image encoder + trunk -> prefix K/V); bank build; one expert step base / grafted
-with bank K/V cached / grafted with bank K/V recomputed in the step; the whole chunk (prefix [+ bank
-build] + num_steps Euler steps, one jit) base vs grafted, at batch 1 and 16. The JSON is rewritten
-after every batch, so a run cut off at batch 16 keeps batch 1. `--trace-dir DIR` records one more call
-of the compiled grafted chunk at the first batch with jax.profiler (no Python tracer), after its
-timings are written. Floor = max(FLOPs / peak,
-bytes / HBM) from an analytic count: 2 FLOPs per weight per token it touches plus attention, and every
-weight, the prefix K/V and the bank K/V read once (HBM 3.0 TB/s, 800 TFLOP/s bf16: this workplace's
-H100). JSON under benchmarks/results/ with the command, device, versions and date.
+Random weights; the backbone is outside the timed path (its taps are given as precomputed inputs, as for
+DA3 features computed elsewhere), so "bank build" is the bank builder + bank K/V projection. Measured:
+prefix (image encoder + trunk -> prefix K/V); bank build; one expert step base / grafted with bank K/V
+cached / grafted with bank K/V recomputed in the step; the whole chunk (prefix [+ bank build] +
+num_steps Euler steps, one jit) base vs grafted, at batch 1 and 16. The JSON is rewritten after every
+batch, so a run cut off at batch 16 keeps batch 1. `--trace-dir DIR` records one more call of the
+compiled grafted chunk at the first batch with jax.profiler (no Python tracer), after its timings are
+written. Floor = max(FLOPs / peak, bytes / HBM) from an analytic count: 2 FLOPs per weight per token it
+touches plus attention, and every weight, the prefix K/V and the bank K/V read once. Peaks
+(benchmarks.perf.peaks, recorded as "peak.source"): an H100's nominal on a GPU ("h100_nominal": 3.0
+TB/s, 800 TFLOP/s bf16), the matmul and copy rates measured at start on the CPU ("measured_cpu"). JSON
+under benchmarks/results/ with the command, device, versions and date.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ import tyro
 from flax import nnx
 
 from benchmarks.fileio import write_json
+from benchmarks.perf.peaks import peaks
 from graft_jax.bank import BankBuilder
 from graft_jax.nnx_utils import jit_split
 from hosts.pi05 import (
@@ -51,8 +53,6 @@ from hosts.pi05 import (
     sample_actions,
 )
 
-HBM_BYTES_S = 3.0e12
-PEAK_FLOPS = 800e12
 GRAFTED = tuple(k for k in PRESETS if PRESETS[k].graft is not None)  # the presets this CLI times
 
 
@@ -85,6 +85,7 @@ def main(argv: list[str] | None = None) -> dict:
     model = create_host(cfg, seed=0, dtype=dtype, param_dtype=dtype)
     init_s = time.perf_counter() - t0
     counts = count_params(cfg)
+    peak = peaks(dtype)
     dev = jax.devices()[0]
     report = {
         "command": "python -m benchmarks.perf.host_latency "
@@ -105,13 +106,14 @@ def main(argv: list[str] | None = None) -> dict:
         "load_average_1min": os.getloadavg()[0],  # CPU runs on the shared machine are contended
         "init_seconds": init_s,
         "params": counts,
-        "peak": {"hbm_bytes_s": HBM_BYTES_S, "flops_s": PEAK_FLOPS},
+        "peak": peak,
         "batches": {},
     }
     out = Path(args.out or f"benchmarks/results/host_latency_{args.preset}_{dev.platform}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     for i, b in enumerate(args.batch):
-        report["batches"][str(b)], trace = _bench_batch(model, cfg, b, args.num_steps, reps, dtype, counts)
+        row, trace = _bench_batch(model, cfg, b, args.num_steps, reps, dtype, counts, peak)
+        report["batches"][str(b)] = row
         write_json(out, report, indent=2)  # after every batch: a run cut off keeps what it measured
         if i == 0 and args.trace_dir:
             trace(args.trace_dir)
@@ -120,7 +122,7 @@ def main(argv: list[str] | None = None) -> dict:
     return report
 
 
-def _bench_batch(model, cfg, b: int, num_steps: int, reps: int, dtype, counts):
+def _bench_batch(model, cfg, b: int, num_steps: int, reps: int, dtype, counts, peak: dict):
     """(timings, floors and ratios of batch b; trace(dir): one more grafted chunk under the profiler)."""
     state = nnx.state(model)
     obs = _random_obs(cfg, b, dtype)
@@ -153,7 +155,7 @@ def _bench_batch(model, cfg, b: int, num_steps: int, reps: int, dtype, counts):
         "chunk_base": _time(chunk_base, reps, state, obs, key),
         "chunk_graft": _time(chunk_graft, reps, state, obs, key),
     }
-    floor = _floors(cfg, b, num_steps, jnp.dtype(dtype).itemsize, counts)
+    floor = _floors(cfg, b, num_steps, jnp.dtype(dtype).itemsize, counts, peak)
     row = {
         "ms": ms,
         "floor_ms": floor,
@@ -218,15 +220,16 @@ def host_flops(cfg, b: int, c: dict) -> dict[str, float]:
     if cfg.graft is not None:
         g = cfg.graft
         P, d, M = g.bank.num_tokens, g.width, g.num_blocks
-        bank = _bank_params(c, cfg)
+        bank = _bank_params(c, cfg, kernels_only=True)  # grid/view embeddings and norms are adds, not matmuls
         out["bank_kv"] = 2 * M * b * v * P * d * d * 2  # W_K, W_V of every block and view
         out["graft_step"] = 2 * (c["graft"] - bank) * b * H + 4 * b * H * v * P * d * M
         out["bank_build"] = 2 * bank * b * v * P + out["bank_kv"]
     return out
 
 
-def _floors(cfg, b: int, n: int, isz: int, c: dict) -> dict:
-    """Roofline floor (ms) of each measurement: max(FLOPs / PEAK, bytes / HBM), weights read once."""
+def _floors(cfg, b: int, n: int, isz: int, c: dict, peak: dict) -> dict:
+    """Roofline floor (ms) of each measurement: max(FLOPs / peak FLOP/s, bytes / peak bytes/s), weights read
+    once (peak: benchmarks.perf.peaks.peaks)."""
     e, g = cfg.expert, cfg.graft
     S, v = cfg.prefix_len, cfg.num_views
     P, d, M = g.bank.num_tokens, g.width, g.num_blocks
@@ -243,7 +246,7 @@ def _floors(cfg, b: int, n: int, isz: int, c: dict) -> dict:
     bank_b = c["graft"] * isz + b * v * P * (sum(g.bank.tap_channels) + d) * isz + bank_kv_bytes
 
     def fl(flops, byts):
-        return 1e3 * max(flops / PEAK_FLOPS, byts / HBM_BYTES_S)
+        return 1e3 * max(flops / peak["flops_s"], byts / peak["hbm_bytes_s"])
 
     sg_f, sg_b = step_f + graft_f, step_b + inj * isz + bank_kv_bytes
     return {
@@ -257,9 +260,12 @@ def _floors(cfg, b: int, n: int, isz: int, c: dict) -> dict:
     }
 
 
-def _bank_params(c: dict, cfg) -> int:
+def _bank_params(c: dict, cfg, kernels_only: bool = False) -> int:
+    """Parameters of the bank builder (kernels_only: of its dense layers, what acts on every cell)."""
     m = nnx.eval_shape(lambda: BankBuilder(cfg.graft.bank, rngs=nnx.Rngs(0)))
-    return int(sum(x.size for x in jax.tree.leaves(nnx.state(m, nnx.Param))))
+    leaves = jax.tree_util.tree_flatten_with_path(nnx.state(m, nnx.Param))[0]
+    keep = [x for path, x in leaves if not kernels_only or "kernel" in jax.tree_util.keystr(path)]
+    return int(sum(x.size for x in keep))
 
 
 def _random_obs(cfg, b: int, dtype) -> Observation:

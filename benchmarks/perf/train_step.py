@@ -39,25 +39,12 @@ from benchmarks import train as T
 from benchmarks.data import BatchSampler
 from benchmarks.fileio import write_json
 from benchmarks.perf.host_latency import host_flops
+from benchmarks.perf.peaks import H100_FLOPS, matmul_rate
 from benchmarks.perf.scaling import synthetic_frames
 from benchmarks.sim import cpu_compiler_options
 from graft_jax.train import init_train_state, make_optimizer, make_train_step
 from graft_jax.train.normalize import fit_norm_stats
 from hosts.pi05 import count_params, loss_fn
-
-
-def matmul_rate(n: int = 1024, reps: int = 20) -> float:
-    """float32 FLOP/s of an n x n x n matmul (the rate the floor assumes every FLOP could run at)."""
-    a = jnp.asarray(np.random.default_rng(0).standard_normal((n, n)), jnp.float32)
-    f = jax.jit(lambda x: x @ x)
-    f(a).block_until_ready()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        f(a).block_until_ready()
-        ts.append(time.perf_counter() - t0)
-    return 2 * n**3 / statistics.median(ts)
-
 
 # host -> the benchmarks.train preset whose optimizer, batch and dtype its step uses (pi05_tiny: tests and
 # the CPU dry run of benchmarks/perf/gpu_suite.sh)
@@ -68,7 +55,6 @@ HOST_PRESETS = {
     "pi05_gpu": "pi05_gpu_graft",
     "pi05_tiny": "pi05_mini_graft",
 }
-GPU_PEAK_FLOPS = 800e12  # bf16 dense, an H100's nominal (benchmarks.perf.host_latency's PEAK_FLOPS)
 
 
 def run(host: str, batch: int | None, steps: int, n_frames: int = 256) -> dict:
@@ -131,8 +117,9 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256) -> dict:
         state, m = compiled["trainer"](state, b)
         float(m["loss"])  # the trainer reads the loss back when it logs
         loop_s.append(time.perf_counter() - t0)
-    rate = matmul_rate()
-    peak, peak_source = (rate, "measured_cpu") if on_cpu else (GPU_PEAK_FLOPS, "h100_nominal")
+    rate = matmul_rate(jnp.float32, reps=20)
+    peak = rate if on_cpu else H100_FLOPS[jnp.dtype(dtype).name]
+    peak_source = "measured_cpu" if on_cpu else "h100_nominal"
     mem = jax.devices()[0].memory_stats() or {}
     counts = count_params(cfg)
     f = host_flops(cfg, batch, counts)
