@@ -15,6 +15,7 @@ import pytest
 from flax import nnx
 
 from graft_jax.config import BankConfig, GraftConfig
+from hosts.core.encoders import ImageEncoder
 from hosts.pi05 import (
     GRAFT,
     HOST,
@@ -40,7 +41,6 @@ from hosts.pi05 import (
     tokenize,
 )
 from hosts.pi05.__main__ import main as count_main
-from hosts.core.encoders import ImageEncoder
 from hosts.pi05.model import count_params
 
 _BASE = PRESETS["pi05_tiny_base"].replace(  # the registry's tiny host on 16 x 16 images (TinyTaps: 4 x 4)
