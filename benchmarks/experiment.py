@@ -24,6 +24,7 @@ import platform
 import resource
 import sys
 import time
+from typing import Literal
 
 import jax
 import numpy as np
@@ -57,6 +58,8 @@ class ExperimentArgs:
     batch_size: int = 32
     peak_lr: float = 3e-4
     graft_lr_scale: float = 1.0  # the graft group's learning rate x peak_lr (an ablation arm when != 1)
+    # "graft_only": the graft alone trains, the host frozen for the whole run (the paper's Fast-WAM recipe)
+    finetune: Literal["full", "graft_only"] = "full"
     graft_logit_scale: str = "cosine"  # or "sqrt_head_dim" (graft_jax GraftConfig.logit_scale)
     eval_tasks: tuple[str, ...] | None = None  # None: every task of the data
     seeds: str = TEST_SEEDS  # "committed" or "START:COUNT" (benchmarks.tasks.seeds)
@@ -98,7 +101,8 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     arms = {
         "graft": _arm(a, "pi05_mini_graft", "graft", runs, graft_warmup_steps=a.graft_warmup_steps,
                       backbone=a.backbone, graft_lr_scale=a.graft_lr_scale,
-                      graft_logit_scale=a.graft_logit_scale, keep=4),  # 4 points of the Delta/H curve
+                      graft_logit_scale=a.graft_logit_scale, finetune=a.finetune,
+                      keep=4),  # 4 points of the Delta/H curve
         "base": _arm(a, "pi05_mini_base_fair", "base_fair", runs),
     }
     clock = clock or StageClock()

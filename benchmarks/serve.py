@@ -22,7 +22,7 @@ frame naming the field: openpi's client raises it as RuntimeError and the connec
 - Inference runs on one worker thread; the event loop only decodes, validates, queues and sends, so
   other clients are read and answered while a chunk is computed.
 - Noise: the n-th valid request (0-based) of a connection samples with fold_in(PRNGKey(--seed), n),
-  whatever batch it lands in (hosts.pi05.flow.sample_actions with one key per sample): a chunk is
+  whatever batch it lands in (hosts.sample_actions with one key per sample): a chunk is
   reproducible in-process and does not depend on other clients. Bad requests take no index.
 - SIGTERM / SIGINT: stop accepting, answer the requests already queued, close connections (1001), exit 0.
 GET /healthz answers "OK" (openpi's health check). Binds loopback unless --host says otherwise.
