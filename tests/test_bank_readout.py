@@ -1,0 +1,95 @@
+"""benchmarks.bank_readout at smoke size: the R^2 convention against float64 closed forms, then two arms of
+a few steps on synthetic frames through the shipped MiniRecon (no rendering).
+
+    JAX_PLATFORMS=cpu PYTHONPATH=. .venv/bin/python -m pytest tests/test_bank_readout.py -q
+
+What is checked: a frozen bank builder stays bitwise at its init while the query, attention and head
+move; a trained one moves; the step-0 attention of each arm is the graft's own softmax (rows sum to 1,
+so the 3x3 mass is at most 1 and the entropy at most ln P); unknown arms are refused by name.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from benchmarks import bank_readout as R
+from benchmarks import policy
+from graft_jax.backbone import load_backbone
+from graft_jax.graft import init_graft
+from tests.test_train import synth_frames
+
+
+def test_r2_closed_forms():
+    """Exact prediction 1; the held-out mean 0; and one case by hand, per axis then averaged."""
+    y = np.array([[0.0, 1.0], [1.0, 3.0], [2.0, 5.0], [3.0, 7.0]])
+    assert R.r2(y, y) == 1.0
+    assert abs(R.r2(np.broadcast_to(y.mean(0), y.shape), y)) < 1e-12
+    pred = y + np.array([[1.0, 0.0], [0.0, 0.0], [0.0, 0.0], [-1.0, 2.0]])
+    want = np.mean([1 - 2.0 / 5.0, 1 - 4.0 / 20.0])  # SST about the mean: 5 and 20
+    assert abs(R.r2(pred, y) - want) < 1e-12
+
+
+def test_selection_oracle_closed_forms():
+    """A token carrying the 3x3 indicator in one feature: AUC 1 and every true cell in the top k; tokens of
+    pure noise: AUC near 0.5 and top-k hits near chance k / P; a target out of view (-1) is left out."""
+    grid = (6, 8)
+    p_tok = grid[0] * grid[1]
+    rng = np.random.default_rng(0)
+    cell = rng.integers(0, p_tok, 60)
+    cell[5] = -1
+    ind = np.asarray(R._cell_masks(jnp.asarray(cell), grid)[1], np.float64)  # [n P]
+    tokens = np.concatenate([ind[..., None], rng.normal(size=(60, p_tok, 3))], -1)
+    res = R.selection_oracle(tokens[:40], cell[:40], tokens[40:], cell[40:], grid, alpha=1e-6)
+    assert res["auc"] == 1.0 and res["top_k_hit"] == 1.0
+    assert res["frames_fit"] == 39 and res["frames_held_out"] == 20
+    rows = cell[40:] >= 0
+    assert abs(res["chance_top_k"] - (ind[40:][rows].sum(1) / p_tok).mean()) < 1e-12
+    noise = R.selection_oracle(tokens[:40, :, 1:], cell[:40], tokens[40:, :, 1:], cell[40:], grid)
+    assert abs(noise["auc"] - 0.5) < 0.1 and noise["top_k_hit"] < 0.25
+
+
+@pytest.fixture(scope="module")
+def setup():
+    backbone = load_backbone("benchmarks/assets/minirecon_cpu")
+    cfg = policy.host_config("pi05_mini", tap_channels=tuple(backbone.tap_channels))
+    grid = cfg.graft.bank.grid_hw
+    f = synth_frames(8)
+    # 0.7 m in front of the overhead view (synth_frames' cameras look along +z from z = 0.9)
+    f["target"] = np.tile([0.05, 0.1, 1.6], (8, 1)) + np.random.default_rng(0).normal(0, 0.02, (8, 3))
+    data = R.inputs(f, backbone, grid, tuple(cfg.image_hw))
+    frame = policy.fit_frame_from(f, grid)
+    y = jnp.asarray((f["target"] - f["target"].mean(0)) / f["target"].std(0), jnp.float32)  # as run() does
+    return cfg, frame, data, y
+
+
+@pytest.mark.parametrize("arm", ["frozen_cosine", "sqrt_head_dim"])
+def test_arm_trains_what_it_says(setup, arm):
+    cfg, frame, data, y = setup
+    a = R.ReadoutArgs(steps=3, batch=4, eval_every=3)
+    rec, params = R.train_arm(R.ARMS[arm], cfg.graft, cfg.graft.host_width, frame, data, data, y, y,
+                              np.ones(3), a)
+    assert [c["step"] for c in rec["curve"]] == [0, 3]
+    p_tok = cfg.graft.bank.num_tokens
+    for c in rec["curve"]:
+        assert np.isfinite(c["r2"]) and 0.0 <= c["mass_cell"] <= c["mass_3x3"] <= 1.0 + 1e-6
+        assert 0.0 <= c["entropy"] <= np.log(p_tok) + 1e-4
+    g0 = init_graft(dataclasses.replace(cfg.graft, logit_scale=R.ARMS[arm].logit_scale), a.seed)
+    leaves = lambda tree: {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(tree)}  # noqa: E731
+    flat, init = leaves(params.to_pure_dict()), leaves({"graft": nnx.state(g0).to_pure_dict()})
+    bank = [k for k in init if "'bank'" in k]
+    attn = [k for k in init if "['blocks'][0]['primary']['w_q']" in k]  # the block read (ReadoutArgs.block)
+    assert bank and attn
+    if R.ARMS[arm].train_bank:
+        assert any(not np.array_equal(flat[k], init[k]) for k in bank)
+    else:
+        assert not any(k in flat for k in bank)  # frozen: not among the trained parameters at all
+    assert all(not np.array_equal(flat[k], init[k]) for k in attn)
+
+
+def test_unknown_arm_is_refused_before_any_work():
+    with pytest.raises(ValueError, match="arms"):
+        R.run(R.ReadoutArgs(arms=("cosine", "no_such_arm")), command="test")
