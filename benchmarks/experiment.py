@@ -61,6 +61,7 @@ class ExperimentArgs:
     # "graft_only": the graft alone trains, the host frozen for the whole run (the paper's Fast-WAM recipe)
     finetune: Literal["full", "graft_only"] = "full"
     graft_logit_scale: str = "cosine"  # or "sqrt_head_dim" (graft_jax GraftConfig.logit_scale)
+    graft_logit_gain_init: float = 3.0  # the clamped logit gain's init (an ablation arm when != 3)
     eval_tasks: tuple[str, ...] | None = None  # None: every task of the data
     seeds: str = TEST_SEEDS  # "committed" or "START:COUNT" (benchmarks.tasks.seeds)
     num_steps: int = 10  # sampler (Euler) steps at evaluation
@@ -101,7 +102,8 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     arms = {
         "graft": _arm(a, "pi05_mini_graft", "graft", runs, graft_warmup_steps=a.graft_warmup_steps,
                       backbone=a.backbone, graft_lr_scale=a.graft_lr_scale,
-                      graft_logit_scale=a.graft_logit_scale, finetune=a.finetune,
+                      graft_logit_scale=a.graft_logit_scale, graft_logit_gain_init=a.graft_logit_gain_init,
+                      finetune=a.finetune,
                       keep=4),  # 4 points of the Delta/H curve
         "base": _arm(a, "pi05_mini_base_fair", "base_fair", runs),
     }

@@ -45,10 +45,11 @@ def host_config(
     lora_rank: int = 0,
     tap_channels: tuple[int, ...] | None = None,
     logit_scale: str | None = None,
+    logit_gain_init: float | None = None,
 ) -> Any:
     """A host preset (hosts.PRESETS; ValueError naming `host` for another name) with a run's host
     fields replaced (`overrides`) and its graft switches (p_drop, output-projection init, LoRA, tap widths,
-    logit scale). benchmarks.train's TrainConfig.host_config calls it with the run's fields."""
+    logit scale and gain init). benchmarks.train's TrainConfig.host_config calls it with the run's fields."""
     cfg = hosts.get_preset(name, overrides).refit(tap_channels, lora_rank=lora_rank)
     if cfg.graft is not None:
         g = cfg.graft
@@ -61,6 +62,7 @@ def host_config(
             p_drop=g.p_drop if p_drop is None else p_drop,
             out_init_std=g.out_init_std if out_init_std is None else out_init_std,
             logit_scale=g.logit_scale if logit_scale is None else logit_scale,
+            logit_gain_init=g.logit_gain_init if logit_gain_init is None else logit_gain_init,
         )
         cfg = cfg.replace(graft=g)
     return cfg

@@ -110,6 +110,8 @@ class TrainConfig:
     p_drop: float = 0.1  # whole-graft dropout, one Bernoulli per sample shared by every grafted block
     graft_out_init_std: float = 1e-2  # graft output projections (W_O, W_merge, W_out) init std
     graft_logit_scale: Literal["cosine", "sqrt_head_dim"] = "cosine"  # graft_jax GraftConfig.logit_scale
+    # the clamped logit gain's init (GraftConfig.logit_gain_init; the paper's 3, at most its clamp 8)
+    graft_logit_gain_init: float = 3.0
     batch_size: int = 32
     graft_lr_scale: float = 1.0  # the graft group's peak and end learning rates, x the optimizer's
     optimizer: OptimizerConfig = OptimizerConfig(
@@ -126,7 +128,7 @@ class TrainConfig:
     overwrite: bool = False  # delete runs_dir/exp_name first
     progress: bool = True
     # absent from configs written before it existed (the shipped base): those ran their preset as it is
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("host_overrides",)
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("host_overrides", "graft_logit_gain_init")
 
     def __post_init__(self):
         require(self.host in HOST_PRESETS, "host", self.host, f"a hosts preset: {sorted(HOST_PRESETS)}")
@@ -147,6 +149,9 @@ class TrainConfig:
                 self.graft_out_init_std, "a finite std >= 0")
         require(is_real(self.graft_lr_scale) and self.graft_lr_scale > 0, "graft_lr_scale",
                 self.graft_lr_scale, "a finite factor > 0 (of the optimizer's learning rates)")
+        gain = self.graft_logit_gain_init
+        require(is_real(gain) and gain > 0, "graft_logit_gain_init", gain,
+                "a finite gain > 0, at most the graft's logit_gain_max")
         require(self.stop_after_s is None or (is_real(self.stop_after_s) and self.stop_after_s >= 0),
                 "stop_after_s", self.stop_after_s, "None or seconds >= 0 (0: stop after the first step)")
         require_literals(self)
@@ -158,14 +163,15 @@ class TrainConfig:
 
     def host_config(self, tap_channels: tuple[int, ...] | None = None) -> Any:
         """The run's host, resolved in this one place: the preset `host` with `host_overrides` and the
-        run's graft switches (p_drop, output-projection init, logit scale, the LoRA rank when finetune is
-        "lora"); tap_channels: the widths of the backbone's taps (None: the preset's)."""
+        run's graft switches (p_drop, output-projection init, logit scale and gain init, the LoRA rank
+        when finetune is "lora"); tap_channels: the widths of the backbone's taps (None: the preset's)."""
         return policy.host_config(
             self.host,
             overrides=self.host_overrides,
             p_drop=self.p_drop,
             out_init_std=self.graft_out_init_std,
             logit_scale=self.graft_logit_scale,
+            logit_gain_init=self.graft_logit_gain_init,
             lora_rank=self.lora_rank if self.finetune == "lora" else 0,
             tap_channels=tap_channels,
         )

@@ -20,6 +20,7 @@ from graft_jax import config as C
 from graft_jax.backbone.minirecon import PRESETS as RECON_PRESETS
 from graft_jax.backbone.minirecon import MiniReconConfig
 from graft_jax.config import BankConfig, GraftConfig, config_from_dict, config_to_dict
+from graft_jax.graft import init_graft
 from graft_jax.train import CheckpointManager
 from graft_jax.train.optimizer import OptimizerConfig
 from hosts.pi05 import GEMMA_VARIANTS, GemmaConfig, HostConfig, HostOverrides, ImageEncoderConfig
@@ -131,6 +132,8 @@ CASES = [
     (lambda: T.TrainConfig(stop_after_s=-1.0), "stop_after_s"),
     (lambda: T.TrainConfig(finetune="partial"), "finetune"),
     (lambda: T.TrainConfig(graft_logit_scale="dot"), "graft_logit_scale"),
+    (lambda: T.TrainConfig(graft_logit_gain_init=0.0), "graft_logit_gain_init"),
+    (lambda: T.TrainConfig(host="pi05_mini", graft_logit_gain_init=9.0), "logit_gain_init"),  # over the clamp
     (lambda: T.TrainConfig(dtype="float16"), "dtype"),
     (lambda: T.TrainConfig(optimizer=OptimizerConfig(peak_lr=0.0)), "peak_lr"),
     (lambda: T.TrainConfig(host="pi05_mini_bass"), "host"),  # one registry: hosts.pi05.PRESETS
@@ -223,6 +226,16 @@ def test_host_overrides_replace_fields_and_the_graft_follows():
     assert rep(host.graft, num_blocks=2) == T.TrainConfig(host="pi05_mini").host_config().graft  # only that
     conv = T.TrainConfig(host="pi05_mini_base", host_overrides=HostOverrides(stem_strides=(2, 2, 3)))
     assert conv.host_config() == HOST_PRESETS["pi05_mini_conv_base"]
+
+
+def test_graft_logit_gain_init_reaches_the_graft_and_nothing_else():
+    """--graft-logit-gain-init (an ablation arm): the resolved graft starts every head's gain there, and the
+    graft config differs from the preset's in that field only; the default is the paper's 3."""
+    g = T.TrainConfig(host="pi05_tiny", graft_logit_gain_init=8.0).host_config().graft
+    assert g.logit_gain_init == 8.0 and g.logit_gain_max == 8.0
+    assert rep(g, logit_gain_init=3.0) == T.TrainConfig(host="pi05_tiny").host_config().graft
+    gains = [b.primary.logit_gain[...] for b in init_graft(g).blocks]
+    assert all(float(x.min()) == float(x.max()) == 8.0 for x in gains)
 
 
 def test_shipped_base_config_resolves_to_its_stored_host():
