@@ -46,7 +46,14 @@ from flax import nnx
 from jaxtyping import Array, Float
 
 from benchmarks import policy
-from benchmarks.diagnostics import _cell_masks, attention_stats, linear_probe, probe_frames, target_cells
+from benchmarks.diagnostics import (
+    _cell_masks,
+    _concat,
+    attention_stats,
+    linear_probe,
+    probe_frames,
+    target_cells,
+)
 from benchmarks.fileio import write_json
 from benchmarks.tasks.seeds import VALIDATION_SEEDS
 from graft_jax import geometry
@@ -120,8 +127,7 @@ def frames_of(tasks, configs, seeds: str, image_hw, chunk: int = 128) -> dict[st
     start, count = (int(x) for x in seeds.split(":"))
     parts = [probe_frames(tasks, configs, f"{s}:{min(chunk, start + count - s)}", image_hw)
              for s in range(start, start + count, chunk)]
-    return {k: (sum((p[k] for p in parts), []) if isinstance(parts[0][k], list)
-                else np.concatenate([p[k] for p in parts])) for k in parts[0]}
+    return {k: _concat([p[k] for p in parts]) for k in parts[0]}
 
 
 def inputs(frames, backbone, grid_hw, image_hw) -> dict[str, Any]:
