@@ -3,9 +3,10 @@ a few steps on synthetic frames through the shipped MiniRecon (no rendering).
 
     JAX_PLATFORMS=cpu PYTHONPATH=. .venv/bin/python -m pytest tests/test_bank_readout.py -q
 
-What is checked: a frozen bank builder stays bitwise at its init while the query, attention and head
-move; a trained one moves; the step-0 attention of each arm is the graft's own softmax (rows sum to 1,
-so the 3x3 mass is at most 1 and the entropy at most ln P); unknown arms are refused by name.
+What is checked: a frozen arm's bank builder is not among its trained parameters while the read block's
+W_Q moves; a trained arm's bank builder moves; every evaluation's attention statistics lie within their
+softmax bounds (cell mass <= 3x3 mass <= 1, entropy <= ln P); the selection oracle's AUC and top-k hits
+on an indicator feature and on noise; unknown arms are refused by name.
 """
 
 import dataclasses
