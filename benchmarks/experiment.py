@@ -3,6 +3,8 @@
     python -m benchmarks.experiment cpu      # 2-core CPU, resumable (run it again after a kill)
     python -m benchmarks.experiment gpu      # one GPU
     python -m benchmarks.experiment cpu --seeds 5000000:100   # check the result on other seeds
+    python -m benchmarks.experiment cpu --train-only base &   # the fair base on the free core, beside:
+    python -m benchmarks.experiment cpu                       # ... which keeps it and trains the graft
 
 From the base at `--base` (default: the shipped benchmarks/assets/pi05_mini_base, post-trained on the
 suite as the paper's WAM hosts are; point it at a generic base for the paper's pi0.5 protocol), the
@@ -73,6 +75,9 @@ class ExperimentArgs:
     # these seeds (validation: never the test range); None skips them.
     diagnostics_seeds: str | None = VALIDATION_SEEDS
     record: bool = False  # episode.rrd of the first graft episode (rerun-sdk, optional)
+    # Train this one arm and stop: run `--train-only base` on the free core beside the full experiment,
+    # which then finds that arm finished (the same TrainConfig) and keeps it.
+    train_only: Literal["graft", "base"] | None = None
 
 
 PRESETS = {
@@ -120,6 +125,8 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     backbone = load_backbone(a.backbone)
     trained = {}
     for name, cfg in arms.items():
+        if a.train_only not in (None, name):
+            continue
         kw = {}
         if name == "graft" and not _finished(cfg):
             with clock.stage("taps"):  # the frozen backbone runs once per training frame
@@ -128,6 +135,9 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
             trained[name] = _train_once(cfg, frames, **kw)
         kw = {}
     del frames
+    if a.train_only:
+        print(f"trained {a.train_only}: {trained[a.train_only]} (--train-only: no evaluation)")
+        return {"runs": trained}
     raw = {}
     tasks = a.eval_tasks or a.data.tasks
     diag = _diagnostics(a, trained["graft"], tasks, out_dir, clock)

@@ -136,8 +136,8 @@ def test_velocity_matches_a_float64_reference(trained_like):
     want = reference_velocity(model, np.asarray(tokens, np.float64), np.asarray(mask),
                               x_t.astype(np.float64), t.astype(np.float64))
     assert np.abs(want).max() > 1.0  # the perturbed gates and head make a non-trivial velocity
-    # float32 through 3 blocks of std-0.2 weights: |error| <= 3e-4 of |v| <= 4.2 (5e-7 with jax x64)
-    np.testing.assert_allclose(got, want, rtol=0, atol=1e-4 * np.abs(want).max() * 10)
+    # float32 through 3 blocks of std-0.2 weights: |error| 2.7e-4 at max |v| 4.5 (5e-7 with jax x64)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1.5e-4 * np.abs(want).max())
 
 
 def _mask_tail(mask: np.ndarray) -> np.ndarray:
@@ -205,7 +205,8 @@ def test_invariant_cli_passes_strictly_on_each_host_preset(preset, capsys):
 def test_both_hosts_implement_the_contract_and_the_graft_sees_h_before_its_blocks(preset):
     cfg, model = fresh(preset)
     assert isinstance(model, GraftedHost)
-    assert model.grafted_blocks == cfg.grafted_blocks and len(cfg.grafted_blocks) == cfg.graft.num_blocks
+    assert model.grafted_blocks == (2,) == tuple(range(3 - 3 // 3, 3))  # the last third of the 3 blocks
+    assert cfg.graft.num_blocks == 1
     assert model.host_width == cfg.graft.host_width
 
     def captured(m, obs):

@@ -107,7 +107,15 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     args = X.ExperimentArgs(run="smoke", base=asset, data=data, backbone=str(tmp / "backbone"), steps=2,
                             graft_warmup_steps=0, batch_size=4, seeds="3000000:6", num_steps=2, n_exec=4,
                             episodes=1)  # write_demos' one episode per dir: reused, nothing collected
+    # --train-only base: that arm alone, no evaluation; the full run below finds it finished and keeps it.
+    only = X.run_experiment(dataclasses.replace(args, train_only="base"))
+    fair = tmp / "runs" / "smoke" / "base_fair" / "checkpoints"
+    assert set(only["runs"]) == {"base"} and evaluated == [] and diagnosed == []
+    assert sorted(os.listdir(tmp / "runs" / "smoke")) == ["base_fair"]
+    fair_mtime = os.path.getmtime(fair / "2")
+    capsys.readouterr()
     out = X.run_experiment(args)
+    assert os.path.getmtime(fair / "2") == fair_mtime  # kept, not retrained
     printed = capsys.readouterr().out
     assert printed.count("demonstrations: reusing") == 2 and "benchmarks.collect" not in printed
     # Each mode scored once, on the command line's seeds, by its own arm (trained from the shipped base).

@@ -24,6 +24,22 @@ def check_grafted(grafted: Any, depth: int) -> None:
     require(ok, "grafted", grafted, f"'last_third', 'all' or increasing, distinct block ids in [0, {depth})")
 
 
+def check_graft(host: Any, depth: int, width: int, width_name: str) -> None:
+    """The graft a host config carries fits it (ValueError naming the field): every family's one check of
+    its `grafted` blocks and of `graft` (None, or a GraftConfig of the host's width, views and blocks)."""
+    check_grafted(host.grafted, depth)
+    g = host.graft
+    if g is None:
+        return
+    require(isinstance(g, GraftConfig), "graft", g, "None (the base host) or a GraftConfig")
+    blocks = grafted_blocks(host.grafted, depth)
+    require(g.num_blocks == len(blocks), "graft.num_blocks", g.num_blocks,
+            f"the number of grafted blocks {blocks}")
+    require(g.host_width == width, "graft.host_width", g.host_width, f"the {width_name} {width}")
+    require(g.num_views == host.num_views, "graft.num_views", g.num_views,
+            f"the host's num_views {host.num_views}")
+
+
 def grafted_blocks(grafted: Grafted, depth: int) -> tuple[int, ...]:
     """Host blocks that receive H <- H + kappa * Delta before them (the paper's default: the last third)."""
     if grafted == "last_third":

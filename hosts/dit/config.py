@@ -21,7 +21,7 @@ import dataclasses
 from typing import ClassVar
 
 from graft_jax.config import GraftConfig, require, require_ints
-from hosts.core.config import Grafted, HostOverrides, check_grafted, grafted_blocks, refit_graft
+from hosts.core.config import Grafted, HostOverrides, check_graft, grafted_blocks, refit_graft
 from hosts.core.config import graft_config_for as core_graft_config_for
 from hosts.core.encoders import ImageEncoderConfig
 
@@ -60,16 +60,7 @@ class DiTConfig:
         require(isinstance(self.image_hw, (tuple, list)) and len(self.image_hw) == 2
                 and all(isinstance(x, int) and x > 0 and x % p == 0 for x in self.image_hw),
                 "image_hw", self.image_hw, f"(H, W) of positive multiples of image.patch {p}")
-        check_grafted(self.grafted, self.depth)
-        if self.graft is not None:
-            g = self.graft
-            require(isinstance(g, GraftConfig), "graft", g, "None (the base host) or a GraftConfig")
-            require(g.num_blocks == len(self.grafted_blocks), "graft.num_blocks", g.num_blocks,
-                    f"the number of grafted blocks {self.grafted_blocks}")
-            require(g.host_width == self.width, "graft.host_width", g.host_width,
-                    f"the DiT width {self.width}")
-            require(g.num_views == self.num_views, "graft.num_views", g.num_views,
-                    f"the host's num_views {self.num_views}")
+        check_graft(self, self.depth, self.width, "DiT width")
 
     @property
     def grafted_blocks(self) -> tuple[int, ...]:

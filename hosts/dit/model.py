@@ -19,6 +19,8 @@ benchmarks.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -107,19 +109,9 @@ class DiT(GraftedPolicy):
         self.attach_graft(cfg, backbone=backbone, frame=frame, **kw)
 
 
-def init_split(
-    cfg: DiTConfig, *filters, seed: int = 0, frame=None, dtype=jnp.float32, param_dtype=jnp.float32
-) -> tuple:
-    """(graphdef, *states) of a fresh DiT split by nnx filters: hosts.core.model.init_split."""
-    return core.init_split(DiT, cfg, *filters, seed=seed, frame=frame, dtype=dtype, param_dtype=param_dtype)
-
-
-def create_host(
-    cfg: DiTConfig, *, seed: int = 0, backbone=None, frame=None, dtype=jnp.float32, param_dtype=jnp.float32
-) -> DiT:
-    """Build a DiT with fresh parameters (init_split's); the backbone is attached after."""
-    return core.create_host(DiT, cfg, seed=seed, backbone=backbone, frame=frame, dtype=dtype,
-                            param_dtype=param_dtype)
+# The one construction of fresh weights (hosts.core.model), bound to this family's module class.
+init_split = functools.partial(core.init_split, DiT)
+create_host = functools.partial(core.create_host, DiT)
 
 
 def count_params(cfg: DiTConfig) -> dict[str, int]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 
 from graft_jax.config import GraftConfig, is_ints, require, require_ints
-from hosts.core.config import Grafted, HostOverrides, check_grafted, grafted_blocks, refit_graft
+from hosts.core.config import Grafted, HostOverrides, check_graft, grafted_blocks, refit_graft
 from hosts.core.config import graft_config_for as core_graft_config_for
 from hosts.core.encoders import ImageEncoderConfig
 from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
@@ -49,16 +49,7 @@ class HostConfig:
         p = self.image.patch
         require(is_ints(self.image_hw, 2) and self.image_hw[0] % p == 0 and self.image_hw[1] % p == 0,
                 "image_hw", self.image_hw, f"(H, W) of positive multiples of image.patch {p}")
-        check_grafted(self.grafted, e.depth)
-        blocks = self.grafted_blocks
-        if self.graft is not None:
-            g = self.graft
-            require(isinstance(g, GraftConfig), "graft", g, "None (the base host) or a GraftConfig")
-            require(g.num_blocks == len(blocks), "graft.num_blocks", g.num_blocks,
-                    f"the number of grafted blocks {blocks}")
-            require(g.host_width == e.width, "graft.host_width", g.host_width, f"the expert width {e.width}")
-            require(g.num_views == self.num_views, "graft.num_views", g.num_views,
-                    f"the host's num_views {self.num_views}")
+        check_graft(self, e.depth, e.width, "expert width")
 
     @property
     def grafted_blocks(self) -> tuple[int, ...]:

@@ -9,6 +9,8 @@ workspace frame of the bank (``frame_*``, fitted on the training split) and opti
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -60,20 +62,9 @@ class Pi05(GraftedPolicy):
         self.attach_graft(cfg, backbone=backbone, frame=frame, **kw)
 
 
-def init_split(
-    cfg: HostConfig, *filters, seed: int = 0, frame=None, dtype=jnp.float32, param_dtype=jnp.float32
-) -> tuple:
-    """(graphdef, *states) of a fresh Pi05 split by nnx filters: hosts.core.model.init_split."""
-    return core.init_split(Pi05, cfg, *filters, seed=seed, frame=frame, dtype=dtype, param_dtype=param_dtype)
-
-
-def create_host(
-    cfg: HostConfig, *, seed: int = 0, backbone=None, frame=None, dtype=jnp.float32, param_dtype=jnp.float32
-) -> Pi05:
-    """Build a Pi05 with fresh parameters (init_split's); the backbone is attached after."""
-    return core.create_host(Pi05, cfg, seed=seed, backbone=backbone, frame=frame, dtype=dtype,
-                            param_dtype=param_dtype)
-
+# The one construction of fresh weights (hosts.core.model), bound to this family's module class.
+init_split = functools.partial(core.init_split, Pi05)
+create_host = functools.partial(core.create_host, Pi05)
 
 OPENPI_EXPERT = 427.9e6  # openpi's pi0.5 action expert with adaptive norms (issue 3)
 OPENPI_TOTAL = 3.35e9  # openpi's pi0.5 (SigLIP So400m + Gemma-2B + Gemma-300M expert)
