@@ -70,6 +70,7 @@ PRESETS = {
                 exp_name="suite_base_gpu",
                 steps=20_000,
                 batch_size=128,
+                microbatches=1,  # slices pay off in a CPU's cache; a GPU wants the whole batch at once
                 save_interval=1000,
                 log_interval=100,
                 optimizer=dataclasses.replace(T.get_preset("pi05_mini_suite_base").optimizer,

@@ -453,7 +453,8 @@ def run(
     diag["plot"] = os.path.relpath(plot(diag, os.path.splitext(path)[0] + ".png"), ROOT)  # no machine path
     diag |= {"command": command or f"benchmarks.diagnostics.run({run_dir!r})",
              "device": str(jax.devices()[0]), "date": datetime.datetime.now().isoformat(timespec="seconds"),
-             "seeds": seeds, "tasks": list(tasks), "configs": list(configs)}
+             "seeds": seeds, "tasks": list(tasks), "configs": list(configs),
+             "checkpoint": CheckpointManager(os.path.join(run_dir, "checkpoints")).fingerprint()}
     write_json(path, diag)
     ro, at = diag["readout"], diag["attention"]
     print(f"readout R2 of target - EE: bank {ro['bank']['r2']:.3f}, prefix_out {ro['prefix_out']['r2']:.3f}, "

@@ -13,7 +13,9 @@ train for the same steps on the same data; then base, graft, bank-off (the train
 banks) and bank-shuffle (another episode's banks) are evaluated on the same seeds (default: the test
 range of benchmarks.tasks.seeds, which nothing is tuned on). Writes benchmarks/results/<run>/:
 report.md (the paper-style table, per task, the claims checked), results.json, ablations.png.
-Every stage is kept on disk: a finished training run or evaluated mode is not redone.
+Every stage is kept on disk: a finished training run or evaluated mode is not redone. An evaluation (and the
+diagnostics) is kept only for the same seeds, settings and weights (the checkpoint's fingerprint), so results
+committed beside a fresh clone's own training are recomputed, never reused.
 """
 
 from __future__ import annotations
@@ -58,6 +60,7 @@ class ExperimentArgs:
     steps: int = 600  # training steps of each arm (graft and fair base)
     graft_warmup_steps: int = 100  # of the graft's steps: graft only, the host held fixed
     batch_size: int = 32
+    microbatches: int = 4  # the batch's gradient over 4 slices (TrainConfig.microbatches; 1 on a GPU)
     peak_lr: float = 3e-4
     graft_lr_scale: float = 1.0  # the graft group's learning rate x peak_lr (an ablation arm when != 1)
     # "graft_only": the graft alone trains, the host frozen for the whole run (the paper's Fast-WAM recipe)
@@ -84,7 +87,8 @@ PRESETS = {
     "cpu": ("2-core CPU (<= 3 h, resumable): 5 tasks x 2 configs x 100 test seeds.", ExperimentArgs()),
     "gpu": (
         "one GPU (<= 25 min): 5 tasks x 2 configs x 100 test seeds, longer training.",
-        ExperimentArgs(run="experiment_gpu", steps=3000, graft_warmup_steps=300, batch_size=128),
+        ExperimentArgs(run="experiment_gpu", steps=3000, graft_warmup_steps=300, batch_size=128,
+                       microbatches=1),
     ),
     "validation": (
         "the CPU protocol on the validation seeds: where recipe choices are made.",
@@ -148,23 +152,26 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
             print("rerun is not installed: skipping episode.rrd (pip install rerun-sdk)")
     ev = dict(seeds=a.seeds, num_steps=a.num_steps, n_exec=a.n_exec)
     for mode in a.modes:
+        run_dir = trained["base" if mode == "base" else "graft"]
+        # A kept evaluation must be of these seeds and settings and of these very weights: a retrained arm
+        # (or a fresh clone's new training next to committed results) is evaluated again.
+        key = {**ev, "tasks": list(tasks), "configs": list(a.data.configs),
+               "checkpoint": _fingerprint(run_dir)}
         path = os.path.join(out_dir, f"eval_{mode}.json")
         if os.path.exists(path):
             with open(path) as fh:
                 saved = json.load(fh)
-            if saved.get("eval") == {**ev, "tasks": list(tasks), "configs": list(a.data.configs)}:
+            if saved.get("eval") == key:
                 raw[mode] = saved["raw"]
                 continue
         with clock.stage(f"eval_{mode}"):
-            run_dir = trained["base" if mode == "base" else "graft"]
             pol = E.load_policy(run_dir, backbone=backbone if mode != "base" else None)
             rec = record_to if mode == "graft" else None
             # A kill mid-mode keeps its finished task/config pairs in the .partial file (resumed here);
             # eval_<mode>.json, which the report reads, appears only once the mode is complete.
             raw[mode] = E.evaluate(pol, mode, tasks, a.data.configs, record_to=rec, partial=f"{path}.partial",
                                    **ev)
-        write_json(path, {"eval": {**ev, "tasks": list(tasks), "configs": list(a.data.configs)},
-                          "raw": raw[mode]})
+        write_json(path, {"eval": key, "raw": raw[mode]})
         os.remove(f"{path}.partial")
     summary = report.summarize_all(raw)
     info = {
@@ -201,7 +208,8 @@ def _diagnostics(a: ExperimentArgs, graft_run: str, tasks, out_dir: str, clock) 
     if os.path.exists(path):
         with open(path) as fh:
             diag = json.load(fh)
-        if diag.get("seeds") == a.diagnostics_seeds and diag.get("tasks") == list(tasks):
+        if (diag.get("seeds") == a.diagnostics_seeds and diag.get("tasks") == list(tasks)
+                and diag.get("checkpoint") == _fingerprint(graft_run)):
             return diag
     with clock.stage("diagnostics"):
         return diagnostics.run(graft_run, path, tasks=tasks, configs=a.data.configs,
@@ -240,7 +248,8 @@ def _arm(a: ExperimentArgs, preset: str, name: str, runs: str, **kw) -> T.TrainC
     opt = dataclasses.replace(cfg.optimizer, peak_lr=a.peak_lr, warmup_steps=warm, decay_steps=a.steps,
                               decay_lr=a.peak_lr / 10)
     return dataclasses.replace(cfg, host=host, host_overrides=overrides, exp_name=name, runs_dir=runs,
-                               data=a.data, steps=a.steps, batch_size=a.batch_size, init_from=a.base,
+                               data=a.data, steps=a.steps, batch_size=a.batch_size,
+                               microbatches=a.microbatches, init_from=a.base,
                                optimizer=opt, dtype=a.dtype, save_interval=max(a.steps // 4, 1), **kw)
 
 
@@ -249,6 +258,10 @@ def _base_host(base: str) -> tuple[str, HostOverrides]:
     cfg = CheckpointManager(os.path.join(base, "checkpoints")).read_meta()["config"]
     overrides = cfg.get("host_overrides")
     return cfg["host"], HostOverrides() if overrides is None else config_from_dict(HostOverrides, overrides)
+
+
+def _fingerprint(run_dir: str) -> str:
+    return CheckpointManager(os.path.join(run_dir, "checkpoints")).fingerprint()
 
 
 def _finished(cfg: T.TrainConfig) -> bool:

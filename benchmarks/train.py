@@ -113,6 +113,9 @@ class TrainConfig:
     # the clamped logit gain's init (GraftConfig.logit_gain_init; the paper's 3, at most its clamp 8)
     graft_logit_gain_init: float = 3.0
     batch_size: int = 32
+    # the batch's gradient averaged over this many sequential slices, one update (graft_jax.train
+    # make_train_step): the CPU presets' 4 keeps a slice in cache (benchmarks/perf/train_step.py)
+    microbatches: int = 1
     graft_lr_scale: float = 1.0  # the graft group's peak and end learning rates, x the optimizer's
     optimizer: OptimizerConfig = OptimizerConfig(
         peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4
@@ -128,7 +131,7 @@ class TrainConfig:
     overwrite: bool = False  # delete runs_dir/exp_name first
     progress: bool = True
     # absent from configs written before it existed (the shipped base): those ran their preset as it is
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("host_overrides", "graft_logit_gain_init")
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("host_overrides", "graft_logit_gain_init", "microbatches")
 
     def __post_init__(self):
         require(self.host in HOST_PRESETS, "host", self.host, f"a hosts preset: {sorted(HOST_PRESETS)}")
@@ -138,6 +141,8 @@ class TrainConfig:
         require(isinstance(self.optimizer, OptimizerConfig), "optimizer", self.optimizer,
                 "an OptimizerConfig")
         require_ints(self, "steps", "batch_size", "fsdp_devices", "log_interval", "save_interval", "keep")
+        require(is_int(self.microbatches) and self.batch_size % self.microbatches == 0, "microbatches",
+                self.microbatches, f"a positive divisor of batch_size {self.batch_size}")
         # The warmup is the graft-only head of the run: at least one step must be left for the full stage.
         require(is_int(self.graft_warmup_steps, low=0) and self.graft_warmup_steps < self.steps,
                 "graft_warmup_steps", self.graft_warmup_steps, f"an int in [0, steps {self.steps})")
@@ -192,7 +197,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
             "box: ~1.7 s/step at batch 8 after a ~3 min compile; a quiet-machine time is still to be "
             "measured)."
         ),
-        TrainConfig(host="pi05_mini_base", steps=400, optimizer=_MINI_OPT, backbone=None),
+        TrainConfig(host="pi05_mini_base", steps=400, optimizer=_MINI_OPT, backbone=None, microbatches=4),
     ),
     "pi05_mini_suite_base": (
         (
@@ -201,7 +206,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         ),
         TrainConfig(
             host="pi05_mini_base", data=SUITE_DATA, steps=4000, optimizer=_SUITE_OPT, backbone=None,
-            save_interval=250, log_interval=25,
+            save_interval=250, log_interval=25, microbatches=4,
         ),
     ),
     "pi05_mini_graft": (
@@ -214,6 +219,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
             steps=300,
             graft_warmup_steps=60,
             optimizer=dataclasses.replace(_MINI_OPT, decay_steps=300),
+            microbatches=4,
         ),
     ),
     "pi05_mini_base_fair": (
@@ -223,6 +229,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
             steps=300,
             backbone=None,
             optimizer=dataclasses.replace(_MINI_OPT, decay_steps=300),
+            microbatches=4,
         ),
     ),
     "pi05_gpu_base": (
@@ -384,7 +391,7 @@ def train(
 
     steps = {
         name: jax.jit(
-            make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm),
+            make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm, cfg.microbatches),
             out_shardings=(shardings, replicated(mesh)),
             donate_argnums=0,
             compiler_options=cpu_compiler_options(),  # no YNNPACK fusions: faster (benchmarks.sim)

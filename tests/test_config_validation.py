@@ -118,6 +118,7 @@ CASES = [
     # TrainConfig (benchmarks.train)
     (lambda: T.TrainConfig(steps=0), "steps"),
     (lambda: T.TrainConfig(batch_size=0), "batch_size"),
+    (lambda: T.TrainConfig(batch_size=32, microbatches=3), "microbatches"),
     (lambda: T.TrainConfig(graft_warmup_steps=-1), "graft_warmup_steps"),
     (lambda: T.TrainConfig(steps=400, graft_warmup_steps=400), "graft_warmup_steps"),  # no full stage left
     (lambda: rep(T.get_preset("pi05_mini_graft"), steps=50), "graft_warmup_steps"),  # its warmup is 60

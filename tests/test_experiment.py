@@ -10,6 +10,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -97,7 +98,8 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
 
     def fake_diagnostics(run_dir, out, *, tasks, configs, seeds, num_steps, command):
         diagnosed.append((os.path.basename(run_dir), seeds))
-        diag = json.load(open(DIAG)) | {"seeds": seeds, "tasks": list(tasks), "configs": list(configs)}
+        diag = json.load(open(DIAG)) | {"seeds": seeds, "tasks": list(tasks), "configs": list(configs),
+                                        "checkpoint": X._fingerprint(run_dir)}
         with open(out, "w") as fh:
             json.dump(diag, fh)
         return diag
@@ -144,8 +146,15 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     assert again["raw"] == out["raw"] and len(evaluated) == len(X.MODES) and len(diagnosed) == 1
     assert mtimes == [os.path.getmtime(f) for f in kept]
     # A new seed range is a new evaluation: every mode again, the trained arms kept.
-    X.run_experiment(dataclasses.replace(args, seeds="3000006:6"))
+    later = dataclasses.replace(args, seeds="3000006:6")
+    X.run_experiment(later)
     assert [e[3] for e in evaluated[len(X.MODES):]] == ["3000006:6"] * len(X.MODES)
+    # A retrained graft (other weights at the same step) is evaluated and diagnosed again, as a fresh clone's
+    # training next to committed results must be; the fair base's evaluation is kept.
+    shutil.rmtree(tmp / "runs" / "smoke" / "graft")
+    n = len(evaluated)
+    X.run_experiment(dataclasses.replace(later, graft_lr_scale=2.0))
+    assert [e[1] for e in evaluated[n:]] == ["graft", "bank_off", "bank_shuffle"] and len(diagnosed) == 2
 
 
 def test_claims_closed_form():

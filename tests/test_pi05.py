@@ -438,3 +438,29 @@ def test_image_stem_matches_numpy(strides):
     want = h @ np.asarray(enc.patch_kernel[...], np.float64) + np.asarray(enc.patch_bias[...], np.float64)
     assert got.shape == (2, 6, 16)
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+
+
+def test_attention_matches_a_float64_reference_batched_and_mapped():
+    """hosts.core.layers.attend (per-sample and rematerialised on the CPU) against float64 NumPy MQA with a
+    mask, and its gradient against the batched form's (the layout both hosts' layers use)."""
+    from hosts.core.layers import _attend, attend
+
+    b, t, s, n, kh, h = 3, 7, 9, 4, 2, 8
+    r = np.random.default_rng(0)
+    q, k, v = (r.standard_normal(shape).astype(np.float32)
+               for shape in ((b, t, n, h), (b, s, kh, h), (b, s, kh, h)))
+    mask = r.random((b, t, s)) < 0.7
+    mask[:, :, 0] = True  # every query sees at least one key
+    logits = np.einsum("btnh,bsnh->bnts", q.astype(np.float64), np.repeat(k, n // kh, 2).astype(np.float64))
+    logits = np.where(mask[:, None], logits, -np.inf)
+    p = np.exp(logits - logits.max(-1, keepdims=True))
+    p /= p.sum(-1, keepdims=True)
+    want = np.einsum("bnts,bsnh->btnh", p, np.repeat(v, n // kh, 2).astype(np.float64))
+    got = np.asarray(jax.jit(attend)(q, k, v, mask), np.float64)
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+
+    def grads(fn):
+        return jax.jit(jax.grad(lambda *x: jnp.sum(jnp.sin(fn(*x, mask))), argnums=(0, 1, 2)))(q, k, v)
+
+    for a, bt in zip(grads(attend), grads(_attend), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(bt), rtol=1e-5, atol=1e-6)

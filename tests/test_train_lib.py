@@ -114,6 +114,30 @@ def test_graft_only_step_leaves_host_and_its_optimizer_bitwise_unchanged():
         make_train_step(_loss, opts, ("backbone",), 1.0)
 
 
+def test_microbatched_step_is_the_whole_batch_step():
+    """The mean of 4 equal slices' mean losses is the batch's mean loss, so with a loss that draws no noise
+    the accumulated gradient, the update and the metrics are the whole batch's (float32 rounding)."""
+    cfg = OptimizerConfig(peak_lr=1e-2, warmup_steps=1, decay_steps=10)
+    opts = {"host": make_optimizer(cfg), "graft": make_optimizer(cfg)}
+    st = init_train_state(_params(), opts, 0)
+
+    def loss(p, batch, key):
+        pred = jnp.tanh(batch["x"] @ p["host"]["w"]) * p["host"]["layers"][0]["a"] + p["graft"]["b"]
+        return jnp.mean((pred - batch["y"]) ** 2), {"pred_mean": pred.mean()}
+
+    whole, m1 = jax.jit(make_train_step(loss, opts, ("host", "graft"), 1.0))(st, _batch())
+    sliced, m4 = jax.jit(make_train_step(loss, opts, ("host", "graft"), 1.0, microbatches=4))(st, _batch())
+    assert float(jnp.abs(whole.params["host"]["w"] - st.params["host"]["w"]).max()) > 1e-3  # it moved
+    for a, b in zip(jax.tree.leaves(whole.to_dict()), jax.tree.leaves(sliced.to_dict()), strict=True):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-5, atol=1e-7)
+    for k in ("loss", "grad_norm", "pred_mean"):
+        np.testing.assert_allclose(float(m4[k]), float(m1[k]), rtol=1e-5)
+    with pytest.raises(ValueError, match="microbatches: 3 must divide"):
+        jax.jit(make_train_step(loss, opts, ("host",), 1.0, microbatches=3))(st, _batch())
+    with pytest.raises(ValueError, match="microbatches: expected an int >= 1"):
+        make_train_step(loss, opts, ("host",), 1.0, microbatches=0)
+
+
 def test_checkpoint_roundtrip_and_strict_errors(tmp_path):
     cfg = OptimizerConfig(peak_lr=1e-2, warmup_steps=1, decay_steps=10)
     opts = {"host": make_optimizer(cfg), "graft": make_optimizer(cfg)}

@@ -3,6 +3,7 @@
     python -m benchmarks.perf.train_step                       # pi05_mini_base, batch 32, this machine
     python -m benchmarks.perf.train_step --host pi05_mini --batch 32
     python -m benchmarks.perf.train_step --host pi05_gpu --steps 20  # one GPU: bf16, batch 128
+    python -m benchmarks.perf.train_step --microbatches 1            # the whole batch in one pass
 
 Floor = 3 x the forward FLOPs (forward + backward), counted analytically
 (benchmarks.perf.host_latency.host_flops; XLA's own count is printed beside it), divided by the
@@ -13,7 +14,8 @@ host, copy it in, step; XLA's defaults only on the CPU, where the trainer's opti
 samples/s of the step alone, MFU = analytic FLOPs / step time / peak (800 TFLOP/s bf16, an H100's
 nominal, on a GPU; the measured matmul rate on the CPU), and the device's peak memory
 (memory_stats()["peak_bytes_in_use"], None where the backend has none). Batch and dtype default to
-the host's benchmarks.train preset (HOST_PRESETS).
+the host's benchmarks.train preset (HOST_PRESETS), and so does `microbatches` (the CPU presets' 4:
+the gradient over 4 sequential slices of the batch, so a slice's activations stay in cache).
 JSON: benchmarks/results/train_step_<device>_<host>.json.
 """
 
@@ -57,9 +59,11 @@ HOST_PRESETS = {
 }
 
 
-def run(host: str, batch: int | None, steps: int, n_frames: int = 256) -> dict:
+def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
+        microbatches: int | None = None) -> dict:
     tcfg = T.get_preset(HOST_PRESETS[host])
     batch = batch or tcfg.batch_size
+    microbatches = microbatches or tcfg.microbatches
     dtype = jnp.bfloat16 if tcfg.dtype == "bfloat16" else jnp.float32  # as benchmarks.train
     cfg = policy.host_config(host)
     probe = cfg if cfg.graft is not None else policy.host_config(host.removesuffix("_base"))
@@ -78,7 +82,7 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256) -> dict:
     def loss(p, b, key):  # benchmarks.train's loss closure
         return loss_fn(policy.merge(graphdef, p), b, key, train=True)
 
-    train_step = make_train_step(loss, opts, groups, 1.0)
+    train_step = make_train_step(loss, opts, groups, 1.0, microbatches)
     state = init_train_state(params, opts, 0)
     sampler = BatchSampler(n_frames, batch, 0)
 
@@ -136,7 +140,8 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256) -> dict:
         "device": {"platform": dev.platform, "kind": dev.device_kind, "cpus": os.cpu_count(),
                    "machine": platform.machine(), "load_avg_end": list(os.getloadavg())},
         "versions": {"python": platform.python_version(), "jax": jax.__version__},
-        "host": host, "train_preset": HOST_PRESETS[host], "batch": batch, "dtype": jnp.dtype(dtype).name,
+        "host": host, "train_preset": HOST_PRESETS[host], "batch": batch, "microbatches": microbatches,
+        "dtype": jnp.dtype(dtype).name,
         "steps_timed": steps, "params": counts,
         "flops_analytic": train_flops, "flops_xla": xla_flops,
         "matmul_flops_per_s": rate, "floor_s": floor_s, "compile_s": compile_s["trainer"],
@@ -157,20 +162,22 @@ class StepArgs:
     host: Literal[tuple(HOST_PRESETS)] = "pi05_mini_base"  # type: ignore[valid-type]
     batch: int | None = None
     """default: the host's benchmarks.train preset's batch_size"""
+    microbatches: int | None = None
+    """default: the preset's (benchmarks.train TrainConfig.microbatches)"""
     steps: int = 10
     out: str | None = None
 
 
 def main(argv: list[str] | None = None) -> dict:
     a = tyro.cli(StepArgs, args=argv, description=__doc__.splitlines()[0])
-    rec = run(a.host, a.batch, a.steps)
+    rec = run(a.host, a.batch, a.steps, microbatches=a.microbatches)
     kind = re.sub(r"[^a-z0-9]+", "_", rec["device"]["platform"]).strip("_")
     path = a.out or os.path.join("benchmarks", "results", f"train_step_{kind}_{a.host}.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     write_json(path, rec)
     print(f"{'host':16} {'batch':>5} {'GFLOP':>7} {'XLA GFLOP':>9} {'matmul GF/s':>11} {'floor s':>8} "
           f"{'step s':>7} {'x floor':>7} {'trainer s':>9} {'x floor':>7} {'compile s':>9}")
-    print(f"{a.host:16} {a.batch:>5} {rec['flops_analytic'] / 1e9:>7.1f} {rec['flops_xla'] / 1e9:>9.1f} "
+    print(f"{a.host:16} {rec['batch']:>5} {rec['flops_analytic'] / 1e9:>7.1f} {rec['flops_xla'] / 1e9:>9.1f} "
           f"{rec['matmul_flops_per_s'] / 1e9:>11.1f} {rec['floor_s']:>8.3f} {rec['step_s_median']:>7.3f} "
           f"{rec['step_over_floor']:>7.2f} {rec['trainer_iteration_s_median']:>9.3f} "
           f"{rec['trainer_over_floor']:>7.2f} {rec['compile_s']:>9.1f}")

@@ -77,6 +77,12 @@ class CheckpointManager:
         _check_meta(meta, self._where(step))
         return meta
 
+    def fingerprint(self, step: int | None = None) -> str:
+        """sha256 of a saved step's array checksums: which weights a result was computed from (a retrained
+        run at the same step has another), without reading the arrays."""
+        meta = self.read_meta(step)
+        return hashlib.sha256(json.dumps(meta.get(CHECKSUMS), sort_keys=True).encode()).hexdigest()
+
     def saved_tree(self, step: int | None = None) -> Any:
         """The saved state's tree of orbax ArrayMetadata (shape, dtype); no array is read."""
         step = self._resolve(step)

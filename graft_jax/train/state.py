@@ -60,12 +60,19 @@ def make_train_step(
     optimizers: Mapping[str, optax.GradientTransformation],
     trainable: Sequence[str],
     clip_norm: float,
+    microbatches: int = 1,
 ) -> Callable[[TrainState, Any], tuple[TrainState, dict[str, jax.Array]]]:
     """A pure (state, batch) -> (state, metrics) step; jit it (the caller picks the shardings).
 
     Only `trainable` groups are differentiated and updated; the others, and their optimizer
     states, pass through unchanged (bitwise), which is what the graft-only warmup needs.
+    microbatches > 1: the gradient (and the metrics) are the mean over that many equal, sequential
+    slices of the batch, each with its own key, for one optimizer update. On the CPU a slice's
+    activations stay in cache (benchmarks/perf/train_step.py); the update is the whole batch's, up to
+    the slices' own noise draws.
     """
+    if not (isinstance(microbatches, int) and microbatches >= 1):
+        raise ValueError(f"microbatches: expected an int >= 1, got {microbatches!r}")
     trainable = tuple(trainable)
     missing = [g for g in trainable if g not in optimizers]
     if missing:
@@ -75,11 +82,15 @@ def make_train_step(
         key = jax.random.fold_in(state.rng, state.step)
         fixed = {k: v for k, v in state.params.items() if k not in trainable}
 
-        def loss_of(train_params):
+        def loss_of(train_params, batch, key):
             return loss_fn({**fixed, **train_params}, batch, key)
 
         train_params = {k: state.params[k] for k in trainable}
-        (loss, metrics), grads = jax.value_and_grad(loss_of, has_aux=True)(train_params)
+        grad_fn = jax.value_and_grad(loss_of, has_aux=True)
+        if microbatches == 1:
+            (loss, metrics), grads = grad_fn(train_params, batch, key)
+        else:
+            (loss, metrics), grads = _mean_over_slices(grad_fn, train_params, batch, key, microbatches)
         grads, grad_norm = clip_global_norm(grads, clip_norm)  # one norm over every trained group
         new_params, new_opt = dict(state.params), dict(state.opt_state)
         for name in trainable:
@@ -91,3 +102,21 @@ def make_train_step(
         return state.replace(step=state.step + 1, params=new_params, opt_state=new_opt), out
 
     return step
+
+
+def _mean_over_slices(grad_fn, train_params, batch, key, n: int):
+    """((loss, metrics), grads) of grad_fn averaged over n equal leading-axis slices of batch, in a scan."""
+    sizes = {x.shape[0] for x in jax.tree.leaves(batch)}
+    if len(sizes) != 1 or next(iter(sizes)) % n:
+        raise ValueError(f"microbatches: {n} must divide the batch size, got leading sizes {sorted(sizes)}")
+    slices = jax.tree.map(lambda x: x.reshape(n, x.shape[0] // n, *x.shape[1:]), batch)
+
+    def body(total, xs):
+        i, part = xs
+        out = grad_fn(train_params, part, jax.random.fold_in(key, i))
+        return jax.tree.map(jnp.add, total, out), None
+
+    zeros = jax.eval_shape(grad_fn, train_params, jax.tree.map(lambda x: x[0], slices), key)
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), zeros)
+    total, _ = jax.lax.scan(body, zeros, (jnp.arange(n), slices))
+    return jax.tree.map(lambda x: x / n, total)

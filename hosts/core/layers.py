@@ -30,7 +30,18 @@ def attend(
 
     The G = N / K query heads of a KV head are folded into the query axis, so each (batch, KV head)
     is one [T*G, H] x [H, S] matmul: on the CPU this is a third faster than a G-batched product.
+    On the CPU the batch is mapped one sample at a time, rematerialised under autodiff, so the f32
+    [T, N, S] logits and their softmax stay in cache instead of making ~15 passes over DRAM
+    (benchmarks/perf/train_step.py: 2.4x faster forward, 1.5x forward + backward at the mini
+    host's shapes; outputs agree with the batched form to float32 rounding, 5e-7).
     """
+    if jax.default_backend() == "cpu" and q.shape[0] > 1:
+        one = jax.checkpoint(lambda qkvm: _attend(*(x[None] for x in qkvm))[0])
+        return jax.lax.map(one, (q, k, v, mask))
+    return _attend(q, k, v, mask)
+
+
+def _attend(q, k, v, mask):
     b, t, n, h = q.shape
     s, kh = k.shape[1], k.shape[2]
     g = n // kh
