@@ -60,7 +60,9 @@ class ExperimentArgs:
     steps: int = 600  # training steps of each arm (graft and fair base)
     graft_warmup_steps: int = 100  # of the graft's steps: graft only, the host held fixed
     batch_size: int = 32
-    microbatches: int = 4  # the batch's gradient over 4 slices (TrainConfig.microbatches; 1 on a GPU)
+    # the batch's gradient over this many slices (TrainConfig.microbatches); None: 4 on a pi05 host, 1 on a
+    # DiT host (its step is ~5x slower with slices: benchmarks/train.py's DiT presets)
+    microbatches: int | None = None
     peak_lr: float = 3e-4
     graft_lr_scale: float = 1.0  # the graft group's learning rate x peak_lr (an ablation arm when != 1)
     # "graft_only": the graft alone trains, the host frozen for the whole run (the paper's Fast-WAM recipe)
@@ -247,9 +249,10 @@ def _arm(a: ExperimentArgs, preset: str, name: str, runs: str, **kw) -> T.TrainC
     warm = min(cfg.optimizer.warmup_steps, a.steps // 10)
     opt = dataclasses.replace(cfg.optimizer, peak_lr=a.peak_lr, warmup_steps=warm, decay_steps=a.steps,
                               decay_lr=a.peak_lr / 10)
+    microbatches = a.microbatches or (cfg.microbatches if host.startswith("pi05") else 1)
     return dataclasses.replace(cfg, host=host, host_overrides=overrides, exp_name=name, runs_dir=runs,
                                data=a.data, steps=a.steps, batch_size=a.batch_size,
-                               microbatches=a.microbatches, init_from=a.base,
+                               microbatches=microbatches, init_from=a.base,
                                optimizer=opt, dtype=a.dtype, save_interval=max(a.steps // 4, 1), **kw)
 
 

@@ -289,12 +289,14 @@ _DIT = {
     "dit_mini_base_fair": ("CPU DiT fair base: continues the DiT base for the graft's steps.",
                            "pi05_mini_base_fair", "dit_mini_base"),
 }
-PRESETS.update({name: (doc, dataclasses.replace(PRESETS[recipe][1], host=host))
+# microbatches 1: the DiT host's step is ~5x slower with 4 slices on the CPU (0.09 against 0.44 steps/s,
+# dit_mini_base, one core; the cause is not yet known), where pi05_mini's is 1.26x faster.
+PRESETS.update({name: (doc, dataclasses.replace(PRESETS[recipe][1], host=host, microbatches=1))
                 for name, (doc, recipe, host) in _DIT.items()})
 PRESETS["dit_mini_graft_only"] = (
     "CPU DiT graft, Fast-WAM's recipe: from the DiT base, only the graft trains (host frozen), 300 steps.",
     dataclasses.replace(PRESETS["pi05_mini_graft"][1], host="dit_mini", finetune="graft_only",
-                        graft_warmup_steps=0),
+                        graft_warmup_steps=0, microbatches=1),
 )
 
 
