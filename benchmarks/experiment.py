@@ -44,7 +44,7 @@ from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
 from graft_jax.config import config_from_dict
 from graft_jax.train import CheckpointManager
-from hosts import HostOverrides
+from hosts import HostOverrides, family_name
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MODES = ("base", "graft", "bank_off", "bank_shuffle")
@@ -60,8 +60,7 @@ class ExperimentArgs:
     steps: int = 600  # training steps of each arm (graft and fair base)
     graft_warmup_steps: int = 100  # of the graft's steps: graft only, the host held fixed
     batch_size: int = 32
-    # the batch's gradient over this many slices (TrainConfig.microbatches); None: 4 on a pi05 host, 1 on a
-    # DiT host (its step is ~5x slower with slices: benchmarks/train.py's DiT presets)
+    # the batch's gradient over this many slices (TrainConfig.microbatches); None: the arm's preset's
     microbatches: int | None = None
     peak_lr: float = 3e-4
     graft_lr_scale: float = 1.0  # the graft group's learning rate x peak_lr (an ablation arm when != 1)
@@ -111,12 +110,12 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
             a, data=dataclasses.replace(a.data, max_frames=a.steps * a.batch_size))
     runs = os.path.join("runs", a.run)
     arms = {
-        "graft": _arm(a, "pi05_mini_graft", "graft", runs, graft_warmup_steps=a.graft_warmup_steps,
+        "graft": _arm(a, "mini_graft", "graft", runs, graft_warmup_steps=a.graft_warmup_steps,
                       backbone=a.backbone, graft_lr_scale=a.graft_lr_scale,
                       graft_logit_scale=a.graft_logit_scale, graft_logit_gain_init=a.graft_logit_gain_init,
                       finetune=a.finetune,
                       keep=4),  # 4 points of the Delta/H curve
-        "base": _arm(a, "pi05_mini_base_fair", "base_fair", runs),
+        "base": _arm(a, "mini_base_fair", "base_fair", runs),
     }
     clock = clock or StageClock()
     _enable_compile_cache(os.path.join("runs", "jax_cache"))
@@ -240,16 +239,16 @@ def diagnostics_markdown(diag: dict) -> str:
     return "\n".join(lines)
 
 
-def _arm(a: ExperimentArgs, preset: str, name: str, runs: str, **kw) -> T.TrainConfig:
-    """One arm: the preset's recipe on the base's host (grafted for the graft arm: the same host and host
-    overrides), a's steps and data."""
-    cfg = T.get_preset(preset)
+def _arm(a: ExperimentArgs, recipe: str, name: str, runs: str, **kw) -> T.TrainConfig:
+    """One arm: the recipe's preset of the base's host family (`{family}_{recipe}`, e.g. dit_mini_graft) on
+    the base's host (grafted for the graft arm: the same host and host overrides), a's steps and data."""
     base_host, overrides = _base_host(a.base)
+    cfg = T.get_preset(f"{family_name(base_host)}_{recipe}")
     host = base_host.removesuffix("_base") if name == "graft" else base_host  # the same host, grafted
     warm = min(cfg.optimizer.warmup_steps, a.steps // 10)
     opt = dataclasses.replace(cfg.optimizer, peak_lr=a.peak_lr, warmup_steps=warm, decay_steps=a.steps,
                               decay_lr=a.peak_lr / 10)
-    microbatches = a.microbatches or (cfg.microbatches if host.startswith("pi05") else 1)
+    microbatches = a.microbatches or cfg.microbatches
     return dataclasses.replace(cfg, host=host, host_overrides=overrides, exp_name=name, runs_dir=runs,
                                data=a.data, steps=a.steps, batch_size=a.batch_size,
                                microbatches=microbatches, init_from=a.base,

@@ -114,7 +114,7 @@ class TrainConfig:
     graft_logit_gain_init: float = 3.0
     batch_size: int = 32
     # the batch's gradient averaged over this many sequential slices, one update (graft_jax.train
-    # make_train_step): the CPU presets' 4 keeps a slice in cache (benchmarks/perf/train_step.py)
+    # make_train_step): the pi05 CPU presets' 4 keeps a slice in cache (benchmarks/perf/train_step.py)
     microbatches: int = 1
     graft_lr_scale: float = 1.0  # the graft group's peak and end learning rates, x the optimizer's
     optimizer: OptimizerConfig = OptimizerConfig(

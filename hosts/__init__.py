@@ -42,6 +42,12 @@ def family(x: Any) -> ModuleType:
     raise ValueError(f"host: expected a preset name, host config or host module, got {type(x).__name__}")
 
 
+def family_name(x: Any) -> str:
+    """The FAMILIES key ("pi05", "dit") of a preset name, host config or host module."""
+    fam = family(x)
+    return next(k for k, m in FAMILIES.items() if m is fam)
+
+
 def get_preset(name: str, overrides: HostOverrides | None = None):
     """PRESETS[name] of whichever family holds it, with `overrides` applied."""
     return family(name).get_preset(name, overrides)

@@ -241,6 +241,8 @@ def test_full_size_grafts_match_the_papers_table():
 def test_registry_routes_names_configs_and_models_to_their_family():
     assert hosts.family("dit_mini") is hosts.dit and hosts.family("pi05_mini") is hosts.pi05
     assert hosts.family(hosts.PRESETS["dit_mini_base"]) is hosts.dit
+    assert hosts.family_name("dit_mini_base") == "dit"
+    assert hosts.family_name(hosts.PRESETS["pi05_mini"]) == "pi05"
     with pytest.raises(ValueError, match="host: unknown preset 'dit_huge'"):
         hosts.family("dit_huge")
     cfg = hosts.get_preset("dit_mini", hosts.HostOverrides(horizon=8, grafted=(3, 4, 5)))

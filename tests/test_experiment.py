@@ -157,6 +157,21 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     assert [e[1] for e in evaluated[n:]] == ["graft", "bank_off", "bank_shuffle"] and len(diagnosed) == 2
 
 
+@pytest.mark.parametrize("base_host, graft_host, microbatches", [
+    ("pi05_mini_base", "pi05_mini", 4), ("dit_mini_base", "dit_mini", 1)])
+def test_arms_take_the_recipe_of_the_base_host_family(monkeypatch, base_host, graft_host, microbatches):
+    from hosts import HostOverrides
+
+    monkeypatch.setattr(X, "_base_host", lambda base: (base_host, HostOverrides()))
+    a = X.ExperimentArgs(steps=400)
+    graft = X._arm(a, "mini_graft", "graft", "runs/x")
+    fair = X._arm(a, "mini_base_fair", "base_fair", "runs/x")
+    assert (graft.host, fair.host) == (graft_host, base_host)
+    assert graft.microbatches == fair.microbatches == microbatches  # the family preset's, not a rule on names
+    assert graft.finetune == T.get_preset(f"{graft_host}_graft").finetune and graft.steps == fair.steps == 400
+    assert X._arm(dataclasses.replace(a, microbatches=2), "mini_graft", "graft", "runs/x").microbatches == 2
+
+
 def test_claims_closed_form():
     def mode(k_clean, k_rand, n=10):
         return {c: {"per_task": {"t": {"successes": k, "n": n}}} for c, k in (("clean", k_clean),

@@ -14,7 +14,7 @@ host, copy it in, step; XLA's defaults only on the CPU, where the trainer's opti
 samples/s of the step alone, MFU = analytic FLOPs / step time / peak (800 TFLOP/s bf16, an H100's
 nominal, on a GPU; the measured matmul rate on the CPU), and the device's peak memory
 (memory_stats()["peak_bytes_in_use"], None where the backend has none). Batch and dtype default to
-the host's benchmarks.train preset (HOST_PRESETS), and so does `microbatches` (the CPU presets' 4:
+the host's benchmarks.train preset (HOST_PRESETS), and so does `microbatches` (the pi05 CPU presets' 4:
 the gradient over 4 sequential slices of the batch, so a slice's activations stay in cache).
 JSON: benchmarks/results/train_step_<device>_<host>.json.
 """
