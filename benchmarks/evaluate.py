@@ -304,8 +304,12 @@ def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
         model = policy.merge(pol.graphdef, params)
         return hosts.sample_actions(model, obs, key, num_steps=steps, mode=host_mode)
 
+    # bank_off's banks are zero whatever the taps (make_banks; preflight checks it per batch), so its actor
+    # never runs the backbone: the largest cost of a grafted rollout on the CPU
+    needs_taps = pol.grafted and host_mode != "bank_off"
+
     def act(raw, key, with_banks: bool = False):
-        taps = pol.taps(raw["rgb"]) if pol.grafted else None
+        taps = pol.taps(raw["rgb"]) if needs_taps else None
         obs, _ = policy.to_batch(raw, pol.host_cfg, pol.norm, taps)
         a = run(pol.params, obs, key)
         banks = pol.banks(obs, host_mode) if with_banks and pol.grafted else None

@@ -2,8 +2,9 @@
 per-call overhead than nnx.jit).
 
 `jit_init` builds a module inside one compiled call (eager init dispatches, and compiles, one op per
-parameter); `jit_split` jits a function of a module over its nnx.State, the graphdef kept static. Must not
-import hosts, benchmarks, mujoco or rerun.
+parameter); `jit_split` jits a function of a module over its nnx.State, the graphdef kept static;
+`per_sample_on_cpu` is the one CPU batching rule of the project's attentions. Must not import hosts,
+benchmarks, mujoco or rerun.
 """
 
 from __future__ import annotations
@@ -35,3 +36,18 @@ def jit_split(
     """
     graphdef, state = nnx.split(module)
     return jax.jit(lambda s, *args: fn(nnx.merge(graphdef, s), *args), **jit_kwargs), state
+
+
+def per_sample_on_cpu(fn: Callable[..., Any], *xs: jax.Array) -> Any:
+    """fn(*xs) over a leading batch axis; on the CPU mapped one sample at a time, rematerialised under
+    autodiff, so that per-sample intermediates (an attention's f32 logits and softmax) stay in cache
+    instead of making many passes over DRAM. Elsewhere, and at batch 1, fn runs on the whole batch.
+
+    fn must act on each sample independently (outputs of a sample depend on that sample only): then the
+    mapped form equals the batched one up to float rounding. Used by hosts.core.layers.attend (the hosts'
+    joint attention) and the MiniRecon backbone's self-attention (benchmarks/README.md, "CPU attention").
+    """
+    if jax.default_backend() != "cpu" or xs[0].shape[0] == 1:
+        return fn(*xs)
+    one = jax.checkpoint(lambda args: jax.tree.map(lambda y: y[0], fn(*(x[None] for x in args))))
+    return jax.lax.map(one, xs)

@@ -52,16 +52,22 @@ def test_all_modes_on_two_seeds_and_report(checkpoints):
     assert "| base -> graft |" in open(paths["report"]).read()
 
 
-def test_preflight_fails_loudly(checkpoints):
-    tmp, base, graft = checkpoints
-    pol = E.load_policy(graft["run_dir"])
-    env, reset, observe, _ = E.env_fns("touch_top", "clean", (72, 96), 4)
+def _first_observation(n: int = 2):
+    """(raw observation batch, reset state) of touch_top/clean's first n committed seeds."""
     import jax
     import jax.numpy as jnp
 
-    state = reset(jnp.stack([jax.random.PRNGKey(s) for s in E.load_seeds("touch_top", "clean")[:2]]))
+    env, reset, observe, _ = E.env_fns("touch_top", "clean", (72, 96), 4)
+    state = reset(jnp.stack([jax.random.PRNGKey(s) for s in E.load_seeds("touch_top", "clean")[:n]]))
     raw = {k: np.asarray(v) for k, v in observe(state).items()}
-    raw["instruction"] = [env.instruction] * 2
+    raw["instruction"] = [env.instruction] * n
+    return raw, state
+
+
+def test_preflight_fails_loudly(checkpoints):
+    tmp, base, graft = checkpoints
+    pol = E.load_policy(graft["run_dir"])
+    raw, state = _first_observation()
     table_z = np.asarray(state.info["table_z"])
     E.preflight(pol, "graft", raw, 4, table_z)  # the real contract passes
     swapped = dict(raw, T_cam_to_world=raw["T_cam_to_world"][:, [0, 2, 1]])
@@ -74,6 +80,36 @@ def test_preflight_fails_loudly(checkpoints):
         E.preflight(pol, "graft", raw, 99, table_z)
     with pytest.raises(ValueError, match="needs a grafted checkpoint"):
         E.evaluate(E.load_policy(base["run_dir"]), "bank_off", ["touch_top"], ["clean"], num_seeds=2)
+
+
+def test_bank_off_actor_skips_the_backbone_and_acts_as_with_taps(checkpoints, monkeypatch):
+    """bank_off banks are zero whatever the taps, so its actor never runs the backbone; its chunk equals,
+    bitwise, the chunk that the same actor computes from the real taps."""
+    import jax
+
+    import hosts
+    from benchmarks import policy
+
+    _, _, graft = checkpoints
+    pol = E.load_policy(graft["run_dir"])
+    raw, _ = _first_observation()
+    real_taps = pol.taps(raw["rgb"])
+    calls = []
+    monkeypatch.setattr(pol, "taps", lambda rgb: calls.append(rgb.shape) or real_taps)
+    key = jax.random.PRNGKey(3)
+    chunk, _ = E.make_actor(pol, "bank_off", 2)(raw, key)
+    assert calls == []  # no backbone
+    E.make_actor(pol, "graft", 2)(raw, key)
+    assert calls == [raw["rgb"].shape]  # the graft mode does run it
+
+    @jax.jit
+    def with_taps(params, obs, key):  # make_actor's sampler, fed the real taps
+        model = policy.merge(pol.graphdef, params)
+        return hosts.sample_actions(model, obs, key, num_steps=2, mode="bank_off")
+
+    obs, _ = policy.to_batch(raw, pol.host_cfg, pol.norm, real_taps)
+    ref = pol.norm.actions.unnormalize(np.asarray(with_taps(pol.params, obs, key), np.float32))
+    np.testing.assert_array_equal(chunk, ref)
 
 
 def test_rollout_splits_seeds_into_equal_capped_batches(monkeypatch):

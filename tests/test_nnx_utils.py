@@ -42,3 +42,32 @@ def test_jit_split_is_fn_of_the_merged_module_and_compiles_once():
     want = nnx.merge(nnx.graphdef(m), other)(x) * 2.0
     np.testing.assert_allclose(np.asarray(fn(other, x, 2.0)), np.asarray(want), rtol=1e-6)
     assert fn._cache_size() == 1
+
+
+def _np_attention(q, k, v):
+    """float64 softmax(q k^T / sqrt(hd)) v per head: [b, t, h, d] inputs (jax.nn.dot_product_attention's)."""
+    logits = np.einsum("bthd,bshd->bhts", q, k) / np.sqrt(q.shape[-1])
+    w = np.exp(logits - logits.max(-1, keepdims=True))
+    w /= w.sum(-1, keepdims=True)
+    return np.einsum("bhts,bshd->bthd", w, v)
+
+
+def test_per_sample_on_cpu_equals_float64_attention_and_its_gradient():
+    from graft_jax.nnx_utils import per_sample_on_cpu
+
+    rng = np.random.default_rng(0)
+    q, k, v = (rng.standard_normal((3, 7, 2, 4)) for _ in range(3))
+    f32 = [jnp.asarray(x, jnp.float32) for x in (q, k, v)]
+    out = jax.jit(lambda *x: per_sample_on_cpu(jax.nn.dot_product_attention, *x))(*f32)
+    np.testing.assert_allclose(np.asarray(out), _np_attention(q, k, v), atol=2e-6)
+    # the gradient of sum(out * c) wrt q: central differences of the float64 reference
+    c = rng.standard_normal(out.shape)
+    g = jax.grad(lambda q: jnp.sum(per_sample_on_cpu(jax.nn.dot_product_attention, q, *f32[1:]) * c))(f32[0])
+    eps, idx = 1e-6, (1, 3, 0, 2)
+    qp, qm = q.copy(), q.copy()
+    qp[idx] += eps
+    qm[idx] -= eps
+    fd = (np.sum(_np_attention(qp, k, v) * c) - np.sum(_np_attention(qm, k, v) * c)) / (2 * eps)
+    assert abs(float(g[idx]) - fd) < 1e-4 * max(1.0, abs(fd))
+    one = per_sample_on_cpu(jax.nn.dot_product_attention, *(x[:1] for x in f32))  # batch 1: unmapped
+    np.testing.assert_allclose(np.asarray(one), _np_attention(q[:1], k[:1], v[:1]), atol=2e-6)

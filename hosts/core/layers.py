@@ -1,6 +1,6 @@
 """Layers both hosts use: masked multi-/grouped-query attention and openpi's sincos time embedding.
 
-Imports nothing of graft_jax or benchmarks.
+Imports graft_jax.nnx_utils only (its CPU batching rule); nothing of benchmarks.
 """
 
 from __future__ import annotations
@@ -8,6 +8,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
+
+from graft_jax.nnx_utils import per_sample_on_cpu
 
 BIG_NEG = -2.3819763e38  # openpi's mask value (tests/data/README.md "Joint attention")
 
@@ -35,10 +37,7 @@ def attend(
     (benchmarks/perf/train_step.py: 2.4x faster forward, 1.5x forward + backward at the mini
     host's shapes; outputs agree with the batched form to float32 rounding, 5e-7).
     """
-    if jax.default_backend() == "cpu" and q.shape[0] > 1:
-        one = jax.checkpoint(lambda qkvm: _attend(*(x[None] for x in qkvm))[0])
-        return jax.lax.map(one, (q, k, v, mask))
-    return _attend(q, k, v, mask)
+    return per_sample_on_cpu(_attend, q, k, v, mask)
 
 
 def _attend(q, k, v, mask):
