@@ -60,7 +60,8 @@ class ExperimentArgs:
     steps: int = 600  # training steps of each arm (graft and fair base)
     graft_warmup_steps: int = 100  # of the graft's steps: graft only, the host held fixed
     batch_size: int = 32
-    # the batch's gradient over this many slices (TrainConfig.microbatches); None: the arm's preset's
+    # the batch's gradient over this many slices (TrainConfig.microbatches); None: the arm's preset's, or
+    # 1 where that would differentiate a conv stem in a loop (benchmarks.train.conv_stem_in_loop)
     microbatches: int | None = None
     peak_lr: float = 3e-4
     graft_lr_scale: float = 1.0  # the graft group's learning rate x peak_lr (an ablation arm when != 1)
@@ -248,11 +249,13 @@ def _arm(a: ExperimentArgs, recipe: str, name: str, runs: str, **kw) -> T.TrainC
     warm = min(cfg.optimizer.warmup_steps, a.steps // 10)
     opt = dataclasses.replace(cfg.optimizer, peak_lr=a.peak_lr, warmup_steps=warm, decay_steps=a.steps,
                               decay_lr=a.peak_lr / 10)
-    microbatches = a.microbatches or cfg.microbatches
-    return dataclasses.replace(cfg, host=host, host_overrides=overrides, exp_name=name, runs_dir=runs,
-                               data=a.data, steps=a.steps, batch_size=a.batch_size,
-                               microbatches=microbatches, init_from=a.base,
-                               optimizer=opt, dtype=a.dtype, save_interval=max(a.steps // 4, 1), **kw)
+    arm = dataclasses.replace(cfg, host=host, host_overrides=overrides, exp_name=name, runs_dir=runs,
+                              data=a.data, steps=a.steps, batch_size=a.batch_size,
+                              microbatches=a.microbatches or cfg.microbatches, init_from=a.base,
+                              optimizer=opt, dtype=a.dtype, save_interval=max(a.steps // 4, 1), **kw)
+    if a.microbatches is None and T.conv_stem_in_loop(arm):  # slices would be ~7x slower
+        arm = dataclasses.replace(arm, microbatches=1)
+    return arm
 
 
 def _base_host(base: str) -> tuple[str, HostOverrides]:

@@ -114,7 +114,8 @@ class TrainConfig:
     graft_logit_gain_init: float = 3.0
     batch_size: int = 32
     # the batch's gradient averaged over this many sequential slices, one update (graft_jax.train
-    # make_train_step): the pi05 CPU presets' 4 keeps a slice in cache (benchmarks/perf/train_step.py)
+    # make_train_step): the CPU presets' 4 keeps a slice in cache (benchmarks/perf/train_step.py); a
+    # conv-stem host wants 1 (conv_stem_in_loop)
     microbatches: int = 1
     graft_lr_scale: float = 1.0  # the graft group's peak and end learning rates, x the optimizer's
     optimizer: OptimizerConfig = OptimizerConfig(
@@ -289,15 +290,27 @@ _DIT = {
     "dit_mini_base_fair": ("CPU DiT fair base: continues the DiT base for the graft's steps.",
                            "pi05_mini_base_fair", "dit_mini_base"),
 }
-# microbatches 1: the DiT host's step is ~5x slower with 4 slices on the CPU (0.09 against 0.44 steps/s,
-# dit_mini_base, one core; the cause is not yet known), where pi05_mini's is 1.26x faster.
-PRESETS.update({name: (doc, dataclasses.replace(PRESETS[recipe][1], host=host, microbatches=1))
+# The recipes' 4 gradient slices: dit_mini_base's step is 1.56x faster with them (0.458 against 0.713 s,
+# batch 32, one core). With a conv stem (--host-overrides.stem-strides) slices are 7x slower: see
+# conv_stem_in_loop below.
+PRESETS.update({name: (doc, dataclasses.replace(PRESETS[recipe][1], host=host))
                 for name, (doc, recipe, host) in _DIT.items()})
 PRESETS["dit_mini_graft_only"] = (
     "CPU DiT graft, Fast-WAM's recipe: from the DiT base, only the graft trains (host frozen), 300 steps.",
     dataclasses.replace(PRESETS["pi05_mini_graft"][1], host="dit_mini", finetune="graft_only",
-                        graft_warmup_steps=0, microbatches=1),
+                        graft_warmup_steps=0),
 )
+
+
+def conv_stem_in_loop(cfg: TrainConfig) -> bool:
+    """Whether cfg's gradient slices would differentiate a conv stem inside the step's scan: on XLA:CPU a
+    convolution's gradient in a loop runs 7.5x slower than outside one (benchmarks/results/
+    conv_in_loop_cpu.json), so pi05_mini_conv_base's step takes 10.4 s with 4 slices against 1.41 s with 1
+    (benchmarks/results/train_step/README.md). The patchify hosts gain from slices (dit_mini_base 1.56x,
+    pi05_mini_base 1.26x). A frozen host (graft_only) takes no stem gradient. benchmarks.experiment then
+    uses 1 slice, and train() says so."""
+    host_trains = cfg.finetune != "graft_only"
+    return cfg.microbatches > 1 and host_trains and bool(cfg.host_config().image.stem_strides)
 
 
 def get_preset(name: str) -> TrainConfig:
@@ -390,6 +403,10 @@ def train(
 
     def loss(p, batch, key):
         return hosts.loss_fn(policy.merge(graphdef, p), batch, key, train=True)
+
+    if jax.default_backend() == "cpu" and conv_stem_in_loop(cfg):
+        print(f"microbatches {cfg.microbatches} on a conv-stem host: on the CPU each step is ~7x slower than "
+              "with --microbatches 1 (benchmarks.train.conv_stem_in_loop)")
 
     steps = {
         name: jax.jit(

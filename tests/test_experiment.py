@@ -157,18 +157,22 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     assert [e[1] for e in evaluated[n:]] == ["graft", "bank_off", "bank_shuffle"] and len(diagnosed) == 2
 
 
-@pytest.mark.parametrize("base_host, graft_host, microbatches", [
-    ("pi05_mini_base", "pi05_mini", 4), ("dit_mini_base", "dit_mini", 1)])
-def test_arms_take_the_recipe_of_the_base_host_family(monkeypatch, base_host, graft_host, microbatches):
+@pytest.mark.parametrize("base_host, graft_host, stem, finetune, microbatches", [
+    ("pi05_mini_base", "pi05_mini", None, "full", 4), ("dit_mini_base", "dit_mini", None, "full", 4),
+    ("dit_mini_base", "dit_mini", (2, 2, 3), "full", 1),  # a conv stem's gradient in the scan: 1 slice
+    ("dit_mini_base", "dit_mini", (2, 2, 3), "graft_only", 4)])  # a frozen host takes no stem gradient
+def test_arms_take_the_recipe_of_the_base_host_family(monkeypatch, base_host, graft_host, stem, finetune,
+                                                      microbatches):
     from hosts import HostOverrides
 
-    monkeypatch.setattr(X, "_base_host", lambda base: (base_host, HostOverrides()))
-    a = X.ExperimentArgs(steps=400)
-    graft = X._arm(a, "mini_graft", "graft", "runs/x")
+    monkeypatch.setattr(X, "_base_host", lambda base: (base_host, HostOverrides(stem_strides=stem)))
+    a = X.ExperimentArgs(steps=400, finetune=finetune)
+    graft = X._arm(a, "mini_graft", "graft", "runs/x", finetune=finetune)
     fair = X._arm(a, "mini_base_fair", "base_fair", "runs/x")
     assert (graft.host, fair.host) == (graft_host, base_host)
-    assert graft.microbatches == fair.microbatches == microbatches  # the family preset's, not a rule on names
-    assert graft.finetune == T.get_preset(f"{graft_host}_graft").finetune and graft.steps == fair.steps == 400
+    assert graft.microbatches == microbatches  # the family preset's, or 1 for a trained conv stem
+    assert fair.microbatches == (1 if stem else 4) and graft.steps == fair.steps == 400
+    assert graft.host_config().image.stem_strides == (stem or ())
     assert X._arm(dataclasses.replace(a, microbatches=2), "mini_graft", "graft", "runs/x").microbatches == 2
 
 

@@ -14,7 +14,7 @@ host, copy it in, step; XLA's defaults only on the CPU, where the trainer's opti
 samples/s of the step alone, MFU = analytic FLOPs / step time / peak (800 TFLOP/s bf16, an H100's
 nominal, on a GPU; the measured matmul rate on the CPU), and the device's peak memory
 (memory_stats()["peak_bytes_in_use"], None where the backend has none). Batch and dtype default to
-the host's benchmarks.train preset (HOST_PRESETS), and so does `microbatches` (the pi05 CPU presets' 4:
+the host's benchmarks.train preset (HOST_PRESETS), and so does `microbatches` (the CPU presets' 4:
 the gradient over 4 sequential slices of the batch, so a slice's activations stay in cache).
 JSON: benchmarks/results/train_step_<device>_<host>.json.
 """
@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
+import hosts
 from benchmarks import policy
 from benchmarks import train as T
 from benchmarks.data import BatchSampler
@@ -46,16 +47,17 @@ from benchmarks.perf.scaling import synthetic_frames
 from benchmarks.sim import cpu_compiler_options
 from graft_jax.train import init_train_state, make_optimizer, make_train_step
 from graft_jax.train.normalize import fit_norm_stats
-from hosts.pi05 import count_params, loss_fn
 
 # host -> the benchmarks.train preset whose optimizer, batch and dtype its step uses (pi05_tiny: tests and
 # the CPU dry run of benchmarks/perf/gpu_suite.sh)
 HOST_PRESETS = {
     "pi05_mini_base": "pi05_mini_base",
     "pi05_mini": "pi05_mini_graft",
+    "pi05_mini_conv_base": "pi05_mini_base",  # the conv stem (benchmarks.train.conv_stem_in_loop)
     "pi05_gpu_base": "pi05_gpu_base",
     "pi05_gpu": "pi05_gpu_graft",
     "pi05_tiny": "pi05_mini_graft",
+    "dit_mini_base": "dit_mini_base",  # floor from XLA's FLOP count (no analytic DiT count yet)
 }
 
 
@@ -80,7 +82,7 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
     opts = {g: make_optimizer(tcfg.optimizer) for g in groups}
 
     def loss(p, b, key):  # benchmarks.train's loss closure
-        return loss_fn(policy.merge(graphdef, p), b, key, train=True)
+        return hosts.loss_fn(policy.merge(graphdef, p), b, key, train=True)
 
     train_step = make_train_step(loss, opts, groups, 1.0, microbatches)
     state = init_train_state(params, opts, 0)
@@ -125,10 +127,14 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
     peak = rate if on_cpu else H100_FLOPS[jnp.dtype(dtype).name]
     peak_source = "measured_cpu" if on_cpu else "h100_nominal"
     mem = jax.devices()[0].memory_stats() or {}
-    counts = count_params(cfg)
-    f = host_flops(cfg, batch, counts)
-    fwd = f["prefix"] + f["step_base"] + f["graft_step"] + f["bank_build"]
-    train_flops = 3.0 * fwd
+    counts = hosts.count_params(cfg)
+    if hosts.family_name(cfg) == "pi05":  # counted analytically (host_latency.host_flops)
+        f = host_flops(cfg, batch, counts)
+        fwd = f["prefix"] + f["step_base"] + f["graft_step"] + f["bank_build"]
+        train_flops, flops_source = 3.0 * fwd, "analytic"
+    else:  # no analytic count for this family yet: XLA's own count of the compiled step, whose scan over
+        # gradient slices it counts once (the loop body), hence x microbatches
+        train_flops, flops_source = xla_flops * microbatches, "xla_cost_analysis_x_microbatches"
     floor_s = train_flops / rate
     med = {n: statistics.median(v) for n, v in step_s.items()}
     med_step, med_loop = med["trainer"], statistics.median(loop_s)
@@ -143,7 +149,7 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
         "host": host, "train_preset": HOST_PRESETS[host], "batch": batch, "microbatches": microbatches,
         "dtype": jnp.dtype(dtype).name,
         "steps_timed": steps, "params": counts,
-        "flops_analytic": train_flops, "flops_xla": xla_flops,
+        "flops_analytic": train_flops, "flops_source": flops_source, "flops_xla": xla_flops,
         "matmul_flops_per_s": rate, "floor_s": floor_s, "compile_s": compile_s["trainer"],
         "step_s_median": med_step, "trainer_iteration_s_median": med_loop,
         "batch_assembly_s_median": statistics.median(assemble_s),
