@@ -13,16 +13,13 @@ Writes benchmarks/results/conv_in_loop_<platform>.json (command, device, version
 from __future__ import annotations
 
 import dataclasses
-import datetime
-import platform
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from benchmarks.fileio import write_json
+from benchmarks.perf import write_record
 from benchmarks.perf.peaks import median_ms
 
 
@@ -68,16 +65,7 @@ def main(argv: list[str] | None = None) -> dict:
                      "rel_diff": diff})
         print(f"{name:9s} whole {w_ms:8.1f} ms   {a.slices} slices in a scan {s_ms:8.1f} ms "
               f"({s_ms / w_ms:.2f}x)")
-    dev = jax.devices()[0]
-    rec = {"command": " ".join(["python -m benchmarks.perf.conv_in_loop", *(argv or sys.argv[1:])]),
-           "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
-           "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-           "versions": {"jax": jax.__version__, "python": platform.python_version()},
-           "batch": a.batch, "slices": a.slices, "reps": a.reps, "rows": rows}
-    out = a.out or f"benchmarks/results/conv_in_loop_{dev.platform}.json"
-    write_json(out, rec, indent=2)
-    print(f"wrote {out}")
-    return rec
+    return write_record("conv_in_loop", argv, a.out, batch=a.batch, slices=a.slices, reps=a.reps, rows=rows)
 
 
 if __name__ == "__main__":

@@ -14,21 +14,17 @@ Writes benchmarks/results/cpu_attention_<device>.json (command, device, versions
 from __future__ import annotations
 
 import dataclasses
-import datetime
-import platform
 import statistics
-import sys
 import time
 from unittest import mock
 
-import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
 
 from benchmarks import policy
-from benchmarks.fileio import write_json
+from benchmarks.perf import write_record
 from graft_jax.backbone import load_backbone, minirecon
 from graft_jax.nnx_utils import per_sample_on_cpu
 
@@ -91,18 +87,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{'op':22s} {'batched ms':>11s} {'per-sample ms':>14s} {'speedup':>8s}")
     for r in rows:
         print(f"{r['op']:22s} {r['batched_ms']:11.1f} {r['per_sample_ms']:14.1f} {r['speedup']:8.2f}")
-    dev = jax.devices()[0]
-    rec = {
-        "command": " ".join(["python -m benchmarks.perf.cpu_attention", *(argv or sys.argv[1:])]),
-        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "versions": {"jax": jax.__version__, "flax": flax.__version__, "python": platform.python_version()},
-        "backbone": args.backbone, "reps": args.reps, "rows": rows,
-    }
-    out = args.out or f"benchmarks/results/cpu_attention_{dev.platform}.json"
-    write_json(out, rec, indent=2)
-    print(f"wrote {out}")
-    return rec
+    return write_record("cpu_attention", argv, args.out, backbone=args.backbone, reps=args.reps, rows=rows)
 
 
 if __name__ == "__main__":
