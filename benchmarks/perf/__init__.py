@@ -6,15 +6,15 @@ import datetime
 import platform
 import sys
 
+import flax
+import jax
+
+from benchmarks.fileio import write_json
+
 
 def write_record(name: str, argv: list[str] | None, out: str | None, **fields) -> dict:
     """Write benchmarks/results/<name>_<platform>.json (or out): the command, device, versions and date of
     `python -m benchmarks.perf.<name>`, then fields; print and return the record."""
-    import flax
-    import jax
-
-    from benchmarks.fileio import write_json
-
     dev = jax.devices()[0]
     rec = {
         "command": " ".join([f"python -m benchmarks.perf.{name}", *(argv or sys.argv[1:])]),

@@ -5,13 +5,14 @@
     python -m benchmarks.perf.train_step --host pi05_gpu --steps 20  # one GPU: bf16, batch 128
     python -m benchmarks.perf.train_step --microbatches 1            # the whole batch in one pass
 
-Floor = 3 x the forward FLOPs (forward + backward), counted analytically
-(benchmarks.perf.host_latency.host_flops; XLA's own count is printed beside it), divided by the
+Floor = 3 x the forward FLOPs (forward + backward), counted analytically for pi05 hosts
+(benchmarks.perf.host_latency.host_flops; XLA's own count is printed beside it; for a DiT host, which has
+no analytic count yet, XLA's count x the gradient slices: "flops_source" in the JSON), divided by the
 matmul rate measured here on a large float32 matmul. Timed, side by side in one run: the jitted
 step alone on a device-resident batch (compiled as the trainer does, and with XLA's default
 options), and the trainer's whole iteration (benchmarks.train: sample indices, build the batch on the
 host, copy it in, step; XLA's defaults only on the CPU, where the trainer's options differ). Throughput:
-samples/s of the step alone, MFU = analytic FLOPs / step time / peak (800 TFLOP/s bf16, an H100's
+samples/s of the step alone, MFU = floor FLOPs / step time / peak (800 TFLOP/s bf16, an H100's
 nominal, on a GPU; the measured matmul rate on the CPU), and the device's peak memory
 (memory_stats()["peak_bytes_in_use"], None where the backend has none). Batch and dtype default to
 the host's benchmarks.train preset (HOST_PRESETS), and so does `microbatches` (the CPU presets' 4:
@@ -149,7 +150,8 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
         "host": host, "train_preset": HOST_PRESETS[host], "batch": batch, "microbatches": microbatches,
         "dtype": jnp.dtype(dtype).name,
         "steps_timed": steps, "params": counts,
-        "flops_analytic": train_flops, "flops_source": flops_source, "flops_xla": xla_flops,
+        "flops_floor": train_flops, "flops_source": flops_source, "flops_xla": xla_flops,
+        "flops_analytic": train_flops if flops_source == "analytic" else None,
         "matmul_flops_per_s": rate, "floor_s": floor_s, "compile_s": compile_s["trainer"],
         "step_s_median": med_step, "trainer_iteration_s_median": med_loop,
         "batch_assembly_s_median": statistics.median(assemble_s),
@@ -183,7 +185,7 @@ def main(argv: list[str] | None = None) -> dict:
     write_json(path, rec)
     print(f"{'host':16} {'batch':>5} {'GFLOP':>7} {'XLA GFLOP':>9} {'matmul GF/s':>11} {'floor s':>8} "
           f"{'step s':>7} {'x floor':>7} {'trainer s':>9} {'x floor':>7} {'compile s':>9}")
-    print(f"{a.host:16} {rec['batch']:>5} {rec['flops_analytic'] / 1e9:>7.1f} {rec['flops_xla'] / 1e9:>9.1f} "
+    print(f"{a.host:16} {rec['batch']:>5} {rec['flops_floor'] / 1e9:>7.1f} {rec['flops_xla'] / 1e9:>9.1f} "
           f"{rec['matmul_flops_per_s'] / 1e9:>11.1f} {rec['floor_s']:>8.3f} {rec['step_s_median']:>7.3f} "
           f"{rec['step_over_floor']:>7.2f} {rec['trainer_iteration_s_median']:>9.3f} "
           f"{rec['trainer_over_floor']:>7.2f} {rec['compile_s']:>9.1f}")
