@@ -50,7 +50,7 @@ from benchmarks.fileio import atomic_open, file_sha256, write_json
 from benchmarks.sim import sim_jit
 from benchmarks.sim.observe import make_observe
 from benchmarks.tasks import make_env
-from benchmarks.tasks.seeds import FIRST_EVAL_SEED, committed_seeds
+from benchmarks.tasks.seeds import demo_seeds
 from graft_jax import geometry
 from graft_jax.contract import VIEW_NAMES, WRIST_VIEW_IDS
 
@@ -97,7 +97,7 @@ def collect(args: CollectArgs) -> dict:
 
     reset, run_chunk = sim_jit(jax.vmap(env.reset)), sim_jit(jax.vmap(chunk))
     n_chunks = -(-env.episode_steps // args.expert_exec)
-    seeds = _training_seeds(args.task, args.config, args.seed_start, args.episodes)
+    seeds = demo_seeds(args.task, args.config, args.seed_start, args.episodes)
     meta = {"format": FORMAT, "task": args.task, "config": args.config, "instruction": env.instruction,
             "image_hw": [args.height, args.width], "camera_names": list(VIEW_NAMES),
             "control_hz": 1.0 / env.world.control_dt, "episode_steps": env.episode_steps,
@@ -199,20 +199,6 @@ def write_shard(path: str, arrays: Mapping[str, np.ndarray]) -> dict:
 
 def write_meta(out: str, meta: Mapping) -> None:
     write_json(os.path.join(out, "meta.json"), meta)
-
-
-def _training_seeds(task: str, config: str, start: int, n: int) -> list[int]:
-    """start, start+1, ... skipping the committed evaluation seeds of (task, config)."""
-    held_out = set(committed_seeds().get(task, {}).get(config, []))
-    if start + n > FIRST_EVAL_SEED:  # a generous bound: skipped committed seeds only lower the top
-        raise ValueError(f"seed_start + episodes: demonstrations must stay below the evaluation seed ranges "
-                         f"({FIRST_EVAL_SEED}), got {start} + {n}")
-    seeds, s = [], start
-    while len(seeds) < n:
-        if s not in held_out:
-            seeds.append(s)
-        s += 1
-    return seeds
 
 
 def _versions() -> dict[str, str]:

@@ -127,7 +127,8 @@ def evaluate(
     """raw[config]["per_task"][task] = {"successes", "n", "seeds", "success", "goal_error_cm",
     "median_goal_error_cm", "start_goal_error_cm"} for one mode.
 
-    seeds: "committed" or "START:COUNT" (resolve_seeds); num_seeds keeps the first that many of them.
+    seeds: "committed", "START:COUNT" or "demos:START:COUNT" (resolve_seeds); num_seeds keeps the first
+    that many of them.
     partial: a JSON file that keeps every finished (config, task) as it finishes (written atomically),
     so a killed evaluation resumes with the pairs left. Its entries are reused only for the same
     weights (LoadedPolicy.fingerprint), mode and evaluation settings; every pair rolls out from its
@@ -425,7 +426,9 @@ class EvalArgs:
     mode: Literal["graft", "bank_off", "bank_shuffle", "base"] = "graft"
     tasks: tuple[str, ...] = ("touch_top",)
     config: Literal["clean", "randomized", "both"] = "both"
-    seeds: str = "committed"  # "committed" (seeds.json, 20 per task per config) or "START:COUNT" (>= 3000000)
+    # "committed" (seeds.json, 20 per task per config), "START:COUNT" (>= 3000000), or "demos:START:COUNT":
+    # the scenes of those demonstrations, a fit check (tasks.seeds.resolve_seeds)
+    seeds: str = "committed"
     num_seeds: int | None = None  # keep the first that many seeds; None: all
     num_steps: int | None = None  # sampler steps; None: the host's default (paper: 30 for pi0.5)
     n_exec: int | None = None  # executed prefix of each chunk; None: horizon // 2

@@ -190,7 +190,7 @@ def test_claims_closed_form():
 
 
 def test_seed_ranges():
-    from benchmarks.tasks.seeds import resolve_seeds
+    from benchmarks.tasks.seeds import demo_seeds, resolve_seeds
 
     assert resolve_seeds("touch_top", "clean", "3000000:3") == [3_000_000, 3_000_001, 3_000_002]
     assert len(resolve_seeds("touch_top", "clean")) == 20
@@ -198,7 +198,13 @@ def test_seed_ranges():
         with pytest.raises(ValueError, match="seeds"):
             resolve_seeds("touch_top", "clean", bad)
     with pytest.raises(ValueError, match="seed_start"):
-        collect._training_seeds("touch_top", "clean", 2_999_990, 20)
+        demo_seeds("touch_top", "clean", 2_999_990, 20)
+    # the demonstrations' own scenes, for a fit check: the seeds collection gave them
+    assert resolve_seeds("touch_top", "clean", "demos:0:3") == [0, 1, 2]
+    assert resolve_seeds("touch_top", "clean", "demos:256:2") == [256, 257]  # collect --episodes 258: last 2
+    for bad in ("demos:3", "demos:0:0", "demos:2999999:2"):
+        with pytest.raises(ValueError, match="seed"):
+            resolve_seeds("touch_top", "clean", bad)
 
 
 def test_resumed_curve_drops_replaced_steps_and_sums_walls():
