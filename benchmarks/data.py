@@ -20,6 +20,7 @@ graft_jax.train.normalize.fit_norm_stats.
 
 from __future__ import annotations
 
+import ctypes
 import itertools
 import json
 import os
@@ -94,11 +95,25 @@ def load_frames(root: str, tasks: Sequence[str] | None = None, configs: Sequence
             parts.append(_samples(shard, horizon, frame_stride))
     if not parts:
         raise ValueError(f"root: the datasets under {root!r} hold no kept episodes")
-    frames = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    # Key by key, each key's shard pieces freed as it is joined, then their heap pages handed back: the
+    # pieces are small enough for malloc's heap, and left there they kept twice the arrays resident
+    # (touch2k's 47k frames: 11.0 GB resident for 4.9 GB of arrays; benchmarks/perf/loader_memory.py).
+    frames = {}
+    for k in list(parts[0]):
+        frames[k] = np.concatenate([p.pop(k) for p in parts])
+        _release_freed_heap()
     if max_frames is not None and max_frames < len(frames["state"]):
         keep = np.sort(np.random.default_rng(seed).choice(len(frames["state"]), max_frames, replace=False))
         frames = {k: v[keep] for k, v in frames.items()}
     return frames
+
+
+def _release_freed_heap() -> None:
+    """glibc's malloc_trim(0): return freed heap pages to the OS (a no-op where there is no glibc)."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
 
 
 def iterate_batches(root: str, batch_size: int, *, horizon: int = 32, seed: int | None = 0,
