@@ -203,7 +203,7 @@ def test_seed_ranges():
     assert resolve_seeds("touch_top", "clean", "demos:0:3") == [0, 1, 2]
     assert resolve_seeds("touch_top", "clean", "demos:256:2") == [256, 257]  # collect --episodes 258: last 2
     for bad in ("demos:3", "demos:0:0", "demos:2999999:2"):
-        with pytest.raises(ValueError, match="seed"):
+        with pytest.raises(ValueError, match="^seeds"):
             resolve_seeds("touch_top", "clean", bad)
 
 

@@ -32,12 +32,12 @@ def load_seeds(task: str, config: str, path: str = SEEDS_PATH) -> list[int]:
     return list(seeds[task][config])
 
 
-def demo_seeds(task: str, config: str, start: int, n: int) -> list[int]:
+def demo_seeds(task: str, config: str, start: int, n: int, field: str = "seed_start + episodes") -> list[int]:
     """The seeds of n demonstrations from start (benchmarks.collect's): start, start+1, ... skipping the
-    committed evaluation seeds of (task, config), all below FIRST_EVAL_SEED."""
+    committed evaluation seeds of (task, config), all below FIRST_EVAL_SEED. field: what an error names."""
     held_out = set(committed_seeds().get(task, {}).get(config, []))
     if start + n > FIRST_EVAL_SEED:  # a generous bound: skipped committed seeds only lower the top
-        raise ValueError(f"seed_start + episodes: demonstrations must stay below the evaluation seed ranges "
+        raise ValueError(f"{field}: demonstrations must stay below the evaluation seed ranges "
                          f"({FIRST_EVAL_SEED}), got {start} + {n}")
     seeds, s = [], start
     while len(seeds) < n:
@@ -58,7 +58,7 @@ def resolve_seeds(task: str, config: str, spec: str = "committed") -> list[int]:
         raise ValueError(f"seeds: expected 'committed', 'START:COUNT' or 'demos:START:COUNT' with "
                          f"COUNT >= 1, got {spec!r}")
     if demos:
-        return demo_seeds(task, config, int(start), int(count))
+        return demo_seeds(task, config, int(start), int(count), field="seeds")
     if int(start) < FIRST_EVAL_SEED:
         raise ValueError(
             f"seeds: evaluation ranges start at {FIRST_EVAL_SEED} or above (lower seeds are the "
