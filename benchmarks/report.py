@@ -286,8 +286,9 @@ def goal_error(raw: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     Per config and mode: mean ± SE and median over every (task, seed) episode; the distance at reset
     (the same for every mode: same seeds) where the evaluation stored it; and the paired differences
     graft - X (X = base, bank-off, bank-shuffle) over the same (task, seed) episodes, mean ± SE of the
-    per-episode difference. Pairing removes the scene-to-scene spread both arms share, so it resolves
-    differences that a success rate stuck at 0 cannot.
+    per-episode difference, and base - bank-off ("base_paired": what the fair base's training bought over
+    the graft's host without its banks, which for a graft-only arm is the start). Pairing removes the
+    scene-to-scene spread both arms share, so it resolves differences that a success rate stuck at 0 cannot.
     """
     out: dict[str, Any] = {}
     for cfg in CONFIGS:
@@ -301,13 +302,16 @@ def goal_error(raw: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
         start = next((s for s in starts if s is not None), None)
         if start is not None:
             row["start"] = _mean_se_median(list(start.values()))
-        if "graft" in errors:
-            g, row["paired"] = errors["graft"], {}
-            for m in ("base", "bank_off", "bank_shuffle"):
-                if m in errors and errors[m].keys() == g.keys() and len(g) > 1:
-                    d = np.array([g[k] - errors[m][k] for k in sorted(g)])
-                    row["paired"][m] = {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))),
-                                        "n": len(d), "graft_closer": int(np.sum(d < 0))}
+        for arm, others, key in (("graft", ("base", "bank_off", "bank_shuffle"), "paired"),
+                                 ("base", ("bank_off",), "base_paired")):
+            if arm not in errors:
+                continue
+            a, row[key] = errors[arm], {}
+            for m in others:
+                if m in errors and errors[m].keys() == a.keys() and len(a) > 1:
+                    d = np.array([a[k] - errors[m][k] for k in sorted(a)])
+                    row[key][m] = {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))),
+                                   "n": len(d), f"{arm}_closer": int(np.sum(d < 0))}
         out[cfg] = row
     return out
 
@@ -327,12 +331,14 @@ def goal_error_markdown(ge: Mapping[str, Any]) -> str:
     for m in MODES:
         if any(m in ge[c]["modes"] for c in cfgs):
             lines.append(f"| {LABELS[m]} | " + " | ".join(stat(ge[c]["modes"].get(m)) for c in cfgs) + " |")
-    for m in ("base", "bank_off", "bank_shuffle"):
-        cells = [ge[c].get("paired", {}).get(m) for c in cfgs]
+    for arm, m, key in (("graft", "base", "paired"), ("graft", "bank_off", "paired"),
+                        ("graft", "bank_shuffle", "paired"), ("base", "bank_off", "base_paired")):
+        cells = [ge[c].get(key, {}).get(m) for c in cfgs]
         if any(cells):
-            lines.append(f"| graft - {LABELS[m]}, paired | " + " | ".join(
+            lines.append(f"| {LABELS[arm]} - {LABELS[m]}, paired | " + " | ".join(
                 "" if p is None else f"{p['mean']:+.2f} ± {p['se']:.2f} "
-                f"({p['mean'] / max(p['se'], 1e-12):+.1f} SE; graft closer in {p['graft_closer']}/{p['n']})"
+                f"({p['mean'] / max(p['se'], 1e-12):+.1f} SE; "
+                f"{LABELS[arm]} closer in {p[arm + '_closer']}/{p['n']})"
                 for p in cells) + " |")
     return "\n".join(lines)
 

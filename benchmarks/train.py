@@ -57,7 +57,9 @@ from graft_jax.train import (
 )
 from graft_jax.train.normalize import NormStats, fit_norm_stats
 from hosts import PRESETS as HOST_PRESETS
-from hosts import HostOverrides
+from hosts import HostOverrides, augment_observation
+
+AUGMENT_KEY = 0x41554721  # folded into a step's key for its augmentation draws
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,8 +77,11 @@ class DataConfig:
     # ending 10-12 cm further from the goal on the validation seeds (benchmarks/results/stem_touch_top).
     # A run from init_from always takes its base's choice (with its norm stats).
     delta_actions: bool = False
-    # absent from configs written before it existed (the shipped base): those trained on absolute actions
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("delta_actions",)
+    # True: openpi's training-time image augmentation of the host's views (hosts.core.augment: crop,
+    # rotation, colour jitter); the graft's banks read the unaugmented taps and depth.
+    augment_images: bool = False
+    # absent from configs written before they existed (the shipped base): absolute actions, no augmentation
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("delta_actions", "augment_images")
 
     def __post_init__(self):
         require(isinstance(self.root, str) and self.root != "", "root", self.root, "a data directory path")
@@ -88,6 +93,7 @@ class DataConfig:
                 "None (all frames) or a positive int")
         require_ints(self, "frame_stride")
         require(isinstance(self.delta_actions, bool), "delta_actions", self.delta_actions, "a bool")
+        require(isinstance(self.augment_images, bool), "augment_images", self.augment_images, "a bool")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -402,6 +408,9 @@ def train(
         meta["data_position"] = saved["data_position"]
 
     def loss(p, batch, key):
+        if cfg.data.augment_images:  # its own key: the flow's noise draws are those of an unaugmented run
+            obs, actions = batch
+            batch = (augment_observation(jax.random.fold_in(key, AUGMENT_KEY), obs), actions)
         return hosts.loss_fn(policy.merge(graphdef, p), batch, key, train=True)
 
     if jax.default_backend() == "cpu" and conv_stem_in_loop(cfg):

@@ -4,7 +4,8 @@ DiT-style action expert, the world-action-model side). hosts/core holds what the
 Every family module offers the same API: ``PRESETS``, ``HostConfig`` (its config class), ``Model`` (its
 module class), ``get_preset``, ``init_split``, ``create_host``, ``count_params``, ``loss_fn``,
 ``sample_actions``, ``encode`` and ``velocity``; the pytrees (Observation, Actions, ObsContext), the
-partitions (GRAFT, HOST, LORA, BACKBONE), ``check_batch`` and the banks (``make_banks``) are hosts.core's.
+partitions (GRAFT, HOST, LORA, BACKBONE), ``check_batch``, the banks (``make_banks``) and openpi's train-time
+image augmentation (``augment_observation``) are hosts.core's.
 This module routes each call by preset name, config or model to its family, so benchmarks name a host
 (``--host dit_mini_base``) and never branch on which one it is::
 
@@ -22,6 +23,7 @@ from types import ModuleType
 from typing import Any
 
 from hosts import dit, pi05
+from hosts.core.augment import augment_observation
 from hosts.core.config import HostOverrides
 from hosts.core.encoders import tokenize
 from hosts.core.flow import MODES, make_banks
@@ -94,6 +96,7 @@ __all__ = [
     "HostOverrides",
     "ObsContext",
     "Observation",
+    "augment_observation",
     "check_batch",
     "count_params",
     "create_host",

@@ -123,8 +123,36 @@ def test_goal_error_pairs_episodes_by_task_and_seed():
     assert ge["start"]["mean"] == pytest.approx(35.0) and "bank_off" not in ge["modes"]
     md = report.goal_error_markdown(report.goal_error(raw))
     assert "| graft - base, paired | -1.17 ± " in md and "| at reset | 35.00 ± " in md
+    # base - bank-off: what the fair base's training bought over the graft's bare host.
+    bank_off = {"touch_top": [2.0, 2.0, 2.0], "stack_on": [6.0, 6.0, 6.0]}  # base - it: 0 2 1 -1 1 -2
+    ge = report.goal_error({**raw, "bank_off": per_task(bank_off)})["clean"]
+    d = [0.0, 2.0, 1.0, -1.0, 1.0, -2.0]
+    se = math.sqrt(sum((x - 1 / 6) ** 2 for x in d) / 5) / math.sqrt(6)
+    p = ge["base_paired"]["bank_off"]
+    assert p["mean"] == pytest.approx(1 / 6) and p["se"] == pytest.approx(se) and p["base_closer"] == 2
+    assert "| base - bank-off, paired | +0.17 ± " in report.goal_error_markdown({"clean": ge})
     with pytest.raises(ValueError):  # pairs are by seed: a different seed list cannot be zipped
         report.goal_error({"graft": per_task({"touch_top": [1.0, 2.0]})})
+
+
+def test_compare_pairs_two_evaluations_of_the_same_seeds():
+    """benchmarks.compare: a - b per episode (closed form), successes summed over tasks; seeds must match."""
+    from benchmarks.compare import compare
+
+    def raw(errs, successes):
+        task = {"successes": successes, "n": len(errs), "seeds": [7, 8, 9], "goal_error_cm": errs}
+        return {"clean": {"per_task": {"touch_top": task}}}
+
+    r = compare(raw([1.0, 5.0, 3.0], 2), raw([2.0, 2.0, 6.0], 0))["clean"]  # a - b: -1, 3, -3
+    d = [-1.0, 3.0, -3.0]
+    se = math.sqrt(sum((x + 1 / 3) ** 2 for x in d) / 2) / math.sqrt(3)
+    assert r["a_minus_b"]["mean"] == pytest.approx(-1 / 3) and r["a_minus_b"]["se"] == pytest.approx(se)
+    assert r["a_minus_b"]["a_closer"] == 2 and r["a"]["successes"] == 2
+    assert r["b"]["mean"] == pytest.approx(10 / 3)
+    other = raw([1.0, 2.0, 3.0], 0)
+    other["clean"]["per_task"]["touch_top"]["seeds"] = [1, 2, 3]
+    with pytest.raises(ValueError, match="different"):
+        compare(raw([1.0, 5.0, 3.0], 2), other)
 
 
 def test_report_cli_rereads_eval_files(tmp_path, monkeypatch, capsys):

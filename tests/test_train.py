@@ -139,6 +139,18 @@ def test_delta_actions_are_relative_to_the_state_and_inherited_from_the_base(run
     assert evaluate.load_policy(str(tmp / "from_delta")).delta_actions
 
 
+def test_augment_images_is_a_data_switch_recorded_with_the_run(runs):
+    tmp, frames, full, *_ = runs
+    aug = T.train(tiny(tmp, "augmented", steps=2, data=T.DataConfig(augment_images=True)), frames)
+    # The same init, batches and flow draws as "full": only the images differ, so the first update does
+    # and the second step's loss with it (the tiny host's loss at init does not read the images).
+    assert np.isfinite(aug["losses"][2]) and aug["losses"][2] != full["losses"][2]
+    meta = CheckpointManager(tmp / "augmented" / "checkpoints").read_meta()
+    assert meta["config"]["data"]["augment_images"] is True
+    with pytest.raises(ValueError, match="augment_images"):
+        T.DataConfig(augment_images="yes")
+
+
 def test_graft_needs_the_base(runs):
     tmp, frames, *_ = runs
     with pytest.raises(ValueError, match="init_from"):
