@@ -15,11 +15,10 @@ import json
 import sys
 from typing import Any
 
-import numpy as np
 import tyro
 
 from benchmarks.fileio import write_json
-from benchmarks.report import CONFIGS, _episode_values, _mean_se_median
+from benchmarks.report import CONFIGS, episode_values, mean_se_median, paired_difference
 
 
 def compare(a: dict, b: dict) -> dict[str, Any]:
@@ -28,18 +27,16 @@ def compare(a: dict, b: dict) -> dict[str, Any]:
     for cfg in CONFIGS:
         if cfg not in a or cfg not in b:
             continue
-        ea, eb = (_episode_values(r[cfg]["per_task"], "goal_error_cm") for r in (a, b))
+        ea, eb = (episode_values(r[cfg]["per_task"], "goal_error_cm") for r in (a, b))
         if ea is None or eb is None:
             raise ValueError(f"{cfg}: both evaluations must store goal_error_cm (older ones do not)")
         if ea.keys() != eb.keys():
             raise ValueError(f"{cfg}: a and b hold different (task, seed) episodes; pairing needs the same")
-        d = np.array([ea[k] - eb[k] for k in sorted(ea)])
         out[cfg] = {
-            **{name: {**_mean_se_median(list(e.values())),
+            **{name: {**mean_se_median(list(e.values())),
                       "successes": sum(t["successes"] for t in r[cfg]["per_task"].values())}
                for name, e, r in (("a", ea, a), ("b", eb, b))},
-            "a_minus_b": {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))), "n": len(d),
-                          "a_closer": int(np.sum(d < 0))},
+            "a_minus_b": paired_difference(ea, eb, "a_closer"),
         }
     if not out:
         raise ValueError("the two evaluations share no config")

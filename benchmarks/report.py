@@ -292,16 +292,16 @@ def goal_error(raw: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     """
     out: dict[str, Any] = {}
     for cfg in CONFIGS:
-        errors = {m: _episode_values(r[cfg]["per_task"], "goal_error_cm") for m, r in raw.items() if cfg in r}
+        errors = {m: episode_values(r[cfg]["per_task"], "goal_error_cm") for m, r in raw.items() if cfg in r}
         errors = {m: e for m, e in errors.items() if e is not None}
         if not errors:
             continue
-        row: dict[str, Any] = {"modes": {m: _mean_se_median(list(e.values())) for m, e in errors.items()}}
-        starts = (_episode_values(r[cfg]["per_task"], "start_goal_error_cm") for r in raw.values()
+        row: dict[str, Any] = {"modes": {m: mean_se_median(list(e.values())) for m, e in errors.items()}}
+        starts = (episode_values(r[cfg]["per_task"], "start_goal_error_cm") for r in raw.values()
                   if cfg in r)
         start = next((s for s in starts if s is not None), None)
         if start is not None:
-            row["start"] = _mean_se_median(list(start.values()))
+            row["start"] = mean_se_median(list(start.values()))
         for arm, others, key in (("graft", ("base", "bank_off", "bank_shuffle"), "paired"),
                                  ("base", ("bank_off",), "base_paired")):
             if arm not in errors:
@@ -309,9 +309,7 @@ def goal_error(raw: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
             a, row[key] = errors[arm], {}
             for m in others:
                 if m in errors and errors[m].keys() == a.keys() and len(a) > 1:
-                    d = np.array([a[k] - errors[m][k] for k in sorted(a)])
-                    row[key][m] = {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))),
-                                   "n": len(d), f"{arm}_closer": int(np.sum(d < 0))}
+                    row[key][m] = paired_difference(a, errors[m], f"{arm}_closer")
         out[cfg] = row
     return out
 
@@ -343,7 +341,7 @@ def goal_error_markdown(ge: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _episode_values(per_task: Mapping[str, Mapping[str, Any]], key: str) -> dict[tuple, float] | None:
+def episode_values(per_task: Mapping[str, Mapping[str, Any]], key: str) -> dict[tuple, float] | None:
     """{(task, seed): value} of a per-episode list, or None when any task lacks it."""
     if not per_task or not all(key in t for t in per_task.values()):
         return None
@@ -351,7 +349,15 @@ def _episode_values(per_task: Mapping[str, Mapping[str, Any]], key: str) -> dict
             for s, v in zip(t["seeds"], t[key], strict=True)}
 
 
-def _mean_se_median(values: Sequence[float]) -> dict[str, float]:
+def paired_difference(a: Mapping[tuple, float], b: Mapping[tuple, float], closer: str) -> dict[str, Any]:
+    """a - b over the same (task, seed) episodes: mean ± SE of the per-episode difference, n, and under
+    `closer` the number of episodes where a ends closer (a smaller value)."""
+    d = np.array([a[k] - b[k] for k in sorted(a)])
+    return {"mean": float(d.mean()), "se": float(d.std(ddof=1) / np.sqrt(len(d))), "n": len(d),
+            closer: int(np.sum(d < 0))}
+
+
+def mean_se_median(values: Sequence[float]) -> dict[str, float]:
     x = np.asarray(values, np.float64)
     se = float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0
     return {"mean": float(x.mean()), "se": se, "median": float(np.median(x)), "n": len(x)}
