@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)
 # Fewer threads fight over 2 CI cores; XLA's CPU client is used everywhere here.
 export JAX_PLATFORMS ?= cpu
 
-.PHONY: setup demo experiment base test test-slow bench notebooks lint invariant cost
+.PHONY: setup demo experiment ablate base test test-slow bench notebooks lint invariant cost
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,10 @@ demo: setup
 # The paper's protocol on the whole suite (<= 3 h on the 2-core CPU, resumable; `gpu` preset for one GPU).
 experiment: setup
 	$(PY) -m benchmarks.experiment cpu
+
+# The ablations (Fig. ablations) as one sweep of trained arms: hours on the 2-core CPU, resumable.
+ablate: setup
+	$(PY) -m benchmarks.ablate cpu
 
 # Rebuild the shipped base (benchmarks/assets/pi05_mini_base): hours on the 2-core CPU, resumable.
 base: setup

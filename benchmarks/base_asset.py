@@ -1,7 +1,7 @@
 """Build the shipped base policy, benchmarks/assets/pi05_mini_base: collect, train, export, score.
 
     setsid nohup python -m benchmarks.base_asset cpu > base_asset.log 2>&1 &   # 2-core CPU, hours
-    python -m benchmarks.base_asset gpu                                       # one GPU, minutes
+    python -m benchmarks.base_asset gpu_dit                                   # one GPU, minutes
     python -m benchmarks.base_asset cpu --stage export                        # re-export a finished run
 
 Stages (each resumable; `--stage` runs one): `collect` the scripted demonstrations of all 5 tasks,
@@ -37,6 +37,7 @@ from benchmarks.fileio import write_json
 from benchmarks.tasks.seeds import VALIDATION_SEEDS
 from graft_jax.train import CheckpointManager, MetricsLog
 from graft_jax.train.state import TrainState
+from hosts import HostOverrides
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ASSET = "benchmarks/assets/pi05_mini_base"
@@ -76,6 +77,30 @@ PRESETS = {
                 optimizer=dataclasses.replace(T.get_preset("pi05_mini_suite_base").optimizer,
                                               warmup_steps=500, decay_steps=20_000),
             ),
+            collect_batch=64,
+        ),
+    ),
+    "gpu_dit": (
+        "one GPU, the recipe of the CPU validation runs (benchmarks/results/touch_scale): the DiT host "
+        "with a conv stem, openpi's image augmentation, 1024 demonstrations per task per config at every "
+        "2nd frame, 12k steps x batch 256.",
+        BaseAssetArgs(
+            train=dataclasses.replace(
+                T.get_preset("pi05_mini_suite_base"),
+                host="dit_mini_base",
+                host_overrides=HostOverrides(stem_strides=(2, 2, 3)),
+                exp_name="suite_base_gpu_dit",
+                data=dataclasses.replace(T.SUITE_DATA, frame_stride=2, augment_images=True),
+                steps=12_000,
+                batch_size=256,
+                microbatches=1,
+                save_interval=1000,
+                log_interval=100,
+                optimizer=dataclasses.replace(T.get_preset("pi05_mini_suite_base").optimizer,
+                                              warmup_steps=300, decay_steps=12_000),
+            ),
+            episodes=1024,
+            out="benchmarks/assets/dit_mini_base",
             collect_batch=64,
         ),
     ),
@@ -196,8 +221,12 @@ def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
         state, {**meta, "exported_from": os.path.relpath(run_dir, ROOT), "stored_dtype": "bfloat16"}
     )
     curve, train_wall = _resumed_curve(MetricsLog(os.path.join(run_dir, "metrics.jsonl")).read())
+    cfg = meta["config"]
     record = {
-        "what": "pi05_mini base trained from scratch on the 5-task suite, Clean and Randomized "
+        "what": f"{cfg['host']} "
+                + (f"continued from {cfg['init_from']}" if cfg.get("init_from") else "trained from scratch")
+                + f" on {', '.join(cfg['data']['tasks'])}, "
+                f"{' and '.join(cfg['data']['configs'])} "
                 "(host weights only, stored in bfloat16; evaluated as stored)",
         "command": _build_command(sys.argv[1:]),
         "train_config": meta["config"],

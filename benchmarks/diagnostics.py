@@ -275,10 +275,10 @@ def measure(
         idx = np.minimum(np.arange(b0, b0 + batch_size), n - 1)  # pad with the last frame: one shape
         raw = {k: (np.asarray(v)[idx] if not isinstance(v, list) else [v[i] for i in idx])
                for k, v in frames.items()}
-        taps = pols[0].taps(raw["rgb"])  # the frozen backbone is shared by every checkpoint
+        frozen = pols[0].frozen(raw["rgb"])  # the frozen backbone is shared by every checkpoint
         noise = jax.random.normal(jax.random.fold_in(key, b0), (len(idx), cfg.horizon, cfg.action_dim))
         for out, pol in zip(outs, pols, strict=True):
-            obs, _ = policy.to_batch(raw, cfg, pol.norm, taps)
+            obs, _ = policy.to_batch(raw, cfg, pol.norm, *frozen)
             res = _measure_batch(pol.graphdef, pol.params, obs, noise, jnp.asarray(cells[idx]), steps)
             keep = min(batch_size, n - b0)
             out.append({k: np.asarray(v)[:, :, :keep] if k in ("H", "delta") else np.asarray(v)[:keep]

@@ -79,9 +79,17 @@ class LoadedPolicy:
 
     def taps(self, rgb: np.ndarray):
         """Frozen backbone taps of uint8 views [b v h w 3] (one jitted function per policy)."""
-        if "taps" not in self._cache:
-            self._cache["taps"] = policy.make_tap_fn(self.backbone)
-        return self._cache["taps"](rgb)
+        return self.frozen(rgb)[0]
+
+    def frozen(self, rgb: np.ndarray):
+        """(taps, predicted depth or None) of uint8 views: policy.to_batch's backbone inputs. The depth
+        [b v gh gw] only where the bank reads the backbone's (depth_source "predicted"), from the same
+        encoder pass (one jitted function per policy)."""
+        predicted = self.grafted and self.host_cfg.graft.bank.depth_source == "predicted"
+        if "frozen" not in self._cache:
+            self._cache["frozen"] = policy.make_tap_fn(self.backbone, with_depth=predicted)
+        out = self._cache["frozen"](rgb)
+        return out if predicted else (out, None)
 
     def banks(self, obs, mode: str) -> np.ndarray:
         """The banks the host builds for obs in mode (jitted once per mode)."""
@@ -310,8 +318,8 @@ def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
     needs_taps = pol.grafted and host_mode != "bank_off"
 
     def act(raw, key, with_banks: bool = False):
-        taps = pol.taps(raw["rgb"]) if needs_taps else None
-        obs, _ = policy.to_batch(raw, pol.host_cfg, pol.norm, taps)
+        frozen = pol.frozen(raw["rgb"]) if needs_taps else ()
+        obs, _ = policy.to_batch(raw, pol.host_cfg, pol.norm, *frozen)
         a = run(pol.params, obs, key)
         banks = pol.banks(obs, host_mode) if with_banks and pol.grafted else None
         a = pol.norm.actions.unnormalize(np.asarray(a, np.float32))
@@ -374,7 +382,7 @@ def preflight(pol: LoadedPolicy, mode: str, raw: dict[str, Any], n_exec: int, ta
             f"(host {cfg.action_dim}, norm {len(pol.norm.actions.q01)})"
         )
     if pol.grafted:
-        obs_t, _ = policy.to_batch(raw, cfg, pol.norm, pol.taps(raw["rgb"]))
+        obs_t, _ = policy.to_batch(raw, cfg, pol.norm, *pol.frozen(raw["rgb"]))
         live = pol.banks(obs_t, "graft")
         if not np.all(np.isfinite(live)) or not np.abs(live).max() > 0:
             errs.append(

@@ -155,26 +155,9 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     ev = dict(seeds=a.seeds, num_steps=a.num_steps, n_exec=a.n_exec)
     for mode in a.modes:
         run_dir = trained["base" if mode == "base" else "graft"]
-        # A kept evaluation must be of these seeds and settings and of these very weights: a retrained arm
-        # (or a fresh clone's new training next to committed results) is evaluated again.
-        key = {**ev, "tasks": list(tasks), "configs": list(a.data.configs),
-               "checkpoint": _fingerprint(run_dir)}
-        path = os.path.join(out_dir, f"eval_{mode}.json")
-        if os.path.exists(path):
-            with open(path) as fh:
-                saved = json.load(fh)
-            if saved.get("eval") == key:
-                raw[mode] = saved["raw"]
-                continue
-        with clock.stage(f"eval_{mode}"):
-            pol = E.load_policy(run_dir, backbone=backbone if mode != "base" else None)
-            rec = record_to if mode == "graft" else None
-            # A kill mid-mode keeps its finished task/config pairs in the .partial file (resumed here);
-            # eval_<mode>.json, which the report reads, appears only once the mode is complete.
-            raw[mode] = E.evaluate(pol, mode, tasks, a.data.configs, record_to=rec, partial=f"{path}.partial",
-                                   **ev)
-        write_json(path, {"eval": key, "raw": raw[mode]})
-        os.remove(f"{path}.partial")
+        raw[mode] = evaluate_kept(os.path.join(out_dir, f"eval_{mode}.json"), run_dir, mode, tasks,
+                                  a.data.configs, ev, clock, f"eval_{mode}", backbone=backbone,
+                                  record_to=record_to if mode == "graft" else None)
     summary = report.summarize_all(raw)
     info = {
         "title": f"spatial-graft experiment ({a.run})",
@@ -199,6 +182,29 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     print(report.stage_table(clock.rows))
     print(f"report: {paths['report']}")
     return {"paths": paths, "summary": summary, "raw": raw, "runs": trained}
+
+
+def evaluate_kept(path: str, run_dir: str, mode: str, tasks, configs, ev: dict, clock, stage: str,
+                  backbone=None, record_to: str | None = None) -> dict:
+    """E.evaluate of run_dir in `mode` with settings ev (seeds, num_steps, n_exec), kept in path.
+
+    A kept evaluation must be of these seeds and settings and of these very weights: a retrained arm (or a
+    fresh clone's new training next to committed results) is evaluated again. A kill mid-mode keeps its
+    finished task/config pairs in path.partial (resumed here); path, which reports read, appears only once
+    the mode is complete. backbone: the loaded one of run_dir's graft (None: load_policy loads its own).
+    """
+    key = {**ev, "tasks": list(tasks), "configs": list(configs), "checkpoint": _fingerprint(run_dir)}
+    if os.path.exists(path):
+        with open(path) as fh:
+            saved = json.load(fh)
+        if saved.get("eval") == key:
+            return saved["raw"]
+    with clock.stage(stage):
+        pol = E.load_policy(run_dir, backbone=backbone if mode != "base" else None)
+        raw = E.evaluate(pol, mode, tasks, configs, record_to=record_to, partial=f"{path}.partial", **ev)
+    write_json(path, {"eval": key, "raw": raw})
+    os.remove(f"{path}.partial")
+    return raw
 
 
 def _diagnostics(a: ExperimentArgs, graft_run: str, tasks, out_dir: str, clock) -> dict | None:

@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import operator
 from collections.abc import Mapping
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
@@ -46,15 +48,23 @@ def host_config(
     tap_channels: tuple[int, ...] | None = None,
     logit_scale: str | None = None,
     logit_gain_init: float | None = None,
+    coordinates: str | None = None,
+    fourier_bands: int | None = None,
+    depth_source: str | None = None,
 ) -> Any:
     """A host preset (hosts.PRESETS; ValueError naming `host` for another name) with a run's host
     fields replaced (`overrides`) and its graft switches (p_drop, output-projection init, LoRA, tap widths,
-    logit scale and gain init). benchmarks.train's TrainConfig.host_config calls it with the run's fields."""
+    logit scale and gain init; the bank's coordinates, Fourier bands and depth source). None keeps the
+    preset's. benchmarks.train's TrainConfig.host_config calls it with the run's fields."""
     cfg = hosts.get_preset(name, overrides).refit(tap_channels, lora_rank=lora_rank)
     if cfg.graft is not None:
         g = cfg.graft
         bank = dataclasses.replace(
-            g.bank, out_init_std=out_init_std if out_init_std is not None else g.bank.out_init_std
+            g.bank,
+            out_init_std=g.bank.out_init_std if out_init_std is None else out_init_std,
+            coordinates=g.bank.coordinates if coordinates is None else coordinates,
+            fourier_bands=g.bank.fourier_bands if fourier_bands is None else fourier_bands,
+            depth_source=g.bank.depth_source if depth_source is None else depth_source,
         )
         g = dataclasses.replace(
             g,
@@ -97,11 +107,13 @@ def to_batch(
     cfg: Any,
     norm: NormStats,
     taps: tuple[np.ndarray, ...] | None = None,
+    predicted_depth: np.ndarray | None = None,
 ) -> tuple[Observation, Actions | None]:
     """Benchmark frames (NumPy, leading batch axis) -> (Observation, Actions) of the host.
 
     raw: rgb uint8 [b v h w 3], depth_mm uint16 [b v h w], K [b v 3 3], T_cam_to_world [b v 4 4],
     state [b 8], tokens/token_mask (or instruction: list[str]), optional actions [b horizon 8].
+    taps, predicted_depth: the frozen backbone's outputs of these frames (precompute_taps).
     """
     rgb = np.asarray(raw["rgb"])
     if rgb.dtype != np.uint8 or rgb.ndim != 5 or rgb.shape[1] != cfg.num_views or rgb.shape[-1] != 3:
@@ -129,6 +141,7 @@ def to_batch(
         K=np.asarray(raw["K"], np.float32),
         T_cam_to_world=np.asarray(raw["T_cam_to_world"], np.float32),
         taps=None if taps is None else tuple(np.asarray(t, np.float32) for t in taps),
+        predicted_depth=None if predicted_depth is None else np.asarray(predicted_depth, np.float32),
     )
     acts = None
     if "actions" in raw:
@@ -153,28 +166,34 @@ def absolute_actions(
     return np.asarray(actions, np.float32) + np.where(DELTA_MASK, state, 0.0)[..., None, :].astype(np.float32)
 
 
-def make_tap_fn(backbone):
-    """Jitted images uint8 [b v h w 3] -> taps on the grid, cast to float16 for storage."""
-    run, state = jit_split(
-        lambda bb, rgb: tuple(t.astype(jnp.float16) for t in bb.taps(rgb.astype(jnp.float32) / 127.5 - 1.0)),
-        backbone,
-    )
+def make_tap_fn(backbone, with_depth: bool = False):
+    """Jitted images uint8 [b v h w 3] -> taps on the grid, cast to float16 for storage; with_depth:
+    (taps, the backbone's metric depth [b v gh gw] float32) from one encoder pass (BankConfig.depth_source
+    "predicted")."""
+
+    def frozen(bb, rgb):
+        x = rgb.astype(jnp.float32) / 127.5 - 1.0
+        taps, depth = bb.taps_and_depth(x) if with_depth else (bb.taps(x), None)
+        taps = tuple(t.astype(jnp.float16) for t in taps)
+        return (taps, depth) if with_depth else taps
+
+    run, state = jit_split(frozen, backbone)
     return lambda rgb: run(state, rgb)
 
 
-def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "taps") -> tuple[np.ndarray, ...]:
-    """Frozen taps of every frame (float16): the backbone never trains, so it runs once per frame."""
-    fn = make_tap_fn(backbone)
+def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "taps", with_depth: bool = False):
+    """Frozen taps of every frame (float16): the backbone never trains, so it runs once per frame.
+    with_depth: (taps, predicted depth [n v gh gw] float32), as make_tap_fn."""
+    fn = make_tap_fn(backbone, with_depth)
     n = len(rgb)
-    outs: list[list[np.ndarray]] = []
+    outs = []
     for i in tqdm(range(0, n, chunk), desc=desc, leave=False):
         part = rgb[i : i + chunk]
-        pad = chunk - len(part)  # one compiled shape
-        if pad:
-            part = np.concatenate([part, np.repeat(part[-1:], pad, 0)])
-        res = [np.asarray(t)[: chunk - pad] for t in fn(part)]
-        outs.append(res)
-    return tuple(np.concatenate([o[k] for o in outs]) for k in range(len(outs[0])))
+        real = len(part)
+        if real < chunk:  # one compiled shape
+            part = np.concatenate([part, np.repeat(part[-1:], chunk - real, 0)])
+        outs.append(jax.tree.map(operator.itemgetter(slice(real)), fn(part)))
+    return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
 
 
 def fit_frame_from(

@@ -24,6 +24,7 @@ from benchmarks.fileio import write_json, write_text
 
 MODES = ("base", "graft", "bank_off", "bank_shuffle")
 CONFIGS = ("clean", "randomized")
+CONFIG_COLOURS = {"clean": "#5a9e6f", "randomized": "#c8674a"}  # the paper's green and terracotta
 LABELS = {"base": "base", "graft": "graft", "bank_off": "bank-off", "bank_shuffle": "bank-shuffle"}
 
 
@@ -185,7 +186,7 @@ def bar_chart(summary: Mapping[str, Any], path: str, title: str = "") -> str:
     vals = {c: [summary["modes"][m][c]["avg"] for m in modes] for c in CONFIGS}
     ses = {c: [summary["modes"][m][c]["avg_se"] for m in modes] for c in CONFIGS}
     base = 25.0 if min(vals["clean"] + vals["randomized"]) >= 25.0 else 0.0
-    colours = {"clean": "#5a9e6f", "randomized": "#c8674a"}
+    colours = CONFIG_COLOURS
     fig, ax = plt.subplots(figsize=(1.3 * len(modes) + 1.5, 3.0), dpi=150)
     x = list(range(len(modes)))
     for c, off, alpha in (("clean", -0.08, 0.85), ("randomized", 0.08, 0.75)):
@@ -220,6 +221,13 @@ def bar_chart(summary: Mapping[str, Any], path: str, title: str = "") -> str:
     ax.legend(frameon=False, fontsize=7)
     if title:
         ax.set_title(title, fontsize=8)
+    return save_figure(fig, path)
+
+
+def save_figure(fig, path: str) -> str:
+    """Lay out, write and close a matplotlib figure; returns path."""
+    import matplotlib.pyplot as plt  # lazy: optional dependency
+
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -12,17 +12,20 @@ auxiliary loss; the graft starts from the trained base (`init_from`); graft outp
 1e-2 (`graft_out_init_std`); a graft-only warmup with the host fixed (`graft_warmup_steps`), then full
 fine-tuning (or LoRA, `finetune="lora"`, the ablation; or the graft alone with the host frozen for the
 whole run, `finetune="graft_only"`, the paper's Fast-WAM recipe); whole-graft dropout (`p_drop` 0.1);
-openpi's AdamW + warmup/cosine + global-norm clipping. The frozen backbone never trains: its taps are
-computed once per frame. The fair base (`*_base_fair`) continues the base for the graft run's number of
-steps on the same data. Frame params and action/state normalisation are fitted on the training split
-before training (or inherited from `init_from`) and stored in every checkpoint with the optimizer state,
-step, RNG, config and data position (= step).
+openpi's AdamW + warmup/cosine + global-norm clipping. The frozen backbone never trains: its taps (and,
+with `bank_depth_source="predicted"`, its depth) are computed once per frame. The bank's geometry is a
+switch too (`bank_coordinates`, `bank_fourier_bands`: the geometry ablations). The fair base
+(`*_base_fair`) continues the base for the graft run's number of steps on the same data. Frame params
+and action/state normalisation are fitted on the training split before training (or inherited from
+`init_from`) and stored in every checkpoint with the optimizer state, step, RNG, config and data position
+(= step).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import operator
 import os
 import shutil
 import time
@@ -40,7 +43,16 @@ from benchmarks import policy
 from benchmarks.data import BatchSampler
 from benchmarks.sim import cpu_compiler_options
 from graft_jax.backbone import load_backbone
-from graft_jax.config import config_to_dict, is_int, is_real, require, require_ints, require_literals
+from graft_jax.config import (
+    Coordinates,
+    DepthSource,
+    config_to_dict,
+    is_int,
+    is_real,
+    require,
+    require_ints,
+    require_literals,
+)
 from graft_jax.invariant import check_invariant
 from graft_jax.train import (
     CheckpointManager,
@@ -118,6 +130,12 @@ class TrainConfig:
     graft_logit_scale: Literal["cosine", "sqrt_head_dim"] = "cosine"  # graft_jax GraftConfig.logit_scale
     # the clamped logit gain's init (GraftConfig.logit_gain_init; the paper's 3, at most its clamp 8)
     graft_logit_gain_init: float = 3.0
+    # the bank's geometry (graft_jax BankConfig; the geometry ablations): what u encodes ("world_hand", the
+    # paper's; "world", "camera", "none"), its Fourier bands B (None: the preset's, 10; 0: the raw
+    # coordinates) and its depth ("measured"; "predicted": the frozen backbone's own, computed once per frame)
+    bank_coordinates: Coordinates = "world_hand"
+    bank_fourier_bands: int | None = None
+    bank_depth_source: DepthSource = "measured"
     batch_size: int = 32
     # the batch's gradient averaged over this many sequential slices, one update (graft_jax.train
     # make_train_step): the CPU presets' 4 keeps a slice in cache (benchmarks/perf/train_step.py); a
@@ -138,7 +156,8 @@ class TrainConfig:
     overwrite: bool = False  # delete runs_dir/exp_name first
     progress: bool = True
     # absent from configs written before it existed (the shipped base): those ran their preset as it is
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("host_overrides", "graft_logit_gain_init", "microbatches")
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("host_overrides", "graft_logit_gain_init", "microbatches",
+                                               "bank_coordinates", "bank_fourier_bands", "bank_depth_source")
 
     def __post_init__(self):
         require(self.host in HOST_PRESETS, "host", self.host, f"a hosts preset: {sorted(HOST_PRESETS)}")
@@ -164,6 +183,9 @@ class TrainConfig:
         gain = self.graft_logit_gain_init
         require(is_real(gain) and gain > 0, "graft_logit_gain_init", gain,
                 "a finite gain > 0, at most the graft's logit_gain_max")
+        bands = self.bank_fourier_bands
+        require(bands is None or is_int(bands, low=0), "bank_fourier_bands", bands,
+                "None (the preset's) or an int >= 0")
         require(self.stop_after_s is None or (is_real(self.stop_after_s) and self.stop_after_s >= 0),
                 "stop_after_s", self.stop_after_s, "None or seconds >= 0 (0: stop after the first step)")
         require_literals(self)
@@ -175,8 +197,9 @@ class TrainConfig:
 
     def host_config(self, tap_channels: tuple[int, ...] | None = None) -> Any:
         """The run's host, resolved in this one place: the preset `host` with `host_overrides` and the
-        run's graft switches (p_drop, output-projection init, logit scale and gain init, the LoRA rank
-        when finetune is "lora"); tap_channels: the widths of the backbone's taps (None: the preset's)."""
+        run's graft switches (p_drop, output-projection init, logit scale and gain init, the bank's
+        coordinates, Fourier bands and depth source, the LoRA rank when finetune is "lora"); tap_channels:
+        the widths of the backbone's taps (None: the preset's)."""
         return policy.host_config(
             self.host,
             overrides=self.host_overrides,
@@ -184,6 +207,9 @@ class TrainConfig:
             out_init_std=self.graft_out_init_std,
             logit_scale=self.graft_logit_scale,
             logit_gain_init=self.graft_logit_gain_init,
+            coordinates=self.bank_coordinates,
+            fourier_bands=self.bank_fourier_bands,
+            depth_source=self.bank_depth_source,
             lora_rank=self.lora_rank if self.finetune == "lora" else 0,
             tap_channels=tap_channels,
         )
@@ -347,9 +373,16 @@ def train(
     host_cfg = cfg.host_config()
     frames = load_frames(cfg.data, host_cfg.horizon) if frames is None else frames
     grafted = host_cfg.graft is not None
-    if grafted and taps is None:
+    # bank_depth_source "predicted": the backbone's depth of every frame, computed once as its taps are
+    predicted = grafted and host_cfg.graft.bank.depth_source == "predicted"
+    predicted_depth = None
+    if grafted and (taps is None or predicted):
         backbone = backbone if backbone is not None else _load_backbone(cfg)
-        taps = policy.precompute_taps(backbone, frames["rgb"])
+        if predicted:  # one encoder pass gives both; taps given by the caller are kept
+            own_taps, predicted_depth = policy.precompute_taps(backbone, frames["rgb"], with_depth=True)
+            taps = own_taps if taps is None else taps
+        else:
+            taps = policy.precompute_taps(backbone, frames["rgb"])
     if taps is not None:  # the graft reads the taps it is given
         host_cfg = cfg.host_config(tap_channels=tuple(t.shape[-1] for t in taps))
     if grafted and not cfg.init_from:
@@ -437,7 +470,8 @@ def train(
         raw = {k: v[idx] for k, v in frames.items() if k != "instruction"}
         if "instruction" in frames:
             raw["instruction"] = [frames["instruction"][j] for j in idx]
-        batch = policy.to_batch(raw, host_cfg, norm, None if taps is None else tuple(t[idx] for t in taps))
+        frozen = jax.tree.map(operator.itemgetter(idx), (taps, predicted_depth))  # None stays None
+        batch = policy.to_batch(raw, host_cfg, norm, *frozen)
         stage = "warmup" if "warmup" in steps and i < cfg.graft_warmup_steps else "main"
         state, m = steps[stage](state, shard_batch(batch, mesh))
         if (i + 1) % cfg.log_interval == 0 or i + 1 == cfg.steps or i == start:

@@ -26,7 +26,8 @@ from graft_jax.geometry import FrameParams
 
 class BankBuilder(nnx.Module):
     """Trainable parameters (d = cfg.width, L taps of widths c_l, h = geometry_hidden or d, P cells,
-    V views, u = 3 (2B+1)(1+E) + 4 inputs of the geometry MLP):
+    V views, u = spatial_dim(cfg) inputs of the geometry MLP: 3 (2B+1)(1+E) + 4 with the default
+    coordinates "world_hand", 3 (2B+1) + 4 with "world", "camera" and "none"):
 
       tap_proj[l]   P_l, c_l x d, no bias (a LayerNorm follows)        sum_l c_l d
       tap_gain      learned per-tap, per-channel gain, init 1          L d
@@ -114,8 +115,11 @@ class BankBuilder(nnx.Module):
 
 
 def spatial_dim(cfg: BankConfig) -> int:
-    """Width of u: gamma_B of p_hat and of the E relative points (3 coords each), q (3) and m (1)."""
-    return 3 * (2 * cfg.fourier_bands + 1) * (1 + cfg.num_anchors) + 4
+    """Width of u: gamma_B (3 (2B+1)) of p_hat and, with coordinates "world_hand", of the E relative
+    points; q (3) and m (1). "none" keeps the width of "world" (its u is all zero, so only geo_in's
+    parameter count depends on it)."""
+    points = 1 + cfg.num_anchors if cfg.coordinates == "world_hand" else 1
+    return 3 * (2 * cfg.fourier_bands + 1) * points + 4
 
 
 def spatial_vector(
@@ -130,20 +134,37 @@ def spatial_vector(
 
     Always float32 or wider: in bfloat16 a 1 m depth carries ~4 mm error, and the top band 2^9 pi turns
     that into noise. rel_k_hat = clip((p - e_k - hand_centre_k) / hand_scale_k, -1, 1).
+    cfg.coordinates picks what u encodes (the geometry ablations):
+      "world_hand"  the above (the paper's);
+      "world"       [gamma(p_hat); q; m]: no end-effector-relative terms;
+      "camera"      [gamma(pc_hat); q_c; m]: p_c = D K^-1 [u, v, 1] and its unit ray q_c in the cell's own
+                    camera frame (no world quantity at all, as SpatialVLA). No fitted frame exists there, so
+                    the rule is fixed: pc_hat = clip((p_c - (0, 0, D_max/2)) / (D_max/2), -1, 1), which maps
+                    the valid depth range (0, max_depth] onto z in (-1, 1];
+      "none"        all zeros, m too: the taps without geometry, s = MLP(0) is one constant.
     """
     ftype = jnp.result_type(depth.dtype, K.dtype, T_cam_to_world.dtype, jnp.float32)
     _expect(depth, "depth", (None, None, *cfg.grid_hw), "b v gh gw (metres, already on the grid)")  # jit too
-    points, dirs, m = geometry.grid_geometry(
-        depth.astype(ftype), K.astype(ftype), T_cam_to_world.astype(ftype), cfg.image_hw, cfg.max_depth
-    )
-    anchors = geometry.wrist_anchors(T_cam_to_world.astype(ftype), wrist_view_ids)  # [b e 3]
-    p_hat = geometry.normalize(points, jnp.asarray(frame.centre, ftype), jnp.asarray(frame.scale, ftype))
-    rel = points[:, :, :, None, :] - anchors[:, None, None]  # [b v p e 3]
-    hand_c, hand_s = jnp.asarray(frame.hand_centres, ftype), jnp.asarray(frame.hand_scales, ftype)
-    rel_hat = geometry.normalize(rel, hand_c, hand_s)
-    gamma_rel = geometry.fourier(rel_hat, cfg.fourier_bands)  # [b v p e 3(2B+1)]
-    gamma_rel = gamma_rel.reshape(*gamma_rel.shape[:3], gamma_rel.shape[3] * gamma_rel.shape[4])  # E may be 0
-    u = jnp.concatenate([geometry.fourier(p_hat, cfg.fourier_bands), gamma_rel, dirs], axis=-1)
+    mode, bands = cfg.coordinates, cfg.fourier_bands
+    if mode == "none":
+        return jnp.zeros((*depth.shape[:2], cfg.num_tokens, spatial_dim(cfg)), ftype)
+    depth, K, T_cam_to_world = (x.astype(ftype) for x in (depth, K, T_cam_to_world))
+    if mode == "camera":
+        points, dirs, m = geometry.camera_grid_geometry(depth, K, cfg.image_hw, cfg.max_depth)
+        half = cfg.max_depth / 2
+        p_hat = geometry.normalize(points, jnp.asarray([0.0, 0.0, half], ftype), jnp.asarray(half, ftype))
+    else:
+        points, dirs, m = geometry.grid_geometry(depth, K, T_cam_to_world, cfg.image_hw, cfg.max_depth)
+        p_hat = geometry.normalize(points, jnp.asarray(frame.centre, ftype), jnp.asarray(frame.scale, ftype))
+    parts = [geometry.fourier(p_hat, bands)]
+    if mode == "world_hand":
+        anchors = geometry.wrist_anchors(T_cam_to_world, wrist_view_ids)  # [b e 3]
+        rel = points[:, :, :, None, :] - anchors[:, None, None]  # [b v p e 3]
+        hand_c, hand_s = jnp.asarray(frame.hand_centres, ftype), jnp.asarray(frame.hand_scales, ftype)
+        gamma_rel = geometry.fourier(geometry.normalize(rel, hand_c, hand_s), bands)  # [b v p e 3(2B+1)]
+        e, w = gamma_rel.shape[3:]
+        parts.append(gamma_rel.reshape(*gamma_rel.shape[:3], e * w))  # E may be 0 (reshape -1 cannot)
+    u = jnp.concatenate([*parts, dirs], axis=-1)
     # Invalid cells carry no geometry at all (gamma(0) would not be zero: cos 0 = 1).
     u = jnp.where(m[..., None], u, 0.0)
     return jnp.concatenate([u, m[..., None].astype(ftype)], axis=-1)

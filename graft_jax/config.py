@@ -14,13 +14,14 @@ import numbers
 import types
 import typing
 from collections.abc import Mapping
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from graft_jax.contract import MAX_DEPTH
 
 Mode = Literal["strict", "paper"]
 DepthSource = Literal["measured", "predicted"]
 LogitScale = Literal["cosine", "sqrt_head_dim"]
+Coordinates = Literal["world_hand", "world", "camera", "none"]
 
 
 # ----------------------------------------------------------------------------- validation
@@ -98,6 +99,12 @@ class BankConfig:
     # "measured": the sensor's (simulator's) depth; "predicted": the frozen backbone's own metric depth
     # (paper Sec. problem: D* "measured by the sensor or predicted by the same frozen reconstruction model").
     depth_source: DepthSource = "measured"
+    # What u encodes (bank.spatial_vector; the geometry ablations): "world_hand", the paper's world point
+    # and its E end-effector-relative points; "world", the world point alone; "camera", the point in its
+    # own camera's frame alone (SpatialVLA's ego-3D); "none", no geometry (u = 0: appearance only).
+    coordinates: Coordinates = "world_hand"
+    # absent from configs written before it existed: those ran "world_hand"
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("coordinates",)
 
     def __post_init__(self):
         require_ints(self, "width", "num_views")

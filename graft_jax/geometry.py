@@ -127,6 +127,18 @@ def grid_geometry(
     return fn(depth, K, T_cam_to_world)
 
 
+def camera_grid_geometry(
+    depth: Float[Array, "*b v gh gw"],
+    K: Float[Array, "*b v 3 3"],
+    image_hw: tuple[int, int],
+    max_depth: float,
+) -> tuple[Float[Array, "*b v p 3"], Float[Array, "*b v p 3"], Bool[Array, "*b v p"]]:
+    """grid_geometry in each camera's own frame: (p_c = D K^-1 [u, v, 1], the point before T_cam_to_world;
+    its unit ray K^-1 x~ / |K^-1 x~|; m). The same back-projection with T = identity."""
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=K.dtype), (*K.shape[:-2], 4, 4))
+    return grid_geometry(depth, K, eye, image_hw, max_depth)
+
+
 def normalize(
     p: Float[Array, "... 3"], centre: Float[Array, "... 3"], scale: Float[Array, "..."]
 ) -> Float[Array, "... 3"]:

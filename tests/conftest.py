@@ -47,19 +47,12 @@ def no_pickle(monkeypatch):
 def checkpoints(tmp_path_factory):
     """(tmp, base, graft): a tiny trained base and a graft on it (2 steps each), shared by test_evaluate
     and test_serve (one session fixture: each would otherwise train its own)."""
-    from flax import nnx
-
     from benchmarks import train as T
-    from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
-    from tests.test_train import synth_frames, tiny, use_compile_cache
+    from tests.test_train import synth_frames, tiny, tiny_backbone, use_compile_cache
 
     tmp = tmp_path_factory.mktemp("eval")
     use_compile_cache(tmp_path_factory)
-    bb = MiniRecon(
-        MiniReconConfig(width=16, num_blocks=2, num_heads=2, tap_layers=(0, 1), head_width=16),
-        rngs=nnx.Rngs(0),
-    )
-    save_backbone(tmp / "backbone", bb)
+    backbone = tiny_backbone(tmp)
     frames = synth_frames()
     base = T.train(tiny(tmp, "base", steps=2), frames)
     graft = T.train(
@@ -69,7 +62,7 @@ def checkpoints(tmp_path_factory):
             steps=2,
             host="pi05_tiny",
             init_from=base["run_dir"],
-            backbone=str(tmp / "backbone"),
+            backbone=backbone,
             graft_warmup_steps=1,
         ),
         frames,

@@ -109,6 +109,28 @@ def test_checkpoint_round_trip(tiny, tmp_path):
         load_backbone(tmp_path / "nothing_here")
 
 
+def test_random_init_spec_is_the_architecture_at_a_fixed_init(tiny, tmp_path):
+    """"random:DIR": DIR's architecture with MiniRecon(cfg, rngs=nnx.Rngs(0))'s weights (DIR's params unread),
+    bitwise the same on every load; its taps have the trained checkpoint's shapes, not its values."""
+    cfg, graphdef, fwd = tiny
+    trained = _state(cfg, 3)  # stands in for trained weights: any other draw than the random spec's
+    save_backbone(tmp_path / "ck", nnx.merge(graphdef, trained))
+    spec = f"random:{tmp_path / 'ck'}"
+    first, again = load_backbone(spec), load_backbone(spec)
+    assert first.cfg == again.cfg == cfg
+    want = jax.tree.leaves(_state(cfg, 0))
+    loads = (jax.tree.leaves(nnx.state(first)), jax.tree.leaves(nnx.state(again)))
+    for a, b, w in zip(*loads, want, strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b)) and np.array_equal(np.asarray(a), np.asarray(w))
+    x = _images(6)
+    (t_r, d_r), (t_t, _) = fwd(nnx.split(first)[1], x), fwd(trained, x)
+    assert [t.shape for t in t_r] == [t.shape for t in t_t] and d_r.shape == (2, 3, 18, 24)
+    assert all(float(jnp.max(jnp.abs(r - t))) > 1e-3 for r, t in zip(t_r, t_t, strict=True))
+    for bad in (f"random:{tmp_path / 'missing'}", "random:"):
+        with pytest.raises(ValueError, match=r"^checkpoint dir 'random:.*expected config\.json"):
+            load_backbone(bad)
+
+
 def test_bad_images_refused():
     m = MiniRecon(TINY["vit"], rngs=nnx.Rngs(0))  # checks run before any compute
     with pytest.raises(ValueError, match="images: expected shape"):

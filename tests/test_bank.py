@@ -105,36 +105,99 @@ def test_film_identity_and_closed_form(built):
     assert np.array_equal(np.asarray(m.film(phi, s)), np.asarray(phi))  # Gamma = beta = 0: f' == phi bitwise
 
 
+def gamma(x, bands=10):
+    ang = x[..., None] * (2.0 ** np.arange(bands) * np.pi)
+    return np.concatenate([x[..., None], np.sin(ang), np.cos(ang)], -1).reshape(*x.shape[:-1], -1)
+
+
+def reference_u(depth, K, T, cfg=CFG, wrist=(1, 2)):
+    """float64 NumPy u of every cell for cfg.coordinates, written from Eq. spatial-vector and the
+    coordinates' documented rules (BankConfig, bank.spatial_vector); invalid cells are 0."""
+    depth, K, T = (np.asarray(a, np.float64) for a in (depth, K, T))
+    b_n, v_n = depth.shape[:2]
+    pixels = np.asarray(geometry.grid_pixels(cfg.grid_hw, cfg.image_hw), np.float64)
+    homog = np.concatenate([pixels, np.ones((len(pixels), 1))], -1)
+    centre, scale = np.asarray(FRAME.centre, np.float64), np.asarray(FRAME.scale, np.float64)
+    half = cfg.max_depth / 2
+    out = []
+    for b in range(b_n):
+        for v in range(v_n):
+            d = depth[b, v].reshape(-1)
+            ok = np.isfinite(d) & (d > 0) & (d <= cfg.max_depth)
+            ray = homog @ np.linalg.inv(K[b, v]).T
+            pc = np.where(ok, d, 1.0)[:, None] * ray  # D K^-1 [u, v, 1]: the camera-frame point
+            r = ray / np.linalg.norm(ray, axis=-1, keepdims=True)
+            R, t = T[b, v, :3, :3], T[b, v, :3, 3]
+            p = pc @ R.T + t
+            if cfg.coordinates == "camera":
+                parts, q = [gamma(np.clip((pc - [0, 0, half]) / half, -1, 1), cfg.fourier_bands)], r
+            else:
+                parts, q = [gamma(np.clip((p - centre) / scale, -1, 1), cfg.fourier_bands)], r @ R.T
+            if cfg.coordinates == "world_hand":
+                for k, view in enumerate(wrist):
+                    rel = p - T[b, view, :3, 3] - np.asarray(FRAME.hand_centres[k], np.float64)
+                    hs = np.asarray(FRAME.hand_scales[k], np.float64)
+                    parts.append(gamma(np.clip(rel / hs, -1, 1), cfg.fourier_bands))
+            u = np.concatenate([*parts, q, np.ones((len(d), 1))], -1) * ok[:, None]
+            out.append(np.zeros_like(u) if cfg.coordinates == "none" else u)
+    return np.stack(out).reshape(b_n, v_n, *out[0].shape)
+
+
+def spatial_u(depth, K, T, cfg=CFG, dtype=jnp.float32):
+    args = [jnp.asarray(np.asarray(a), dtype) for a in (depth, K, T)]
+    return np.asarray(jax.jit(lambda d, k, t: spatial_vector(d, k, t, FRAME, cfg, (1, 2)))(*args))
+
+
 @pytest.mark.parametrize("x64", [False, True])
 def test_spatial_vector_matches_numpy_reference(x64):
     taps, depth, K, T = make_inputs(seed=2)
     with jax.enable_x64(x64):
-        dtype = jnp.float64 if x64 else jnp.float32
-        args = [jnp.asarray(np.asarray(a), dtype) for a in (depth, K, T)]
-        u = np.asarray(jax.jit(lambda d, k, t: spatial_vector(d, k, t, FRAME, CFG, (1, 2)))(*args))
+        u = spatial_u(depth, K, T, dtype=jnp.float64 if x64 else jnp.float32)
     # float32: a 1e-7 relative error in p is ~5e-4 rad in the top band 2^9 pi x_hat
     tol = 1e-9 if x64 else 2e-3
+    assert CFG.coordinates == "world_hand"  # the default: the paper's u
     assert u.shape == (B, V, 432, spatial_dim(CFG)) and spatial_dim(CFG) == 193
-    pixels = np.asarray(geometry.grid_pixels(CFG.grid_hw, CFG.image_hw), np.float64)
-    Kn, Tn = np.asarray(K, np.float64), np.asarray(T, np.float64)
-    scale, hand_scales = np.asarray(FRAME.scale, np.float64), np.asarray(FRAME.hand_scales, np.float64)
+    np.testing.assert_allclose(u, reference_u(depth, K, T), atol=tol)
 
-    def gamma(x):
-        ang = x[..., None] * (2.0 ** np.arange(10) * np.pi)
-        return np.concatenate([x[..., None], np.sin(ang), np.cos(ang)], -1).reshape(*x.shape[:-1], -1)
 
-    for b in range(B):
-        for v in range(V):
-            ray = np.concatenate([pixels, np.ones((432, 1))], -1) @ np.linalg.inv(Kn[b, v]).T
-            r = ray / np.linalg.norm(ray, axis=-1, keepdims=True)
-            R, t = Tn[b, v, :3, :3], Tn[b, v, :3, 3]
-            p = (np.asarray(depth[b, v], np.float64).reshape(-1) / r[:, 2])[:, None] * r @ R.T + t
-            parts = [gamma(np.clip((p - np.asarray(FRAME.centre, np.float64)) / scale, -1, 1))]
-            for k, view in enumerate((1, 2)):
-                rel = p - Tn[b, view, :3, 3] - np.asarray(FRAME.hand_centres[k], np.float64)
-                parts.append(gamma(np.clip(rel / hand_scales[k], -1, 1)))
-            want = np.concatenate([*parts, r @ R.T, np.ones((432, 1))], -1)
-            np.testing.assert_allclose(u[b, v], want, atol=tol)
+# u widths with B = 10, E = 2: 3 x 21 x (1 + E) + 4 with the hand terms, 3 x 21 + 4 without
+WIDTHS = {"world_hand": 193, "world": 67, "camera": 67, "none": 67}
+
+
+@pytest.mark.parametrize("x64", [False, True])
+@pytest.mark.parametrize("coordinates", sorted(WIDTHS))
+def test_each_coordinates_mode_matches_numpy_reference(coordinates, x64):
+    """Every BankConfig.coordinates against the float64 reference, with invalid cells (u = 0, never NaN)."""
+    cfg = dataclasses.replace(CFG, coordinates=coordinates)
+    _, depth, K, T = make_inputs(seed=7)
+    depth = depth.at[0, 0, 0, 0].set(np.nan).at[1, 2, 5, 7].set(0.0).at[0, 1, 17, 23].set(12.0)
+    with jax.enable_x64(x64):
+        u = spatial_u(depth, K, T, cfg, jnp.float64 if x64 else jnp.float32)
+    assert u.shape == (B, V, 432, WIDTHS[coordinates]) == (B, V, 432, spatial_dim(cfg))
+    assert np.all(np.isfinite(u)) and np.all(u[0, 0, 0] == 0) and np.all(u[1, 2, 5 * 24 + 7] == 0)
+    np.testing.assert_allclose(u, reference_u(depth, K, T, cfg), atol=1e-9 if x64 else 2e-3)
+    if coordinates != "none":
+        assert np.sum(u[..., -1] == 0) == 3  # m is the last entry: the three invalid cells
+
+
+def test_camera_coordinates_ignore_the_extrinsics_and_none_ignores_all_geometry(built):
+    """"camera": u is bitwise the same under any T_cam_to_world; "none": the banks are bitwise the same for
+    any depth, K and T (appearance only), and the default's banks do move with the geometry."""
+    _, state, _ = built
+    taps, depth, K, T = make_inputs(seed=8)
+    _, depth2, _, T2 = make_inputs(seed=9)
+    cam = dataclasses.replace(CFG, coordinates="camera")
+    assert np.array_equal(spatial_u(depth, K, T, cam), spatial_u(depth, K, T2, cam))
+    assert not np.array_equal(spatial_u(depth, K, T), spatial_u(depth, K, T2))
+    none = dataclasses.replace(CFG, coordinates="none")
+    graphdef, none_state = build(none)
+    fn = bank_fn(graphdef)
+    z = np.asarray(fn(none_state, taps, depth, K, T))
+    other = fn(none_state, taps, depth2, K.at[..., 0, 0].multiply(1.1), T2)  # another depth, fx and pose
+    assert np.all(np.isfinite(z)) and np.array_equal(z, np.asarray(other))
+    default = bank_fn(built[0])
+    assert not np.array_equal(np.asarray(default(state, taps, depth, K, T)),
+                              np.asarray(default(state, taps, depth2, K, T2)))
 
 
 def test_invalid_depth_is_masked_and_finite(built):
@@ -212,6 +275,9 @@ def test_parameter_count_formula_and_paper_tap_difference():
     assert count_params(cfg) == want == 16_386_048
     vggt = dataclasses.replace(cfg, tap_channels=(2048,) * 4)
     assert count_params(vggt) - count_params(cfg) == 4 * 512 * 1024  # paper: 48.1M - 46.0M = 2.1M
+    # without the E = 2 hand terms u loses 2 x 3 x 21 inputs, and only geo_in's kernel shrinks
+    for coordinates in ("world", "camera", "none"):
+        assert count_params(cfg) - count_params(dataclasses.replace(cfg, coordinates=coordinates)) == 126 * h
 
 
 def _bad_cases():

@@ -52,6 +52,8 @@ CASES = [
     (lambda: BankConfig(max_depth=-1.0), "max_depth"),
     (lambda: BankConfig(max_depth=math.nan), "max_depth"),
     (lambda: BankConfig(depth_source="lidar"), "depth_source"),
+    (lambda: BankConfig(coordinates="polar"), "coordinates"),
+    (lambda: rep(MINI.bank, coordinates=None), "coordinates"),
     (lambda: BankConfig(film_init_std=-0.1), "film_init_std"),
     (lambda: BankConfig(embed_scale=math.inf), "embed_scale"),
     (lambda: rep(MINI.bank, width=0), "width"),  # replace re-validates
@@ -136,6 +138,10 @@ CASES = [
     (lambda: T.TrainConfig(graft_logit_gain_init=0.0), "graft_logit_gain_init"),
     (lambda: T.TrainConfig(host="pi05_mini", graft_logit_gain_init=9.0), "logit_gain_init"),  # over the clamp
     (lambda: T.TrainConfig(dtype="float16"), "dtype"),
+    (lambda: T.TrainConfig(bank_coordinates="polar"), "bank_coordinates"),
+    (lambda: T.TrainConfig(bank_fourier_bands=-1), "bank_fourier_bands"),
+    (lambda: T.TrainConfig(bank_fourier_bands=2.5), "bank_fourier_bands"),
+    (lambda: T.TrainConfig(bank_depth_source="lidar"), "bank_depth_source"),
     (lambda: T.TrainConfig(optimizer=OptimizerConfig(peak_lr=0.0)), "peak_lr"),
     (lambda: T.TrainConfig(host="pi05_mini_bass"), "host"),  # one registry: hosts.pi05.PRESETS
     (lambda: T.TrainConfig(host_overrides={"horizon": 8}), "host_overrides"),
@@ -237,6 +243,30 @@ def test_graft_logit_gain_init_reaches_the_graft_and_nothing_else():
     assert rep(g, logit_gain_init=3.0) == T.TrainConfig(host="pi05_tiny").host_config().graft
     gains = [b.primary.logit_gain[...] for b in init_graft(g).blocks]
     assert all(float(x.min()) == float(x.max()) == 8.0 for x in gains)
+
+
+def test_bank_switches_reach_the_bank_and_nothing_else():
+    """--bank-coordinates, --bank-fourier-bands, --bank-depth-source (the geometry and depth ablation arms):
+    each sets its BankConfig field and the resolved graft differs from the default run's in that field
+    only; the defaults are the paper's bank (world + hand coordinates, B = 10, measured depth)."""
+    default = T.TrainConfig(host="pi05_tiny").host_config().graft
+    assert (default.bank.coordinates, default.bank.fourier_bands, default.bank.depth_source) == (
+        "world_hand", 10, "measured")
+    for field, value in (("coordinates", "camera"), ("fourier_bands", 0), ("depth_source", "predicted")):
+        g = T.TrainConfig(host="pi05_tiny", **{f"bank_{field}": value}).host_config().graft
+        assert getattr(g.bank, field) == value
+        assert rep(g, bank=rep(g.bank, **{field: getattr(default.bank, field)})) == default
+
+
+def test_configs_written_before_the_bank_switches_load_as_the_paper_bank():
+    """A stored host config without BankConfig.coordinates (checkpoints before it) loads as "world_hand";
+    a TrainConfig without the bank_* fields loads as the run it was."""
+    old = config_to_dict(HOST)
+    del old["graft"]["bank"]["coordinates"]
+    assert config_from_dict(HostConfig, old) == HOST and HOST.graft.bank.coordinates == "world_hand"
+    run = T.get_preset("pi05_mini_graft")
+    old = {k: v for k, v in config_to_dict(run).items() if not k.startswith("bank_")}
+    assert len(old) == len(config_to_dict(run)) - 3 and config_from_dict(T.TrainConfig, old) == run
 
 
 def test_shipped_base_config_resolves_to_its_stored_host():

@@ -95,7 +95,7 @@ def test_bank_off_actor_skips_the_backbone_and_acts_as_with_taps(checkpoints, mo
     raw, _ = _first_observation()
     real_taps = pol.taps(raw["rgb"])
     calls = []
-    monkeypatch.setattr(pol, "taps", lambda rgb: calls.append(rgb.shape) or real_taps)
+    monkeypatch.setattr(pol, "frozen", lambda rgb: calls.append(rgb.shape) or (real_taps, None))
     key = jax.random.PRNGKey(3)
     chunk, _ = E.make_actor(pol, "bank_off", 2)(raw, key)
     assert calls == []  # no backbone

@@ -275,3 +275,107 @@ def test_build_command_drops_the_stage():
     assert base_asset._build_command(["cpu", "--stage", "export"]) == "python -m benchmarks.base_asset cpu"
     assert base_asset._build_command(["gpu", "--stage=train", "--seeds", "1:2"]) == (
         "python -m benchmarks.base_asset gpu --seeds 1:2")
+
+
+# benchmarks.ablate: arm -> successes per config of 6 episodes, and a per-episode goal error (cm) offset
+ABLATE = {"graft": (5, 3, 0.0), "bank_off": (2, 1, 1.0), "other_backbone": (4, 3, 0.5),
+          "fair_base": (1, 0, 2.0)}
+
+
+def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, monkeypatch, capsys):
+    import jax
+
+    from benchmarks import ablate as A
+    from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
+
+    tmp, data, run, asset, _ = setup
+    monkeypatch.chdir(tmp)
+    for mod in (X, A):
+        monkeypatch.setattr(mod, "ROOT", str(tmp))
+    monkeypatch.setattr(A, "_enable_compile_cache", lambda path: None)  # the session's cache (setup's)
+    # An arm that differs from the reference only in its backbone's weights (same shapes): no traced change,
+    # so its step must come from the reference's compile (as backbone_random's does).
+    from flax import nnx
+    other = MiniRecon(MiniReconConfig(width=16, num_blocks=2, num_heads=2, tap_layers=(0, 1), head_width=16),
+                      rngs=nnx.Rngs(1))
+    save_backbone(tmp / "backbone_other", other)
+    arms = {"graft": A.ARMS["graft"], "bank_off": A.ARMS["bank_off"], "fair_base": A.ARMS["fair_base"],
+            "other_backbone": A.Arm("another backbone", train={"backbone": str(tmp / "backbone_other")})}
+    monkeypatch.setattr(A, "ARMS", arms)
+    evaluated = []
+
+    def fake_evaluate(pol, mode, tasks, configs, *, seeds, num_steps, n_exec, record_to=None, partial=None):
+        name = "bank_off" if mode == "bank_off" else {"base_fair": "fair_base"}.get(
+            pol.meta["config"]["exp_name"], pol.meta["config"]["exp_name"])
+        evaluated.append((name, mode, pol.meta["config"]["backbone"], seeds))
+        open(partial, "w").close()
+        k_clean, k_rand, cm = ABLATE[name]
+        s = list(range(3_000_000, 3_000_006))
+        return {c: {"per_task": {t: {"successes": k, "n": 6, "seeds": s,
+                                     "goal_error_cm": [cm + 0.1 * i * i for i in range(6)]} for t in tasks}}
+                for c, k in (("clean", k_clean), ("randomized", k_rand)) if c in configs}
+
+    monkeypatch.setattr(X.E, "evaluate", fake_evaluate)
+    # 3 steps: a schedule no other test compiled, so the reference's compiles are new and cached here
+    x = X.ExperimentArgs(base=asset, data=data, backbone=str(tmp / "backbone"), steps=3, graft_warmup_steps=0,
+                         batch_size=4, seeds="3000000:6", num_steps=2, n_exec=4, episodes=1,
+                         diagnostics_seeds=None)
+    args = A.AblateArgs(run="ablate_smoke", experiment=x,
+                        arms=("graft", "fair_base", "bank_off", "other_backbone"))
+    cache = jax.config.jax_compilation_cache_dir
+    n_cached = len(os.listdir(cache))
+    # Shard 0/2 (graft, bank_off): trains and evaluates its arms; the report waits for the other shard's.
+    first = A.run_sweep(dataclasses.replace(args, shard="0/2"))
+    assert first["missing"] == ["fair_base", "other_backbone"]
+    assert sorted(first["raw"]) == ["bank_off", "graft"]
+    assert sorted(os.listdir(tmp / "runs" / "ablate_smoke")) == ["graft"]
+    assert len(os.listdir(cache)) > n_cached  # the reference compiled and cached
+    n_cached = len(os.listdir(cache))
+    A.run_sweep(dataclasses.replace(args, arms=("graft", "other_backbone")))  # the backbone arm alone
+    assert len(os.listdir(cache)) == n_cached  # its step, taps and evaluation: the reference's compiles
+    out = A.run_sweep(dataclasses.replace(args, shard="1/2"))
+    assert "missing" not in out
+    backbones = {name: bb for name, _, bb, _ in evaluated}
+    assert backbones["other_backbone"] == str(tmp / "backbone_other")
+    assert backbones["graft"] == str(tmp / "backbone")
+    assert sorted(n for n, *_ in evaluated) == ["bank_off", "fair_base", "graft", "other_backbone"]
+    for name in ("graft", "fair_base", "other_backbone"):  # one base, one data, one schedule
+        meta = CheckpointManager(str(tmp / "runs" / "ablate_smoke" / name / "checkpoints")).read_meta()
+        assert meta["config"]["init_from"] == asset and meta["config"]["steps"] == 3
+        assert meta["config"]["data"]["root"] == data.root and meta["config"]["batch_size"] == 4
+    # Differences and pooled SEs as closed forms of the counts: clean 2 vs 5 of 6, pooled p = 7/12
+    s = out["summary"]
+    assert s["bank_off"]["clean"]["diff"] == pytest.approx(100 * (2 - 5) / 6)
+    p = 7 / 12
+    assert s["bank_off"]["clean"]["pooled_se"] == pytest.approx(100 * math.sqrt(p * (1 - p) * (2 / 6)))
+    assert s["fair_base"]["clean"]["goal_error_paired"]["mean"] == pytest.approx(2.0)  # a constant offset
+    assert s["fair_base"]["clean"]["goal_error_paired"]["se"] == pytest.approx(0.0, abs=1e-9)
+    text = open(out["paths"]["report"]).read()
+    assert "| bank_off |" in text and "-50.0 ±" in text and "## Reading" in text
+    assert os.path.exists(out["paths"]["figure"])
+    # Everything kept: a rerun retrains and re-evaluates nothing.
+    n = len(evaluated)
+    again = A.run_sweep(args)
+    assert len(evaluated) == n and again["raw"] == out["raw"]
+
+
+def test_ablate_args_name_bad_arms_and_shards():
+    from benchmarks import ablate as A
+
+    bad = ((dict(arms=("graft", "nope")), "arms"), (dict(arms=("no_dropout",)), "arms"),
+           (dict(arms=("bank_off",)), "arms"), (dict(shard="2/2"), "shard"), (dict(shard="a"), "shard"))
+    for kw, field in bad:
+        with pytest.raises(ValueError, match=f"^{field}"):
+            A.AblateArgs(**kw)
+    assert A.my_arms(A.AblateArgs(arms=("graft", "bank_off", "lora"), shard="1/2")) == ["bank_off"]
+    # every arm is one switch on the reference recipe: the same steps, data and base
+    a = A.AblateArgs()
+    ref = A.arm_config(a, "graft", "runs/x")
+    for name, arm in A.ARMS.items():
+        if not arm.trains or arm.recipe != "mini_graft":
+            continue
+        cfg = A.arm_config(a, name, "runs/x")
+        changed = {f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(ref, f.name)}
+        expected = {k for k, v in arm.train.items() if getattr(ref, k) != v}
+        expected |= {"host_overrides"} if arm.grafted else set()
+        assert changed - {"exp_name"} == expected, name

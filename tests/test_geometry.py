@@ -199,6 +199,34 @@ def test_grid_geometry_is_the_float64_reference_at_grid_pixels():
     assert (~np.asarray(m)).sum() == 2
 
 
+def test_camera_grid_geometry_is_depth_times_inverse_K_before_the_extrinsics():
+    """p_c = D K^-1 [u, v, 1] (float64, written directly), its unit ray, invalid cells 0; and R p_c + t is
+    grid_geometry's world point: the camera frame is the world point before T_cam_to_world."""
+    rng = np.random.default_rng(7)
+    K = np.stack([random_K(rng) for _ in range(3)])
+    T = np.stack([rigid(random_rotation(rng), rng.uniform(-1, 1, 3)) for _ in range(3)])
+    depth = rng.uniform(0.2, 3.0, size=(3, *GRID))
+    depth[1, 4, 5], depth[2, 17, 0] = np.nan, -0.3
+    args = jnp.asarray(depth, jnp.float32), jnp.asarray(K, jnp.float32)
+    pc, qc, m = geometry.camera_grid_geometry(*args, (H, W), 10.0)
+    pw, _, mw = geometry.grid_geometry(*args, jnp.asarray(T, jnp.float32), (H, W), 10.0)
+    pixels = np.asarray(geometry.grid_pixels(GRID, (H, W)), np.float64)
+    homog = np.concatenate([pixels, np.ones((len(pixels), 1))], axis=-1)
+    for v in range(3):
+        d = depth[v].reshape(-1)
+        ok = np.isfinite(d) & (d > 0) & (d <= 10.0)
+        ray = homog @ np.linalg.inv(K[v]).T
+        np.testing.assert_array_equal(np.asarray(m[v]), ok)
+        np.testing.assert_array_equal(np.asarray(mw[v]), ok)
+        np.testing.assert_allclose(np.asarray(pc[v])[ok], (d[:, None] * ray)[ok], atol=2e-6)
+        unit = ray / np.linalg.norm(ray, axis=-1, keepdims=True)
+        np.testing.assert_allclose(np.asarray(qc[v])[ok], unit[ok], atol=1e-6)
+        world = np.asarray(pc[v], np.float64) @ T[v, :3, :3].T + T[v, :3, 3]
+        np.testing.assert_allclose(np.asarray(pw[v])[ok], world[ok], atol=5e-6)
+        assert np.all(np.asarray(pc[v])[~ok] == 0) and np.all(np.asarray(qc[v])[~ok] == 0)
+    assert (~np.asarray(m)).sum() == 2
+
+
 def test_wrist_anchors_are_optical_centres():
     rng = np.random.default_rng(5)
     T = np.stack([[rigid(random_rotation(rng), rng.uniform(-1, 1, 3)) for _ in range(3)] for _ in range(4)])

@@ -392,6 +392,17 @@ def test_predicted_depth_mode_reads_the_backbone_depth():
     np.testing.assert_allclose(banks, np.asarray(want), atol=1e-6)
     moved = obs.replace(depth=obs.depth * 2.0)
     assert np.array_equal(np.asarray(make_banks(model, moved, "graft")), banks)
+    # precomputed, as benchmarks.train and evaluate give it: a host without a backbone reads
+    # obs.predicted_depth (and the measured depth still not), and check_batch asks for one of the two
+    bare = create_host(cfg, seed=0)
+    pre = obs.replace(taps=tuple(bb.taps(obs.images)), predicted_depth=bb.depth(obs.images))
+    np.testing.assert_allclose(np.asarray(make_banks(bare, pre.replace(depth=moved.depth), "graft")), banks,
+                               atol=1e-6)
+    check_batch(cfg, pre, bare)
+    with pytest.raises(ValueError, match="^predicted_depth: .+got neither"):
+        check_batch(cfg, pre.replace(predicted_depth=None), bare)
+    with pytest.raises(ValueError, match="^predicted_depth: expected shape"):
+        check_batch(cfg, pre.replace(predicted_depth=pre.predicted_depth[:, :, :2]), bare)
     measured = create_host(TINY, seed=0, backbone=bb)
     assert np.max(np.abs(np.asarray(make_banks(measured, moved, "graft"))
                          - np.asarray(make_banks(measured, obs, "graft")))) > 1e-4

@@ -5,6 +5,7 @@ checked here is about the trainer (resumed losses equal uninterrupted ones bitwi
 devices reproduce the one-device losses), not about the task.
 """
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -57,6 +58,16 @@ def tiny(tmp, name, **kw) -> T.TrainConfig:
         progress=False,
     )
     return T.TrainConfig(**{**base, **kw})
+
+
+def tiny_backbone(tmp) -> str:
+    """A saved MiniRecon at random init with the tiny graft's taps (2 x 16 on the 18 x 24 grid) and depth."""
+    from flax import nnx
+
+    from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
+
+    cfg = MiniReconConfig(width=16, num_blocks=2, num_heads=2, tap_layers=(0, 1), head_width=16)
+    return str(save_backbone(tmp / "backbone", MiniRecon(cfg, rngs=nnx.Rngs(0))))
 
 
 @pytest.fixture(scope="module")
@@ -149,6 +160,43 @@ def test_augment_images_is_a_data_switch_recorded_with_the_run(runs):
     assert meta["config"]["data"]["augment_images"] is True
     with pytest.raises(ValueError, match="augment_images"):
         T.DataConfig(augment_images="yes")
+
+
+def test_bank_switches_train_and_are_stored_with_the_run(runs):
+    """bank_coordinates="camera" and bank_depth_source="predicted" (two ablation arms' switches, one run:
+    one compile) train from the base; the stored configs hold both, evaluate reads the run back, and its
+    banks are built from the backbone's depth, precomputed per frame: the measured depth is not read."""
+    from flax import nnx
+
+    from benchmarks import evaluate, policy
+
+    tmp, frames, *_ = runs
+    cfg = tiny(tmp, "camera_predicted", host="pi05_tiny", steps=1, init_from=str(tmp / "full"),
+               backbone=tiny_backbone(tmp), bank_coordinates="camera", bank_depth_source="predicted")
+    out = T.train(cfg, frames)
+    assert out["finished"] and np.isfinite(out["losses"][1]) and out["invariant"]["passed"]
+    meta = CheckpointManager(tmp / "camera_predicted" / "checkpoints").read_meta()
+    bank = meta["host_config"]["graft"]["bank"]
+    assert (bank["coordinates"], bank["depth_source"], bank["fourier_bands"]) == ("camera", "predicted", 10)
+    run = meta["config"]
+    assert (run["bank_coordinates"], run["bank_depth_source"]) == ("camera", "predicted")
+    pol = evaluate.load_policy(str(tmp / "camera_predicted"))  # the backbone from the run's metadata
+    assert pol.host_cfg == cfg.host_config()
+    raw = {k: v[:2] for k, v in frames.items()}
+    taps, depth = pol.frozen(raw["rgb"])
+    images = raw["rgb"].astype(np.float32) / 127.5 - 1.0
+    want = nnx.jit(lambda bb, x: bb.depth(x))(pol.backbone, images)  # jitted: eager compiles op by op
+    np.testing.assert_allclose(depth, np.asarray(want), rtol=1e-5)  # metres, on the grid
+    obs, _ = policy.to_batch(raw, pol.host_cfg, pol.norm, taps, depth)
+    banks = pol.banks(obs, "graft")
+    halved, _ = policy.to_batch({**raw, "depth_mm": raw["depth_mm"] // 2}, pol.host_cfg, pol.norm, taps,
+                                depth)
+    assert np.all(np.isfinite(banks)) and np.array_equal(pol.banks(halved, "graft"), banks)
+    farther = obs.replace(predicted_depth=obs.predicted_depth * 1.5)
+    assert not np.array_equal(pol.banks(farther, "graft"), banks)
+    # given taps and no backbone to predict depth with: refused before anything compiles
+    with pytest.raises(ValueError, match="^backbone: "):
+        T.train(dataclasses.replace(cfg, exp_name="no_backbone", backbone=None), frames, taps=taps)
 
 
 def test_graft_needs_the_base(runs):

@@ -6,7 +6,8 @@ DA3 taps 4 of its layers) and `conv` (a 4-stage convolutional pyramid, strides 2
 stage resized to the grid). Depth is metric, in metres, on the grid: exp of a clipped log-depth.
 
 Trained by `benchmarks/train_backbone.py`; `load_backbone(dir)` restores a checkpoint (config
-JSON + orbax params). Must not import hosts, benchmarks, mujoco or rerun.
+JSON + orbax params), `load_backbone("random:dir")` builds its architecture at a fixed random init.
+Must not import hosts, benchmarks, mujoco or rerun.
 """
 
 from __future__ import annotations
@@ -174,19 +175,43 @@ def save_backbone(directory: str | Path, model: MiniRecon, *, metadata: dict | N
     return directory
 
 
+RANDOM = "random:"  # load_backbone("random:DIR"): DIR's architecture at a fixed random init
+RANDOM_SEED = 0
+
+
 def load_backbone(directory: str | Path, *, dtype=jnp.float32) -> MiniRecon:
-    """Restore a MiniRecon written by `save_backbone` (strict: shapes must match the config)."""
+    """Restore a MiniRecon written by `save_backbone` (strict: shapes must match the config).
+
+    "random:DIR" (a string): the architecture of DIR's config.json with the parameters
+    MiniRecon(cfg, rngs=nnx.Rngs(RANDOM_SEED)) draws (threefry keys: bitwise the same on every load), frozen
+    like any backbone; DIR's params are not read (benchmarks.train_backbone starts from this init at its
+    default seed 0). The backbone-swap ablation's arm "the same architecture frozen at random init": is it
+    the geometry or the features? A run stores this string as its backbone, so evaluation loads the same
+    weights again.
+    """
+    if isinstance(directory, str) and directory.startswith(RANDOM):
+        cfg = _read_config(Path(directory[len(RANDOM):]).absolute(), repr(directory), need_params=False)
+        # eager, not under jit: jitted initializers draw other (equally valid) values, and this keeps the
+        # arm's weights those of a plain MiniRecon(cfg, rngs=nnx.Rngs(0)) (and took half the time, 19 s
+        # against 40 s on one loaded CPU core)
+        return MiniRecon(cfg, rngs=nnx.Rngs(RANDOM_SEED), dtype=dtype)
     directory = Path(directory).absolute()
-    if not (directory / "config.json").is_file() or not (directory / "params").is_dir():
-        raise ValueError(f"checkpoint dir {directory}: expected config.json and params/ (from save_backbone)")
-    cfg_dict = json.loads((directory / "config.json").read_text())["config"]
-    cfg = MiniReconConfig.from_json(json.dumps(cfg_dict))
+    cfg = _read_config(directory, str(directory), need_params=True)
     abstract = nnx.eval_shape(lambda: MiniRecon(cfg, rngs=nnx.Rngs(0), dtype=dtype))
     graphdef, state = nnx.split(abstract)
     target = nnx.to_pure_dict(state)
     restored = ocp.StandardCheckpointer().restore(directory / "params", target)
     nnx.replace_by_pure_dict(state, restored)
     return nnx.merge(graphdef, state)
+
+
+def _read_config(directory: Path, spec: str, need_params: bool) -> MiniReconConfig:
+    has_params = (directory / "params").is_dir() or not need_params
+    if not (directory / "config.json").is_file() or not has_params:
+        want = "config.json and params/" if need_params else f"config.json (the architecture) in {directory}"
+        raise ValueError(f"checkpoint dir {spec}: expected {want} (from save_backbone)")
+    cfg_dict = json.loads((directory / "config.json").read_text())["config"]
+    return MiniReconConfig.from_json(json.dumps(cfg_dict))
 
 
 # ----------------------------------------------------------------------------- encoders and head

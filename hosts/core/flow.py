@@ -82,9 +82,13 @@ def make_banks(model, obs, mode: Mode = "graft") -> Float[Array, "b v p d"]:
         raise ValueError("a grafted host needs obs.taps or a backbone")
     grid = gcfg.bank.grid_hw
     if gcfg.bank.depth_source == "predicted":  # the backbone's own metric depth, already on the grid
-        if model.backbone is None:
-            raise ValueError("depth_source: 'predicted' needs a backbone with depth(images); got none")
-        depth = frozen_depth(model.backbone, obs.images)
+        if obs.predicted_depth is not None:  # precomputed once per frame, as the taps are
+            depth = jax.lax.stop_gradient(obs.predicted_depth)
+        elif model.backbone is not None:
+            depth = frozen_depth(model.backbone, obs.images)
+        else:
+            raise ValueError("depth_source: 'predicted' needs obs.predicted_depth or a backbone with "
+                             "depth(images); got neither")
     elif obs.depth.shape[-2:] == grid:
         depth = obs.depth
     else:

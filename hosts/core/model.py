@@ -33,6 +33,8 @@ class Observation:
 
     The spatial inputs (depth, K, T_cam_to_world, or precomputed ``taps``) are needed only by a graft.
     ``depth`` is optical-axis metres at image resolution [b v H W] or already on the grid [b v gh gw].
+    ``predicted_depth``: the frozen backbone's metric depth on the grid, precomputed as ``taps`` are; read
+    instead of ``depth`` when the bank's depth_source is "predicted" (None: backbone.depth(images)).
     """
 
     images: Float[Array, "b v h w 3"]  # float in [-1, 1]
@@ -44,6 +46,7 @@ class Observation:
     K: Float[Array, "b v 3 3"] | None = None
     T_cam_to_world: Float[Array, "b v 4 4"] | None = None
     taps: tuple[Float[Array, "b v p c"], ...] | None = None  # precomputed backbone taps (else backbone.taps)
+    predicted_depth: Float[Array, "b v gh gw"] | None = None  # precomputed (else backbone.depth)
     wrist_view_ids: tuple[int, ...] = struct.field(pytree_node=False, default=WRIST_VIEW_IDS)
 
 
@@ -153,6 +156,14 @@ def check_batch(cfg, batch, model: GraftedPolicy | None = None) -> None:
         if obs.taps is None and model.backbone is None:
             raise ValueError("taps: a grafted host needs obs.taps or a backbone, got neither")
         taps = obs.taps if obs.taps is not None else jax.eval_shape(model.backbone.taps, obs.images)
+        if g.depth_source == "predicted":
+            if obs.predicted_depth is None and not hasattr(model.backbone, "depth"):
+                raise ValueError("predicted_depth: depth_source 'predicted' needs obs.predicted_depth (the "
+                                 "backbone's depth, precomputed) or a backbone with depth(images), got "
+                                 "neither")
+            if obs.predicted_depth is not None:
+                expect_array(obs.predicted_depth, "predicted_depth", (b, cfg.num_views, *g.grid_hw),
+                             "b v gh gw (metres, on the grid)", kind="floating")
         dshape = tuple(obs.depth.shape)
         if dshape[-2:] not in (tuple(g.grid_hw), (h, w)):
             raise ValueError(

@@ -16,7 +16,8 @@ API (stable; the trainer codes against it)::
     obs = Observation(images=[b,3,H,W,3] in [-1,1], image_masks=[b,3] bool, state=[b,s] in [-1,1],
                       tokens=[b,L] int32, token_mask=[b,L] bool,          # tokenize(instructions, L)
                       depth=[b,3,H,W] metres (or [b,3,gh,gw]), K=[b,3,3,3], T_cam_to_world=[b,3,4,4],
-                      taps=None (or precomputed taps), wrist_view_ids=graft_jax.contract.WRIST_VIEW_IDS)
+                      taps=None (or precomputed taps), predicted_depth=None (or the backbone's, precomputed:
+                      depth_source "predicted"), wrist_view_ids=graft_jax.contract.WRIST_VIEW_IDS)
     batch = (obs, Actions(actions=[b, horizon, action_dim]))
     check_batch(cfg, batch, model)                  # ValueError naming the field (banks too); before jit
     loss, metrics = loss_fn(model, batch, key, train=True, mode="graft")   # scalar f32, {"loss","kappa"}

@@ -1,0 +1,382 @@
+"""The ablations of the paper's Fig. ablations, and a few of ours, as one resumable sweep.
+
+    setsid nohup python -m benchmarks.ablate cpu > ablate.log 2>&1 &   # 2-core CPU, 3 tasks, background
+    python -m benchmarks.ablate cpu --shard 0/2 & python -m benchmarks.ablate cpu --shard 1/2  # a job a core
+    python -m benchmarks.ablate gpu                                     # one GPU, the whole suite
+    python -m benchmarks.ablate cpu --arms graft no_dropout fair_base --experiment.seeds 5000000:30
+
+Every trained arm is benchmarks.experiment's graft recipe with one switch changed (`ARMS`), trained from the
+same base on the same frames for the same steps into runs/<run>/<arm>; evaluation-only arms (bank-off,
+bank-shuffle, the sampler's step count) re-evaluate the reference graft. All arms are evaluated on the same
+seeds (default: the first seeds of the test range, as `make experiment`'s). Writes benchmarks/results/<run>/:
+eval_<arm>.json, results.json, report.md (the table and a reading of it: what the geometry buys against what
+the features buy) and ablations.png (each arm's success minus the reference's, pooled-SE error bars, Clean
+and Randomized, as the paper's Fig. ablations (b); and the paired goal-error difference in cm).
+
+Resumable: a finished arm is never retrained (its last checkpoint is the recipe's last step) and a kept
+evaluation is reused while its seeds, settings and weights are the same (experiment.evaluate_kept).
+`--shard I/N` trains and evaluates every N-th arm from the I-th, so arms run as independent jobs; the
+report is written by whichever process finds every arm evaluated. One XLA compile per distinct step: the
+persistent compilation cache (runs/jax_cache) serves arms whose traced computation is the same (another
+backbone of the same tap shapes, the random-init backbone) from the first one's compile.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import math
+import os
+import sys
+from typing import Any
+
+import numpy as np
+import tyro
+
+from benchmarks import policy, report
+from benchmarks import train as T
+from benchmarks.base_asset import collect_suite
+from benchmarks.demo import DEMO_TASKS
+from benchmarks.experiment import (
+    ROOT,
+    ExperimentArgs,
+    StageClock,
+    _arm,
+    _enable_compile_cache,
+    _finished,
+    _machine,
+    _train_once,
+    evaluate_kept,
+)
+from benchmarks.fileio import write_json, write_text
+from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
+from graft_jax.backbone import load_backbone
+
+REFERENCE = "graft"
+
+
+@dataclasses.dataclass(frozen=True)
+class Arm:
+    """One ablation: TrainConfig fields changed over the reference graft (`train`), or an evaluation of
+    another arm's weights (`of`) in another mode or with another sampler step count."""
+
+    doc: str
+    train: dict = dataclasses.field(default_factory=dict)  # TrainConfig fields of the graft arm replaced
+    grafted: str | None = None  # HostOverrides.grafted ("all": every block)
+    of: str | None = None  # evaluate this arm's weights instead of training (None: trains)
+    mode: str = "graft"  # benchmarks.evaluate mode
+    num_steps: int | None = None  # sampler steps at evaluation (None: the sweep's)
+    recipe: str = "mini_graft"  # benchmarks.experiment recipe: "mini_base_fair" is the fair base
+
+    @property
+    def trains(self) -> bool:
+        return self.of is None
+
+
+RANDOM_BACKBONE = "random:benchmarks/assets/minirecon_cpu"
+ARMS: dict[str, Arm] = {
+    REFERENCE: Arm("the full graft (the reference arm)"),
+    "bank_off": Arm("the reference graft evaluated with zero banks", of=REFERENCE, mode="bank_off"),
+    "bank_shuffle": Arm("the reference graft evaluated with another episode's banks", of=REFERENCE,
+                        mode="bank_shuffle"),
+    "all_blocks": Arm("injection into every block instead of the last third", grafted="all"),
+    "no_dropout": Arm("no whole-graft dropout (p_drop = 0)", train={"p_drop": 0.0}),
+    "no_warmup": Arm("no graft-only warmup: the host adapts from the first update",
+                     train={"graft_warmup_steps": 0}),
+    "lora": Arm("LoRA host fine-tuning (rank 8) instead of full fine-tuning",
+                train={"finetune": "lora", "lora_rank": 8}),
+    "backbone_conv": Arm("the MiniRecon conv variant as the frozen backbone",
+                         train={"backbone": "benchmarks/assets/minirecon_cpu_conv"}),
+    "backbone_random": Arm("the MiniRecon ViT frozen at random init: geometry without learned features",
+                           train={"backbone": RANDOM_BACKBONE}),
+    "depth_predicted": Arm("the backbone's predicted metric depth instead of the measured one",
+                           train={"bank_depth_source": "predicted"}),
+    "logits_sqrt": Arm("attention logits gain x q.k / sqrt(head_dim) instead of gain x cosine",
+                       train={"graft_logit_scale": "sqrt_head_dim"}),
+    "sampler_5": Arm("the reference graft sampled with 5 Euler steps", of=REFERENCE, num_steps=5),
+    "sampler_30": Arm("the reference graft sampled with 30 Euler steps (the paper's)", of=REFERENCE,
+                      num_steps=30),
+    "world_only": Arm("no end-effector-relative coordinates (world frame only)",
+                      train={"bank_coordinates": "world"}),
+    "camera_only": Arm("camera-frame coordinates only, as SpatialVLA", train={"bank_coordinates": "camera"}),
+    "no_fourier": Arm("raw coordinates, no Fourier features (B = 0)", train={"bank_fourier_bands": 0}),
+    "appearance_only": Arm("appearance only: the taps without geometry", train={"bank_coordinates": "none"}),
+    "fair_base": Arm("the base continued for the same steps on the same data (no graft)",
+                     recipe="mini_base_fair", mode="base"),
+}
+# The readings of the report: each group's arms against the reference (what removing it costs).
+GEOMETRY_ARMS = ("appearance_only", "world_only", "camera_only", "no_fourier")
+FEATURE_ARMS = ("backbone_random", "backbone_conv")
+
+
+@dataclasses.dataclass(frozen=True)
+class AblateArgs:
+    run: str = "ablate_cpu"  # results: benchmarks/results/<run>/, checkpoints: runs/<run>/<arm>
+    # base, data, steps, batch, learning rate, seeds and sampler of every arm (benchmarks.experiment's)
+    experiment: ExperimentArgs = ExperimentArgs(
+        data=dataclasses.replace(T.SUITE_DATA, tasks=DEMO_TASKS), steps=300, graft_warmup_steps=50,
+        seeds=f"{TEST_SEEDS.split(':')[0]}:30", diagnostics_seeds=None,
+    )
+    arms: tuple[str, ...] = tuple(ARMS)
+    shard: str | None = None  # "I/N": this process takes every N-th arm from the I-th (independent jobs)
+
+    def __post_init__(self):
+        unknown = [a for a in self.arms if a not in ARMS]
+        if unknown or not self.arms:
+            raise ValueError(f"arms: expected names from {sorted(ARMS)}, got {list(self.arms)}")
+        if REFERENCE not in self.arms:
+            raise ValueError(f"arms: the reference arm {REFERENCE!r} is what every arm is compared with; "
+                             f"got {list(self.arms)}")
+        missing = sorted({ARMS[a].of for a in self.arms if ARMS[a].of} - set(self.arms))
+        if missing:
+            raise ValueError(f"arms: evaluation-only arms need the arm they evaluate: add {missing}")
+        if self.shard is not None:
+            parts = self.shard.split("/")
+            ok = len(parts) == 2 and all(p.isdigit() for p in parts) and int(parts[0]) < int(parts[1])
+            if not ok:
+                raise ValueError(f"shard: expected 'I/N' with 0 <= I < N, got {self.shard!r}")
+
+
+PRESETS = {
+    "cpu": ("2-core CPU (<= 4 h, resumable): 3 tasks x 2 configs x 30 test seeds, 300 steps an arm.",
+            AblateArgs()),
+    "gpu": ("one GPU: the whole suite x 2 configs x 100 test seeds, 3000 steps x batch 128 an arm.",
+            AblateArgs(run="ablate_gpu", experiment=dataclasses.replace(
+                ExperimentArgs(), steps=3000, graft_warmup_steps=300, batch_size=128, microbatches=1,
+                diagnostics_seeds=None))),
+    "validation": ("the CPU sweep on the validation seeds: where recipe choices are made.",
+                   AblateArgs(run="ablate_validation", experiment=dataclasses.replace(
+                       AblateArgs().experiment, seeds=f"{VALIDATION_SEEDS.split(':')[0]}:30"))),
+}
+
+
+def arm_config(a: AblateArgs, name: str, runs: str) -> T.TrainConfig:
+    """The TrainConfig of a trained arm: experiment's recipe on the base's host with the arm's switch."""
+    arm, x = ARMS[name], a.experiment
+    if arm.recipe == "mini_base_fair":
+        return _arm(x, arm.recipe, name, runs)
+    cfg = _arm(x, arm.recipe, "graft", runs, graft_warmup_steps=x.graft_warmup_steps, backbone=x.backbone,
+               graft_lr_scale=x.graft_lr_scale, graft_logit_scale=x.graft_logit_scale,
+               graft_logit_gain_init=x.graft_logit_gain_init, finetune=x.finetune)
+    cfg = dataclasses.replace(cfg, exp_name=name, **arm.train)
+    if arm.grafted is not None:
+        cfg = dataclasses.replace(cfg, host_overrides=dataclasses.replace(cfg.host_overrides,
+                                                                          grafted=arm.grafted))
+    return cfg
+
+
+def my_arms(a: AblateArgs) -> list[str]:
+    """The arms this process trains and evaluates (every arm without --shard)."""
+    if a.shard is None:
+        return list(a.arms)
+    i, n = map(int, a.shard.split("/"))
+    return list(a.arms)[i::n]
+
+
+def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | None = None) -> dict:
+    """Train this process's arms (kept when finished), evaluate them (kept), report when all are in."""
+    x = a.experiment
+    if not os.path.isdir(os.path.join(x.base, "checkpoints")):
+        raise FileNotFoundError(f"experiment.base: no trained base at {x.base!r} (benchmarks.base_asset)")
+    if x.data.max_frames is None:  # every arm trains on the same steps x batch frames (experiment's rule)
+        x = dataclasses.replace(x, data=dataclasses.replace(x.data, max_frames=x.steps * x.batch_size))
+        a = dataclasses.replace(a, experiment=x)
+    runs = os.path.join("runs", a.run)
+    out_dir = os.path.join(ROOT, "benchmarks", "results", a.run)
+    os.makedirs(out_dir, exist_ok=True)
+    clock = clock or StageClock()
+    _enable_compile_cache(os.path.join("runs", "jax_cache"))
+    mine = my_arms(a)
+    configs = {n: arm_config(a, n, runs) for n in a.arms if ARMS[n].trains}
+    todo = [n for n in mine if n in configs and not _finished(configs[n])]
+    backbones: dict[str, Any] = {}
+    if todo:
+        os.makedirs(x.data.root, exist_ok=True)
+        with clock.stage("collect"), open(os.path.join(x.data.root, ".collect.lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # shards started together: one collects, the others then reuse
+            collect_suite(x.data.root, x.data.tasks, x.data.configs, x.episodes, x.collect_batch)
+        with clock.stage("load_frames"):
+            frames = T.load_frames(x.data, horizon=max(c.host_config().horizon for c in configs.values()))
+        taps: dict[str, tuple] = {}  # per backbone: the frozen taps of every training frame, computed once
+        for name in todo:
+            cfg, kw = configs[name], {}
+            if cfg.backbone and ARMS[name].recipe != "mini_base_fair":
+                bb = _backbone(backbones, cfg.backbone)
+                if cfg.backbone not in taps:
+                    with clock.stage(f"taps_{name}"):
+                        taps[cfg.backbone] = policy.precompute_taps(bb, frames["rgb"])
+                kw = {"backbone": bb, "taps": taps[cfg.backbone]}
+            with clock.stage(f"train_{name}"):
+                _train_once(cfg, frames, **kw)
+        del frames, taps
+    tasks = x.eval_tasks or x.data.tasks
+    raw = {}
+    for name in a.arms:
+        arm = ARMS[name]
+        trained = configs[arm.of or name]  # the arm whose weights are evaluated
+        run_dir = trained.run_dir
+        ev = dict(seeds=x.seeds, num_steps=arm.num_steps or x.num_steps, n_exec=x.n_exec)
+        path = os.path.join(out_dir, f"eval_{name}.json")
+        if name in mine:
+            if not _finished(trained):
+                print(f"{name}: {trained.exp_name} is not trained yet (another shard's); evaluated later")
+                continue
+            bb = _backbone(backbones, trained.backbone) if arm.mode != "base" else None
+            raw[name] = evaluate_kept(path, run_dir, arm.mode, tasks, x.data.configs, ev, clock,
+                                      f"eval_{name}", backbone=bb)
+        elif os.path.exists(path) and _finished(trained):
+            raw[name] = evaluate_kept(path, run_dir, arm.mode, tasks, x.data.configs, ev, clock,
+                                      f"eval_{name}")  # kept by another shard (a stale one is redone here)
+    missing = [n for n in a.arms if n not in raw]
+    if missing:
+        print(f"not yet evaluated: {missing} (other shards'); the last shard to finish writes the report")
+        return {"raw": raw, "missing": missing}
+    info = {
+        "title": f"spatial-graft ablations ({a.run})",
+        "command": command or "python -m benchmarks.ablate " + " ".join(sys.argv[1:]),
+        "base": x.base, "steps": x.steps, "batch_size": x.batch_size, "seeds": x.seeds,
+        "seed_ranges": (f"evaluated on {x.seeds}, the seed range of `make experiment`'s test seeds "
+                        f"{TEST_SEEDS}; recipe choices are made on the validation range {VALIDATION_SEEDS}"),
+        "machine": _machine(), "stages": clock.rows,
+    }
+    return {"raw": raw, "paths": write_sweep(out_dir, raw, info), "summary": summarize(raw)}
+
+
+def _backbone(cache: dict, spec: str):
+    if spec not in cache:
+        cache[spec] = load_backbone(spec)
+    return cache[spec]
+
+
+def summarize(raw: dict[str, dict]) -> dict[str, Any]:
+    """Per arm: report.summarize per config, and its difference from the reference arm with the pooled SE
+    (report.pooled_diff_se) and the paired goal-error difference (cm, report.paired_difference)."""
+    out: dict[str, Any] = {}
+    ref = raw[REFERENCE]
+    for name, by_cfg in raw.items():
+        row: dict[str, Any] = {}
+        for c in report.CONFIGS:
+            if c not in by_cfg:
+                continue
+            s, r = report.summarize(by_cfg[c]["per_task"]), report.summarize(ref[c]["per_task"])
+            cell = {"avg": s["avg"], "avg_se": s["avg_se"], "diff": s["avg"] - r["avg"],
+                    "pooled_se": report.pooled_diff_se(s, r)}
+            e = report.episode_values(by_cfg[c]["per_task"], "goal_error_cm")
+            e_ref = report.episode_values(ref[c]["per_task"], "goal_error_cm")
+            comparable = e is not None and e_ref is not None and e.keys() == e_ref.keys() and len(e) > 1
+            if name != REFERENCE and comparable:
+                cell["goal_error_paired"] = report.paired_difference(e, e_ref, "arm_closer")
+            row[c] = cell
+        if all(c in row for c in report.CONFIGS):
+            row["gap"] = row["clean"]["avg"] - row["randomized"]["avg"]
+        out[name] = row
+    return out
+
+
+def table_markdown(summary: dict) -> str:
+    lines = ["| arm | what changes | Clean SR | Randomized SR | Clean - graft | Randomized - graft | "
+             "Clean-Rand gap | Clean cm vs graft, paired | Randomized cm vs graft, paired |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, row in summary.items():
+        cells = [f"{row[c]['avg']:.1f} ± {row[c]['avg_se']:.1f}" for c in report.CONFIGS]
+        diffs = ["" if name == REFERENCE else f"{row[c]['diff']:+.1f} ± {row[c]['pooled_se']:.1f}"
+                 for c in report.CONFIGS]
+        cm = [_paired(row[c].get("goal_error_paired")) for c in report.CONFIGS]
+        gap = f"{row['gap']:+.1f}" if "gap" in row else ""
+        lines.append(f"| {name} | {ARMS[name].doc} | " + " | ".join(cells + diffs + [gap] + cm) + " |")
+    return "\n".join(lines)
+
+
+def _paired(p: dict | None) -> str:
+    return "" if p is None else f"{p['mean']:+.2f} ± {p['se']:.2f}"
+
+
+def reading(summary: dict) -> str:
+    """What the geometry buys against what the features buy, in numbers: the reference minus each group's
+    arms, separated when the difference is at least 2 pooled SE (success) or 2 SE (paired cm)."""
+    out = []
+    for title, group in (("What the geometry buys", GEOMETRY_ARMS), ("What the features buy", FEATURE_ARMS)):
+        rows = [n for n in group if n in summary]
+        if not rows:
+            continue
+        out.append(f"**{title}** (graft minus the arm; success points ± pooled SE, cm ± paired SE, positive "
+                   "cm: the arm ends farther from the goal):")
+        for n in rows:
+            parts = []
+            for c in report.CONFIGS:
+                cell = summary[n][c]
+                d, se = -cell["diff"], cell["pooled_se"]
+                sep = "separated" if se > 0 and abs(d) >= 2 * se else "not separated"
+                text = f"{c} {d:+.1f} ± {se:.1f} ({sep})"
+                p = cell.get("goal_error_paired")
+                if p is not None:
+                    z = p["mean"] / p["se"] if p["se"] > 0 else math.inf * np.sign(p["mean"])
+                    text += f", {p['mean']:+.2f} ± {p['se']:.2f} cm ({z:+.1f} SE)"
+                parts.append(text)
+            out.append(f"- {n} ({ARMS[n].doc}): " + "; ".join(parts))
+        out.append("")
+    return "\n".join(out).strip()
+
+
+def bar_chart(summary: dict, path: str, title: str = "") -> str:
+    """Fig. ablations (b): each arm's success minus the reference's, with pooled-SE error bars, Clean
+    (green) and Randomized (terracotta) bars overlapping at each arm; beside it the paired goal-error
+    difference (cm), which resolves arms whose success rates sit near 0."""
+    import matplotlib  # lazy: optional dependency
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # lazy: optional dependency
+
+    arms = [n for n in summary if n != REFERENCE]
+    colours = report.CONFIG_COLOURS
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 0.32 * len(arms) + 1.4), dpi=150, sharey=True)
+    y = np.arange(len(arms))
+    for c, off in (("clean", -0.1), ("randomized", 0.1)):
+        axes[0].barh(y + off, [summary[n][c]["diff"] for n in arms], height=0.5, color=colours[c], alpha=0.8,
+                     xerr=[summary[n][c]["pooled_se"] for n in arms], capsize=2, label=c.capitalize(),
+                     error_kw={"elinewidth": 0.8})
+        paired = [summary[n][c].get("goal_error_paired") for n in arms]
+        axes[1].barh(y + off, [p["mean"] if p else 0.0 for p in paired], height=0.5, color=colours[c],
+                     alpha=0.8, xerr=[p["se"] if p else 0.0 for p in paired], capsize=2,
+                     error_kw={"elinewidth": 0.8})
+    axes[0].set_yticks(y, arms, fontsize=7)
+    axes[0].invert_yaxis()
+    axes[0].set_xlabel("SR minus the full graft's (points)", fontsize=7)
+    axes[1].set_xlabel("cm from the goal minus the full graft's, paired", fontsize=7)
+    for ax in axes:
+        ax.axvline(0, color="k", lw=0.6)
+        ax.tick_params(labelsize=7)
+        ax.spines[["top", "right"]].set_visible(False)
+    axes[0].legend(frameon=False, fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=8)
+    return report.save_figure(fig, path)
+
+
+def write_sweep(out_dir: str, raw: dict, info: dict) -> dict[str, str]:
+    """results.json (raw, summary), ablations.png and report.md under out_dir."""
+    summary = summarize(raw)
+    paths = {k: os.path.join(out_dir, f) for k, f in
+             (("results", "results.json"), ("report", "report.md"), ("figure", "ablations.png"))}
+    write_json(paths["results"], {"info": info, "raw": raw, "summary": summary})
+    bar_chart(summary, paths["figure"], info.get("title", ""))
+    md = [f"# {info['title']}", ""]
+    md += [f"- {k}: {v}" for k, v in info.items() if k not in ("title", "stages")]
+    md += ["", "## Each arm against the full graft", "",
+           "Success rate (%), task average ± binomial SE; differences ± the pooled SE of the difference "
+           "(report.pooled_diff_se); goal error: the paired per-episode difference (cm) from the full graft "
+           "on the same seeds, mean ± SE.", "", table_markdown(summary), "", "![ablations](ablations.png)",
+           "", "## Reading", "", reading(summary), "", "## Stages (seconds)", "",
+           report.stage_table(info["stages"]), ""]
+    write_text(paths["report"], "\n".join(md))
+    print(table_markdown(summary))
+    print(f"report: {paths['report']}")
+    return paths
+
+
+def main() -> None:
+    run_sweep(tyro.extras.overridable_config_cli(PRESETS))
+
+
+if __name__ == "__main__":
+    main()
