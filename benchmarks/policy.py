@@ -203,13 +203,18 @@ def fit_frame_from(
     wrist_view_ids: tuple[int, ...] = WRIST_VIEW_IDS,
     max_frames: int = 512,
     seed: int = 0,
+    camera_frame: bool = False,
 ) -> geometry.FrameParams:
-    """Workspace and hand frames from back-projected grid depth of (a subsample of) training frames."""
+    """Workspace and hand frames from back-projected grid depth of (a subsample of) training frames.
+    camera_frame: the points in each camera's own frame (T = identity), the frame of BankConfig.coordinates
+    "camera" (its hand terms are then meaningless and unused)."""
     n = len(raw["depth_mm"])
     idx = np.sort(np.random.default_rng(seed).permutation(n)[: min(n, max_frames)])
     depth = geometry.resample_depth_nearest(depth_mm_to_m(jnp.asarray(raw["depth_mm"][idx])), grid_hw)
     K = jnp.asarray(raw["K"][idx], jnp.float32)
     T = jnp.asarray(raw["T_cam_to_world"][idx], jnp.float32)
+    if camera_frame:
+        T = jnp.broadcast_to(jnp.eye(4, dtype=T.dtype), T.shape)
     image_hw = raw["depth_mm"].shape[-2:]
     points, _, valid = geometry.grid_geometry(depth, K, T, image_hw, max_depth)  # [n v p 3], [n v p]
     anchors = geometry.wrist_anchors(T, tuple(wrist_view_ids))  # [n e 3]

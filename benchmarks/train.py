@@ -410,6 +410,11 @@ def train(
         norm = fit_norm_stats(frames["state"], frames["actions"])
         grid = (host_cfg.graft or HOST_PRESETS["pi05_mini"].graft).bank.grid_hw  # a base: the mini grid
         frame = policy.fit_frame_from(frames, grid)
+    if grafted and host_cfg.graft.bank.coordinates == "camera":
+        # camera-frame points get a centre and scale fitted on them, as world points do (the base's frame
+        # is of world points): the ablation then differs in the frame alone, not in how finely it resolves
+        cam = policy.fit_frame_from(frames, host_cfg.graft.bank.grid_hw, camera_frame=True)
+        frame = frame.replace(centre=cam.centre, scale=cam.scale)
 
     graphdef, params = policy.init_params(host_cfg, frame, cfg.seed, dtype)
     if cfg.init_from:

@@ -138,9 +138,9 @@ def spatial_vector(
       "world_hand"  the above (the paper's);
       "world"       [gamma(p_hat); q; m]: no end-effector-relative terms;
       "camera"      [gamma(pc_hat); q_c; m]: p_c = D K^-1 [u, v, 1] and its unit ray q_c in the cell's own
-                    camera frame (no world quantity at all, as SpatialVLA). No fitted frame exists there, so
-                    the rule is fixed: pc_hat = clip((p_c - (0, 0, D_max/2)) / (D_max/2), -1, 1), which maps
-                    the valid depth range (0, max_depth] onto z in (-1, 1];
+                    camera frame (no world quantity at all, as SpatialVLA); pc_hat = clip((p_c - c) / lambda,
+                    -1, 1) with frame's c and lambda fitted on camera-frame points (benchmarks.train does:
+                    policy.fit_frame_from(camera_frame=True)), so it resolves them as finely as p_hat does;
       "none"        all zeros, m too: the taps without geometry, s = MLP(0) is one constant.
     """
     ftype = jnp.result_type(depth.dtype, K.dtype, T_cam_to_world.dtype, jnp.float32)
@@ -151,11 +151,9 @@ def spatial_vector(
     depth, K, T_cam_to_world = (x.astype(ftype) for x in (depth, K, T_cam_to_world))
     if mode == "camera":
         points, dirs, m = geometry.camera_grid_geometry(depth, K, cfg.image_hw, cfg.max_depth)
-        half = cfg.max_depth / 2
-        p_hat = geometry.normalize(points, jnp.asarray([0.0, 0.0, half], ftype), jnp.asarray(half, ftype))
     else:
         points, dirs, m = geometry.grid_geometry(depth, K, T_cam_to_world, cfg.image_hw, cfg.max_depth)
-        p_hat = geometry.normalize(points, jnp.asarray(frame.centre, ftype), jnp.asarray(frame.scale, ftype))
+    p_hat = geometry.normalize(points, jnp.asarray(frame.centre, ftype), jnp.asarray(frame.scale, ftype))
     parts = [geometry.fourier(p_hat, bands)]
     if mode == "world_hand":
         anchors = geometry.wrist_anchors(T_cam_to_world, wrist_view_ids)  # [b e 3]

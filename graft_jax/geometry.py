@@ -171,7 +171,8 @@ def wrist_anchors(
 class FrameParams:
     """The frame the graft reasons in, fitted once on the training split and stored with checkpoints.
 
-    centre, scale: workspace centre c [3] and isotropic scale lambda [] for p_hat.
+    centre, scale: workspace centre c [3] and isotropic scale lambda [] for p_hat (fitted on camera-frame
+    points for BankConfig.coordinates "camera").
     hand_centres, hand_scales: per anchor k, centre [e 3] and scale [e] for the relative p - e_k.
     """
 

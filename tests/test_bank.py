@@ -118,7 +118,6 @@ def reference_u(depth, K, T, cfg=CFG, wrist=(1, 2)):
     pixels = np.asarray(geometry.grid_pixels(cfg.grid_hw, cfg.image_hw), np.float64)
     homog = np.concatenate([pixels, np.ones((len(pixels), 1))], -1)
     centre, scale = np.asarray(FRAME.centre, np.float64), np.asarray(FRAME.scale, np.float64)
-    half = cfg.max_depth / 2
     out = []
     for b in range(b_n):
         for v in range(v_n):
@@ -129,10 +128,8 @@ def reference_u(depth, K, T, cfg=CFG, wrist=(1, 2)):
             r = ray / np.linalg.norm(ray, axis=-1, keepdims=True)
             R, t = T[b, v, :3, :3], T[b, v, :3, 3]
             p = pc @ R.T + t
-            if cfg.coordinates == "camera":
-                parts, q = [gamma(np.clip((pc - [0, 0, half]) / half, -1, 1), cfg.fourier_bands)], r
-            else:
-                parts, q = [gamma(np.clip((p - centre) / scale, -1, 1), cfg.fourier_bands)], r @ R.T
+            point, q = (pc, r) if cfg.coordinates == "camera" else (p, r @ R.T)  # frame: the caller's
+            parts = [gamma(np.clip((point - centre) / scale, -1, 1), cfg.fourier_bands)]
             if cfg.coordinates == "world_hand":
                 for k, view in enumerate(wrist):
                     rel = p - T[b, view, :3, 3] - np.asarray(FRAME.hand_centres[k], np.float64)

@@ -180,6 +180,13 @@ def test_bank_switches_train_and_are_stored_with_the_run(runs):
     assert (bank["coordinates"], bank["depth_source"], bank["fourier_bands"]) == ("camera", "predicted", 10)
     run = meta["config"]
     assert (run["bank_coordinates"], run["bank_depth_source"]) == ("camera", "predicted")
+    # its centre and scale are fitted on camera-frame points; the hand frames stay the base's
+    base_frame = CheckpointManager(tmp / "full" / "checkpoints").read_meta()["frame"]
+    cam = policy.fit_frame_from(frames, cfg.host_config().graft.bank.grid_hw, camera_frame=True)
+    np.testing.assert_allclose(meta["frame"]["centre"], np.asarray(cam.centre), rtol=1e-6)
+    np.testing.assert_allclose(meta["frame"]["scale"], float(cam.scale), rtol=1e-6)
+    assert meta["frame"]["hand_centres"] == base_frame["hand_centres"]
+    assert not np.allclose(meta["frame"]["centre"], base_frame["centre"], atol=1e-3)
     pol = evaluate.load_policy(str(tmp / "camera_predicted"))  # the backbone from the run's metadata
     assert pol.host_cfg == cfg.host_config()
     raw = {k: v[:2] for k, v in frames.items()}
