@@ -310,7 +310,9 @@ def reading(summary: dict) -> str:
                 text = f"{c} {d:+.1f} ± {se:.1f} ({sep})"
                 p = cell.get("goal_error_paired")
                 if p is not None:
-                    z = p["mean"] / p["se"] if p["se"] > 0 else math.inf * np.sign(p["mean"])
+                    # se 0: every pair differs by the same amount (0 when the arms act alike)
+                    z = p["mean"] / p["se"] if p["se"] > 0 else (math.copysign(math.inf, p["mean"])
+                                                                if p["mean"] else 0.0)
                     text += f", {p['mean']:+.2f} ± {p['se']:.2f} cm ({z:+.1f} SE)"
                 parts.append(text)
             out.append(f"- {n} ({ARMS[n].doc}): " + "; ".join(parts))

@@ -77,10 +77,6 @@ class LoadedPolicy:
             h.update(arr.tobytes())
         return h.hexdigest()
 
-    def taps(self, rgb: np.ndarray):
-        """Frozen backbone taps of uint8 views [b v h w 3] (one jitted function per policy)."""
-        return self.frozen(rgb)[0]
-
     def frozen(self, rgb: np.ndarray):
         """(taps, predicted depth or None) of uint8 views: policy.to_batch's backbone inputs. The depth
         [b v gh gw] only where the bank reads the backbone's (depth_source "predicted"), from the same
@@ -114,8 +110,6 @@ def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedP
             raise ValueError(f"checkpoint {run_dir}: grafted, but no backbone path in its metadata")
         backbone = load_backbone(meta["backbone"])
     return LoadedPolicy(graphdef, params, host_cfg, norm, meta, backbone)
-
-
 
 
 def evaluate(

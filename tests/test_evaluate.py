@@ -93,7 +93,7 @@ def test_bank_off_actor_skips_the_backbone_and_acts_as_with_taps(checkpoints, mo
     _, _, graft = checkpoints
     pol = E.load_policy(graft["run_dir"])
     raw, _ = _first_observation()
-    real_taps = pol.taps(raw["rgb"])
+    real_taps, _ = pol.frozen(raw["rgb"])
     calls = []
     monkeypatch.setattr(pol, "frozen", lambda rgb: calls.append(rgb.shape) or (real_taps, None))
     key = jax.random.PRNGKey(3)
