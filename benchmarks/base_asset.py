@@ -82,15 +82,15 @@ PRESETS = {
     ),
     "gpu_dit": (
         "one GPU, the recipe of the CPU validation runs (benchmarks/results/touch_scale): the DiT host "
-        "with a conv stem, openpi's image augmentation, 1024 demonstrations per task per config at every "
-        "2nd frame, 12k steps x batch 256.",
+        "with a conv stem, 1024 demonstrations per task per config at every 2nd frame, 12k steps x batch "
+        "256; no image augmentation (it blinds this host to its images: benchmarks/results/dit3_base).",
         BaseAssetArgs(
             train=dataclasses.replace(
                 T.get_preset("pi05_mini_suite_base"),
                 host="dit_mini_base",
                 host_overrides=HostOverrides(stem_strides=(2, 2, 3)),
                 exp_name="suite_base_gpu_dit",
-                data=dataclasses.replace(T.SUITE_DATA, frame_stride=2, augment_images=True),
+                data=dataclasses.replace(T.SUITE_DATA, frame_stride=2),
                 steps=12_000,
                 batch_size=256,
                 microbatches=1,

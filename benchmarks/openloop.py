@@ -1,12 +1,13 @@
 """Open loop on training frames: a policy's first action against the expert's, and which input moves it.
 
-    python -m benchmarks.openloop [--run-dir benchmarks/assets/pi05_mini_base] [--task touch_top]
+    python -m benchmarks.openloop [--run-dir benchmarks/assets/pi05_mini_base] [--step N] [--task touch_top]
 
 On `--frames` random frames of one task and config from the run's own training data: the Euclidean
 distance (cm) from the predicted first action's left-arm xyz to the expert's, beside two references
 (the current state, and another frame's expert action); then the same prediction with another frame's
-state, with another frame's images, and with both, and how far each moves it. A policy that reads its
-images moves when they change. JSON: benchmarks/results/openloop_<task>_<config>.json.
+state, with another frame's images, with both, and with another task's instruction, and how far each
+moves it. A policy that reads its images moves when they change; one that reads its instruction moves
+when it names another task. JSON: benchmarks/results/openloop_<task>_<config>.json.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import tyro
 from benchmarks import data as reader
 from benchmarks import evaluate as E
 from benchmarks.fileio import write_json
+from benchmarks.tasks import TASKS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -31,6 +33,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 @dataclasses.dataclass(frozen=True)
 class OpenLoopArgs:
     run_dir: str = "benchmarks/assets/pi05_mini_base"
+    step: int | None = None  # the run's checkpoint step (None: its latest)
     task: str = "touch_top"
     config: str = "clean"
     frames: int = 48
@@ -40,16 +43,23 @@ class OpenLoopArgs:
 
 
 def run(a: OpenLoopArgs) -> dict:
-    pol = E.load_policy(a.run_dir)
+    pol = E.load_policy(a.run_dir, a.step)
     root = pol.meta["config"]["data"]["root"]
     fr = reader.load_frames(root, tasks=(a.task,), configs=(a.config,), horizon=pol.host_cfg.horizon)
     idx = np.random.default_rng(a.seed).choice(len(fr["state"]), a.frames, replace=False)
     other = np.roll(idx, 1)  # each frame paired with another one
     act = E.make_actor(pol, "base" if not pol.grafted else "graft", a.num_steps)
 
-    def first_xyz(state_idx, image_idx):
+    # The next of the run's own tasks (the registry's when it trained on one): its instruction names
+    # another task the policy has learned, in this task's scene.
+    names = list(pol.meta["config"]["data"].get("tasks") or ())
+    names = names if a.task in names and len(names) > 1 else sorted(TASKS)
+    other_task = names[(names.index(a.task) + 1) % len(names)]
+
+    def first_xyz(state_idx, image_idx, instruction=None):
         raw = {k: fr[k][image_idx] for k in ("rgb", "depth_mm", "K", "T_cam_to_world")}
-        raw["state"], raw["instruction"] = fr["state"][state_idx], [fr["instruction"][j] for j in idx]
+        raw["state"] = fr["state"][state_idx]
+        raw["instruction"] = [instruction or fr["instruction"][j] for j in idx]
         return act(raw, jax.random.PRNGKey(a.seed))[0][:, 0, :3]
 
     cm = lambda x, y: float(np.linalg.norm(x - y, axis=1).mean() * 100)  # noqa: E731
@@ -61,10 +71,11 @@ def run(a: OpenLoopArgs) -> dict:
            "device": str(jax.devices()[0]), "frames_available": int(len(fr["state"])),
            "cm_to_expert": {"prediction": cm(own, expert), "state": cm(fr["state"][idx][:, :3], expert),
                             "another_frames_expert": cm(fr["actions"][other][:, 0, :3], expert)},
-           "cm_moved": {}}
+           "other_task": other_task, "cm_moved": {}}
     swaps = {"other_state": (other, idx), "other_images": (idx, other), "both": (other, other)}
     for name, (s, i) in swaps.items():
         rec["cm_moved"][name] = cm(first_xyz(s, i), own)
+    rec["cm_moved"]["other_instruction"] = cm(first_xyz(idx, idx, TASKS[other_task].instruction), own)
     path = a.out or os.path.join(ROOT, "benchmarks", "results", f"openloop_{a.task}_{a.config}.json")
     write_json(path, rec)
     print(json.dumps({k: rec[k] for k in ("cm_to_expert", "cm_moved")}, indent=1))

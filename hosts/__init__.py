@@ -5,7 +5,7 @@ Every family module offers the same API: ``PRESETS``, ``HostConfig`` (its config
 module class), ``get_preset``, ``init_split``, ``create_host``, ``count_params``, ``loss_fn``,
 ``sample_actions``, ``encode`` and ``velocity``; the pytrees (Observation, Actions, ObsContext), the
 partitions (GRAFT, HOST, LORA, BACKBONE), ``check_batch``, the banks (``make_banks``) and openpi's train-time
-image augmentation (``augment_observation``) are hosts.core's.
+image augmentation (``augment_observation``, and ``augment_images`` on pixels alone) are hosts.core's.
 This module routes each call by preset name, config or model to its family, so benchmarks name a host
 (``--host dit_mini_base``) and never branch on which one it is::
 
@@ -23,7 +23,7 @@ from types import ModuleType
 from typing import Any
 
 from hosts import dit, pi05
-from hosts.core.augment import augment_observation
+from hosts.core.augment import augment_images, augment_observation
 from hosts.core.config import HostOverrides
 from hosts.core.encoders import tokenize
 from hosts.core.flow import MODES, make_banks
@@ -96,6 +96,7 @@ __all__ = [
     "HostOverrides",
     "ObsContext",
     "Observation",
+    "augment_images",
     "augment_observation",
     "check_batch",
     "count_params",

@@ -4,6 +4,7 @@ and leaves everything the graft's banks read untouched."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from hosts.core.augment import augment_images, augment_observation
 from hosts.core.model import Observation
@@ -59,3 +60,30 @@ def test_augment_observation_touches_only_the_host_images():
     for name in ("image_masks", "state", "tokens", "token_mask", "depth", "K", "T_cam_to_world"):
         np.testing.assert_array_equal(getattr(out, name), getattr(obs, name))
     np.testing.assert_array_equal(out.taps[0], obs.taps[0])
+
+
+def test_augment_shift_stays_within_the_crop_and_rotation_bound_and_wrists_do_not_move(tmp_path):
+    """benchmarks.augment_shift: a dot moves by more than half a pixel on average but never further than a
+    95 % crop resized back plus a 5° rotation can take it (closed form, +1 px for resampling); a wrist view
+    (colour only) does not move it at all; cm a pixel is the overhead camera's height / focal length."""
+    import math
+
+    from benchmarks import augment_shift as S
+
+    h, w = S.IMAGE_HW
+    px = S.dot_shifts(64, 0, wrist=False)
+    for j, (r, c) in enumerate(S.DOTS):
+        def crop_bound(p, n):  # offset o in [0, n - int(0.95 n)], scale n / int(0.95 n), pixel centres
+            m = int(n * 0.95)
+            return max(abs((p + 0.5 - o) * n / m - 0.5 - p) for o in range(n - m + 1))
+
+        crop = math.hypot(crop_bound(r, h), crop_bound(c, w))
+        radius = math.hypot(r - (h - 1) / 2, c - (w - 1) / 2) + crop
+        bound = crop + 2 * math.sin(math.radians(5.0) / 2) * radius + 1.0
+        assert px[:, j].max() <= bound, (r, c, px[:, j].max(), bound)
+        assert px[:, j].mean() > 0.5
+    assert np.abs(S.dot_shifts(16, 0, wrist=True)).max() < 1e-4
+    assert S.cm_per_pixel() == pytest.approx(100 * 0.95 * math.tan(math.radians(22.5)) / 36, rel=1e-12)
+    rec = S.run(S.ShiftArgs(draws=8, out=str(tmp_path / "s.json")))
+    assert len(rec["dots"]) == len(S.DOTS) and rec["mean_cm_all"] == pytest.approx(
+        rec["mean_px_all"] * rec["cm_per_pixel"])

@@ -231,6 +231,8 @@ def test_openloop_references_match_numpy(setup, tmp_path):
     want = np.linalg.norm(fr["state"][idx, :3] - fr["actions"][idx, 0, :3], axis=1).mean() * 100
     assert out["cm_to_expert"]["state"] == pytest.approx(want, rel=1e-6)
     assert out["cm_moved"]["both"] > 0 and json.load(open(tmp_path / "o.json"))["args"]["frames"] == 4
+    # a run of one task swaps in the registry's next instruction (sorted names wrap to the first)
+    assert out["other_task"] == "handover" and out["cm_moved"]["other_instruction"] > 0
 
 
 def test_collect_suite_runs_at_most_workers_and_names_a_failed_dir(tmp_path, monkeypatch):
