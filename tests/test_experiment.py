@@ -230,6 +230,10 @@ def test_openloop_references_match_numpy(setup, tmp_path):
     idx = np.random.default_rng(0).choice(len(fr["state"]), 4, replace=False)
     want = np.linalg.norm(fr["state"][idx, :3] - fr["actions"][idx, 0, :3], axis=1).mean() * 100
     assert out["cm_to_expert"]["state"] == pytest.approx(want, rel=1e-6)
+    grip = fr["actions"][idx, :horizon, 3]  # the left gripper command; holding the state's is the reference
+    assert out["left_gripper_abs_error"]["state"] == pytest.approx(
+        np.abs(fr["state"][idx, 3, None] - grip).mean(), rel=1e-6, abs=1e-9)
+    assert out["left_gripper_abs_error"]["switching_frames"] == int((np.ptp(grip, axis=1) > 0.5).sum())
     assert out["cm_moved"]["both"] > 0 and json.load(open(tmp_path / "o.json"))["args"]["frames"] == 4
     # a run of one task swaps in the registry's next instruction (sorted names wrap to the first)
     assert out["other_task"] == "handover" and out["cm_moved"]["other_instruction"] > 0
