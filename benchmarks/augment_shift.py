@@ -25,12 +25,12 @@ import numpy as np
 import tyro
 from jaxtyping import Float
 
+import hosts
 from benchmarks.fileio import write_json
 from benchmarks.sim import world as W
-from hosts import augment_images
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-IMAGE_HW = (72, 96)
+IMAGE_HW = tuple(hosts.get_preset("dit_mini_base").image_hw)  # what the CPU bases see (72x96)
 DOTS = ((36, 48), (18, 24), (18, 72), (54, 24), (54, 72))  # (row, col): the centre and four off-centre points
 
 
@@ -54,7 +54,7 @@ def dot_shifts(draws: int, seed: int, wrist: bool) -> Float[np.ndarray, "draws d
     img = -np.ones((draws, 1, h, w, 3), np.float32)
     for r, c in DOTS:
         img[:, 0, r - 1:r + 2, c - 1:c + 2] = 1.0
-    out = np.asarray(augment_images(jax.random.PRNGKey(seed), jnp.asarray(img), (0,) if wrist else ()))
+    out = np.asarray(hosts.augment_images(jax.random.PRNGKey(seed), jnp.asarray(img), (0,) if wrist else ()))
     grey = out[:, 0].mean(-1)
     # The jitter moves the background's level: keep what stands above half of each draw's dot contrast.
     lo, hi = grey.min(axis=(1, 2), keepdims=True), grey.max(axis=(1, 2), keepdims=True)

@@ -30,6 +30,7 @@ from benchmarks.tasks import TASKS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LEFT_GRIPPER = 3  # action and state layout: left xyz, left gripper, right xyz, right gripper
+GRIP_CLOSE = 0.5  # a grip command >= 0.5 closes (benchmarks/README.md, the action layout)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,7 +76,7 @@ def run(a: OpenLoopArgs) -> dict:
     # chunk opens or closes it: a policy that never grasps is wrong exactly there.
     grip_expert = fr["actions"][idx][:, : own_chunk.shape[1], LEFT_GRIPPER]
     grip_state = np.broadcast_to(fr["state"][idx][:, LEFT_GRIPPER, None], grip_expert.shape)
-    switches = np.ptp(grip_expert, axis=1) > 0.5 * max(float(np.ptp(fr["actions"][..., LEFT_GRIPPER])), 1e-9)
+    switches = np.ptp(grip_expert, axis=1) > GRIP_CLOSE  # the command crosses the close threshold
     mae = lambda x, keep: float(np.abs(x - grip_expert)[keep].mean()) if keep.any() else None  # noqa: E731
     every = np.ones(len(idx), bool)
     rec = {"command": "python -m benchmarks.openloop " + " ".join(sys.argv[1:]),

@@ -70,13 +70,14 @@ def test_augment_shift_stays_within_the_crop_and_rotation_bound_and_wrists_do_no
 
     from benchmarks import augment_shift as S
 
+    def crop_bound(p, n):  # offset o in [0, n - int(0.95 n)], scale n / int(0.95 n), pixel centres
+        m = int(n * 0.95)
+        return max(abs((p + 0.5 - o) * n / m - 0.5 - p) for o in range(n - m + 1))
+
     h, w = S.IMAGE_HW
+    assert (h, w) == (72, 96)
     px = S.dot_shifts(64, 0, wrist=False)
     for j, (r, c) in enumerate(S.DOTS):
-        def crop_bound(p, n):  # offset o in [0, n - int(0.95 n)], scale n / int(0.95 n), pixel centres
-            m = int(n * 0.95)
-            return max(abs((p + 0.5 - o) * n / m - 0.5 - p) for o in range(n - m + 1))
-
         crop = math.hypot(crop_bound(r, h), crop_bound(c, w))
         radius = math.hypot(r - (h - 1) / 2, c - (w - 1) / 2) + crop
         bound = crop + 2 * math.sin(math.radians(5.0) / 2) * radius + 1.0
