@@ -82,7 +82,8 @@ PRESETS = {
     ),
     "gpu_dit": (
         "one GPU, the recipe of the CPU validation runs (benchmarks/results/touch_scale): the DiT host "
-        "with a conv stem, 1024 demonstrations per task per config at every 2nd frame, 12k steps x batch "
+        "with a conv stem, 512 demonstrations per task per config at every 2nd frame (1024 overflow the lent "
+        "machine's 64 GiB disk: 65 GB of shards), 12k steps x batch "
         "256; no image augmentation (it blinds this host to its images: benchmarks/results/dit3_base).",
         BaseAssetArgs(
             train=dataclasses.replace(
@@ -99,7 +100,7 @@ PRESETS = {
                 optimizer=dataclasses.replace(T.get_preset("pi05_mini_suite_base").optimizer,
                                               warmup_steps=300, decay_steps=12_000),
             ),
-            episodes=1024,
+            episodes=512,
             out="benchmarks/assets/dit_mini_base",
             collect_batch=64,
         ),

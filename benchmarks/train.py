@@ -152,7 +152,9 @@ class TrainConfig:
     save_interval: int = 200
     keep: int = 2
     resume: bool = False  # continue from the latest checkpoint of runs_dir/exp_name
-    stop_after_s: float | None = None  # save and stop once this much wall time has passed (--resume goes on)
+    # save and stop once this much wall time has passed since train() was called, loading and compiling
+    # included (--resume goes on)
+    stop_after_s: float | None = None
     overwrite: bool = False  # delete runs_dir/exp_name first
     progress: bool = True
     # absent from configs written before it existed (the shipped base): those ran their preset as it is
@@ -371,7 +373,12 @@ def train(
     if ckpt.latest_step() is not None and not cfg.resume:
         raise ValueError(f"run dir {cfg.run_dir} already has checkpoints; pass --resume or --overwrite")
     host_cfg = cfg.host_config()
-    frames = load_frames(cfg.data, host_cfg.horizon) if frames is None else frames
+    called = time.perf_counter()  # stop_after_s counts from here: a budget covers loading and compiling
+    if frames is None:
+        frames = load_frames(cfg.data, host_cfg.horizon)
+        gb = sum(v.nbytes for v in frames.values()) / 1e9
+        load_s = time.perf_counter() - called
+        print(f"data: {len(frames['state'])} frames, {gb:.1f} GB, loaded in {load_s:.0f} s", flush=True)
     grafted = host_cfg.graft is not None
     # bank_depth_source "predicted": the backbone's depth of every frame, computed once as its taps are
     predicted = grafted and host_cfg.graft.bank.depth_source == "predicted"
@@ -489,7 +496,9 @@ def train(
             }
             losses[i + 1] = rec["loss"]
             log.write(rec)
-        out_of_time = cfg.stop_after_s is not None and time.perf_counter() - t0 > cfg.stop_after_s
+        if i == start:
+            print(f"first step (compiled) at {time.perf_counter() - called:.0f} s", flush=True)
+        out_of_time = cfg.stop_after_s is not None and time.perf_counter() - called > cfg.stop_after_s
         if (i + 1) % cfg.save_interval == 0 or i + 1 == cfg.steps or out_of_time:
             ckpt.save(state, {**meta, "data_position": i + 1})
         if out_of_time:

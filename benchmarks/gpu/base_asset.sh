@@ -5,13 +5,13 @@
 # left of BUDGET_S (resuming the run's last checkpoint when a previous call left one), exports, scores on
 # the validation seeds if SCORE=1 and time is left, and leaves asset.tar, metrics.jsonl, base.json and
 # log.txt in OUT. Calling it again on the warm machine continues training where the last call stopped.
-# PRESET: gpu_dit (default: the DiT conv-stem recipe, 1024 scenes per task and config) or gpu (pi05_mini,
+# PRESET: gpu_dit (default: the DiT conv-stem recipe, 512 scenes per task and config) or gpu (pi05_mini,
 # 256); EPISODES: the demonstrations setup.sh collects (default: the preset's). TRAIN_ARGS (word-split) go
 # to every stage, e.g. another schedule: TRAIN_ARGS="--train.steps 24000 --train.optimizer.decay-steps 24000".
 set -uo pipefail
 OUT=${1:?usage: base_asset.sh OUT_DIR}
 PRESET=${PRESET:-gpu_dit}
-EPISODES=${EPISODES:-$([ "$PRESET" = gpu_dit ] && echo 1024 || echo 256)}
+EPISODES=${EPISODES:-$([ "$PRESET" = gpu_dit ] && echo 512 || echo 256)}
 BUDGET_S=${BUDGET_S:-520}  # the whole script; training gets what collection leaves (export ~60 s)
 SCORE=${SCORE:-1}
 source "$(dirname "$0")/setup.sh"  # wheels, log, the suite's demonstrations (sets T0)

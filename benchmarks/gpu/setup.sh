@@ -5,13 +5,16 @@
 # EPISODES attempted) is kept, so a second call goes straight to training.
 source "$(dirname "${BASH_SOURCE[0]}")/install.sh"  # wheels, PYTHONPATH, log, versions (sets T0)
 EPISODES=${EPISODES:-256}
+pids=()
 for t in touch_top place_relative stack_on rank_by_size handover; do
   for c in clean randomized; do
     d=data/suite/$t/$c
     python3 -c "import json,sys; sys.exit(json.load(open('$d/meta.json'))['n_attempted'] < $EPISODES)" 2>/dev/null && continue
     XLA_PYTHON_CLIENT_MEM_FRACTION=0.06 python3 -m benchmarks.collect --task $t --config $c \
       --episodes $EPISODES --batch 64 --out $d > "/tmp/collect_${t}_${c}.log" 2>&1 &
+    pids+=($!)
   done
 done
-wait
+# the collectors' pids, not a bare wait: that also waits for install.sh's tee (bash >= 5.1), forever
+[ ${#pids[@]} -gt 0 ] && wait "${pids[@]}"
 echo "collect wall $(( $(date +%s) - T0 )) s: $(ls data/suite/*/*/meta.json | wc -l) datasets"
