@@ -1,0 +1,56 @@
+"""benchmarks.grasp_probe: the expert's grasp funnel in closed form, the slope against NumPy, a policy's
+captures against the capture box.
+
+  pytest tests/test_grasp_probe.py
+"""
+
+import numpy as np
+import pytest
+
+from benchmarks import grasp_probe as G
+from benchmarks.sim.env import CAPTURE, GRIP_RATE
+from benchmarks.tasks import base
+
+
+def test_slope_matches_numpy_polyfit():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=20)
+    y = 0.7 * x + 0.3 * rng.normal(size=20)
+    (slope, _), cov = np.polyfit(x, y, 1, cov=True)
+    got = G._slope(x, y)
+    assert got["slope"] == pytest.approx(slope, rel=1e-12)
+    assert got["se"] == pytest.approx(np.sqrt(cov[0, 0]), rel=1e-10)
+    assert got["r2"] == pytest.approx(np.corrcoef(x, y)[0, 1] ** 2, rel=1e-12)
+
+
+def test_expert_closes_on_the_cube_at_its_planned_step():
+    seeds = [3_000_000, 3_000_001]
+    r = G.probe(G.expert_chunks("place_relative", "clean", 12), "place_relative", "clean", seeds, 12)
+    # the pick's plan (tasks.base.pick_place): approach, descend, then close; the grip crosses the
+    # threshold on the close segment's ceil(CLOSE / GRIP_RATE)-th step
+    want = base.APPROACH + base.DESCEND + int(np.ceil(G.CLOSE / GRIP_RATE)) - 1
+    assert r["close_step"].tolist() == [want, want]
+    assert r["closed"].all() and r["captured"].all() and r["success"].all()
+    assert np.abs(r["cube"] - r["tcp"]).max() < 1e-3  # the expert's TCP is at the cube's centre
+    s = G.summarize(r)
+    assert s["lifted"] == 1.0 and s["offset_at_close_cm"]["inside_per_axis"] == [1.0, 1.0, 1.0]
+
+
+def test_captures_exactly_inside_the_capture_box():
+    """The expert with its left TCP shifted per episode: the weld takes iff the cube is within CAPTURE of the
+    TCP as the grip closes (Clean place_relative: the cube is the one graspable object)."""
+    shift = np.array([[0.0, 0.0, 0.0], [0.03, 0.0, 0.0], [0.0, 0.03, 0.0], [0.0, 0.04, 0.0]])  # metres
+    assert (np.abs(shift) <= np.asarray(CAPTURE)).all(1).tolist() == [True, False, True, False]
+    expert = G.expert_chunks("place_relative", "clean", 12)
+
+    def shifted(state, raw, c):
+        chunk = np.array(expert(state, raw, c))
+        chunk[:, :, :3] += shift[:, None]
+        return chunk
+
+    r = G.probe(shifted, "place_relative", "clean", list(range(3_000_000, 3_000_004)), 12)
+    assert r["closed"].all()
+    np.testing.assert_allclose(r["cube"] - r["tcp"], -shift, atol=2e-3)  # the TCP had reached its target
+    assert r["captured"].tolist() == [True, False, True, False]
+    s = G.summarize(r)
+    assert s["offset_at_close_cm"]["inside_per_axis"] == pytest.approx([0.75, 0.75, 1.0])
