@@ -1,7 +1,8 @@
 """Where the gripper is when it closes, in closed loop on a pick task: the grasp funnel of a policy.
 
-    python -m benchmarks.grasp_probe [--checkpoint RUN_DIR [--step N]] [--task place_relative]
-        [--config clean] [--seeds 3000000:50] [--num-steps 10] [--n-exec 12] [--out PATH]
+    python -m benchmarks.grasp_probe [--checkpoint RUN_DIR [--step N] [--mode bank_off]]
+        [--task place_relative] [--config clean] [--seeds 3000000:50] [--num-steps 10] [--n-exec 12]
+        [--out PATH]
 
 Without --checkpoint the scripted expert acts (replanning every chunk, as it collected the
 demonstrations): the reference, which closes on the cube and takes it. Per episode, stepped one control
@@ -47,6 +48,8 @@ EXPERT_HORIZON = 32  # the expert's chunk when it collected the demonstrations (
 class GraspProbeArgs:
     checkpoint: str | None = None  # a benchmarks.train run dir; None: the scripted expert
     step: int | None = None  # the run's checkpoint step (None: its latest)
+    # as benchmarks.evaluate; None: graft on a grafted checkpoint, base on an ungrafted one
+    mode: Literal["graft", "bank_off", "bank_shuffle", "base"] | None = None
     task: Literal["place_relative", "stack_on"] = "place_relative"
     config: Literal["clean", "randomized"] = "clean"
     seeds: str = VALIDATION_SEEDS  # as benchmarks.evaluate: "START:COUNT" or "demos:START:COUNT"
@@ -136,8 +139,10 @@ def expert_chunks(task: str, config: str, n_exec: int):
     return lambda state, raw, c: plan(state)
 
 
-def policy_chunks(pol: E.LoadedPolicy, task: str, num_steps: int, seed: int = 0):
-    act = E.make_actor(pol, "base" if not pol.grafted else "graft", num_steps)
+def policy_chunks(pol: E.LoadedPolicy, task: str, num_steps: int, mode: str | None = None, seed: int = 0):
+    mode = mode or ("graft" if pol.grafted else "base")
+    E._check_mode(pol, mode)
+    act = E.make_actor(pol, mode, num_steps)
     instruction = E.env_fns(task, "clean", tuple(pol.host_cfg.image_hw), 1)[0].instruction
     key = jax.random.PRNGKey(seed)
 
@@ -153,7 +158,7 @@ def run(a: GraspProbeArgs) -> dict:
         chunks, image_hw = expert_chunks(a.task, a.config, a.n_exec), (72, 96)
     else:
         pol = E.load_policy(a.checkpoint, a.step)
-        chunks, image_hw = policy_chunks(pol, a.task, a.num_steps), tuple(pol.host_cfg.image_hw)
+        chunks, image_hw = policy_chunks(pol, a.task, a.num_steps, a.mode), tuple(pol.host_cfg.image_hw)
     r = probe(chunks, a.task, a.config, seeds, a.n_exec, image_hw)
     rec = {"command": "python -m benchmarks.grasp_probe " + " ".join(sys.argv[1:]),
            "args": dataclasses.asdict(a),

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import operator
 from collections.abc import Mapping
 from typing import Any
 
@@ -186,14 +185,20 @@ def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "tap
     with_depth: (taps, predicted depth [n v gh gw] float32), as make_tap_fn."""
     fn = make_tap_fn(backbone, with_depth)
     n = len(rgb)
-    outs = []
+    out = None
     for i in tqdm(range(0, n, chunk), desc=desc, leave=False):
         part = rgb[i : i + chunk]
         real = len(part)
         if real < chunk:  # one compiled shape
             part = np.concatenate([part, np.repeat(part[-1:], chunk - real, 0)])
-        outs.append(jax.tree.map(operator.itemgetter(slice(real)), fn(part)))
-    return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
+        got = fn(part)
+        # filled in place: a list of chunks joined at the end held the taps twice (0.66 MB a frame for
+        # minirecon_cpu, 12.7 GB for the CPU experiment's 19,200 frames: it ran a 23 GB machine out of memory)
+        if out is None:
+            out = jax.tree.map(lambda x: np.empty((n, *x.shape[1:]), x.dtype), got)
+        for o, x in zip(jax.tree.leaves(out), jax.tree.leaves(got), strict=True):
+            o[i : i + real] = np.asarray(x)[:real]
+    return out
 
 
 def fit_frame_from(

@@ -320,3 +320,21 @@ def test_train_backbone_smoke_end_to_end(tmp_path):
     assert len(res["probe_r2"]["trained"]) == 4 and len(res["probe_r2"]["random_init"]) == 4
     assert (tmp_path / "results" / "backbone_smoke.json").is_file()
     assert load_backbone(tmp_path / "ck").cfg.grid_hw == (18, 24)
+
+
+@pytest.mark.parametrize("with_depth", [False, True])
+def test_precompute_taps_fills_every_frame_as_one_pass(with_depth):
+    """benchmarks.policy.precompute_taps, chunk by chunk into one preallocated array per tap (a last
+    partial chunk padded), equals the tap function on each frame alone."""
+    from benchmarks import policy
+
+    bb = MiniRecon(TINY["vit"], rngs=nnx.Rngs(0))
+    rgb = np.random.default_rng(0).integers(0, 256, (5, len(VIEW_NAMES), 72, 96, 3), dtype=np.uint8)
+    got = policy.precompute_taps(bb, rgb, chunk=2, with_depth=with_depth)
+    fn = policy.make_tap_fn(bb, with_depth)
+    want = jax.tree.map(lambda *xs: np.concatenate(xs), *[jax.tree.map(np.asarray, fn(rgb[j : j + 1]))
+                                                         for j in range(len(rgb))])
+    assert jax.tree.structure(got) == jax.tree.structure(want)
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        assert g.shape == w.shape and g.dtype == w.dtype
+        np.testing.assert_allclose(g.astype(np.float32), w.astype(np.float32), rtol=2e-3, atol=2e-3)

@@ -54,3 +54,10 @@ def test_captures_exactly_inside_the_capture_box():
     assert r["captured"].tolist() == [True, False, True, False]
     s = G.summarize(r)
     assert s["offset_at_close_cm"]["inside_per_axis"] == pytest.approx([0.75, 0.75, 1.0])
+
+
+def test_bank_modes_need_a_grafted_checkpoint():
+    import types
+
+    with pytest.raises(ValueError, match="needs a grafted checkpoint"):
+        G.policy_chunks(types.SimpleNamespace(grafted=False), "place_relative", 2, mode="bank_off")
