@@ -136,7 +136,9 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
         kw = {}
         if name == "graft" and not _finished(cfg):
             with clock.stage("taps"):  # the frozen backbone runs once per training frame
-                kw = {"backbone": backbone, "taps": policy.precompute_taps(backbone, frames["rgb"])}
+                # on disk under the run, memory-mapped: out of the process, and kept for a resumed arm
+                taps = policy.precompute_taps(backbone, frames["rgb"], cache=os.path.join(runs, "graft_taps"))
+                kw = {"backbone": backbone, "taps": taps}
         with clock.stage(f"train_{name}"):
             trained[name] = _train_once(cfg, frames, **kw)
         kw = {}

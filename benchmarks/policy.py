@@ -12,7 +12,10 @@ into a model.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
+import os
+import tempfile
 from collections.abc import Mapping
 from typing import Any
 
@@ -180,9 +183,25 @@ def make_tap_fn(backbone, with_depth: bool = False):
     return lambda rgb: run(state, rgb)
 
 
-def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "taps", with_depth: bool = False):
+def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "taps", with_depth: bool = False,
+                    cache: str | None = None):
     """Frozen taps of every frame (float16): the backbone never trains, so it runs once per frame.
-    with_depth: (taps, predicted depth [n v gh gw] float32), as make_tap_fn."""
+    with_depth: (taps, predicted depth [n v gh gw] float32), as make_tap_fn.
+
+    cache: a directory to write them to as .npy files and return them memory-mapped: they then live in the
+    page cache, not the process (12.7 GB for the CPU experiment's 19,200 frames), and a rerun on the same
+    frames and backbone reads them back instead of recomputing (15 min on one core). A cache of other
+    frames, another backbone or an unfinished write is recomputed.
+    """
+    key = _taps_key(backbone, rgb, with_depth) if cache else None
+    done = os.path.join(cache, "done.json") if cache else None
+    if cache and os.path.exists(done):
+        with open(done) as f:
+            meta = json.load(f)
+        if meta["key"] == key:
+            leaves = [np.load(os.path.join(cache, f"{i}.npy"), mmap_mode="r") for i in range(meta["leaves"])]
+            return (tuple(leaves[:-1]), leaves[-1]) if with_depth else tuple(leaves)  # make_tap_fn's tree
+        os.remove(done)
     fn = make_tap_fn(backbone, with_depth)
     n = len(rgb)
     out = None
@@ -193,12 +212,40 @@ def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "tap
             part = np.concatenate([part, np.repeat(part[-1:], chunk - real, 0)])
         got = fn(part)
         # filled in place: a list of chunks joined at the end held the taps twice (0.66 MB a frame for
-        # minirecon_cpu, 12.7 GB for the CPU experiment's 19,200 frames: it ran a 23 GB machine out of memory)
+        # minirecon_cpu, 12.7 GB for the experiment's 19,200 frames: it ran a 23 GB machine out of memory)
         if out is None:
-            out = jax.tree.map(lambda x: np.empty((n, *x.shape[1:]), x.dtype), got)
+            out = jax.tree.map(lambda x: _empty(cache, n, x), got)
+            if cache:  # the files in tree order
+                for j, leaf in enumerate(jax.tree.leaves(out)):
+                    os.replace(leaf.filename, os.path.join(cache, f"{j}.npy"))
         for o, x in zip(jax.tree.leaves(out), jax.tree.leaves(got), strict=True):
             o[i : i + real] = np.asarray(x)[:real]
+    if cache:
+        for leaf in jax.tree.leaves(out):
+            leaf.flush()
+        with open(done, "w") as f:
+            json.dump({"key": key, "leaves": len(jax.tree.leaves(out)), "frames": n}, f)
     return out
+
+
+def _empty(cache: str | None, n: int, like) -> np.ndarray:
+    """[n, *like.shape[1:]] of like's dtype: in memory, or a fresh .npy memmap under cache."""
+    shape, dtype = (n, *like.shape[1:]), np.dtype(like.dtype)
+    if cache is None:
+        return np.empty(shape, dtype)
+    os.makedirs(cache, exist_ok=True)
+    path = tempfile.NamedTemporaryFile(dir=cache, suffix=".npy", delete=False).name
+    return np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
+
+
+def _taps_key(backbone, rgb: np.ndarray, with_depth: bool) -> str:
+    """sha256 of the backbone's weights, the frames' pixels and with_depth: what the taps depend on."""
+    h = hashlib.sha256(f"{with_depth}{rgb.shape}".encode())
+    for leaf in jax.tree.leaves(nnx.state(backbone)):
+        h.update(np.asarray(leaf).tobytes())
+    for i in range(0, len(rgb), 1024):  # in slices: no copy of the whole frame array
+        h.update(np.ascontiguousarray(rgb[i : i + 1024]).tobytes())
+    return h.hexdigest()
 
 
 def fit_frame_from(

@@ -338,3 +338,36 @@ def test_precompute_taps_fills_every_frame_as_one_pass(with_depth):
     for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         assert g.shape == w.shape and g.dtype == w.dtype
         np.testing.assert_allclose(g.astype(np.float32), w.astype(np.float32), rtol=2e-3, atol=2e-3)
+
+
+@pytest.mark.parametrize("with_depth", [False, True])
+def test_precompute_taps_cache_is_memory_mapped_reused_and_keyed(tmp_path, with_depth):
+    """A cache holds the same taps memory-mapped, is read back for the same frames and backbone (the
+    backbone is not run), and recomputed for other frames."""
+    from benchmarks import policy
+
+    bb = MiniRecon(TINY["vit"], rngs=nnx.Rngs(0))
+    rgb = np.random.default_rng(0).integers(0, 256, (3, len(VIEW_NAMES), 72, 96, 3), dtype=np.uint8)
+    leaves = jax.tree.leaves
+    plain = policy.precompute_taps(bb, rgb, chunk=2, with_depth=with_depth)
+    cache = str(tmp_path / "taps")
+    first = policy.precompute_taps(bb, rgb, chunk=2, with_depth=with_depth, cache=cache)
+    assert jax.tree.structure(first) == jax.tree.structure(plain)
+    for p, f in zip(leaves(plain), leaves(first), strict=True):
+        assert isinstance(f, np.memmap) and np.array_equal(p, f)
+
+    def refuse(*a, **k):
+        raise AssertionError("the backbone ran on a cached set")
+
+    orig, policy.make_tap_fn = policy.make_tap_fn, refuse
+    try:
+        again = policy.precompute_taps(bb, rgb, chunk=2, with_depth=with_depth, cache=cache)
+    finally:
+        policy.make_tap_fn = orig
+    assert jax.tree.structure(again) == jax.tree.structure(plain)
+    assert all(isinstance(a, np.memmap) and np.array_equal(p, a)
+               for p, a in zip(leaves(plain), leaves(again), strict=True))
+    other = rgb[::-1].copy()
+    recomputed = policy.precompute_taps(bb, other, chunk=2, with_depth=with_depth, cache=cache)
+    want = policy.precompute_taps(bb, other, chunk=2, with_depth=with_depth)
+    assert all(np.array_equal(w, r) for w, r in zip(leaves(want), leaves(recomputed), strict=True))
