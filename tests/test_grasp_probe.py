@@ -1,5 +1,5 @@
-"""benchmarks.grasp_probe: the expert's grasp funnel in closed form, the slope against NumPy, a policy's
-captures against the capture box.
+"""benchmarks.grasp_probe: the expert's close in closed form and its captures against the capture box, the
+slope against NumPy.
 
   pytest tests/test_grasp_probe.py
 """
@@ -23,22 +23,10 @@ def test_slope_matches_numpy_polyfit():
     assert got["r2"] == pytest.approx(np.corrcoef(x, y)[0, 1] ** 2, rel=1e-12)
 
 
-def test_expert_closes_on_the_cube_at_its_planned_step():
-    seeds = [3_000_000, 3_000_001]
-    r = G.probe(G.expert_chunks("place_relative", "clean", 12), "place_relative", "clean", seeds, 12)
-    # the pick's plan (tasks.base.pick_place): approach, descend, then close; the grip crosses the
-    # threshold on the close segment's ceil(CLOSE / GRIP_RATE)-th step
-    want = base.APPROACH + base.DESCEND + int(np.ceil(G.CLOSE / GRIP_RATE)) - 1
-    assert r["close_step"].tolist() == [want, want]
-    assert r["closed"].all() and r["captured"].all() and r["success"].all()
-    assert np.abs(r["cube"] - r["tcp"]).max() < 1e-3  # the expert's TCP is at the cube's centre
-    s = G.summarize(r)
-    assert s["lifted"] == 1.0 and s["offset_at_close_cm"]["inside_per_axis"] == [1.0, 1.0, 1.0]
-
-
-def test_captures_exactly_inside_the_capture_box():
-    """The expert with its left TCP shifted per episode: the weld takes iff the cube is within CAPTURE of the
-    TCP as the grip closes (Clean place_relative: the cube is the one graspable object)."""
+def test_expert_closes_on_the_cube_and_captures_exactly_inside_the_capture_box():
+    """The expert with its left TCP shifted per episode (not the first): it closes at its planned step, and
+    the weld takes iff the cube is within CAPTURE of the TCP then (Clean place_relative: the cube is the one
+    graspable object); unshifted, it takes, lifts and places the cube."""
     shift = np.array([[0.0, 0.0, 0.0], [0.03, 0.0, 0.0], [0.0, 0.03, 0.0], [0.0, 0.04, 0.0]])  # metres
     assert (np.abs(shift) <= np.asarray(CAPTURE)).all(1).tolist() == [True, False, True, False]
     expert = G.expert_chunks("place_relative", "clean", 12)
@@ -49,7 +37,11 @@ def test_captures_exactly_inside_the_capture_box():
         return chunk
 
     r = G.probe(shifted, "place_relative", "clean", list(range(3_000_000, 3_000_004)), 12)
-    assert r["closed"].all()
+    # the pick's plan (tasks.base.pick_place): approach, descend, then close; the grip crosses the
+    # threshold on the close segment's ceil(CLOSE / GRIP_RATE)-th step
+    want = base.APPROACH + base.DESCEND + int(np.ceil(G.CLOSE / GRIP_RATE)) - 1
+    assert r["close_step"].tolist() == [want] * 4 and r["closed"].all()
+    assert r["success"][0] and r["rise"][0] > G.LIFTED_M
     np.testing.assert_allclose(r["cube"] - r["tcp"], -shift, atol=2e-3)  # the TCP had reached its target
     assert r["captured"].tolist() == [True, False, True, False]
     s = G.summarize(r)
