@@ -334,7 +334,7 @@ def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, mo
     first = A.run_sweep(dataclasses.replace(args, shard="0/2"))
     assert first["missing"] == ["fair_base", "other_backbone"]
     assert sorted(first["raw"]) == ["bank_off", "graft"]
-    assert sorted(os.listdir(tmp / "runs" / "ablate_smoke")) == ["graft"]
+    assert sorted(os.listdir(tmp / "runs" / "ablate_smoke")) == ["graft", "taps"]  # taps: the graft's, cached
     assert len(os.listdir(cache)) > n_cached  # the reference compiled and cached
     n_cached = len(os.listdir(cache))
     A.run_sweep(dataclasses.replace(args, arms=("graft", "other_backbone")))  # the backbone arm alone
