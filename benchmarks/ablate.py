@@ -204,13 +204,10 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
                 bb = _backbone(backbones, cfg.backbone)
                 if cfg.backbone not in taps:
                     with clock.stage(f"taps_{name}"):
-                        # memory-mapped, one cache per backbone under the sweep's runs: a resumed sweep reads
-                        # them back; shards take turns on it (the first computes, the others read)
+                        # memory-mapped, one cache per backbone under the sweep's runs: a resumed sweep (or
+                        # another shard, in turn) reads them back
                         cache = os.path.join(runs, "taps", os.path.basename(os.path.normpath(cfg.backbone)))
-                        os.makedirs(cache, exist_ok=True)
-                        with open(os.path.join(cache, ".lock"), "w") as lock:
-                            fcntl.flock(lock, fcntl.LOCK_EX)
-                            taps[cfg.backbone] = policy.precompute_taps(bb, frames["rgb"], cache=cache)
+                        taps[cfg.backbone] = policy.precompute_taps(bb, frames["rgb"], cache=cache)
                 kw = {"backbone": bb, "taps": taps[cfg.backbone]}
             with clock.stage(f"train_{name}"):
                 _train_once(cfg, frames, **kw)

@@ -33,14 +33,13 @@ import tyro
 from benchmarks import evaluate as E
 from benchmarks.fileio import write_json
 from benchmarks.sim import sim_jit
-from benchmarks.sim.env import CAPTURE, execute_chunk
-from benchmarks.tasks import base, make_env
+from benchmarks.sim.env import CAPTURE, GRIP_CLOSE, execute_chunk
+from benchmarks.tasks import TASKS, base, make_env
 from benchmarks.tasks.seeds import VALIDATION_SEEDS, resolve_seeds
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PICKS = {"place_relative": (0, 0), "stack_on": (0, 0)}  # task -> (arm, object) its expert picks
 LIFTED_M = 0.02  # the cube's rise above its start that counts as lifted
-CLOSE = 0.5  # the grip state at which a gripper counts as closed (benchmarks.sim.env._grasp_update)
 EXPERT_HORIZON = 32  # the expert's chunk when it collected the demonstrations (benchmarks.collect)
 
 
@@ -78,7 +77,7 @@ def probe(next_chunk, task: str, config: str, seeds, n_exec: int, image_hw=(72, 
             cube = np.asarray(state.data.xpos[:, w.obj_body[obj]])
             grip_before, live = np.asarray(state.grip[:, arm]), ~np.asarray(state.done)
             state = step(state, jnp.asarray(chunk[:, j]))
-            closes = live & (grip_before < CLOSE) & (np.asarray(state.grip[:, arm]) >= CLOSE)
+            closes = live & (grip_before < GRIP_CLOSE) & (np.asarray(state.grip[:, arm]) >= GRIP_CLOSE)
             took = np.asarray(held(state))
             first = closes & ~out["closed"]
             out["tcp"][first], out["cube"][first] = tcp[first], cube[first]
@@ -133,8 +132,8 @@ def _slope(x: np.ndarray, y: np.ndarray) -> dict:
             "r2": 1.0 - float(resid @ resid) / float(dy @ dy) if dy @ dy > 0 else 0.0}
 
 
-def expert_chunks(task: str, config: str, n_exec: int):
-    env = E.env_fns(task, config, (72, 96), n_exec)[0]
+def expert_chunks(task: str, config: str):
+    env = make_env(task, config)
     plan = jax.jit(jax.vmap(lambda s: env.expert(s, EXPERT_HORIZON)))
     return lambda state, raw, c: plan(state)
 
@@ -143,7 +142,7 @@ def policy_chunks(pol: E.LoadedPolicy, task: str, num_steps: int, mode: str | No
     mode = mode or ("graft" if pol.grafted else "base")
     E._check_mode(pol, mode)
     act = E.make_actor(pol, mode, num_steps)
-    instruction = E.env_fns(task, "clean", tuple(pol.host_cfg.image_hw), 1)[0].instruction
+    instruction = TASKS[task].instruction
     key = jax.random.PRNGKey(seed)
 
     def next_chunk(state, raw, c):
@@ -155,7 +154,7 @@ def policy_chunks(pol: E.LoadedPolicy, task: str, num_steps: int, mode: str | No
 def run(a: GraspProbeArgs) -> dict:
     seeds = resolve_seeds(a.task, a.config, a.seeds)
     if a.checkpoint is None:
-        chunks, image_hw = expert_chunks(a.task, a.config, a.n_exec), (72, 96)
+        chunks, image_hw = expert_chunks(a.task, a.config), (72, 96)
     else:
         pol = E.load_policy(a.checkpoint, a.step)
         chunks, image_hw = policy_chunks(pol, a.task, a.num_steps, a.mode), tuple(pol.host_cfg.image_hw)

@@ -26,11 +26,11 @@ import tyro
 from benchmarks import data as reader
 from benchmarks import evaluate as E
 from benchmarks.fileio import write_json
+from benchmarks.sim.env import GRIP_CLOSE
 from benchmarks.tasks import TASKS
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 LEFT_GRIPPER = 3  # action and state layout: left xyz, left gripper, right xyz, right gripper
-GRIP_CLOSE = 0.5  # a grip command >= 0.5 closes (benchmarks/README.md, the action layout)
 
 
 @dataclasses.dataclass(frozen=True)

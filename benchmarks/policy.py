@@ -12,6 +12,7 @@ into a model.
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import hashlib
 import json
 import os
@@ -193,15 +194,34 @@ def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "tap
     frames and backbone reads them back instead of recomputing (15 min on one core). A cache of other
     frames, another backbone or an unfinished write is recomputed.
     """
-    key = _taps_key(backbone, rgb, with_depth) if cache else None
-    done = os.path.join(cache, "done.json") if cache else None
-    if cache and os.path.exists(done):
+    if cache is None:
+        return _compute_taps(backbone, rgb, chunk, desc, with_depth, None)
+    os.makedirs(cache, exist_ok=True)
+    with open(os.path.join(cache, ".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # processes sharing a cache take turns: the first computes
+        return _cached_taps(backbone, rgb, chunk, desc, with_depth, cache)
+
+
+def _cached_taps(backbone, rgb, chunk, desc, with_depth, cache):
+    key = _taps_key(backbone, rgb, with_depth)
+    done = os.path.join(cache, "done.json")
+    if os.path.exists(done):
         with open(done) as f:
             meta = json.load(f)
         if meta["key"] == key:
             leaves = [np.load(os.path.join(cache, f"{i}.npy"), mmap_mode="r") for i in range(meta["leaves"])]
             return (tuple(leaves[:-1]), leaves[-1]) if with_depth else tuple(leaves)  # make_tap_fn's tree
         os.remove(done)
+    out = _compute_taps(backbone, rgb, chunk, desc, with_depth, cache)
+    for leaf in jax.tree.leaves(out):
+        leaf.flush()
+    with open(done, "w") as f:
+        json.dump({"key": key, "leaves": len(jax.tree.leaves(out)), "frames": len(rgb)}, f)
+    return out
+
+
+def _compute_taps(backbone, rgb, chunk, desc, with_depth, cache):
+    """The taps chunk by chunk into one array per leaf: in memory, or .npy memmaps 0.npy.. under cache."""
     fn = make_tap_fn(backbone, with_depth)
     n = len(rgb)
     out = None
@@ -220,11 +240,6 @@ def precompute_taps(backbone, rgb: np.ndarray, chunk: int = 16, desc: str = "tap
                     os.replace(leaf.filename, os.path.join(cache, f"{j}.npy"))
         for o, x in zip(jax.tree.leaves(out), jax.tree.leaves(got), strict=True):
             o[i : i + real] = np.asarray(x)[:real]
-    if cache:
-        for leaf in jax.tree.leaves(out):
-            leaf.flush()
-        with open(done, "w") as f:
-            json.dump({"key": key, "leaves": len(jax.tree.leaves(out)), "frames": n}, f)
     return out
 
 
@@ -233,7 +248,6 @@ def _empty(cache: str | None, n: int, like) -> np.ndarray:
     shape, dtype = (n, *like.shape[1:]), np.dtype(like.dtype)
     if cache is None:
         return np.empty(shape, dtype)
-    os.makedirs(cache, exist_ok=True)
     path = tempfile.NamedTemporaryFile(dir=cache, suffix=".npy", delete=False).name
     return np.lib.format.open_memmap(path, mode="w+", dtype=dtype, shape=shape)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from benchmarks import grasp_probe as G
-from benchmarks.sim.env import CAPTURE, GRIP_RATE
+from benchmarks.sim.env import CAPTURE, GRIP_CLOSE, GRIP_RATE
 from benchmarks.tasks import base
 
 
@@ -29,7 +29,7 @@ def test_expert_closes_on_the_cube_and_captures_exactly_inside_the_capture_box()
     graspable object); unshifted, it takes, lifts and places the cube."""
     shift = np.array([[0.0, 0.0, 0.0], [0.03, 0.0, 0.0], [0.0, 0.03, 0.0], [0.0, 0.04, 0.0]])  # metres
     assert (np.abs(shift) <= np.asarray(CAPTURE)).all(1).tolist() == [True, False, True, False]
-    expert = G.expert_chunks("place_relative", "clean", 12)
+    expert = G.expert_chunks("place_relative", "clean")
 
     def shifted(state, raw, c):
         chunk = np.array(expert(state, raw, c))
@@ -38,8 +38,8 @@ def test_expert_closes_on_the_cube_and_captures_exactly_inside_the_capture_box()
 
     r = G.probe(shifted, "place_relative", "clean", list(range(3_000_000, 3_000_004)), 12)
     # the pick's plan (tasks.base.pick_place): approach, descend, then close; the grip crosses the
-    # threshold on the close segment's ceil(CLOSE / GRIP_RATE)-th step
-    want = base.APPROACH + base.DESCEND + int(np.ceil(G.CLOSE / GRIP_RATE)) - 1
+    # threshold on the close segment's ceil(GRIP_CLOSE / GRIP_RATE)-th step
+    want = base.APPROACH + base.DESCEND + int(np.ceil(GRIP_CLOSE / GRIP_RATE)) - 1
     assert r["close_step"].tolist() == [want] * 4 and r["closed"].all()
     assert r["success"][0] and r["rise"][0] > G.LIFTED_M
     np.testing.assert_allclose(r["cube"] - r["tcp"], -shift, atol=2e-3)  # the TCP had reached its target

@@ -31,6 +31,7 @@ from benchmarks.sim.task import Task, initial_world
 
 MAX_SPEED = 0.5  # m/s: 2.5 cm per control step
 GRIP_RATE = 0.5  # grip state change per control step: open -> closed in 2 steps
+GRIP_CLOSE = 0.5  # a grip command at or above it closes; a grip state at or above it is closed
 CAPTURE = (0.025, 0.035, 0.03)  # |object centre - TCP| bounds (x, y, z) for a grasp to take
 
 
@@ -86,7 +87,7 @@ class Env:
         a = jnp.asarray(action, jnp.float32).reshape(2, 4)
         lo, hi = workspace(state.info["table_z"])
         target = jnp.clip(a[:, :3], lo, hi)
-        cmd = (a[:, 3] >= 0.5).astype(jnp.float32)
+        cmd = (a[:, 3] >= GRIP_CLOSE).astype(jnp.float32)
         grip = jnp.clip(state.grip + jnp.clip(cmd - state.grip, -GRIP_RATE, GRIP_RATE), 0.0, 1.0)
         start = d.mocap_pos[w.palm_mocap]
         delta = target - start
@@ -183,7 +184,7 @@ def _grasp_update(w: W.World, d: mjx.Data, grip_old, grip_new, eq_data):
     eq_active = d.eq_active
     if w.graspable.size == 0:
         return eq_active, eq_data
-    closed_old, closed_new = grip_old >= 0.5, grip_new >= 0.5
+    closed_old, closed_new = grip_old >= GRIP_CLOSE, grip_new >= GRIP_CLOSE
     tcp = d.mocap_pos[w.palm_mocap]  # [2, 3]
     bodies = w.obj_body[w.graspable]
     pos, quat = d.xpos[bodies], d.xquat[bodies]  # [g, 3], [g, 4]
