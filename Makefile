@@ -28,7 +28,8 @@ experiment: setup
 ablate: setup
 	$(PY) -m benchmarks.ablate cpu
 
-# Rebuild the shipped base (benchmarks/assets/pi05_mini_base): hours on the 2-core CPU, resumable.
+# Rebuild the CPU recipe's base (benchmarks/assets/pi05_mini_base): hours on the 2-core CPU, resumable. The
+# shipped default, benchmarks/assets/dit_mini_base, is built on one GPU: benchmarks/gpu/base_asset.sh.
 base: setup
 	$(PY) -m benchmarks.base_asset cpu
 

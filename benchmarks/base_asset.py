@@ -1,16 +1,20 @@
-"""Build the shipped base policy, benchmarks/assets/pi05_mini_base: collect, train, export, score.
+"""Build a shipped base policy: collect, train, export, score.
 
+    python -m benchmarks.base_asset gpu_dit      # one GPU, minutes: benchmarks/assets/dit_mini_base (ASSET)
     setsid nohup python -m benchmarks.base_asset cpu > base_asset.log 2>&1 &   # 2-core CPU, hours
-    python -m benchmarks.base_asset gpu_dit                                   # one GPU, minutes
     python -m benchmarks.base_asset cpu --stage export                        # re-export a finished run
 
 Stages (each resumable; `--stage` runs one): `collect` the scripted demonstrations of all 5 tasks,
-Clean and Randomized (benchmarks.collect, kept when present); `train` the pi05_mini base from scratch
-on them (benchmarks.train preset pi05_mini_suite_base, orbax checkpoints, `--resume` after a kill);
+Clean and Randomized (benchmarks.collect, kept when present); `train` the preset's host from scratch
+on them (benchmarks.train, orbax checkpoints, `--resume` after a kill);
 `export` its host weights without optimizer state, stored in bfloat16 so the asset stays under 10 MB
-(`--init-from benchmarks/assets/pi05_mini_base` and `benchmarks.evaluate` read it as any run);
+(`--init-from benchmarks/assets/dit_mini_base` and `benchmarks.evaluate` read it as any run);
 `score` the exported weights per task on the validation seeds (benchmarks.tasks.seeds). The asset's
 base.json records the command, commit, machine, wall time, loss curve and per-task success.
+
+The shipped default (ASSET, what the demo and the experiment graft onto) is gpu_dit's export: on one GPU,
+`bash benchmarks/gpu/base_asset.sh OUT`. The cpu preset builds the smaller pi05_mini_base, which does
+not learn the suite (0/50 per task); gpu_dit's recipe is about 37 core-hours on the CPU.
 """
 
 from __future__ import annotations
@@ -40,7 +44,9 @@ from graft_jax.train.state import TrainState
 from hosts import HostOverrides
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-ASSET = "benchmarks/assets/pi05_mini_base"
+# the shipped default base (demo, experiment): the gpu_dit preset's export, the first base that learns the
+# suite (38.4 % Clean on the validation seeds: benchmarks/results/gpu_dit_base)
+ASSET = "benchmarks/assets/dit_mini_base"
 SUITE_EPISODES = 256  # scripted demonstrations per task per config (trained on at a frame stride of 4)
 
 
@@ -48,7 +54,7 @@ SUITE_EPISODES = 256  # scripted demonstrations per task per config (trained on 
 class BaseAssetArgs:
     train: T.TrainConfig = T.get_preset("pi05_mini_suite_base")
     episodes: int = SUITE_EPISODES
-    out: str = ASSET
+    out: str = "benchmarks/assets/pi05_mini_base"  # the pi05_mini recipes' (cpu, gpu); gpu_dit: ASSET
     stage: Literal["all", "collect", "train", "export", "score"] = "all"
     seeds: str = VALIDATION_SEEDS  # the per-task score of the asset (never the test seeds)
     num_steps: int = 10  # sampler steps when scoring

@@ -5,8 +5,8 @@
 The experiment (benchmarks.experiment) on a small slice, sized for <= 15 min on a quiet 2-core CPU:
 1. collect a few scripted demonstrations per task and config (kept when the data dir has them; the
    same seeds the shipped base was trained on, so both arms continue on the base's own data);
-2. from the shipped base (benchmarks/assets/pi05_mini_base, trained on all 5 tasks by
-   `python -m benchmarks.base_asset cpu`): train the graft (graft-only warmup, then full fine-tuning,
+2. from the shipped base (benchmarks/assets/dit_mini_base, trained on all 5 tasks on one GPU by
+   `python -m benchmarks.base_asset gpu_dit`): train the graft (graft-only warmup, then full fine-tuning,
    p_drop 0.1) and the fair base (the base continued) for the same steps on the same data;
 3. evaluate base, graft, bank-off and bank-shuffle on Clean and Randomized over the first seeds of the
    test range, and the diagnostics of the trained graft (benchmarks.diagnostics) on 8 validation

@@ -6,7 +6,7 @@
     python -m benchmarks.experiment cpu --train-only base &   # the fair base on the free core, beside:
     python -m benchmarks.experiment cpu                       # ... which keeps it and trains the graft
 
-From the base at `--base` (default: the shipped benchmarks/assets/pi05_mini_base, post-trained on the
+From the base at `--base` (default: the shipped benchmarks/assets/dit_mini_base, post-trained on the
 suite as the paper's WAM hosts are; point it at a generic base for the paper's pi0.5 protocol), the
 graft (graft-only warmup, then full fine-tuning, p_drop 0.1) and the fair base (the base continued)
 train for the same steps on the same data; then base, graft, bank-off (the trained graft with zero
