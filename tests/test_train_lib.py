@@ -313,3 +313,20 @@ def test_shipped_base_checkpoint_carries_and_passes_its_checksums():
     w = params["host"]["action_out_proj"]["kernel"]["value"]
     assert w.dtype == jnp.bfloat16 and meta["checksums"]["params/host/action_out_proj/kernel/value"] == (
         hashlib.sha256(np.asarray(w).tobytes()).hexdigest())
+
+
+def test_gpu_trained_base_restores_on_this_device():
+    """benchmarks/assets/dit_mini_base was saved on a GPU: orbax's saved sharding names cuda:0, which a
+    CPU process has not. Both restore paths place its arrays here, and every array verifies."""
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks", "assets")
+    ck = CheckpointManager(os.path.join(root, "dit_mini_base", "checkpoints"))
+    assert "cuda" in open(os.path.join(root, "dit_mini_base/checkpoints/12000/state/_sharding")).read()
+    saved = ck.saved_tree()["params"]
+    target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype), saved)
+    params, meta = ck.restore_groups(["host"], target)
+    assert ck.latest_step() == 12000 and meta["config"]["host"] == "dit_mini_base"
+    flat = dict(jax.tree_util.tree_flatten_with_path(params["host"])[0])
+    assert len(flat) == sum(k.startswith("params/host/") for k in meta["checksums"]) > 100
+    for path, w in flat.items():
+        name = "params/host/" + "/".join(str(k.key) for k in path)
+        assert hashlib.sha256(np.asarray(w).tobytes()).hexdigest() == meta["checksums"][name]

@@ -124,7 +124,9 @@ class CheckpointManager:
         check_params_match({g: saved_groups.get(g) or {} for g in groups}, wanted, where)
         # Restore the whole saved state as saved, verify it, then keep the wanted groups (orbax needs
         # the full structure; the unwanted groups are small next to a training run).
-        full = self._read(step, "arrays", state=ocp.args.StandardRestore())["state"]
+        as_saved = jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=_this_device()),
+                                self.saved_tree(step))
+        full = self._read(step, "arrays", state=ocp.args.StandardRestore(as_saved))["state"]
         verify_checksums(full, meta, where)
         out = {}
         for g in groups:
@@ -262,9 +264,15 @@ def _json_frame(frame: Any) -> str:
     return frame if isinstance(frame, str) else json.dumps(frame)
 
 
+def _this_device() -> jax.sharding.Sharding:
+    """Where a restore without a sharding of its own puts arrays. Never the saved sharding: that names the
+    saver's device (cuda:0 for the GPU-trained asset), which this process may not have."""
+    return jax.sharding.SingleDeviceSharding(jax.devices()[0])
+
+
 def _abstract(x: Any, dtype: Any = None) -> Any:
     dtype = x.dtype if dtype is None else dtype
-    return jax.ShapeDtypeStruct(np.shape(x), dtype, sharding=getattr(x, "sharding", None))
+    return jax.ShapeDtypeStruct(np.shape(x), dtype, sharding=getattr(x, "sharding", None) or _this_device())
 
 
 def _path_str(path) -> str:
