@@ -341,9 +341,9 @@ def conv_stem_in_loop(cfg: TrainConfig) -> bool:
     convolution's gradient in a loop runs 7.5x slower than outside one (benchmarks/results/
     conv_in_loop_cpu.json), so pi05_mini_conv_base's step takes 10.4 s with 4 slices against 1.41 s with 1
     (benchmarks/results/train_step/README.md). The patchify hosts gain from slices (dit_mini_base 1.56x,
-    pi05_mini_base 1.26x). A frozen host (graft_only) takes no stem gradient. benchmarks.experiment then
-    uses 1 slice, and train() says so."""
-    host_trains = cfg.finetune != "graft_only"
+    pi05_mini_base 1.26x). A frozen host (graft_only, or lora: the adapters are in the blocks) takes no
+    stem gradient. benchmarks.experiment then uses 1 slice, and train() says so."""
+    host_trains = cfg.finetune == "full"
     return cfg.microbatches > 1 and host_trains and bool(cfg.host_config().image.stem_strides)
 
 

@@ -73,7 +73,10 @@ def _ln(x, scale=None, bias=None, eps=1e-6):
 
 
 def _lin(x, m):
-    return x @ _p(m.kernel) + (_p(m.bias) if m.bias is not None else 0.0)
+    y = x @ _p(m.kernel) + (_p(m.bias) if m.bias is not None else 0.0)
+    if isinstance(m, nnx.LoRALinear):  # + x A B, the adapter's low-rank path (no alpha scaling)
+        y = y + (x @ _p(m.lora.lora_a)) @ _p(m.lora.lora_b)
+    return y
 
 
 def _swish(x):
@@ -124,8 +127,16 @@ def trained_like():
     return cfg, perturb_params(model, seed=1, std=0.2)
 
 
-def test_velocity_matches_a_float64_reference(trained_like):
-    cfg, model = trained_like
+@pytest.fixture(scope="module")
+def lora_like():
+    """dit_tiny_base with rank-2 adapters, every parameter perturbed (B no longer zero)."""
+    cfg = hosts.get_preset("dit_tiny_base").replace(lora_rank=2)
+    return cfg, perturb_params(hosts.create_host(cfg, seed=0), seed=2, std=0.2)
+
+
+@pytest.mark.parametrize("which", ["trained_like", "lora_like"])
+def test_velocity_matches_a_float64_reference(which, request):
+    cfg, model = request.getfixturevalue(which)
     obs = make_obs(cfg)
     obs = dataclasses.replace(obs, token_mask=_mask_tail(obs.token_mask))
     ctx = encode(model, obs)
@@ -158,6 +169,29 @@ def test_observation_tokens_are_their_definition(trained_like):
     assert embs.shape == (2, cfg.obs_len, cfg.width)
     np.testing.assert_allclose(np.asarray(embs, np.float64), want, rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(np.asarray(mask)[:, -1 - cfg.max_text_tokens:-1], obs.token_mask)
+
+
+def test_lora_adapters_start_as_the_base_and_count_in_closed_form(trained_like):
+    """Rank-r adapters on the 7 attention/MLP projections of every block: r (in + out) parameters each,
+    outside the host group (so the base's checkpoint restores into the host), and at init (B = 0) the
+    base's velocity bitwise."""
+    cfg, base = trained_like
+    r, W, F = 2, cfg.width, cfg.mlp_dim
+    lcfg = cfg.replace(lora_rank=r)
+    counts, base_counts = hosts.count_params(lcfg), hosts.count_params(cfg)
+    assert counts["lora"] == cfg.depth * r * ((W + 3 * W) + 2 * W + 2 * W + 3 * W + 2 * W + 2 * (W + F))
+    assert {k: counts[k] for k in ("expert", "host")} == {k: base_counts[k] for k in ("expert", "host")}
+    lora = hosts.create_host(lcfg, seed=5)
+    host_paths = [p for p, _ in nnx.to_flat_state(nnx.state(base, hosts.HOST))]
+    assert [p for p, _ in nnx.to_flat_state(nnx.state(lora, hosts.HOST))] == host_paths
+    nnx.update(lora, nnx.state(base, hosts.HOST))  # the base's weights, fresh adapters
+    assert len(jax.tree.leaves(nnx.state(lora, hosts.LORA))) == 2 * 7 * cfg.depth
+    obs = make_obs(cfg)
+    x_t = jnp.asarray(np.random.default_rng(4).normal(size=(2, cfg.horizon, cfg.action_dim)), jnp.float32)
+    t = jnp.asarray([0.2, 0.7], jnp.float32)
+    v_base = velocity(base, encode(base, obs), x_t, t)
+    v_lora = velocity(lora, encode(lora, obs), x_t, t)
+    assert np.abs(np.asarray(v_base)).max() > 0.1 and np.array_equal(np.asarray(v_lora), np.asarray(v_base))
 
 
 def test_fresh_dit_outputs_zero_velocity():
@@ -255,7 +289,7 @@ def test_registry_routes_names_configs_and_models_to_their_family():
     "make, field",
     [
         (lambda: hosts.PRESETS["dit_mini"].replace(num_heads=3), "num_heads"),
-        (lambda: hosts.PRESETS["dit_mini"].replace(lora_rank=8), "lora_rank"),
+        (lambda: hosts.PRESETS["dit_mini"].replace(lora_rank=-1), "lora_rank"),
         (lambda: hosts.PRESETS["dit_mini"].replace(grafted=(7,)), "grafted"),
         (lambda: hosts.PRESETS["dit_mini"].replace(depth=9), "graft.num_blocks"),
         (lambda: hosts.PRESETS["dit_mini"].replace(image_hw=(70, 96)), "image_hw"),

@@ -17,7 +17,8 @@ API (the same as hosts.pi05's; benchmarks take it through ``hosts`` by preset na
 * Presets: mini (CPU), mini_wide (width 2x the injection: the graft through bridges), tiny and tiny_wide
   (tests), gpu, and the full sizes fastwam and wide_full (counts: ``python -m hosts --preset dit_fastwam
   --count``); ``*_base`` without a graft.
-* No LoRA adapters (lora_rank must be 0).
+* LoRA: ``cfg.replace(lora_rank=r)`` adds rank-r adapters (``nnx.LoRALinear``, B = 0 at init) on every
+  block's attention and MLP projections (``LORA``; benchmarks.train's ``--finetune lora``).
 
 Imports nothing of benchmarks, mujoco or rerun.
 """

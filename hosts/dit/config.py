@@ -44,7 +44,7 @@ class DiTConfig:
     horizon: int = 16
     grafted: Grafted = "last_third"
     graft: GraftConfig | None = None  # None: the base host (no graft)
-    lora_rank: int = 0  # the DiT host has no LoRA adapters (finetune "full" or "graft_only")
+    lora_rank: int = 0  # >0: rank-r LoRA adapters on every block's attention and MLP projections
     num_steps: int = 10  # Euler steps of sample_actions
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = ()
 
@@ -52,10 +52,9 @@ class DiTConfig:
         require(isinstance(self.image, ImageEncoderConfig), "image", self.image, "an ImageEncoderConfig")
         require_ints(self, "width", "depth", "mlp_dim", "num_heads", "num_views", "vocab_size",
                      "max_text_tokens", "state_dim", "action_dim", "horizon", "num_steps")
+        require_ints(self, "lora_rank", low=0)
         require(self.width % self.num_heads == 0, "num_heads", self.num_heads,
                 f"a positive divisor of width {self.width}")
-        require(self.lora_rank == 0, "lora_rank", self.lora_rank,
-                "0: the dit host has no LoRA adapters (finetune 'full' or 'graft_only')")
         p = self.image.patch
         require(isinstance(self.image_hw, (tuple, list)) and len(self.image_hw) == 2
                 and all(isinstance(x, int) and x > 0 and x % p == 0 for x in self.image_hw),

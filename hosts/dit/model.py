@@ -41,17 +41,22 @@ class DiTBlock(nnx.Module):
         kw = dict(rngs=rngs, dtype=dtype, param_dtype=param_dtype)
         zeros = nnx.initializers.zeros
         self.heads = cfg.num_heads
+        # LoRA (cfg.lora_rank > 0) on the attention and MLP projections, as openpi's gemma puts it on the
+        # attention and FFN einsums: nnx.LoRALinear keeps the kernel/bias paths of nnx.Linear (the base's
+        # checkpoint restores into it) and adds lora.lora_a/lora_b (nnx.LoRAParam, B = 0: the base at init)
+        proj = (functools.partial(nnx.LoRALinear, lora_rank=cfg.lora_rank, lora_param_dtype=param_dtype)
+                if cfg.lora_rank else nnx.Linear)
         self.ada = nnx.Linear(W, 6 * W, kernel_init=zeros, bias_init=zeros, **kw)
         self.norm1 = nnx.LayerNorm(W, use_bias=False, use_scale=False, epsilon=1e-6, **kw)
-        self.qkv = nnx.Linear(W, 3 * W, **kw)
-        self.attn_out = nnx.Linear(W, W, **kw)
+        self.qkv = proj(W, 3 * W, **kw)
+        self.attn_out = proj(W, W, **kw)
         self.norm_ca = nnx.LayerNorm(W, epsilon=1e-6, **kw)
-        self.ca_q = nnx.Linear(W, W, **kw)
-        self.ca_kv = nnx.Linear(W, 2 * W, **kw)
-        self.ca_out = nnx.Linear(W, W, **kw)
+        self.ca_q = proj(W, W, **kw)
+        self.ca_kv = proj(W, 2 * W, **kw)
+        self.ca_out = proj(W, W, **kw)
         self.norm2 = nnx.LayerNorm(W, use_bias=False, use_scale=False, epsilon=1e-6, **kw)
-        self.mlp_in = nnx.Linear(W, F, **kw)
-        self.mlp_out = nnx.Linear(F, W, **kw)
+        self.mlp_in = proj(W, F, **kw)
+        self.mlp_out = proj(F, W, **kw)
 
     def obs_kv(self, obs_tokens: jax.Array) -> tuple[jax.Array, jax.Array]:
         k, v = jnp.split(self.ca_kv(obs_tokens), 2, axis=-1)
@@ -120,7 +125,7 @@ def count_params(cfg: DiTConfig) -> dict[str, int]:
     expert = the DiT blocks and the adaLN-Zero final layer; heads = action in/out projections, action
     position embedding and time MLP; obs_encoder = image encoder, view/instruction embeddings, state token
     and its norm; host = expert + heads + obs_encoder; graft = bank builder + injection blocks (+ bridges);
-    total = host + graft.
+    lora = the blocks' adapters (kept out of expert); total = host + graft + lora.
     """
     m = nnx.eval_shape(lambda: DiT(cfg, rngs=nnx.Rngs(0)))
 
@@ -134,8 +139,9 @@ def count_params(cfg: DiTConfig) -> dict[str, int]:
         "obs_encoder": n(m.image_encoder, m.state_proj, m.obs_norm)
         + int(m.view_embed.size + m.text_embed.size),
         "graft": n(m.graft) if m.graft is not None else 0,
-        "lora": 0,
+        "lora": int(sum(x.size for x in jax.tree.leaves(nnx.state(m, core.LORA)))),
     }
+    out["expert"] -= out["lora"]  # nnx.LoRAParam is a Param: keep the adapters out of the expert count
     out["host"] = out["expert"] + out["heads"] + out["obs_encoder"]
-    out["total"] = out["host"] + out["graft"]
+    out["total"] = out["host"] + out["graft"] + out["lora"]
     return out
