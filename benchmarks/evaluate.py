@@ -298,7 +298,9 @@ def env_fns(task: str, config: str, image_hw: tuple[int, int], n_exec: int):
 
 
 def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
-    """raw observation batch -> (action chunk [b h 8] in world units, banks or None); one jit per mode."""
+    """raw observation batch -> (action chunk [b h 8] in world units, banks or None); one jit per mode.
+    A mode the checkpoint cannot run is a ValueError here, before anything compiles."""
+    _check_mode(pol, mode)
     steps = num_steps or pol.host_cfg.num_steps
     host_mode = "base" if not pol.grafted else mode
 

@@ -140,7 +140,6 @@ def expert_chunks(task: str, config: str):
 
 def policy_chunks(pol: E.LoadedPolicy, task: str, num_steps: int, mode: str | None = None, seed: int = 0):
     mode = mode or ("graft" if pol.grafted else "base")
-    E._check_mode(pol, mode)
     act = E.make_actor(pol, mode, num_steps)
     instruction = TASKS[task].instruction
     key = jax.random.PRNGKey(seed)

@@ -113,7 +113,6 @@ class PolicyServer:
     def __init__(self, pol: evaluate.LoadedPolicy, mode: str = "graft", *, num_steps: int | None = None,
                  batch_sizes: Sequence[int] = (1, 2, 4, 8), batch_window_ms: float = 5.0, seed: int = 0):
         mode = mode if pol.grafted else "base"
-        evaluate._check_mode(pol, mode)
         if not batch_sizes or any(not isinstance(s, int) or s < 1 for s in batch_sizes):
             raise ValueError(f"batch_sizes: expected positive ints, got {tuple(batch_sizes)}")
         if batch_window_ms < 0:

@@ -3,8 +3,9 @@ per-call overhead than nnx.jit).
 
 `jit_init` builds a module inside one compiled call (eager init dispatches, and compiles, one op per
 parameter); `jit_split` jits a function of a module over its nnx.State, the graphdef kept static;
-`per_sample_on_cpu` is the one CPU batching rule of the project's attentions. Must not import hosts,
-benchmarks, mujoco or rerun.
+`per_sample_on_cpu` is the one CPU batching rule of the project's attentions; `on_this_device` is the
+one placement of an orbax restore (backbones and train checkpoints). Must not import hosts, benchmarks,
+mujoco or rerun.
 """
 
 from __future__ import annotations
@@ -14,6 +15,19 @@ from typing import Any
 
 import jax
 from flax import nnx
+
+
+def this_device() -> jax.sharding.Sharding:
+    """This process's first device, where the project's single-device restores put arrays."""
+    return jax.sharding.SingleDeviceSharding(jax.devices()[0])
+
+
+def on_this_device(tree: Any) -> Any:
+    """ShapeDtypeStructs of tree's leaves (arrays or orbax metadata: anything with shape and dtype) on
+    this_device(): an orbax restore target. Without one orbax uses the saved sharding, which names the
+    saver's device (cpu:0 for a CPU-trained backbone, cuda:0 for the GPU-trained base) and fails on a
+    machine without it."""
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=this_device()), tree)
 
 
 def jit_init(make: Callable[[], nnx.Module], *filters: Any) -> tuple[Any, ...]:

@@ -27,7 +27,7 @@ from jaxtyping import Array, Float
 
 from graft_jax.config import is_ints, is_real, require, require_ints, require_literals
 from graft_jax.contract import MAX_DEPTH
-from graft_jax.nnx_utils import per_sample_on_cpu
+from graft_jax.nnx_utils import on_this_device, per_sample_on_cpu
 
 Arch = Literal["vit", "conv"]
 
@@ -199,11 +199,7 @@ def load_backbone(directory: str | Path, *, dtype=jnp.float32) -> MiniRecon:
     cfg = _read_config(directory, str(directory), need_params=True)
     abstract = nnx.eval_shape(lambda: MiniRecon(cfg, rngs=nnx.Rngs(0), dtype=dtype))
     graphdef, state = nnx.split(abstract)
-    # onto this process's first device: the saved sharding names the saver's device (cpu:0 from a CPU
-    # run), which orbax cannot place on a GPU machine without a target sharding
-    on_device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=on_device),
-                          nnx.to_pure_dict(state))
+    target = on_this_device(nnx.to_pure_dict(state))  # not the saver's device (cpu:0 on a GPU machine)
     restored = ocp.StandardCheckpointer().restore(directory / "params", target)
     nnx.replace_by_pure_dict(state, restored)
     return nnx.merge(graphdef, state)

@@ -33,6 +33,7 @@ from flax import nnx
 from graft_jax.config import GraftConfig, config_from_dict
 from graft_jax.geometry import FrameParams
 from graft_jax.graft import Graft
+from graft_jax.nnx_utils import on_this_device, this_device
 from graft_jax.train.state import TrainState
 
 REQUIRED_META = ("config", "frame", "norm_stats", "data_position")
@@ -118,15 +119,14 @@ class CheckpointManager:
         step = self._resolve(step)
         meta = self.read_meta(step)
         where = self._where(step)
-        saved_groups = self.saved_tree(step)["params"] or {}
+        saved = self.saved_tree(step)
+        saved_groups = saved["params"] or {}
         wanted = {g: target_params[g] for g in groups}
         # An absent group is an empty one (orbax drops empty subtrees): its parameters are named missing.
         check_params_match({g: saved_groups.get(g) or {} for g in groups}, wanted, where)
         # Restore the whole saved state as saved, verify it, then keep the wanted groups (orbax needs
         # the full structure; the unwanted groups are small next to a training run).
-        as_saved = jax.tree.map(lambda m: jax.ShapeDtypeStruct(m.shape, m.dtype, sharding=_this_device()),
-                                self.saved_tree(step))
-        full = self._read(step, "arrays", state=ocp.args.StandardRestore(as_saved))["state"]
+        full = self._read(step, "arrays", state=ocp.args.StandardRestore(on_this_device(saved)))["state"]
         verify_checksums(full, meta, where)
         out = {}
         for g in groups:
@@ -264,15 +264,9 @@ def _json_frame(frame: Any) -> str:
     return frame if isinstance(frame, str) else json.dumps(frame)
 
 
-def _this_device() -> jax.sharding.Sharding:
-    """Where a restore without a sharding of its own puts arrays. Never the saved sharding: that names the
-    saver's device (cuda:0 for the GPU-trained asset), which this process may not have."""
-    return jax.sharding.SingleDeviceSharding(jax.devices()[0])
-
-
 def _abstract(x: Any, dtype: Any = None) -> Any:
     dtype = x.dtype if dtype is None else dtype
-    return jax.ShapeDtypeStruct(np.shape(x), dtype, sharding=getattr(x, "sharding", None) or _this_device())
+    return jax.ShapeDtypeStruct(np.shape(x), dtype, sharding=getattr(x, "sharding", None) or this_device())
 
 
 def _path_str(path) -> str:
