@@ -48,7 +48,6 @@ from jaxtyping import Array, Float
 from benchmarks import policy
 from benchmarks.diagnostics import (
     _cell_masks,
-    _concat,
     attention_stats,
     linear_probe,
     probe_frames,
@@ -120,14 +119,6 @@ class Readout(nnx.Module):
 def banks_of(graft: Graft, data: dict[str, Any], idx: Array, frame) -> Float[Array, "b v p d"]:
     return graft.bank(tuple(t[idx] for t in data["taps"]), data["depth"][idx], data["K"][idx], data["T"][idx],
                       frame)
-
-
-def frames_of(tasks, configs, seeds: str, image_hw, chunk: int = 128) -> dict[str, Any]:
-    """probe_frames in chunks of seeds (one MJX reset batch each), concatenated."""
-    start, count = (int(x) for x in seeds.split(":"))
-    parts = [probe_frames(tasks, configs, f"{s}:{min(chunk, start + count - s)}", image_hw)
-             for s in range(start, start + count, chunk)]
-    return {k: _concat([p[k] for p in parts]) for k in parts[0]}
 
 
 def inputs(frames, backbone, grid_hw, image_hw) -> dict[str, Any]:
@@ -263,8 +254,8 @@ def run(a: ReadoutArgs, command: str) -> dict[str, Any]:
         raise ValueError(f"host: {a.host!r} has no graft; use a grafted preset such as pi05_mini")
     gcfg, grid, image_hw = cfg.graft, cfg.graft.bank.grid_hw, tuple(cfg.image_hw)
     t0 = time.time()
-    fit_frames = frames_of(a.tasks, a.configs, a.fit_seeds, image_hw)
-    held_frames = frames_of(a.tasks, a.configs, a.seeds, image_hw)
+    fit_frames = probe_frames(a.tasks, a.configs, a.fit_seeds, image_hw)
+    held_frames = probe_frames(a.tasks, a.configs, a.seeds, image_hw)
     frame = policy.fit_frame_from(fit_frames, grid)
     fit, held = inputs(fit_frames, backbone, grid, image_hw), inputs(held_frames, backbone, grid, image_hw)
     mu, sd = fit_frames["rel"].mean(0), fit_frames["rel"].std(0)

@@ -9,7 +9,7 @@ The experiment (benchmarks.experiment) on a small slice, sized for <= 15 min on 
    `python -m benchmarks.base_asset gpu_dit`): train the graft (graft-only warmup, then full fine-tuning,
    p_drop 0.1) and the fair base (the base continued) for the same steps on the same data;
 3. evaluate base, graft, bank-off and bank-shuffle on Clean and Randomized over the first seeds of the
-   test range, and the diagnostics of the trained graft (benchmarks.diagnostics) on 8 validation
+   test range, and the diagnostics of the trained graft (benchmarks.diagnostics) on 10 validation
    seeds; 4. write benchmarks/results/<run>/ report.md (table, per task, the claims, a plain verdict
    with pooled SEs, the diagnostics, the stage table with wall and CPU seconds), results.json,
    ablations.png, diagnostics.png and episode.rrd (rerun, optional).
@@ -45,7 +45,8 @@ class DemoArgs:
     seeds: str = "4000000:30"  # the first 30 seeds of the test range (benchmarks.tasks.seeds)
     num_steps: int = 10  # sampler (Euler) steps at evaluation
     n_exec: int = 12  # executed prefix of each predicted chunk (horizon 16)
-    diagnostics_seeds: str | None = "3000000:8"  # validation seeds of benchmarks.diagnostics (None: skip)
+    # validation seeds of benchmarks.diagnostics (None: skip): 10, one evaluation batch, reuses its compiles
+    diagnostics_seeds: str | None = "3000000:10"
     fast: bool = False  # a smoke run: few demos, steps and seeds (numbers are not meaningful)
     record: bool = True  # write episode.rrd when rerun is installed
 

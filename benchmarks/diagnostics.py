@@ -44,7 +44,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 import hosts
 from benchmarks import policy
-from benchmarks.evaluate import env_fns, load_policy
+from benchmarks.evaluate import env_fns, load_policy, seed_batches
 from benchmarks.fileio import write_json
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
 from graft_jax.train import CheckpointManager
@@ -86,11 +86,14 @@ def probe_frames(
             if any(test_lo <= x < test_lo + test_n for x in s):
                 raise ValueError(f"seeds: {seeds!r} reaches the test seeds {TEST_SEEDS}; use validation")
             env, reset, observe, _ = env_fns(task, config, tuple(image_hw), 1)
-            state = reset(jnp.stack([jax.random.PRNGKey(x) for x in s]))
-            raw = {k: np.asarray(v) for k, v in observe(state).items()}
-            target = np.asarray(jax.vmap(functools.partial(target_fn, env))(state), np.float64)
+            n, batches = len(s), []
+            for b in seed_batches(s):  # the evaluation's batch shapes: its reset/observe compiles serve here
+                state = reset(jnp.stack([jax.random.PRNGKey(x) for x in b]))
+                batches.append({k: np.asarray(v) for k, v in observe(state).items()}
+                               | {"target": np.asarray(jax.vmap(functools.partial(target_fn, env))(state))})
+            raw = {k: np.concatenate([b[k] for b in batches])[:n] for k in batches[0]}
+            target = raw.pop("target").astype(np.float64)
             ee = np.stack([raw["state"][:, 0:3], raw["state"][:, 4:7]], 1).astype(np.float64)
-            n = len(s)
             raw |= {"target": target, "ee": ee, "arm": np.full(n, arm), "rel": target - ee[:, arm],
                     "seed": np.asarray(s), "instruction": [env.instruction] * n, "task": [task] * n,
                     "config": [config] * n}

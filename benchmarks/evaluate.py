@@ -144,9 +144,8 @@ def evaluate(
     done = _read_partial(partial, key)
     out: dict[str, Any] = {}
     pairs = [(t, c) for c in configs for t in tasks if t not in done.get(c, {})]
-    sizes = [_batch_sizes(len(resolve_seeds(t, c, seeds)[: num_seeds or None])) for t, c in pairs]
     hw, horizon = tuple(pol.host_cfg.image_hw), pol.host_cfg.horizon
-    ahead = precompile_env_fns(pairs[1:], sizes[1:], hw, n_exec, horizon)  # while earlier pairs roll out
+    ahead = precompile_env_fns(pairs[1:], seeds, hw, n_exec, horizon, num_seeds)  # while earlier pairs run
     for config in configs:
         per_task = {}
         for task in tasks:
@@ -212,14 +211,20 @@ def rollout(
     collection at 16 worlds of rank_by_size randomized) hung with every XLA thread asleep, although
     sim_jit had the YNNPACK fusions off; batches of 8-10 ran. A GPU runs a whole seed range at once.
     """
-    k, size = _batch_sizes(len(seeds))
-    padded = list(seeds) + [seeds[-1]] * (k * size - len(seeds))
     batches = [
-        _rollout_batch(pol, mode, task, config, padded[i * size: (i + 1) * size], num_steps=num_steps,
-                       n_exec=n_exec, seed=seed, record_to=record_to if i == 0 else None)
-        for i in range(k)
+        _rollout_batch(pol, mode, task, config, b, num_steps=num_steps, n_exec=n_exec, seed=seed,
+                       record_to=record_to if i == 0 else None)
+        for i, b in enumerate(seed_batches(seeds))
     ]
     return tuple(np.concatenate([b[j] for b in batches])[: len(seeds)] for j in range(3))
+
+
+def seed_batches(seeds: Sequence[int]) -> list[list[int]]:
+    """seeds in equal batches of <= MAX_WORLDS[backend] worlds, the last padded with repeats of the final
+    seed (drop the results past len(seeds)): the batch shapes every rollout of this many seeds compiles."""
+    k, size = _batch_sizes(len(seeds))
+    padded = list(seeds) + [seeds[-1]] * (k * size - len(seeds))
+    return [padded[i * size: (i + 1) * size] for i in range(k)]
 
 
 def _batch_sizes(n: int) -> tuple[int, int]:
@@ -228,15 +233,17 @@ def _batch_sizes(n: int) -> tuple[int, int]:
     return k, -(-n // k)
 
 
-def precompile_env_fns(pairs, sizes, image_hw: tuple[int, int], n_exec: int,
-                       horizon: int) -> threading.Thread:
-    """Compile the env functions of the (task, config) pairs ahead of their rollouts, in a background thread.
+def precompile_env_fns(pairs, seeds: str, image_hw: tuple[int, int], n_exec: int, horizon: int,
+                       num_seeds: int | None = None) -> threading.Thread:
+    """Compile the env functions that evaluating the (task, config) pairs on `seeds` (the first num_seeds)
+    rolls out, ahead of their rollouts, in a background thread.
 
     An env's reset/observe/execute compile (tens of seconds each on the CPU, mostly single-threaded XLA)
-    would otherwise stall its first rollout; compiled here while earlier pairs roll out, they land in
-    jit's cache (an ahead-of-time compile is what a later call with the same shapes reuses). A failure
-    here only means that pair compiles on first use.
+    would otherwise stall its first rollout; compiled here while earlier pairs roll out (or while
+    benchmarks.experiment trains), they land in jit's cache (an ahead-of-time compile is what a later call
+    with the same shapes reuses). A failure here only means that pair compiles on first use.
     """
+    sizes = [_batch_sizes(len(resolve_seeds(t, c, seeds)[: num_seeds or None])) for t, c in pairs]
 
     def work():
         for (task, config), (_, size) in zip(pairs, sizes, strict=True):
@@ -287,14 +294,21 @@ def goal_error_fn(task: str, config: str):
     return jax.jit(jax.vmap(lambda st: env.task.goal_error(env.world, st)))
 
 
-@functools.lru_cache(maxsize=16)
+@functools.lru_cache(maxsize=32)
 def env_fns(task: str, config: str, image_hw: tuple[int, int], n_exec: int):
     """(env, reset, observe, execute) jitted over a batch of worlds; cached so every mode reuses them."""
-    env = make_env(task, config)
-    observe = sim_jit(jax.vmap(make_observe(env, images=True, height=image_hw[0], width=image_hw[1])))
-    reset = sim_jit(jax.vmap(env.reset))
+    env, reset, observe = _reset_observe(task, config, image_hw)
     execute = sim_jit(jax.vmap(lambda s, c: execute_chunk(env, s, c, n_exec)[0]))
     return env, reset, observe, execute
+
+
+@functools.lru_cache(maxsize=32)
+def _reset_observe(task: str, config: str, image_hw: tuple[int, int]):
+    """env_fns' (env, reset, observe), one per task/config whatever n_exec: diagnostics and every evaluation
+    share their compiles (tens of seconds per pair on the CPU)."""
+    env = make_env(task, config)
+    observe = sim_jit(jax.vmap(make_observe(env, images=True, height=image_hw[0], width=image_hw[1])))
+    return env, sim_jit(jax.vmap(env.reset)), observe
 
 
 def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):

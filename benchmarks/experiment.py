@@ -124,6 +124,8 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     os.makedirs(out_dir, exist_ok=True)
     with clock.stage("collect"):
         collect_suite(a.data.root, a.data.tasks, a.data.configs, a.episodes, a.collect_batch)
+    tasks = a.eval_tasks or a.data.tasks
+    compiling = _precompile_evaluation(a, arms, tasks, out_dir)
     with clock.stage("load_frames"):
         horizon = max(cfg.host_config().horizon for cfg in arms.values())  # every arm's chunks
         frames = T.load_frames(a.data, horizon=horizon)
@@ -147,7 +149,8 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
         print(f"trained {a.train_only}: {trained[a.train_only]} (--train-only: no evaluation)")
         return {"runs": trained}
     raw = {}
-    tasks = a.eval_tasks or a.data.tasks
+    if compiling is not None:
+        compiling.join()  # before the diagnostics and evaluations that use its compiles
     diag = _diagnostics(a, trained["graft"], tasks, out_dir, clock)
     record_to = None
     if a.record:
@@ -184,6 +187,20 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     print(report.stage_table(clock.rows))
     print(f"report: {paths['report']}")
     return {"paths": paths, "summary": summary, "raw": raw, "runs": trained}
+
+
+def _precompile_evaluation(a: ExperimentArgs, arms: dict, tasks, out_dir: str):
+    """E.precompile_env_fns of every evaluated task/config, in a thread started before training: the
+    simulator's compiles (tens of seconds a pair, single-threaded on the CPU) overlap the training stages
+    instead of stalling the first evaluation. None (nothing to compile) for --train-only or when every arm
+    is trained and every mode has a kept evaluation file."""
+    done = all(_finished(cfg) for cfg in arms.values()) and all(
+        os.path.exists(os.path.join(out_dir, f"eval_{m}.json")) for m in a.modes)
+    if a.train_only or done:
+        return None
+    host = arms["graft"].host_config()
+    return E.precompile_env_fns([(t, c) for c in a.data.configs for t in tasks], a.seeds,
+                                tuple(host.image_hw), a.n_exec, host.horizon)
 
 
 def evaluate_kept(path: str, run_dir: str, mode: str, tasks, configs, ev: dict, clock, stage: str,

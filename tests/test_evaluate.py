@@ -135,6 +135,14 @@ def _no_precompile(*args, **kwargs):
     return thread
 
 
+def test_env_fns_of_any_n_exec_share_one_reset_and_observe():
+    """Diagnostics (n_exec 1) and every evaluation of a task/config reuse one jitted reset and observe,
+    so their compiles are paid once; execute is per n_exec."""
+    one, twelve = E.env_fns("touch_top", "clean", (72, 96), 1), E.env_fns("touch_top", "clean", (72, 96), 12)
+    assert one[0] is twelve[0] and one[1] is twelve[1] and one[2] is twelve[2] and one[3] is not twelve[3]
+    assert E.env_fns("touch_top", "randomized", (72, 96), 1)[1] is not one[1]
+
+
 def test_a_killed_evaluation_resumes_with_the_pairs_it_had_left(checkpoints, monkeypatch, tmp_path):
     """evaluate(partial=...) keeps each finished (config, task); a rerun evaluates only the rest and
     returns what an uninterrupted run does; other weights or settings start from scratch."""

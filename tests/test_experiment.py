@@ -11,6 +11,7 @@ import json
 import math
 import os
 import shutil
+import threading
 
 import numpy as np
 import pytest
@@ -104,15 +105,24 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
             json.dump(diag, fh)
         return diag
 
+    precompiled = []
+
+    def fake_precompile(pairs, seeds, image_hw, n_exec, horizon):
+        precompiled.append((pairs, seeds, image_hw, n_exec, horizon))
+        thread = threading.Thread(target=lambda: None)
+        thread.start()
+        return thread
+
     monkeypatch.setattr(X.E, "evaluate", fake_evaluate)
     monkeypatch.setattr(X.diagnostics, "run", fake_diagnostics)
+    monkeypatch.setattr(X.E, "precompile_env_fns", fake_precompile)
     args = X.ExperimentArgs(run="smoke", base=asset, data=data, backbone=str(tmp / "backbone"), steps=2,
                             graft_warmup_steps=0, batch_size=4, seeds="3000000:6", num_steps=2, n_exec=4,
                             episodes=1)  # write_demos' one episode per dir: reused, nothing collected
     # --train-only base: that arm alone, no evaluation; the full run below finds it finished and keeps it.
     only = X.run_experiment(dataclasses.replace(args, train_only="base"))
     fair = tmp / "runs" / "smoke" / "base_fair" / "checkpoints"
-    assert set(only["runs"]) == {"base"} and evaluated == [] and diagnosed == []
+    assert set(only["runs"]) == {"base"} and evaluated == [] and diagnosed == [] and precompiled == []
     assert sorted(os.listdir(tmp / "runs" / "smoke")) == ["base_fair"]
     fair_mtime = os.path.getmtime(fair / "2")
     capsys.readouterr()
@@ -124,6 +134,10 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     assert evaluated == [("base_fair" if m == "base" else "graft", m, ("touch_top",), "3000000:6", 2, 4)
                          for m in X.MODES]
     assert diagnosed == [("graft", args.diagnostics_seeds)]
+    # The evaluated pairs' simulator compiles were started before training, at the evaluation's settings.
+    host = X._arm(args, "mini_graft", "graft", "runs/smoke", graft_warmup_steps=0).host_config()
+    assert precompiled == [([("touch_top", c) for c in data.configs], "3000000:6", tuple(host.image_hw), 4,
+                            host.horizon)]
     for arm in ("graft", "base_fair"):
         meta = CheckpointManager(str(tmp / "runs" / "smoke" / arm / "checkpoints")).read_meta()
         assert meta["config"]["init_from"] == asset and meta["config"]["steps"] == 2
@@ -144,6 +158,7 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     mtimes = [os.path.getmtime(f) for f in kept]
     again = X.run_experiment(args)  # nothing retrained, re-evaluated or re-diagnosed
     assert again["raw"] == out["raw"] and len(evaluated) == len(X.MODES) and len(diagnosed) == 1
+    assert len(precompiled) == 1  # nothing left to evaluate: nothing compiled ahead
     assert mtimes == [os.path.getmtime(f) for f in kept]
     # A new seed range is a new evaluation: every mode again, the trained arms kept.
     later = dataclasses.replace(args, seeds="3000006:6")
