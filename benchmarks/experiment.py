@@ -5,6 +5,9 @@
     python -m benchmarks.experiment cpu --seeds 5000000:100   # check the result on other seeds
     python -m benchmarks.experiment cpu --train-only base &   # the fair base on the free core, beside:
     python -m benchmarks.experiment cpu                       # ... which keeps it and trains the graft
+    python -m benchmarks.experiment cpu --modes base &        # or split it: the fair base and its evaluation,
+    python -m benchmarks.experiment cpu --modes graft bank_off bank_shuffle  # beside the graft's; then the
+    python -m benchmarks.experiment cpu                       # whole run keeps every stage, writes the report
 
 From the base at `--base` (default: the shipped benchmarks/assets/dit_mini_base, post-trained on the
 suite as the paper's WAM hosts are; point it at a generic base for the paper's pi0.5 protocol), the
@@ -73,7 +76,7 @@ class ExperimentArgs:
     seeds: str = TEST_SEEDS  # "committed" or "START:COUNT" (benchmarks.tasks.seeds)
     num_steps: int = 10  # sampler (Euler) steps at evaluation
     n_exec: int = 12  # executed prefix of each 16-action chunk
-    modes: tuple[str, ...] = MODES
+    modes: tuple[str, ...] = MODES  # evaluated (and the arms they need trained); the report shows these
     dtype: str = "float32"
     collect_batch: int = 8  # worlds per collection rollout (16 can hang on the 2-core CPU: base_asset)
     # benchmarks.diagnostics of the trained graft (probe, ||Delta||/||H||, attention on the target) on
@@ -132,8 +135,11 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     print(f"training frames: {len(frames['state'])}")
     backbone = load_backbone(a.backbone)
     trained = {}
+    # the arms to train: --train-only's, else those the evaluated modes need (base: the fair base; every other
+    # mode: the graft), so `--modes base` beside `--modes graft bank_off` splits an experiment over two cores
+    wanted = {a.train_only} if a.train_only else {"base" if m == "base" else "graft" for m in a.modes}
     for name, cfg in arms.items():
-        if a.train_only not in (None, name):
+        if name not in wanted:
             continue
         kw = {}
         if name == "graft" and not _finished(cfg):
@@ -150,8 +156,9 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
         return {"runs": trained}
     raw = {}
     if compiling is not None:
-        compiling.join()  # before the diagnostics and evaluations that use its compiles
-    diag = _diagnostics(a, trained["graft"], tasks, out_dir, clock)
+        with clock.stage("sim_compile"):  # what is left of it: the diagnostics and evaluations use it
+            compiling.join()
+    diag = _diagnostics(a, trained["graft"], tasks, out_dir, clock) if "graft" in trained else None
     record_to = None
     if a.record:
         record_to = os.path.join(out_dir, "episode.rrd") if rerun_available() else None

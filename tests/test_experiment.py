@@ -170,6 +170,12 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     n = len(evaluated)
     X.run_experiment(dataclasses.replace(later, graft_lr_scale=2.0))
     assert [e[1] for e in evaluated[n:]] == ["graft", "bank_off", "bank_shuffle"] and len(diagnosed) == 2
+    # One half of a run split over two cores: `--modes base` trains and evaluates the fair base alone.
+    shutil.rmtree(tmp / "runs" / "smoke" / "graft")
+    n = len(evaluated)
+    split = X.run_experiment(dataclasses.replace(later, seeds="3000012:6", modes=("base",)))
+    assert [e[:2] for e in evaluated[n:]] == [("base_fair", "base")] and len(diagnosed) == 2
+    assert not (tmp / "runs" / "smoke" / "graft").exists() and set(split["raw"]) == {"base"}
 
 
 @pytest.mark.parametrize("base_host, graft_host, stem, finetune, microbatches", [
