@@ -128,16 +128,16 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     with clock.stage("collect"):
         collect_suite(a.data.root, a.data.tasks, a.data.configs, a.episodes, a.collect_batch)
     tasks = a.eval_tasks or a.data.tasks
-    compiling = _precompile_evaluation(a, arms, tasks, out_dir)
+    # the arms to train: --train-only's, else those the evaluated modes need (base: the fair base; every other
+    # mode: the graft), so `--modes base` beside `--modes graft bank_off` splits an experiment over two cores
+    wanted = {a.train_only} if a.train_only else {"base" if m == "base" else "graft" for m in a.modes}
+    compiling = _precompile_evaluation(a, {n: arms[n] for n in wanted}, tasks, out_dir)
     with clock.stage("load_frames"):
         horizon = max(cfg.host_config().horizon for cfg in arms.values())  # every arm's chunks
         frames = T.load_frames(a.data, horizon=horizon)
     print(f"training frames: {len(frames['state'])}")
     backbone = load_backbone(a.backbone)
     trained = {}
-    # the arms to train: --train-only's, else those the evaluated modes need (base: the fair base; every other
-    # mode: the graft), so `--modes base` beside `--modes graft bank_off` splits an experiment over two cores
-    wanted = {a.train_only} if a.train_only else {"base" if m == "base" else "graft" for m in a.modes}
     for name, cfg in arms.items():
         if name not in wanted:
             continue
@@ -199,13 +199,13 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
 def _precompile_evaluation(a: ExperimentArgs, arms: dict, tasks, out_dir: str):
     """E.precompile_env_fns of every evaluated task/config, in a thread started before training: the
     simulator's compiles (tens of seconds a pair, single-threaded on the CPU) overlap the training stages
-    instead of stalling the first evaluation. None (nothing to compile) for --train-only or when every arm
-    is trained and every mode has a kept evaluation file."""
+    instead of stalling the first evaluation. arms: those this run trains. None (nothing to compile) for
+    --train-only or when those arms are trained and every mode has a kept evaluation file."""
     done = all(_finished(cfg) for cfg in arms.values()) and all(
         os.path.exists(os.path.join(out_dir, f"eval_{m}.json")) for m in a.modes)
     if a.train_only or done:
         return None
-    host = arms["graft"].host_config()
+    host = next(iter(arms.values())).host_config()  # both arms are the base's host: one image size, horizon
     return E.precompile_env_fns([(t, c) for c in a.data.configs for t in tasks], a.seeds,
                                 tuple(host.image_hw), a.n_exec, host.horizon)
 

@@ -176,6 +176,9 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     split = X.run_experiment(dataclasses.replace(later, seeds="3000012:6", modes=("base",)))
     assert [e[:2] for e in evaluated[n:]] == [("base_fair", "base")] and len(diagnosed) == 2
     assert not (tmp / "runs" / "smoke" / "graft").exists() and set(split["raw"]) == {"base"}
+    n, k = len(precompiled), len(evaluated)
+    X.run_experiment(dataclasses.replace(later, seeds="3000012:6", modes=("base",)))  # all kept: no compiles
+    assert len(evaluated) == k and len(precompiled) == n
 
 
 @pytest.mark.parametrize("base_host, graft_host, stem, finetune, microbatches", [
