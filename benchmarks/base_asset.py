@@ -19,6 +19,7 @@ not learn the suite (0/50 per task); gpu_dit's recipe is about 37 core-hours on 
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import datetime
 import json
@@ -34,8 +35,8 @@ import jax
 import jax.numpy as jnp
 import tyro
 
+from benchmarks import collect, report
 from benchmarks import evaluate as E
-from benchmarks import report
 from benchmarks import train as T
 from benchmarks.fileio import write_json
 from benchmarks.tasks.seeds import VALIDATION_SEEDS
@@ -162,9 +163,11 @@ def collect_suite(root: str, tasks, configs, episodes: int, batch: int, image_hw
                   workers: int | None = None) -> None:
     """Demonstrations per task and config, each collected once (a data dir holding them is reused).
 
-    Datasets are collected by `workers` processes at a time (default: one per CPU, at most 2): a
-    dataset's wall is mostly its single-threaded XLA compile, which a second process overlaps. Each
-    process logs to <dir>/collect.log; a finished run of more episodes continues the dir (collect).
+    In this process, `workers` datasets at a time in threads (default: one per CPU, at most 2): a dataset's
+    wall is mostly its single-threaded XLA compiles, which a second thread overlaps, and they land in the
+    process's shared benchmarks.tasks.batched_env, so an evaluation at the same batch size (the experiment's
+    and the demo's: 10 worlds on the CPU) compiles nothing again. A finished run of more episodes continues
+    the dir (collect). A failed dataset stops the others that have not started and is named.
     """
     pending = []
     for task in tasks:
@@ -174,30 +177,27 @@ def collect_suite(root: str, tasks, configs, episodes: int, batch: int, image_hw
                 print(f"demonstrations: reusing {out}")
                 continue
             shards = -(-episodes // batch)  # equal shards: one compiled batch shape
-            pending.append((out, [sys.executable, "-m", "benchmarks.collect", "--task", task, "--config",
-                                  config, "--out", out, "--episodes", str(episodes), "--batch",
-                                  str(-(-episodes // shards)), "--height", str(image_hw[0]), "--width",
-                                  str(image_hw[1])]))
-    workers = workers or min(2, os.cpu_count() or 1)
-    running: list[tuple[str, subprocess.Popen]] = []
-    while pending or running:
-        while pending and len(running) < workers:
-            out, cmd = pending.pop(0)
-            os.makedirs(out, exist_ok=True)
-            print("+", " ".join(cmd[1:]), flush=True)
-            with open(os.path.join(out, "collect.log"), "a") as log:
-                running.append((out, subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                                      env=dict(os.environ, PYTHONPATH=ROOT))))
-        time.sleep(0.5)
-        for out, proc in list(running):
-            if proc.poll() is None:
-                continue
-            running.remove((out, proc))
-            if proc.returncode:
-                for _, other in running:
-                    other.terminate()
-                raise RuntimeError(f"collect into {out} failed (exit {proc.returncode}); see its collect.log")
-            print(f"demonstrations: {out} ({_collected(out)} episodes)", flush=True)
+            pending.append(collect.CollectArgs(task=task, config=config, episodes=episodes, out=out,
+                                               batch=-(-episodes // shards), height=image_hw[0],
+                                               width=image_hw[1]))
+    if not pending:
+        return
+
+    def one(args: collect.CollectArgs) -> None:
+        print("+", args.command(), flush=True)
+        try:
+            collect.collect(args)
+        except Exception as e:
+            raise RuntimeError(f"collect into {args.out} failed: {type(e).__name__}: {e}") from e
+        print(f"demonstrations: {args.out} ({_collected(args.out)} episodes)", flush=True)
+
+    with concurrent.futures.ThreadPoolExecutor(workers or min(2, os.cpu_count() or 1)) as pool:
+        futures = [pool.submit(one, args) for args in pending]
+        for f in concurrent.futures.as_completed(futures):
+            if f.exception() is not None:
+                for other in futures:
+                    other.cancel()
+                raise f.exception()
 
 
 def _collected(out: str) -> int:

@@ -2,12 +2,13 @@
 
     python -m benchmarks.collect --task touch_top --config clean --episodes 64 --out data/demo/touch_top/clean
 
-Runs `--episodes` episodes of the task's scripted expert, `--batch` worlds at a time (jit(vmap) over
-worlds): the expert predicts a chunk of `--expert-horizon` actions from privileged state, the env
-executes its first `--expert-exec`, and the observation is rendered at *every* control step before its
-action (so a policy may observe at any step; chunk boundaries are a subset). Only successful episodes
-are kept; the count is printed and stored in meta.json. Seeds: episode i resets with
-jax.random.PRNGKey(seed_start + i), skipping the task's committed evaluation seeds (seeds.json).
+Runs `--episodes` episodes of the task's scripted expert, `--batch` worlds at a time (the process's shared
+benchmarks.tasks.batched_env, whose compiles an evaluation at the same batch size reuses): the expert
+predicts a chunk of `--expert-horizon` actions from privileged state, the env executes its first
+`--expert-exec`, and the observation is rendered at *every* control step before its action (so a policy
+may observe at any step; chunk boundaries are a subset). Only successful episodes are kept; the count is
+printed and stored in meta.json. Seeds: episode i resets with jax.random.PRNGKey(seed_start + i),
+skipping the task's committed evaluation seeds (seeds.json).
 
 On-disk format (NumPy only: np.load(path) without pickle, json):
   OUT/meta.json    format "spatial-graft-demos/1"; task, config, instruction, image_hw, camera_names,
@@ -47,9 +48,8 @@ import tyro
 from tqdm import tqdm
 
 from benchmarks.fileio import atomic_open, file_sha256, write_json
-from benchmarks.sim import sim_jit
-from benchmarks.sim.observe import make_observe
-from benchmarks.tasks import make_env
+from benchmarks.sim.batched import BatchedEnv
+from benchmarks.tasks import batched_env
 from benchmarks.tasks.seeds import demo_seeds
 from graft_jax import geometry
 from graft_jax.contract import VIEW_NAMES, WRIST_VIEW_IDS
@@ -70,6 +70,11 @@ class CollectArgs:
     height: int = 72
     width: int = 96
 
+    def command(self) -> str:
+        """The command line that collects this (what meta.json records, whoever called collect)."""
+        flags = (f"--{f.name.replace('_', '-')} {getattr(self, f.name)}" for f in dataclasses.fields(self))
+        return "python -m benchmarks.collect " + " ".join(flags)
+
 
 def collect(args: CollectArgs) -> dict:
     """Run the expert, write kept episodes shard by shard; returns meta (also written as meta.json)."""
@@ -78,24 +83,9 @@ def collect(args: CollectArgs) -> dict:
     if not 1 <= args.expert_exec <= args.expert_horizon:
         raise ValueError(f"expert_exec: expected 1 <= expert_exec <= expert_horizon ({args.expert_horizon}), "
                          f"got {args.expert_exec}")
-    env = make_env(args.task, args.config)
-    observe = make_observe(env, height=args.height, width=args.width)
-
-    def chunk(state):  # unbatched: one expert chunk, observing before every executed action
-        plan = env.expert(state, args.expert_horizon)
-
-        def body(s, a):
-            o = observe(s)
-            nxt = env.step(s, a)
-            nxt = jax.tree.map(lambda x, y: jax.numpy.where(s.done, x, y), s, nxt)  # frozen once done
-            return nxt, {"rgb": o["rgb"], "depth_mm": o["depth_mm"], "K": o["K"], "T_cam_to_world":
-                         o["T_cam_to_world"], "state": o["state"], "action": a, "done": s.done}
-
-        s, rec = jax.lax.scan(body, state, plan[: args.expert_exec])
-        rec["anchors"] = geometry.wrist_anchors(rec["T_cam_to_world"], WRIST_VIEW_IDS)
-        return s, rec, plan
-
-    reset, run_chunk = sim_jit(jax.vmap(env.reset)), sim_jit(jax.vmap(chunk))
+    # the process's shared BatchedEnv: an evaluation at this batch size then reuses these compiles
+    sim = batched_env(args.task, args.config, (args.height, args.width))
+    env = sim.env
     n_chunks = -(-env.episode_steps // args.expert_exec)
     seeds = demo_seeds(args.task, args.config, args.seed_start, args.episodes)
     meta = {"format": FORMAT, "task": args.task, "config": args.config, "instruction": env.instruction,
@@ -105,7 +95,7 @@ def collect(args: CollectArgs) -> dict:
             "depth_units": "uint16 millimetres, optical-axis depth, 0 = invalid/miss",
             "observed": "every control step, before its action", "seed_start": args.seed_start,
             "shards": [], "n_attempted": 0,
-            "n_kept": 0, "command": " ".join(["python -m benchmarks.collect", *sys.argv[1:]]),
+            "n_kept": 0, "command": args.command(),
             "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "versions": _versions()}
     os.makedirs(args.out, exist_ok=True)
@@ -114,16 +104,9 @@ def collect(args: CollectArgs) -> dict:
                unit="ep")
     for lo in range(meta["n_attempted"], args.episodes, args.batch):
         batch_seeds = seeds[lo: lo + args.batch]
-        state = reset(jax.vmap(jax.random.PRNGKey)(np.asarray(batch_seeds, np.uint32)))
-        recs, plans = [], []
-        for _ in range(n_chunks):
-            state, rec, plan = run_chunk(state)
-            recs.append(jax.device_get(rec))
-            plans.append(np.asarray(plan))
-            if bool(np.all(np.asarray(state.done))):
-                break
-        rec = {k: np.concatenate([r[k] for r in recs], axis=1) for k in recs[0]}  # [b, steps, ...]
-        arrays = episodes_to_shard(rec, np.stack(plans, 1), np.asarray(state.success), batch_seeds,
+        state = sim.reset(jax.vmap(jax.random.PRNGKey)(np.asarray(batch_seeds, np.uint32)))
+        rec, plans = expert_rollout(sim, state, n_chunks, args.expert_horizon, args.expert_exec)
+        arrays = episodes_to_shard(rec, plans, np.asarray(rec.pop("success")), batch_seeds,
                                    env.instruction, args.task)
         meta["n_attempted"] += len(batch_seeds)
         if arrays is not None:
@@ -137,6 +120,29 @@ def collect(args: CollectArgs) -> dict:
     print(f"{args.task}/{args.config}: kept {meta['n_kept']} of {meta['n_attempted']} expert episodes "
           f"(successful only) -> {args.out}")
     return meta
+
+
+def expert_rollout(sim: BatchedEnv, state, n_chunks: int, horizon: int, n_exec: int
+                   ) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The expert's episodes from reset states: per chunk, `horizon` actions planned from privileged state
+    and the first n_exec executed, the world observed before every action. Returns the step records
+    {rgb, depth_mm, K, T_cam_to_world, anchors, state, action, done: [b, steps, ...], success [b]} and the
+    plans [b, chunks, horizon, 8]; it stops once every world is done."""
+    steps, plans = [], []
+    for _ in range(n_chunks):
+        plan = sim.expert(state, horizon)
+        plans.append(np.asarray(plan))
+        for j in range(n_exec):
+            obs = sim.observe(state)
+            steps.append(jax.device_get(obs | {"action": plan[:, j], "done": state.done}))
+            state = sim.step(state, plan[:, j])
+            if bool(np.all(np.asarray(state.done))):
+                break
+        if bool(np.all(np.asarray(state.done))):
+            break
+    rec = {k: np.stack([s[k] for s in steps], axis=1) for k in steps[0]}
+    rec["anchors"] = np.asarray(geometry.wrist_anchors(rec["T_cam_to_world"], WRIST_VIEW_IDS))
+    return rec | {"success": np.asarray(state.success)}, np.stack(plans, 1)
 
 
 def _resumed_meta(args: CollectArgs, fresh: dict) -> dict:

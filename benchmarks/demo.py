@@ -35,7 +35,7 @@ class DemoArgs:
     base: str = ASSET
     tasks: tuple[str, ...] = DEMO_TASKS
     configs: tuple[str, ...] = ("clean", "randomized")
-    episodes: int = 8  # scripted demonstrations per task per config
+    episodes: int = 10  # scripted demonstrations per task per config (10: one batch of evaluate.MAX_WORLDS)
     frame_stride: int = 2  # every 2nd frame of them: the frozen taps are precomputed for half the frames
     data_dir: str = "data/demo"
     backbone: str = "benchmarks/assets/minirecon_cpu"

@@ -44,8 +44,9 @@ from jaxtyping import Array, Bool, Float, Int
 
 import hosts
 from benchmarks import policy
-from benchmarks.evaluate import env_fns, load_policy, seed_batches
+from benchmarks.evaluate import load_policy, seed_batches
 from benchmarks.fileio import write_json
+from benchmarks.tasks import batched_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
 from graft_jax.train import CheckpointManager
 
@@ -85,11 +86,11 @@ def probe_frames(
             s = resolve_seeds(task, config, seeds)
             if any(test_lo <= x < test_lo + test_n for x in s):
                 raise ValueError(f"seeds: {seeds!r} reaches the test seeds {TEST_SEEDS}; use validation")
-            env, reset, observe, _ = env_fns(task, config, tuple(image_hw), 1)
-            n, batches = len(s), []
+            sim = batched_env(task, config, tuple(image_hw))
+            env, n, batches = sim.env, len(s), []
             for b in seed_batches(s):  # the evaluation's batch shapes: its reset/observe compiles serve here
-                state = reset(jnp.stack([jax.random.PRNGKey(x) for x in b]))
-                batches.append({k: np.asarray(v) for k, v in observe(state).items()}
+                state = sim.reset(jnp.stack([jax.random.PRNGKey(x) for x in b]))
+                batches.append({k: np.asarray(v) for k, v in sim.observe(state).items()}
                                | {"target": np.asarray(jax.vmap(functools.partial(target_fn, env))(state))})
             raw = {k: np.concatenate([b[k] for b in batches])[:n] for k in batches[0]}
             target = raw.pop("target").astype(np.float64)

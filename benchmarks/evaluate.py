@@ -32,10 +32,7 @@ import hosts
 from benchmarks import policy, report
 from benchmarks.fileio import write_json
 from benchmarks.record import record_episode
-from benchmarks.sim import sim_jit
-from benchmarks.sim.env import execute_chunk
-from benchmarks.sim.observe import make_observe
-from benchmarks.tasks import make_env
+from benchmarks.tasks import batched_env, make_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, load_seeds, resolve_seeds  # noqa: F401
 from graft_jax import geometry
 from graft_jax.backbone import load_backbone
@@ -86,6 +83,19 @@ class LoadedPolicy:
             self._cache["frozen"] = policy.make_tap_fn(self.backbone, with_depth=predicted)
         out = self._cache["frozen"](rgb)
         return out if predicted else (out, None)
+
+    def sampler(self, mode: str, num_steps: int):
+        """(params, obs, key) -> normalised action chunk, jitted once per mode and step count: a rollout
+        batch makes a new actor, and a new jitted closure would trace and compile the sampler again
+        (~7 s a batch on the CPU, ~1.2 s even from the persistent compile cache)."""
+        key = ("sampler", mode, num_steps)
+        if key not in self._cache:
+            def run(params, obs, rng):
+                model = policy.merge(self.graphdef, params)
+                return hosts.sample_actions(model, obs, rng, num_steps=num_steps, mode=mode)
+
+            self._cache[key] = jax.jit(run)
+        return self._cache[key]
 
     def banks(self, obs, mode: str) -> np.ndarray:
         """The banks the host builds for obs in mode (jitted once per mode)."""
@@ -144,8 +154,8 @@ def evaluate(
     done = _read_partial(partial, key)
     out: dict[str, Any] = {}
     pairs = [(t, c) for c in configs for t in tasks if t not in done.get(c, {})]
-    hw, horizon = tuple(pol.host_cfg.image_hw), pol.host_cfg.horizon
-    ahead = precompile_env_fns(pairs[1:], seeds, hw, n_exec, horizon, num_seeds)  # while earlier pairs run
+    hw = tuple(pol.host_cfg.image_hw)
+    ahead = precompile_env_fns(pairs[1:], seeds, hw, num_seeds)  # while earlier pairs run
     for config in configs:
         per_task = {}
         for task in tasks:
@@ -233,27 +243,23 @@ def _batch_sizes(n: int) -> tuple[int, int]:
     return k, -(-n // k)
 
 
-def precompile_env_fns(pairs, seeds: str, image_hw: tuple[int, int], n_exec: int, horizon: int,
-                       num_seeds: int | None = None) -> threading.Thread:
+def precompile_env_fns(pairs, seeds: str, image_hw: tuple[int, int], num_seeds: int | None = None
+                       ) -> threading.Thread:
     """Compile the env functions that evaluating the (task, config) pairs on `seeds` (the first num_seeds)
     rolls out, ahead of their rollouts, in a background thread.
 
-    An env's reset/observe/execute compile (tens of seconds each on the CPU, mostly single-threaded XLA)
+    An env's reset/observe/step compile (tens of seconds each on the CPU, mostly single-threaded XLA)
     would otherwise stall its first rollout; compiled here while earlier pairs roll out (or while
     benchmarks.experiment trains), they land in jit's cache (an ahead-of-time compile is what a later call
-    with the same shapes reuses). A failure here only means that pair compiles on first use.
+    with the same shapes reuses; one that collection already made is not made again). A failure here only
+    means that pair compiles on first use.
     """
     sizes = [_batch_sizes(len(resolve_seeds(t, c, seeds)[: num_seeds or None])) for t, c in pairs]
 
     def work():
         for (task, config), (_, size) in zip(pairs, sizes, strict=True):
             try:
-                _, reset, observe, execute = env_fns(task, config, image_hw, n_exec)
-                keys = jax.ShapeDtypeStruct((size, 2), jnp.uint32)
-                state = jax.eval_shape(reset, keys)
-                reset.lower(keys).compile()
-                observe.lower(state).compile()
-                execute.lower(state, jax.ShapeDtypeStruct((size, horizon, 8), jnp.float32)).compile()
+                batched_env(task, config, image_hw).compile(size)
             except Exception as e:  # noqa: BLE001 - best effort: the rollout compiles on demand
                 print(f"precompile {task}/{config}: {type(e).__name__}: {e}")
 
@@ -263,23 +269,24 @@ def precompile_env_fns(pairs, seeds: str, image_hw: tuple[int, int], n_exec: int
 
 
 def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, record_to):
-    env, reset, observe, execute = env_fns(task, config, tuple(pol.host_cfg.image_hw), n_exec)
+    sim = batched_env(task, config, tuple(pol.host_cfg.image_hw))
+    env = sim.env
     act = make_actor(pol, mode, num_steps)
-    state = reset(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
+    state = sim.reset(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
     start = np.asarray(goal_error_fn(task, config)(state), np.float64)
     instruction = [env.instruction] * len(seeds)
     key = jax.random.PRNGKey(seed)
     frames = []
     n_chunks = -(-env.episode_steps // n_exec)
     for c in range(n_chunks):
-        raw = {k: np.asarray(v) for k, v in observe(state).items()}
+        raw = {k: np.asarray(v) for k, v in sim.observe(state).items()}
         raw["instruction"] = instruction
         if c == 0:
             preflight(pol, mode, raw, n_exec, table_z=np.asarray(state.info["table_z"]))
         chunk, banks = act(raw, jax.random.fold_in(key, c), with_banks=bool(record_to))
         if record_to:
             frames.append(_frame(pol, raw, chunk, banks))
-        state = execute(state, jnp.asarray(chunk))
+        state = sim.execute(state, jnp.asarray(chunk), n_exec)
         if bool(np.all(np.asarray(state.done))):
             break
     if record_to:
@@ -294,34 +301,13 @@ def goal_error_fn(task: str, config: str):
     return jax.jit(jax.vmap(lambda st: env.task.goal_error(env.world, st)))
 
 
-@functools.lru_cache(maxsize=32)
-def env_fns(task: str, config: str, image_hw: tuple[int, int], n_exec: int):
-    """(env, reset, observe, execute) jitted over a batch of worlds; cached so every mode reuses them."""
-    env, reset, observe = _reset_observe(task, config, image_hw)
-    execute = sim_jit(jax.vmap(lambda s, c: execute_chunk(env, s, c, n_exec)[0]))
-    return env, reset, observe, execute
-
-
-@functools.lru_cache(maxsize=32)
-def _reset_observe(task: str, config: str, image_hw: tuple[int, int]):
-    """env_fns' (env, reset, observe), one per task/config whatever n_exec: diagnostics and every evaluation
-    share their compiles (tens of seconds per pair on the CPU)."""
-    env = make_env(task, config)
-    observe = sim_jit(jax.vmap(make_observe(env, images=True, height=image_hw[0], width=image_hw[1])))
-    return env, sim_jit(jax.vmap(env.reset)), observe
-
-
 def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
     """raw observation batch -> (action chunk [b h 8] in world units, banks or None); one jit per mode.
     A mode the checkpoint cannot run is a ValueError here, before anything compiles."""
     _check_mode(pol, mode)
     steps = num_steps or pol.host_cfg.num_steps
     host_mode = "base" if not pol.grafted else mode
-
-    @jax.jit
-    def run(params, obs, key):
-        model = policy.merge(pol.graphdef, params)
-        return hosts.sample_actions(model, obs, key, num_steps=steps, mode=host_mode)
+    run = pol.sampler(host_mode, steps)
 
     # bank_off's banks are zero whatever the taps (make_banks; preflight checks it per batch), so its actor
     # never runs the backbone: the largest cost of a grafted rollout on the CPU

@@ -78,7 +78,8 @@ class ExperimentArgs:
     n_exec: int = 12  # executed prefix of each 16-action chunk
     modes: tuple[str, ...] = MODES  # evaluated (and the arms they need trained); the report shows these
     dtype: str = "float32"
-    collect_batch: int = 8  # worlds per collection rollout (16 can hang on the 2-core CPU: base_asset)
+    # worlds per collection rollout: the evaluation's CPU batch (evaluate.MAX_WORLDS); they share compiles
+    collect_batch: int = 10
     # benchmarks.diagnostics of the trained graft (probe, ||Delta||/||H||, attention on the target) on
     # these seeds (validation: never the test range); None skips them.
     diagnostics_seeds: str | None = VALIDATION_SEEDS
@@ -205,9 +206,9 @@ def _precompile_evaluation(a: ExperimentArgs, arms: dict, tasks, out_dir: str):
         os.path.exists(os.path.join(out_dir, f"eval_{m}.json")) for m in a.modes)
     if a.train_only or done:
         return None
-    host = next(iter(arms.values())).host_config()  # both arms are the base's host: one image size, horizon
-    return E.precompile_env_fns([(t, c) for c in a.data.configs for t in tasks], a.seeds,
-                                tuple(host.image_hw), a.n_exec, host.horizon)
+    host = next(iter(arms.values())).host_config()  # both arms are the base's host: one image size
+    pairs = [(t, c) for c in a.data.configs for t in tasks]
+    return E.precompile_env_fns(pairs, a.seeds, tuple(host.image_hw))
 
 
 def evaluate_kept(path: str, run_dir: str, mode: str, tasks, configs, ev: dict, clock, stage: str,

@@ -32,9 +32,8 @@ import tyro
 
 from benchmarks import evaluate as E
 from benchmarks.fileio import write_json
-from benchmarks.sim import sim_jit
-from benchmarks.sim.env import CAPTURE, GRIP_CLOSE, execute_chunk
-from benchmarks.tasks import TASKS, base, make_env
+from benchmarks.sim.env import CAPTURE, GRIP_CLOSE
+from benchmarks.tasks import TASKS, base, batched_env, make_env
 from benchmarks.tasks.seeds import VALIDATION_SEEDS, resolve_seeds
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -59,24 +58,24 @@ class GraspProbeArgs:
 
 def probe(next_chunk, task: str, config: str, seeds, n_exec: int, image_hw=(72, 96)) -> dict[str, np.ndarray]:
     """Roll next_chunk(state, raw observation, chunk index) -> [b, h, 8] out; per-episode arrays (metres)."""
-    env, reset, observe, _ = E.env_fns(task, config, tuple(image_hw), n_exec)
-    arm, obj = PICKS[task]
+    sim = batched_env(task, config, tuple(image_hw))
+    env, arm, obj = sim.env, *PICKS[task]
     w = env.world
-    step, held = _step_fns(task, config)
-    state = reset(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
+    held = _held_fn(task, config)
+    state = sim.reset(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
     b = len(seeds)
     start_z = np.asarray(state.data.xpos[:, w.obj_body[obj], 2])
     out = {"closed": np.zeros(b, bool), "captured": np.zeros(b, bool), "captured_any": np.zeros(b, bool),
            "close_step": np.full(b, -1), "tcp": np.full((b, 3), np.nan), "cube": np.full((b, 3), np.nan),
            "rise": np.zeros(b)}
     for c in range(-(-env.episode_steps // n_exec)):
-        raw = {k: np.asarray(v) for k, v in observe(state).items()}
+        raw = {k: np.asarray(v) for k, v in sim.observe(state).items()}
         chunk = np.asarray(next_chunk(state, raw, c))
         for j in range(n_exec):
             tcp = np.asarray(state.data.mocap_pos[:, w.palm_mocap[arm]])
             cube = np.asarray(state.data.xpos[:, w.obj_body[obj]])
             grip_before, live = np.asarray(state.grip[:, arm]), ~np.asarray(state.done)
-            state = step(state, jnp.asarray(chunk[:, j]))
+            state = sim.step(state, jnp.asarray(chunk[:, j]))
             closes = live & (grip_before < GRIP_CLOSE) & (np.asarray(state.grip[:, arm]) >= GRIP_CLOSE)
             took = np.asarray(held(state))
             first = closes & ~out["closed"]
@@ -95,12 +94,11 @@ def probe(next_chunk, task: str, config: str, seeds, n_exec: int, image_hw=(72, 
 
 
 @functools.lru_cache(maxsize=8)
-def _step_fns(task: str, config: str):
-    """(one control step, the pick's weld held) over a batch, jitted once per task and config."""
+def _held_fn(task: str, config: str):
+    """Whether the pick's weld holds, over a batch, jitted once per task and config."""
     env = make_env(task, config)
     arm, obj = PICKS[task]
-    step = sim_jit(jax.vmap(lambda s, a: execute_chunk(env, s, a[None], 1)[0]))
-    return step, jax.jit(jax.vmap(lambda s: base.held(env.world, s.data, obj)[arm]))
+    return jax.jit(jax.vmap(lambda s: base.held(env.world, s.data, obj)[arm]))
 
 
 def summarize(r: dict[str, np.ndarray]) -> dict:

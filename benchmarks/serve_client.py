@@ -4,7 +4,7 @@
     PYTHONPATH=$PWD:/tmp/openpi_client python -m benchmarks.serve_client --port 8000 --task touch_top \
         [--config clean] [--seed 4000000] [--n-exec 8] [--client openpi|wire] [--out ep.npz] [--wait-s 600]
 
-Each chunk: observe the world (render RGB-D + calibration, benchmarks.evaluate.env_fns with one world),
+Each chunk: observe the world (render RGB-D + calibration, benchmarks.tasks.batched_env with one world),
 send it in the wire layout (benchmarks.wire.to_wire), execute the first --n-exec actions of the reply,
 until the task succeeds or its episode_steps run out. --client openpi uses the published
 openpi_client.websocket_client_policy.WebsocketClientPolicy, --client wire the in-tree benchmarks.wire.Client
@@ -23,6 +23,7 @@ import numpy as np
 import tyro
 
 from benchmarks import evaluate, wire
+from benchmarks.tasks import batched_env
 
 
 def connect(host: str, port: int, client: str, wait_s: float = 0.0):
@@ -52,17 +53,17 @@ def run_episode(client, metadata: dict, task: str, config: str, seed: int, n_exe
     """Observations sent (batched along chunks), chunks received [c H A], success and goal error."""
     hw, horizon = tuple(metadata["image_size"]), int(metadata["action_horizon"])
     n_exec = n_exec or max(horizon // 2, 1)
-    env, reset, observe, execute = evaluate.env_fns(task, config, hw, n_exec)
-    state = reset(jax.random.PRNGKey(seed)[None])  # one world
+    sim = batched_env(task, config, hw)
+    env, state = sim.env, sim.reset(jax.random.PRNGKey(seed)[None])  # one world
     sent, chunks = [], []
     for _ in range(-(-env.episode_steps // n_exec)):
-        frame = {k: np.asarray(v)[0] for k, v in observe(state).items()}
+        frame = {k: np.asarray(v)[0] for k, v in sim.observe(state).items()}
         chunk = np.asarray(client.infer(wire.to_wire(frame, env.instruction))["actions"], np.float32)
         if chunk.shape != (horizon, int(metadata["action_dim"])):
             raise ValueError(f"actions: expected [{horizon}, {metadata['action_dim']}], got {chunk.shape}")
         sent.append(frame)
         chunks.append(chunk)
-        state = execute(state, jnp.asarray(chunk)[None])
+        state = sim.execute(state, jnp.asarray(chunk)[None], n_exec)
         if bool(np.asarray(state.done)[0]):
             break
     error = float(np.asarray(evaluate.goal_error_fn(task, config)(state))[0])

@@ -231,3 +231,41 @@ def test_collect_killed_mid_run_resumes_without_losing_or_repeating_an_episode(t
     np.testing.assert_array_equal(a["episode_seed"], b["episode_seed"])  # none lost, none twice
     np.testing.assert_array_equal(a["state"], b["state"])
     np.testing.assert_array_equal(a["rgb"], b["rgb"])
+
+
+@pytest.mark.slow
+def test_expert_rollout_records_what_one_jitted_scan_of_the_chunk_does(tmp_path):
+    """Collection steps the process's shared BatchedEnv (observe, step, observe, ...) instead of one jitted
+    scan per expert chunk; its records equal that scan's (the collection the shipped base was trained on)."""
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks.sim import sim_jit
+    from benchmarks.sim.env import step_frozen
+    from benchmarks.sim.observe import make_observe
+    from benchmarks.tasks import batched_env
+
+    sim = batched_env("touch_top", "clean", (H, W))
+    env, observe = sim.env, make_observe(sim.env, height=H, width=W)
+
+    def chunk(state):  # the scan collect ran before BatchedEnv
+        plan = env.expert(state, 8)
+
+        def body(s, a):
+            o = observe(s)
+            return step_frozen(env, s, a), o | {"action": a, "done": s.done}
+
+        return jax.lax.scan(body, state, plan[:6])[1]
+
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(2, dtype=jnp.uint32))
+    state = sim.reset(keys)
+    want = jax.device_get(sim_jit(jax.vmap(chunk))(state))
+    got, plans = collect.expert_rollout(sim, state, 1, 8, 6)
+    assert plans.shape == (2, 1, 8, 8) and got["success"].shape == (2,)
+    for k, v in want.items():
+        assert got[k].shape == v.shape, k
+        if v.dtype.kind == "f":
+            np.testing.assert_allclose(got[k], v, atol=1e-5, err_msg=k)
+        else:  # rgb, depth_mm: a ray may flip a pixel where float sums differ in the last bit
+            assert np.mean(got[k] != v) < 1e-3, k
+    np.testing.assert_allclose(got["anchors"], want["T_cam_to_world"][:, :, 1:, :3, 3], atol=1e-6)

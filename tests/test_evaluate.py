@@ -14,6 +14,7 @@ import pytest
 
 from benchmarks import evaluate as E
 from benchmarks import report
+from benchmarks.tasks import batched_env
 
 
 def test_all_modes_on_two_seeds_and_report(checkpoints):
@@ -57,10 +58,10 @@ def _first_observation(n: int = 2):
     import jax
     import jax.numpy as jnp
 
-    env, reset, observe, _ = E.env_fns("touch_top", "clean", (72, 96), 4)
-    state = reset(jnp.stack([jax.random.PRNGKey(s) for s in E.load_seeds("touch_top", "clean")[:n]]))
-    raw = {k: np.asarray(v) for k, v in observe(state).items()}
-    raw["instruction"] = [env.instruction] * n
+    sim = batched_env("touch_top", "clean", (72, 96))
+    state = sim.reset(jnp.stack([jax.random.PRNGKey(s) for s in E.load_seeds("touch_top", "clean")[:n]]))
+    raw = {k: np.asarray(v) for k, v in sim.observe(state).items()}
+    raw["instruction"] = [sim.env.instruction] * n
     return raw, state
 
 
@@ -135,12 +136,28 @@ def _no_precompile(*args, **kwargs):
     return thread
 
 
-def test_env_fns_of_any_n_exec_share_one_reset_and_observe():
-    """Diagnostics (n_exec 1) and every evaluation of a task/config reuse one jitted reset and observe,
-    so their compiles are paid once; execute is per n_exec."""
-    one, twelve = E.env_fns("touch_top", "clean", (72, 96), 1), E.env_fns("touch_top", "clean", (72, 96), 12)
-    assert one[0] is twelve[0] and one[1] is twelve[1] and one[2] is twelve[2] and one[3] is not twelve[3]
-    assert E.env_fns("touch_top", "randomized", (72, 96), 1)[1] is not one[1]
+def test_one_batched_env_per_task_config_and_image_size_steps_frozen_once_done():
+    """Collection, every evaluation and the diagnostics of a task/config share one BatchedEnv (its compiles
+    are paid once); execute runs n_exec compiled steps of each world's chunk and leaves a done world as it
+    was, as benchmarks.sim.env.execute_chunk does."""
+    import jax.numpy as jnp
+
+    sim = batched_env("touch_top", "clean", (72, 96))
+    assert batched_env("touch_top", "clean", (72, 96)) is sim
+    assert batched_env("touch_top", "randomized", (72, 96)) is not sim
+    _, state = _first_observation()
+    state = state.replace(done=jnp.asarray([True, False]))
+    chunk = np.broadcast_to(np.asarray(state.obs["state"])[:, None] + [0.05, 0, 0, 1, 0, 0, 0, 0], (2, 4, 8))
+    after = sim.execute(state, jnp.asarray(chunk, jnp.float32), 3)
+    np.testing.assert_array_equal(np.asarray(after.obs["state"][0]), np.asarray(state.obs["state"][0]))
+    assert int(after.t[0]) == int(state.t[0]) and int(after.t[1]) == int(state.t[1]) + 3
+    # 3 steps of at most MAX_SPEED * control_dt = 2.5 cm towards a target 5 cm away along x
+    moved = np.asarray(after.obs["state"][1, 0] - state.obs["state"][1, 0])
+    assert moved == pytest.approx(0.05, abs=1e-5) and float(after.grip[1, 0]) == 1.0  # closed in 2 steps
+    with pytest.raises(ValueError, match="n_exec"):
+        sim.execute(state, jnp.asarray(chunk), 5)
+    with pytest.raises(ValueError, match="chunk"):
+        sim.execute(state, jnp.asarray(chunk[0]), 1)
 
 
 def test_a_killed_evaluation_resumes_with_the_pairs_it_had_left(checkpoints, monkeypatch, tmp_path):

@@ -107,8 +107,8 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
 
     precompiled = []
 
-    def fake_precompile(pairs, seeds, image_hw, n_exec, horizon):
-        precompiled.append((pairs, seeds, image_hw, n_exec, horizon))
+    def fake_precompile(pairs, seeds, image_hw):
+        precompiled.append((pairs, seeds, image_hw))
         thread = threading.Thread(target=lambda: None)
         thread.start()
         return thread
@@ -136,8 +136,7 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     assert diagnosed == [("graft", args.diagnostics_seeds)]
     # The evaluated pairs' simulator compiles were started before training, at the evaluation's settings.
     host = X._arm(args, "mini_graft", "graft", "runs/smoke", graft_warmup_steps=0).host_config()
-    assert precompiled == [([("touch_top", c) for c in data.configs], "3000000:6", tuple(host.image_hw), 4,
-                            host.horizon)]
+    assert precompiled == [([("touch_top", c) for c in data.configs], "3000000:6", tuple(host.image_hw))]
     for arm in ("graft", "base_fair"):
         meta = CheckpointManager(str(tmp / "runs" / "smoke" / arm / "checkpoints")).read_meta()
         assert meta["config"]["init_from"] == asset and meta["config"]["steps"] == 2
@@ -264,40 +263,38 @@ def test_openloop_references_match_numpy(setup, tmp_path):
 
 
 def test_collect_suite_runs_at_most_workers_and_names_a_failed_dir(tmp_path, monkeypatch):
-    """Pending datasets run `workers` processes at a time; a complete one is reused; a failure names it."""
-    live, peak, started = [0], [0], []
+    """Pending datasets are collected in this process, `workers` at a time (sharing its compiles); a
+    complete one is reused; a failure names its dir."""
+    lock, live, peak, started = threading.Lock(), [0], [0], []
+    both = threading.Barrier(2, timeout=30)  # the first two run at once, or this times out
 
-    class FakeCollect:  # finishes on its second poll and writes the meta a real collect would
-        def __init__(self, cmd, **kw):
-            self.out, self.n = cmd[cmd.index("--out") + 1], int(cmd[cmd.index("--episodes") + 1])
-            self.polls, self.returncode = 0, None
-            started.append(self.out)
+    def fake_collect(args):
+        os.makedirs(args.out, exist_ok=True)  # as collect does
+        with lock:
+            started.append(args)
             live[0] += 1
             peak[0] = max(peak[0], live[0])
+            first_two = len(started) <= 2
+        if first_two and "handover" not in args.out:
+            both.wait()
+        with lock:
+            live[0] -= 1
+        if "handover" in args.out:
+            raise OSError("disk full")
+        collect.write_meta(args.out, {"format": collect.FORMAT, "n_attempted": args.episodes, "shards": []})
 
-        def poll(self):
-            self.polls += 1
-            if self.polls < 2:
-                return None
-            if self.returncode is None:
-                live[0] -= 1
-                self.returncode = 1 if "handover" in self.out else 0
-                collect.write_meta(self.out, {"format": collect.FORMAT, "n_attempted": self.n, "shards": []})
-            return self.returncode
-
-        def terminate(self):
-            pass
-
-    monkeypatch.setattr(base_asset.subprocess, "Popen", FakeCollect)
-    monkeypatch.setattr(base_asset.time, "sleep", lambda s: None)
+    monkeypatch.setattr(base_asset.collect, "collect", fake_collect)
     root = str(tmp_path)
     os.makedirs(os.path.join(root, "touch_top", "clean"))
-    collect.write_meta(os.path.join(root, "touch_top", "clean"), {"format": collect.FORMAT, "n_attempted": 4})
-    base_asset.collect_suite(root, ("touch_top", "stack_on"), ("clean", "randomized"), 4, 2, workers=2)
-    assert sorted(os.path.relpath(s, root) for s in started) == [
+    collect.write_meta(os.path.join(root, "touch_top", "clean"), {"format": collect.FORMAT, "n_attempted": 5})
+    base_asset.collect_suite(root, ("touch_top", "stack_on"), ("clean", "randomized"), 5, 2, workers=2)
+    assert sorted(os.path.relpath(a.out, root) for a in started) == [
         "stack_on/clean", "stack_on/randomized", "touch_top/randomized"]
-    assert peak[0] == 2 and all(base_asset._collected(s) == 4 for s in started)
-    with pytest.raises(RuntimeError, match="handover/clean"):
+    assert peak[0] == 2 and all(base_asset._collected(a.out) == 5 for a in started)
+    # 5 episodes at batch <= 2: 3 equal shards of 2 (one compiled shape); the image size of the suite
+    assert {(a.episodes, a.batch, a.height, a.width) for a in started} == {(5, 2, 72, 96)}
+    assert started[0].command().startswith("python -m benchmarks.collect --task ")
+    with pytest.raises(RuntimeError, match="handover/clean failed: OSError: disk full"):
         base_asset.collect_suite(root, ("handover",), ("clean",), 4, 2, workers=2)
 
 
@@ -312,7 +309,7 @@ ABLATE = {"graft": (5, 3, 0.0), "bank_off": (2, 1, 1.0), "other_backbone": (4, 3
           "fair_base": (1, 0, 2.0)}
 
 
-def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, monkeypatch, capsys):
+def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, monkeypatch, capsys, request):
     import jax
 
     from benchmarks import ablate as A
@@ -353,6 +350,11 @@ def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, mo
     args = A.AblateArgs(run="ablate_smoke", experiment=x,
                         arms=("graft", "fair_base", "bank_off", "other_backbone"))
     cache = jax.config.jax_compilation_cache_dir
+    # every compile cached, however fast: at the session's 0.5 s floor a compile near it could be kept for
+    # one arm and not the other on a loaded machine
+    floor = jax.config.jax_persistent_cache_min_compile_time_secs
+    request.addfinalizer(lambda: jax.config.update("jax_persistent_cache_min_compile_time_secs", floor))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     n_cached = len(os.listdir(cache))
     # Shard 0/2 (graft, bank_off): trains and evaluates its arms; the report waits for the other shard's.
     first = A.run_sweep(dataclasses.replace(args, shard="0/2"))
@@ -360,9 +362,10 @@ def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, mo
     assert sorted(first["raw"]) == ["bank_off", "graft"]
     assert sorted(os.listdir(tmp / "runs" / "ablate_smoke")) == ["graft", "taps"]  # taps: the graft's, cached
     assert len(os.listdir(cache)) > n_cached  # the reference compiled and cached
-    n_cached = len(os.listdir(cache))
+    cached = set(os.listdir(cache))
     A.run_sweep(dataclasses.replace(args, arms=("graft", "other_backbone")))  # the backbone arm alone
-    assert len(os.listdir(cache)) == n_cached  # its step, taps and evaluation: the reference's compiles
+    new = set(os.listdir(cache)) - cached
+    assert not new, new  # its step, taps and evaluation: the reference's compiles
     out = A.run_sweep(dataclasses.replace(args, shard="1/2"))
     assert "missing" not in out
     backbones = {name: bb for name, _, bb, _ in evaluated}

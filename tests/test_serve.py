@@ -29,6 +29,7 @@ import pytest
 
 from benchmarks import evaluate as E
 from benchmarks import serve, wire
+from benchmarks.tasks import batched_env
 from tests.test_train import synth_frames
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -298,16 +299,16 @@ def test_openpi_client_drives_a_full_episode_equal_to_in_process_sampling(checkp
     ep = np.load(out)
     pol = E.load_policy(graft["run_dir"])
     act = E.make_actor(pol, "graft", NUM_STEPS)
-    envx, reset, observe, execute = E.env_fns("touch_top", "clean", (72, 96), 4)
-    state = reset(jax.random.PRNGKey(seed)[None])
+    sim = batched_env("touch_top", "clean", (72, 96))
+    envx, state = sim.env, sim.reset(jax.random.PRNGKey(seed)[None])
     n_chunks = -(-envx.episode_steps // 4)
     assert len(ep["chunks"]) == (n_chunks if not ep["success"] else len(ep["chunks"])) and n_chunks == 13
     for c, chunk in enumerate(ep["chunks"]):
-        raw = {k: np.asarray(v) for k, v in observe(state).items()}
+        raw = {k: np.asarray(v) for k, v in sim.observe(state).items()}
         for k in ("rgb", "depth_mm", "K", "T_cam_to_world", "state"):
             np.testing.assert_array_equal(ep[k][c], raw[k][0])
         raw["instruction"] = [envx.instruction]
         want = act(raw, jax.random.fold_in(jax.random.PRNGKey(0), c)[None])[0]
         np.testing.assert_array_equal(chunk, want[0])
-        state = execute(state, jnp.asarray(want))
+        state = sim.execute(state, jnp.asarray(want), 4)
     assert bool(np.asarray(state.success)[0]) == bool(ep["success"])

@@ -1,8 +1,9 @@
 """The functional env core (MuJoCo Playground style): reset(key) -> State, step(state, action) -> State.
 
-Unbatched and jit-able; batch with `jax.vmap(env.reset)` / `jax.vmap(env.step)` or `BatchedEnv`. Domain
-randomisation (randomized config) happens inside reset. The env holds no learnable state. Imports mujoco,
-jax, flax.struct and benchmarks.sim (world, task) only (never benchmarks.tasks, hosts or graft_jax models).
+Unbatched and jit-able; batch with `jax.vmap(env.reset)` / `jax.vmap(env.step)` or
+benchmarks.sim.batched.BatchedEnv. Domain randomisation (randomized config) happens inside reset. The env
+holds no learnable state. Imports mujoco, jax, flax.struct and benchmarks.sim (world, task) only (never
+benchmarks.tasks, hosts or graft_jax models).
 
 Action a (float32 [8], world frame, metres): [left_xyz, left_grip, right_xyz, right_grip]. xyz is the
 target TCP position; the TCP moves towards it at <= MAX_SPEED (m/s), clipped to the arm's workspace
@@ -145,10 +146,15 @@ def execute_chunk(env: Env, state: State, chunk: Float[Array, "h 8"], n_exec: in
 
     def body(s, a):
         rec = {"state": s.obs["state"], "action": a, "done": s.done}
-        nxt = env.step(s, a)
-        return jax.tree.map(lambda x, y: jnp.where(s.done, x, y), s, nxt), rec
+        return step_frozen(env, s, a), rec
 
     return jax.lax.scan(body, state, chunk[:n_exec])
+
+
+def step_frozen(env: Env, state: State, action: Float[Array, "8"]) -> State:
+    """env.step, except that a world already done stays as it is (unbatched; vmap for a batch)."""
+    nxt = env.step(state, action)
+    return jax.tree.map(lambda x, y: jnp.where(state.done, x, y), state, nxt)
 
 
 def rollout(

@@ -1,10 +1,14 @@
 """The precision task suite: TASKS maps a task name to its Task (benchmarks.sim.task); make_env builds one.
 
 As MuJoCo Playground's registry: `make_env(name)` gives the task in its default config, `make_env(name,
-config)` in 'clean' or 'randomized'. Imports benchmarks.sim; benchmarks.sim never imports this package.
+config)` in 'clean' or 'randomized'; `batched_env(name, config, image_hw)` is that env jitted over a batch
+of worlds, one per process. Imports benchmarks.sim; benchmarks.sim never imports this package.
 """
 
+import functools
+
 from benchmarks.sim import world as W
+from benchmarks.sim.batched import BatchedEnv
 from benchmarks.sim.env import Env
 from benchmarks.tasks.pick_place import Handover, PlaceRelative, RankBySize, StackOn
 from benchmarks.tasks.touch import TouchTop
@@ -23,3 +27,10 @@ def make_env(task_name: str, config: str | None = None) -> Env:
         raise ValueError(f"config: expected 'clean' or 'randomized', got {config!r}")
     randomized = config == "randomized"
     return Env(task=task, randomized=randomized, world=W.build(task.world_spec(randomized)))
+
+
+@functools.lru_cache(maxsize=32)
+def batched_env(task_name: str, config: str, image_hw: tuple[int, int]) -> BatchedEnv:
+    """make_env's env jitted over a batch of worlds (benchmarks.sim.batched), one per process and image
+    size: collection, evaluation and the diagnostics share its compiles (tens of seconds on the CPU)."""
+    return BatchedEnv.of(make_env(task_name, config), tuple(image_hw))
