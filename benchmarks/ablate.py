@@ -14,7 +14,9 @@ the features buy) and ablations.png (each arm's success minus the reference's, p
 and Randomized, as the paper's Fig. ablations (b); and the paired goal-error difference in cm).
 
 Resumable: a finished arm is never retrained (its last checkpoint is the recipe's last step) and a kept
-evaluation is reused while its seeds, settings and weights are the same (experiment.evaluate_kept).
+evaluation is reused while its seeds, settings and weights are the same (experiment.evaluate_kept). The eval
+files also keep the trained arm's recipe (its TrainConfig), so a checkout without runs/ (a new session's)
+keeps every arm whose evaluations are committed and trains only the others (experiment.kept_evaluation).
 `--shard I/N` trains and evaluates every N-th arm from the I-th, so arms run as independent jobs; the
 report is written by whichever process finds every arm evaluated. One XLA compile per distinct step: the
 persistent compilation cache (runs/jax_cache) serves arms whose traced computation is the same (another
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import json
 import math
 import os
 import sys
@@ -47,10 +50,12 @@ from benchmarks.experiment import (
     _machine,
     _train_once,
     evaluate_kept,
+    kept_evaluation,
 )
 from benchmarks.fileio import write_json, write_text
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
+from graft_jax.config import config_to_dict
 
 REFERENCE = "graft"
 
@@ -188,7 +193,18 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
     _enable_compile_cache(os.path.join("runs", "jax_cache"))
     mine = my_arms(a)
     configs = {n: arm_config(a, n, runs) for n in a.arms if ARMS[n].trains}
-    todo = [n for n in mine if n in configs and not _finished(configs[n])]
+    # each trained arm's recipe, as the eval files keep it (JSON: tuples are lists)
+    recipes = {n: json.loads(json.dumps(config_to_dict(c))) for n, c in configs.items()}
+    tasks = x.eval_tasks or x.data.tasks
+    ev = {n: dict(seeds=x.seeds, num_steps=ARMS[n].num_steps or x.num_steps, n_exec=x.n_exec) for n in a.arms}
+
+    def kept(name: str) -> dict | None:  # the arm's evaluation kept for its recipe, with or without weights
+        return kept_evaluation(os.path.join(out_dir, f"eval_{name}.json"), tasks, x.data.configs, ev[name],
+                               recipes[ARMS[name].of or name])
+
+    # an arm is trained unless it is, or every evaluation of its weights is kept (a checkout without runs/)
+    todo = [n for n in mine if n in configs and not _finished(configs[n])
+            and not all(kept(e) for e in a.arms if (ARMS[e].of or e) == n)]
     backbones: dict[str, Any] = {}
     if todo:
         os.makedirs(x.data.root, exist_ok=True)
@@ -212,24 +228,25 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
             with clock.stage(f"train_{name}"):
                 _train_once(cfg, frames, **kw)
         del frames, taps
-    tasks = x.eval_tasks or x.data.tasks
     raw = {}
     for name in a.arms:
         arm = ARMS[name]
         trained = configs[arm.of or name]  # the arm whose weights are evaluated
-        run_dir = trained.run_dir
-        ev = dict(seeds=x.seeds, num_steps=arm.num_steps or x.num_steps, n_exec=x.n_exec)
+        run_dir, recipe = trained.run_dir, recipes[arm.of or name]
         path = os.path.join(out_dir, f"eval_{name}.json")
-        if name in mine:
-            if not _finished(trained):
+        if not _finished(trained):
+            if kept(name) is not None:  # evaluated in a checkout that held the weights: the file names them
+                raw[name] = kept(name)
+            elif name in mine:
                 print(f"{name}: {trained.exp_name} is not trained yet (another shard's); evaluated later")
-                continue
+            continue
+        if name in mine:
             bb = _backbone(backbones, trained.backbone) if arm.mode != "base" else None
-            raw[name] = evaluate_kept(path, run_dir, arm.mode, tasks, x.data.configs, ev, clock,
-                                      f"eval_{name}", backbone=bb)
-        elif os.path.exists(path) and _finished(trained):
-            raw[name] = evaluate_kept(path, run_dir, arm.mode, tasks, x.data.configs, ev, clock,
-                                      f"eval_{name}")  # kept by another shard (a stale one is redone here)
+            raw[name] = evaluate_kept(path, run_dir, arm.mode, tasks, x.data.configs, ev[name], clock,
+                                      f"eval_{name}", backbone=bb, recipe=recipe)
+        elif os.path.exists(path):
+            raw[name] = evaluate_kept(path, run_dir, arm.mode, tasks, x.data.configs, ev[name], clock,
+                                      f"eval_{name}", recipe=recipe)  # another shard's (stale: redone)
     missing = [n for n in a.arms if n not in raw]
     if missing:
         print(f"not yet evaluated: {missing} (other shards'); the last shard to finish writes the report")

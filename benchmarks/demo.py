@@ -27,6 +27,7 @@ from benchmarks.base_asset import ASSET
 from benchmarks.experiment import ExperimentArgs, run_experiment
 
 DEMO_TASKS = ("touch_top", "place_relative", "stack_on")
+BUDGET_MIN = 15  # of wall on a quiet 2-core CPU from a fresh clone; the report's stage table checks it
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,6 +63,7 @@ def to_experiment(a: DemoArgs) -> ExperimentArgs:
         episodes=a.episodes, backbone=a.backbone, steps=a.steps, graft_warmup_steps=a.graft_warmup_steps,
         batch_size=a.batch_size, seeds=a.seeds, num_steps=a.num_steps, n_exec=a.n_exec,
         collect_batch=a.episodes, record=a.record, diagnostics_seeds=a.diagnostics_seeds,
+        budget_min=None if a.fast else BUDGET_MIN,
     )
 
 

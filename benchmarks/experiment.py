@@ -84,17 +84,20 @@ class ExperimentArgs:
     # these seeds (validation: never the test range); None skips them.
     diagnostics_seeds: str | None = VALIDATION_SEEDS
     record: bool = False  # episode.rrd of the first graft episode (rerun-sdk, optional)
+    # the wall budget of this run, in minutes, that the report's stage table checks its total against
+    budget_min: float | None = None
     # Train this one arm and stop: run `--train-only base` on the free core beside the full experiment,
     # which then finds that arm finished (the same TrainConfig) and keeps it.
     train_only: Literal["graft", "base"] | None = None
 
 
 PRESETS = {
-    "cpu": ("2-core CPU (<= 3 h, resumable): 5 tasks x 2 configs x 100 test seeds.", ExperimentArgs()),
+    "cpu": ("2-core CPU (<= 3 h, resumable): 5 tasks x 2 configs x 100 test seeds.",
+            ExperimentArgs(budget_min=180)),
     "gpu": (
         "one GPU (<= 25 min): 5 tasks x 2 configs x 100 test seeds, longer training.",
         ExperimentArgs(run="experiment_gpu", steps=3000, graft_warmup_steps=300, batch_size=128,
-                       microbatches=1),
+                       microbatches=1, budget_min=25),
     ),
     "validation": (
         "the CPU protocol on the validation seeds: where recipe choices are made.",
@@ -188,6 +191,8 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
         info["diagnostics"] = diagnostics_markdown(diag)
     info |= {"verdict": report.verdict(summary), "stages": clock.rows,
              "total_wall_s": round(clock.total_wall(), 1), "total_cpu_s": round(clock.total_cpu(), 1)}
+    if a.budget_min is not None:
+        info["budget_min"] = a.budget_min
     paths = write_outputs(out_dir, raw, info)
     print(report.table_markdown(summary))
     print(report.claims_markdown(report.claims(summary)))
@@ -212,15 +217,17 @@ def _precompile_evaluation(a: ExperimentArgs, arms: dict, tasks, out_dir: str):
 
 
 def evaluate_kept(path: str, run_dir: str, mode: str, tasks, configs, ev: dict, clock, stage: str,
-                  backbone=None, record_to: str | None = None) -> dict:
+                  backbone=None, record_to: str | None = None, recipe: dict | None = None) -> dict:
     """E.evaluate of run_dir in `mode` with settings ev (seeds, num_steps, n_exec), kept in path.
 
     A kept evaluation must be of these seeds and settings and of these very weights: a retrained arm (or a
     fresh clone's new training next to committed results) is evaluated again. A kill mid-mode keeps its
     finished task/config pairs in path.partial (resumed here); path, which reports read, appears only once
     the mode is complete. backbone: the loaded one of run_dir's graft (None: load_policy loads its own).
+    recipe: the trained arm's TrainConfig (config_to_dict), kept in the file's key: what lets
+    kept_evaluation reuse the file where the weights are gone (benchmarks.ablate, across checkouts).
     """
-    key = {**ev, "tasks": list(tasks), "configs": list(configs), "checkpoint": _fingerprint(run_dir)}
+    key = _eval_key(ev, tasks, configs, recipe) | {"checkpoint": _fingerprint(run_dir)}
     if os.path.exists(path):
         with open(path) as fh:
             saved = json.load(fh)
@@ -232,6 +239,24 @@ def evaluate_kept(path: str, run_dir: str, mode: str, tasks, configs, ev: dict, 
     write_json(path, {"eval": key, "raw": raw})
     os.remove(f"{path}.partial")
     return raw
+
+
+def kept_evaluation(path: str, tasks, configs, ev: dict, recipe: dict) -> dict | None:
+    """The raw result kept in path by evaluate_kept for these settings and this recipe, whatever the weights'
+    fingerprint (None if there is none): for a checkout that no longer holds the weights it was made from.
+    The file still names their fingerprint."""
+    if not os.path.exists(path):
+        return None
+    with open(path) as fh:
+        saved = json.load(fh)
+    key = dict(saved.get("eval", {}))
+    same = key.pop("checkpoint", None) is not None and key == _eval_key(ev, tasks, configs, recipe)
+    return saved["raw"] if same else None
+
+
+def _eval_key(ev: dict, tasks, configs, recipe: dict | None) -> dict:
+    key = {**ev, "tasks": list(tasks), "configs": list(configs)}
+    return key if recipe is None else key | {"recipe": recipe}
 
 
 def _diagnostics(a: ExperimentArgs, graft_run: str, tasks, out_dir: str, clock) -> dict | None:
@@ -318,7 +343,7 @@ def _train_once(cfg: T.TrainConfig, frames, **kw) -> str:
 def write_outputs(out_dir: str, raw: dict, info: dict) -> dict[str, str]:
     """report.write_report (results.json, report.md, ablations.png) with the experiment's own sections:
     the verdict, the diagnostics and the stage table end report.md and join results.json's info."""
-    extra = {k: info[k] for k in ("verdict", "stages", "diagnostics") if k in info}
+    extra = {k: info[k] for k in ("verdict", "stages", "diagnostics", "budget_min") if k in info}
     sections = [("Verdict (graft vs base)", extra.get("verdict", ""))]
     if "diagnostics" in extra:
         sections.append(("Diagnostics of the trained graft", extra["diagnostics"]))
@@ -327,13 +352,23 @@ def write_outputs(out_dir: str, raw: dict, info: dict) -> dict[str, str]:
         sections.append((
             "Stages (seconds)",
             report.stage_table(extra["stages"]) + "\n\n"
-            "CPU seconds are user + sys of the demo and its subprocesses. A quiet 2-core machine needs "
+            + budget_line(extra["stages"], extra.get("budget_min")) +
+            "CPU seconds are user + sys of the run's threads. A quiet 2-core machine needs "
             f"about CPU / 2 = {cpu / 120:.1f} min for the parallel XLA work; compiles and Python use one "
             "core, so expect somewhat more. The wall column is this run's (`machine` above: its load).",
         ))
     return report.write_report(
         out_dir, raw, {k: v for k, v in info.items() if k not in extra}, sections=sections, extra_info=extra
     )
+
+
+def budget_line(rows: list[dict], budget_min: float | None) -> str:
+    """Whether this run's stages fit its wall budget, in words ('' without a budget)."""
+    if budget_min is None:
+        return ""
+    total = sum(r["wall_s"] for r in rows) / 60
+    verdict = "within it" if total <= budget_min else f"over it by {total - budget_min:.1f} min"
+    return f"**Budget: {budget_min:g} min of wall; these stages took {total:.1f} min, {verdict}.** "
 
 
 class StageClock:

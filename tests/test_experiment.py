@@ -16,7 +16,7 @@ import threading
 import numpy as np
 import pytest
 
-from benchmarks import base_asset, collect, report
+from benchmarks import base_asset, collect, demo, report
 from benchmarks import experiment as X
 from benchmarks import train as T
 from graft_jax.train import CheckpointManager
@@ -298,6 +298,16 @@ def test_collect_suite_runs_at_most_workers_and_names_a_failed_dir(tmp_path, mon
         base_asset.collect_suite(root, ("handover",), ("clean",), 4, 2, workers=2)
 
 
+def test_budget_line_checks_the_stage_total():
+    rows = [{"stage": "a", "wall_s": 600.0, "cpu_s": 1.0}, {"stage": "b", "wall_s": 300.0, "cpu_s": 1.0}]
+    assert "took 15.0 min, within it" in X.budget_line(rows, 15)
+    assert "took 15.0 min, over it by 1.0 min" in X.budget_line(rows, 14)
+    assert X.budget_line(rows, None) == ""
+    assert demo.to_experiment(demo.DemoArgs()).budget_min == 15  # the 15 minutes
+    assert demo.to_experiment(demo.DemoArgs(fast=True)).budget_min is None
+    assert X.PRESETS["cpu"][1].budget_min == 180 and X.PRESETS["gpu"][1].budget_min == 25
+
+
 def test_build_command_drops_the_stage():
     assert base_asset._build_command(["cpu", "--stage", "export"]) == "python -m benchmarks.base_asset cpu"
     assert base_asset._build_command(["gpu", "--stage=train", "--seeds", "1:2"]) == (
@@ -390,6 +400,16 @@ def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, mo
     n = len(evaluated)
     again = A.run_sweep(args)
     assert len(evaluated) == n and again["raw"] == out["raw"]
+    # A checkout without runs/ (a new session's) keeps the committed evaluations of the same recipes: it
+    # trains nothing and reports the same; an arm whose recipe changed is trained and evaluated again.
+    shutil.rmtree(tmp / "runs" / "ablate_smoke")
+    fresh = A.run_sweep(args)
+    assert len(evaluated) == n and fresh["raw"] == out["raw"] and not (tmp / "runs" / "ablate_smoke").exists()
+    arms["other_backbone"] = dataclasses.replace(arms["other_backbone"],
+                                                 train={**arms["other_backbone"].train, "p_drop": 0.0})
+    A.run_sweep(args)
+    assert [e[0] for e in evaluated[n:]] == ["other_backbone"]
+    assert sorted(os.listdir(tmp / "runs" / "ablate_smoke")) == ["other_backbone", "taps"]
 
 
 def test_ablate_args_name_bad_arms_and_shards():
