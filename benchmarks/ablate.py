@@ -17,7 +17,8 @@ Resumable: a finished arm is never retrained (its last checkpoint is the recipe'
 evaluation is reused while its seeds, settings and weights are the same (experiment.evaluate_kept). The eval
 files also keep the trained arm's recipe (its TrainConfig), so a checkout without runs/ (a new session's)
 keeps every arm whose evaluations are committed and trains only the others (experiment.kept_evaluation).
-`--shard I/N` trains and evaluates every N-th arm from the I-th, so arms run as independent jobs; the
+`--shard I/N` trains and evaluates every N-th arm from the I-th, so arms run as independent jobs; each arm
+is evaluated as soon as it is trained, so an interrupted sweep keeps every finished arm's result; the
 report is written by whichever process finds every arm evaluated. One XLA compile per distinct step: the
 persistent compilation cache (runs/jax_cache) serves arms whose traced computation is the same (another
 backbone of the same tap shapes, the random-init backbone) from the first one's compile.
@@ -206,6 +207,25 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
     todo = [n for n in mine if n in configs and not _finished(configs[n])
             and not all(kept(e) for e in a.arms if (ARMS[e].of or e) == n)]
     backbones: dict[str, Any] = {}
+
+    def evaluate_arm(name: str) -> dict | None:
+        """The arm's raw result: kept, or evaluated here if it is this process's and its weights are trained;
+        None while neither (another shard's arm, or weights not trained yet)."""
+        arm = ARMS[name]
+        trained, recipe = configs[arm.of or name], recipes[arm.of or name]  # the weights evaluated
+        path = os.path.join(out_dir, f"eval_{name}.json")
+        if not _finished(trained):
+            got = kept(name)  # evaluated in a checkout that held the weights: the file names them
+            if got is None and name in mine:
+                print(f"{name}: {trained.exp_name} is not trained yet (another shard's); evaluated later")
+            return got
+        if name not in mine and not os.path.exists(path):
+            return None
+        # another shard's kept file is read (a stale one is redone here)
+        bb = _backbone(backbones, trained.backbone) if name in mine and arm.mode != "base" else None
+        return evaluate_kept(path, trained.run_dir, arm.mode, tasks, x.data.configs, ev[name], clock,
+                             f"eval_{name}", backbone=bb, recipe=recipe)
+
     if todo:
         os.makedirs(x.data.root, exist_ok=True)
         with clock.stage("collect"), open(os.path.join(x.data.root, ".collect.lock"), "w") as lock:
@@ -227,26 +247,11 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
                 kw = {"backbone": bb, "taps": taps[cfg.backbone]}
             with clock.stage(f"train_{name}"):
                 _train_once(cfg, frames, **kw)
+            for e in mine:  # its evaluations now, so each finished arm's result is on disk as it lands
+                if (ARMS[e].of or e) == name:
+                    evaluate_arm(e)
         del frames, taps
-    raw = {}
-    for name in a.arms:
-        arm = ARMS[name]
-        trained = configs[arm.of or name]  # the arm whose weights are evaluated
-        run_dir, recipe = trained.run_dir, recipes[arm.of or name]
-        path = os.path.join(out_dir, f"eval_{name}.json")
-        if not _finished(trained):
-            if kept(name) is not None:  # evaluated in a checkout that held the weights: the file names them
-                raw[name] = kept(name)
-            elif name in mine:
-                print(f"{name}: {trained.exp_name} is not trained yet (another shard's); evaluated later")
-            continue
-        if name in mine:
-            bb = _backbone(backbones, trained.backbone) if arm.mode != "base" else None
-            raw[name] = evaluate_kept(path, run_dir, arm.mode, tasks, x.data.configs, ev[name], clock,
-                                      f"eval_{name}", backbone=bb, recipe=recipe)
-        elif os.path.exists(path):
-            raw[name] = evaluate_kept(path, run_dir, arm.mode, tasks, x.data.configs, ev[name], clock,
-                                      f"eval_{name}", recipe=recipe)  # another shard's (stale: redone)
+    raw = {n: r for n in a.arms if (r := evaluate_arm(n)) is not None}
     missing = [n for n in a.arms if n not in raw]
     if missing:
         print(f"not yet evaluated: {missing} (other shards'); the last shard to finish writes the report")
