@@ -176,7 +176,9 @@ print("ok", int(s.t.min()), bool(np.isfinite(np.asarray(s.data.qpos)).all()))
 def test_batch64_step_returns_under_sim_jit():
     """jit(vmap(env.step)) over 64 worlds runs: plain jax.jit compiled it, then slept forever on this
     2-core CPU (XLA:CPU YNNPACK fusions; benchmarks.sim.sim_jit turns them off). A subprocess, so a
-    regression fails on the timeout (saying the last stage reached) instead of hanging the suite."""
+    regression fails on the timeout (saying the last stage reached) instead of hanging the suite. It returns
+    in about 30 s on a quiet machine; the generous limit only tells a hang from a loaded machine (240 s was
+    too short beside a second test process and a training job)."""
     import os
     import subprocess
     import sys
@@ -185,9 +187,9 @@ def test_batch64_step_returns_under_sim_jit():
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": root}
     try:
         out = subprocess.run([sys.executable, "-c", _BATCH64_STEP], env=env, capture_output=True, text=True,
-                             timeout=240)
+                             timeout=900)
     except subprocess.TimeoutExpired as e:
         reached = (e.stdout or b"").decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
-        pytest.fail(f"batch-64 reset/step did not return in 240 s; output so far: {reached[-500:]!r}")
+        pytest.fail(f"batch-64 reset/step did not return in 900 s; output so far: {reached[-500:]!r}")
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split()[-3:] == ["ok", "2", "True"]
