@@ -125,6 +125,9 @@ class AblateArgs:
     )
     arms: tuple[str, ...] = tuple(ARMS)
     shard: str | None = None  # "I/N": this process takes every N-th arm from the I-th (independent jobs)
+    # train and evaluate nothing: write the report from the evaluations kept so far (titled partial while
+    # arms are missing), to read where a sweep that spans sessions stands
+    report_partial: bool = False
 
     def __post_init__(self):
         unknown = [a for a in self.arms if a not in ARMS]
@@ -206,6 +209,8 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
     # an arm is trained unless it is, or every evaluation of its weights is kept (a checkout without runs/)
     todo = [n for n in mine if n in configs and not _finished(configs[n])
             and not all(kept(e) for e in a.arms if (ARMS[e].of or e) == n)]
+    if a.report_partial:
+        mine, todo = [], []
     backbones: dict[str, Any] = {}
 
     def evaluate_arm(name: str) -> dict | None:
@@ -251,20 +256,23 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
                 if (ARMS[e].of or e) == name:
                     evaluate_arm(e)
         del frames, taps
-    raw = {n: r for n in a.arms if (r := evaluate_arm(n)) is not None}
+    fetch = kept if a.report_partial else evaluate_arm
+    raw = {n: r for n in a.arms if (r := fetch(n)) is not None}
     missing = [n for n in a.arms if n not in raw]
-    if missing:
+    if missing and not (a.report_partial and REFERENCE in raw):
         print(f"not yet evaluated: {missing} (other shards'); the last shard to finish writes the report")
         return {"raw": raw, "missing": missing}
+    partial = f" (partial: {len(raw)} of {len(a.arms)} arms; not yet evaluated: {', '.join(missing)})"
     info = {
-        "title": f"spatial-graft ablations ({a.run})",
+        "title": f"spatial-graft ablations ({a.run}){partial if missing else ''}",
         "command": command or "python -m benchmarks.ablate " + " ".join(sys.argv[1:]),
         "base": x.base, "steps": x.steps, "batch_size": x.batch_size, "seeds": x.seeds,
         "seed_ranges": (f"evaluated on {x.seeds}, the seed range of `make experiment`'s test seeds "
                         f"{TEST_SEEDS}; recipe choices are made on the validation range {VALIDATION_SEEDS}"),
         "machine": _machine(), "stages": clock.rows,
     }
-    return {"raw": raw, "paths": write_sweep(out_dir, raw, info), "summary": summarize(raw)}
+    out = {"raw": raw, "paths": write_sweep(out_dir, raw, info), "summary": summarize(raw)}
+    return out | ({"missing": missing} if missing else {})
 
 
 def _backbone(cache: dict, spec: str):

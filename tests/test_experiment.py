@@ -371,6 +371,15 @@ def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, mo
     assert first["missing"] == ["fair_base", "other_backbone"]
     assert sorted(first["raw"]) == ["bank_off", "graft"]
     assert sorted(os.listdir(tmp / "runs" / "ablate_smoke")) == ["graft", "taps"]  # taps: the graft's, cached
+    # Where the sweep stands: the kept arms' report, nothing trained or evaluated
+    n_evaluated = len(evaluated)
+    part = A.run_sweep(dataclasses.replace(args, report_partial=True))
+    assert len(evaluated) == n_evaluated and part["missing"] == ["fair_base", "other_backbone"]
+    assert sorted(part["summary"]) == ["bank_off", "graft"]
+    assert part["summary"]["bank_off"]["clean"]["diff"] == pytest.approx(100 * (2 - 5) / 6)
+    assert "(partial: 2 of 4 arms; not yet evaluated: fair_base, other_backbone)" in open(
+        part["paths"]["report"]).read()
+    assert sorted(os.listdir(tmp / "runs" / "ablate_smoke")) == ["graft", "taps"]
     assert len(os.listdir(cache)) > n_cached  # the reference compiled and cached
     cached = set(os.listdir(cache))
     A.run_sweep(dataclasses.replace(args, arms=("graft", "other_backbone")))  # the backbone arm alone
