@@ -136,9 +136,10 @@ def expert_rollout(sim: BatchedEnv, state, n_chunks: int, horizon: int, n_exec: 
             obs = sim.observe(state)
             steps.append(jax.device_get(obs | {"action": plan[:, j], "done": state.done}))
             state = sim.step(state, plan[:, j])
-            if bool(np.all(np.asarray(state.done))):
+            all_done = bool(np.all(np.asarray(state.done)))
+            if all_done:
                 break
-        if bool(np.all(np.asarray(state.done))):
+        if all_done:
             break
     rec = {k: np.stack([s[k] for s in steps], axis=1) for k in steps[0]}
     rec["anchors"] = np.asarray(geometry.wrist_anchors(rec["T_cam_to_world"], WRIST_VIEW_IDS))

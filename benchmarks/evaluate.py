@@ -32,7 +32,7 @@ import hosts
 from benchmarks import policy, report
 from benchmarks.fileio import write_json
 from benchmarks.record import record_episode
-from benchmarks.tasks import batched_env, make_env
+from benchmarks.tasks import batched_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, load_seeds, resolve_seeds  # noqa: F401
 from graft_jax import geometry
 from graft_jax.backbone import load_backbone
@@ -273,7 +273,7 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
     env = sim.env
     act = make_actor(pol, mode, num_steps)
     state = sim.reset(jnp.stack([jax.random.PRNGKey(s) for s in seeds]))
-    start = np.asarray(goal_error_fn(task, config)(state), np.float64)
+    start = np.asarray(sim.goal_error(state), np.float64)
     instruction = [env.instruction] * len(seeds)
     key = jax.random.PRNGKey(seed)
     frames = []
@@ -291,14 +291,7 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
             break
     if record_to:
         record_episode(record_to, frames)
-    return np.asarray(state.success, bool), np.asarray(goal_error_fn(task, config)(state), np.float64), start
-
-
-@functools.lru_cache(maxsize=16)
-def goal_error_fn(task: str, config: str):
-    """Jitted batch of states -> Task.goal_error [b] metres."""
-    env = make_env(task, config)
-    return jax.jit(jax.vmap(lambda st: env.task.goal_error(env.world, st)))
+    return np.asarray(state.success, bool), np.asarray(sim.goal_error(state), np.float64), start
 
 
 def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):

@@ -89,7 +89,7 @@ def probe(next_chunk, task: str, config: str, seeds, n_exec: int, image_hw=(72, 
         if bool(np.all(np.asarray(state.done))):
             break
     out["success"] = np.asarray(state.success, bool)
-    out["goal_error"] = np.asarray(E.goal_error_fn(task, config)(state), np.float64)
+    out["goal_error"] = np.asarray(sim.goal_error(state), np.float64)
     return out
 
 

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from benchmarks import evaluate, wire
+from benchmarks import wire
 from benchmarks.tasks import batched_env
 
 
@@ -66,7 +66,7 @@ def run_episode(client, metadata: dict, task: str, config: str, seed: int, n_exe
         state = sim.execute(state, jnp.asarray(chunk)[None], n_exec)
         if bool(np.asarray(state.done)[0]):
             break
-    error = float(np.asarray(evaluate.goal_error_fn(task, config)(state))[0])
+    error = float(np.asarray(sim.goal_error(state))[0])
     out = {k: np.stack([f[k] for f in sent]) for k in sent[0]}
     return {**out, "chunks": np.stack(chunks), "success": np.asarray(state.success)[0], "goal_error": error}
 

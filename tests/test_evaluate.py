@@ -154,6 +154,15 @@ def test_one_batched_env_per_task_config_and_image_size_steps_frozen_once_done()
     # 3 steps of at most MAX_SPEED * control_dt = 2.5 cm towards a target 5 cm away along x
     moved = np.asarray(after.obs["state"][1, 0] - state.obs["state"][1, 0])
     assert moved == pytest.approx(0.05, abs=1e-5) and float(after.grip[1, 0]) == 1.0  # closed in 2 steps
+    # goal_error: the palm's distance to the box's top centre (touch_top), a float64 NumPy reference
+    w, d = sim.env.world, after.data
+    b, g = w.obj_body[0], w.obj_geom[0]
+    top = np.asarray(d.xpos[:, b], np.float64) + np.einsum(
+        "bij,bj->bi", np.asarray(d.xmat[:, b], np.float64),
+        np.stack([np.zeros(2), np.zeros(2), np.asarray(after.params.geom_size[:, g, 2], np.float64)], 1))
+    ref = np.linalg.norm(np.asarray(d.mocap_pos[:, w.palm_mocap[0]], np.float64) - top, axis=1)
+    np.testing.assert_allclose(np.asarray(sim.goal_error(after)), ref, rtol=1e-6, atol=1e-7)
+    assert np.all(ref > 0.01)  # neither world starts on its goal: the check compares real distances
     with pytest.raises(ValueError, match="n_exec"):
         sim.execute(state, jnp.asarray(chunk), 5)
     with pytest.raises(ValueError, match="chunk"):

@@ -4,6 +4,7 @@
     state = sim.reset(keys)                       # keys [b 2] uint32 -> State with a leading world axis
     obs = sim.observe(state)                      # benchmarks.sim.observe's dict, batched
     state = sim.execute(state, chunk, n_exec)     # the first n_exec actions of chunk [b h 8]
+    metres = sim.goal_error(state)                # Task.goal_error [b]
 
 Collection (benchmarks.collect), evaluation, the diagnostics, the grasp probe and the serving client all
 step through the one cached BatchedEnv of a task, config and image size, so its XLA compiles are paid once
@@ -36,6 +37,7 @@ class BatchedEnv:
     observe: Callable  # State -> {"rgb", "depth_mm", "K", "T_cam_to_world", "state"}, batched
     step: Callable  # (State, action [b 8]) -> State, a world frozen once done (sim.env.step_frozen)
     expert: Callable  # (State, horizon) -> the scripted expert's chunks [b horizon 8], horizon static
+    goal_error: Callable  # State -> Task.goal_error [b] metres
 
     @classmethod
     def of(cls, env: Env, image_hw: tuple[int, int]) -> BatchedEnv:
@@ -46,6 +48,7 @@ class BatchedEnv:
             observe=sim_jit(jax.vmap(make_observe(env, images=True, height=h, width=w))),
             step=sim_jit(jax.vmap(lambda s, a: step_frozen(env, s, a))),
             expert=sim_jit(jax.vmap(env.expert, in_axes=(0, None)), static_argnums=1),
+            goal_error=jax.jit(jax.vmap(lambda st: env.task.goal_error(env.world, st))),
         )
 
     def compile(self, batch: int) -> None:
