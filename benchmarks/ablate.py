@@ -283,7 +283,8 @@ def _backbone(cache: dict, spec: str):
 
 def summarize(raw: dict[str, dict]) -> dict[str, Any]:
     """Per arm: report.summarize per config, and its difference from the reference arm with the pooled SE
-    (report.pooled_diff_se) and the paired goal-error difference (cm, report.paired_difference)."""
+    (report.pooled_diff_se), and paired over the same seeds (report.paired_difference): the goal error (cm)
+    and the success (points; pairing removes how hard each scene is, which the pooled SE carries)."""
     out: dict[str, Any] = {}
     ref = raw[REFERENCE]
     for name, by_cfg in raw.items():
@@ -294,11 +295,14 @@ def summarize(raw: dict[str, dict]) -> dict[str, Any]:
             s, r = report.summarize(by_cfg[c]["per_task"]), report.summarize(ref[c]["per_task"])
             cell = {"avg": s["avg"], "avg_se": s["avg_se"], "diff": s["avg"] - r["avg"],
                     "pooled_se": report.pooled_diff_se(s, r)}
-            e = report.episode_values(by_cfg[c]["per_task"], "goal_error_cm")
-            e_ref = report.episode_values(ref[c]["per_task"], "goal_error_cm")
-            comparable = e is not None and e_ref is not None and e.keys() == e_ref.keys() and len(e) > 1
-            if name != REFERENCE and comparable:
-                cell["goal_error_paired"] = report.paired_difference(e, e_ref, "arm_closer")
+            for key, metric, closer, scale in (("goal_error_cm", "goal_error_paired", "arm_closer", 1.0),
+                                               ("success", "success_paired", "arm_lost", 100.0)):
+                e = report.episode_values(by_cfg[c]["per_task"], key)
+                e_ref = report.episode_values(ref[c]["per_task"], key)
+                comparable = e is not None and e_ref is not None and e.keys() == e_ref.keys() and len(e) > 1
+                if name != REFERENCE and comparable:  # success in points; arm_lost: it fails, graft succeeds
+                    cell[metric] = report.paired_difference({k: scale * v for k, v in e.items()},
+                                                            {k: scale * v for k, v in e_ref.items()}, closer)
             row[c] = cell
         if all(c in row for c in report.CONFIGS):
             row["gap"] = row["clean"]["avg"] - row["randomized"]["avg"]
@@ -308,20 +312,60 @@ def summarize(raw: dict[str, dict]) -> dict[str, Any]:
 
 def table_markdown(summary: dict) -> str:
     lines = ["| arm | what changes | Clean SR | Randomized SR | Clean - graft | Randomized - graft | "
-             "Clean-Rand gap | Clean cm vs graft, paired | Randomized cm vs graft, paired |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "Clean-Rand gap | Clean SR vs graft, paired | Randomized SR vs graft, paired | "
+             "Clean cm vs graft, paired | Randomized cm vs graft, paired |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, row in summary.items():
         cells = [f"{row[c]['avg']:.1f} ± {row[c]['avg_se']:.1f}" for c in report.CONFIGS]
         diffs = ["" if name == REFERENCE else f"{row[c]['diff']:+.1f} ± {row[c]['pooled_se']:.1f}"
                  for c in report.CONFIGS]
+        sr = [_paired(row[c].get("success_paired"), 1) for c in report.CONFIGS]
         cm = [_paired(row[c].get("goal_error_paired")) for c in report.CONFIGS]
         gap = f"{row['gap']:+.1f}" if "gap" in row else ""
-        lines.append(f"| {name} | {ARMS[name].doc} | " + " | ".join(cells + diffs + [gap] + cm) + " |")
+        lines.append(f"| {name} | {ARMS[name].doc} | " + " | ".join(cells + diffs + [gap] + sr + cm) + " |")
     return "\n".join(lines)
 
 
-def _paired(p: dict | None) -> str:
-    return "" if p is None else f"{p['mean']:+.2f} ± {p['se']:.2f}"
+def _paired(p: dict | None, digits: int = 2) -> str:
+    return "" if p is None else f"{p['mean']:+.{digits}f} ± {p['se']:.{digits}f}"
+
+
+def _z(p: dict) -> float:
+    """mean / SE of a paired difference; SE 0 (every pair differs by the same amount, 0 when the arms act
+    alike): +-inf, or 0 for no difference."""
+    if p["se"] > 0:
+        return p["mean"] / p["se"]
+    return math.copysign(math.inf, p["mean"]) if p["mean"] else 0.0
+
+
+PAIRED_METRICS = {"success_paired": "success", "goal_error_paired": "cm"}
+
+
+def family(summary: dict, alpha: float = 0.05) -> list[dict[str, Any]]:
+    """Every paired test of the report (arm x config x {success, cm} against the reference), with its z,
+    two-sided normal p and Holm-adjusted p over the whole family: with ~17 arms, 2 configs and 2 metrics,
+    about 3 of ~70 tests reach |z| >= 2 by chance alone, so one such arm is not yet a finding."""
+    rows = [{"arm": n, "config": c, "metric": m, "z": _z(summary[n][c][m])}
+            for n in summary if n != REFERENCE for c in report.CONFIGS for m in PAIRED_METRICS
+            if m in summary[n].get(c, {})]
+    for r in rows:
+        r["p"] = report.z_two_sided_p(r["z"])
+    for r, adjusted in zip(rows, report.holm([r["p"] for r in rows]), strict=True):
+        r["p_holm"], r["separated_holm"] = adjusted, adjusted < alpha
+    return rows
+
+
+def family_line(rows: list[dict[str, Any]], alpha: float = 0.05) -> str:
+    if not rows:
+        return ""
+    nominal = [r for r in rows if abs(r["z"]) >= 2]
+    held = [f"{r['arm']} {r['config']} {PAIRED_METRICS[r['metric']]} ({r['z']:+.1f} SE, Holm p "
+            f"{r['p_holm']:.3f})" for r in rows if r["separated_holm"]]
+    chance = len(rows) * report.z_two_sided_p(2.0)
+    return (f"**The family of {len(rows)} paired tests** (each arm × config × {{success, cm}} against the "
+            f"full graft): {len(nominal)} reach |z| ≥ 2, where about {chance:.1f} would by chance alone; "
+            f"after Holm's correction at a family-wise {alpha:.0%}, "
+            + ("separated: " + "; ".join(held) if held else "none is separated") + ".")
 
 
 def reading(summary: dict) -> str:
@@ -341,15 +385,16 @@ def reading(summary: dict) -> str:
                 d, se = -cell["diff"], cell["pooled_se"]
                 sep = "separated" if se > 0 and abs(d) >= 2 * se else "not separated"
                 text = f"{c} {d:+.1f} ± {se:.1f} ({sep})"
+                p = cell.get("success_paired")
+                if p is not None:
+                    text += f", paired {-p['mean']:+.1f} ± {p['se']:.1f} ({-_z(p):+.1f} SE)"
                 p = cell.get("goal_error_paired")
                 if p is not None:
-                    # se 0: every pair differs by the same amount (0 when the arms act alike)
-                    z = p["mean"] / p["se"] if p["se"] > 0 else (math.copysign(math.inf, p["mean"])
-                                                                if p["mean"] else 0.0)
-                    text += f", {p['mean']:+.2f} ± {p['se']:.2f} cm ({z:+.1f} SE)"
+                    text += f", {p['mean']:+.2f} ± {p['se']:.2f} cm ({_z(p):+.1f} SE)"
                 parts.append(text)
             out.append(f"- {n} ({ARMS[n].doc}): " + "; ".join(parts))
         out.append("")
+    out.append(family_line(family(summary)))
     return "\n".join(out).strip()
 
 
@@ -393,14 +438,15 @@ def write_sweep(out_dir: str, raw: dict, info: dict) -> dict[str, str]:
     summary = summarize(raw)
     paths = {k: os.path.join(out_dir, f) for k, f in
              (("results", "results.json"), ("report", "report.md"), ("figure", "ablations.png"))}
-    write_json(paths["results"], {"info": info, "raw": raw, "summary": summary})
+    write_json(paths["results"], {"info": info, "raw": raw, "summary": summary, "family": family(summary)})
     bar_chart(summary, paths["figure"], info.get("title", ""))
     md = [f"# {info['title']}", ""]
     md += [f"- {k}: {v}" for k, v in info.items() if k not in ("title", "stages")]
     md += ["", "## Each arm against the full graft", "",
            "Success rate (%), task average ± binomial SE; differences ± the pooled SE of the difference "
-           "(report.pooled_diff_se); goal error: the paired per-episode difference (cm) from the full graft "
-           "on the same seeds, mean ± SE.", "", table_markdown(summary), "", "![ablations](ablations.png)",
+           "(report.pooled_diff_se); paired: the per-episode difference from the full graft on the same "
+           "seeds, mean ± SE, of the success (points) and of the goal error (cm).", "",
+           table_markdown(summary), "", "![ablations](ablations.png)",
            "", "## Reading", "", reading(summary), "", "## Stages (seconds)", "",
            report.stage_table(info["stages"]), ""]
     write_text(paths["report"], "\n".join(md))

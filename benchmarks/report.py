@@ -365,6 +365,23 @@ def paired_difference(a: Mapping[tuple, float], b: Mapping[tuple, float], closer
             closer: int(np.sum(d < 0))}
 
 
+def holm(p_values: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values, in the input order: the i-th smallest p (from 0) times m - i,
+    made monotone and capped at 1. Rejecting where the adjusted p < alpha holds the family-wise error at
+    alpha over all m tests, whatever their dependence."""
+    m = len(p_values)
+    out, running = [0.0] * m, 0.0
+    for rank, i in enumerate(sorted(range(m), key=lambda i: p_values[i])):
+        running = max(running, min(1.0, (m - rank) * p_values[i]))
+        out[i] = running
+    return out
+
+
+def z_two_sided_p(z: float) -> float:
+    """Two-sided normal p-value of a z score: erfc(|z| / sqrt 2)."""
+    return math.erfc(abs(z) / math.sqrt(2.0))
+
+
 def mean_se_median(values: Sequence[float]) -> dict[str, float]:
     x = np.asarray(values, np.float64)
     se = float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else 0.0

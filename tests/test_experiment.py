@@ -441,3 +441,41 @@ def test_ablate_args_name_bad_arms_and_shards():
         expected = {k for k, v in arm.train.items() if getattr(ref, k) != v}
         expected |= {"host_overrides"} if arm.grafted else set()
         assert changed - {"exp_name"} == expected, name
+
+
+def test_ablate_paired_success_and_the_holm_family_closed_form():
+    """The report's paired success (points) and cm differences equal a float64 NumPy reference over the same
+    seeds, and the family of paired tests carries Holm's adjusted p (a closed form on 4 p-values)."""
+    from benchmarks import ablate as A
+    from benchmarks import report as R
+
+    assert R.holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
+    assert R.z_two_sided_p(1.959963984540054) == pytest.approx(0.05)
+
+    def arm(success, cm):
+        return {"per_task": {"touch_top": {"successes": int(sum(success)), "n": len(success),
+                                           "seeds": list(range(len(success))), "success": success,
+                                           "goal_error_cm": cm}}}
+
+    ref = ([1, 1, 0, 0, 1], [1.0, 2.0, 3.0, 4.0, 0.5])
+    off = {"clean": ([0, 1, 0, 0, 0], [2.0, 3.0, 4.0, 5.5, 3.0]), "randomized": ([1, 1, 0, 1, 1], ref[1])}
+    raw = {"graft": {c: arm(*ref) for c in R.CONFIGS}, "bank_off": {c: arm(*off[c]) for c in R.CONFIGS}}
+    s = A.summarize(raw)
+    for c in R.CONFIGS:
+        for i, metric, scale in ((0, "success_paired", 100.0), (1, "goal_error_paired", 1.0)):
+            d = scale * (np.asarray(off[c][i], np.float64) - np.asarray(ref[i], np.float64))
+            got = s["bank_off"][c][metric]
+            assert got["mean"] == pytest.approx(d.mean())
+            assert got["se"] == pytest.approx(d.std(ddof=1) / np.sqrt(d.size))
+    assert s["bank_off"]["clean"]["success_paired"]["arm_lost"] == 2  # fails where the graft succeeded
+    rows = A.family(s)
+    assert [(r["config"], r["metric"]) for r in rows] == [
+        ("clean", "success_paired"), ("clean", "goal_error_paired"),
+        ("randomized", "success_paired"), ("randomized", "goal_error_paired")]
+    assert rows[3]["z"] == 0.0 and rows[3]["p"] == 1.0  # identical goal errors: no difference at all
+    z = [r["z"] for r in rows]
+    p = [math.erfc(abs(v) / math.sqrt(2)) for v in z]
+    assert [r["p_holm"] for r in rows] == pytest.approx(R.holm(p))
+    # clean cm: +1.40 +- 0.29 cm over 5 pairs (z 4.8), the one test Holm keeps among the 4
+    assert [r["separated_holm"] for r in rows] == [False, True, False, False]
+    assert "1 reach |z| ≥ 2" in A.reading(s) and "bank_off clean cm" in A.reading(s)
