@@ -109,10 +109,15 @@ ARMS: dict[str, Arm] = {
     "appearance_only": Arm("appearance only: the taps without geometry", train={"bank_coordinates": "none"}),
     "fair_base": Arm("the base continued for the same steps on the same data (no graft)",
                      recipe="mini_base_fair", mode="base"),
+    # Last, so the shards of the arms above keep their arms. Every arm is one trained run, so its difference
+    # from the reference holds a retrain's noise as well as its switch: this arm measures that noise alone.
+    "graft_seed1": Arm("the reference recipe retrained with training seed 1 (what a retrain alone moves)",
+                       train={"seed": 1}),
 }
 # The readings of the report: each group's arms against the reference (what removing it costs).
 GEOMETRY_ARMS = ("appearance_only", "world_only", "camera_only", "no_fourier")
 FEATURE_ARMS = ("backbone_random", "backbone_conv")
+RETRAIN_ARMS = ("graft_seed1",)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -372,7 +377,8 @@ def reading(summary: dict) -> str:
     """What the geometry buys against what the features buy, in numbers: the reference minus each group's
     arms, separated when the difference is at least 2 pooled SE (success) or 2 SE (paired cm)."""
     out = []
-    for title, group in (("What the geometry buys", GEOMETRY_ARMS), ("What the features buy", FEATURE_ARMS)):
+    for title, group in (("What the geometry buys", GEOMETRY_ARMS), ("What the features buy", FEATURE_ARMS),
+                         ("What a retrain alone moves", RETRAIN_ARMS)):
         rows = [n for n in group if n in summary]
         if not rows:
             continue
