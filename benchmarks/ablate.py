@@ -243,18 +243,21 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
             collect_suite(x.data.root, x.data.tasks, x.data.configs, x.episodes, x.collect_batch)
         with clock.stage("load_frames"):
             frames = T.load_frames(x.data, horizon=max(c.host_config().horizon for c in configs.values()))
-        taps: dict[str, tuple] = {}  # per backbone: the frozen taps of every training frame, computed once
+        # per backbone and depth source: the frozen taps (and predicted depth) of every frame, computed once
+        taps: dict[tuple[str, bool], Any] = {}
         for name in todo:
             cfg, kw = configs[name], {}
             if cfg.backbone and ARMS[name].recipe != "mini_base_fair":
                 bb = _backbone(backbones, cfg.backbone)
-                if cfg.backbone not in taps:
+                key = (cfg.backbone, cfg.bank_depth_source == "predicted")
+                if key not in taps:
                     with clock.stage(f"taps_{name}"):
                         # memory-mapped, one cache per backbone under the sweep's runs: a resumed sweep (or
                         # another shard, in turn) reads them back
-                        cache = os.path.join(runs, "taps", os.path.basename(os.path.normpath(cfg.backbone)))
-                        taps[cfg.backbone] = policy.precompute_taps(bb, frames["rgb"], cache=cache)
-                kw = {"backbone": bb, "taps": taps[cfg.backbone]}
+                        taps[key] = policy.precompute_taps(bb, frames["rgb"], with_depth=key[1],
+                                                           cache=taps_cache_dir(runs, *key))
+                kw = {"backbone": bb, **(dict(zip(("taps", "predicted_depth"), taps[key], strict=True))
+                                         if key[1] else {"taps": taps[key]})}
             with clock.stage(f"train_{name}"):
                 _train_once(cfg, frames, **kw)
             for e in mine:  # its evaluations now, so each finished arm's result is on disk as it lands
@@ -278,6 +281,15 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
     }
     out = {"raw": raw, "paths": write_sweep(out_dir, raw, info), "summary": summarize(raw)}
     return out | ({"missing": missing} if missing else {})
+
+
+def taps_cache_dir(runs: str, backbone: str, with_depth: bool) -> str:
+    """runs/taps/<backbone>[_depth]: one directory per backbone spec and depth source. A spec's basename
+    alone named "random:DIR" as DIR, so the random-init arm and the reference overwrote each other's taps
+    (each then recomputed them: ~8 min a time on one core)."""
+    name = os.path.basename(os.path.normpath(backbone.removeprefix("random:")))
+    return os.path.join(runs, "taps", ("random_" if backbone.startswith("random:") else "") + name
+                        + ("_depth" if with_depth else ""))
 
 
 def _backbone(cache: dict, spec: str):

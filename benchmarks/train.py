@@ -359,11 +359,14 @@ def train(
     *,
     backbone=None,
     taps: tuple[np.ndarray, ...] | None = None,
+    predicted_depth: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Run cfg; returns {"run_dir", "step", "losses" (per logged step), "invariant"}.
 
     frames: in-memory training frames (benchmarks.policy.to_batch layout plus "actions"); None reads
-    cfg.data from disk. backbone/taps: a loaded MiniRecon or its precomputed taps (grafted hosts).
+    cfg.data from disk. backbone/taps: a loaded MiniRecon or its precomputed taps (grafted hosts);
+    predicted_depth [n v gh gw]: the backbone's depth of every frame, beside taps, for bank_depth_source
+    "predicted" (else computed here with the taps, in one encoder pass).
     """
     if not cfg.exp_name:
         raise ValueError("exp_name: expected a non-empty run name (--exp-name NAME)")
@@ -382,8 +385,9 @@ def train(
     grafted = host_cfg.graft is not None
     # bank_depth_source "predicted": the backbone's depth of every frame, computed once as its taps are
     predicted = grafted and host_cfg.graft.bank.depth_source == "predicted"
-    predicted_depth = None
-    if grafted and (taps is None or predicted):
+    if predicted_depth is not None and (not predicted or taps is None):
+        raise ValueError("predicted_depth: expected only beside taps, for bank_depth_source 'predicted'")
+    if grafted and (taps is None or (predicted and predicted_depth is None)):
         backbone = backbone if backbone is not None else _load_backbone(cfg)
         if predicted:  # one encoder pass gives both; taps given by the caller are kept
             own_taps, predicted_depth = policy.precompute_taps(backbone, frames["rgb"], with_depth=True)

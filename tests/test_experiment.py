@@ -421,6 +421,43 @@ def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, mo
     assert sorted(os.listdir(tmp / "runs" / "ablate_smoke")) == ["other_backbone", "taps"]
 
 
+def test_ablate_predicted_depth_arm_gets_its_depth_with_the_taps_from_its_own_cache(setup, monkeypatch):
+    """The predicted-depth arm's taps and depth come from one encoder pass, cached in a directory of their
+    own, and reach train, which then computes neither again; the random-init backbone's cache is not the
+    reference's (both once lived in runs/taps/<basename>, each overwriting the other's)."""
+    from benchmarks import ablate as A
+
+    tmp, data, _, asset, _ = setup
+    monkeypatch.chdir(tmp)
+    for mod in (X, A):
+        monkeypatch.setattr(mod, "ROOT", str(tmp))
+    monkeypatch.setattr(A, "_enable_compile_cache", lambda path: None)
+    got = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake_train(cfg, frames, **kw):
+        got.update(kw, frames=len(frames["state"]))
+        raise Stop
+
+    monkeypatch.setattr(T, "train", fake_train)
+    x = X.ExperimentArgs(base=asset, data=data, backbone=str(tmp / "backbone"), steps=3, graft_warmup_steps=0,
+                         batch_size=4, seeds="3000000:6", num_steps=2, n_exec=4, episodes=1,
+                         diagnostics_seeds=None)
+    args = A.AblateArgs(run="ablate_depth", experiment=x, arms=("graft", "depth_predicted"), shard="1/2")
+    with pytest.raises(Stop):
+        A.run_sweep(args)
+    depth, taps = got["predicted_depth"], got["taps"]
+    assert depth.ndim == 4 and depth.shape[0] == got["frames"] == taps[0].shape[0]
+    assert depth.dtype == np.float32 and np.all(np.isfinite(depth)) and float(depth.min()) > 0
+    runs = str(tmp / "runs" / "ablate_depth")
+    assert sorted(os.listdir(os.path.join(runs, "taps"))) == ["backbone_depth"]
+    assert A.taps_cache_dir(runs, "random:a/minirecon_cpu", False) == os.path.join(runs, "taps",
+                                                                                  "random_minirecon_cpu")
+    assert A.taps_cache_dir(runs, "a/minirecon_cpu/", False) == os.path.join(runs, "taps", "minirecon_cpu")
+
+
 def test_ablate_args_name_bad_arms_and_shards():
     from benchmarks import ablate as A
 

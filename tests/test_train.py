@@ -210,6 +210,10 @@ def test_graft_needs_the_base(runs):
     tmp, frames, *_ = runs
     with pytest.raises(ValueError, match="init_from"):
         T.train(tiny(tmp, "g", host="pi05_tiny"), frames, taps=(np.zeros((8, 3, 432, 16), np.float16),) * 2)
+    # a predicted depth for a graft that reads the measured one (or without the taps it was computed with)
+    with pytest.raises(ValueError, match="^predicted_depth: "):
+        T.train(tiny(tmp, "g", host="pi05_tiny"), frames, taps=(np.zeros((8, 3, 432, 16), np.float16),) * 2,
+                predicted_depth=np.ones((8, 3, 18, 24), np.float32))
 
 
 def test_preset_registry_and_cli_overrides():
