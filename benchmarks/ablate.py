@@ -68,7 +68,7 @@ class Arm:
 
     doc: str
     train: dict = dataclasses.field(default_factory=dict)  # TrainConfig fields of the graft arm replaced
-    grafted: str | None = None  # HostOverrides.grafted ("all": every block)
+    host: dict = dataclasses.field(default_factory=dict)  # HostOverrides fields replaced (grafted, oracle)
     of: str | None = None  # evaluate this arm's weights instead of training (None: trains)
     mode: str = "graft"  # benchmarks.evaluate mode
     num_steps: int | None = None  # sampler steps at evaluation (None: the sweep's)
@@ -85,7 +85,7 @@ ARMS: dict[str, Arm] = {
     "bank_off": Arm("the reference graft evaluated with zero banks", of=REFERENCE, mode="bank_off"),
     "bank_shuffle": Arm("the reference graft evaluated with another episode's banks", of=REFERENCE,
                         mode="bank_shuffle"),
-    "all_blocks": Arm("injection into every block instead of the last third", grafted="all"),
+    "all_blocks": Arm("injection into every block instead of the last third", host={"grafted": "all"}),
     "no_dropout": Arm("no whole-graft dropout (p_drop = 0)", train={"p_drop": 0.0}),
     "no_warmup": Arm("no graft-only warmup: the host adapts from the first update",
                      train={"graft_warmup_steps": 0}),
@@ -113,7 +113,28 @@ ARMS: dict[str, Arm] = {
     # from the reference holds a retrain's noise as well as its switch: this arm measures that noise alone.
     "graft_seed1": Arm("the reference recipe retrained with training seed 1 (what a retrain alone moves)",
                        train={"seed": 1}),
+    # The oracles (issue 38): where the graft's signal is lost. Privileged target positions from the sim
+    # state (Task.oracle_target) reach the policy in training and evaluation alike.
+    "oracle_attention": Arm("the graft with its primary attention replaced by the target's 3x3 cells "
+                            "(perfect selection: its upper bound)", host={"oracle": "attention"}),
+    "oracle_token": Arm("no graft; the true target - end-effector offsets as one extra observation token "
+                        "(what the geometry could buy)", recipe="mini_base_fair", mode="base",
+                        host={"oracle": "token"}),
+    # Candidates that make selection learnable (issue 38, step 2), one switch each, then together. At the
+    # paper's gain 3 (clamp 8) even a perfect cosine margin puts 4.5% of the mass on one of 432 cells.
+    "log_gain": Arm("the logit gain in log space, g = exp(s), from 10, clamped at 100 (Swin-v2's)",
+                    train={"graft_logit_gain_param": "log", "graft_logit_gain_init": 10.0,
+                           "graft_logit_gain_max": 100.0}),
+    "center_keys": Arm("only the keys read centred bank tokens: uniform attention is a mean-pooled path",
+                       train={"graft_center": "keys"}),
+    "graft_lr10": Arm("the graft's learning rate 10x the host's", train={"graft_lr_scale": 10.0}),
+    "selection": Arm("log gain from 10 (clamp 100), keys-only centring and the graft's 10x learning rate",
+                     train={"graft_logit_gain_param": "log", "graft_logit_gain_init": 10.0,
+                            "graft_logit_gain_max": 100.0, "graft_center": "keys", "graft_lr_scale": 10.0}),
 }
+SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection")
+# The oracle reading (issue 38, step 1): the arms that decide where the signal is lost.
+ORACLE_ARMS = ("oracle_attention", "oracle_token", "fair_base")
 # The readings of the report: each group's arms against the reference (what removing it costs).
 GEOMETRY_ARMS = ("appearance_only", "world_only", "camera_only", "no_fourier")
 FEATURE_ARMS = ("backbone_random", "backbone_conv")
@@ -168,15 +189,18 @@ def arm_config(a: AblateArgs, name: str, runs: str) -> T.TrainConfig:
     """The TrainConfig of a trained arm: experiment's recipe on the base's host with the arm's switch."""
     arm, x = ARMS[name], a.experiment
     if arm.recipe == "mini_base_fair":
-        return _arm(x, arm.recipe, name, runs)
+        return _with_host(_arm(x, arm.recipe, name, runs), arm.host)
     cfg = _arm(x, arm.recipe, "graft", runs, graft_warmup_steps=x.graft_warmup_steps, backbone=x.backbone,
                graft_lr_scale=x.graft_lr_scale, graft_logit_scale=x.graft_logit_scale,
                graft_logit_gain_init=x.graft_logit_gain_init, finetune=x.finetune)
-    cfg = dataclasses.replace(cfg, exp_name=name, **arm.train)
-    if arm.grafted is not None:
-        cfg = dataclasses.replace(cfg, host_overrides=dataclasses.replace(cfg.host_overrides,
-                                                                          grafted=arm.grafted))
-    return cfg
+    return _with_host(dataclasses.replace(cfg, exp_name=name, **arm.train), arm.host)
+
+
+def _with_host(cfg: T.TrainConfig, fields: dict) -> T.TrainConfig:
+    """cfg with the arm's HostOverrides fields replaced (none: cfg itself)."""
+    if not fields:
+        return cfg
+    return dataclasses.replace(cfg, host_overrides=dataclasses.replace(cfg.host_overrides, **fields))
 
 
 def my_arms(a: AblateArgs) -> list[str]:
@@ -298,12 +322,12 @@ def _backbone(cache: dict, spec: str):
     return cache[spec]
 
 
-def summarize(raw: dict[str, dict]) -> dict[str, Any]:
+def summarize(raw: dict[str, dict], reference: str = REFERENCE) -> dict[str, Any]:
     """Per arm: report.summarize per config, and its difference from the reference arm with the pooled SE
     (report.pooled_diff_se), and paired over the same seeds (report.paired_difference): the goal error (cm)
     and the success (points; pairing removes how hard each scene is, which the pooled SE carries)."""
     out: dict[str, Any] = {}
-    ref = raw[REFERENCE]
+    ref = raw[reference]
     for name, by_cfg in raw.items():
         row: dict[str, Any] = {}
         for c in report.CONFIGS:
@@ -317,7 +341,7 @@ def summarize(raw: dict[str, dict]) -> dict[str, Any]:
                 e = report.episode_values(by_cfg[c]["per_task"], key)
                 e_ref = report.episode_values(ref[c]["per_task"], key)
                 comparable = e is not None and e_ref is not None and e.keys() == e_ref.keys() and len(e) > 1
-                if name != REFERENCE and comparable:  # success in points; arm_lost: it fails, graft succeeds
+                if name != reference and comparable:  # success in points; arm_lost: it fails, ref succeeds
                     cell[metric] = report.paired_difference({k: scale * v for k, v in e.items()},
                                                             {k: scale * v for k, v in e_ref.items()}, closer)
             row[c] = cell
@@ -383,6 +407,45 @@ def family_line(rows: list[dict[str, Any]], alpha: float = 0.05) -> str:
             f"full graft): {len(nominal)} reach |z| ≥ 2, where about {chance:.1f} would by chance alone; "
             f"after Holm's correction at a family-wise {alpha:.0%}, "
             + ("separated: " + "; ".join(held) if held else "none is separated") + ".")
+
+
+def _gain(cell: dict) -> tuple[float, float, bool]:
+    """(paired success z, paired cm z, separated): an arm beats its reference when its paired success is
+    >= 2 SE above or its paired goal error >= 2 SE below (it ends closer)."""
+    zs = _z(cell["success_paired"]) if "success_paired" in cell else 0.0
+    zc = _z(cell["goal_error_paired"]) if "goal_error_paired" in cell else 0.0
+    return zs, zc, zs >= 2 or zc <= -2
+
+
+def oracle_reading(raw: dict[str, dict]) -> str:
+    """Issue 38's step 1: the oracles and the graft against the fair base, per config, and what that says.
+    token ~ base: the suite does not reward geometry; token > base, attention ~ base: the value path or the
+    injection scale loses it; both > base while the graft ~ base: selection learning is the bottleneck."""
+    if not all(n in raw for n in (*ORACLE_ARMS, REFERENCE)):
+        return ""
+    vs_base = summarize(raw, reference="fair_base")
+    out = ["**The oracles against the fair base** (arm minus fair base; success points paired ± SE, goal "
+           "error cm paired ± SE, negative cm: the arm ends closer; 'beats' at >= 2 SE on either):"]
+    for c in report.CONFIGS:
+        beats = {}
+        for n in ("oracle_token", "oracle_attention", REFERENCE):
+            cell = vs_base[n][c]
+            zs, zc, beats[n] = _gain(cell)
+            out.append(f"- {c}, {n}: {cell['diff']:+.1f} points ({_paired(cell.get('success_paired'), 1)} "
+                       f"paired, {zs:+.1f} SE), {_paired(cell.get('goal_error_paired'))} cm ({zc:+.1f} SE): "
+                       + ("beats the fair base" if beats[n] else "not separated from the fair base"))
+        if not beats["oracle_token"]:
+            verdict = ("even the true target offsets buy nothing here: this suite and budget do not reward "
+                       "geometry (issue 38 step 3 first)")
+        elif not beats["oracle_attention"]:
+            verdict = ("the geometry pays, but perfect selection does not carry it: the value path or the "
+                       "injection scale loses the signal")
+        elif not beats[REFERENCE]:
+            verdict = "both oracles pay while the graft does not: learning to select is the bottleneck"
+        else:
+            verdict = "the graft itself beats the fair base"
+        out.append(f"- **{c}: {verdict}.**")
+    return "\n".join(out)
 
 
 def reading(summary: dict) -> str:
@@ -456,7 +519,9 @@ def write_sweep(out_dir: str, raw: dict, info: dict) -> dict[str, str]:
     summary = summarize(raw)
     paths = {k: os.path.join(out_dir, f) for k, f in
              (("results", "results.json"), ("report", "report.md"), ("figure", "ablations.png"))}
-    write_json(paths["results"], {"info": info, "raw": raw, "summary": summary, "family": family(summary)})
+    extra = {"oracle_reading": oracle_reading(raw)} if all(n in raw for n in ORACLE_ARMS) else {}
+    write_json(paths["results"], {"info": info, "raw": raw, "summary": summary, "family": family(summary),
+                                  **extra})
     bar_chart(summary, paths["figure"], info.get("title", ""))
     md = [f"# {info['title']}", ""]
     md += [f"- {k}: {v}" for k, v in info.items() if k not in ("title", "stages")]
@@ -465,7 +530,7 @@ def write_sweep(out_dir: str, raw: dict, info: dict) -> dict[str, str]:
            "(report.pooled_diff_se); paired: the per-episode difference from the full graft on the same "
            "seeds, mean ± SE, of the success (points) and of the goal error (cm).", "",
            table_markdown(summary), "", "![ablations](ablations.png)",
-           "", "## Reading", "", reading(summary), "", "## Stages (seconds)", "",
+           "", "## Reading", "", reading(summary), "", oracle_reading(raw), "", "## Stages (seconds)", "",
            report.stage_table(info["stages"]), ""]
     write_text(paths["report"], "\n".join(md))
     print(table_markdown(summary))

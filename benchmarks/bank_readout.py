@@ -17,8 +17,9 @@ scored on those of `seeds` (validation; never the test seeds): held-out R^2 and 
 primary-view attention mass on the target's 3x3 grid cells against uniform, every eval_every steps.
 
 Arms (ARMS; one switch each): cosine logits (the graft as trained today) or q.k/sqrt(hd) logits; the
-logit gain starting at 3 (the paper) or at its clamp 8; Adam at 1e-3 or 10x; the bank builder frozen at
-its init (its banks built once: cheap) or trained with the rest.
+logit gain starting at 3 (the paper) or at its clamp 8, or with the clamp raised to 100 and the gain
+starting at 10 or 20 (frozen_cosine_gain10_clamp100, frozen_cosine_gain20_clamp100); Adam at 1e-3 or 10x;
+the bank builder frozen at its init (its banks built once: cheap) or trained with the rest.
 References that need no training: the mean predictor; a float64 ridge (diagnostics.linear_probe) on
 the fresh bank tokens averaged over the target's true 3x3 cells, i.e. what attention would read if it
 found them; and selection_oracle, whether a linear score of one cell's token (fresh bank, or the raw
@@ -68,7 +69,8 @@ class Arm:
     logit_scale: str = "cosine"  # graft_jax GraftConfig.logit_scale
     lr: float = 1e-3  # Adam peak (benchmarks.train's mini and suite presets use 1e-3)
     train_bank: bool = True  # False: the bank builder stays at its init, only attention and head train
-    logit_gain_init: float = 3.0  # the paper's init; its clamp (logit_gain_max) stays at 8
+    logit_gain_init: float = 3.0  # the paper's init
+    logit_gain_max: float = 8.0  # the paper's clamp on the learned gain (min(g, g_max) scales the logits)
 
 
 ARMS: dict[str, Arm] = {
@@ -78,6 +80,10 @@ ARMS: dict[str, Arm] = {
     "frozen_sqrt_head_dim_lr10": Arm(logit_scale="sqrt_head_dim", lr=1e-2, train_bank=False),
     # cosine logits starting at the clamp: a +-8 logit range from step 0 (Adam moves the gain ~lr a step)
     "frozen_cosine_gain8": Arm(logit_gain_init=8.0, train_bank=False),
+    # the clamp 8 holds selection back: 50% of a softmax over 432 cells needs gain x margin >= ln 431 = 6.07
+    "frozen_cosine_gain10_clamp100": Arm(logit_gain_init=10.0, logit_gain_max=100.0, train_bank=False),
+    # the same, starting sharper still: gain 20 lets a cosine margin of 0.3 alone give the cell 50% mass
+    "frozen_cosine_gain20_clamp100": Arm(logit_gain_init=20.0, logit_gain_max=100.0, train_bank=False),
     "cosine": Arm(),  # the whole graft trains, as in benchmarks.train (a bank build per step: slow)
     "sqrt_head_dim": Arm(logit_scale="sqrt_head_dim"),
 }
@@ -133,11 +139,17 @@ def inputs(frames, backbone, grid_hw, image_hw) -> dict[str, Any]:
     }
 
 
+def arm_graft_config(arm: Arm, gcfg):
+    """gcfg with the arm's logit scale, gain init and clamp, in one replace (GraftConfig: init <= clamp)."""
+    return dataclasses.replace(gcfg, logit_scale=arm.logit_scale, logit_gain_init=arm.logit_gain_init,
+                               logit_gain_max=arm.logit_gain_max)
+
+
 def train_arm(arm: Arm, gcfg, host_width: int, frame, fit, held, y_fit, y_held, scale, a: ReadoutArgs):
     """(record, trained nnx.State): curves of held-out R^2, cm error and target attention for one arm.
 
     A frozen bank builder's banks are built once per frame (the bank build is most of a step's cost)."""
-    g = dataclasses.replace(gcfg, logit_scale=arm.logit_scale, logit_gain_init=arm.logit_gain_init)
+    g = arm_graft_config(arm, gcfg)
     model = Readout(init_graft(g, a.seed), host_width, a.block, rngs=nnx.Rngs(a.seed + 1))
     trainable = nnx.Param if arm.train_bank else nnx.All(nnx.Param, nnx.Not(nnx.PathContains("bank")))
     graphdef, params, rest = nnx.split(model, trainable, ...)
@@ -312,10 +324,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     write_json(path, res)
     print(f"mean predictor {res['mean_predictor_cm']:.2f} cm; oracle cells ridge R2 "
           f"{res['oracle_cells_ridge']['r2']:.3f}; uniform 3x3 mass {res['uniform_3x3']:.4f}")
-    print(f"{'arm':<16}{'R2':>8}{'cm':>8}{'3x3 mass':>10}{'entropy':>9}")
+    print(f"{'arm':<30}{'R2':>8}{'cm':>8}{'3x3 mass':>10}{'entropy':>9}")
     for name, r in res["arms"].items():
         f = r["final"]
-        print(f"{name:<16}{f['r2']:>8.3f}{f['cm']:>8.2f}{f['mass_3x3']:>10.4f}{f['entropy']:>9.3f}")
+        print(f"{name:<30}{f['r2']:>8.3f}{f['cm']:>8.2f}{f['mass_3x3']:>10.4f}{f['entropy']:>9.3f}")
     print(f"wrote {path}")
     return res
 

@@ -21,6 +21,8 @@ On-disk format (NumPy only: np.load(path) without pickle, json):
     T_cam_to_world float32 [N, 3, 4, 4]      camera -> world, metres
     anchors        float32 [N, 2, 3]         wrist-camera optical centres (graft_jax.geometry.wrist_anchors)
     state          float32 [N, 8]            [left_xyz, left_grip, right_xyz, right_grip] before the action
+    target         float32 [N, 3]            privileged: what the instruction is about (Task.oracle_target),
+                                             read only by the oracle ablations (absent from older shards)
     action         float32 [N, 8]            executed action at that step (target xyz + grasp flag)
     step           int32   [N]               control step within the episode
     episode        int32   [N]               episode index within the shard
@@ -126,14 +128,14 @@ def expert_rollout(sim: BatchedEnv, state, n_chunks: int, horizon: int, n_exec: 
                    ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """The expert's episodes from reset states: per chunk, `horizon` actions planned from privileged state
     and the first n_exec executed, the world observed before every action. Returns the step records
-    {rgb, depth_mm, K, T_cam_to_world, anchors, state, action, done: [b, steps, ...], success [b]} and the
+    {rgb, depth_mm, K, T_cam_to_world, anchors, state, target, action, done: [b, steps, ...], success [b]} and the
     plans [b, chunks, horizon, 8]; it stops once every world is done."""
     steps, plans = [], []
     for _ in range(n_chunks):
         plan = sim.expert(state, horizon)
         plans.append(np.asarray(plan))
         for j in range(n_exec):
-            obs = sim.observe(state)
+            obs = sim.observe(state) | {"target": sim.oracle_target(state)}
             steps.append(jax.device_get(obs | {"action": plan[:, j], "done": state.done}))
             state = sim.step(state, plan[:, j])
             all_done = bool(np.all(np.asarray(state.done)))

@@ -34,6 +34,7 @@ from graft_jax.train.normalize import fit_norm_stats
 
 FORMAT = "spatial-graft-demos/1"
 FRAME_KEYS = ("rgb", "depth_mm", "K", "T_cam_to_world", "anchors", "state")
+OPTIONAL_FRAME_KEYS = ("target",)  # privileged, for the oracle ablations; absent from older shards
 PER_FRAME = (*FRAME_KEYS, "action", "step", "episode")  # [N, ...]: one row per frame
 PER_EPISODE = ("ep_seed", "ep_start", "ep_length", "instruction", "task")  # [E]: one row per episode
 
@@ -205,7 +206,7 @@ def _samples(shard, horizon: int, frame_stride: int = 1) -> dict[str, np.ndarray
     is_pad = idx > last[:, None]
     actions = shard["action"][np.minimum(idx, last[:, None])]
     keep = (step + shard["ep_seed"][episode]) % frame_stride == 0
-    out = {k: shard[k][keep] for k in FRAME_KEYS}
+    out = {k: shard[k][keep] for k in (*FRAME_KEYS, *OPTIONAL_FRAME_KEYS) if k in shard}
     out |= {"actions": actions[keep].astype(np.float32), "action_is_pad": is_pad[keep],
             "episode_seed": shard["ep_seed"][episode][keep], "step": step[keep],
             "instruction": shard["instruction"][episode][keep], "task": shard["task"][episode][keep]}

@@ -46,6 +46,8 @@ import hosts
 from benchmarks import policy
 from benchmarks.evaluate import load_policy, seed_batches
 from benchmarks.fileio import write_json
+from benchmarks.policy import cell_masks as _cell_masks
+from benchmarks.policy import target_cells
 from benchmarks.tasks import batched_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
 from graft_jax.train import CheckpointManager
@@ -54,19 +56,15 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALPHAS = np.logspace(-8, 4, 25)  # ridge strengths per training sample, on standardised features
 
 
-def _first_object(env, state) -> Array:
-    return state.data.xpos[env.world.obj_body[0]]
+def _oracle_target(env, state) -> Array:
+    return env.task.oracle_target(env.world, state)
 
 
-# task -> (target xyz of the object the instruction is about, acting arm at step 0; 0 = left).
+# task -> (target xyz of what the instruction is about: Task.oracle_target, acting arm at step 0; 0 = left).
 # Every expert starts with the left arm on object 0 (the box to touch, the cube to place or stack, the
 # first cube ranked, the block handed over); touch_top's target is the box's top centre it must touch.
 TARGETS: dict[str, tuple[Callable, int]] = {
-    "touch_top": (lambda env, s: env.task.top_centre(env.world, s), 0),
-    "place_relative": (_first_object, 0),
-    "stack_on": (_first_object, 0),
-    "rank_by_size": (_first_object, 0),
-    "handover": (_first_object, 0),
+    t: (_oracle_target, 0) for t in ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
 }
 
 
@@ -153,32 +151,6 @@ def pool_tokens(
     m = jnp.ones(x.shape[:2], bool) if mask is None else mask
     mean = jnp.sum(jnp.where(m[..., None], x, 0.0), 1) / jnp.maximum(jnp.sum(m, 1), 1)[:, None]
     return jnp.concatenate([mean, jnp.max(jnp.where(m[..., None], x, -jnp.inf), 1)], -1)
-
-
-def target_cells(
-    points: Float[np.ndarray, "n 3"],
-    K: Float[np.ndarray, "n 3 3"],
-    T_cam_to_world: Float[np.ndarray, "n 4 4"],
-    grid_hw: tuple[int, int],
-    image_hw: tuple[int, int],
-) -> dict[str, np.ndarray]:
-    """Grid cell (row-major index, -1 if outside the image or behind the camera) of world points.
-
-    float64 pinhole projection in the OpenCV frame; the pixel is the nearest one (integer coordinates at
-    pixel centres) and its cell the one whose rows/columns contain it (graft_jax.geometry's grid rule).
-    """
-    p, K, T = (np.asarray(a, np.float64) for a in (points, K, T_cam_to_world))
-    if p.ndim != 2 or p.shape[1] != 3 or K.shape != (len(p), 3, 3) or T.shape != (len(p), 4, 4):
-        raise ValueError(f"points/K/T_cam_to_world: expected [n 3], [n 3 3], [n 4 4], got {p.shape}, "
-                         f"{K.shape}, {T.shape}")
-    (gh, gw), (h, w) = grid_hw, image_hw
-    cam = np.einsum("nji,nj->ni", T[:, :3, :3], p - T[:, :3, 3])  # R^T (p - t)
-    z = cam[:, 2]
-    uv = np.einsum("nij,nj->ni", K, cam)[:, :2] / np.where(z > 0, z, 1.0)[:, None]
-    col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
-    ok = (z > 0) & (row >= 0) & (row < h) & (col >= 0) & (col < w)
-    i, j = (np.where(ok, row, 0) * gh // h).astype(int), (np.where(ok, col, 0) * gw // w).astype(int)
-    return {"cell": np.where(ok, i * gw + j, -1), "row": i, "col": j, "uv": uv, "in_view": ok}
 
 
 def attention_stats(
@@ -398,17 +370,6 @@ def _ridge(X: np.ndarray, Y: np.ndarray, alphas: Sequence[float]) -> list[tuple[
         W = (Vt.T * (s / (s**2 + a * len(X)))) @ UtY / sd[:, None]
         out.append((W, ym - mu @ W))
     return out
-
-
-def _cell_masks(cell: Int[Array, " b"], grid_hw: tuple[int, int]) -> tuple[Array, Array]:
-    """[b P] indicator of the cell and of its 3x3 neighbourhood; a cell of -1 (not in view) gives zeros."""
-    gh, gw = grid_hw
-    rr, cc = jnp.divmod(jnp.arange(gh * gw), gw)
-    ci, cj = jnp.divmod(cell, gw)
-    valid = (cell >= 0)[:, None]
-    onehot = valid & (jnp.arange(gh * gw)[None] == cell[:, None])
-    nbr = valid & (jnp.abs(rr[None] - ci[:, None]) <= 1) & (jnp.abs(cc[None] - cj[:, None]) <= 1)
-    return onehot.astype(jnp.float32), nbr.astype(jnp.float32)
 
 
 def _public(probe: Mapping[str, Any]) -> dict[str, Any]:

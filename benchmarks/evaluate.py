@@ -281,6 +281,8 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
     for c in range(n_chunks):
         raw = {k: np.asarray(v) for k, v in sim.observe(state).items()}
         raw["instruction"] = instruction
+        if getattr(pol.host_cfg, "oracle", "none") != "none":  # the oracle arms' privileged input
+            raw["target"] = np.asarray(sim.oracle_target(state))
         if c == 0:
             preflight(pol, mode, raw, n_exec, table_z=np.asarray(state.info["table_z"]))
         chunk, banks = act(raw, jax.random.fold_in(key, c), with_banks=bool(record_to))

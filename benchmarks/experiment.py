@@ -45,7 +45,7 @@ from benchmarks.fileio import write_json
 from benchmarks.record import rerun_available
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
-from graft_jax.config import config_from_dict
+from graft_jax.config import config_from_dict, config_to_dict
 from graft_jax.train import CheckpointManager
 from hosts import HostOverrides, family_name
 
@@ -231,7 +231,7 @@ def evaluate_kept(path: str, run_dir: str, mode: str, tasks, configs, ev: dict, 
     if os.path.exists(path):
         with open(path) as fh:
             saved = json.load(fh)
-        if saved.get("eval") == key:
+        if _kept_key(saved) == key:
             return saved["raw"]
     with clock.stage(stage):
         pol = E.load_policy(run_dir, backbone=backbone if mode != "base" else None)
@@ -249,9 +249,22 @@ def kept_evaluation(path: str, tasks, configs, ev: dict, recipe: dict) -> dict |
         return None
     with open(path) as fh:
         saved = json.load(fh)
-    key = dict(saved.get("eval", {}))
+    key = _kept_key(saved)
     same = key.pop("checkpoint", None) is not None and key == _eval_key(ev, tasks, configs, recipe)
     return saved["raw"] if same else None
+
+
+def _kept_key(saved: dict) -> dict:
+    """A kept file's eval key, its recipe read back as today's TrainConfig: a field added since the file was
+    written takes its default, which is what that run ran (TrainConfig.ADDED_FIELDS); unreadable: as is."""
+    key = dict(saved.get("eval", {}))
+    if isinstance(key.get("recipe"), dict):
+        try:
+            cfg = config_from_dict(T.TrainConfig, key["recipe"])
+        except (ValueError, TypeError):
+            return key
+        key["recipe"] = json.loads(json.dumps(config_to_dict(cfg)))
+    return key
 
 
 def _eval_key(ev: dict, tasks, configs, recipe: dict | None) -> dict:

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
-from jaxtyping import Float
+from jaxtyping import Array, Float, Int
 from tqdm.auto import tqdm
 
 import hosts
@@ -51,6 +51,9 @@ def host_config(
     tap_channels: tuple[int, ...] | None = None,
     logit_scale: str | None = None,
     logit_gain_init: float | None = None,
+    logit_gain_max: float | None = None,
+    logit_gain_param: str | None = None,
+    center: str | None = None,
     coordinates: str | None = None,
     fourier_bands: int | None = None,
     depth_source: str | None = None,
@@ -68,6 +71,7 @@ def host_config(
             coordinates=g.bank.coordinates if coordinates is None else coordinates,
             fourier_bands=g.bank.fourier_bands if fourier_bands is None else fourier_bands,
             depth_source=g.bank.depth_source if depth_source is None else depth_source,
+            center_sample=g.bank.center_sample if center is None else center == "bank",
         )
         g = dataclasses.replace(
             g,
@@ -76,6 +80,9 @@ def host_config(
             out_init_std=g.out_init_std if out_init_std is None else out_init_std,
             logit_scale=g.logit_scale if logit_scale is None else logit_scale,
             logit_gain_init=g.logit_gain_init if logit_gain_init is None else logit_gain_init,
+            logit_gain_max=g.logit_gain_max if logit_gain_max is None else logit_gain_max,
+            logit_gain_param=g.logit_gain_param if logit_gain_param is None else logit_gain_param,
+            center_keys=g.center_keys if center is None else center == "keys",
         )
         cfg = cfg.replace(graft=g)
     return cfg
@@ -145,6 +152,7 @@ def to_batch(
         T_cam_to_world=np.asarray(raw["T_cam_to_world"], np.float32),
         taps=None if taps is None else tuple(np.asarray(t, np.float32) for t in taps),
         predicted_depth=None if predicted_depth is None else np.asarray(predicted_depth, np.float32),
+        **oracle_inputs(raw, cfg),
     )
     acts = None
     if "actions" in raw:
@@ -153,6 +161,75 @@ def to_batch(
             raise ValueError(f"actions: expected [b, >= {cfg.horizon}, {cfg.action_dim}], got {a.shape}")
         acts = Actions(actions=norm.actions.normalize(a[:, : cfg.horizon]).astype(np.float32))
     return obs, acts
+
+
+def target_cells(
+    points: Float[np.ndarray, "n 3"],
+    K: Float[np.ndarray, "n 3 3"],
+    T_cam_to_world: Float[np.ndarray, "n 4 4"],
+    grid_hw: tuple[int, int],
+    image_hw: tuple[int, int],
+) -> dict[str, np.ndarray]:
+    """Grid cell (row-major index, -1 if outside the image or behind the camera) of world points.
+
+    float64 pinhole projection in the OpenCV frame; the pixel is the nearest one (integer coordinates at
+    pixel centres) and its cell the one whose rows/columns contain it (graft_jax.geometry's grid rule).
+    """
+    p, K, T = (np.asarray(a, np.float64) for a in (points, K, T_cam_to_world))
+    if p.ndim != 2 or p.shape[1] != 3 or K.shape != (len(p), 3, 3) or T.shape != (len(p), 4, 4):
+        raise ValueError(f"points/K/T_cam_to_world: expected [n 3], [n 3 3], [n 4 4], got {p.shape}, "
+                         f"{K.shape}, {T.shape}")
+    (gh, gw), (h, w) = grid_hw, image_hw
+    cam = np.einsum("nji,nj->ni", T[:, :3, :3], p - T[:, :3, 3])  # R^T (p - t)
+    z = cam[:, 2]
+    uv = np.einsum("nij,nj->ni", K, cam)[:, :2] / np.where(z > 0, z, 1.0)[:, None]
+    col, row = np.floor(uv[:, 0] + 0.5), np.floor(uv[:, 1] + 0.5)
+    ok = (z > 0) & (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    i, j = (np.where(ok, row, 0) * gh // h).astype(int), (np.where(ok, col, 0) * gw // w).astype(int)
+    return {"cell": np.where(ok, i * gw + j, -1), "row": i, "col": j, "uv": uv, "in_view": ok}
+
+
+def cell_masks(cell: Int[Array, " b"], grid_hw: tuple[int, int]) -> tuple[Array, Array]:
+    """[b P] indicator of the cell and of its 3x3 neighbourhood; a cell of -1 (not in view) gives zeros."""
+    gh, gw = grid_hw
+    rr, cc = jnp.divmod(jnp.arange(gh * gw), gw)
+    ci, cj = jnp.divmod(cell, gw)
+    valid = (cell >= 0)[:, None]
+    onehot = valid & (jnp.arange(gh * gw)[None] == cell[:, None])
+    nbr = valid & (jnp.abs(rr[None] - ci[:, None]) <= 1) & (jnp.abs(cc[None] - cj[:, None]) <= 1)
+    return onehot.astype(jnp.float32), nbr.astype(jnp.float32)
+
+
+def oracle_inputs(raw: Mapping[str, Any], cfg: Any) -> dict[str, np.ndarray]:
+    """The Observation fields of the host's oracle (cfg.oracle; none: {}) from the frames' privileged
+    target xyz raw["target"] [b 3] (a shard's, or the env's at evaluation: Task.target).
+
+    "attention": uniform weights over the 3x3 primary-view cells around the target's projection (the
+    diagnostics' target neighbourhood), over every cell where the target is out of view (mean pooling).
+    "token": oracle_offset, the target minus each end effector [b 2 3] (state xyz of the left, right TCP).
+    """
+    oracle = getattr(cfg, "oracle", "none")
+    if oracle == "none":
+        return {}
+    if "target" not in raw:
+        raise ValueError(f"target: the host's oracle {oracle!r} needs each frame's privileged target xyz "
+                         "[b, 3] (shards collected before it lack it: collect them again)")
+    target = np.asarray(raw["target"], np.float64)
+    b = len(np.asarray(raw["state"]))
+    if target.shape != (b, 3) or not np.all(np.isfinite(target)):
+        raise ValueError(f"target: expected finite [{b}, 3] metres, got {target.shape}")
+    if oracle == "token":
+        state = np.asarray(raw["state"], np.float64)
+        ee = np.stack([state[:, 0:3], state[:, 4:7]], 1)
+        return {"oracle_offset": (target[:, None] - ee).astype(np.float32)}
+    if cfg.graft is None:
+        raise ValueError("oracle: 'attention' replaces a graft's attention; this host has no graft")
+    grid = cfg.graft.bank.grid_hw
+    cell = target_cells(target, np.asarray(raw["K"])[:, 0], np.asarray(raw["T_cam_to_world"])[:, 0], grid,
+                        cfg.image_hw)["cell"]
+    w = np.asarray(cell_masks(jnp.asarray(cell), grid)[1], np.float64)
+    w[cell < 0] = 1.0
+    return {"oracle_attention": (w / w.sum(1, keepdims=True)).astype(np.float32)}
 
 
 def delta_actions(

@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import tyro
+from flax import nnx
 
 import hosts
 from benchmarks import data as reader
@@ -130,6 +131,11 @@ class TrainConfig:
     graft_logit_scale: Literal["cosine", "sqrt_head_dim"] = "cosine"  # graft_jax GraftConfig.logit_scale
     # the clamped logit gain's init (GraftConfig.logit_gain_init; the paper's 3, at most its clamp 8)
     graft_logit_gain_init: float = 3.0
+    graft_logit_gain_max: float = 8.0  # its clamp (the paper's 8)
+    graft_logit_gain_param: Literal["linear", "log"] = "linear"  # GraftConfig.logit_gain_param
+    # "bank": the builder centres the tokens both keys and values read (the paper's); "keys": only the
+    # keys read them centred (GraftConfig.center_keys), so uniform attention is a mean-pooled path
+    graft_center: Literal["bank", "keys"] = "bank"
     # the bank's geometry (graft_jax BankConfig; the geometry ablations): what u encodes ("world_hand", the
     # paper's; "world", "camera", "none"), its Fourier bands B (None: the preset's, 10; 0: the raw
     # coordinates) and its depth ("measured"; "predicted": the frozen backbone's own, computed once per frame)
@@ -158,8 +164,9 @@ class TrainConfig:
     overwrite: bool = False  # delete runs_dir/exp_name first
     progress: bool = True
     # absent from configs written before it existed (the shipped base): those ran their preset as it is
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("host_overrides", "graft_logit_gain_init", "microbatches",
-                                               "bank_coordinates", "bank_fourier_bands", "bank_depth_source")
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = (
+        "host_overrides", "graft_logit_gain_init", "graft_logit_gain_max", "graft_logit_gain_param",
+        "graft_center", "microbatches", "bank_coordinates", "bank_fourier_bands", "bank_depth_source")
 
     def __post_init__(self):
         require(self.host in HOST_PRESETS, "host", self.host, f"a hosts preset: {sorted(HOST_PRESETS)}")
@@ -209,6 +216,9 @@ class TrainConfig:
             out_init_std=self.graft_out_init_std,
             logit_scale=self.graft_logit_scale,
             logit_gain_init=self.graft_logit_gain_init,
+            logit_gain_max=self.graft_logit_gain_max,
+            logit_gain_param=self.graft_logit_gain_param,
+            center=self.graft_center,
             coordinates=self.bank_coordinates,
             fourier_bands=self.bank_fourier_bands,
             depth_source=self.bank_depth_source,
@@ -429,10 +439,12 @@ def train(
 
     graphdef, params = policy.init_params(host_cfg, frame, cfg.seed, dtype)
     if cfg.init_from:
+        # the oracle token's projection is new over its base: it keeps its fresh init, the rest is restored
+        fresh, kept = nnx.split_state(params["host"], nnx.PathContains("oracle_proj"), ...)
         loaded, _ = CheckpointManager(os.path.join(cfg.init_from, "checkpoints")).restore_groups(
-            ["host"], params
+            ["host"], {"host": kept}
         )
-        params["host"] = jax.tree.map(jnp.asarray, loaded["host"])
+        params["host"] = nnx.merge_state(jax.tree.map(jnp.asarray, loaded["host"]), fresh)
 
     stages = _stages(cfg, grafted)
     groups = sorted({g for s in stages.values() for g in s})

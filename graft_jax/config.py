@@ -21,6 +21,7 @@ from graft_jax.contract import MAX_DEPTH
 Mode = Literal["strict", "paper"]
 DepthSource = Literal["measured", "predicted"]
 LogitScale = Literal["cosine", "sqrt_head_dim"]
+GainParam = Literal["linear", "log"]
 Coordinates = Literal["world_hand", "world", "camera", "none"]
 
 
@@ -146,9 +147,17 @@ class GraftConfig:
     # With qk_norm, logits = gain * cos(q, k) ("cosine", the paper's reading: within +-3 at init), or
     # gain * q.k / sqrt(head_dim) of the unit-RMS q, k ("sqrt_head_dim": sqrt(head_dim) times sharper).
     logit_scale: LogitScale = "cosine"
+    # How the learned gain is stored: "linear" (the paper's: the parameter is g, so Adam moves it by ~lr a
+    # step) or "log" (g = exp(s), Swin-v2's logit scale: it moves multiplicatively); clamped either way.
+    logit_gain_param: GainParam = "linear"
+    # True: the keys read the bank tokens centred over the P cells of each sample and view, the values
+    # read them as built, so uniform attention returns their mean (a mean-pooled path that trains W_O from
+    # the first step); set bank.center_sample False with it. False: keys and values read the same tokens.
+    center_keys: bool = False
     p_drop: float = 0.1  # whole-graft dropout, one draw per sample
     out_init_std: float = 1e-2  # W_O and W_merge init
     mode: Mode = "strict"
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("logit_gain_param", "center_keys")
 
     def __post_init__(self):
         require(isinstance(self.bank, BankConfig), "bank", self.bank, "a BankConfig")
@@ -165,6 +174,7 @@ class GraftConfig:
         require(is_real(self.logit_gain_init) and 0 < self.logit_gain_init <= self.logit_gain_max,
                 "logit_gain_init", self.logit_gain_init, f"in (0, logit_gain_max {self.logit_gain_max}]")
         require(isinstance(self.qk_norm, bool), "qk_norm", self.qk_norm, "a bool")
+        require(isinstance(self.center_keys, bool), "center_keys", self.center_keys, "a bool")
         # p_drop = 1 would never run the graft; draw_kappa refuses it too.
         require(is_real(self.p_drop) and 0 <= self.p_drop < 1, "p_drop", self.p_drop,
                 "a probability in [0, 1)")

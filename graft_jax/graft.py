@@ -17,7 +17,9 @@ Design decisions (documented because the paper leaves them open):
 - nu is a per-head RMS norm with a learned scale (shared over heads). The logits are
   min(g, g_max) * mean_k(nu(q)_k nu(k)_k): for unit scales the mean is the cosine similarity, so the clamped
   gain alone sets the logit range (+-g), independent of head dim; 1/sqrt(hd) would give +-g*sqrt(hd).
-  Without qk_norm the logits are min(g, g_max) * <q, k> / sqrt(hd). One gain per head, initialised at 3.
+  Without qk_norm the logits are min(g, g_max) * <q, k> / sqrt(hd). One gain per head, initialised at 3;
+  stored as g, or as s = ln g (logit_gain_param "log", Swin-v2's), so that Adam moves it multiplicatively.
+- center_keys: the keys read the bank tokens centred over the cells, the values the tokens as built.
 - Softmax over the bank tokens runs in float32 whatever the compute dtype.
 - Modes. `strict`: W_K, W_V, W_O of every view and W_merge bias-free, N scale-only -> Proposition 1 holds
   for any weights. `paper` (the paper's JAX pi0.5 code, "Implementation status"): zero-initialised biases on
@@ -35,6 +37,8 @@ Must not import hosts, benchmarks, mujoco or rerun.
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -54,10 +58,14 @@ class BankKV:
     """Projected bank keys/values of every grafted block: k[i], v[i] are [b, views, p, heads, head_dim].
 
     Keys are after N, W_K (+ bias in paper mode) and the key head norm; values after N and W_V.
+    primary_probs [b, p] (None: the softmax): weights over the primary view's P tokens that replace every
+    block's primary attention, rows summing to 1 (the oracle_attention ablation: perfect selection). They
+    multiply values, so zero banks still give Delta == 0.
     """
 
     k: tuple[Array, ...]
     v: tuple[Array, ...]
+    primary_probs: Array | None = None
 
 
 class Graft(nnx.Module):
@@ -85,7 +93,7 @@ class Graft(nnx.Module):
         """Delta of grafted block i (0..M-1) from cached bank K/V."""
         check_block_index(i, self.cfg)
         check_states(H, self.cfg, batch=kv.k[i].shape[0])
-        return self.blocks[i](H, kv.k[i], kv.v[i])
+        return self.blocks[i](H, kv.k[i], kv.v[i], kv.primary_probs)
 
     def delta_from_banks(
         self, i: int, H: Float[Array, "b t host"], banks: Float[Array, "b v p d"]
@@ -99,11 +107,15 @@ class Graft(nnx.Module):
     def primary_attention(self, i: int, H: Float[Array, "b t host"], kv: BankKV) -> Float[Array, "b h t p"]:
         """Softmax weights of block i's primary-view (overhead) heads over its P bank tokens, float32.
 
-        The same queries and logits as delta (diagnostics: where the graft looks); rows sum to 1.
+        The same queries and logits as delta (diagnostics: where the graft looks); rows sum to 1. With
+        kv.primary_probs, those weights (what delta then uses), broadcast over heads and queries.
         """
         check_block_index(i, self.cfg)
         check_states(H, self.cfg, batch=kv.k[i].shape[0])
-        return self.blocks[i].primary_attention(H, kv.k[i])
+        probs = self.blocks[i].primary_attention(H, kv.k[i])
+        if kv.primary_probs is None:
+            return probs
+        return jnp.broadcast_to(kv.primary_probs.astype(jnp.float32)[:, None, None, :], probs.shape)
 
 
 def init_graft(cfg: GraftConfig, seed: int = 0, dtype=jnp.float32, param_dtype=jnp.float32) -> Graft:
@@ -200,9 +212,12 @@ class InjectionBlock(nnx.Module):
             k, v = jnp.concatenate([k, ka], axis=1), jnp.concatenate([v, va], axis=1)
         return k, v
 
-    def __call__(self, H: Float[Array, "b t host"], k: Array, v: Array) -> Float[Array, "b t host"]:
+    def __call__(
+        self, H: Float[Array, "b t host"], k: Array, v: Array, primary_probs: Array | None = None
+    ) -> Float[Array, "b t host"]:
         x = self._down(H)
-        delta = self.rho * self.primary(x[:, None], k[:, :1], v[:, :1])[:, 0]
+        fixed = None if primary_probs is None else primary_probs[:, None, None, None, :]  # [b 1 1 1 p]
+        delta = self.rho * self.primary(x[:, None], k[:, :1], v[:, :1], fixed)[:, 0]
         if self.aux is not None:
             hbar = x + delta
             q_in = jnp.einsum("btd,nde->bnte", hbar, self.proj[...].astype(self.dtype))
@@ -231,7 +246,8 @@ class CrossAttention(nnx.Module):
     ):
         d, h = cfg.width, cfg.num_heads
         self.heads, self.gain_max, self.qk_norm = h, cfg.logit_gain_max, cfg.qk_norm
-        self.logit_scale = cfg.logit_scale
+        self.logit_scale, self.center_keys = cfg.logit_scale, cfg.center_keys
+        self.log_gain = cfg.logit_gain_param == "log"
         lecun = nnx.initializers.lecun_normal()
         ones = lambda *s: nnx.Param(jnp.ones(s, param_dtype))  # noqa: E731
         zeros = lambda *s: nnx.Param(jnp.zeros(s, param_dtype))  # noqa: E731
@@ -246,21 +262,32 @@ class CrossAttention(nnx.Module):
         self.b_o = zeros(n, d) if out_bias else None
         self.q_head_scale = ones(n, d // h) if cfg.qk_norm else None
         self.k_head_scale = ones(n, d // h) if cfg.qk_norm else None
-        self.logit_gain = nnx.Param(jnp.full((n, h), cfg.logit_gain_init, param_dtype))
+        g0 = math.log(cfg.logit_gain_init) if self.log_gain else cfg.logit_gain_init  # "log": s = ln g
+        self.logit_gain = nnx.Param(jnp.full((n, h), g0, param_dtype))
 
     def bank_kv(self, banks: Float[Array, "b n p d"]) -> tuple[Array, Array]:
         dt = banks.dtype
         x = _layer_norm(banks, self.kv_ln_scale[...], _opt(self.kv_ln_bias), dt)
-        k = _linear(x, self.w_k[...], _opt(self.b_k), dt)
+        if self.center_keys:
+            x_keys = _layer_norm(_center_tokens(banks), self.kv_ln_scale[...], _opt(self.kv_ln_bias), dt)
+        else:
+            x_keys = x
+        k = _linear(x_keys, self.w_k[...], _opt(self.b_k), dt)
         v = _linear(x, self.w_v[...], _opt(self.b_v), dt)
         k, v = _split_heads(k, self.heads), _split_heads(v, self.heads)
         if self.qk_norm:
             k = _rms_heads(k, self.k_head_scale[...])
         return k, v
 
-    def __call__(self, q: Float[Array, "b n t d"], k: Array, v: Array) -> Float[Array, "b n t d"]:
+    def __call__(
+        self, q: Float[Array, "b n t d"], k: Array, v: Array, probs: Array | None = None
+    ) -> Float[Array, "b n t d"]:
+        """probs: weights [b, n, h, t, p] (broadcastable) used instead of the softmax (an oracle's)."""
         dt = q.dtype
-        probs = self.attention(q, k).astype(dt)
+        if probs is None:
+            probs = self.attention(q, k)
+        shape = (*q.shape[:2], self.heads, q.shape[2], k.shape[2])
+        probs = jnp.broadcast_to(probs, shape).astype(dt)
         out = jnp.einsum("bnhtp,bnphk->bnthk", probs, v)  # convex combination of values
         out = out.reshape(*out.shape[:3], -1)
         return _linear(out, self.w_o[...], _opt(self.b_o), dt)
@@ -276,13 +303,19 @@ class CrossAttention(nnx.Module):
             scale = 1.0 / hd if self.logit_scale == "cosine" else hd**-0.5
         else:
             scale = hd**-0.5
-        gain = jnp.minimum(self.logit_gain[...].astype(jnp.float32), self.gain_max)  # [n h], clamped at 8
+        gain = self.logit_gain[...].astype(jnp.float32)
+        gain = jnp.minimum(jnp.exp(gain) if self.log_gain else gain, self.gain_max)  # [n h], clamped
         logits = jnp.einsum("bnthk,bnphk->bnhtp", qh, k, preferred_element_type=jnp.float32)
         logits = logits * (scale * gain)[None, :, :, None, None]
         return jax.nn.softmax(logits, axis=-1)
 
 
 # ----------------------------------------------------------------------------- helpers
+def _center_tokens(x: Array) -> Array:
+    """x [b n p d] minus its mean over the p tokens (float32 mean); 0 stays 0."""
+    return x - jnp.mean(x.astype(jnp.float32), axis=-2, keepdims=True).astype(x.dtype)
+
+
 def _opt(p):
     return None if p is None else p[...]
 

@@ -6,7 +6,9 @@ a few steps on synthetic frames through the shipped MiniRecon (no rendering).
 What is checked: a frozen arm's bank builder is not among its trained parameters while the read block's
 W_Q moves; a trained arm's bank builder moves; every evaluation's attention statistics lie within their
 softmax bounds (cell mass <= 3x3 mass <= 1, entropy <= ln P); the selection oracle's AUC and top-k hits
-on an indicator feature and on noise; unknown arms are refused by name.
+on an indicator feature and on noise; the raised-clamp arms build their graft with the clamp and init
+applied together (init 10 > the default clamp 8 is refused on its own) and their attention is sharpened
+by the raised gain (effective min(g, g_max) = 10 or 20, not 8); unknown arms are refused by name.
 """
 
 import dataclasses
@@ -89,6 +91,34 @@ def test_arm_trains_what_it_says(setup, arm):
     else:
         assert not any(k in flat for k in bank)  # frozen: not among the trained parameters at all
     assert all(not np.array_equal(flat[k], init[k]) for k in attn)
+
+
+@pytest.mark.parametrize("arm,gain", [("frozen_cosine_gain10_clamp100", 10.0),
+                                      ("frozen_cosine_gain20_clamp100", 20.0)])
+def test_raised_clamp_arm_attends_with_its_gain(arm, gain):
+    """The arm's GraftConfig (built by the function train_arm uses) carries its init and clamp; the paper's
+    arms keep clamp 8; and the arm's attention is that of effective gain `gain`: the graft's cosine logits
+    are min(g, g_max) * cos, so log-attention about its mean over the P cells is gain / 8 times that of
+    the same weights clamped at 8 (an arm whose clamp was dropped would give a ratio of 1)."""
+    backbone = load_backbone("benchmarks/assets/minirecon_cpu")
+    base = policy.host_config("pi05_mini", tap_channels=tuple(backbone.tap_channels)).graft
+    assert base.logit_gain_max == 8.0 and R.Arm().logit_gain_max == 8.0
+    with pytest.raises(ValueError, match="logit_gain_init"):
+        dataclasses.replace(base, logit_gain_init=gain)  # the init alone, above the default clamp
+    assert R.arm_graft_config(R.ARMS["frozen_cosine_gain8"], base).logit_gain_max == 8.0
+    g = R.arm_graft_config(R.ARMS[arm], base)
+    assert (g.logit_gain_init, g.logit_gain_max, g.logit_scale) == (gain, 100.0, "cosine")
+    assert not R.ARMS[arm].train_bank
+    model = R.Readout(init_graft(g, 0), g.host_width, 0, rngs=nnx.Rngs(1))
+    read = model.graft.blocks[0].primary  # the cross-attention the readout's block 0 uses
+    np.testing.assert_array_equal(np.minimum(np.asarray(read.logit_gain[...]), read.gain_max), gain)
+    twin = nnx.clone(model)  # the same weights (the gain itself included) under the paper's clamp
+    twin.graft.blocks[0].primary.gain_max = 8.0
+    banks = jax.random.normal(jax.random.key(0), (1, g.num_views, g.bank.num_tokens, g.width))
+    logp, logp8 = (np.log(np.asarray(m(banks)[1], np.float64)) for m in (model, twin))
+    centre = lambda x: x - x.mean(-1, keepdims=True)  # noqa: E731
+    assert np.abs(centre(logp8)).max() > 0.1  # the attention is not uniform, so the ratio is measured
+    np.testing.assert_allclose(centre(logp), gain / 8.0 * centre(logp8), rtol=1e-3, atol=1e-4)
 
 
 def test_unknown_arm_is_refused_before_any_work():

@@ -77,6 +77,22 @@ def test_shard_round_trip_dtypes_and_chunks(tmp_path, views):
     assert list(f["instruction"][:1]) == ["touch it"]
 
 
+def test_privileged_target_rides_with_its_frames_and_is_optional(tmp_path, views):
+    """The per-frame target (Task.oracle_target, for the oracle ablations) is kept with the kept episodes'
+    frames; shards collected before it load without it."""
+    rec = _records(views, [5, 3])
+    rec["target"] = np.arange(2 * 7 * 3, dtype=np.float32).reshape(2, 7, 3)
+    arrays = collect.episodes_to_shard(rec, np.zeros((2, 2, 3, 8)), np.array([False, True]), [1, 2], "x", "t")
+    out = str(tmp_path / "new")
+    os.makedirs(out)
+    collect.write_meta(out, {"format": collect.FORMAT,
+                             "shards": [collect.write_shard(os.path.join(out, "shard_00000.npz"), arrays)]})
+    f = data.load_frames(out, horizon=HORIZON)
+    np.testing.assert_array_equal(f["target"], rec["target"][1, :3])
+    _write(str(tmp_path / "old"), views, lengths=[5], success=[True])
+    assert "target" not in data.load_frames(str(tmp_path / "old"), horizon=HORIZON)
+
+
 def test_interrupted_write_leaves_no_shard(tmp_path, views, monkeypatch):
     rec = _records(views, [2])
     arrays = collect.episodes_to_shard(rec, np.zeros((1, 1, 3, 8)), np.array([True]), [0], "x", "t")

@@ -307,3 +307,28 @@ def test_bad_batches_are_refused_by_name_before_jit():
         hosts.check_batch(cfg, dataclasses.replace(obs, state=np.zeros((2, 3), np.float32)), model)
     with pytest.raises(ValueError, match="taps: a grafted host needs"):
         hosts.check_batch(cfg, dataclasses.replace(obs, taps=None), model)
+
+
+def test_oracle_token_is_the_fourier_encoded_offsets_projected_and_refused_without_them():
+    """cfg.oracle "token" (the oracle_token ablation): one more observation token, the projection of
+    fourier(clip(offset / ORACLE_SCALE)) of both end effectors (float64 reference); a batch without the
+    offsets is refused by name before jit, and a family without oracle inputs refuses the override."""
+    from hosts.core.model import ORACLE_BANDS, ORACLE_SCALE
+
+    cfg = hosts.get_preset("dit_tiny_base", hosts.HostOverrides(oracle="token"))
+    model = perturb_params(hosts.create_host(cfg, seed=0), seed=4, std=0.2)
+    offset = np.array([[[0.1, -0.2, 0.05], [0.7, 0.0, -0.3]], [[0.0, 0.3, 0.2], [-0.1, 0.1, 0.0]]])
+    obs = dataclasses.replace(make_obs(cfg), oracle_offset=offset.astype(np.float32))
+    embs, mask = embed_obs(model, obs)
+    assert embs.shape == (2, cfg.obs_len, cfg.width) and cfg.obs_len == fresh("dit_tiny_base")[0].obs_len + 1
+    x = np.clip(offset / ORACLE_SCALE, -1, 1)[..., None]  # [b 2 3 1]; 0.7 m clips at the bound
+    ang = x * (2.0 ** np.arange(ORACLE_BANDS)) * np.pi
+    feats = np.concatenate([x, np.sin(ang), np.cos(ang)], -1).reshape(2, -1)
+    want = feats @ _p(model.oracle_proj.kernel) + _p(model.oracle_proj.bias)
+    # float32 sin/cos of angles up to 2^9 pi: ~1e-5 each, summed over 126 features
+    np.testing.assert_allclose(np.asarray(embs[:, -1], np.float64), want, rtol=0, atol=2e-4)
+    assert np.abs(want).max() > 1.0 and np.asarray(mask)[:, -1].all()
+    with pytest.raises(ValueError, match="oracle_offset"):
+        hosts.check_batch(cfg, make_obs(cfg), model)
+    with pytest.raises(ValueError, match="oracle"):
+        hosts.get_preset("pi05_tiny_base", hosts.HostOverrides(oracle="token"))

@@ -516,3 +516,54 @@ def test_ablate_paired_success_and_the_holm_family_closed_form():
     # clean cm: +1.40 +- 0.29 cm over 5 pairs (z 4.8), the one test Holm keeps among the 4
     assert [r["separated_holm"] for r in rows] == [False, True, False, False]
     assert "1 reach |z| ≥ 2" in A.reading(s) and "bank_off clean cm" in A.reading(s)
+
+
+def test_ablate_oracle_arms_and_their_reading():
+    """The oracle arms' recipes (issue 38): oracle_attention is the graft with the host's oracle
+    "attention"; oracle_token is the fair base with the oracle token. The reading compares them with the
+    fair base per config and names the broken link by the issue's rule."""
+    from benchmarks import ablate as A
+    from benchmarks import report as R
+
+    assert A.ARMS["oracle_attention"].host == {"oracle": "attention"} and A.ARMS["oracle_attention"].trains
+    tok = A.ARMS["oracle_token"]
+    assert (tok.recipe, tok.mode, tok.host) == ("mini_base_fair", "base", {"oracle": "token"})
+    x = A.AblateArgs().experiment
+    cfg = A._with_host(T.TrainConfig(host="dit_mini_base", backbone=None), tok.host)
+    assert cfg.host_config().oracle == "token" and x.seeds.startswith("4000000")
+    assert A.PRESETS["validation"][1].experiment.seeds.startswith("3000000")  # recipes: validation seeds
+
+    def arm(success, cm):
+        return {"per_task": {"touch_top": {"successes": int(sum(success)), "n": len(success),
+                                           "seeds": list(range(len(success))), "success": success,
+                                           "goal_error_cm": cm}}}
+
+    base = ([0, 1, 0, 0, 1, 0], [3.0, 1.0, 4.0, 5.0, 1.0, 6.0])
+    closer = ([0, 1, 0, 0, 1, 0], [1.0, 0.0, 2.1, 3.0, 0.0, 3.9])  # ~2 cm closer on every episode
+    raw = {n: {c: arm(*base) for c in R.CONFIGS} for n in ("graft", "fair_base", "oracle_attention")}
+    raw["oracle_token"] = {c: arm(*closer) for c in R.CONFIGS}
+    text = A.oracle_reading(raw)
+    assert text.count("does not carry it") == 2 and "oracle_token: +0.0 points" in text
+    raw["oracle_attention"] = raw["oracle_token"]
+    assert A.oracle_reading(raw).count("learning to select is the bottleneck") == 2
+    raw["oracle_token"] = raw["fair_base"]
+    assert A.oracle_reading(raw).count("do not reward geometry") == 2
+    assert A.oracle_reading({"graft": raw["graft"]}) == ""
+
+
+def test_selection_arms_reach_the_graft_config():
+    """Each selection candidate's TrainConfig switches land in the GraftConfig the run builds."""
+    from benchmarks import ablate as A
+
+    def graft(name):
+        return T.TrainConfig(host="dit_mini", backbone=None, **A.ARMS[name].train).host_config().graft
+
+    ref, log, keys, sel = graft("graft"), graft("log_gain"), graft("center_keys"), graft("selection")
+    assert (ref.logit_gain_param, ref.logit_gain_init, ref.logit_gain_max) == ("linear", 3.0, 8.0)
+    assert (ref.center_keys, ref.bank.center_sample) == (False, True)
+    assert (log.logit_gain_param, log.logit_gain_init, log.logit_gain_max) == ("log", 10.0, 100.0)
+    assert (keys.center_keys, keys.bank.center_sample) == (True, False) and keys.logit_gain_param == "linear"
+    assert (sel.logit_gain_param, sel.center_keys, sel.bank.center_sample) == ("log", True, False)
+    assert A.ARMS["selection"].train["graft_lr_scale"] == 10.0 == A.ARMS["graft_lr10"].train["graft_lr_scale"]
+    with pytest.raises(ValueError, match="logit_gain_init"):
+        T.TrainConfig(host="dit_mini", backbone=None, graft_logit_gain_init=10.0)  # above the paper's clamp 8

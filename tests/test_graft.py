@@ -141,8 +141,9 @@ def _ref_ln(x, s, b, eps=1e-6):
     return (x - mu) / np.sqrt(((x - mu) ** 2).mean(-1, keepdims=True) + eps) * s + b
 
 
-def _ref_ca(p, j, q_in, bank, cfg):
-    """Eq. crossattn for view j of a stacked CrossAttention parameter dict p (float64)."""
+def _ref_ca(p, j, q_in, bank, cfg, probs=None):
+    """Eq. crossattn for view j of a stacked CrossAttention parameter dict p (float64); probs [b p]: fixed
+    attention weights instead of the softmax (the oracle's)."""
     hd = cfg.width // cfg.num_heads
     g = lambda name: p[name][j] if name in p else 0.0  # noqa: E731 -- absent bias == 0
 
@@ -154,21 +155,26 @@ def _ref_ca(p, j, q_in, bank, cfg):
 
     q = rms(heads(_ref_ln(q_in, g("q_ln_scale"), g("q_ln_bias")) @ g("w_q")), g("q_head_scale"))
     kb = _ref_ln(bank, g("kv_ln_scale"), g("kv_ln_bias"))
-    k = rms(heads(kb @ g("w_k") + g("b_k")), g("k_head_scale"))
+    kk = _ref_ln(bank - bank.mean(-2, keepdims=True), g("kv_ln_scale"), g("kv_ln_bias")) if cfg.center_keys \
+        else kb  # keys of the bank centred over its cells
+    k = rms(heads(kk @ g("w_k") + g("b_k")), g("k_head_scale"))
     v = heads(kb @ g("w_v") + g("b_v"))
     scale = 1.0 / hd if cfg.logit_scale == "cosine" else hd**-0.5  # cos(q, k), or sqrt(hd) x cos
-    gain = np.minimum(g("logit_gain"), 8.0)[None, :, None, None]
+    raw_gain = np.exp(g("logit_gain")) if cfg.logit_gain_param == "log" else g("logit_gain")
+    gain = np.minimum(raw_gain, cfg.logit_gain_max)[None, :, None, None]
     logits = np.einsum("bthk,bphk->bhtp", q, k) * scale * gain
     w = np.exp(logits - logits.max(-1, keepdims=True))
     w /= w.sum(-1, keepdims=True)
+    if probs is not None:
+        w = np.broadcast_to(probs[:, None, None, :], w.shape)
     out = np.einsum("bhtp,bphk->bthk", w, v).reshape(*q_in.shape[:-1], cfg.width)
     return out @ g("w_o") + g("b_o")
 
 
-def _ref_delta(p, H, B, cfg):
+def _ref_delta(p, H, B, cfg, primary_probs=None):
     """Eqs. primary-injection, aux-attention, multi-view-injection; Delta = Htilde - H (float64)."""
     x = H @ p["bridge_down"] if "bridge_down" in p else H
-    hbar = x + cfg.residual_scale * _ref_ca(p["primary"], 0, x, B[:, 0], cfg)
+    hbar = x + cfg.residual_scale * _ref_ca(p["primary"], 0, x, B[:, 0], cfg, primary_probs)
     htilde = hbar
     if cfg.num_views > 1:
         a = [_ref_ca(p["aux"], j, hbar @ p["proj"][j], B[:, 1 + j], cfg) for j in range(cfg.num_views - 1)]
@@ -195,6 +201,59 @@ def test_block_matches_float64_reference(mode, host, logit_scale):
     want = _ref_delta(p, np.asarray(H, np.float64), np.asarray(banks, np.float64), cfg)
     assert np.abs(want).max() > 1e-2  # a real signal, not a trivially small one
     np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_log_gain_and_keys_only_centring_match_float64_reference_and_keep_the_invariant():
+    """logit_gain_param "log" (g = exp(s), s0 = ln g0, clamped) and center_keys (keys read the tokens
+    centred over the cells, values as given): Delta equals the float64 reference, the log gain starts at
+    g0 exactly, and zero banks still give Delta == 0 bitwise."""
+    cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=1), logit_gain_param="log", logit_gain_init=10.0,
+                              logit_gain_max=100.0, center_keys=True)
+    fresh = Graft(cfg, rngs=nnx.Rngs(0))
+    np.testing.assert_allclose(np.exp(np.asarray(fresh.blocks[0].primary.logit_gain[...])), 10.0, rtol=1e-6)
+    g = random_graft(cfg, 6, std=0.2)
+    g.blocks[0].primary.logit_gain[...] = g.blocks[0].primary.logit_gain[...].at[0, 1].set(5.0)  # e^5 > 100
+    H, banks = _inputs(cfg, 7)
+    banks = banks + 3.0  # a common offset over the cells: what centring the keys removes
+    got = deltas(g, H, banks)[0]
+    to64 = lambda t: jax.tree.map(lambda a: np.asarray(a, np.float64), t)  # noqa: E731
+    p = to64(nnx.state(g.blocks[0], nnx.Param).to_pure_dict())
+    want = _ref_delta(p, np.asarray(H, np.float64), np.asarray(banks, np.float64), cfg)
+    plain = _ref_delta(p, np.asarray(H, np.float64), np.asarray(banks, np.float64),
+                       dataclasses.replace(cfg, center_keys=False))
+    assert np.abs(want - plain).max() > 1e-3  # the keys' centring changes Delta
+    np.testing.assert_allclose(got, want, atol=1e-5, rtol=1e-5)
+    np.testing.assert_array_equal(deltas(g, H, jnp.zeros_like(banks)), 0.0)
+
+
+def test_oracle_primary_probs_replace_the_softmax_as_a_float64_reference():
+    """BankKV.primary_probs (the oracle_attention ablation): the primary view reads the values with the given
+    weights, the auxiliary views keep their softmax; zero banks still give Delta == 0 bitwise, and
+    primary_attention reports the weights delta used."""
+    cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=2), residual_scale=0.7)
+    g = random_graft(cfg, 3, std=0.2)
+    H, banks = _inputs(cfg, 4)
+    probs = np.random.default_rng(5).dirichlet(np.ones(cfg.bank.num_tokens), size=H.shape[0])
+    graphdef, state = nnx.split(g)
+
+    @jax.jit
+    def run(state, H, banks, probs):
+        m = nnx.merge(graphdef, state)
+        kv = m.bank_kv(banks).replace(primary_probs=probs)
+        kv0 = m.bank_kv(jnp.zeros_like(banks)).replace(primary_probs=probs)
+        return (jnp.stack([m.delta(i, H, kv) for i in range(2)]), jnp.stack([m.delta(i, H, kv0) for i in
+                range(2)]), m.primary_attention(1, H, kv))
+
+    got, off, att = (np.asarray(x) for x in run(state, H, banks, jnp.asarray(probs, jnp.float32)))
+    to64 = lambda t: jax.tree.map(lambda a: np.asarray(a, np.float64), t)  # noqa: E731
+    for i in range(2):
+        p = to64(nnx.state(g.blocks[i], nnx.Param).to_pure_dict())
+        want = _ref_delta(p, np.asarray(H, np.float64), np.asarray(banks, np.float64), cfg, probs)
+        free = _ref_delta(p, np.asarray(H, np.float64), np.asarray(banks, np.float64), cfg)
+        assert np.abs(want - free).max() > 1e-3  # the fixed weights change Delta
+        np.testing.assert_allclose(got[i], want, atol=1e-5, rtol=1e-5)
+    np.testing.assert_array_equal(off, np.zeros_like(off))
+    np.testing.assert_allclose(att, np.broadcast_to(probs[:, None, None, :], att.shape), rtol=1e-6)
 
 
 def test_cached_kv_equals_uncached():

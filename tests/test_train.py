@@ -335,3 +335,55 @@ def test_dit_host_trains_through_the_same_trainer_and_graft_only_keeps_the_host_
                          graft.params["graft"], fresh["graft"])
     assert max(jax.tree.leaves(moved)) > 2e-5  # the graft did: Adam moves ~lr a step (2.5e-5, 5e-5 in warmup)
     assert invariant.main(["--checkpoint", str(tmp / "dit_graft")]) == 0
+
+
+def test_oracle_inputs_are_their_closed_forms_and_need_the_target():
+    """benchmarks.policy.oracle_inputs: "token" is the target minus each TCP of the state; "attention" is
+    uniform over the 3x3 primary-view cells around the target's pinhole projection (synth_frames' camera:
+    f = 80 px, principal point (47.5, 35.5), 0.9 m above the origin looking down +z), over every cell when
+    the target is out of view."""
+    from benchmarks import policy
+    from hosts import HostOverrides
+
+    f = synth_frames(2)
+    f["target"] = np.array([[0.0, 0.0, 1.9], [0.0, 0.0, 0.0]], np.float32)  # 1 m ahead; behind the camera
+    tok = policy.oracle_inputs(f, T.TrainConfig(host="dit_tiny_base", backbone=None,
+                                                host_overrides=HostOverrides(oracle="token")).host_config())
+    want = f["target"][:, None].astype(np.float64) - np.stack([f["state"][:, 0:3], f["state"][:, 4:7]], 1)
+    np.testing.assert_allclose(tok["oracle_offset"], want, rtol=1e-6)
+    cfg = T.TrainConfig(host="dit_tiny", backbone=None, host_overrides=HostOverrides(oracle="attention"))
+    w = policy.oracle_inputs(f, cfg.host_config())["oracle_attention"]
+    grid = np.zeros((18, 24))
+    grid[8:11, 11:14] = 1 / 9  # pixel (48, 36) -> cell (36 * 18 // 72, 48 * 24 // 96) = (9, 12)
+    np.testing.assert_allclose(w[0], grid.ravel(), rtol=1e-6)
+    np.testing.assert_allclose(w[1], np.full(432, 1 / 432), rtol=1e-6)
+    with pytest.raises(ValueError, match="target"):
+        policy.oracle_inputs({k: v for k, v in f.items() if k != "target"}, cfg.host_config())
+    assert policy.oracle_inputs(f, T.TrainConfig(host="dit_tiny", backbone=None).host_config()) == {}
+
+
+def test_oracle_token_run_restores_its_base_and_keeps_the_new_projection_fresh(tmp_path):
+    """init_from a base without the oracle token: every base weight is restored (a learning rate of 1e-9
+    leaves them where the base left them), the token's projection starts at its fresh init."""
+    from flax import nnx
+
+    from benchmarks import policy
+    from benchmarks.evaluate import load_policy
+    from graft_jax.train import OptimizerConfig
+    from hosts import HostOverrides
+
+    f = synth_frames(4)
+    f["target"] = np.zeros((4, 3), np.float32)
+    base = T.train(tiny(tmp_path, "base", host="dit_tiny_base", steps=1), f)
+    opt = OptimizerConfig(peak_lr=1e-9, warmup_steps=0, decay_steps=2, decay_lr=0.0)
+    run = T.train(tiny(tmp_path, "tok", host="dit_tiny_base", steps=1, init_from=base["run_dir"], optimizer=opt,
+                       host_overrides=HostOverrides(oracle="token")), f)
+    b, t = load_policy(base["run_dir"]).params["host"], load_policy(run["run_dir"]).params["host"]
+    fresh, kept = nnx.split_state(t, nnx.PathContains("oracle_proj"), ...)
+    for x, y in zip(jax.tree.leaves(b), jax.tree.leaves(kept), strict=True):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), atol=1e-6)
+    _, init = policy.init_params(load_policy(run["run_dir"]).host_cfg, None, 0)
+    want = nnx.split_state(init["host"], nnx.PathContains("oracle_proj"), ...)[0]
+    for x, y in zip(jax.tree.leaves(want), jax.tree.leaves(fresh), strict=True):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), atol=1e-6)
+    assert jax.tree.leaves(fresh) and float(np.abs(np.asarray(jax.tree.leaves(fresh)[-1])).max()) > 0

@@ -5,6 +5,7 @@
     obs = sim.observe(state)                      # benchmarks.sim.observe's dict, batched
     state = sim.execute(state, chunk, n_exec)     # the first n_exec actions of chunk [b h 8]
     metres = sim.goal_error(state)                # Task.goal_error [b]
+    xyz = sim.oracle_target(state)                # Task.oracle_target [b 3] (privileged)
 
 Collection (benchmarks.collect), evaluation, the diagnostics, the grasp probe and the serving client all
 step through the one cached BatchedEnv of a task, config and image size, so its XLA compiles are paid once
@@ -38,6 +39,7 @@ class BatchedEnv:
     step: Callable  # (State, action [b 8]) -> State, a world frozen once done (sim.env.step_frozen)
     expert: Callable  # (State, horizon) -> the scripted expert's chunks [b horizon 8], horizon static
     goal_error: Callable  # State -> Task.goal_error [b] metres
+    oracle_target: Callable  # State -> Task.oracle_target [b 3]: what the instruction is about (privileged)
 
     @classmethod
     def of(cls, env: Env, image_hw: tuple[int, int]) -> BatchedEnv:
@@ -49,6 +51,7 @@ class BatchedEnv:
             step=sim_jit(jax.vmap(lambda s, a: step_frozen(env, s, a))),
             expert=sim_jit(jax.vmap(env.expert, in_axes=(0, None)), static_argnums=1),
             goal_error=jax.jit(jax.vmap(lambda st: env.task.goal_error(env.world, st))),
+            oracle_target=jax.jit(jax.vmap(lambda st: env.task.oracle_target(env.world, st))),
         )
 
     def compile(self, batch: int) -> None:

@@ -54,6 +54,11 @@ class Task:
         expert's placement): how near a failed episode came, which the binary success rate cannot show."""
         raise NotImplementedError
 
+    def oracle_target(self, world: W.World, state) -> jax.Array:
+        """World xyz [3] of what the instruction is about (privileged: the diagnostics and the oracle
+        ablations): object 0's centre, which every expert reaches for first; a task may refine it."""
+        return state.data.xpos[world.obj_body[0]]
+
     def expert_chunk(self, world: W.World, state, horizon: int) -> jax.Array:
         """Actions [horizon, 8] for steps t..t+horizon-1 of the timed plan, re-targeted from the state."""
         steps = state.t + jnp.arange(horizon)

@@ -44,6 +44,9 @@ class TouchTop(Task):
         b = world.obj_body[0]
         return d.xpos[b] + d.xmat[b] @ jnp.array([0.0, 0.0, state.params.geom_size[world.obj_geom[0], 2]])
 
+    def oracle_target(self, world: W.World, state) -> jax.Array:
+        return self.top_centre(world, state)  # the point to touch
+
     def goal_error(self, world: W.World, state) -> jax.Array:
         tcp = state.data.mocap_pos[world.palm_mocap[0]]
         return jnp.linalg.norm(tcp - self.top_centre(world, state))

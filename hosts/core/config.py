@@ -10,7 +10,7 @@ them). ``HostOverrides`` is the typed subset a CLI replaces on any of them. Impo
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from graft_jax.config import BankConfig, GraftConfig, is_int, is_ints, require
 
@@ -58,6 +58,10 @@ class HostOverrides:
     num_steps: int | None = None  # Euler steps of sample_actions
     grafted: Grafted | None = None
     stem_strides: tuple[int, ...] | None = None  # image.stem_strides: () patchifies
+    # the oracle ablations (benchmarks.ablate): "attention" replaces the graft's primary attention by the
+    # target's cells, "token" adds the true target offsets as one observation token (families with `oracle`)
+    oracle: Literal["none", "attention", "token"] | None = None
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("oracle",)  # absent from configs written before it
 
     def __post_init__(self):
         for name in ("horizon", "num_steps"):
@@ -69,6 +73,9 @@ class HostOverrides:
         does not fit."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         fields = {k: v for k, v in fields.items() if v is not None}
+        if "oracle" in fields and not hasattr(cfg, "oracle"):
+            raise ValueError(f"oracle: the {type(cfg).__name__} host has no oracle inputs (the dit family "
+                             f"has), got {fields['oracle']!r}")
         if "stem_strides" in fields:
             fields["image"] = dataclasses.replace(cfg.image, stem_strides=fields.pop("stem_strides"))
         return cfg.refit(**fields) if fields else cfg

@@ -104,6 +104,8 @@ def graft_inputs(model, obs, mode: Mode, kappa_key: Array | None):
         return None, None
     b = obs.images.shape[0]
     kv = model.graft.bank_kv(make_banks(model, obs, mode))
+    if getattr(model.cfg, "oracle", "none") == "attention":  # perfect selection: the oracle's weights
+        kv = kv.replace(primary_probs=obs.oracle_attention)
     kappa = (
         jnp.ones((b,), jnp.float32) if kappa_key is None else draw_kappa(kappa_key, b, model.cfg.graft.p_drop)
     )

@@ -21,7 +21,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from graft_jax.bank import check_bank_inputs
 from graft_jax.contract import WRIST_VIEW_IDS, expect_array
-from graft_jax.geometry import FrameParams
+from graft_jax.geometry import FrameParams, fourier
 from graft_jax.graft import Graft
 from graft_jax.host import check_host
 from graft_jax.nnx_utils import jit_init
@@ -35,6 +35,9 @@ class Observation:
     ``depth`` is optical-axis metres at image resolution [b v H W] or already on the grid [b v gh gw].
     ``predicted_depth``: the frozen backbone's metric depth on the grid, precomputed as ``taps`` are; read
     instead of ``depth`` when the bank's depth_source is "predicted" (None: backbone.depth(images)).
+    The oracle ablations' privileged inputs, read only by a host whose ``oracle`` asks for them:
+    ``oracle_attention`` (weights over the primary view's bank cells that replace the graft's primary
+    attention) and ``oracle_offset`` (the true target minus each end effector, metres: one extra token).
     """
 
     images: Float[Array, "b v h w 3"]  # float in [-1, 1]
@@ -47,6 +50,8 @@ class Observation:
     T_cam_to_world: Float[Array, "b v 4 4"] | None = None
     taps: tuple[Float[Array, "b v p c"], ...] | None = None  # precomputed backbone taps (else backbone.taps)
     predicted_depth: Float[Array, "b v gh gw"] | None = None  # precomputed (else backbone.depth)
+    oracle_attention: Float[Array, "b p"] | None = None  # rows sum to 1 (oracle "attention")
+    oracle_offset: Float[Array, "b e 3"] | None = None  # target - end effector e (oracle "token")
     wrist_view_ids: tuple[int, ...] = struct.field(pytree_node=False, default=WRIST_VIEW_IDS)
 
 
@@ -149,6 +154,20 @@ def check_batch(cfg, batch, model: GraftedPolicy | None = None) -> None:
             raise ValueError(f"tokens: expected ids in [0, {cfg.vocab_size}), got [{tok.min()}, {tok.max()}]")
     if actions is not None:
         expect_array(actions.actions, "actions", (b, cfg.horizon, cfg.action_dim), kind="floating")
+    oracle = getattr(cfg, "oracle", "none")
+    if oracle == "attention":
+        if cfg.graft is None:
+            raise ValueError("oracle: 'attention' replaces a graft's attention; this host has no graft")
+        if obs.oracle_attention is None:
+            raise ValueError("oracle_attention: the host's oracle 'attention' needs it (weights [b, P] over "
+                             "the primary view's bank cells), got None")
+        p = cfg.graft.bank.num_tokens
+        expect_array(obs.oracle_attention, "oracle_attention", (b, p), kind="floating")
+    if oracle == "token":
+        if obs.oracle_offset is None:
+            raise ValueError("oracle_offset: the host's oracle 'token' needs it (target - each end effector, "
+                             "[b, 2, 3] metres), got None")
+        expect_array(obs.oracle_offset, "oracle_offset", (b, ORACLE_ANCHORS, 3), kind="floating")
     if model is not None and model.graft is not None:
         g = cfg.graft.bank
         if obs.depth is None or obs.K is None or obs.T_cam_to_world is None:
@@ -174,6 +193,22 @@ def check_batch(cfg, batch, model: GraftedPolicy | None = None) -> None:
         check_bank_inputs(
             tuple(taps), grid_depth, obs.K, obs.T_cam_to_world, model.frame(), g, obs.wrist_view_ids
         )
+
+
+# The oracle token (hosts' cfg.oracle "token"): target - each end effector, / ORACLE_SCALE metres, clipped to
+# [-1, 1] and Fourier-encoded with the bank's default bands, as the bank encodes its hand-relative points.
+ORACLE_ANCHORS, ORACLE_SCALE, ORACLE_BANDS = 2, 0.5, 10
+ORACLES = ("none", "attention", "token")
+
+
+def oracle_features(offset: Float[Array, "b e 3"]) -> Float[Array, "b f"]:
+    """The oracle token's input features: fourier(clip(offset / ORACLE_SCALE)) of every anchor, flattened."""
+    x = jnp.clip(offset.astype(jnp.float32) / ORACLE_SCALE, -1.0, 1.0)
+    return fourier(x, ORACLE_BANDS).reshape(offset.shape[0], -1)
+
+
+def oracle_feature_dim() -> int:
+    return ORACLE_ANCHORS * 3 * (2 * ORACLE_BANDS + 1)
 
 
 def _concrete(x) -> np.ndarray | None:

@@ -18,12 +18,13 @@ Imports nothing of benchmarks.
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from graft_jax.config import GraftConfig, require, require_ints
 from hosts.core.config import Grafted, HostOverrides, check_graft, grafted_blocks, refit_graft
 from hosts.core.config import graft_config_for as core_graft_config_for
 from hosts.core.encoders import ImageEncoderConfig
+from hosts.core.model import ORACLES
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,7 +47,11 @@ class DiTConfig:
     graft: GraftConfig | None = None  # None: the base host (no graft)
     lora_rank: int = 0  # >0: rank-r LoRA adapters on every block's attention and MLP projections
     num_steps: int = 10  # Euler steps of sample_actions
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ()
+    # privileged inputs of the oracle ablations (hosts.core.model.Observation): "attention" feeds the graft
+    # the target's cells as its primary attention; "token" appends one observation token of the true
+    # target offsets (hosts.core.model.oracle_features)
+    oracle: Literal["none", "attention", "token"] = "none"
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("oracle",)  # absent from configs written before it: "none"
 
     def __post_init__(self):
         require(isinstance(self.image, ImageEncoderConfig), "image", self.image, "an ImageEncoderConfig")
@@ -60,6 +65,7 @@ class DiTConfig:
                 and all(isinstance(x, int) and x > 0 and x % p == 0 for x in self.image_hw),
                 "image_hw", self.image_hw, f"(H, W) of positive multiples of image.patch {p}")
         check_graft(self, self.depth, self.width, "DiT width")
+        require(self.oracle in ORACLES, "oracle", self.oracle, f"one of {ORACLES}")
 
     @property
     def grafted_blocks(self) -> tuple[int, ...]:
@@ -75,7 +81,7 @@ class DiTConfig:
 
     @property
     def obs_len(self) -> int:
-        return self.num_views * self.image_tokens + self.max_text_tokens + 1
+        return self.num_views * self.image_tokens + self.max_text_tokens + 1 + (self.oracle == "token")
 
     def replace(self, **kw) -> DiTConfig:
         return dataclasses.replace(self, **kw)

@@ -16,7 +16,7 @@ from jaxtyping import Array, Bool, Float
 from hosts.core.encoders import image_token_mask
 from hosts.core.flow import Mode, graft_at, loss_with, sample_with
 from hosts.core.layers import posemb_sincos
-from hosts.core.model import Actions, ObsContext, Observation
+from hosts.core.model import Actions, ObsContext, Observation, oracle_features
 from hosts.dit.model import DiT
 
 
@@ -36,17 +36,22 @@ def sample_actions(
 
 
 def embed_obs(model: DiT, obs: Observation) -> tuple[Float[Array, "b s w"], Bool[Array, "b s"]]:
-    """[image tokens of each view + its view embedding | instruction tokens | one state token], normed."""
+    """[image tokens of each view + its view embedding | instruction tokens | one state token | the oracle
+    token, with cfg.oracle "token"], before the norm."""
     cfg, dt = model.cfg, model.dtype
     b, v = obs.images.shape[:2]
     img = model.image_encoder(obs.images.astype(dt)) + model.view_embed[...].astype(dt)[None, :, None, :]
     img = img.reshape(b, v * img.shape[2], img.shape[3])
     txt = model.text_embed[...][obs.tokens].astype(dt)
     state = model.state_proj(obs.state.astype(dt))[:, None, :]
+    parts = [img, txt, state]
+    if cfg.oracle == "token":
+        parts.append(model.oracle_proj(oracle_features(obs.oracle_offset).astype(dt))[:, None, :])
     mask = jnp.concatenate(
-        [image_token_mask(obs.image_masks, cfg.image_tokens), obs.token_mask, jnp.ones((b, 1), bool)], axis=1
+        [image_token_mask(obs.image_masks, cfg.image_tokens), obs.token_mask,
+         jnp.ones((b, len(parts) - 2), bool)], axis=1
     )
-    return jnp.concatenate([img, txt, state], axis=1), mask
+    return jnp.concatenate(parts, axis=1), mask
 
 
 def encode(model: DiT, obs: Observation) -> ObsContext:

@@ -102,6 +102,8 @@ class DiT(GraftedPolicy):
         self.text_embed = nnx.Param(normal(0.02)(rngs.params(), (cfg.vocab_size, W), param_dtype))
         self.state_proj = nnx.Linear(cfg.state_dim, W, **kw)
         self.obs_norm = nnx.LayerNorm(W, epsilon=1e-6, **kw)
+        if cfg.oracle == "token":  # the oracle ablation's privileged token (new weights over a base)
+            self.oracle_proj = nnx.Linear(core.oracle_feature_dim(), W, **kw)
         self.action_in_proj = nnx.Linear(cfg.action_dim, W, **kw)
         self.action_pos = nnx.Param(normal(0.02)(rngs.params(), (cfg.horizon, W), param_dtype))
         self.time_mlp_in = nnx.Linear(W, W, **kw)
