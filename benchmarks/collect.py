@@ -128,8 +128,8 @@ def expert_rollout(sim: BatchedEnv, state, n_chunks: int, horizon: int, n_exec: 
                    ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """The expert's episodes from reset states: per chunk, `horizon` actions planned from privileged state
     and the first n_exec executed, the world observed before every action. Returns the step records
-    {rgb, depth_mm, K, T_cam_to_world, anchors, state, target, action, done: [b, steps, ...], success [b]} and the
-    plans [b, chunks, horizon, 8]; it stops once every world is done."""
+    {rgb, depth_mm, K, T_cam_to_world, anchors, state, target, action, done: [b, steps, ...], success [b]}
+    and the plans [b, chunks, horizon, 8]; it stops once every world is done."""
     steps, plans = [], []
     for _ in range(n_chunks):
         plan = sim.expert(state, horizon)

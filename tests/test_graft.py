@@ -207,8 +207,8 @@ def test_log_gain_and_keys_only_centring_match_float64_reference_and_keep_the_in
     """logit_gain_param "log" (g = exp(s), s0 = ln g0, clamped) and center_keys (keys read the tokens
     centred over the cells, values as given): Delta equals the float64 reference, the log gain starts at
     g0 exactly, and zero banks still give Delta == 0 bitwise."""
-    cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=1), logit_gain_param="log", logit_gain_init=10.0,
-                              logit_gain_max=100.0, center_keys=True)
+    cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=1), logit_gain_param="log",
+                              logit_gain_init=10.0, logit_gain_max=100.0, center_keys=True)
     fresh = Graft(cfg, rngs=nnx.Rngs(0))
     np.testing.assert_allclose(np.exp(np.asarray(fresh.blocks[0].primary.logit_gain[...])), 10.0, rtol=1e-6)
     g = random_graft(cfg, 6, std=0.2)

@@ -376,8 +376,8 @@ def test_oracle_token_run_restores_its_base_and_keeps_the_new_projection_fresh(t
     f["target"] = np.zeros((4, 3), np.float32)
     base = T.train(tiny(tmp_path, "base", host="dit_tiny_base", steps=1), f)
     opt = OptimizerConfig(peak_lr=1e-9, warmup_steps=0, decay_steps=2, decay_lr=0.0)
-    run = T.train(tiny(tmp_path, "tok", host="dit_tiny_base", steps=1, init_from=base["run_dir"], optimizer=opt,
-                       host_overrides=HostOverrides(oracle="token")), f)
+    run = T.train(tiny(tmp_path, "tok", host="dit_tiny_base", steps=1, init_from=base["run_dir"],
+                       optimizer=opt, host_overrides=HostOverrides(oracle="token")), f)
     b, t = load_policy(base["run_dir"]).params["host"], load_policy(run["run_dir"]).params["host"]
     fresh, kept = nnx.split_state(t, nnx.PathContains("oracle_proj"), ...)
     for x, y in zip(jax.tree.leaves(b), jax.tree.leaves(kept), strict=True):
