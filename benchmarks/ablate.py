@@ -73,6 +73,7 @@ class Arm:
     mode: str = "graft"  # benchmarks.evaluate mode
     num_steps: int | None = None  # sampler steps at evaluation (None: the sweep's)
     recipe: str = "mini_graft"  # benchmarks.experiment recipe: "mini_base_fair" is the fair base
+    steps: int | None = None  # training steps (None: the sweep's), the schedule stretched to them
 
     @property
     def trains(self) -> bool:
@@ -131,6 +132,11 @@ ARMS: dict[str, Arm] = {
     "selection": Arm("log gain from 10 (clamp 100), keys-only centring and the graft's 10x learning rate",
                      train={"graft_logit_gain_param": "log", "graft_logit_gain_init": 10.0,
                             "graft_logit_gain_max": 100.0, "graft_center": "keys", "graft_lr_scale": 10.0}),
+    # Is it the suite or the budget? The fair base and the oracle token trained 5x longer on the same frames.
+    "fair_base_1500": Arm("the fair base trained for 1500 steps (5x) on the same frames",
+                          recipe="mini_base_fair", mode="base", steps=1500),
+    "oracle_token_1500": Arm("the oracle token trained for 1500 steps (5x) on the same frames",
+                             recipe="mini_base_fair", mode="base", host={"oracle": "token"}, steps=1500),
 }
 SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection")
 # The oracle reading (issue 38, step 1): the arms that decide where the signal is lost.
@@ -189,11 +195,19 @@ def arm_config(a: AblateArgs, name: str, runs: str) -> T.TrainConfig:
     """The TrainConfig of a trained arm: experiment's recipe on the base's host with the arm's switch."""
     arm, x = ARMS[name], a.experiment
     if arm.recipe == "mini_base_fair":
-        return _with_host(_arm(x, arm.recipe, name, runs), arm.host)
+        return _longer(_with_host(_arm(x, arm.recipe, name, runs), arm.host), arm.steps)
     cfg = _arm(x, arm.recipe, "graft", runs, graft_warmup_steps=x.graft_warmup_steps, backbone=x.backbone,
                graft_lr_scale=x.graft_lr_scale, graft_logit_scale=x.graft_logit_scale,
                graft_logit_gain_init=x.graft_logit_gain_init, finetune=x.finetune)
-    return _with_host(dataclasses.replace(cfg, exp_name=name, **arm.train), arm.host)
+    return _longer(_with_host(dataclasses.replace(cfg, exp_name=name, **arm.train), arm.host), arm.steps)
+
+
+def _longer(cfg: T.TrainConfig, steps: int | None) -> T.TrainConfig:
+    """cfg trained for `steps` (None: as it is) on the same frames: its decay and saves stretched to them."""
+    if steps is None:
+        return cfg
+    return dataclasses.replace(cfg, steps=steps, save_interval=max(steps // 4, 1),
+                               optimizer=dataclasses.replace(cfg.optimizer, decay_steps=steps))
 
 
 def _with_host(cfg: T.TrainConfig, fields: dict) -> T.TrainConfig:

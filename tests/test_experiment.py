@@ -532,6 +532,11 @@ def test_ablate_oracle_arms_and_their_reading():
     cfg = A._with_host(T.TrainConfig(host="dit_mini_base", backbone=None), tok.host)
     assert cfg.host_config().oracle == "token" and x.seeds.startswith("4000000")
     assert A.PRESETS["validation"][1].experiment.seeds.startswith("3000000")  # recipes: validation seeds
+    long = A._longer(cfg, 1500)  # the 1500-step arms: the schedule and the saves stretched, nothing else
+    assert (long.steps, long.optimizer.decay_steps, long.save_interval) == (1500, 1500, 375)
+    assert dataclasses.replace(long, steps=cfg.steps, optimizer=cfg.optimizer,
+                               save_interval=cfg.save_interval) == cfg and A._longer(cfg, None) is cfg
+    assert A.ARMS["oracle_token_1500"].host == tok.host and A.ARMS["fair_base_1500"].steps == 1500
 
     def arm(success, cm):
         return {"per_task": {"touch_top": {"successes": int(sum(success)), "n": len(success),
