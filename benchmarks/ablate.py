@@ -423,41 +423,47 @@ def family_line(rows: list[dict[str, Any]], alpha: float = 0.05) -> str:
             + ("separated: " + "; ".join(held) if held else "none is separated") + ".")
 
 
-def _gain(cell: dict) -> tuple[float, float, bool]:
-    """(paired success z, paired cm z, separated): an arm beats its reference when its paired success is
-    >= 2 SE above or its paired goal error >= 2 SE below (it ends closer)."""
+def _against(cell: dict) -> tuple[float, float, str]:
+    """(paired success z, paired cm z, verdict) of an arm against its reference: "beats" when its paired
+    success is >= 2 SE above or its paired goal error >= 2 SE below (it ends closer), "below" when it is
+    >= 2 SE the other way on either (and beats on neither), else "not separated"."""
     zs = _z(cell["success_paired"]) if "success_paired" in cell else 0.0
     zc = _z(cell["goal_error_paired"]) if "goal_error_paired" in cell else 0.0
-    return zs, zc, zs >= 2 or zc <= -2
+    verdict = "beats" if zs >= 2 or zc <= -2 else "below" if zs <= -2 or zc >= 2 else "not separated"
+    return zs, zc, verdict
+
+
+ORACLE_VERDICTS = {  # (oracle_token beats, oracle_attention beats) -> where the signal is lost
+    (False, False): "even the true target buys nothing here: this suite and budget do not reward geometry "
+                    "(issue 38 step 3)",
+    (True, False): "the geometry pays, but perfect selection does not carry it: the value path or the "
+                   "injection scale loses the signal",
+    (False, True): "perfect selection pays through the graft's own value path, where the raw offsets as a "
+                   "new token do not (yet): learning to select is the bottleneck",
+    (True, True): "both oracles pay: learning to select is the bottleneck",
+}
 
 
 def oracle_reading(raw: dict[str, dict]) -> str:
-    """Issue 38's step 1: the oracles and the graft against the fair base, per config, and what that says.
-    token ~ base: the suite does not reward geometry; token > base, attention ~ base: the value path or the
-    injection scale loses it; both > base while the graft ~ base: selection learning is the bottleneck."""
+    """Issue 38's step 1: the oracles and the graft against the fair base, per config, and what that says
+    (ORACLE_VERDICTS; a graft that beats the base already selects)."""
     if not all(n in raw for n in (*ORACLE_ARMS, REFERENCE)):
         return ""
     vs_base = summarize(raw, reference="fair_base")
     out = ["**The oracles against the fair base** (arm minus fair base; success points paired ± SE, goal "
-           "error cm paired ± SE, negative cm: the arm ends closer; 'beats' at >= 2 SE on either):"]
+           "error cm paired ± SE, negative cm: the arm ends closer; 'beats' or 'below' at >= 2 SE on "
+           "either):"]
     for c in report.CONFIGS:
-        beats = {}
+        got = {}
         for n in ("oracle_token", "oracle_attention", REFERENCE):
             cell = vs_base[n][c]
-            zs, zc, beats[n] = _gain(cell)
+            zs, zc, got[n] = _against(cell)
+            label = {"beats": "beats the fair base", "below": "below the fair base"}.get(got[n], got[n])
             out.append(f"- {c}, {n}: {cell['diff']:+.1f} points ({_paired(cell.get('success_paired'), 1)} "
                        f"paired, {zs:+.1f} SE), {_paired(cell.get('goal_error_paired'))} cm ({zc:+.1f} SE): "
-                       + ("beats the fair base" if beats[n] else "not separated from the fair base"))
-        if not beats["oracle_token"]:
-            verdict = ("even the true target offsets buy nothing here: this suite and budget do not reward "
-                       "geometry (issue 38 step 3 first)")
-        elif not beats["oracle_attention"]:
-            verdict = ("the geometry pays, but perfect selection does not carry it: the value path or the "
-                       "injection scale loses the signal")
-        elif not beats[REFERENCE]:
-            verdict = "both oracles pay while the graft does not: learning to select is the bottleneck"
-        else:
-            verdict = "the graft itself beats the fair base"
+                       + label)
+        verdict = ("the graft itself beats the fair base" if got[REFERENCE] == "beats" else
+                   ORACLE_VERDICTS[(got["oracle_token"] == "beats", got["oracle_attention"] == "beats")])
         out.append(f"- **{c}: {verdict}.**")
     return "\n".join(out)
 

@@ -550,9 +550,14 @@ def test_ablate_oracle_arms_and_their_reading():
     text = A.oracle_reading(raw)
     assert text.count("does not carry it") == 2 and "oracle_token: +0.0 points" in text
     raw["oracle_attention"] = raw["oracle_token"]
-    assert A.oracle_reading(raw).count("learning to select is the bottleneck") == 2
+    assert A.oracle_reading(raw).count("both oracles pay") == 2
     raw["oracle_token"] = raw["fair_base"]
+    assert A.oracle_reading(raw).count("where the raw offsets as a new token do not") == 2
+    raw["oracle_attention"] = raw["fair_base"]
     assert A.oracle_reading(raw).count("do not reward geometry") == 2
+    raw["graft"] = {c: arm(base[0], [x + 1.0 for x in base[1]]) for c in R.CONFIGS}  # 1 cm farther
+    text = A.oracle_reading(raw)
+    assert "graft: +0.0 points" in text and text.count("below the fair") == 2
     assert A.oracle_reading({"graft": raw["graft"]}) == ""
 
 
