@@ -107,12 +107,12 @@ class LoadedPolicy:
 
 def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedPolicy:
     """Strictly restore a benchmarks.train run (every group of the host it was trained as)."""
-    ckpt = CheckpointManager(os.path.join(run_dir, "checkpoints"))
-    meta = ckpt.read_meta(step)
-    host_cfg = policy.host_config_from_meta(meta)
-    dtype = jnp.bfloat16 if meta["config"].get("dtype") == "bfloat16" else jnp.float32
-    graphdef, abstract = policy.abstract_params(host_cfg, dtype)
-    params, _ = ckpt.restore_groups(list(policy.GROUPS), abstract, step)
+    with CheckpointManager(os.path.join(run_dir, "checkpoints")) as ckpt:
+        meta = ckpt.read_meta(step)
+        host_cfg = policy.host_config_from_meta(meta)
+        dtype = jnp.bfloat16 if meta["config"].get("dtype") == "bfloat16" else jnp.float32
+        graphdef, abstract = policy.abstract_params(host_cfg, dtype)
+        params, _ = ckpt.restore_groups(list(policy.GROUPS), abstract, step)
     params = jax.tree.map(jnp.asarray, params)
     norm = NormStats.from_json(meta["norm_stats"])
     if host_cfg.graft is not None and backbone is None:

@@ -417,7 +417,8 @@ def train(
     # else fitted here.
     base_meta = None
     if cfg.init_from:
-        base_meta = CheckpointManager(os.path.join(cfg.init_from, "checkpoints")).read_meta()
+        with CheckpointManager(os.path.join(cfg.init_from, "checkpoints")) as base_ckpt:
+            base_meta = base_ckpt.read_meta()
         base_delta = bool(base_meta["config"].get("data", {}).get("delta_actions", False))  # older: absolute
         if base_delta != cfg.data.delta_actions:
             print(f"data.delta_actions: {base_delta}, as the base {cfg.init_from} was trained")
@@ -441,9 +442,8 @@ def train(
     if cfg.init_from:
         # the oracle token's projection is new over its base: it keeps its fresh init, the rest is restored
         fresh, kept = nnx.split_state(params["host"], nnx.PathContains("oracle_proj"), ...)
-        loaded, _ = CheckpointManager(os.path.join(cfg.init_from, "checkpoints")).restore_groups(
-            ["host"], {"host": kept}
-        )
+        with CheckpointManager(os.path.join(cfg.init_from, "checkpoints")) as base_ckpt:
+            loaded, _ = base_ckpt.restore_groups(["host"], {"host": kept})
         params["host"] = nnx.merge_state(jax.tree.map(jnp.asarray, loaded["host"]), fresh)
 
     stages = _stages(cfg, grafted)
@@ -522,6 +522,7 @@ def train(
             print(f"stop_after_s={cfg.stop_after_s}: saved step {stop} of {cfg.steps}; --resume continues")
             break
     bar.close()
+    ckpt.close()
     out = {"run_dir": cfg.run_dir, "step": int(state.step), "losses": losses, "invariant": None,
            "finished": stop == cfg.steps}
     if grafted:

@@ -1,5 +1,6 @@
 """benchmarks.evaluate on a tiny trained checkpoint: all three bank modes on two committed seeds,
-the preflight contract, and the report files with the table's numbers."""
+the preflight contract, and the report files with the table's numbers; a truncated checkpoint's refusal
+is the last line the CLI prints."""
 
 import json
 import os
@@ -63,6 +64,33 @@ def _first_observation(n: int = 2):
     raw = {k: np.asarray(v) for k, v in sim.observe(state).items()}
     raw["instruction"] = [sim.env.instruction] * n
     return raw, state
+
+
+def test_evaluate_cli_refusal_of_a_truncated_checkpoint_is_the_last_line(tmp_path):
+    """python -m benchmarks.evaluate --checkpoint on a base run with truncated array files: load_policy's
+    refusal (before any simulator is built) is the last line of stderr, no read of orbax's after it."""
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks import policy
+    from graft_jax.config import config_to_dict
+    from graft_jax.train import CheckpointManager, TrainState
+    from tests.test_invariant import FRAME, ballast, refused_last, truncate_all_but_largest
+
+    cfg = policy.host_config("pi05_tiny_base")
+    _, abstract = policy.abstract_params(cfg)
+    host = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), abstract["host"])
+    params = {"host": host, "ballast": ballast()}
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state={}, rng=jax.random.PRNGKey(0))
+    meta = {"config": {"host": "pi05_tiny_base"}, "host_config": config_to_dict(cfg),
+            "frame": json.loads(FRAME.to_json()), "norm_stats": {}, "data_position": 0}
+    run = str(tmp_path / "base")
+    CheckpointManager(os.path.join(run, "checkpoints")).save(state, meta)
+    truncate_all_but_largest(run)
+    out = str(tmp_path / "e.json")
+    refused_last(["benchmarks.evaluate", "--checkpoint", run, "--mode", "base", "--tasks", "touch_top",
+                  "--config", "clean", "--num-seeds", "1", "--num-steps", "2", "--out", out], run, 0)
+    assert not (tmp_path / "e.json").exists() and not (tmp_path / "e.json.partial").exists()
 
 
 def test_preflight_fails_loudly(checkpoints):

@@ -1,13 +1,17 @@
 """graft_jax.invariant and the graft of a checkpoint (graft_jax.train.load_graft): the checker's numbers, its
 CLI on fresh params and on checkpoints of the one (training-run) format: strict passes, paper drift is
 reported, a biased graft under the strict criterion exits 1, a bfloat16 graft is checked in bfloat16, a
-run trained by benchmarks.train is read as it was written; and strict loading of the graft."""
+run trained by benchmarks.train is read as it was written, a truncated checkpoint's refusal is the last
+line the CLI prints; and strict loading of the graft."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -20,6 +24,7 @@ from graft_jax.geometry import FrameParams
 from graft_jax.invariant import check_invariant, main, random_graft
 from graft_jax.train import CheckpointManager, TrainState, load_graft
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 MINI = preset("mini")
 FRAME = FrameParams(
     centre=jnp.array([-0.0222, 0.0967, 0.7403]),
@@ -29,10 +34,11 @@ FRAME = FrameParams(
 )
 
 
-def save_run(run_dir, graft, cfg, *, graft_cfg=None, config=None) -> str:
+def save_run(run_dir, graft, cfg, *, graft_cfg=None, config=None, extra=None) -> str:
     """A run dir whose checkpoint holds only the "graft" group (the Graft under the host's `graft` key,
-    as hosts.pi05 stores it) and the meta the invariant reads; written by the trainer's manager."""
-    params = {"graft": {"graft": nnx.state(graft, nnx.Param)}}
+    as hosts.pi05 stores it; `extra`: more groups beside it) and the meta the invariant reads; written
+    by the trainer's manager."""
+    params = {"graft": {"graft": nnx.state(graft, nnx.Param)}, **(extra or {})}
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state={}, rng=jax.random.PRNGKey(0))
     graft_cfg = config_to_dict(cfg) if graft_cfg is None else graft_cfg
     meta = {"config": config or {}, "host_config": {"graft": graft_cfg}, "frame": json.loads(FRAME.to_json()),
@@ -84,6 +90,49 @@ def test_cli_checkpoints_strict_paper_and_broken(tmp_path, capsys):
     assert "VIOLATION" in capsys.readouterr().out
     with pytest.raises(ValueError, match=r"step 3 not found \(steps: \[0\]\)"):
         main(["--checkpoint", strict_dir, "--step", "3"])
+
+
+def ballast(mb: int = 32) -> dict:
+    """A parameter group of `mb` MiB of random float32 (1024 x 1024 arrays): its reads are still in flight
+    when a small truncated array fails, as in a checkpoint of real size (a tiny one's reads all end first)."""
+    r = np.random.default_rng(0)
+    return {f"w{i}": jnp.asarray(r.standard_normal((1024, 1024)), jnp.float32) for i in range(mb // 4)}
+
+
+def truncate_all_but_largest(run_dir) -> None:
+    """Halve every orbax data file of the run's checkpoint but the largest (the ballast's reads go on)."""
+    files = sorted((Path(run_dir) / "checkpoints").rglob("ocdbt.process_0/d/*"),
+                   key=lambda f: f.stat().st_size)
+    assert len(files) > 2
+    for f in files[:-1]:
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+
+
+def refused_last(cmd: list[str], run_dir, step: int) -> str:
+    """Run a CLI on a truncated run: it fails, and its stderr ends with the refusal (the checkpoint, the
+    step, the entry; nothing printed after it: no traceback of orbax's reads ending after the refusal)."""
+    env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-m", *cmd], cwd=ROOT, env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode != 0, res.stdout[-2000:]
+    lines = [x for x in res.stderr.splitlines() if x.strip()]
+    where = os.path.join(run_dir, "checkpoints")
+    refusal = f"ValueError: checkpoint {where} step {step}: cannot read its arrays (entry "
+    assert lines and lines[-1].startswith(refusal), res.stderr[-4000:]
+    assert "a file is missing, truncated or corrupt" in lines[-1]
+    assert sum(x.startswith(refusal) for x in lines) == 1  # once, and last
+    for noise in ("Event loop is closed", "Exception ignored"):
+        assert noise not in res.stderr, res.stderr[-4000:]
+    return lines[-1]
+
+
+def test_cli_refusal_of_a_truncated_checkpoint_is_the_last_line(tmp_path):
+    """python -m graft_jax.invariant --checkpoint on a run with truncated array files: orbax's reads of the
+    other arrays end before the refusal is raised, so nothing prints after it (they printed `RuntimeError:
+    Event loop is closed` and `Exception ignored in <coroutine>` tracebacks after it)."""
+    run = save_run(tmp_path / "run", random_graft(MINI, 2), MINI, extra={"ballast": ballast()})
+    truncate_all_but_largest(run)
+    refused_last(["graft_jax.invariant", "--checkpoint", run], run, 0)
 
 
 def test_bfloat16_graft_is_checked_in_bfloat16(tmp_path, capsys):

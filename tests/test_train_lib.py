@@ -1,6 +1,7 @@
 """graft_jax.train: openpi's schedule and clipping, grouped steps, strict and checksummed checkpoints
 (corrupt files and swapped metadata refused by entry, no pickle), sharding."""
 
+import gc
 import hashlib
 import json
 import os
@@ -235,11 +236,13 @@ def test_checksums_are_the_sha256_of_every_saved_array(tmp_path):
     assert sums["step"] == hashlib.sha256(np.int32(0).tobytes()).hexdigest()
 
 
-# orbax reads the arrays concurrently: the reads left when the first one fails end unawaited, warning.
-@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+# orbax reads the arrays concurrently: the reads left when the first one fails are finished before the
+# refusal is raised, so none ends unawaited (a PytestUnraisableExceptionWarning is an error here).
+@pytest.mark.filterwarnings("error::pytest.PytestUnraisableExceptionWarning")
 def test_corrupt_checkpoints_are_refused_by_entry(tmp_path):
     """A flipped byte, a truncated or a missing array file, or another checkpoint's meta: a ValueError
-    naming the checkpoint and the entry, from restore and restore_groups alike."""
+    naming the checkpoint and the entry, from restore and restore_groups alike (the same manager reads
+    again after a refusal)."""
     st = _saved(tmp_path, "ref")
     _saved(tmp_path, "other", seed=1)  # same structure and step, other weights
 
@@ -268,6 +271,7 @@ def test_corrupt_checkpoints_are_refused_by_entry(tmp_path):
             ck.restore(st)
         with pytest.raises(ValueError, match=where + ".*" + match):
             ck.restore_groups(["host"], st.params)
+        gc.collect()  # an abandoned read would be collected here, and warn
 
 
 def test_checkpoint_without_checksums_loads_unverified(tmp_path):

@@ -10,18 +10,26 @@ names every missing or extra parameter, refuses a checkpoint without frame param
 is fitted on the training split; a graft without it is meaningless), and checks every restored array
 against its checksum: a changed byte, a truncated or missing array file, or the meta of another
 checkpoint is a ValueError naming the checkpoint and the entry. A checkpoint written before checksums
-(no `checksums` in meta) loads unverified. Nothing on these paths unpickles (orbax: tensorstore + JSON).
+(no `checksums` in meta) loads unverified. A refused read leaves nothing running: orbax runs a restore
+in an event loop that it closes as soon as the first array fails, abandoning the reads still in flight
+(tensorstore's callbacks into the closed loop then print `RuntimeError: Event loop is closed`, and the
+reads collected at exit `Exception ignored in <coroutine ...>`, after the refusal); here every read's
+loop finishes its tasks before it closes (`_finishing_reads`), so a refusal is the last thing a CLI
+prints. Nothing on these paths unpickles (orbax: tensorstore + JSON).
 A bare graft is read from a run by `load_graft` (its config from meta["host_config"]["graft"]).
 Imports nothing of hosts, benchmarks, mujoco or rerun.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import hashlib
 import json
 import os
 import re
-from collections.abc import Mapping, Sequence
+import threading
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import jax
@@ -38,10 +46,12 @@ from graft_jax.train.state import TrainState
 
 REQUIRED_META = ("config", "frame", "norm_stats", "data_position")
 CHECKSUMS = "checksums"  # meta key: {array path: sha256 hex of its C-order bytes}, written by save
+FINISH_PENDING_S = 600.0  # how long a closing restore loop waits for its abandoned reads (then cancels)
 
 
 class CheckpointManager:
-    """Thin orbax CheckpointManager: `save(state, meta)`, `restore(target)`, `latest_step()`."""
+    """Thin orbax CheckpointManager: `save(state, meta)`, `restore(target)`, `latest_step()`; `close()`
+    (or `with CheckpointManager(d) as ckpt:`) waits for orbax's outstanding work and closes it."""
 
     def __init__(self, directory: str | os.PathLike, *, max_to_keep: int | None = 2):
         self.directory = os.path.abspath(os.fspath(directory))
@@ -51,6 +61,16 @@ class CheckpointManager:
             options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
             item_handlers={"state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()},
         )
+
+    def __enter__(self) -> CheckpointManager:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Wait for outstanding saves and close orbax's manager (its threads and metadata stores)."""
+        self._mngr.close()
 
     def latest_step(self) -> int | None:
         return self._mngr.latest_step()
@@ -88,7 +108,8 @@ class CheckpointManager:
         """The saved state's tree of orbax ArrayMetadata (shape, dtype); no array is read."""
         step = self._resolve(step)
         try:
-            saved = self._mngr.item_metadata(step)["state"]
+            with _finishing_reads():
+                saved = self._mngr.item_metadata(step)["state"]
         except Exception as err:  # noqa: BLE001 (orbax and tensorstore raise bare Exception)
             raise _unreadable(self._where(step), "array metadata", err) from err
         return getattr(saved, "tree", saved)  # orbax TreeMetadata (0.12) or the bare tree
@@ -137,9 +158,11 @@ class CheckpointManager:
         return out, meta
 
     def _read(self, step: int, what: str, **items) -> Any:
-        """orbax restore of some items; a missing, truncated or undecodable file is a ValueError."""
+        """orbax restore of some items; a missing, truncated or undecodable file is a ValueError, raised
+        once every read of the restore has ended (none is left running to print after it)."""
         try:
-            return self._mngr.restore(step, args=ocp.args.Composite(**items))
+            with _finishing_reads():
+                return self._mngr.restore(step, args=ocp.args.Composite(**items))
         except Exception as err:  # noqa: BLE001 (tensorstore raises bare Exception on a bad file)
             raise _unreadable(self._where(step), what, err) from err
 
@@ -190,7 +213,11 @@ def load_graft(run_dir: str | os.PathLike, step: int | None = None) -> tuple[Gra
     directory = os.path.join(os.path.abspath(os.fspath(run_dir)), "checkpoints")
     if not os.path.isdir(directory):
         raise ValueError(f"run_dir: expected a training run holding checkpoints/, got {run_dir}")
-    ckpt = CheckpointManager(directory)
+    with CheckpointManager(directory) as ckpt:
+        return _load_graft(ckpt, step)
+
+
+def _load_graft(ckpt: CheckpointManager, step: int | None) -> tuple[Graft, GraftConfig, FrameParams]:
     step = ckpt._resolve(step)
     where = ckpt._where(step)
     meta = ckpt.read_meta(step)
@@ -258,6 +285,66 @@ def _unreadable(where: str, what: str, err: BaseException) -> ValueError:
     first = (str(err.__cause__ or err).splitlines() or [type(err).__name__])[0][:300]
     return ValueError(f"{where}: cannot read its {what}{entry}: a file is missing, truncated or corrupt "
                       f"({first})")
+
+
+class _FinishingPolicy(asyncio.DefaultEventLoopPolicy):
+    """asyncio's default policy, whose loops finish (or, after FINISH_PENDING_S, cancel) their pending
+    tasks before they close. orbax runs a restore in a fresh loop (run_until_complete, then close): when
+    one array fails, asyncio.gather raises and the sibling reads stay pending in the closed loop, to call
+    back into it as tensorstore completes them, or to be collected at interpreter exit."""
+
+    def new_event_loop(self) -> asyncio.AbstractEventLoop:
+        loop = super().new_event_loop()
+        close = loop.close
+
+        def finish_then_close() -> None:
+            if not loop.is_closed() and not loop.is_running():
+                _finish_pending(loop)
+            close()
+
+        loop.close = finish_then_close
+        return loop
+
+
+def _finish_pending(loop: asyncio.AbstractEventLoop) -> None:
+    """Run the loop until its pending tasks end, their exceptions retrieved (they are the failed
+    restore's siblings; the first failure is already raised)."""
+    for cancel in (False, True):
+        pending = [t for t in asyncio.all_tasks(loop) if not t.done()]
+        if not pending:
+            return
+        if cancel:
+            for t in pending:
+                t.cancel()
+        done = loop.run_until_complete(asyncio.wait(pending, timeout=None if cancel else FINISH_PENDING_S))[0]
+        for t in done:
+            if not t.cancelled():
+                t.exception()  # retrieved: no "Task exception was never retrieved" at collection
+
+
+_FINISHING_LOCK = threading.Lock()
+_finishing_depth = 0
+_outer_policy: asyncio.AbstractEventLoopPolicy | None = None
+
+
+@contextlib.contextmanager
+def _finishing_reads() -> Iterator[None]:
+    """Within: new asyncio loops (orbax's restore loops, in any thread) finish their tasks before closing.
+    Reentrant and thread-safe; the previous policy is put back when the outermost exits."""
+    global _finishing_depth, _outer_policy
+    with _FINISHING_LOCK:
+        if _finishing_depth == 0:
+            _outer_policy = asyncio.get_event_loop_policy()
+            asyncio.set_event_loop_policy(_FinishingPolicy())
+        _finishing_depth += 1
+    try:
+        yield
+    finally:
+        with _FINISHING_LOCK:
+            _finishing_depth -= 1
+            if _finishing_depth == 0:
+                asyncio.set_event_loop_policy(_outer_policy)
+                _outer_policy = None
 
 
 def _json_frame(frame: Any) -> str:
