@@ -272,7 +272,7 @@ def _measure_batch(graphdef, params, obs, noise, cells, num_steps: int):
     grid = model.cfg.graft.bank.grid_hw
     ctx = hosts.encode(model, obs)
     banks = hosts.make_banks(model, obs, "graft")
-    kv = model.graft.bank_kv(banks)
+    kv = hosts.bank_kv(model, obs, banks)  # as the sampler's (an oracle's weights included)
     b = noise.shape[0]
     kappa, dt = jnp.ones((b,), jnp.float32), -1.0 / num_steps
 

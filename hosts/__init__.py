@@ -26,7 +26,7 @@ from hosts import dit, pi05
 from hosts.core.augment import augment_images, augment_observation
 from hosts.core.config import HostOverrides
 from hosts.core.encoders import tokenize
-from hosts.core.flow import MODES, make_banks
+from hosts.core.flow import MODES, bank_kv, make_banks
 from hosts.core.model import BACKBONE, GRAFT, HOST, LORA, Actions, ObsContext, Observation, check_batch
 
 FAMILIES: dict[str, ModuleType] = {"pi05": pi05, "dit": dit}
@@ -98,6 +98,7 @@ __all__ = [
     "Observation",
     "augment_images",
     "augment_observation",
+    "bank_kv",
     "check_batch",
     "count_params",
     "create_host",

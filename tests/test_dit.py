@@ -332,3 +332,22 @@ def test_oracle_token_is_the_fourier_encoded_offsets_projected_and_refused_witho
         hosts.check_batch(cfg, make_obs(cfg), model)
     with pytest.raises(ValueError, match="oracle"):
         hosts.get_preset("pi05_tiny_base", hosts.HostOverrides(oracle="token"))
+
+
+def test_oracle_attention_host_reads_its_weights_through_the_sampler():
+    """cfg.oracle "attention": hosts.bank_kv hands the observation's weights to the graft, so the sampled
+    chunk depends on where they point (and the graft's own softmax no longer matters)."""
+    cfg = hosts.get_preset("dit_tiny", hosts.HostOverrides(oracle="attention"))
+    model = perturb_params(hosts.create_host(cfg, seed=0), seed=5, std=0.2)
+    p = cfg.graft.bank.num_tokens
+    one_hot = lambda j: np.eye(p, dtype=np.float32)[[j, j]]  # noqa: E731
+    obs = dataclasses.replace(make_obs(cfg), oracle_attention=one_hot(0))
+    kv = hosts.bank_kv(model, obs, hosts.make_banks(model, obs))
+    np.testing.assert_array_equal(np.asarray(kv.primary_probs), one_hot(0))
+    key = jax.random.PRNGKey(0)
+    a0 = np.asarray(hosts.sample_actions(model, obs, key, num_steps=2))
+    a1 = np.asarray(hosts.sample_actions(model, dataclasses.replace(obs, oracle_attention=one_hot(7)), key,
+                                         num_steps=2))
+    assert np.abs(a0 - a1).max() > 1e-4
+    with pytest.raises(ValueError, match="oracle_attention"):
+        hosts.check_batch(cfg, make_obs(cfg), model)

@@ -97,15 +97,22 @@ def make_banks(model, obs, mode: Mode = "graft") -> Float[Array, "b v p d"]:
     return jnp.roll(banks, 1, axis=0) if mode == "bank_shuffle" else banks
 
 
+def bank_kv(model, obs, banks: Float[Array, "b v p d"]):
+    """The graft's bank K/V of these banks; a host whose oracle is "attention" gets the observation's
+    oracle weights as its primary attention (perfect selection, the oracle_attention ablation)."""
+    kv = model.graft.bank_kv(banks)
+    if getattr(model.cfg, "oracle", "none") == "attention":
+        kv = kv.replace(primary_probs=obs.oracle_attention)
+    return kv
+
+
 def graft_inputs(model, obs, mode: Mode, kappa_key: Array | None):
     """(bank K/V, kappa) of a batch; (None, None) for the base host. kappa: draw_kappa in training, else 1."""
     check_mode(model, mode)
     if model.graft is None or mode == "base":
         return None, None
     b = obs.images.shape[0]
-    kv = model.graft.bank_kv(make_banks(model, obs, mode))
-    if getattr(model.cfg, "oracle", "none") == "attention":  # perfect selection: the oracle's weights
-        kv = kv.replace(primary_probs=obs.oracle_attention)
+    kv = bank_kv(model, obs, make_banks(model, obs, mode))
     kappa = (
         jnp.ones((b,), jnp.float32) if kappa_key is None else draw_kappa(kappa_key, b, model.cfg.graft.p_drop)
     )
