@@ -81,6 +81,10 @@ class Arm:
 
 
 RANDOM_BACKBONE = "random:benchmarks/assets/minirecon_cpu"
+# the three selection switches together (issue 38, step 2): log gain from 10 under a clamp of 100, keys-only
+# centring, the graft's learning rate 10x
+SELECTION = {"graft_logit_gain_param": "log", "graft_logit_gain_init": 10.0, "graft_logit_gain_max": 100.0,
+             "graft_center": "keys", "graft_lr_scale": 10.0}
 ARMS: dict[str, Arm] = {
     REFERENCE: Arm("the full graft (the reference arm)"),
     "bank_off": Arm("the reference graft evaluated with zero banks", of=REFERENCE, mode="bank_off"),
@@ -130,13 +134,16 @@ ARMS: dict[str, Arm] = {
                        train={"graft_center": "keys"}),
     "graft_lr10": Arm("the graft's learning rate 10x the host's", train={"graft_lr_scale": 10.0}),
     "selection": Arm("log gain from 10 (clamp 100), keys-only centring and the graft's 10x learning rate",
-                     train={"graft_logit_gain_param": "log", "graft_logit_gain_init": 10.0,
-                            "graft_logit_gain_max": 100.0, "graft_center": "keys", "graft_lr_scale": 10.0}),
+                     train=SELECTION),
     # Is it the suite or the budget? The fair base and the oracle token trained 5x longer on the same frames.
     "fair_base_1500": Arm("the fair base trained for 1500 steps (5x) on the same frames",
                           recipe="mini_base_fair", mode="base", steps=1500),
     "oracle_token_1500": Arm("the oracle token trained for 1500 steps (5x) on the same frames",
                              recipe="mini_base_fair", mode="base", host={"oracle": "token"}, steps=1500),
+    # The leading candidate retrained with training seed 1, beside graft_seed1: whether its lead over the
+    # reference is larger than what a retrain alone moves.
+    "selection_seed1": Arm("the selection candidate retrained with training seed 1",
+                           train={**SELECTION, "seed": 1}),
 }
 SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection")
 # The oracle reading (issue 38, step 1): the arms that decide where the signal is lost.
