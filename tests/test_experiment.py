@@ -476,7 +476,8 @@ def test_ablate_args_name_bad_arms_and_shards():
         cfg = A.arm_config(a, name, "runs/x")
         changed = {f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(ref, f.name)}
         expected = {k for k, v in arm.train.items() if getattr(ref, k) != v}
-        expected |= {"host_overrides"} if arm.grafted else set()
+        expected |= {"host_overrides"} if arm.host else set()
+        expected |= {"steps", "optimizer", "save_interval"} if arm.steps else set()
         assert changed - {"exp_name"} == expected, name
 
 
