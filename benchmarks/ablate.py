@@ -142,6 +142,8 @@ ARMS: dict[str, Arm] = {
                              recipe="mini_base_fair", mode="base", host={"oracle": "token"}, steps=1500),
     # The leading candidate retrained with training seed 1, beside graft_seed1: whether its lead over the
     # reference is larger than what a retrain alone moves.
+    "fair_base_seed1": Arm("the fair base retrained with training seed 1", recipe="mini_base_fair",
+                           mode="base", train={"seed": 1}),
     "selection_seed1": Arm("the selection candidate retrained with training seed 1",
                            train={**SELECTION, "seed": 1}),
 }
@@ -202,7 +204,8 @@ def arm_config(a: AblateArgs, name: str, runs: str) -> T.TrainConfig:
     """The TrainConfig of a trained arm: experiment's recipe on the base's host with the arm's switch."""
     arm, x = ARMS[name], a.experiment
     if arm.recipe == "mini_base_fair":
-        return _longer(_with_host(_arm(x, arm.recipe, name, runs), arm.host), arm.steps)
+        cfg = dataclasses.replace(_arm(x, arm.recipe, name, runs), **arm.train)
+        return _longer(_with_host(cfg, arm.host), arm.steps)
     cfg = _arm(x, arm.recipe, "graft", runs, graft_warmup_steps=x.graft_warmup_steps, backbone=x.backbone,
                graft_lr_scale=x.graft_lr_scale, graft_logit_scale=x.graft_logit_scale,
                graft_logit_gain_init=x.graft_logit_gain_init, finetune=x.finetune)
