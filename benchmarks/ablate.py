@@ -148,6 +148,9 @@ ARMS: dict[str, Arm] = {
                            train={**SELECTION, "seed": 1}),
 }
 SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection")
+# The sweep `make ablate` runs (the paper's ablations and ours); the oracle, selection and retrain arms of
+# issue 38 are for the validation preset, where recipe choices are made.
+PAPER_ARMS = tuple(ARMS)[:tuple(ARMS).index("graft_seed1") + 1]
 # The oracle reading (issue 38, step 1): the arms that decide where the signal is lost.
 ORACLE_ARMS = ("oracle_attention", "oracle_token", "fair_base")
 # The readings of the report: each group's arms against the reference (what removing it costs).
@@ -164,7 +167,7 @@ class AblateArgs:
         data=dataclasses.replace(T.SUITE_DATA, tasks=DEMO_TASKS), steps=300, graft_warmup_steps=50,
         seeds=f"{TEST_SEEDS.split(':')[0]}:30", diagnostics_seeds=None,
     )
-    arms: tuple[str, ...] = tuple(ARMS)
+    arms: tuple[str, ...] = PAPER_ARMS
     shard: str | None = None  # "I/N": this process takes every N-th arm from the I-th (independent jobs)
     # train and evaluate nothing: write the report from the evaluations kept so far (titled partial while
     # arms are missing), to read where a sweep that spans sessions stands
@@ -194,8 +197,9 @@ PRESETS = {
             AblateArgs(run="ablate_gpu", experiment=dataclasses.replace(
                 ExperimentArgs(), steps=3000, graft_warmup_steps=300, batch_size=128, microbatches=1,
                 diagnostics_seeds=None))),
-    "validation": ("the CPU sweep on the validation seeds: where recipe choices are made.",
-                   AblateArgs(run="ablate_validation", experiment=dataclasses.replace(
+    "validation": ("the CPU sweep on the validation seeds, every arm (issue 38's too): where recipe choices "
+                   "are made.",
+                   AblateArgs(run="ablate_validation", arms=tuple(ARMS), experiment=dataclasses.replace(
                        AblateArgs().experiment, seeds=f"{VALIDATION_SEEDS.split(':')[0]}:30"))),
 }
 

@@ -533,6 +533,9 @@ def test_ablate_oracle_arms_and_their_reading():
     cfg = A._with_host(T.TrainConfig(host="dit_mini_base", backbone=None), tok.host)
     assert cfg.host_config().oracle == "token" and x.seeds.startswith("4000000")
     assert A.PRESETS["validation"][1].experiment.seeds.startswith("3000000")  # recipes: validation seeds
+    # make ablate (cpu) keeps its 19 arms; the validation preset runs issue 38's arms too
+    assert "oracle_token" not in A.AblateArgs().arms and A.AblateArgs().arms[-1] == "graft_seed1"
+    assert {"oracle_token", "oracle_attention", "selection"} <= set(A.PRESETS["validation"][1].arms)
     long = A._longer(cfg, 1500)  # the 1500-step arms: the schedule and the saves stretched, nothing else
     assert (long.steps, long.optimizer.decay_steps, long.save_interval) == (1500, 1500, 375)
     assert dataclasses.replace(long, steps=cfg.steps, optimizer=cfg.optimizer,
