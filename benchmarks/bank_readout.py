@@ -10,11 +10,12 @@ The upper bound of what the flow loss could teach the graft in a run (issue 12's
 signal"): a fresh graft of the host preset (its bank builder and first grafted block, initialised as
 benchmarks.train initialises them, on the shipped MiniRecon's frozen taps) reads its banks with one
 learned query token, and a linear head on LayerNorm(Delta) regresses the target relative to the acting
-end effector (benchmarks.diagnostics.TARGETS). LayerNorm makes the head blind to the scale of W_O
-(init std 0.01), so what is measured is whether attention and values carry the target, not how fast
-W_O grows. Trained with Adam on the MSE of the standardised target on the reset frames of fit_seeds,
-scored on those of `seeds` (validation; never the test seeds): held-out R^2 and cm error, and the
-primary-view attention mass on the target's 3x3 grid cells against uniform, every eval_every steps.
+end effector (Task.oracle_target, as benchmarks.diagnostics.probe_frames). LayerNorm makes the head
+blind to the scale of W_O (init std 0.01), so what is measured is whether attention and values carry the
+target, not how fast W_O grows. Trained with Adam on the MSE of the standardised target on the reset
+frames of fit_seeds, scored on those of `seeds` (validation; never the test seeds): held-out R^2 and cm
+error, and the primary-view attention mass on the target's 3x3 grid cells against uniform, every
+eval_every steps.
 
 Arms (ARMS; one switch each): cosine logits (the graft as trained today) or q.k/sqrt(hd) logits; the
 logit gain starting at 3 (the paper) or at its clamp 8, or with the clamp raised to 100 and the gain

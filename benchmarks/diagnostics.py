@@ -8,7 +8,7 @@ training: ``run(run_dir, out_json)`` does the same; or ``diagnose(run_dir, probe
 VALIDATION_SEEDS, image_hw))`` then ``plot(diag, png_path)``.
 
 Frames are episode resets (step 0) rendered from the MJX env on validation seeds (never TEST_SEEDS),
-with the privileged target of each task (TARGETS) and both end effectors; rel = target - acting EE.
+with the privileged target of each task (Task.oracle_target) and both end effectors; rel = target - acting EE.
 1. readout: held-out R^2 of a float64 ridge probe (linear_probe) of rel from the graft's bank tokens
    vs from the host's prefix tokens (trunk outputs the action expert attends to, and the raw prefix
    embeddings), all pooled alike (pool_tokens: mean and max over tokens, concatenated).
@@ -33,7 +33,7 @@ import datetime
 import functools
 import os
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import jax
@@ -48,7 +48,7 @@ from benchmarks.evaluate import load_policy, seed_batches
 from benchmarks.fileio import write_json
 from benchmarks.policy import cell_masks as _cell_masks
 from benchmarks.policy import target_cells
-from benchmarks.tasks import batched_env
+from benchmarks.tasks import TASKS, batched_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
 from graft_jax.train import CheckpointManager
 
@@ -56,16 +56,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALPHAS = np.logspace(-8, 4, 25)  # ridge strengths per training sample, on standardised features
 
 
-def _oracle_target(env, state) -> Array:
-    return env.task.oracle_target(env.world, state)
-
-
-# task -> (target xyz of what the instruction is about: Task.oracle_target, acting arm at step 0; 0 = left).
-# Every expert starts with the left arm on object 0 (the box to touch, the cube to place or stack, the
-# first cube ranked, the block handed over); touch_top's target is the box's top centre it must touch.
-TARGETS: dict[str, tuple[Callable, int]] = {
-    t: (_oracle_target, 0) for t in ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
-}
+# Every expert starts with the left arm (0) on what the instruction is about (Task.oracle_target: the box
+# top to touch, the cube to place or stack, the first cube ranked, the block handed over).
+ACTING_ARM = 0
 
 
 def probe_frames(
@@ -76,10 +69,11 @@ def probe_frames(
     and task / config / seed per frame."""
     test_lo, test_n = (int(x) for x in TEST_SEEDS.split(":"))
     parts = []
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ValueError(f"tasks: unknown {unknown}; known: {sorted(TASKS)}")
+    arm = ACTING_ARM
     for task in tasks:
-        if task not in TARGETS:
-            raise ValueError(f"tasks: no diagnostic target for {task!r}; known: {sorted(TARGETS)}")
-        target_fn, arm = TARGETS[task]
         for config in configs:
             s = resolve_seeds(task, config, seeds)
             if any(test_lo <= x < test_lo + test_n for x in s):
@@ -89,7 +83,7 @@ def probe_frames(
             for b in seed_batches(s):  # the evaluation's batch shapes: its reset/observe compiles serve here
                 state = sim.reset(jnp.stack([jax.random.PRNGKey(x) for x in b]))
                 batches.append({k: np.asarray(v) for k, v in sim.observe(state).items()}
-                               | {"target": np.asarray(jax.vmap(functools.partial(target_fn, env))(state))})
+                               | {"target": np.asarray(sim.oracle_target(state))})
             raw = {k: np.concatenate([b[k] for b in batches])[:n] for k in batches[0]}
             target = raw.pop("target").astype(np.float64)
             ee = np.stack([raw["state"][:, 0:3], raw["state"][:, 4:7]], 1).astype(np.float64)

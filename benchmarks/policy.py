@@ -202,7 +202,7 @@ def cell_masks(cell: Int[Array, " b"], grid_hw: tuple[int, int]) -> tuple[Array,
 
 def oracle_inputs(raw: Mapping[str, Any], cfg: Any) -> dict[str, np.ndarray]:
     """The Observation fields of the host's oracle (cfg.oracle; none: {}) from the frames' privileged
-    target xyz raw["target"] [b 3] (a shard's, or the env's at evaluation: Task.target).
+    target xyz raw["target"] [b 3] (a shard's, or the env's at evaluation: Task.oracle_target).
 
     "attention": uniform weights over the 3x3 primary-view cells around the target's projection (the
     diagnostics' target neighbourhood), over every cell where the target is out of view (mean pooling).

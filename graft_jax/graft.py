@@ -112,10 +112,10 @@ class Graft(nnx.Module):
         """
         check_block_index(i, self.cfg)
         check_states(H, self.cfg, batch=kv.k[i].shape[0])
-        probs = self.blocks[i].primary_attention(H, kv.k[i])
         if kv.primary_probs is None:
-            return probs
-        return jnp.broadcast_to(kv.primary_probs.astype(jnp.float32)[:, None, None, :], probs.shape)
+            return self.blocks[i].primary_attention(H, kv.k[i])
+        shape = (H.shape[0], self.cfg.num_heads, H.shape[1], kv.k[i].shape[2])  # [b h t p]
+        return jnp.broadcast_to(kv.primary_probs.astype(jnp.float32)[:, None, None, :], shape)
 
 
 def init_graft(cfg: GraftConfig, seed: int = 0, dtype=jnp.float32, param_dtype=jnp.float32) -> Graft:
