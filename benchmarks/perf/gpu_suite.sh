@@ -14,7 +14,8 @@
 #   e  train_step pi05_gpu (its benchmarks.train preset: bf16, batch 128): samples/s, step time, MFU
 #      against 800 TFLOP/s, peak memory
 #   f  the trace packed: its .xplane.pb files only, OUT/trace.tar.gz, dropped if over 16 MB
-#   g  pytest -q -x of tests/ with JAX_PLATFORMS unset, for what is left (stops at the first failure)
+#   g  pytest -q -x of tests/ with JAX_PLATFORMS unset, for what is left (stops at the first failure; not the
+#      notebooks, whose jupytext the GPU image lacks)
 # OUT gets 3 files: results.tar (results/: every stage's JSON and stdout, stages.txt with each stage's rc,
 # wall and limit; rewritten after every stage, so a kill keeps what finished), log.txt (everything),
 # trace.tar.gz. The benchmarks write their JSON straight into results/ (--out), not benchmarks/results/.
@@ -96,7 +97,7 @@ else
   stage d 80 $M.sim_bench --batches 1 64 256 1024 4096 --out-dir "$RES"
   stage e 90 $M.train_step --host pi05_gpu --steps 20 --out "$RES/train_step_pi05_gpu.json"
   stage f 15 pack_trace
-  stage g 600 env -u JAX_PLATFORMS "$PY" -m pytest -q -x tests
+  stage g 600 env -u JAX_PLATFORMS "$PY" -m pytest -q -x tests --ignore=tests/test_notebooks.py
 fi
 pack
 echo "total wall $(( $(date +%s) - START )) s; OUT: $(ls "$OUT" | tr '\n' ' ')"
