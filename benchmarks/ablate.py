@@ -135,6 +135,12 @@ ARMS: dict[str, Arm] = {
     "graft_lr10": Arm("the graft's learning rate 10x the host's", train={"graft_lr_scale": 10.0}),
     "selection": Arm("log gain from 10 (clamp 100), keys-only centring and the graft's 10x learning rate",
                      train=SELECTION),
+    # Selection taught (issue 38, step 2): the demonstrations' privileged target pulls the primary attention
+    # onto its 3x3 cells in training (-log of their mass, every grafted block); the policy acts without it.
+    # At uniform attention the term is log(432 / 9) = 3.87, so 0.01 gives it about twice the flow loss.
+    "attention_loss": Arm("an auxiliary loss, weight 0.01, pulls the primary attention onto the target's "
+                          "3x3 cells in training (no target at test time)",
+                          train={"graft_attention_loss": 0.01}),
     # Is it the suite or the budget? The fair base and the oracle token trained 5x longer on the same frames.
     "fair_base_1500": Arm("the fair base trained for 1500 steps (5x) on the same frames",
                           recipe="mini_base_fair", mode="base", steps=1500),
@@ -147,7 +153,7 @@ ARMS: dict[str, Arm] = {
     "selection_seed1": Arm("the selection candidate retrained with training seed 1",
                            train={**SELECTION, "seed": 1}),
 }
-SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection")
+SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection", "attention_loss")
 # The sweep `make ablate` runs (the paper's ablations and ours); the oracle, selection and retrain arms of
 # issue 38 are for the validation preset, where recipe choices are made.
 PAPER_ARMS = tuple(ARMS)[:tuple(ARMS).index("graft_seed1") + 1]

@@ -54,14 +54,16 @@ def host_config(
     logit_gain_max: float | None = None,
     logit_gain_param: str | None = None,
     center: str | None = None,
+    attention_loss: float | None = None,
     coordinates: str | None = None,
     fourier_bands: int | None = None,
     depth_source: str | None = None,
 ) -> Any:
     """A host preset (hosts.PRESETS; ValueError naming `host` for another name) with a run's host
     fields replaced (`overrides`) and its graft switches (p_drop, output-projection init, LoRA, tap widths,
-    logit scale and gain init; the bank's coordinates, Fourier bands and depth source). None keeps the
-    preset's. benchmarks.train's TrainConfig.host_config calls it with the run's fields."""
+    logit scale and gain init, the attention loss; the bank's coordinates, Fourier bands and depth
+    source). None keeps the preset's. benchmarks.train's TrainConfig.host_config calls it with the run's
+    fields."""
     cfg = hosts.get_preset(name, overrides).refit(tap_channels, lora_rank=lora_rank)
     if cfg.graft is not None:
         g = cfg.graft
@@ -83,6 +85,7 @@ def host_config(
             logit_gain_max=g.logit_gain_max if logit_gain_max is None else logit_gain_max,
             logit_gain_param=g.logit_gain_param if logit_gain_param is None else logit_gain_param,
             center_keys=g.center_keys if center is None else center == "keys",
+            attention_loss=g.attention_loss if attention_loss is None else attention_loss,
         )
         cfg = cfg.replace(graft=g)
     return cfg
@@ -207,9 +210,12 @@ def oracle_inputs(raw: Mapping[str, Any], cfg: Any) -> dict[str, np.ndarray]:
     "attention": uniform weights over the 3x3 primary-view cells around the target's projection (the
     diagnostics' target neighbourhood), over every cell where the target is out of view (mean pooling).
     "token": oracle_offset, the target minus each end effector [b 2 3] (state xyz of the left, right TCP).
+    A graft with an attention_loss gets the same weights as its loss's target wherever raw has a target
+    (training frames); evaluation passes none to it.
     """
     oracle = getattr(cfg, "oracle", "none")
-    if oracle == "none":
+    supervised = cfg.graft is not None and cfg.graft.attention_loss > 0 and "target" in raw
+    if oracle == "none" and not supervised:
         return {}
     if "target" not in raw:
         raise ValueError(f"target: the host's oracle {oracle!r} needs each frame's privileged target xyz "

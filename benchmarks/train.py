@@ -136,6 +136,9 @@ class TrainConfig:
     # "bank": the builder centres the tokens both keys and values read (the paper's); "keys": only the
     # keys read them centred (GraftConfig.center_keys), so uniform attention is a mean-pooled path
     graft_center: Literal["bank", "keys"] = "bank"
+    # weight of the auxiliary loss that pulls the graft's primary attention onto the target's 3x3 cells
+    # (GraftConfig.attention_loss; needs shards with the privileged target); 0: the paper's loss alone
+    graft_attention_loss: float = 0.0
     # the bank's geometry (graft_jax BankConfig; the geometry ablations): what u encodes ("world_hand", the
     # paper's; "world", "camera", "none"), its Fourier bands B (None: the preset's, 10; 0: the raw
     # coordinates) and its depth ("measured"; "predicted": the frozen backbone's own, computed once per frame)
@@ -166,7 +169,8 @@ class TrainConfig:
     # absent from configs written before it existed (the shipped base): those ran their preset as it is
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = (
         "host_overrides", "graft_logit_gain_init", "graft_logit_gain_max", "graft_logit_gain_param",
-        "graft_center", "microbatches", "bank_coordinates", "bank_fourier_bands", "bank_depth_source")
+        "graft_center", "graft_attention_loss", "microbatches", "bank_coordinates", "bank_fourier_bands",
+        "bank_depth_source")
 
     def __post_init__(self):
         require(self.host in HOST_PRESETS, "host", self.host, f"a hosts preset: {sorted(HOST_PRESETS)}")
@@ -189,6 +193,8 @@ class TrainConfig:
                 self.graft_out_init_std, "a finite std >= 0")
         require(is_real(self.graft_lr_scale) and self.graft_lr_scale > 0, "graft_lr_scale",
                 self.graft_lr_scale, "a finite factor > 0 (of the optimizer's learning rates)")
+        require(is_real(self.graft_attention_loss) and self.graft_attention_loss >= 0, "graft_attention_loss",
+                self.graft_attention_loss, "a finite weight >= 0")
         gain = self.graft_logit_gain_init
         require(is_real(gain) and gain > 0, "graft_logit_gain_init", gain,
                 "a finite gain > 0, at most the graft's logit_gain_max")
@@ -219,6 +225,7 @@ class TrainConfig:
             logit_gain_max=self.graft_logit_gain_max,
             logit_gain_param=self.graft_logit_gain_param,
             center=self.graft_center,
+            attention_loss=self.graft_attention_loss,
             coordinates=self.bank_coordinates,
             fourier_bands=self.bank_fourier_bands,
             depth_source=self.bank_depth_source,
@@ -406,6 +413,13 @@ def train(
             taps = policy.precompute_taps(backbone, frames["rgb"])
     if taps is not None:  # the graft reads the taps it is given
         host_cfg = cfg.host_config(tap_channels=tuple(t.shape[-1] for t in taps))
+    if grafted and host_cfg.graft.attention_loss > 0:
+        if "target" not in frames:
+            raise ValueError("graft_attention_loss: needs the frames' privileged target (shards collected "
+                             "before it lack it: collect them again)")
+        if getattr(host_cfg, "oracle", "none") == "attention":
+            raise ValueError("graft_attention_loss: the oracle 'attention' host's attention is fixed; "
+                             "expected 0 with it")
     if grafted and not cfg.init_from:
         raise ValueError(
             "init_from: a graft starts from the trained base checkpoint (the paper's recipe); "

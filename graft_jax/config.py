@@ -154,10 +154,14 @@ class GraftConfig:
     # read them as built, so uniform attention returns their mean (a mean-pooled path that trains W_O from
     # the first step); set bank.center_sample False with it. False: keys and values read the same tokens.
     center_keys: bool = False
+    # Weight of an auxiliary training loss that pulls the primary attention onto the instruction's target
+    # cells (graft.target_attention_loss; the batch carries them as Observation.oracle_attention, from the
+    # privileged target of the demonstrations). 0: the paper's flow loss alone. Evaluation sees no target.
+    attention_loss: float = 0.0
     p_drop: float = 0.1  # whole-graft dropout, one draw per sample
     out_init_std: float = 1e-2  # W_O and W_merge init
     mode: Mode = "strict"
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("logit_gain_param", "center_keys")
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("logit_gain_param", "center_keys", "attention_loss")
 
     def __post_init__(self):
         require(isinstance(self.bank, BankConfig), "bank", self.bank, "a BankConfig")
@@ -175,6 +179,8 @@ class GraftConfig:
                 "logit_gain_init", self.logit_gain_init, f"in (0, logit_gain_max {self.logit_gain_max}]")
         require(isinstance(self.qk_norm, bool), "qk_norm", self.qk_norm, "a bool")
         require(isinstance(self.center_keys, bool), "center_keys", self.center_keys, "a bool")
+        require(is_real(self.attention_loss) and self.attention_loss >= 0, "attention_loss",
+                self.attention_loss, "a finite weight >= 0")
         # p_drop = 1 would never run the graft; draw_kappa refuses it too.
         require(is_real(self.p_drop) and 0 <= self.p_drop < 1, "p_drop", self.p_drop,
                 "a probability in [0, 1)")

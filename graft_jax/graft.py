@@ -142,6 +142,17 @@ def draw_kappa(key: Array, batch: int, p_drop: float) -> Float[Array, " b"]:
 
 
 # ----------------------------------------------------------------------------- validation (before jit)
+def target_attention_loss(
+    attention: Float[Array, "b h t p"], target: Float[Array, "b p"]
+) -> Float[Array, ""]:
+    """-log of the attention mass on the target's cells (those where target > 0), averaged over samples,
+    heads and queries, float32: 0 when all the mass is there, log(P / n) when uniform over P cells with n
+    target cells. A target spread over every cell (out of view) gives 0 for that sample."""
+    on_target = (target > 0).astype(jnp.float32)[:, None, None, :]
+    mass = jnp.sum(attention.astype(jnp.float32) * on_target, axis=-1)
+    return -jnp.mean(jnp.log(jnp.maximum(mass, 1e-12)))  # a floor only against log(0) in float32
+
+
 def check_config(cfg: GraftConfig) -> None:
     # Field values are checked once, where they are written: GraftConfig.__post_init__ (and replace).
     if not isinstance(cfg, GraftConfig):

@@ -351,3 +351,47 @@ def test_oracle_attention_host_reads_its_weights_through_the_sampler():
     assert np.abs(a0 - a1).max() > 1e-4
     with pytest.raises(ValueError, match="oracle_attention"):
         hosts.check_batch(cfg, make_obs(cfg), model)
+
+
+@pytest.mark.parametrize("preset", ["dit_tiny", pytest.param("pi05_tiny", marks=pytest.mark.slow)])
+def test_attention_loss_adds_minus_log_target_mass_of_every_grafted_block(preset):
+    """GraftConfig.attention_loss (issue 38's attention_loss arm): the training loss is the flow loss plus
+    weight x the mean over grafted blocks of -log(primary attention mass on the target cells), that mass
+    recomputed in float64 from the blocks' own attention; evaluation (train=False) and a weight of 0 keep the
+    flow loss alone, and a batch without target cells is refused by name."""
+    from hosts.core.flow import flow_pair
+
+    cfg0 = hosts.get_preset(preset)
+    cfg = cfg0.replace(graft=dataclasses.replace(cfg0.graft, attention_loss=0.5))
+    model0 = perturb_params(hosts.create_host(cfg0, seed=0), seed=6, std=0.2)
+    model = nnx.merge(nnx.graphdef(hosts.create_host(cfg, seed=0)), nnx.state(model0))
+    p = cfg.graft.bank.num_tokens
+    w = np.zeros((2, p), np.float32)
+    w[0, [3, 4, 5]] = 1 / 3
+    w[1] = 1 / p  # out of view: every cell, so no loss for this sample
+    obs = dataclasses.replace(make_obs(cfg), oracle_attention=w)
+    acts = hosts.Actions(actions=np.random.default_rng(1).normal(size=(2, cfg.horizon, cfg.action_dim))
+                         .astype(np.float32))
+    key = jax.random.PRNGKey(3)
+    loss, m = hosts.loss_fn(model, (obs, acts), key, train=True)
+    flow, _ = hosts.loss_fn(model0, (obs, acts), key, train=True)
+    # the same draws as loss_with: the flow pair, then kappa from its key
+    x_t, _, t, k_kappa = flow_pair(key, acts.actions)
+    gkv, kappa = graft_inputs(model, obs, "graft", k_kappa)
+    capture = []
+    hosts.velocity(model, hosts.encode(model, obs), x_t, t, gkv, kappa, capture)
+    masses = [np.asarray(model.graft.primary_attention(i, H, gkv), np.float64)[..., [3, 4, 5]].sum(-1)
+              for i, (H, _) in enumerate(capture)]
+    assert len(masses) == len(model.grafted_blocks) > 0
+    want = np.mean([np.mean(-np.log(mass[0])) / 2 for mass in masses])  # sample 1's mass is 1: log 0
+    np.testing.assert_allclose(float(m["attention_loss"]), want, rtol=2e-5)
+    assert want > 0.5  # near log(P / 3) / 2 at this init, far from a mass near 1
+    np.testing.assert_allclose(float(m["flow_loss"]), float(flow), rtol=1e-6)
+    np.testing.assert_allclose(float(loss), float(flow) + 0.5 * want, rtol=2e-5)
+    ev, em = hosts.loss_fn(model, (obs, acts), key, train=False)
+    ev0, _ = hosts.loss_fn(model0, (obs, acts), key, train=False)
+    assert "attention_loss" not in em and float(ev) == float(ev0)
+    with pytest.raises(ValueError, match="oracle_attention"):
+        hosts.loss_fn(model, (make_obs(cfg), acts), key, train=True)
+    with pytest.raises(ValueError, match="attention_loss"):
+        dataclasses.replace(cfg0.graft, attention_loss=-0.1)

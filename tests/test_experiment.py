@@ -535,7 +535,8 @@ def test_ablate_oracle_arms_and_their_reading():
     assert A.PRESETS["validation"][1].experiment.seeds.startswith("3000000")  # recipes: validation seeds
     # make ablate (cpu) keeps its 19 arms; the validation preset runs issue 38's arms too
     assert "oracle_token" not in A.AblateArgs().arms and A.AblateArgs().arms[-1] == "graft_seed1"
-    assert {"oracle_token", "oracle_attention", "selection"} <= set(A.PRESETS["validation"][1].arms)
+    assert {"oracle_token", "oracle_attention", "selection", "attention_loss"} <= set(
+        A.PRESETS["validation"][1].arms)
     long = A._longer(cfg, 1500)  # the 1500-step arms: the schedule and the saves stretched, nothing else
     assert (long.steps, long.optimizer.decay_steps, long.save_interval) == (1500, 1500, 375)
     assert dataclasses.replace(long, steps=cfg.steps, optimizer=cfg.optimizer,
@@ -579,5 +580,6 @@ def test_selection_arms_reach_the_graft_config():
     assert (keys.center_keys, keys.bank.center_sample) == (True, False) and keys.logit_gain_param == "linear"
     assert (sel.logit_gain_param, sel.center_keys, sel.bank.center_sample) == ("log", True, False)
     assert A.ARMS["selection"].train["graft_lr_scale"] == 10.0 == A.ARMS["graft_lr10"].train["graft_lr_scale"]
+    assert (ref.attention_loss, graft("attention_loss").attention_loss) == (0.0, 0.01)
     with pytest.raises(ValueError, match="logit_gain_init"):
         T.TrainConfig(host="dit_mini", backbone=None, graft_logit_gain_init=10.0)  # above the paper's clamp 8

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from graft_jax.config import BankConfig, GraftConfig
 from graft_jax.geometry import FrameParams
-from graft_jax.graft import Graft, draw_kappa, zero_banks
+from graft_jax.graft import Graft, draw_kappa, target_attention_loss, zero_banks
 from graft_jax.invariant import random_graft
 
 
@@ -354,3 +354,24 @@ def test_bad_inputs_raise_value_error_naming_the_field(case, field):
     }
     with pytest.raises(ValueError, match=rf"^{field}\b"):
         calls[case]()
+
+
+def test_target_attention_loss_closed_forms():
+    """-log(mass on the target cells), mean over samples, heads and queries: log(P / n) for uniform
+    attention over P cells with n target cells, 0 for all the mass on them or a target spread over every
+    cell, and the float64 mean of -log(mass) for random attention."""
+    p, n = 432, 9
+    target = np.zeros((3, p))
+    target[:, 100:100 + n] = 1 / n
+    target[2] = 1 / p  # out of view
+    uniform = np.full((3, 2, 4, p), 1 / p)
+    want = (2 * np.log(p / n) + 0.0) / 3
+    np.testing.assert_allclose(float(target_attention_loss(jnp.asarray(uniform), jnp.asarray(target))), want,
+                               rtol=1e-6)
+    on = np.zeros((3, 2, 4, p))
+    on[..., 100] = 1.0
+    assert float(target_attention_loss(jnp.asarray(on), jnp.asarray(target))) == 0.0
+    a = np.random.default_rng(0).dirichlet(np.ones(p), size=(3, 2, 4))
+    ref = -np.log((a * (target > 0)[:, None, None, :]).sum(-1)).mean()
+    np.testing.assert_allclose(float(target_attention_loss(jnp.asarray(a, jnp.float32),
+                                                           jnp.asarray(target))), ref, rtol=1e-5)

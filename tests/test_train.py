@@ -360,6 +360,13 @@ def test_oracle_inputs_are_their_closed_forms_and_need_the_target():
     with pytest.raises(ValueError, match="target"):
         policy.oracle_inputs({k: v for k, v in f.items() if k != "target"}, cfg.host_config())
     assert policy.oracle_inputs(f, T.TrainConfig(host="dit_tiny", backbone=None).host_config()) == {}
+    # a graft with an attention loss gets the same cells as its loss's target, where frames carry a target
+    taught = T.TrainConfig(host="dit_tiny", backbone=None, graft_attention_loss=0.01).host_config()
+    assert taught.graft.attention_loss == 0.01 and taught.oracle == "none"
+    np.testing.assert_array_equal(policy.oracle_inputs(f, taught)["oracle_attention"], w)
+    assert policy.oracle_inputs({k: v for k, v in f.items() if k != "target"}, taught) == {}  # evaluation
+    with pytest.raises(ValueError, match="graft_attention_loss"):
+        T.TrainConfig(host="dit_tiny", graft_attention_loss=-1.0)
 
 
 def test_oracle_token_run_restores_its_base_and_keeps_the_new_projection_fresh(tmp_path):

@@ -19,7 +19,7 @@ from jaxtyping import Array, Float
 
 from graft_jax.backbone import frozen_depth, frozen_taps
 from graft_jax.geometry import resample_depth_nearest
-from graft_jax.graft import draw_kappa, zero_banks
+from graft_jax.graft import draw_kappa, target_attention_loss, zero_banks
 from graft_jax.host import inject
 
 Mode = Literal["graft", "bank_off", "bank_shuffle", "base"]
@@ -157,5 +157,28 @@ def loss_with(encode: Callable, velocity: Callable, model, batch, key: Array, tr
     x_t, u_t, t, k_kappa = flow_pair(key, actions.actions)
     ctx = encode(model, obs)
     gkv, kappa = graft_inputs(model, obs, mode, k_kappa if train else None)
-    loss = flow_loss(velocity(model, ctx, x_t, t, gkv, kappa), u_t)
-    return loss, {"loss": loss, "kappa": jnp.mean(kappa) if kappa is not None else jnp.zeros(())}
+    capture = attention_capture(model, gkv, train)
+    flow = flow_loss(velocity(model, ctx, x_t, t, gkv, kappa, capture=capture), u_t)
+    return with_attention_loss(model, obs, gkv, kappa, capture, flow)
+
+
+def attention_capture(model, graft_kv, train: bool) -> list | None:
+    """The list a training pass fills with each grafted block's (H, Delta) when the graft has an
+    attention_loss (GraftConfig); None (nothing captured) otherwise."""
+    return [] if train and graft_kv is not None and model.cfg.graft.attention_loss > 0 else None
+
+
+def with_attention_loss(model, obs, graft_kv, kappa, capture: list | None, flow: Array) -> tuple[Array, dict]:
+    """(loss, metrics) of a host's flow loss, plus attention_loss x graft.target_attention_loss of every
+    grafted block's primary attention (mean over blocks) when capture holds them."""
+    metrics = {"kappa": jnp.mean(kappa) if kappa is not None else jnp.zeros(())}
+    if capture is None:
+        return flow, {"loss": flow, **metrics}
+    if obs.oracle_attention is None:
+        raise ValueError("oracle_attention: the graft's attention_loss needs each frame's target cells "
+                         "(benchmarks.policy.oracle_inputs, from the shards' privileged target)")
+    attn = jnp.mean(jnp.stack([target_attention_loss(model.graft.primary_attention(i, H, graft_kv),
+                                                     obs.oracle_attention)
+                               for i, (H, _) in enumerate(capture)]))
+    loss = flow + model.cfg.graft.attention_loss * attn
+    return loss, {"loss": loss, "flow_loss": flow, "attention_loss": attn, **metrics}

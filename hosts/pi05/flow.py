@@ -18,6 +18,7 @@ from hosts.core.encoders import image_token_mask, state_tokens
 from hosts.core.flow import (  # noqa: F401  (re-exported: the pi05 API keeps these names)
     MODES,
     Mode,
+    attention_capture,
     check_mode,
     draw_noise,
     euler,
@@ -27,6 +28,7 @@ from hosts.core.flow import (  # noqa: F401  (re-exported: the pi05 API keeps th
     graft_inputs,
     make_banks,
     sample_with,
+    with_attention_loss,
 )
 from hosts.core.layers import posemb_sincos
 from hosts.core.model import Actions, ObsContext, Observation
@@ -42,10 +44,9 @@ def loss_fn(
     x_t, u_t, t, k_kappa = flow_pair(key, actions.actions)
     embs, mask = embed_prefix(model, obs)
     gkv, kappa = graft_inputs(model, obs, mode, k_kappa if train else None)
-    v_t, _, _ = joint_velocity(model, embs, mask, x_t, t, gkv, kappa)
-    loss = flow_loss(v_t, u_t)
-    metrics = {"loss": loss, "kappa": jnp.mean(kappa) if kappa is not None else jnp.zeros(())}
-    return loss, metrics
+    capture = attention_capture(model, gkv, train)
+    v_t, _, _ = joint_velocity(model, embs, mask, x_t, t, gkv, kappa, capture)
+    return with_attention_loss(model, obs, gkv, kappa, capture, flow_loss(v_t, u_t))
 
 
 def sample_actions(
