@@ -1,11 +1,14 @@
 """Why (or whether) the graft helps: three diagnostics of a trained graft run, measured and plotted.
 
     python -m benchmarks.diagnostics --run-dir runs/X [--seeds 3000000:50] [--tasks touch_top ...]
-        [--configs clean randomized] [--num-steps 10] [--out benchmarks/results/X/diagnostics.json]
+        [--configs clean randomized] [--num-steps 10] [--pictures 4]
+        [--out benchmarks/results/X/diagnostics.json]
 
-writes the JSON (command, device, date, numbers) and a three-panel PNG beside it. From Python, after
-training: ``run(run_dir, out_json)`` does the same; or ``diagnose(run_dir, probe_frames(tasks, configs,
-VALIDATION_SEEDS, image_hw))`` then ``plot(diag, png_path)``.
+writes the JSON (command, device, date, numbers), a three-panel PNG beside it (diagnostics.png) and, unless
+--pictures 0, one attention picture per kept checkpoint (attention_step<STEP>.png, item 4). From Python,
+after training: ``run(run_dir, out_json)`` does the same; or ``diagnose(run_dir, probe_frames(tasks,
+configs, VALIDATION_SEEDS, image_hw))`` then ``plot(diag, png_path)`` and ``plot_attention(diag, frames,
+out_dir)``.
 
 Frames are episode resets (step 0) rendered from the MJX env on validation seeds (never TEST_SEEDS),
 with the privileged target of each task (Task.oracle_target) and both end effectors; rel = target - acting EE.
@@ -16,8 +19,14 @@ with the privileged target of each task (Task.oracle_target) and both end effect
    graft's update before kappa), mean over action tokens, Euler steps and frames, for every checkpoint
    benchmarks.train kept (its CheckpointManager keeps the last `keep` = 2 saves by default).
 3. attention_on_target: the primary-view (overhead) attention of each grafted block and head, re-run
-   by graft.primary_attention on the captured H: mass on the target's grid cell and its 3x3
+   by graft.view_attention (its primary slice) on the captured H: mass on the target's grid cell and its 3x3
    neighbourhood vs the uniform baseline (cells / P), entropy vs ln P.
+4. pictures: for `pictures` frames (default 4, evenly spaced over the rendered ones), every grafted
+   block's attention over each view's grid (graft.view_attention: the primary and the auxiliary wrist
+   views), mean over heads, action tokens and Euler steps, overlaid on that view's RGB (nearest
+   upsampling, colour = attention / uniform on one scale for every checkpoint of the run), the target's
+   3x3 cells outlined on the primary view; one PNG per kept checkpoint, so attention sharpening (or not)
+   over training shows. The JSON keeps each PNG's path, the frames, the maps drawn and the layout.
 H, Delta and the attention are taken along the host's own sampler: num_steps Euler steps from
 N(0, I) noise of a fixed key, kappa = 1 (evaluation), the host's encode (hosts.encode) and bank K/V.
 Cost: one pass of the sampler per kept checkpoint over the frames, plus rendering them once. Measured on
@@ -50,10 +59,13 @@ from benchmarks.policy import cell_masks as _cell_masks
 from benchmarks.policy import target_cells
 from benchmarks.tasks import TASKS, batched_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
+from graft_jax.contract import VIEW_NAMES
 from graft_jax.train import CheckpointManager
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALPHAS = np.logspace(-8, 4, 25)  # ridge strengths per training sample, on standardised features
+# attention pictures: colour map and opacity of the map over the RGB, pixels per image pixel
+PICTURE_CMAP, PICTURE_ALPHA, PICTURE_SCALE = "turbo", 0.5, 2
 
 
 # Every expert starts with the left arm (0) on what the instruction is about (Task.oracle_target: the box
@@ -177,14 +189,18 @@ def diagnose(
     run_dir: str,
     frames: Mapping[str, Any],
     *,
-    parts: Sequence[str] = ("readout", "delta_ratio", "attention"),
+    parts: Sequence[str] = ("readout", "delta_ratio", "attention", "pictures"),
     num_steps: int | None = None,
     batch_size: int = 32,
     seed: int = 0,
+    pictures: int = 4,
 ) -> dict[str, Any]:
-    """The three diagnostics of a grafted run on frames (probe_frames), one sampler pass per checkpoint."""
+    """The diagnostics of a grafted run on frames (probe_frames), one sampler pass per checkpoint.
+
+    "pictures" (with pictures > 0 frames): the maps plot_attention draws, per kept checkpoint."""
     ckpt = CheckpointManager(os.path.join(run_dir, "checkpoints"))
-    steps = ckpt.all_steps() if "delta_ratio" in parts else [ckpt.latest_step()]
+    pictures = pictures if "pictures" in parts else 0
+    steps = ckpt.all_steps() if "delta_ratio" in parts or pictures > 0 else [ckpt.latest_step()]
     last = load_policy(run_dir)
     if not last.grafted:
         raise ValueError(f"run_dir: {run_dir} is an ungrafted base; the diagnostics need a graft run")
@@ -219,7 +235,16 @@ def diagnose(
             "uniform_cell": 1.0 / p_tok, "uniform_3x3": float(nbr[ok].mean() / p_tok) if ok.any() else None,
             "entropy": mean(per[-1]["entropy"]), "entropy_max": float(np.log(p_tok)),
         }
+    if pictures > 0:
+        out["pictures"] = _pictures(frames, steps, per, blocks, g.bank.grid_hw, last.host_cfg.image_hw,
+                                    pictures)
     return out
+
+
+def picture_frames(n_frames: int, pictures: int) -> list[int]:
+    """Indices of `pictures` frames evenly spaced over n_frames (first and last included): over the
+    tasks x configs x seeds order of probe_frames, so several tasks show."""
+    return sorted({int(i) for i in np.rint(np.linspace(0, n_frames - 1, min(pictures, n_frames)))})
 
 
 def measure(
@@ -232,7 +257,8 @@ def measure(
     states: bool = False,
 ) -> list[dict[str, np.ndarray]]:
     """Per frame, for each LoadedPolicy (checkpoints of one run): ratio [N M], mass_cell / mass_3x3 /
-    entropy [N M h] (means over Euler steps and action tokens), pooled bank / prefix_out / prefix_embed
+    entropy [N M h] (means over Euler steps and action tokens), view_attention [N M V P] (every view's
+    attention, mean over heads, action tokens and Euler steps), pooled bank / prefix_out / prefix_embed
     features; states=True adds the captured H and delta [S M N t D] (small N only)."""
     cfg = pols[0].host_cfg
     steps = num_steps or cfg.num_steps
@@ -275,18 +301,20 @@ def _measure_batch(graphdef, params, obs, noise, cells, num_steps: int):
         cap: list = []
         v = hosts.velocity(model, ctx, x, jnp.broadcast_to(t, (b,)), kv, kappa, capture=cap)
         H, D = jnp.stack([c[0] for c in cap]), jnp.stack([c[1] for c in cap])  # [M b t D]
-        att = [attention_stats(model.graft.primary_attention(i, c[0], kv), cells, grid)
-               for i, c in enumerate(cap)]
+        views = [model.graft.view_attention(i, c[0], kv) for i, c in enumerate(cap)]  # M x [b V h t p]
+        att = [attention_stats(w[:, 0], cells, grid) for w in views]  # the primary view's heads
         stats = [jnp.stack([a[k] for a in att]).mean(-1) for k in range(3)]  # [M b h], mean over tokens
-        return (x + dt * v.astype(x.dtype), t + dt), (H, D, *stats)
+        maps = jnp.stack([w.mean((2, 3)) for w in views])  # [M b V p], mean over heads and tokens
+        return (x + dt * v.astype(x.dtype), t + dt), (H, D, maps, *stats)
 
-    _, (H, D, mass, mass_nbr, ent) = jax.lax.scan(step, (noise, jnp.float32(1.0)), None, length=num_steps)
+    _, (H, D, maps, mass, mass_nbr, ent) = jax.lax.scan(step, (noise, jnp.float32(1.0)), None,
+                                                        length=num_steps)
     f32 = lambda x: x.astype(jnp.float32)
     ratio = jnp.linalg.norm(f32(D), axis=-1) / jnp.linalg.norm(f32(H), axis=-1)  # [S M b t]
     swap = lambda x: jnp.moveaxis(f32(x).mean(0), 1, 0)  # [S M b ...] -> [b M ...], mean over steps
     out = {
         "ratio": swap(ratio.mean(-1)), "mass_cell": swap(mass), "mass_3x3": swap(mass_nbr),
-        "entropy": swap(ent),
+        "entropy": swap(ent), "view_attention": swap(maps),
         "bank": pool_tokens(banks.reshape(b, -1, banks.shape[-1])),
         **{name: pool_tokens(tokens, mask) for name, (tokens, mask) in ctx.probes.items()},
         "H": f32(H), "delta": f32(D),
@@ -351,7 +379,117 @@ def plot(diag: Mapping[str, Any], path: str) -> str | None:
     return path
 
 
+def plot_attention(diag: Mapping[str, Any], frames: Mapping[str, Any], out_dir: str) -> list[str]:
+    """attention_step<STEP>.png in out_dir for every checkpoint of diag["pictures"] (diagnose's); returns
+    the paths and records in each checkpoint's entry its png (this path) and layout (pixel rows / columns
+    of every panel's top-left corner: rows per frame, columns per block x view, block-major).
+
+    Rows: the frames; columns: each grafted block's views (overhead, left wrist, right wrist). A panel is
+    the view's RGB (frames["rgb"], PICTURE_SCALE pixels per pixel) blended with PICTURE_ALPHA of
+    PICTURE_CMAP(attention x P / colour_max) on the nearest-upsampled grid, colour_max the largest
+    attention / uniform of every checkpoint's maps (one scale, so the pictures compare over training);
+    the overhead panel outlines the target's 3x3 cells in white. The pixels are placed unresampled
+    (figimage), so a panel's pixel is the blend of its map's cell.
+    """
+    try:
+        import matplotlib
+    except ImportError:
+        print("plot_attention: matplotlib is not installed (a dev dependency); skipped", out_dir)
+        return []
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # lazy: optional dependency
+
+    pic = diag["pictures"]
+    idx, views, blocks = pic["frames"], pic["views"], pic["blocks"]
+    (gh, gw), cmap = pic["grid_hw"], matplotlib.colormaps[PICTURE_CMAP]
+    rgb = np.asarray(frames["rgb"])[idx]  # [F V h w 3] uint8
+    h, w, s = rgb.shape[2], rgb.shape[3], PICTURE_SCALE
+    ph, pw, gap, group_gap = h * s, w * s, 4, 14
+    nv, ncol = len(views), len(blocks) * len(views)
+    top, left, bottom, right = 52, 112, 44, 12
+    rows = [top + f * (ph + gap) for f in range(len(idx))]
+    cols = [left + j * (pw + gap) + (j // nv) * group_gap for j in range(ncol)]
+    H, W = rows[-1] + ph + bottom, cols[-1] + pw + right
+    vmax = max(float(np.max(c["maps"])) for c in pic["checkpoints"]) * gh * gw
+    pic["colour_max"] = vmax
+    paths = []
+    for ck in pic["checkpoints"]:
+        maps = np.asarray(ck["maps"], np.float64)  # [F M V gh gw], as the JSON keeps them
+        canvas = np.ones((H, W, 3))
+        for f in range(len(idx)):
+            for m in range(len(blocks)):
+                for v in range(nv):
+                    cell = pic["cells"][f] if v == 0 else -1
+                    panel = _overlay(rgb[f, v], maps[f, m, v], vmax, cell, cmap)
+                    canvas[rows[f]:rows[f] + ph, cols[m * nv + v]:cols[m * nv + v] + pw] = panel
+        bar_w = min(240, W - left - right)
+        canvas[H - 30:H - 18, left:left + bar_w] = cmap(np.linspace(0, 1, bar_w))[None, :, :3]
+        img = np.floor(canvas * 255 + 0.5).astype(np.uint8)
+        fig = plt.figure(figsize=(W / 100, H / 100), dpi=100)
+        fig.figimage(img, 0, 0, origin="upper")
+
+        def text(x, y, t, fig=fig, **kw):  # at pixel (x, y) from the top left
+            fig.text(x / W, 1 - y / H, t, **({"fontsize": 7} | kw))
+
+        name = os.path.basename(os.path.normpath(diag.get("run_dir", "")))
+        text(6, 4, f"{name} step {ck['step']}: attention over each view's {gh}x{gw} grid\nmean over heads, "
+             f"action tokens and {diag.get('num_steps')} Euler steps; white box: the target's 3x3 cells",
+             va="top", fontsize=8)
+        for j in range(ncol):
+            text(cols[j] + pw / 2, top - 4, f"block {blocks[j // nv]}: {views[j % nv]}", ha="center",
+                 va="bottom")
+        for f in range(len(idx)):
+            text(6, rows[f] + ph / 2, f"{pic['task'][f]}\n{pic['config'][f]}\nseed {pic['seed'][f]}",
+                 va="center")
+        text(left + bar_w + 8, H - 24, f"attention / uniform (1/{gh * gw}): 0 to {vmax:.2f}", va="center")
+        path = os.path.join(out_dir, f"attention_step{ck['step']}.png")
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        ck["png"], ck["layout"] = path, {"rows": rows, "cols": cols, "panel_hw": [ph, pw], "size_hw": [H, W]}
+        paths.append(path)
+    return paths
+
+
 # ----------------------------------------------------------------------------- helpers
+def _pictures(frames, steps, per, blocks, grid_hw, image_hw, n) -> dict[str, Any]:
+    """diag["pictures"]: the picture frames and, per checkpoint, the maps [F M V gh gw] (5 significant
+    digits) of measure's view_attention; plot_attention adds each PNG's path and layout."""
+    idx = picture_frames(len(frames["rel"]), n)
+    cells = target_cells(frames["target"][idx], frames["K"][idx, 0], frames["T_cam_to_world"][idx, 0],
+                         grid_hw, image_hw)["cell"]
+    nv = per[-1]["view_attention"].shape[2]
+    views = [VIEW_NAMES[v] if v < len(VIEW_NAMES) else f"view{v}" for v in range(nv)]
+    shape = (len(idx), len(blocks), nv, *grid_hw)
+    sig = lambda x: np.array([float(f"{v:.5g}") for v in np.ravel(x)]).reshape(shape).tolist()  # noqa: E731
+    return {"frames": idx, "task": [frames["task"][i] for i in idx],
+            "config": [frames["config"][i] for i in idx], "seed": [int(frames["seed"][i]) for i in idx],
+            "cells": [int(c) for c in cells], "views": views, "blocks": blocks, "grid_hw": list(grid_hw),
+            "note": "maps [frame][block][view][row][col]: graft.view_attention, mean over heads, action "
+                    "tokens and Euler steps; cells: the target's primary-view cell (-1: out of view)",
+            "checkpoints": [{"step": st, "png": None, "maps": sig(p["view_attention"][idx])}
+                            for st, p in zip(steps, per, strict=True)]}
+
+
+def _overlay(rgb: np.ndarray, amap: np.ndarray, vmax: float, cell: int, cmap) -> np.ndarray:
+    """One panel [h*s w*s 3] in [0, 1]: rgb blended with cmap(amap x P / vmax), nearest upsampling by the
+    geometry's grid rule (image row r lies in grid row r * gh // h); the 3x3 cells around cell outlined."""
+    (h, w), (gh, gw), s = rgb.shape[:2], amap.shape, PICTURE_SCALE
+    r = np.arange(h * s) // s * gh // h  # grid row of every panel row
+    c = np.arange(w * s) // s * gw // w
+    colour = cmap(np.clip(amap[r[:, None], c[None, :]] * gh * gw / vmax, 0.0, 1.0))[..., :3]
+    img = np.repeat(np.repeat(rgb.astype(np.float64) / 255.0, s, 0), s, 1)
+    out = (1.0 - PICTURE_ALPHA) * img + PICTURE_ALPHA * colour
+    if cell >= 0:
+        ci, cj = divmod(cell, gw)
+        ys = np.nonzero(np.abs(r - ci) <= 1)[0]
+        xs = np.nonzero(np.abs(c - cj) <= 1)[0]
+        y0, y1, x0, x1 = ys[0], ys[-1] + 1, xs[0], xs[-1] + 1
+        for sl in ((slice(y0, y0 + s), slice(x0, x1)), (slice(y1 - s, y1), slice(x0, x1)),
+                   (slice(y0, y1), slice(x0, x0 + s)), (slice(y0, y1), slice(x1 - s, x1))):
+            out[sl] = 1.0
+    return out
+
+
 def _ridge(X: np.ndarray, Y: np.ndarray, alphas: Sequence[float]) -> list[tuple[np.ndarray, np.ndarray]]:
     """(W [f k], b [k]) per alpha: one SVD of the standardised X serves every alpha."""
     mu, sd = X.mean(0), X.std(0)
@@ -384,6 +522,7 @@ class DiagArgs:
     batch_size: int = 32
     seed: int = 0  # split of the probe and the sampler's noise
     out: str | None = None  # JSON path (PNG beside it); default benchmarks/results/<run>/diagnostics.json
+    pictures: int = 4  # frames in each attention_step<STEP>.png (one per kept checkpoint); 0: none
 
 
 def run(
@@ -396,20 +535,26 @@ def run(
     num_steps: int | None = None,
     batch_size: int = 32,
     seed: int = 0,
+    pictures: int = 4,
     command: str | None = None,
 ) -> dict[str, Any]:
-    """Render the frames, diagnose run_dir, write out (JSON) and the PNG beside it; returns the record.
+    """Render the frames, diagnose run_dir, write out (JSON), the PNG beside it and (pictures > 0) one
+    attention_step<STEP>.png per kept checkpoint there too; returns the record.
 
     tasks/configs None: the run's training tasks and configs; out None: benchmarks/results/<run>/."""
     meta = CheckpointManager(os.path.join(run_dir, "checkpoints")).read_meta()
     data = meta["config"]["data"]
     tasks, configs = tuple(tasks or data["tasks"]), tuple(configs or data["configs"])
     frames = probe_frames(tasks, configs, seeds, tuple(meta["host_config"]["image_hw"]))
-    diag = diagnose(run_dir, frames, num_steps=num_steps, batch_size=batch_size, seed=seed)
+    diag = diagnose(run_dir, frames, num_steps=num_steps, batch_size=batch_size, seed=seed, pictures=pictures)
     name = os.path.basename(os.path.normpath(run_dir))
     path = out or os.path.join(ROOT, "benchmarks", "results", name, "diagnostics.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     diag["plot"] = os.path.relpath(plot(diag, os.path.splitext(path)[0] + ".png"), ROOT)  # no machine path
+    if "pictures" in diag:
+        plot_attention(diag, frames, os.path.dirname(os.path.abspath(path)))
+        for ck in diag["pictures"]["checkpoints"]:
+            ck["png"] = ck["png"] and os.path.relpath(ck["png"], ROOT)
     diag |= {"command": command or f"benchmarks.diagnostics.run({run_dir!r})",
              "device": str(jax.devices()[0]), "date": datetime.datetime.now().isoformat(timespec="seconds"),
              "seeds": seeds, "tasks": list(tasks), "configs": list(configs),
@@ -421,6 +566,8 @@ def run(
     print(f"||delta||/||H|| per block {diag['blocks']}: {diag['delta_ratio']['ratio']}")
     print(f"attention (step {at['step']}): 3x3 mass {at['mass_3x3']} vs uniform {at['uniform_3x3']}, "
           f"entropy {at['entropy']} vs ln P {at['entropy_max']:.3f}")
+    for ck in diag.get("pictures", {}).get("checkpoints", []):
+        print(f"attention picture (step {ck['step']}): {ck['png']}")
     print(f"wrote {path}")
     return diag
 
@@ -429,7 +576,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     a = tyro.cli(DiagArgs, args=argv)
     command = "python -m benchmarks.diagnostics " + " ".join(sys.argv[1:] if argv is None else argv)
     return run(a.run_dir, a.out, tasks=a.tasks, configs=a.configs, seeds=a.seeds, num_steps=a.num_steps,
-               batch_size=a.batch_size, seed=a.seed, command=command)
+               batch_size=a.batch_size, seed=a.seed, pictures=a.pictures, command=command)
 
 
 if __name__ == "__main__":

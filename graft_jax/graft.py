@@ -32,7 +32,8 @@ Design decisions (documented because the paper leaves them open):
 Host use (docs/architecture.md): kv = graft.bank_kv(banks) once per observation; at grafted block i,
 before the block, H = H + kappa[:, None, None] * graft.delta(i, H, kv).
 Diagnostics: graft.primary_attention(i, H, kv) re-runs block i's primary queries
-and logits on a captured H and returns the softmax weights delta used.
+and logits on a captured H and returns the softmax weights delta used; graft.view_attention(i, H, kv) adds
+the auxiliary views' weights on their queries P_v Hbar, through the same code as delta.
 Must not import hosts, benchmarks, mujoco or rerun.
 """
 
@@ -116,6 +117,19 @@ class Graft(nnx.Module):
             return self.blocks[i].primary_attention(H, kv.k[i])
         shape = (H.shape[0], self.cfg.num_heads, H.shape[1], kv.k[i].shape[2])  # [b h t p]
         return jnp.broadcast_to(kv.primary_probs.astype(jnp.float32)[:, None, None, :], shape)
+
+    def view_attention(self, i: int, H: Float[Array, "b t host"], kv: BankKV) -> Float[Array, "b v h t p"]:
+        """Softmax weights of block i's heads over each view's P bank tokens, float32; view 0 the primary.
+
+        Slice 0 is primary_attention; slices 1.. the auxiliary views' heads, queried with P_v Hbar as in
+        delta (Hbar = H + rho * CA_1 reads the values, so it follows kv.primary_probs when those are set).
+        Rows sum to 1. Diagnostics: where each view's cross-attention looks.
+        """
+        primary = self.primary_attention(i, H, kv)[:, None]  # checks i and H
+        if self.cfg.num_views == 1:
+            return primary
+        aux = self.blocks[i].aux_attention(H, kv.k[i], kv.v[i], kv.primary_probs)
+        return jnp.concatenate([primary, aux], axis=1)
 
 
 def init_graft(cfg: GraftConfig, seed: int = 0, dtype=jnp.float32, param_dtype=jnp.float32) -> Graft:
@@ -227,11 +241,8 @@ class InjectionBlock(nnx.Module):
         self, H: Float[Array, "b t host"], k: Array, v: Array, primary_probs: Array | None = None
     ) -> Float[Array, "b t host"]:
         x = self._down(H)
-        fixed = None if primary_probs is None else primary_probs[:, None, None, None, :]  # [b 1 1 1 p]
-        delta = self.rho * self.primary(x[:, None], k[:, :1], v[:, :1], fixed)[:, 0]
+        delta, q_in = self._primary_term(x, k, v, primary_probs)
         if self.aux is not None:
-            hbar = x + delta
-            q_in = jnp.einsum("btd,nde->bnte", hbar, self.proj[...].astype(self.dtype))
             a = self.aux(q_in, k[:, 1:], v[:, 1:])  # [b, n_aux, t, d]: attention outputs, not q_in
             w = self.w_merge[...].astype(self.dtype).reshape(self.n_aux, x.shape[-1], x.shape[-1])
             delta = delta + self.rho * jnp.einsum("bnte,nef->btf", a, w)
@@ -241,6 +252,23 @@ class InjectionBlock(nnx.Module):
 
     def primary_attention(self, H: Float[Array, "b t host"], k: Array) -> Float[Array, "b h t p"]:
         return self.primary.attention(self._down(H)[:, None], k[:, :1])[:, 0]
+
+    def aux_attention(
+        self, H: Float[Array, "b t host"], k: Array, v: Array, primary_probs: Array | None = None
+    ) -> Float[Array, "b n h t p"]:
+        """The auxiliary views' softmax weights on their own queries P_v Hbar (the ones __call__ uses)."""
+        _, q_in = self._primary_term(self._down(H), k, v, primary_probs)
+        return self.aux.attention(q_in, k[:, 1:])
+
+    def _primary_term(self, x: Array, k: Array, v: Array, primary_probs: Array | None) -> tuple[Array, Array]:
+        """(rho * CA_1(x), the auxiliary queries P_v Hbar [b n t d] or None): one path for Delta and the
+        diagnostics, so the aux attention they report is the one Delta used."""
+        fixed = None if primary_probs is None else primary_probs[:, None, None, None, :]  # [b 1 1 1 p]
+        delta = self.rho * self.primary(x[:, None], k[:, :1], v[:, :1], fixed)[:, 0]
+        if self.aux is None:
+            return delta, None
+        hbar = x + delta
+        return delta, jnp.einsum("btd,nde->bnte", hbar, self.proj[...].astype(self.dtype))
 
     def _down(self, H: Array) -> Array:
         x = H.astype(self.dtype)

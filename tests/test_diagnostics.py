@@ -1,5 +1,6 @@
 """benchmarks.diagnostics: the ridge probe, the target-cell projection and the attention statistics
-against float64 closed forms, then delta_ratio / attention / the CLI on a tiny trained graft run.
+against float64 closed forms, then delta_ratio / attention / the attention pictures / the CLI on a tiny
+trained graft run.
 
     JAX_PLATFORMS=cpu PYTHONPATH=. .venv/bin/python -m pytest tests/test_diagnostics.py -q
 
@@ -7,6 +8,7 @@ The tiny run (a 2-step graft saved at both steps, from a random-weight base) and
 frames of touch_top dominate the time (compiles); the closed-form tests take milliseconds.
 """
 
+import functools
 import json
 import os
 
@@ -212,6 +214,12 @@ def test_cli_writes_json_and_png(graft_run):
     assert set(res) >= {"readout", "delta_ratio", "attention", "device", "date"}
     assert not os.path.isabs(res["plot"]) and res["plot"].endswith("diagnostics.png")  # repo-relative
     assert os.path.getsize(os.path.join(D.ROOT, res["plot"])) > 10_000
+    pics = res["pictures"]["checkpoints"]  # --pictures 4 (the default): one PNG per kept checkpoint
+    assert [c["step"] for c in pics] == [1, 2] and len(res["pictures"]["frames"]) == 4
+    for c in pics:
+        assert not os.path.isabs(c["png"]) and c["png"].endswith(f"attention_step{c['step']}.png")
+        assert os.path.getsize(os.path.join(D.ROOT, c["png"])) > 10_000
+        assert np.asarray(c["maps"]).shape == (4, 1, 3, *GRID)
     from benchmarks.experiment import diagnostics_markdown  # report.md's lines read this very file
 
     text = diagnostics_markdown(res)
@@ -231,3 +239,77 @@ def test_invariant_cli_reads_the_run_benchmarks_train_wrote(graft_run, capsys):
         out = capsys.readouterr().out
         assert f"(mode strict, {blocks} blocks, float32 params)" in out and out.count(" ok\n") == blocks
         assert "criterion strict: PASS (max drift with zero banks 0.000e+00) in float32" in out
+
+
+@functools.partial(jax.jit, static_argnums=(0, 4))
+def _view_attention_by_hand(graphdef, params, obs, noise, num_steps: int):
+    """Every grafted block's graft.view_attention [S M b V h t p] on the H that hosts.velocity(capture=list)
+    hands out, along the host's Euler sampler from noise (kappa 1), one unrolled step at a time."""
+    import hosts
+    from benchmarks import policy
+
+    model = policy.merge(graphdef, params)
+    ctx = hosts.encode(model, obs)
+    kv = hosts.bank_kv(model, obs, hosts.make_banks(model, obs, "graft"))
+    b, dt = noise.shape[0], -1.0 / num_steps
+    x, t, out = noise, jnp.float32(1.0), []
+    for _ in range(num_steps):
+        cap: list = []
+        v = hosts.velocity(model, ctx, x, jnp.broadcast_to(t, (b,)), kv, jnp.ones((b,), jnp.float32),
+                           capture=cap)
+        out.append(jnp.stack([model.graft.view_attention(i, H, kv) for i, (H, _) in enumerate(cap)]))
+        x, t = x + dt * v.astype(x.dtype), t + dt
+    return jnp.stack(out)
+
+
+def test_attention_pictures_draw_the_view_attention(graft_run, frames):
+    """The maps of the attention pictures (diagnose's JSON, then drawn) are graft.view_attention on the H
+    the host's velocity captures, mean over Euler steps, heads and action tokens, to 1e-5; one PNG per
+    kept checkpoint; a PNG pixel is the alpha blend of the view's RGB and the colour of its map cell, and
+    the target's 3x3 outline is white."""
+    import matplotlib
+    import matplotlib.image
+
+    from benchmarks import policy
+    from benchmarks.evaluate import load_policy
+
+    tmp, run = graft_run
+    diag = D.diagnose(run, frames, parts=("pictures",), num_steps=2, batch_size=8, pictures=4)
+    pic = diag["pictures"]
+    assert pic["frames"] == [0, 5, 10, 15] and pic["views"] == ["overhead", "left_wrist", "right_wrist"]
+    assert [c["step"] for c in pic["checkpoints"]] == [1, 2] and pic["blocks"] == [2]
+    out = tmp / "pictures"
+    out.mkdir()
+    paths = D.plot_attention(diag, frames, str(out))
+    assert sorted(os.listdir(out)) == ["attention_step1.png", "attention_step2.png"]
+    assert [c["png"] for c in pic["checkpoints"]] == paths
+    # Independently: the latest checkpoint on the first batch of 8 frames, with measure's noise of that
+    # batch (fold_in(PRNGKey(seed 0), batch start 0)); picture frame 1 is frame 5, row 5 of the batch.
+    pol = load_policy(run)
+    cfg = pol.host_cfg
+    raw = {k: (v[:8] if isinstance(v, list) else np.asarray(v)[:8]) for k, v in frames.items()}
+    obs, _ = policy.to_batch(raw, cfg, pol.norm, *pol.frozen(raw["rgb"]))
+    noise = jax.random.normal(jax.random.fold_in(jax.random.PRNGKey(0), 0), (8, cfg.horizon, cfg.action_dim))
+    att = np.asarray(_view_attention_by_hand(pol.graphdef, pol.params, obs, noise, 2), np.float64)
+    assert att.shape == (2, 1, 8, 3, 2, cfg.horizon, P)  # [S M b V h t p]
+    np.testing.assert_allclose(att.sum(-1), 1.0, rtol=1e-5)
+    want = att.mean(axis=(0, 4, 5))  # [M b V P]
+    for f, frame in enumerate(pic["frames"][:2]):
+        got = np.asarray(pic["checkpoints"][1]["maps"][f], np.float64).reshape(1, 3, P)
+        assert np.all(want[:, frame].max(-1) > 1.5 * want[:, frame].min(-1))  # maps with structure
+        np.testing.assert_allclose(got, want[:, frame], rtol=0, atol=1e-5)
+        np.testing.assert_allclose(got, want[:, frame], rtol=1e-4, atol=0)  # 5 significant digits
+    # The PNG: the left-wrist panel of frame 0, block 0, at grid cell (5, 7) (4x4 image pixels a cell)
+    ck = pic["checkpoints"][1]
+    lay, s = ck["layout"], D.PICTURE_SCALE
+    png = matplotlib.image.imread(paths[1])[..., :3]
+    assert png.shape[:2] == tuple(lay["size_hw"]) and lay["panel_hw"] == [IMAGE[0] * s, IMAGE[1] * s]
+    y, x = lay["rows"][0] + (5 * 4 + 1) * s, lay["cols"][1] + (7 * 4 + 1) * s
+    value = ck["maps"][0][0][1][5][7] * P / pic["colour_max"]
+    colour = np.asarray(matplotlib.colormaps[D.PICTURE_CMAP](min(value, 1.0))[:3])
+    rgb = frames["rgb"][0, 1, 5 * 4 + 1, 7 * 4 + 1] / 255.0
+    np.testing.assert_allclose(png[y, x], (1 - D.PICTURE_ALPHA) * rgb + D.PICTURE_ALPHA * colour,
+                               atol=1.01 / 255)
+    ci, cj = divmod(pic["cells"][0], GRID[1])  # the 3x3 outline's top-left corner on the overhead panel
+    y0, x0 = lay["rows"][0] + max(ci - 1, 0) * 4 * s, lay["cols"][0] + max(cj - 1, 0) * 4 * s
+    np.testing.assert_array_equal(png[y0, x0], 1.0)

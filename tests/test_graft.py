@@ -141,9 +141,9 @@ def _ref_ln(x, s, b, eps=1e-6):
     return (x - mu) / np.sqrt(((x - mu) ** 2).mean(-1, keepdims=True) + eps) * s + b
 
 
-def _ref_ca(p, j, q_in, bank, cfg, probs=None):
+def _ref_ca(p, j, q_in, bank, cfg, probs=None, weights=False):
     """Eq. crossattn for view j of a stacked CrossAttention parameter dict p (float64); probs [b p]: fixed
-    attention weights instead of the softmax (the oracle's)."""
+    attention weights instead of the softmax (the oracle's); weights: the attention weights [b h t p]."""
     hd = cfg.width // cfg.num_heads
     g = lambda name: p[name][j] if name in p else 0.0  # noqa: E731 -- absent bias == 0
 
@@ -167,6 +167,8 @@ def _ref_ca(p, j, q_in, bank, cfg, probs=None):
     w /= w.sum(-1, keepdims=True)
     if probs is not None:
         w = np.broadcast_to(probs[:, None, None, :], w.shape)
+    if weights:
+        return w
     out = np.einsum("bhtp,bphk->bthk", w, v).reshape(*q_in.shape[:-1], cfg.width)
     return out @ g("w_o") + g("b_o")
 
@@ -181,6 +183,52 @@ def _ref_delta(p, H, B, cfg, primary_probs=None):
         htilde = hbar + cfg.residual_scale * np.concatenate(a, -1) @ p["w_merge"]
     delta = htilde - x
     return delta @ p["bridge_up"] if "bridge_up" in p else delta
+
+
+def _ref_view_attention(p, H, B, cfg, primary_probs=None, aux_query="hbar"):
+    """[b v h t p] weights of every view (float64): the primary's on x, each auxiliary view's on P_v Hbar
+    (aux_query "x": on P_v x instead, the query delta does not use)."""
+    x = H @ p["bridge_down"] if "bridge_down" in p else H
+    hbar = x + cfg.residual_scale * _ref_ca(p["primary"], 0, x, B[:, 0], cfg, primary_probs)
+    q = hbar if aux_query == "hbar" else x
+    w = [_ref_ca(p["primary"], 0, x, B[:, 0], cfg, primary_probs, weights=True)]
+    w += [_ref_ca(p["aux"], j, q @ p["proj"][j], B[:, 1 + j], cfg, weights=True)
+          for j in range(cfg.num_views - 1)]
+    return np.stack(w, 1)
+
+
+@pytest.mark.parametrize("mode,host,oracle", [("strict", None, False), ("paper", 24, True)])
+def test_view_attention_matches_float64_reference(mode, host, oracle):
+    """Graft.view_attention: float32 [b v h t p], rows summing to 1; slice 0 is primary_attention, slices
+    1.. the auxiliary views' softmax on their queries P_v Hbar, Hbar = x + rho CA_1 (with the oracle's
+    primary weights when BankKV.primary_probs is set), as the float64 reference of delta computes them."""
+    cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=2, host=host, mode=mode), residual_scale=0.7)
+    g = random_graft(cfg, 8, std=0.2)
+    H, banks = _inputs(cfg, 9)
+    probs = np.random.default_rng(10).dirichlet(np.ones(cfg.bank.num_tokens), size=H.shape[0])
+    graphdef, state = nnx.split(g)
+
+    @jax.jit
+    def run(state, H, banks, probs):
+        m = nnx.merge(graphdef, state)
+        kv = m.bank_kv(banks)
+        kv = kv.replace(primary_probs=probs) if oracle else kv
+        return (jnp.stack([m.view_attention(i, H, kv) for i in range(2)]),
+                jnp.stack([m.primary_attention(i, H, kv) for i in range(2)]))
+
+    att, prim = run(state, H, banks, jnp.asarray(probs, jnp.float32))
+    assert att.dtype == jnp.float32 and att.shape == (2, 2, 3, 2, 3, cfg.bank.num_tokens)  # [M b v h t p]
+    att, prim = np.asarray(att), np.asarray(prim)
+    np.testing.assert_allclose(att.sum(-1), 1.0, rtol=1e-6)
+    np.testing.assert_array_equal(att[:, :, 0], prim)
+    to64 = lambda t: jax.tree.map(lambda a: np.asarray(a, np.float64), t)  # noqa: E731
+    H64, B64 = np.asarray(H, np.float64), np.asarray(banks, np.float64)
+    for i in range(2):
+        p = to64(nnx.state(g.blocks[i], nnx.Param).to_pure_dict())
+        want = _ref_view_attention(p, H64, B64, cfg, probs if oracle else None)
+        on_x = _ref_view_attention(p, H64, B64, cfg, probs if oracle else None, aux_query="x")
+        assert np.abs(want - on_x)[:, 1:].max() > 1e-3  # the aux query P_v Hbar, not P_v x, is what is tested
+        np.testing.assert_allclose(att[i], want, atol=1e-6, rtol=1e-5)
 
 
 @pytest.mark.parametrize(
