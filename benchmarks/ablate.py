@@ -152,6 +152,11 @@ ARMS: dict[str, Arm] = {
                            mode="base", train={"seed": 1}),
     "selection_seed1": Arm("the selection candidate retrained with training seed 1",
                            train={**SELECTION, "seed": 1}),
+    "attention_loss_w01": Arm("the attention_loss candidate at weight 0.1 (10x): does more selection buy "
+                              "more?",
+                              train={"graft_attention_loss": 0.1}),
+    "attention_loss_seed1": Arm("the attention_loss candidate retrained with training seed 1",
+                                train={"graft_attention_loss": 0.01, "seed": 1}),
 }
 SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection", "attention_loss")
 # The sweep `make ablate` runs (the paper's ablations and ours); the oracle, selection and retrain arms of

@@ -5,10 +5,10 @@
         [--out benchmarks/results/X/diagnostics.json]
 
 writes the JSON (command, device, date, numbers), a three-panel PNG beside it (diagnostics.png) and, unless
---pictures 0, one attention picture per kept checkpoint (attention_step<STEP>.png, item 4). From Python,
-after training: ``run(run_dir, out_json)`` does the same; or ``diagnose(run_dir, probe_frames(tasks,
-configs, VALIDATION_SEEDS, image_hw))`` then ``plot(diag, png_path)`` and ``plot_attention(diag, frames,
-out_dir)``.
+--pictures 0, one attention picture per kept checkpoint (diagnostics_attention_step<STEP>.png, item 4: the
+JSON's name, then _attention_step). From Python, after training: ``run(run_dir, out_json)`` does the same;
+or ``diagnose(run_dir, probe_frames(tasks, configs, VALIDATION_SEEDS, image_hw))`` then ``plot(diag,
+png_path)`` and ``plot_attention(diag, frames, prefix)``.
 
 Frames are episode resets (step 0) rendered from the MJX env on validation seeds (never TEST_SEEDS),
 with the privileged target of each task (Task.oracle_target) and both end effectors; rel = target - acting EE.
@@ -379,8 +379,9 @@ def plot(diag: Mapping[str, Any], path: str) -> str | None:
     return path
 
 
-def plot_attention(diag: Mapping[str, Any], frames: Mapping[str, Any], out_dir: str) -> list[str]:
-    """attention_step<STEP>.png in out_dir for every checkpoint of diag["pictures"] (diagnose's); returns
+def plot_attention(diag: Mapping[str, Any], frames: Mapping[str, Any], prefix: str) -> list[str]:
+    """<prefix>_attention_step<STEP>.png (prefix: a path without extension, the JSON's; several runs'
+    diagnostics share a results folder) for every checkpoint of diag["pictures"] (diagnose's); returns
     the paths and records in each checkpoint's entry its png (this path) and layout (pixel rows / columns
     of every panel's top-left corner: rows per frame, columns per block x view, block-major).
 
@@ -394,7 +395,7 @@ def plot_attention(diag: Mapping[str, Any], frames: Mapping[str, Any], out_dir: 
     try:
         import matplotlib
     except ImportError:
-        print("plot_attention: matplotlib is not installed (a dev dependency); skipped", out_dir)
+        print("plot_attention: matplotlib is not installed (a dev dependency); skipped", prefix)
         return []
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # lazy: optional dependency
@@ -442,7 +443,7 @@ def plot_attention(diag: Mapping[str, Any], frames: Mapping[str, Any], out_dir: 
             text(6, rows[f] + ph / 2, f"{pic['task'][f]}\n{pic['config'][f]}\nseed {pic['seed'][f]}",
                  va="center")
         text(left + bar_w + 8, H - 24, f"attention / uniform (1/{gh * gw}): 0 to {vmax:.2f}", va="center")
-        path = os.path.join(out_dir, f"attention_step{ck['step']}.png")
+        path = f"{prefix}_attention_step{ck['step']}.png"
         fig.savefig(path, dpi=100)
         plt.close(fig)
         ck["png"], ck["layout"] = path, {"rows": rows, "cols": cols, "panel_hw": [ph, pw], "size_hw": [H, W]}
@@ -522,7 +523,7 @@ class DiagArgs:
     batch_size: int = 32
     seed: int = 0  # split of the probe and the sampler's noise
     out: str | None = None  # JSON path (PNG beside it); default benchmarks/results/<run>/diagnostics.json
-    pictures: int = 4  # frames in each attention_step<STEP>.png (one per kept checkpoint); 0: none
+    pictures: int = 4  # frames in each <out>_attention_step<STEP>.png (one per kept checkpoint); 0: none
 
 
 def run(
@@ -539,7 +540,7 @@ def run(
     command: str | None = None,
 ) -> dict[str, Any]:
     """Render the frames, diagnose run_dir, write out (JSON), the PNG beside it and (pictures > 0) one
-    attention_step<STEP>.png per kept checkpoint there too; returns the record.
+    <out name>_attention_step<STEP>.png per kept checkpoint beside it; returns the record.
 
     tasks/configs None: the run's training tasks and configs; out None: benchmarks/results/<run>/."""
     meta = CheckpointManager(os.path.join(run_dir, "checkpoints")).read_meta()
@@ -552,7 +553,7 @@ def run(
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     diag["plot"] = os.path.relpath(plot(diag, os.path.splitext(path)[0] + ".png"), ROOT)  # no machine path
     if "pictures" in diag:
-        plot_attention(diag, frames, os.path.dirname(os.path.abspath(path)))
+        plot_attention(diag, frames, os.path.splitext(os.path.abspath(path))[0])
         for ck in diag["pictures"]["checkpoints"]:
             ck["png"] = ck["png"] and os.path.relpath(ck["png"], ROOT)
     diag |= {"command": command or f"benchmarks.diagnostics.run({run_dir!r})",

@@ -280,8 +280,8 @@ def test_attention_pictures_draw_the_view_attention(graft_run, frames):
     assert [c["step"] for c in pic["checkpoints"]] == [1, 2] and pic["blocks"] == [2]
     out = tmp / "pictures"
     out.mkdir()
-    paths = D.plot_attention(diag, frames, str(out))
-    assert sorted(os.listdir(out)) == ["attention_step1.png", "attention_step2.png"]
+    paths = D.plot_attention(diag, frames, str(out / "diagnostics"))
+    assert sorted(os.listdir(out)) == ["diagnostics_attention_step1.png", "diagnostics_attention_step2.png"]
     assert [c["png"] for c in pic["checkpoints"]] == paths
     # Independently: the latest checkpoint on the first batch of 8 frames, with measure's noise of that
     # batch (fold_in(PRNGKey(seed 0), batch start 0)); picture frame 1 is frame 5, row 5 of the batch.
