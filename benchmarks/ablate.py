@@ -155,6 +155,8 @@ ARMS: dict[str, Arm] = {
     "attention_loss_w01": Arm("the attention_loss candidate at weight 0.1 (10x): does more selection buy "
                               "more?",
                               train={"graft_attention_loss": 0.1}),
+    "attention_loss_w01_seed1": Arm("the attention_loss candidate at weight 0.1, training seed 1",
+                                    train={"graft_attention_loss": 0.1, "seed": 1}),
     "attention_loss_seed1": Arm("the attention_loss candidate retrained with training seed 1",
                                 train={"graft_attention_loss": 0.01, "seed": 1}),
 }
