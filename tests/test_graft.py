@@ -197,16 +197,21 @@ def _ref_view_attention(p, H, B, cfg, primary_probs=None, aux_query="hbar"):
     return np.stack(w, 1)
 
 
+def _graft_with_oracle_probs(cfg, seed: int):
+    """A random graft, its inputs, oracle primary weights (Dirichlet rows) and its split (graphdef, state)."""
+    g = random_graft(cfg, seed, std=0.2)
+    H, banks = _inputs(cfg, seed + 1)
+    probs = np.random.default_rng(seed + 2).dirichlet(np.ones(cfg.bank.num_tokens), size=H.shape[0])
+    return (g, H, banks, probs, *nnx.split(g))
+
+
 @pytest.mark.parametrize("mode,host,oracle", [("strict", None, False), ("paper", 24, True)])
 def test_view_attention_matches_float64_reference(mode, host, oracle):
     """Graft.view_attention: float32 [b v h t p], rows summing to 1; slice 0 is primary_attention, slices
     1.. the auxiliary views' softmax on their queries P_v Hbar, Hbar = x + rho CA_1 (with the oracle's
     primary weights when BankKV.primary_probs is set), as the float64 reference of delta computes them."""
     cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=2, host=host, mode=mode), residual_scale=0.7)
-    g = random_graft(cfg, 8, std=0.2)
-    H, banks = _inputs(cfg, 9)
-    probs = np.random.default_rng(10).dirichlet(np.ones(cfg.bank.num_tokens), size=H.shape[0])
-    graphdef, state = nnx.split(g)
+    g, H, banks, probs, graphdef, state = _graft_with_oracle_probs(cfg, 8)
 
     @jax.jit
     def run(state, H, banks, probs):
@@ -279,10 +284,7 @@ def test_oracle_primary_probs_replace_the_softmax_as_a_float64_reference():
     weights, the auxiliary views keep their softmax; zero banks still give Delta == 0 bitwise, and
     primary_attention reports the weights delta used."""
     cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=2), residual_scale=0.7)
-    g = random_graft(cfg, 3, std=0.2)
-    H, banks = _inputs(cfg, 4)
-    probs = np.random.default_rng(5).dirichlet(np.ones(cfg.bank.num_tokens), size=H.shape[0])
-    graphdef, state = nnx.split(g)
+    g, H, banks, probs, graphdef, state = _graft_with_oracle_probs(cfg, 3)
 
     @jax.jit
     def run(state, H, banks, probs):
