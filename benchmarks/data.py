@@ -20,12 +20,14 @@ graft_jax.train.normalize.fit_norm_stats.
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
 import ctypes
 import itertools
 import json
 import os
 import zipfile
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -151,6 +153,33 @@ class BatchSampler:
         if self.n < self.batch:  # fewer frames than a batch: sample with replacement inside the epoch
             perm = np.resize(perm, self.batch)
         return np.sort(perm[j * self.batch : (j + 1) * self.batch])
+
+
+def prefetch(make: Callable[[int], object], steps: Iterable[int], depth: int = 3) -> Iterator[object]:
+    """make(i) for each i of steps, in order, computed up to `depth` steps ahead in worker threads.
+
+    Why: a training step's batch is gathered and converted on the host (NumPy, which releases the GIL);
+    done inline it serialises with the device's step, which on a GPU then waits on the host. The batches
+    are those of the inline loop (make is deterministic in i), so a run is unchanged. depth 0: inline.
+    """
+    if depth < 0:
+        raise ValueError(f"prefetch depth: expected >= 0, got {depth}")
+    if depth == 0:
+        yield from map(make, steps)
+        return
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=depth, thread_name_prefix="prefetch")
+    pending: collections.deque = collections.deque()
+    steps = iter(steps)
+    try:
+        for i in itertools.islice(steps, depth):
+            pending.append(pool.submit(make, i))
+        while pending:
+            batch = pending.popleft().result()
+            for i in itertools.islice(steps, 1):
+                pending.append(pool.submit(make, i))
+            yield batch
+    finally:  # a loop that stops early (a time budget) leaves no batch being built
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def norm_stats(root: str, tasks: Sequence[str] | None = None, configs: Sequence[str] | None = None,

@@ -56,6 +56,7 @@ MODES = ("base", "graft", "bank_off", "bank_shuffle")
 @dataclasses.dataclass(frozen=True)
 class ExperimentArgs:
     run: str = "experiment_cpu"  # results: benchmarks/results/<run>/, checkpoints: runs/<run>/
+    results_dir: str | None = None  # None: benchmarks/results/<run>/ (the GPU script keeps them under runs/)
     base: str = ASSET  # the trained base both arms start from (a benchmarks.train run dir)
     data: T.DataConfig = T.SUITE_DATA
     episodes: int = SUITE_EPISODES  # demonstrations per task per config (the base's), collected when missing
@@ -127,7 +128,7 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     }
     clock = clock or StageClock()
     _enable_compile_cache(os.path.join("runs", "jax_cache"))
-    out_dir = os.path.join(ROOT, "benchmarks", "results", a.run)
+    out_dir = a.results_dir or os.path.join(ROOT, "benchmarks", "results", a.run)
     os.makedirs(out_dir, exist_ok=True)
     with clock.stage("collect"):
         collect_suite(a.data.root, a.data.tasks, a.data.configs, a.episodes, a.collect_batch)
@@ -136,17 +137,22 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     # mode: the graft), so `--modes base` beside `--modes graft bank_off` splits an experiment over two cores
     wanted = {a.train_only} if a.train_only else {"base" if m == "base" else "graft" for m in a.modes}
     compiling = _precompile_evaluation(a, {n: arms[n] for n in wanted}, tasks, out_dir)
-    with clock.stage("load_frames"):
-        horizon = max(cfg.host_config().horizon for cfg in arms.values())  # every arm's chunks
-        frames = T.load_frames(a.data, horizon=horizon)
-    print(f"training frames: {len(frames['state'])}")
+    frames = None  # read only when an arm is left to train: an evaluation-only call starts evaluating
+    if not all(_finished(arms[n]) for n in wanted):
+        with clock.stage("load_frames"):
+            horizon = max(cfg.host_config().horizon for cfg in arms.values())  # every arm's chunks
+            frames = T.load_frames(a.data, horizon=horizon)
+        print(f"training frames: {len(frames['state'])}")
     backbone = load_backbone(a.backbone)
     trained = {}
     for name, cfg in arms.items():
         if name not in wanted:
             continue
+        if _finished(cfg):
+            trained[name] = cfg.run_dir
+            continue
         kw = {}
-        if name == "graft" and not _finished(cfg):
+        if name == "graft":
             with clock.stage("taps"):  # the frozen backbone runs once per training frame
                 # on disk under the run, memory-mapped: out of the process, and kept for a resumed arm
                 taps = policy.precompute_taps(backbone, frames["rgb"], cache=os.path.join(runs, "graft_taps"))

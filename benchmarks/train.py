@@ -370,6 +370,11 @@ def get_preset(name: str) -> TrainConfig:
     return PRESETS[name][1]
 
 
+# batches built ahead of the step in worker threads (benchmarks.data.prefetch): the same batches, off the
+# step's critical path
+PREFETCH_DEPTH = 3
+
+
 def train(
     cfg: TrainConfig,
     frames: Mapping[str, np.ndarray] | None = None,
@@ -507,15 +512,19 @@ def train(
     bar = Progress(cfg.steps, start, desc=cfg.exp_name, disable=not cfg.progress)
     losses, t0 = {}, time.perf_counter()
     stop = cfg.steps
-    for i in range(start, cfg.steps):
+
+    def device_batch(i: int):
         idx = sampler.indices(i)
         raw = {k: v[idx] for k, v in frames.items() if k != "instruction"}
         if "instruction" in frames:
             raw["instruction"] = [frames["instruction"][j] for j in idx]
         frozen = jax.tree.map(operator.itemgetter(idx), (taps, predicted_depth))  # None stays None
-        batch = policy.to_batch(raw, host_cfg, norm, *frozen)
+        return shard_batch(policy.to_batch(raw, host_cfg, norm, *frozen), mesh)
+
+    batches = reader.prefetch(device_batch, range(start, cfg.steps), PREFETCH_DEPTH)
+    for i, batch in enumerate(batches, start):
         stage = "warmup" if "warmup" in steps and i < cfg.graft_warmup_steps else "main"
-        state, m = steps[stage](state, shard_batch(batch, mesh))
+        state, m = steps[stage](state, batch)
         if (i + 1) % cfg.log_interval == 0 or i + 1 == cfg.steps or i == start:
             rec = {
                 "step": i + 1,
@@ -535,6 +544,7 @@ def train(
             stop = i + 1
             print(f"stop_after_s={cfg.stop_after_s}: saved step {stop} of {cfg.steps}; --resume continues")
             break
+    batches.close()  # stopped early: the workers are joined and the batches still queued dropped
     bar.close()
     ckpt.close()
     out = {"run_dir": cfg.run_dir, "step": int(state.step), "losses": losses, "invariant": None,

@@ -159,6 +159,43 @@ def test_batches_deterministic_per_seed_and_cover_epoch(tmp_path, views):
     assert len(set(epoch0)) == 12  # no sample twice within an epoch
 
 
+@pytest.mark.parametrize("depth", [0, 1, 3])
+def test_prefetch_yields_make_of_each_step_in_order_and_stops_cleanly(depth):
+    import threading
+
+    calls = []
+
+    def make(i):  # later steps finish first: the order must come from the steps, not from completion
+        calls.append(i)
+        time.sleep(0.002 * (5 - i % 5))
+        return np.full(3, i)
+
+    got = list(data.prefetch(make, range(7, 19), depth))
+    assert [int(g[0]) for g in got] == list(range(7, 19)) and sorted(calls) == list(range(7, 19))
+
+    calls.clear()
+    it = data.prefetch(make, range(100), depth)
+    assert [int(next(it)[0]) for _ in range(2)] == [0, 1]
+    it.close()  # a loop stopped by its time budget
+    assert len(calls) <= 2 + depth  # never more than depth steps built ahead
+    assert not [t for t in threading.enumerate() if t.name.startswith("prefetch")]
+
+
+def test_prefetch_refuses_a_negative_depth_and_raises_what_make_raises():
+    with pytest.raises(ValueError, match="prefetch depth: expected >= 0, got -1"):
+        list(data.prefetch(lambda i: i, range(3), -1))
+
+    def make(i):
+        if i == 2:
+            raise KeyError("frame 2")
+        return i
+
+    it = data.prefetch(make, range(5), 2)
+    assert [next(it), next(it)] == [0, 1]
+    with pytest.raises(KeyError, match="frame 2"):
+        next(it)
+
+
 def test_norm_stats_match_numpy(tmp_path, views):
     rec = _write(str(tmp_path), views, lengths=[5, 7], success=[True, True])
     stats = data.norm_stats(str(tmp_path), horizon=HORIZON)

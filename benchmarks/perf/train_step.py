@@ -11,7 +11,8 @@ no analytic count yet, XLA's count x the gradient slices: "flops_source" in the 
 matmul rate measured here on a large float32 matmul. Timed, side by side in one run: the jitted
 step alone on a device-resident batch (compiled as the trainer does, and with XLA's default
 options), and the trainer's whole iteration (benchmarks.train: sample indices, build the batch on the
-host, copy it in, step; XLA's defaults only on the CPU, where the trainer's options differ). Throughput:
+host and copy it in, ahead of the step in threads, step; batch assembly alone timed beside it; XLA's
+defaults only on the CPU, where the trainer's options differ). Throughput:
 samples/s of the step alone, MFU = floor FLOPs / step time / peak (800 TFLOP/s bf16, an H100's
 nominal, on a GPU; the measured matmul rate on the CPU), and the device's peak memory
 (memory_stats()["peak_bytes_in_use"], None where the backend has none). Batch and dtype default to
@@ -40,7 +41,7 @@ import tyro
 import hosts
 from benchmarks import policy
 from benchmarks import train as T
-from benchmarks.data import BatchSampler
+from benchmarks.data import BatchSampler, prefetch
 from benchmarks.fileio import write_json
 from benchmarks.perf.host_latency import host_flops
 from benchmarks.perf.peaks import H100_FLOPS, matmul_rate
@@ -119,11 +120,17 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
             jax.block_until_ready(out)
             step_s[name].append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        b = host_batch(i + 1)
+        host_batch(i + 1)
         assemble_s.append(time.perf_counter() - t0)
+    # The trainer's loop: its batches built ahead in threads (benchmarks.data.prefetch, as benchmarks.train),
+    # the loss read back every step (the trainer only when it logs: this is the slower bound).
+    batches = prefetch(lambda i: jax.device_put(host_batch(i)), range(1, steps + 1), T.PREFETCH_DEPTH)
+    t0 = time.perf_counter()
+    for b in batches:
         state, m = compiled["trainer"](state, b)
-        float(m["loss"])  # the trainer reads the loss back when it logs
+        float(m["loss"])
         loop_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
     rate = matmul_rate(jnp.float32, reps=20)
     peak = rate if on_cpu else H100_FLOPS[jnp.dtype(dtype).name]
     peak_source = "measured_cpu" if on_cpu else "h100_nominal"
