@@ -57,6 +57,7 @@ from benchmarks.fileio import write_json, write_text
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
 from graft_jax.config import config_to_dict
+from graft_jax.modes import Mode
 
 REFERENCE = "graft"
 
@@ -70,7 +71,7 @@ class Arm:
     train: dict = dataclasses.field(default_factory=dict)  # TrainConfig fields of the graft arm replaced
     host: dict = dataclasses.field(default_factory=dict)  # HostOverrides fields replaced (grafted, oracle)
     of: str | None = None  # evaluate this arm's weights instead of training (None: trains)
-    mode: str = "graft"  # benchmarks.evaluate mode
+    mode: Mode = "graft"  # graft_jax.modes
     num_steps: int | None = None  # sampler steps at evaluation (None: the sweep's)
     recipe: str = "mini_graft"  # benchmarks.experiment recipe: "mini_base_fair" is the fair base
     steps: int | None = None  # training steps (None: the sweep's), the schedule stretched to them

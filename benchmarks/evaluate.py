@@ -37,6 +37,7 @@ from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, load_seeds, res
 from graft_jax import geometry
 from graft_jax.backbone import load_backbone
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
+from graft_jax.modes import MODES, Mode
 from graft_jax.train import CheckpointManager
 from graft_jax.train.normalize import NormStats
 from hosts import make_banks
@@ -412,8 +413,8 @@ def _frame(pol: LoadedPolicy, raw, chunk, banks) -> dict[str, np.ndarray]:
 
 
 def _check_mode(pol: LoadedPolicy, mode: str) -> None:
-    if mode not in ("graft", "bank_off", "bank_shuffle", "base"):
-        raise ValueError(f"mode: expected graft, bank_off, bank_shuffle or base, got {mode!r}")
+    if mode not in MODES:
+        raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
     if not pol.grafted and mode not in ("graft", "base"):
         raise ValueError(f"mode {mode!r} needs a grafted checkpoint; this one is an ungrafted base")
 
@@ -422,7 +423,7 @@ def _check_mode(pol: LoadedPolicy, mode: str) -> None:
 class EvalArgs:
     checkpoint: str  # a benchmarks.train run dir (holds checkpoints/)
     step: int | None = None  # which saved step; None: the latest
-    mode: Literal["graft", "bank_off", "bank_shuffle", "base"] = "graft"
+    mode: Mode = "graft"
     tasks: tuple[str, ...] = ("touch_top",)
     config: Literal["clean", "randomized", "both"] = "both"
     # "committed" (seeds.json, 20 per task per config), "START:COUNT" (>= 3000000), or "demos:START:COUNT":

@@ -46,11 +46,11 @@ from benchmarks.record import rerun_available
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
 from graft_jax.config import config_from_dict, config_to_dict
+from graft_jax.modes import MODES, Mode
 from graft_jax.train import CheckpointManager
 from hosts import HostOverrides, family_name
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-MODES = ("base", "graft", "bank_off", "bank_shuffle")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,7 +77,7 @@ class ExperimentArgs:
     seeds: str = TEST_SEEDS  # "committed" or "START:COUNT" (benchmarks.tasks.seeds)
     num_steps: int = 10  # sampler (Euler) steps at evaluation
     n_exec: int = 12  # executed prefix of each 16-action chunk
-    modes: tuple[str, ...] = MODES  # evaluated (and the arms they need trained); the report shows these
+    modes: tuple[Mode, ...] = MODES  # evaluated (and the arms they need trained); the report shows these
     dtype: str = "float32"
     # worlds per collection rollout: the evaluation's CPU batch (evaluate.MAX_WORLDS); they share compiles
     collect_batch: int = 10

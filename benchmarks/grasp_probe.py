@@ -35,6 +35,7 @@ from benchmarks.fileio import write_json
 from benchmarks.sim.env import CAPTURE, GRIP_CLOSE
 from benchmarks.tasks import TASKS, base, batched_env, make_env
 from benchmarks.tasks.seeds import VALIDATION_SEEDS, resolve_seeds
+from graft_jax.modes import Mode
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PICKS = {"place_relative": (0, 0), "stack_on": (0, 0)}  # task -> (arm, object) its expert picks
@@ -47,7 +48,7 @@ class GraspProbeArgs:
     checkpoint: str | None = None  # a benchmarks.train run dir; None: the scripted expert
     step: int | None = None  # the run's checkpoint step (None: its latest)
     # as benchmarks.evaluate; None: graft on a grafted checkpoint, base on an ungrafted one
-    mode: Literal["graft", "bank_off", "bank_shuffle", "base"] | None = None
+    mode: Mode | None = None
     task: Literal["place_relative", "stack_on"] = "place_relative"
     config: Literal["clean", "randomized"] = "clean"
     seeds: str = VALIDATION_SEEDS  # as benchmarks.evaluate: "START:COUNT" or "demos:START:COUNT"

@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 
 from benchmarks.fileio import write_json, write_text
+from graft_jax.modes import MODES
 
-MODES = ("base", "graft", "bank_off", "bank_shuffle")
 CONFIGS = ("clean", "randomized")
 CONFIG_COLOURS = {"clean": "#5a9e6f", "randomized": "#c8674a"}  # the paper's green and terracotta
 LABELS = {"base": "base", "graft": "graft", "bank_off": "bank-off", "bank_shuffle": "bank-shuffle"}

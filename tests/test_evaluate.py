@@ -16,6 +16,7 @@ import pytest
 from benchmarks import evaluate as E
 from benchmarks import report
 from benchmarks.tasks import batched_env
+from graft_jax.modes import MODES
 
 
 def test_all_modes_on_two_seeds_and_report(checkpoints):
@@ -25,7 +26,7 @@ def test_all_modes_on_two_seeds_and_report(checkpoints):
     pol = E.load_policy(graft["run_dir"])
     assert pol.grafted and pol.meta["data_position"] == 2
     raw = {}
-    for mode in ("graft", "bank_off", "bank_shuffle"):
+    for mode in [m for m in MODES if m != "base"]:  # the grafted modes
         raw[mode] = E.evaluate(
             pol,
             mode,

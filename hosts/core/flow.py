@@ -11,7 +11,6 @@ Imports nothing of benchmarks.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -21,9 +20,7 @@ from graft_jax.backbone import frozen_depth, frozen_taps
 from graft_jax.geometry import resample_depth_nearest
 from graft_jax.graft import draw_kappa, target_attention_loss, zero_banks
 from graft_jax.host import inject
-
-Mode = Literal["graft", "bank_off", "bank_shuffle", "base"]
-MODES = ("graft", "bank_off", "bank_shuffle", "base")
+from graft_jax.modes import MODES, Mode  # noqa: F401  (re-exported: hosts.MODES)
 
 
 def flow_pair(key: Array, A: Float[Array, "b h a"]):
