@@ -1,4 +1,4 @@
-"""Scripted-expert demonstrations in batched MJX, written as NumPy shards (reader: benchmarks/data.py).
+"""Scripted-expert demonstrations in batched MJX, written as NumPy shards (benchmarks.shards).
 
     python -m benchmarks.collect --task touch_top --config clean --episodes 64 --out data/demo/touch_top/clean
 
@@ -10,27 +10,7 @@ may observe at any step; chunk boundaries are a subset). Only successful episode
 printed and stored in meta.json. Seeds: episode i resets with jax.random.PRNGKey(seed_start + i),
 skipping the task's committed evaluation seeds (seeds.json).
 
-On-disk format (NumPy only: np.load(path) without pickle, json):
-  OUT/meta.json    format "spatial-graft-demos/1"; task, config, instruction, image_hw, camera_names,
-                   control_hz, depth_units, shards: [{file, episodes, frames, sha256}], n_attempted,
-                   n_kept, command, date, versions (sha256: of the shard file; benchmarks.data checks it).
-  OUT/shard_XXXXX.npz, frames of its kept episodes concatenated along axis 0 (N frames, E episodes):
-    rgb            uint8   [N, 3, H, W, 3]   views overhead, left_wrist, right_wrist
-    depth_mm       uint16  [N, 3, H, W]      optical-axis depth, millimetres, 0 = invalid / miss
-    K              float32 [N, 3, 3, 3]      OpenCV pinhole per view (benchmarks.sim.render)
-    T_cam_to_world float32 [N, 3, 4, 4]      camera -> world, metres
-    anchors        float32 [N, 2, 3]         wrist-camera optical centres (graft_jax.geometry.wrist_anchors)
-    state          float32 [N, 8]            [left_xyz, left_grip, right_xyz, right_grip] before the action
-    target         float32 [N, 3]            privileged: what the instruction is about (Task.oracle_target),
-                                             read only by the oracle ablations (absent from older shards)
-    action         float32 [N, 8]            executed action at that step (target xyz + grasp flag)
-    step           int32   [N]               control step within the episode
-    episode        int32   [N]               episode index within the shard
-    ep_seed int64 [E], ep_start int64 [E], ep_length int32 [E], ep_success bool [E],
-    ep_expert_chunks float32 [E, C, h, 8]    every expert chunk predicted (C chunks of h actions)
-    instruction <U [E], task <U [E]
-Shards and meta.json are written atomically (benchmarks.fileio: a temporary name, then os.replace), so an
-interrupted run leaves no partial file; a shard is written before the meta that lists it.
+The shard format (arrays, dtypes, meta.json) and its writer are benchmarks.shards'.
 Imports benchmarks.sim/tasks, graft_jax.geometry, jax, numpy, tqdm, tyro (never hosts).
 """
 
@@ -49,14 +29,12 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from benchmarks.fileio import atomic_open, file_sha256, write_json
+from benchmarks.shards import EPISODE_DTYPES, FORMAT, write_meta, write_shard
 from benchmarks.sim.batched import BatchedEnv
 from benchmarks.tasks import batched_env
 from benchmarks.tasks.seeds import demo_seeds
 from graft_jax import geometry
 from graft_jax.contract import VIEW_NAMES, WRIST_VIEW_IDS
-
-FORMAT = "spatial-graft-demos/1"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,7 +151,7 @@ def episodes_to_shard(rec: Mapping[str, np.ndarray], plans: np.ndarray, success:
     An episode's frames are the steps executed before it was done (rec["done"] False).
     """
     frames = []
-    ep = {k: [] for k in ("ep_seed", "ep_start", "ep_length", "ep_success", "ep_expert_chunks")}
+    ep = {k: [] for k in EPISODE_DTYPES}
     start = 0
     for b in np.nonzero(np.asarray(success, bool))[0]:
         n = int(np.sum(~np.asarray(rec["done"][b], bool)))
@@ -189,25 +167,10 @@ def episodes_to_shard(rec: Mapping[str, np.ndarray], plans: np.ndarray, success:
         return None
     out = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
     out = {k: (v.astype(np.float32) if v.dtype == np.float64 else v) for k, v in out.items()}
-    dtypes = {"ep_seed": np.int64, "ep_start": np.int64, "ep_length": np.int32, "ep_success": bool,
-              "ep_expert_chunks": np.float32}
-    out |= {k: np.asarray(v, dtypes[k]) for k, v in ep.items()}
+    out |= {k: np.asarray(v, EPISODE_DTYPES[k]) for k, v in ep.items()}
     out["instruction"] = np.array([instruction] * len(frames))
     out["task"] = np.array([task] * len(frames))
     return out
-
-
-def write_shard(path: str, arrays: Mapping[str, np.ndarray]) -> dict:
-    """np.savez, atomically (a reader never sees a partial shard); returns its meta.json entry
-    {file, episodes, frames, sha256}."""
-    with atomic_open(path, "wb") as f:
-        np.savez(f, **arrays)
-    return {"file": os.path.basename(path), "episodes": int(np.asarray(arrays["ep_seed"]).size),
-            "frames": int(np.asarray(arrays["step"]).size), "sha256": file_sha256(path)}
-
-
-def write_meta(out: str, meta: Mapping) -> None:
-    write_json(os.path.join(out, "meta.json"), meta)
 
 
 def _versions() -> dict[str, str]:

@@ -1,4 +1,4 @@
-"""Reader of the demonstration shards written by benchmarks/collect.py (format in its docstring).
+"""Training samples from the demonstration shards of benchmarks.collect (format, reader: benchmarks.shards).
 
 A training sample is (observation at step t, action chunk of `horizon` actions from t): actions
 t..t+horizon-1 of the same episode; past the episode's end the chunk repeats its last action
@@ -7,10 +7,7 @@ observation/action contract (benchmarks.policy.to_batch): rgb uint8 [v h w 3],
 depth_mm uint16 [v h w] (0 = invalid), K [v 3 3], T_cam_to_world [v 4 4], anchors [2 3], state [8],
 actions [horizon 8], action_is_pad [horizon], instruction str, task str, plus episode/step ids.
 
-A shard is read whole and checked before any of it is used (read_shard): it must open as a complete
-.npz without pickle, hold every array the reader needs with one frame count, match the frames and
-sha256 that meta.json lists for it (when listed: older datasets have no sha256), else it is refused by
-name. A truncated or half-written shard is never trained on.
+Every shard is checked whole before any of it is used (benchmarks.shards.read_shard).
 
 A dataset directory may also be a LeRobot v2.1 export of the shards (meta/info.json; written and read
 back exactly by benchmarks.lerobot, which needs pyarrow and opencv): the same samples come out.
@@ -24,21 +21,13 @@ import collections
 import concurrent.futures
 import ctypes
 import itertools
-import json
 import os
-import zipfile
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from benchmarks.fileio import file_sha256
+from benchmarks.shards import FRAME_KEYS, OPTIONAL_FRAME_KEYS, read_meta, read_shard
 from graft_jax.train.normalize import fit_norm_stats
-
-FORMAT = "spatial-graft-demos/1"
-FRAME_KEYS = ("rgb", "depth_mm", "K", "T_cam_to_world", "anchors", "state")
-OPTIONAL_FRAME_KEYS = ("target",)  # privileged, for the oracle ablations; absent from older shards
-PER_FRAME = (*FRAME_KEYS, "action", "step", "episode")  # [N, ...]: one row per frame
-PER_EPISODE = ("ep_seed", "ep_start", "ep_length", "instruction", "task")  # [E]: one row per episode
 
 
 def dataset_dirs(root: str, tasks: Sequence[str] | None = None,
@@ -187,42 +176,6 @@ def norm_stats(root: str, tasks: Sequence[str] | None = None, configs: Sequence[
     """State/action normalisation statistics (graft_jax.train.normalize.NormStats) of the datasets."""
     frames = load_frames(root, tasks, configs, horizon=horizon)
     return fit_norm_stats(frames["state"], frames["actions"])
-
-
-def read_meta(directory: str) -> dict:
-    with open(os.path.join(directory, "meta.json")) as f:
-        meta = json.load(f)
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"meta.json format: expected {FORMAT!r}, got {meta.get('format')!r} in {directory}")
-    return meta
-
-
-def read_shard(directory: str, entry: Mapping) -> dict[str, np.ndarray]:
-    """Every array of the shard that meta.json's `entry` ({file, frames?, sha256?}) lists, checked whole.
-
-    A missing, truncated, half-written or altered shard is a ValueError naming it: the bytes must hash
-    to entry["sha256"] (when given), open as a complete .npz (zip CRCs checked, no pickle), hold
-    PER_FRAME and PER_EPISODE arrays, and have entry["frames"] frames (when given).
-    """
-    path = os.path.join(directory, entry["file"])
-    if not os.path.isfile(path):
-        raise ValueError(f"shard {path}: listed in meta.json but missing")
-    if "sha256" in entry and file_sha256(path) != entry["sha256"]:
-        raise ValueError(f"shard {path}: sha256 differs from meta.json's (truncated, half-written or changed "
-                         "after it was listed)")
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}  # every member read: a bad CRC or a short member raises
-    except (OSError, EOFError, ValueError, zipfile.BadZipFile) as err:
-        raise ValueError(f"shard {path}: unreadable, truncated or half-written ({err})") from err
-    missing = [k for k in (*PER_FRAME, *PER_EPISODE) if k not in arrays]
-    if missing:
-        raise ValueError(f"shard {path}: missing arrays {missing}")
-    frames = {k: len(arrays[k]) for k in PER_FRAME}
-    if len(set(frames.values())) != 1 or frames["step"] != entry.get("frames", frames["step"]):
-        raise ValueError(f"shard {path}: frame counts {frames}, expected one count "
-                         f"(meta.json: {entry.get('frames')})")
-    return arrays
 
 
 def _samples(shard, horizon: int, frame_stride: int = 1) -> dict[str, np.ndarray]:

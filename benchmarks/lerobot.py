@@ -11,7 +11,7 @@ feature per element; count [1]; stats.json aggregates them as LeRobot's aggregat
 parquet carries the `huggingface` schema metadata (its `datasets` features), so
 `datasets.load_dataset("parquet")` decodes the images as LeRobot does. Both commands write to
 OUT.partial-PID and rename it to OUT once complete, so an interrupted run leaves no half dataset.
-Imports numpy, opencv, pyarrow, tqdm, tyro (no jax; `import` loads benchmarks.collect's shard writer).
+Imports numpy, opencv, pyarrow, tqdm, tyro (no jax); the shards are read and written by benchmarks.shards.
 """
 
 from __future__ import annotations
@@ -31,7 +31,6 @@ import pyarrow.parquet as pq
 import tyro
 from tqdm import tqdm
 
-from benchmarks import data
 from benchmarks.fileio import write_json
 from benchmarks.lerobot_format import (
     CHUNKS_SIZE,
@@ -46,6 +45,7 @@ from benchmarks.lerobot_format import (
     read_shards,
     read_sidecar,
 )
+from benchmarks.shards import read_meta, read_shard, write_meta, write_shard
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,7 +57,7 @@ class ExportArgs:
 
 def export(shards: str, out: str, overwrite: bool = False) -> dict:
     """The shards of one benchmarks.collect dataset dir as a LeRobot v2.1 dataset at `out`; returns info."""
-    meta = data.read_meta(shards)
+    meta = read_meta(shards)
     for key in ("camera_names", "control_hz"):
         if key not in meta:
             raise ValueError(f"meta.json {key}: missing in {shards} (benchmarks.collect writes it)")
@@ -71,7 +71,7 @@ def export(shards: str, out: str, overwrite: bool = False) -> dict:
         episodes, ep_stats, side_shards, feats, n_frames = [], [], [], None, 0
         bar = tqdm(total=total, desc=f"export {os.path.basename(os.path.normpath(shards))}", unit="ep")
         for entry in meta["shards"]:
-            arr = data.read_shard(shards, entry)
+            arr = read_shard(shards, entry)
             if arr["rgb"].shape[1] != len(views):
                 raise ValueError(f"meta.json camera_names: {len(views)} names for {arr['rgb'].shape[1]} "
                                  f"views in {entry['file']}")
@@ -225,8 +225,6 @@ class ImportArgs:
 
 def import_shards(dataset: str, out: str, overwrite: bool = False) -> dict:
     """The shards and meta.json that `export` read, written back from its LeRobot dataset; returns meta."""
-    from benchmarks.collect import write_meta, write_shard  # collect imports jax: only here
-
     side = read_sidecar(dataset)
     with _staged(out, overwrite) as tmp:
         entries = []

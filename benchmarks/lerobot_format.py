@@ -94,7 +94,7 @@ def read_info(directory: str) -> dict:
 
 
 def read_shards(directory: str, progress: bool = True) -> Iterator[dict[str, np.ndarray]]:
-    """The shards (benchmarks.collect's arrays, PER_FRAME + PER_EPISODE of benchmarks.data) of a dataset
+    """The shards (benchmarks.collect's arrays, PER_FRAME + PER_EPISODE of benchmarks.shards) of a dataset
     that `export` wrote, one at a time, each checked: every parquet must hold exactly the features of
     info.json, as many rows as episodes.jsonl says, its episode's index, frame_index 0..n-1."""
     info, side = read_info(directory), read_sidecar(directory)

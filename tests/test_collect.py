@@ -1,4 +1,5 @@
-"""benchmarks.collect (writer, atomic shards) and benchmarks.data (reader, chunks, shuffling).
+"""benchmarks.collect (writer), benchmarks.shards (the format, atomic shards) and benchmarks.data (samples,
+chunks, shuffling).
 
 Fast tests build shards from step records of our own rendered test scene (tests/test_render.py)
 with known states/actions, so every read-back value has a closed form. The end-to-end expert
@@ -20,6 +21,7 @@ import pytest
 from test_render import make_scene, to_mjx
 
 from benchmarks import collect, data
+from benchmarks import shards as S
 from benchmarks.sim import render, sim_jit
 
 H, W, HORIZON = 24, 32, 4
@@ -51,8 +53,8 @@ def _write(out, views, lengths, success):
     arrays = collect.episodes_to_shard(rec, np.zeros((len(lengths), 2, 3, 8)), np.asarray(success),
                                        [10 + i for i in range(len(lengths))], "touch it", "touch_top")
     os.makedirs(out, exist_ok=True)
-    entry = collect.write_shard(os.path.join(out, "shard_00000.npz"), arrays)
-    collect.write_meta(out, {"format": collect.FORMAT, "shards": [entry]})
+    entry = S.write_shard(os.path.join(out, "shard_00000.npz"), arrays)
+    S.write_meta(out, {"format": S.FORMAT, "shards": [entry]})
     return rec
 
 
@@ -77,6 +79,17 @@ def test_shard_round_trip_dtypes_and_chunks(tmp_path, views):
     assert list(f["instruction"][:1]) == ["touch it"]
 
 
+def test_written_shard_holds_the_format_arrays_and_dtypes(tmp_path, views):
+    """What the writer writes is what benchmarks.shards declares: the arrays, and their dtypes."""
+    _write(str(tmp_path), views, lengths=[5, 3, 6], success=[True, False, True])
+    arrays = S.read_shard(str(tmp_path), S.read_meta(str(tmp_path))["shards"][0])
+    dtypes = {**S.FRAME_DTYPES, **S.EPISODE_DTYPES}
+    assert set(arrays) == (set(dtypes) - set(S.OPTIONAL_FRAME_KEYS)) | {"instruction", "task"}
+    assert {k: a.dtype for k, a in arrays.items() if k in dtypes} == {
+        k: np.dtype(d) for k, d in dtypes.items() if k in arrays}
+    assert arrays["instruction"].dtype.kind == arrays["task"].dtype.kind == "U"
+
+
 def test_privileged_target_rides_with_its_frames_and_is_optional(tmp_path, views):
     """The per-frame target (Task.oracle_target, for the oracle ablations) is kept with the kept episodes'
     frames; shards collected before it load without it."""
@@ -85,8 +98,8 @@ def test_privileged_target_rides_with_its_frames_and_is_optional(tmp_path, views
     arrays = collect.episodes_to_shard(rec, np.zeros((2, 2, 3, 8)), np.array([False, True]), [1, 2], "x", "t")
     out = str(tmp_path / "new")
     os.makedirs(out)
-    collect.write_meta(out, {"format": collect.FORMAT,
-                             "shards": [collect.write_shard(os.path.join(out, "shard_00000.npz"), arrays)]})
+    S.write_meta(out, {"format": S.FORMAT,
+                             "shards": [S.write_shard(os.path.join(out, "shard_00000.npz"), arrays)]})
     f = data.load_frames(out, horizon=HORIZON)
     np.testing.assert_array_equal(f["target"], rec["target"][1, :3])
     _write(str(tmp_path / "old"), views, lengths=[5], success=[True])
@@ -103,7 +116,7 @@ def test_interrupted_write_leaves_no_shard(tmp_path, views, monkeypatch):
 
     monkeypatch.setattr(np, "savez", broken_savez)
     with pytest.raises(KeyboardInterrupt):
-        collect.write_shard(str(tmp_path / "shard_00000.npz"), arrays)
+        S.write_shard(str(tmp_path / "shard_00000.npz"), arrays)
     assert os.listdir(tmp_path) == []
 
 
@@ -111,7 +124,7 @@ def test_shard_entry_and_broken_shards_are_refused_by_name(tmp_path, views):
     """meta.json lists each shard's frames and sha256; a truncated, missing, altered or miscounted shard
     is a ValueError naming it, whether or not its entry has a sha256 (older datasets have none)."""
     _write(str(tmp_path), views, lengths=[5, 3, 6], success=[True, False, True])
-    meta = data.read_meta(str(tmp_path))
+    meta = S.read_meta(str(tmp_path))
     path = tmp_path / "shard_00000.npz"
     raw = path.read_bytes()
     assert meta["shards"] == [{"file": "shard_00000.npz", "episodes": 2, "frames": 11,
@@ -122,7 +135,7 @@ def test_shard_entry_and_broken_shards_are_refused_by_name(tmp_path, views):
     def refused(shards, match, content=None):
         if content is not None:
             path.write_bytes(content)
-        collect.write_meta(str(tmp_path), dict(meta, shards=shards))
+        S.write_meta(str(tmp_path), dict(meta, shards=shards))
         with pytest.raises(ValueError, match=f"shard {name}: {match}"):
             data.load_frames(str(tmp_path), horizon=HORIZON)
 
@@ -220,17 +233,17 @@ def test_frame_stride_keeps_every_kth_step_from_the_seed_offset(tmp_path, views)
 
 def test_collection_resumes_only_the_same_collection(tmp_path):
     args = collect.CollectArgs(task="touch_top", config="clean", episodes=8, out=str(tmp_path))
-    fresh = {"format": collect.FORMAT, "task": "touch_top", "config": "clean", "image_hw": [72, 96],
+    fresh = {"format": S.FORMAT, "task": "touch_top", "config": "clean", "image_hw": [72, 96],
              "expert_horizon": 32, "expert_exec": 24, "n_attempted": 0, "shards": [], "command": "b"}
     assert collect._resumed_meta(args, fresh) is fresh  # nothing there yet
     earlier = dict(fresh, n_attempted=4, shards=[{"file": "shard_00000.npz"}], command="a")
-    collect.write_meta(str(tmp_path), earlier)
+    S.write_meta(str(tmp_path), earlier)
     got = collect._resumed_meta(args, fresh)
     assert got["n_attempted"] == 4 and got["shards"] == earlier["shards"] and got["command"] == "a ; b"
     for change in ({"config": "randomized"}, {"image_hw": [36, 48]}, {"seed_start": 5}):
-        collect.write_meta(str(tmp_path), dict(earlier, **change))
+        S.write_meta(str(tmp_path), dict(earlier, **change))
         assert collect._resumed_meta(args, fresh) is fresh
-    collect.write_meta(str(tmp_path), dict(earlier, n_attempted=12))  # more than asked: start over
+    S.write_meta(str(tmp_path), dict(earlier, n_attempted=12))  # more than asked: start over
     assert collect._resumed_meta(args, fresh) is fresh
 
 

@@ -18,6 +18,7 @@ import pytest
 
 from benchmarks import base_asset, collect, demo, report
 from benchmarks import experiment as X
+from benchmarks import shards as S
 from benchmarks import train as T
 from graft_jax.train import CheckpointManager
 from tests.test_train import synth_frames, tiny, use_compile_cache
@@ -32,9 +33,9 @@ def write_demos(root: str, task: str, config: str, n_frames: int = 8) -> None:
                                        f["instruction"][0], task)
     out = os.path.join(root, task, config)
     os.makedirs(out, exist_ok=True)
-    collect.write_shard(os.path.join(out, "shard_00000.npz"), arrays)
-    collect.write_meta(out, {"format": collect.FORMAT, "shards": [{"file": "shard_00000.npz"}],
-                             "n_attempted": 1})  # base_asset.collect_suite reuses the dir, collects nothing
+    S.write_shard(os.path.join(out, "shard_00000.npz"), arrays)
+    S.write_meta(out, {"format": S.FORMAT, "shards": [{"file": "shard_00000.npz"}],
+                       "n_attempted": 1})  # base_asset.collect_suite reuses the dir, collects nothing
 
 
 @pytest.fixture(scope="module")
@@ -281,12 +282,12 @@ def test_collect_suite_runs_at_most_workers_and_names_a_failed_dir(tmp_path, mon
             live[0] -= 1
         if "handover" in args.out:
             raise OSError("disk full")
-        collect.write_meta(args.out, {"format": collect.FORMAT, "n_attempted": args.episodes, "shards": []})
+        S.write_meta(args.out, {"format": S.FORMAT, "n_attempted": args.episodes, "shards": []})
 
     monkeypatch.setattr(base_asset.collect, "collect", fake_collect)
     root = str(tmp_path)
     os.makedirs(os.path.join(root, "touch_top", "clean"))
-    collect.write_meta(os.path.join(root, "touch_top", "clean"), {"format": collect.FORMAT, "n_attempted": 5})
+    S.write_meta(os.path.join(root, "touch_top", "clean"), {"format": S.FORMAT, "n_attempted": 5})
     base_asset.collect_suite(root, ("touch_top", "stack_on"), ("clean", "randomized"), 5, 2, workers=2)
     assert sorted(os.path.relpath(a.out, root) for a in started) == [
         "stack_on/clean", "stack_on/randomized", "touch_top/randomized"]

@@ -21,6 +21,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from benchmarks import collect, data, lerobot, lerobot_format
+from benchmarks import shards as S
 from benchmarks import train as T
 
 H, W, HORIZON = 6, 8, 4
@@ -48,11 +49,11 @@ def _write_shards(out, shards=((5, 3, 6), (4, 7)), control_hz=20.0):
         seeds = [100 + first + j for j in range(len(lengths))]
         arrays = collect.episodes_to_shard(_records(rng, lengths), rng.normal(size=(len(lengths), 2, 3, 8)),
                                            np.asarray(success), seeds, instruction, "touch_top")
-        entries.append(collect.write_shard(os.path.join(out, f"shard_{first:05d}.npz"), arrays))
+        entries.append(S.write_shard(os.path.join(out, f"shard_{first:05d}.npz"), arrays))
         first += len(lengths)
-    meta = {"format": collect.FORMAT, "task": "touch_top", "config": "clean", "camera_names": VIEWS,
+    meta = {"format": S.FORMAT, "task": "touch_top", "config": "clean", "camera_names": VIEWS,
             "image_hw": [H, W], "control_hz": control_hz, "n_kept": 4, "shards": entries}
-    collect.write_meta(out, meta)
+    S.write_meta(out, meta)
     return meta
 
 
@@ -72,16 +73,16 @@ def test_round_trip_is_exact(exported, tmp_path):
         ("shard_00000.npz", 3, 14), ("shard_00003.npz", 1, 4)]
     rest = lambda m: {k: v for k, v in m.items() if k != "shards"}  # noqa: E731
     assert rest(back) == rest(meta)
-    assert data.read_meta(str(tmp_path / "back")) == back
+    assert S.read_meta(str(tmp_path / "back")) == back
     for entry, new in zip(meta["shards"], back["shards"], strict=True):
-        a, b = data.read_shard(str(tmp / "shards"), entry), data.read_shard(str(tmp_path / "back"), new)
+        a, b = S.read_shard(str(tmp / "shards"), entry), S.read_shard(str(tmp_path / "back"), new)
         assert sorted(a) == sorted(b) and len(a) == 16
         for k in a:
             assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    d = data.read_shard(str(tmp_path / "back"), back["shards"][0])["depth_mm"]
+    d = S.read_shard(str(tmp_path / "back"), back["shards"][0])["depth_mm"]
     assert d.dtype == np.uint16 and d.min() == 0 and d.max() == 65535
-    assert list(data.read_shard(str(tmp_path / "back"), back["shards"][1])["instruction"]) == [
+    assert list(S.read_shard(str(tmp_path / "back"), back["shards"][1])["instruction"]) == [
         "touch the top — again"]
     assert info["total_episodes"] == 4 and info["total_frames"] == 18 and info["total_tasks"] == 2
 

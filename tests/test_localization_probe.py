@@ -11,6 +11,7 @@ import numpy as np
 
 from benchmarks import collect
 from benchmarks import localization_probe as P
+from benchmarks import shards as S
 from tests.test_train import synth_frames
 
 LENGTHS = (3, 4, 2, 5, 3, 4)  # six episodes, seeds 100..105
@@ -28,8 +29,8 @@ def _demos(root: str) -> tuple[np.ndarray, np.ndarray]:
                                        [100 + i for i in range(b)], f["instruction"][0], "touch_top")
     out = os.path.join(root, "touch_top", "clean")
     os.makedirs(out)
-    collect.write_shard(os.path.join(out, "shard_00000.npz"), arrays)
-    collect.write_meta(out, {"format": collect.FORMAT, "shards": [{"file": "shard_00000.npz"}]})
+    S.write_shard(os.path.join(out, "shard_00000.npz"), arrays)
+    S.write_meta(out, {"format": S.FORMAT, "shards": [{"file": "shard_00000.npz"}]})
     targets = np.stack([action[i, n - 1, :3] for i, n in enumerate(LENGTHS)]).astype(np.float64)
     return targets, np.asarray(LENGTHS)
 
