@@ -60,7 +60,7 @@ from benchmarks.policy import target_cells
 from benchmarks.tasks import TASKS, batched_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
 from graft_jax.contract import VIEW_NAMES
-from graft_jax.train import CheckpointManager
+from graft_jax.train import CheckpointManager, fingerprint
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ALPHAS = np.logspace(-8, 4, 25)  # ridge strengths per training sample, on standardised features
@@ -559,7 +559,7 @@ def run(
     diag |= {"command": command or f"benchmarks.diagnostics.run({run_dir!r})",
              "device": str(jax.devices()[0]), "date": datetime.datetime.now().isoformat(timespec="seconds"),
              "seeds": seeds, "tasks": list(tasks), "configs": list(configs),
-             "checkpoint": CheckpointManager(os.path.join(run_dir, "checkpoints")).fingerprint()}
+             "checkpoint": fingerprint(meta)}
     write_json(path, diag)
     ro, at = diag["readout"], diag["attention"]
     print(f"readout R2 of target - EE: bank {ro['bank']['r2']:.3f}, prefix_out {ro['prefix_out']['r2']:.3f}, "

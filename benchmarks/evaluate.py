@@ -15,8 +15,6 @@ Output: per-task successes, rates, averages, binomial SEs (benchmarks.report), J
 from __future__ import annotations
 
 import dataclasses
-import functools
-import hashlib
 import json
 import os
 import threading
@@ -38,7 +36,7 @@ from graft_jax import geometry
 from graft_jax.backbone import load_backbone
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.modes import MODES, Mode
-from graft_jax.train import CheckpointManager
+from graft_jax.train import CheckpointManager, fingerprint
 from graft_jax.train.normalize import NormStats
 from hosts import make_banks
 
@@ -65,15 +63,10 @@ class LoadedPolicy:
         """Whether the policy's chunks are relative to the state (benchmarks.train DataConfig)."""
         return bool(self.meta["config"].get("data", {}).get("delta_actions", False))  # older runs: absolute
 
-    @functools.cached_property
+    @property
     def fingerprint(self) -> str:
-        """sha256 of the weights (names, dtypes, shapes, bytes): which policy a saved partial result is of."""
-        h = hashlib.sha256()
-        for path, leaf in sorted(jax.tree_util.tree_leaves_with_path(self.params), key=lambda x: str(x[0])):
-            arr = np.asarray(leaf)
-            h.update(f"{jax.tree_util.keystr(path)}:{arr.dtype}:{arr.shape}".encode())
-            h.update(arr.tobytes())
-        return h.hexdigest()
+        """Which weights a saved partial result is of: the checkpoint's (graft_jax.train.fingerprint)."""
+        return fingerprint(self.meta)
 
     def frozen(self, rgb: np.ndarray):
         """(taps, predicted depth or None) of uint8 views: policy.to_batch's backbone inputs. The depth

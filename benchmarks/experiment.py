@@ -47,7 +47,7 @@ from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
 from graft_jax.config import config_from_dict, config_to_dict
 from graft_jax.modes import MODES, Mode
-from graft_jax.train import CheckpointManager
+from graft_jax.train import CheckpointManager, fingerprint
 from hosts import HostOverrides, family_name
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -233,7 +233,7 @@ def evaluate_kept(path: str, run_dir: str, mode: str, tasks, configs, ev: dict, 
     recipe: the trained arm's TrainConfig (config_to_dict), kept in the file's key: what lets
     kept_evaluation reuse the file where the weights are gone (benchmarks.ablate, across checkouts).
     """
-    key = _eval_key(ev, tasks, configs, recipe) | {"checkpoint": _fingerprint(run_dir)}
+    key = _eval_key(ev, tasks, configs, recipe) | {"checkpoint": fingerprint(_meta(run_dir))}
     if os.path.exists(path):
         with open(path) as fh:
             saved = json.load(fh)
@@ -288,7 +288,7 @@ def _diagnostics(a: ExperimentArgs, graft_run: str, tasks, out_dir: str, clock) 
         with open(path) as fh:
             diag = json.load(fh)
         if (diag.get("seeds") == a.diagnostics_seeds and diag.get("tasks") == list(tasks)
-                and diag.get("checkpoint") == _fingerprint(graft_run)):
+                and diag.get("checkpoint") == fingerprint(_meta(graft_run))):
             return diag
     with clock.stage("diagnostics"):
         return diagnostics.run(graft_run, path, tasks=tasks, configs=a.data.configs,
@@ -337,13 +337,14 @@ def _arm(a: ExperimentArgs, recipe: str, name: str, runs: str, **kw) -> T.TrainC
 
 def _base_host(base: str) -> tuple[str, HostOverrides]:
     """The host preset name and host overrides of the base's TrainConfig (older runs: none)."""
-    cfg = CheckpointManager(os.path.join(base, "checkpoints")).read_meta()["config"]
+    cfg = _meta(base)["config"]
     overrides = cfg.get("host_overrides")
     return cfg["host"], HostOverrides() if overrides is None else config_from_dict(HostOverrides, overrides)
 
 
-def _fingerprint(run_dir: str) -> str:
-    return CheckpointManager(os.path.join(run_dir, "checkpoints")).fingerprint()
+def _meta(run_dir: str) -> dict:
+    """The meta of a benchmarks.train run's latest checkpoint."""
+    return CheckpointManager(os.path.join(run_dir, "checkpoints")).read_meta()
 
 
 def _finished(cfg: T.TrainConfig) -> bool:

@@ -20,7 +20,7 @@ from benchmarks import base_asset, collect, demo, report
 from benchmarks import experiment as X
 from benchmarks import shards as S
 from benchmarks import train as T
-from graft_jax.train import CheckpointManager
+from graft_jax.train import CheckpointManager, fingerprint
 from tests.test_train import synth_frames, tiny, use_compile_cache
 
 
@@ -101,7 +101,7 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     def fake_diagnostics(run_dir, out, *, tasks, configs, seeds, num_steps, command):
         diagnosed.append((os.path.basename(run_dir), seeds))
         diag = json.load(open(DIAG)) | {"seeds": seeds, "tasks": list(tasks), "configs": list(configs),
-                                        "checkpoint": X._fingerprint(run_dir)}
+                                        "checkpoint": fingerprint(X._meta(run_dir))}
         with open(out, "w") as fh:
             json.dump(diag, fh)
         return diag

@@ -18,6 +18,7 @@ from graft_jax.train import (
     CheckpointManager,
     OptimizerConfig,
     clip_global_norm,
+    fingerprint,
     fsdp_sharding,
     init_train_state,
     lr_schedule,
@@ -234,6 +235,24 @@ def test_checksums_are_the_sha256_of_every_saved_array(tmp_path):
     w = np.asarray(st.params["host"]["w"])
     assert sums["params/host/w"] == hashlib.sha256(w.tobytes()).hexdigest()
     assert sums["step"] == hashlib.sha256(np.int32(0).tobytes()).hexdigest()
+
+
+def test_the_one_fingerprint_keeps_the_values_kept_results_store(tmp_path):
+    """graft_jax.train.fingerprint (evaluation's partial files, kept evaluations, diagnostics) gives what
+    CheckpointManager.fingerprint gave before it became this function, the value that the kept evaluations
+    in benchmarks/results store (pinned: a retrained tiny checkpoint, another seed, the shipped base)."""
+    root = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "benchmarks", "assets")
+    pinned = {tmp_path / "ck0": "354f085dfd15b3e22908f7fa707f66bf0554040d71042ae7e2c0f415a58f8c8d",
+              tmp_path / "ck1": "47e69935186edd7a06a25e72bc18a5fc9f896ab2bdb2f538063b6c226d750dc4",
+              os.path.join(root, "dit_mini_base", "checkpoints"):
+                  "cd943dfb7725c11e0abfced7cd2142a46a66fa51112483e7c2845b31a2814a14"}
+    _saved(tmp_path, "ck0", seed=0)
+    _saved(tmp_path, "ck1", seed=1)
+    for directory, value in pinned.items():
+        with CheckpointManager(directory) as ck:
+            meta = ck.read_meta()
+        assert fingerprint(meta) == value == hashlib.sha256(
+            json.dumps(meta["checksums"], sort_keys=True).encode()).hexdigest()
 
 
 # orbax reads the arrays concurrently: the reads left when the first one fails are finished before the

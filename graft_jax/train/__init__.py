@@ -5,7 +5,7 @@ sharding, JSONL metrics and progress.
 Imports nothing of hosts, benchmarks, mujoco or rerun.
 """
 
-from graft_jax.train.checkpoint import CheckpointManager, check_params_match, load_graft
+from graft_jax.train.checkpoint import CheckpointManager, check_params_match, fingerprint, load_graft
 from graft_jax.train.metrics import MetricsLog, Progress
 from graft_jax.train.optimizer import (
     OptimizerConfig,
@@ -26,6 +26,7 @@ __all__ = [
     "check_params_match",
     "clip_global_norm",
     "data_sharding",
+    "fingerprint",
     "fsdp_sharding",
     "global_norm",
     "init_train_state",

@@ -49,6 +49,13 @@ CHECKSUMS = "checksums"  # meta key: {array path: sha256 hex of its C-order byte
 FINISH_PENDING_S = 600.0  # how long a closing restore loop waits for its abandoned reads (then cancels)
 
 
+def fingerprint(meta: Mapping[str, Any]) -> str:
+    """The one checkpoint fingerprint: sha256 of a saved step's array checksums (its meta, canonical JSON),
+    which weights a result was computed from (a retrained run at the same step has another), without
+    reading the arrays. Evaluation's partial files, kept evaluations and diagnostics all store this."""
+    return hashlib.sha256(json.dumps(meta.get(CHECKSUMS), sort_keys=True).encode()).hexdigest()
+
+
 class CheckpointManager:
     """Thin orbax CheckpointManager: `save(state, meta)`, `restore(target)`, `latest_step()`; `close()`
     (or `with CheckpointManager(d) as ckpt:`) waits for orbax's outstanding work and closes it."""
@@ -97,12 +104,6 @@ class CheckpointManager:
         meta = self._read(step, "metadata", meta=ocp.args.JsonRestore())["meta"]
         _check_meta(meta, self._where(step))
         return meta
-
-    def fingerprint(self, step: int | None = None) -> str:
-        """sha256 of a saved step's array checksums: which weights a result was computed from (a retrained
-        run at the same step has another), without reading the arrays."""
-        meta = self.read_meta(step)
-        return hashlib.sha256(json.dumps(meta.get(CHECKSUMS), sort_keys=True).encode()).hexdigest()
 
     def saved_tree(self, step: int | None = None) -> Any:
         """The saved state's tree of orbax ArrayMetadata (shape, dtype); no array is read."""
