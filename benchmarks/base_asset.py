@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import tyro
 
-from benchmarks import collect, report
+from benchmarks import collect, policy, report
 from benchmarks import evaluate as E
 from benchmarks import train as T
 from benchmarks.fileio import write_json
@@ -215,7 +215,7 @@ def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
     step = src.latest_step()
     meta = src.read_meta(step)
 
-    pol = E.load_policy(run_dir)
+    pol = policy.load_policy(run_dir)
     params = dict(pol.params)  # the host's weights in bf16; frame params and the rest stay exact
     params["host"] = jax.tree.map(
         lambda x: x.astype(jnp.bfloat16) if jnp.issubdtype(x.dtype, jnp.floating) else x, params["host"]
@@ -283,7 +283,7 @@ def _resumed_curve(log: list[dict]) -> tuple[list[list], float]:
 
 def score(out: str, seeds: str, num_steps: int, n_exec: int) -> dict:
     """Per-task success of the exported base on `seeds`, written into base.json."""
-    pol = E.load_policy(out)
+    pol = policy.load_policy(out)
     meta_cfg = pol.meta["config"]
     tasks, configs = tuple(meta_cfg["data"]["tasks"]), tuple(meta_cfg["data"]["configs"])
     raw = E.evaluate(pol, "base", tasks, configs, seeds=seeds, num_steps=num_steps, n_exec=n_exec)

@@ -53,10 +53,10 @@ from jaxtyping import Array, Bool, Float, Int
 
 import hosts
 from benchmarks import policy
-from benchmarks.evaluate import load_policy, seed_batches
+from benchmarks.evaluate import seed_batches
 from benchmarks.fileio import write_json
 from benchmarks.policy import cell_masks as _cell_masks
-from benchmarks.policy import target_cells
+from benchmarks.policy import load_policy, target_cells
 from benchmarks.tasks import TASKS, batched_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
 from graft_jax.contract import VIEW_NAMES

@@ -26,94 +26,15 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-import hosts
 from benchmarks import policy, report
 from benchmarks.fileio import write_json
+from benchmarks.policy import LoadedPolicy, check_mode, load_policy, make_actor
 from benchmarks.record import record_episode
 from benchmarks.tasks import batched_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, load_seeds, resolve_seeds  # noqa: F401
 from graft_jax import geometry
-from graft_jax.backbone import load_backbone
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
-from graft_jax.modes import MODES, Mode
-from graft_jax.train import CheckpointManager, fingerprint
-from graft_jax.train.normalize import NormStats
-from hosts import make_banks
-
-
-@dataclasses.dataclass
-class LoadedPolicy:
-    """A checkpoint ready to act: model graph + params, host config, norm stats, optional backbone."""
-
-    graphdef: Any
-    params: dict[str, Any]
-    host_cfg: Any
-    norm: NormStats
-    meta: dict[str, Any]
-    backbone: Any = None
-
-    _cache: dict = dataclasses.field(default_factory=dict, repr=False)
-
-    @property
-    def grafted(self) -> bool:
-        return self.host_cfg.graft is not None
-
-    @property
-    def delta_actions(self) -> bool:
-        """Whether the policy's chunks are relative to the state (benchmarks.train DataConfig)."""
-        return bool(self.meta["config"].get("data", {}).get("delta_actions", False))  # older runs: absolute
-
-    @property
-    def fingerprint(self) -> str:
-        """Which weights a saved partial result is of: the checkpoint's (graft_jax.train.fingerprint)."""
-        return fingerprint(self.meta)
-
-    def frozen(self, rgb: np.ndarray):
-        """(taps, predicted depth or None) of uint8 views: policy.to_batch's backbone inputs. The depth
-        [b v gh gw] only where the bank reads the backbone's (depth_source "predicted"), from the same
-        encoder pass (one jitted function per policy)."""
-        predicted = self.grafted and self.host_cfg.graft.bank.depth_source == "predicted"
-        if "frozen" not in self._cache:
-            self._cache["frozen"] = policy.make_tap_fn(self.backbone, with_depth=predicted)
-        out = self._cache["frozen"](rgb)
-        return out if predicted else (out, None)
-
-    def sampler(self, mode: str, num_steps: int):
-        """(params, obs, key) -> normalised action chunk, jitted once per mode and step count: a rollout
-        batch makes a new actor, and a new jitted closure would trace and compile the sampler again
-        (~7 s a batch on the CPU, ~1.2 s even from the persistent compile cache)."""
-        key = ("sampler", mode, num_steps)
-        if key not in self._cache:
-            def run(params, obs, rng):
-                model = policy.merge(self.graphdef, params)
-                return hosts.sample_actions(model, obs, rng, num_steps=num_steps, mode=mode)
-
-            self._cache[key] = jax.jit(run)
-        return self._cache[key]
-
-    def banks(self, obs, mode: str) -> np.ndarray:
-        """The banks the host builds for obs in mode (jitted once per mode)."""
-        key = ("banks", mode)
-        if key not in self._cache:
-            self._cache[key] = jax.jit(lambda p, o: make_banks(policy.merge(self.graphdef, p), o, mode))
-        return np.asarray(self._cache[key](self.params, obs))
-
-
-def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedPolicy:
-    """Strictly restore a benchmarks.train run (every group of the host it was trained as)."""
-    with CheckpointManager(os.path.join(run_dir, "checkpoints")) as ckpt:
-        meta = ckpt.read_meta(step)
-        host_cfg = policy.host_config_from_meta(meta)
-        dtype = jnp.bfloat16 if meta["config"].get("dtype") == "bfloat16" else jnp.float32
-        graphdef, abstract = policy.abstract_params(host_cfg, dtype)
-        params, _ = ckpt.restore_groups(list(policy.GROUPS), abstract, step)
-    params = jax.tree.map(jnp.asarray, params)
-    norm = NormStats.from_json(meta["norm_stats"])
-    if host_cfg.graft is not None and backbone is None:
-        if not meta.get("backbone"):
-            raise ValueError(f"checkpoint {run_dir}: grafted, but no backbone path in its metadata")
-        backbone = load_backbone(meta["backbone"])
-    return LoadedPolicy(graphdef, params, host_cfg, norm, meta, backbone)
+from graft_jax.modes import Mode
 
 
 def evaluate(
@@ -141,7 +62,7 @@ def evaluate(
     own keys, so a resumed result equals an uninterrupted one. The caller deletes it once the whole
     result is written: a partial file is never a result.
     """
-    _check_mode(pol, mode)
+    check_mode(pol, mode)
     n_exec = n_exec or max(pol.host_cfg.horizon // 2, 1)
     key = {"policy": pol.fingerprint if partial else None, "mode": mode, "seeds": seeds,
            "num_seeds": num_seeds, "num_steps": num_steps, "n_exec": n_exec, "seed": seed}
@@ -290,29 +211,6 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
     return np.asarray(state.success, bool), np.asarray(sim.goal_error(state), np.float64), start
 
 
-def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
-    """raw observation batch -> (action chunk [b h 8] in world units, banks or None); one jit per mode.
-    A mode the checkpoint cannot run is a ValueError here, before anything compiles."""
-    _check_mode(pol, mode)
-    steps = num_steps or pol.host_cfg.num_steps
-    host_mode = "base" if not pol.grafted else mode
-    run = pol.sampler(host_mode, steps)
-
-    # bank_off's banks are zero whatever the taps (make_banks; preflight checks it per batch), so its actor
-    # never runs the backbone: the largest cost of a grafted rollout on the CPU
-    needs_taps = pol.grafted and host_mode != "bank_off"
-
-    def act(raw, key, with_banks: bool = False):
-        frozen = pol.frozen(raw["rgb"]) if needs_taps else ()
-        obs, _ = policy.to_batch(raw, pol.host_cfg, pol.norm, *frozen)
-        a = run(pol.params, obs, key)
-        banks = pol.banks(obs, host_mode) if with_banks and pol.grafted else None
-        a = pol.norm.actions.unnormalize(np.asarray(a, np.float32))
-        return (policy.absolute_actions(a, raw["state"]) if pol.delta_actions else a), banks
-
-    return act
-
-
 def preflight(pol: LoadedPolicy, mode: str, raw: dict[str, Any], n_exec: int, table_z: np.ndarray) -> None:
     """The evaluation contract, checked on the first observation batch; RuntimeError on any breach."""
     errs = []
@@ -403,13 +301,6 @@ def _frame(pol: LoadedPolicy, raw, chunk, banks) -> dict[str, np.ndarray]:
         fr.update(bank_points=np.asarray(pts), bank_valid=np.asarray(valid),
                   bank_tokens=np.asarray(banks[0], np.float32))
     return fr
-
-
-def _check_mode(pol: LoadedPolicy, mode: str) -> None:
-    if mode not in MODES:
-        raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
-    if not pol.grafted and mode not in ("graft", "base"):
-        raise ValueError(f"mode {mode!r} needs a grafted checkpoint; this one is an ungrafted base")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -240,7 +240,7 @@ def evaluate_kept(path: str, run_dir: str, mode: str, tasks, configs, ev: dict, 
         if _kept_key(saved) == key:
             return saved["raw"]
     with clock.stage(stage):
-        pol = E.load_policy(run_dir, backbone=backbone if mode != "base" else None)
+        pol = policy.load_policy(run_dir, backbone=backbone if mode != "base" else None)
         raw = E.evaluate(pol, mode, tasks, configs, record_to=record_to, partial=f"{path}.partial", **ev)
     write_json(path, {"eval": key, "raw": raw})
     os.remove(f"{path}.partial")

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from benchmarks import evaluate as E
+from benchmarks import policy
 from benchmarks.fileio import write_json
 from benchmarks.sim.env import CAPTURE, GRIP_CLOSE
 from benchmarks.tasks import TASKS, base, batched_env, make_env
@@ -137,9 +137,10 @@ def expert_chunks(task: str, config: str):
     return lambda state, raw, c: plan(state)
 
 
-def policy_chunks(pol: E.LoadedPolicy, task: str, num_steps: int, mode: str | None = None, seed: int = 0):
+def policy_chunks(pol: policy.LoadedPolicy, task: str, num_steps: int, mode: str | None = None,
+                  seed: int = 0):
     mode = mode or ("graft" if pol.grafted else "base")
-    act = E.make_actor(pol, mode, num_steps)
+    act = policy.make_actor(pol, mode, num_steps)
     instruction = TASKS[task].instruction
     key = jax.random.PRNGKey(seed)
 
@@ -154,7 +155,7 @@ def run(a: GraspProbeArgs) -> dict:
     if a.checkpoint is None:
         chunks, image_hw = expert_chunks(a.task, a.config), (72, 96)
     else:
-        pol = E.load_policy(a.checkpoint, a.step)
+        pol = policy.load_policy(a.checkpoint, a.step)
         chunks, image_hw = policy_chunks(pol, a.task, a.num_steps, a.mode), tuple(pol.host_cfg.image_hw)
     r = probe(chunks, a.task, a.config, seeds, a.n_exec, image_hw)
     rec = {"command": "python -m benchmarks.grasp_probe " + " ".join(sys.argv[1:]),

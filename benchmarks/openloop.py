@@ -24,7 +24,7 @@ import numpy as np
 import tyro
 
 from benchmarks import data as reader
-from benchmarks import evaluate as E
+from benchmarks import policy
 from benchmarks.fileio import write_json
 from benchmarks.sim.env import GRIP_CLOSE
 from benchmarks.tasks import TASKS
@@ -46,12 +46,12 @@ class OpenLoopArgs:
 
 
 def run(a: OpenLoopArgs) -> dict:
-    pol = E.load_policy(a.run_dir, a.step)
+    pol = policy.load_policy(a.run_dir, a.step)
     root = pol.meta["config"]["data"]["root"]
     fr = reader.load_frames(root, tasks=(a.task,), configs=(a.config,), horizon=pol.host_cfg.horizon)
     idx = np.random.default_rng(a.seed).choice(len(fr["state"]), a.frames, replace=False)
     other = np.roll(idx, 1)  # each frame paired with another one
-    act = E.make_actor(pol, "base" if not pol.grafted else "graft", a.num_steps)
+    act = policy.make_actor(pol, "base" if not pol.grafted else "graft", a.num_steps)
 
     # The next of the run's own tasks (the registry's when it trained on one): its instruction names
     # another task the policy has learned, in this task's scene.

@@ -1,12 +1,13 @@
 """A host (any family of the hosts registry) as a trainable/evaluable policy of the MJX benchmark: build,
 split, feed, load.
 
-Shared by benchmarks.train and benchmarks.evaluate (one way to do each thing): a host preset of the one
-registry (hosts.PRESETS: pi05 and dit presets by name) with a run's switches, the nnx split into the
-trainer's parameter groups (graft / lora / host / frozen), raw benchmark frames -> hosts
+Shared by benchmarks.train, benchmarks.evaluate and benchmarks.serve (one way to do each thing): a host
+preset of the one registry (hosts.PRESETS: pi05 and dit presets by name) with a run's switches, the nnx
+split into the trainer's parameter groups (graft / lora / host / frozen), raw benchmark frames -> hosts
 Observation/Actions (RGB to [-1, 1], depth mm -> m, quantile-normalised state/actions, instruction
 tokens, precomputed frozen taps), fitting the frame on training frames, and loading a checkpoint back
-into a model.
+as a policy that acts (LoadedPolicy, load_policy, make_actor: what evaluation and the server act with).
+Imports no simulator (benchmarks.sim, benchmarks.tasks, mujoco): the server stands without one.
 """
 
 from __future__ import annotations
@@ -29,11 +30,14 @@ from tqdm.auto import tqdm
 
 import hosts
 from graft_jax import geometry
+from graft_jax.backbone import load_backbone
 from graft_jax.config import config_from_dict
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
+from graft_jax.modes import MODES
 from graft_jax.nnx_utils import jit_split
+from graft_jax.train import CheckpointManager, fingerprint
 from graft_jax.train.normalize import NormStats
-from hosts import GRAFT, HOST, LORA, Actions, HostOverrides, Observation, tokenize
+from hosts import GRAFT, HOST, LORA, Actions, HostOverrides, Observation, make_banks, tokenize
 
 GROUPS = ("graft", "lora", "host", "frozen")  # nnx.split order: first matching filter wins
 # openpi's DeltaActions / AbsoluteActions: each arm's xyz target relative to its TCP in the state at the
@@ -376,3 +380,108 @@ def frame_from_meta(meta: Mapping[str, Any], where: str) -> geometry.FrameParams
     if not f:
         raise ValueError(f"{where}: frame params missing from the checkpoint metadata")
     return geometry.FrameParams.from_json(json.dumps(f) if isinstance(f, dict) else f)
+
+
+@dataclasses.dataclass
+class LoadedPolicy:
+    """A checkpoint ready to act: model graph + params, host config, norm stats, optional backbone."""
+
+    graphdef: Any
+    params: dict[str, Any]
+    host_cfg: Any
+    norm: NormStats
+    meta: dict[str, Any]
+    backbone: Any = None
+
+    _cache: dict = dataclasses.field(default_factory=dict, repr=False)
+
+    @property
+    def grafted(self) -> bool:
+        return self.host_cfg.graft is not None
+
+    @property
+    def delta_actions(self) -> bool:
+        """Whether the policy's chunks are relative to the state (benchmarks.train DataConfig)."""
+        return bool(self.meta["config"].get("data", {}).get("delta_actions", False))  # older runs: absolute
+
+    @property
+    def fingerprint(self) -> str:
+        """Which weights a saved partial result is of: the checkpoint's (graft_jax.train.fingerprint)."""
+        return fingerprint(self.meta)
+
+    def frozen(self, rgb: np.ndarray):
+        """(taps, predicted depth or None) of uint8 views: to_batch's backbone inputs. The depth
+        [b v gh gw] only where the bank reads the backbone's (depth_source "predicted"), from the same
+        encoder pass (one jitted function per policy)."""
+        predicted = self.grafted and self.host_cfg.graft.bank.depth_source == "predicted"
+        if "frozen" not in self._cache:
+            self._cache["frozen"] = make_tap_fn(self.backbone, with_depth=predicted)
+        out = self._cache["frozen"](rgb)
+        return out if predicted else (out, None)
+
+    def sampler(self, mode: str, num_steps: int):
+        """(params, obs, key) -> normalised action chunk, jitted once per mode and step count: a rollout
+        batch makes a new actor, and a new jitted closure would trace and compile the sampler again
+        (~7 s a batch on the CPU, ~1.2 s even from the persistent compile cache)."""
+        key = ("sampler", mode, num_steps)
+        if key not in self._cache:
+            def run(params, obs, rng):
+                model = merge(self.graphdef, params)
+                return hosts.sample_actions(model, obs, rng, num_steps=num_steps, mode=mode)
+
+            self._cache[key] = jax.jit(run)
+        return self._cache[key]
+
+    def banks(self, obs, mode: str) -> np.ndarray:
+        """The banks the host builds for obs in mode (jitted once per mode)."""
+        key = ("banks", mode)
+        if key not in self._cache:
+            self._cache[key] = jax.jit(lambda p, o: make_banks(merge(self.graphdef, p), o, mode))
+        return np.asarray(self._cache[key](self.params, obs))
+
+
+def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedPolicy:
+    """Strictly restore a benchmarks.train run (every group of the host it was trained as)."""
+    with CheckpointManager(os.path.join(run_dir, "checkpoints")) as ckpt:
+        meta = ckpt.read_meta(step)
+        host_cfg = host_config_from_meta(meta)
+        dtype = jnp.bfloat16 if meta["config"].get("dtype") == "bfloat16" else jnp.float32
+        graphdef, abstract = abstract_params(host_cfg, dtype)
+        params, _ = ckpt.restore_groups(list(GROUPS), abstract, step)
+    params = jax.tree.map(jnp.asarray, params)
+    norm = NormStats.from_json(meta["norm_stats"])
+    if host_cfg.graft is not None and backbone is None:
+        if not meta.get("backbone"):
+            raise ValueError(f"checkpoint {run_dir}: grafted, but no backbone path in its metadata")
+        backbone = load_backbone(meta["backbone"])
+    return LoadedPolicy(graphdef, params, host_cfg, norm, meta, backbone)
+
+
+def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
+    """raw observation batch -> (action chunk [b h 8] in world units, banks or None); one jit per mode.
+    A mode the checkpoint cannot run is a ValueError here, before anything compiles."""
+    check_mode(pol, mode)
+    steps = num_steps or pol.host_cfg.num_steps
+    host_mode = "base" if not pol.grafted else mode
+    run = pol.sampler(host_mode, steps)
+
+    # bank_off's banks are zero whatever the taps (make_banks; evaluate.preflight checks it per batch), so
+    # its actor never runs the backbone: the largest cost of a grafted rollout on the CPU
+    needs_taps = pol.grafted and host_mode != "bank_off"
+
+    def act(raw, key, with_banks: bool = False):
+        frozen = pol.frozen(raw["rgb"]) if needs_taps else ()
+        obs, _ = to_batch(raw, pol.host_cfg, pol.norm, *frozen)
+        a = run(pol.params, obs, key)
+        banks = pol.banks(obs, host_mode) if with_banks and pol.grafted else None
+        a = pol.norm.actions.unnormalize(np.asarray(a, np.float32))
+        return (absolute_actions(a, raw["state"]) if pol.delta_actions else a), banks
+
+    return act
+
+
+def check_mode(pol: LoadedPolicy, mode: str) -> None:
+    if mode not in MODES:
+        raise ValueError(f"mode: expected one of {', '.join(MODES)}, got {mode!r}")
+    if not pol.grafted and mode not in ("graft", "base"):
+        raise ValueError(f"mode {mode!r} needs a grafted checkpoint; this one is an ungrafted base")

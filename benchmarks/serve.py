@@ -14,7 +14,7 @@ hash); then each binary request (an observation, layout in benchmarks/README.md 
 benchmarks.wire) gets {"actions": float32 [H, A], "server_timing": {...}} or, for a bad request, a text
 frame naming the field: openpi's client raises it as RuntimeError and the connection goes on serving.
 
-- Validated requests run through benchmarks.evaluate.make_actor, the evaluation's own actor (frozen
+- Validated requests run through benchmarks.policy.make_actor, the evaluation's own actor (frozen
   taps, then banks and sampler in one jit), so a served chunk is the chunk evaluation would act on.
 - Every batch size of --batch-sizes is compiled before the server listens; requests that arrive within
   --batch-window-ms of the first queued one (up to the largest size) are stacked into one call, padded
@@ -52,7 +52,7 @@ from jaxtyping import Float, UInt32
 from websockets.asyncio.server import serve
 from websockets.exceptions import ConnectionClosed
 
-from benchmarks import evaluate, wire
+from benchmarks import policy, wire
 from graft_jax.contract import VIEW_NAMES
 
 MAX_MESSAGE = 2**26  # 64 MiB: three 224x224 RGB-D views are ~1 MB (openpi sets no limit)
@@ -110,7 +110,7 @@ class Batcher:
 class PolicyServer:
     """A loaded checkpoint behind openpi's websocket protocol (module docstring)."""
 
-    def __init__(self, pol: evaluate.LoadedPolicy, mode: str = "graft", *, num_steps: int | None = None,
+    def __init__(self, pol: policy.LoadedPolicy, mode: str = "graft", *, num_steps: int | None = None,
                  batch_sizes: Sequence[int] = (1, 2, 4, 8), batch_window_ms: float = 5.0, seed: int = 0):
         mode = mode if pol.grafted else "base"
         if not batch_sizes or any(not isinstance(s, int) or s < 1 for s in batch_sizes):
@@ -123,7 +123,7 @@ class PolicyServer:
         self.pol, self.mode, self.seed = pol, mode, seed
         self.batch_sizes = tuple(sorted(set(batch_sizes)))
         self.spec = self.spec_of(pol)
-        self.act = evaluate.make_actor(pol, mode, num_steps)
+        self.act = policy.make_actor(pol, mode, num_steps)
         self._keys = jax.jit(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(seed), i)))
         frame = pol.meta.get("frame")
         self.metadata = {
@@ -146,7 +146,7 @@ class PolicyServer:
         self.in_flight = 0  # valid requests queued, computing or being sent
 
     @staticmethod
-    def spec_of(pol: evaluate.LoadedPolicy) -> wire.WireSpec:
+    def spec_of(pol: policy.LoadedPolicy) -> wire.WireSpec:
         """What a request for this checkpoint must hold (cameras in order, image size, state dim)."""
         return wire.WireSpec(VIEW_NAMES, tuple(pol.host_cfg.image_hw), pol.host_cfg.state_dim)
 
@@ -281,7 +281,7 @@ class ServeArgs:
 
 def main(argv: list[str] | None = None) -> None:
     args = tyro.cli(ServeArgs, args=argv, description=__doc__.splitlines()[0])
-    server = PolicyServer(evaluate.load_policy(args.checkpoint), args.mode, num_steps=args.num_steps,
+    server = PolicyServer(policy.load_policy(args.checkpoint), args.mode, num_steps=args.num_steps,
                           batch_sizes=args.batch_sizes, batch_window_ms=args.batch_window_ms, seed=args.seed)
     t0 = time.perf_counter()
     server.warmup()

@@ -179,7 +179,7 @@ def random_base(run_dir: str, data: dict) -> str:
 
 
 def test_delta_ratio_and_attention_on_a_tiny_run(graft_run, frames):
-    from benchmarks.evaluate import load_policy
+    from benchmarks.policy import load_policy
 
     tmp, run = graft_run
     diag = D.diagnose(run, frames, num_steps=2, batch_size=8)
@@ -271,7 +271,7 @@ def test_attention_pictures_draw_the_view_attention(graft_run, frames):
     import matplotlib.image
 
     from benchmarks import policy
-    from benchmarks.evaluate import load_policy
+    from benchmarks.policy import load_policy
 
     tmp, run = graft_run
     diag = D.diagnose(run, frames, parts=("pictures",), num_steps=2, batch_size=8, pictures=4)

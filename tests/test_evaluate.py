@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from benchmarks import evaluate as E
-from benchmarks import report
+from benchmarks import policy, report
 from benchmarks.tasks import batched_env
 from graft_jax.modes import MODES
 
@@ -23,7 +23,7 @@ def test_all_modes_on_two_seeds_and_report(checkpoints):
     tmp, base, graft = checkpoints
     seeds = E.load_seeds("touch_top", "clean")
     assert len(seeds) == 20 and len(E.load_seeds("touch_top", "randomized")) == 20
-    pol = E.load_policy(graft["run_dir"])
+    pol = policy.load_policy(graft["run_dir"])
     assert pol.grafted and pol.meta["data_position"] == 2
     raw = {}
     for mode in [m for m in MODES if m != "base"]:  # the grafted modes
@@ -39,7 +39,7 @@ def test_all_modes_on_two_seeds_and_report(checkpoints):
         r = raw[mode]["clean"]["per_task"]["touch_top"]
         assert r["n"] == 2 and r["seeds"] == seeds[:2] and r["successes"] == sum(r["success"])
     raw["base"] = E.evaluate(
-        E.load_policy(base["run_dir"]), "base", ["touch_top"], ["clean"], num_seeds=2, num_steps=2
+        policy.load_policy(base["run_dir"]), "base", ["touch_top"], ["clean"], num_seeds=2, num_steps=2
     )
     starts = [raw[m]["clean"]["per_task"]["touch_top"]["start_goal_error_cm"] for m in raw]
     assert all(s == starts[0] for s in starts) and min(starts[0]) > 1.0  # same seeds, same reset scene
@@ -73,7 +73,6 @@ def test_evaluate_cli_refusal_of_a_truncated_checkpoint_is_the_last_line(tmp_pat
     import jax
     import jax.numpy as jnp
 
-    from benchmarks import policy
     from graft_jax.config import config_to_dict
     from graft_jax.train import CheckpointManager, TrainState
     from tests.test_invariant import FRAME, ballast, refused_last, truncate_all_but_largest
@@ -96,7 +95,7 @@ def test_evaluate_cli_refusal_of_a_truncated_checkpoint_is_the_last_line(tmp_pat
 
 def test_preflight_fails_loudly(checkpoints):
     tmp, base, graft = checkpoints
-    pol = E.load_policy(graft["run_dir"])
+    pol = policy.load_policy(graft["run_dir"])
     raw, state = _first_observation()
     table_z = np.asarray(state.info["table_z"])
     E.preflight(pol, "graft", raw, 4, table_z)  # the real contract passes
@@ -109,7 +108,7 @@ def test_preflight_fails_loudly(checkpoints):
     with pytest.raises(RuntimeError, match="chunk sizes"):
         E.preflight(pol, "graft", raw, 99, table_z)
     with pytest.raises(ValueError, match="needs a grafted checkpoint"):
-        E.evaluate(E.load_policy(base["run_dir"]), "bank_off", ["touch_top"], ["clean"], num_seeds=2)
+        E.evaluate(policy.load_policy(base["run_dir"]), "bank_off", ["touch_top"], ["clean"], num_seeds=2)
 
 
 def test_bank_off_actor_skips_the_backbone_and_acts_as_with_taps(checkpoints, monkeypatch):
@@ -118,18 +117,17 @@ def test_bank_off_actor_skips_the_backbone_and_acts_as_with_taps(checkpoints, mo
     import jax
 
     import hosts
-    from benchmarks import policy
 
     _, _, graft = checkpoints
-    pol = E.load_policy(graft["run_dir"])
+    pol = policy.load_policy(graft["run_dir"])
     raw, _ = _first_observation()
     real_taps, _ = pol.frozen(raw["rgb"])
     calls = []
     monkeypatch.setattr(pol, "frozen", lambda rgb: calls.append(rgb.shape) or (real_taps, None))
     key = jax.random.PRNGKey(3)
-    chunk, _ = E.make_actor(pol, "bank_off", 2)(raw, key)
+    chunk, _ = policy.make_actor(pol, "bank_off", 2)(raw, key)
     assert calls == []  # no backbone
-    E.make_actor(pol, "graft", 2)(raw, key)
+    policy.make_actor(pol, "graft", 2)(raw, key)
     assert calls == [raw["rgb"].shape]  # the graft mode does run it
 
     @jax.jit
@@ -202,7 +200,7 @@ def test_a_killed_evaluation_resumes_with_the_pairs_it_had_left(checkpoints, mon
     """evaluate(partial=...) keeps each finished (config, task); a rerun evaluates only the rest and
     returns what an uninterrupted run does; other weights or settings start from scratch."""
     _, base, graft = checkpoints
-    pol = E.load_policy(base["run_dir"])
+    pol = policy.load_policy(base["run_dir"])
     calls, kill_at = [], [None]
 
     def fake_rollout(pol, mode, task, config, seeds, **kw):
@@ -231,9 +229,9 @@ def test_a_killed_evaluation_resumes_with_the_pairs_it_had_left(checkpoints, mon
     calls.clear()
     E.evaluate(*args, num_seeds=3, num_steps=2, partial=partial)  # other settings: from the start
     assert len(calls) == 4
-    other = E.load_policy(graft["run_dir"])
+    other = policy.load_policy(graft["run_dir"])
     assert other.fingerprint != pol.fingerprint
-    assert pol.fingerprint == E.load_policy(base["run_dir"]).fingerprint  # a function of the weights
+    assert pol.fingerprint == policy.load_policy(base["run_dir"]).fingerprint  # a function of the weights
 
 
 @pytest.mark.slow
@@ -256,6 +254,6 @@ def test_evaluate_cli_killed_mid_run_finishes_the_remaining_seeds(checkpoints, t
     assert list(json.loads(partial.read_text())["done"]["clean"]) == ["touch_top"]
     subprocess.run(cmd, env=env, cwd=root, check=True, capture_output=True)
     assert not partial.exists()
-    want = E.evaluate(E.load_policy(base["run_dir"]), "base", ["touch_top", "stack_on"], ["clean"],
+    want = E.evaluate(policy.load_policy(base["run_dir"]), "base", ["touch_top", "stack_on"], ["clean"],
                       num_seeds=2, num_steps=2)
     assert json.loads(out.read_text())["raw"] == want

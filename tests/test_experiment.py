@@ -16,7 +16,7 @@ import threading
 import numpy as np
 import pytest
 
-from benchmarks import base_asset, collect, demo, report
+from benchmarks import base_asset, collect, demo, policy, report
 from benchmarks import experiment as X
 from benchmarks import shards as S
 from benchmarks import train as T
@@ -61,10 +61,9 @@ def setup(tmp_path_factory):
 def test_export_is_the_trained_host_in_bf16(setup):
     import jax
 
-    from benchmarks import evaluate as E
 
     tmp, data, run, asset, record = setup
-    src, dst = E.load_policy(run["run_dir"]), E.load_policy(asset)
+    src, dst = policy.load_policy(run["run_dir"]), policy.load_policy(asset)
     a, b = jax.tree.leaves(src.params["host"]), jax.tree.leaves(dst.params["host"])
     assert len(a) == len(b)
     for x, y in zip(a, b, strict=True):  # bf16 rounding of every weight, nothing else
@@ -247,7 +246,6 @@ def test_openloop_references_match_numpy(setup, tmp_path):
     _, data, run, _, _ = setup
     out = openloop.run(openloop.OpenLoopArgs(run_dir=run["run_dir"], frames=4, num_steps=2,
                                              out=str(tmp_path / "o.json")))
-    from benchmarks import policy
 
     horizon = policy.host_config("pi05_tiny_base").horizon  # the tiny run's host (tests.test_train.tiny)
     fr = reader.load_frames(data.root, tasks=("touch_top",), configs=("clean",), horizon=horizon)

@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from benchmarks import evaluate as E
-from benchmarks import serve, wire
+from benchmarks import policy, serve, wire
 from benchmarks.tasks import batched_env
 from tests.test_train import synth_frames
 
@@ -54,7 +54,7 @@ class Compiles:
 def served(checkpoints):
     """A PolicyServer on the tiny graft in a background thread: (server, port, policy, compiles)."""
     _, _, graft = checkpoints
-    pol = E.load_policy(graft["run_dir"])
+    pol = policy.load_policy(graft["run_dir"])
     server = serve.PolicyServer(pol, "graft", num_steps=NUM_STEPS, batch_sizes=(1, 2, 4), batch_window_ms=50)
     server.warmup()
     compiles = Compiles()
@@ -86,7 +86,7 @@ _ACTORS: dict = {}
 def in_process(pol, obs: dict, index: int, seed: int = 0) -> np.ndarray:
     """The chunk benchmarks.evaluate's actor gives for one request, with the server's key for it."""
     if id(pol) not in _ACTORS:  # one actor (one jit) per policy
-        _ACTORS[id(pol)] = E.make_actor(pol, "graft", NUM_STEPS)
+        _ACTORS[id(pol)] = policy.make_actor(pol, "graft", NUM_STEPS)
     raw = wire.stack_frames([wire.parse_observation(obs, serve.PolicyServer.spec_of(pol))])
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)[None]
     return _ACTORS[id(pol)](raw, key)[0][0]
@@ -229,12 +229,12 @@ def test_every_bad_request_gets_its_error_and_the_connection_keeps_serving(serve
 
 def test_server_refuses_bad_settings(checkpoints):
     _, base, graft = checkpoints
-    pol = E.load_policy(graft["run_dir"])
+    pol = policy.load_policy(graft["run_dir"])
     with pytest.raises(ValueError, match="batch_sizes: expected positive ints"):
         serve.PolicyServer(pol, "graft", batch_sizes=(0, 2))
     with pytest.raises(ValueError, match="mode"):
         serve.PolicyServer(pol, "sideways")
-    base_server = serve.PolicyServer(E.load_policy(base["run_dir"]), "graft")  # an ungrafted run: its base
+    base_server = serve.PolicyServer(policy.load_policy(base["run_dir"]), "graft")  # ungrafted: its base
     assert base_server.metadata["mode"] == "base" and base_server.metadata["grafted"] is False
 
 
@@ -297,8 +297,8 @@ def test_openpi_client_drives_a_full_episode_equal_to_in_process_sampling(checkp
         proc.send_signal(signal.SIGTERM)
         proc.wait(60)
     ep = np.load(out)
-    pol = E.load_policy(graft["run_dir"])
-    act = E.make_actor(pol, "graft", NUM_STEPS)
+    pol = policy.load_policy(graft["run_dir"])
+    act = policy.make_actor(pol, "graft", NUM_STEPS)
     sim = batched_env("touch_top", "clean", (72, 96))
     envx, state = sim.env, sim.reset(jax.random.PRNGKey(seed)[None])
     n_chunks = -(-envx.episode_steps // 4)

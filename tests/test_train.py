@@ -126,7 +126,7 @@ def test_strict_load_names_missing_graft_params(runs):
 
 
 def test_delta_actions_are_relative_to_the_state_and_inherited_from_the_base(runs):
-    from benchmarks import evaluate, policy
+    from benchmarks import policy
 
     tmp, frames, *_ = runs
     a, s = frames["actions"], frames["state"]
@@ -139,7 +139,7 @@ def test_delta_actions_are_relative_to_the_state_and_inherited_from_the_base(run
     pct = lambda x: np.percentile(x.reshape(-1, 8).astype(np.float64), 1, axis=0)  # noqa: E731  float64 q01
     meta = CheckpointManager(tmp / "full" / "checkpoints").read_meta()
     np.testing.assert_allclose(meta["norm_stats"]["actions"]["q01"], pct(a), rtol=1e-5, atol=1e-6)
-    assert not evaluate.load_policy(str(tmp / "full")).delta_actions
+    assert not policy.load_policy(str(tmp / "full")).delta_actions
     # A delta run fits it on the relative chunks, and a run from it keeps that action space.
     T.train(tiny(tmp, "delta", steps=1, data=T.DataConfig(delta_actions=True)), frames)
     delta_meta = CheckpointManager(tmp / "delta" / "checkpoints").read_meta()
@@ -147,7 +147,7 @@ def test_delta_actions_are_relative_to_the_state_and_inherited_from_the_base(run
     cont = T.train(tiny(tmp, "from_delta", steps=1, init_from=str(tmp / "delta")), frames)
     cont_meta = CheckpointManager(tmp / "from_delta" / "checkpoints").read_meta()
     assert cont["step"] == 1 and cont_meta["config"]["data"]["delta_actions"] is True
-    assert evaluate.load_policy(str(tmp / "from_delta")).delta_actions
+    assert policy.load_policy(str(tmp / "from_delta")).delta_actions
 
 
 def test_augment_images_is_a_data_switch_recorded_with_the_run(runs):
@@ -168,7 +168,7 @@ def test_bank_switches_train_and_are_stored_with_the_run(runs):
     banks are built from the backbone's depth, precomputed per frame: the measured depth is not read."""
     from flax import nnx
 
-    from benchmarks import evaluate, policy
+    from benchmarks import policy
 
     tmp, frames, *_ = runs
     cfg = tiny(tmp, "camera_predicted", host="pi05_tiny", steps=1, init_from=str(tmp / "full"),
@@ -187,7 +187,7 @@ def test_bank_switches_train_and_are_stored_with_the_run(runs):
     np.testing.assert_allclose(meta["frame"]["scale"], float(cam.scale), rtol=1e-6)
     assert meta["frame"]["hand_centres"] == base_frame["hand_centres"]
     assert not np.allclose(meta["frame"]["centre"], base_frame["centre"], atol=1e-3)
-    pol = evaluate.load_policy(str(tmp / "camera_predicted"))  # the backbone from the run's metadata
+    pol = policy.load_policy(str(tmp / "camera_predicted"))  # the backbone from the run's metadata
     assert pol.host_cfg == cfg.host_config()
     raw = {k: v[:2] for k, v in frames.items()}
     taps, depth = pol.frozen(raw["rgb"])
@@ -316,7 +316,7 @@ def test_dit_host_trains_through_the_same_trainer_and_graft_only_keeps_the_host_
     """The DiT host by preset name alone (no host branch in benchmarks.train): a base, then the paper's
     Fast-WAM recipe (finetune graft_only): the host's weights stay bitwise the base's, the graft's move, the
     strict invariant holds on the checkpoint (graft_jax.invariant's CLI too), and evaluate reads it back."""
-    from benchmarks import evaluate, policy
+    from benchmarks import policy
     from graft_jax import invariant
 
     tmp, frames, *_ = runs
@@ -325,8 +325,8 @@ def test_dit_host_trains_through_the_same_trainer_and_graft_only_keeps_the_host_
     out = T.train(tiny(tmp, "dit_graft", host="dit_tiny", steps=2, finetune="graft_only", p_drop=0.0,
                        init_from=str(tmp / "dit_base")), frames, taps=taps)
     assert out["invariant"]["passed"] and out["invariant"]["drift"] == 0.0
-    base = evaluate.load_policy(str(tmp / "dit_base"))
-    graft = evaluate.load_policy(str(tmp / "dit_graft"), backbone=object())  # trained on given taps
+    base = policy.load_policy(str(tmp / "dit_base"))
+    graft = policy.load_policy(str(tmp / "dit_graft"), backbone=object())  # trained on given taps
     assert type(graft.host_cfg).__name__ == "DiTConfig" and graft.host_cfg.graft is not None
     same = jax.tree.map(lambda a, b: bool(np.array_equal(a, b)), base.params["host"], graft.params["host"])
     assert all(jax.tree.leaves(same))  # the host never trained
@@ -375,7 +375,7 @@ def test_oracle_token_run_restores_its_base_and_keeps_the_new_projection_fresh(t
     from flax import nnx
 
     from benchmarks import policy
-    from benchmarks.evaluate import load_policy
+    from benchmarks.policy import load_policy
     from graft_jax.train import OptimizerConfig
     from hosts import HostOverrides
 
