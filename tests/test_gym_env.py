@@ -1,4 +1,4 @@
-"""benchmarks.sim.gym_env: registration, check_env, declared observation shapes, vector env autoreset."""
+"""benchmarks.tasks.gym_env: registration, check_env, declared observation shapes, vector env autoreset."""
 
 from __future__ import annotations
 
@@ -7,9 +7,8 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from benchmarks.sim import gym_env
 from benchmarks.sim import world as W
-from benchmarks.tasks import TASKS
+from benchmarks.tasks import TASKS, gym_env
 
 CAMEL = ("TouchTop", "PlaceRelative", "StackOn", "RankBySize", "Handover")
 gym_env.register_all()

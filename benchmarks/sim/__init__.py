@@ -1,4 +1,5 @@
-"""MJX tabletop world, raycast RGB-D cameras, the functional env and its gymnasium wrappers.
+"""MJX tabletop world, raycast RGB-D cameras and the functional env (its gymnasium wrappers, which need the
+task registry, are benchmarks.tasks.gym_env).
 
 Compile simulator code with `sim_jit` (not bare `jax.jit`): on XLA:CPU it turns off the YNNPACK
 fusions of jaxlib 0.10.2+, which deadlock `jit(vmap(env.step))` at batch 64 on a 2-core machine

@@ -26,8 +26,8 @@ import tyro
 from benchmarks.fileio import write_json
 from benchmarks.sim import env as E
 from benchmarks.sim import sim_jit
-from benchmarks.sim.gym_env import action_space
 from benchmarks.tasks import TASKS, make_env
+from benchmarks.tasks.gym_env import action_space
 from benchmarks.tasks.seeds import load_seeds
 
 CHUNK, EXECUTE = 32, 24

@@ -8,7 +8,8 @@ state) plus instruction (Text) and task_id (Discrete). Action: Box [8] (see benc
 terminated = success, truncated = episode step limit. images=False drops rgb / depth_mm (state-only,
 much faster).
 Vector: gym.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point") -> SpatialGraftVectorEnv.
-Imports gymnasium, jax, benchmarks.sim and benchmarks.tasks (the registry) only.
+Imports gymnasium, jax, benchmarks.sim and benchmarks.tasks (the registry) only; it lives beside the tasks
+because benchmarks.sim never imports them.
 """
 
 from __future__ import annotations
@@ -180,8 +181,8 @@ def register_all() -> None:
             if env_id not in gym.registry:
                 gym.register(
                     env_id,
-                    entry_point="benchmarks.sim.gym_env:SpatialGraftEnv",
-                    vector_entry_point="benchmarks.sim.gym_env:SpatialGraftVectorEnv",
+                    entry_point="benchmarks.tasks.gym_env:SpatialGraftEnv",
+                    vector_entry_point="benchmarks.tasks.gym_env:SpatialGraftVectorEnv",
                     kwargs={"task": name, "config": config},
                     max_episode_steps=None,
                     disable_env_checker=True,
