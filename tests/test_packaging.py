@@ -48,11 +48,12 @@ def _module_name(path: Path, root: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def import_graph(root: Path = Path(ROOT), packages=PACKAGES) -> dict[str, set[str]]:
+def import_graph(root: Path = Path(ROOT), packages=PACKAGES, external: bool = False) -> dict[str, set[str]]:
     """module -> the project modules its execution imports (in functions too), parents of targets included.
 
     Importing a.b.c runs a/__init__ and a/b/__init__ first, so those count as targets too, except the
-    importer's own packages (already running by the time the importer runs).
+    importer's own packages (already running by the time the importer runs). external: the modules outside
+    `packages` it names too (mujoco, mujoco.mjx, ...; tests/test_layering.py follows only project modules).
     """
     files = {_module_name(p, root): p for pkg in packages for p in (root / pkg).rglob("*.py")}
     graph = {}
@@ -74,7 +75,8 @@ def import_graph(root: Path = Path(ROOT), packages=PACKAGES) -> dict[str, set[st
             for name in names:
                 parts = name.split(".")
                 targets |= {".".join(parts[:i]) for i in range(1, len(parts) + 1)}
-        graph[mod] = {t for t in targets if t in files and t not in own}
+        outside = {t for t in targets if t.split(".")[0] not in packages} if external else set()
+        graph[mod] = {t for t in targets if t in files and t not in own} | outside
     return graph
 
 
