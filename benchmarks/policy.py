@@ -157,7 +157,8 @@ def to_batch(
         depth=depth_mm_to_m(depth),  # 0 stays 0 = invalid (masked in the bank)
         K=np.asarray(raw["K"], np.float32),
         T_cam_to_world=np.asarray(raw["T_cam_to_world"], np.float32),
-        taps=None if taps is None else tuple(np.asarray(t, np.float32) for t in taps),
+        # as stored (float16 from precompute_taps): the bank casts them on the device, where it is cheap
+        taps=None if taps is None else tuple(np.asarray(t) for t in taps),
         predicted_depth=None if predicted_depth is None else np.asarray(predicted_depth, np.float32),
         **oracle_inputs(raw, cfg),
     )

@@ -369,6 +369,32 @@ def test_oracle_inputs_are_their_closed_forms_and_need_the_target():
         T.TrainConfig(host="dit_tiny", graft_attention_loss=-1.0)
 
 
+def test_taps_reach_the_bank_as_stored_and_give_the_banks_of_float32_taps():
+    """benchmarks.policy.to_batch keeps the frozen taps' float16 (NumPy's float16 -> float32 cast was most of
+    the grafted trainer's batch assembly); the bank casts them on the device, exactly, so the banks (all that
+    the taps reach) are bitwise those of taps cast on the host."""
+    from benchmarks import policy
+    from benchmarks.perf.scaling import synthetic_frames
+    from graft_jax.train.normalize import fit_norm_stats
+    from hosts.core.flow import make_banks
+
+    cfg = policy.host_config("dit_tiny")
+    f = synthetic_frames(cfg, 4, 0)
+    norm = fit_norm_stats(f["state"], f["actions"])
+    frame = policy.fit_frame_from(f, cfg.graft.bank.grid_hw)
+    graphdef, params = policy.init_params(cfg, frame, 0, np.float32)
+    rng = np.random.default_rng(2)
+    taps = tuple(rng.standard_normal((4, cfg.num_views, cfg.graft.bank.num_tokens, c)).astype(np.float16)
+                 for c in cfg.graft.bank.tap_channels)
+    stored, _ = policy.to_batch(f, cfg, norm, taps)
+    cast, _ = policy.to_batch(f, cfg, norm, tuple(t.astype(np.float32) for t in taps))
+    assert all(t.dtype == np.float16 for t in stored.taps) and all(t.dtype == np.float32 for t in cast.taps)
+    banks = jax.jit(lambda p, obs: make_banks(policy.merge(graphdef, p), obs, "graft"))
+    np.testing.assert_array_equal(np.asarray(banks(params, stored)), np.asarray(banks(params, cast)))
+    other, _ = policy.to_batch(f, cfg, norm, tuple(-t for t in taps))
+    assert np.abs(np.asarray(banks(params, other)) - np.asarray(banks(params, stored))).max() > 0.1
+
+
 def test_oracle_token_run_restores_its_base_and_keeps_the_new_projection_fresh(tmp_path):
     """init_from a base without the oracle token: every base weight is restored (a learning rate of 1e-9
     leaves them where the base left them), the token's projection starts at its fresh init."""

@@ -4,6 +4,7 @@
     python -m benchmarks.perf.train_step --host pi05_mini --batch 32
     python -m benchmarks.perf.train_step --host pi05_gpu --steps 20  # one GPU: bf16, batch 128
     python -m benchmarks.perf.train_step --microbatches 1            # the whole batch in one pass
+    python -m benchmarks.perf.train_step --host pi05_mini --vs-base  # + its base's step, side by side
 
 Floor = 3 x the forward FLOPs (forward + backward), counted analytically for pi05 hosts
 (benchmarks.perf.host_latency.host_flops; XLA's own count is printed beside it; for a DiT host, which has
@@ -31,6 +32,7 @@ import re
 import statistics
 import sys
 import time
+from types import SimpleNamespace
 from typing import Literal
 
 import jax
@@ -59,12 +61,15 @@ HOST_PRESETS = {
     "pi05_gpu_base": "pi05_gpu_base",
     "pi05_gpu": "pi05_gpu_graft",
     "pi05_tiny": "pi05_mini_graft",
+    "pi05_tiny_base": "pi05_mini_base",  # pi05_tiny's --vs-base
     "dit_mini_base": "dit_mini_base",  # floor from XLA's FLOP count (no analytic DiT count yet)
+    "dit_mini": "dit_mini_graft",  # the experiment's grafted host (--vs-base: beside dit_mini_base)
 }
 
 
-def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
-        microbatches: int | None = None) -> dict:
+def _setup(host: str, batch: int | None, microbatches: int | None, n_frames: int) -> SimpleNamespace:
+    """The host's train step as benchmarks.train builds it, on n_frames synthetic frames (random taps for
+    a grafted host), with its initial state and the trainer's per-step batch assembly host_batch(i)."""
     tcfg = T.get_preset(HOST_PRESETS[host])
     batch = batch or tcfg.batch_size
     microbatches = microbatches or tcfg.microbatches
@@ -86,8 +91,6 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
     def loss(p, b, key):  # benchmarks.train's loss closure
         return hosts.loss_fn(policy.merge(graphdef, p), b, key, train=True)
 
-    train_step = make_train_step(loss, opts, groups, 1.0, microbatches)
-    state = init_train_state(params, opts, 0)
     sampler = BatchSampler(n_frames, batch, 0)
 
     def host_batch(i):  # the trainer's per-step batch assembly (benchmarks.train.train)
@@ -95,6 +98,30 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
         raw = {k: v[idx] for k, v in frames.items() if k != "instruction"}
         raw["instruction"] = [frames["instruction"][j] for j in idx]
         return policy.to_batch(raw, cfg, norm, None if taps is None else tuple(t[idx] for t in taps))
+
+    return SimpleNamespace(cfg=cfg, batch=batch, microbatches=microbatches, dtype=dtype,
+                           train_step=make_train_step(loss, opts, groups, 1.0, microbatches),
+                           state=init_train_state(params, opts, 0), host_batch=host_batch)
+
+
+def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
+        microbatches: int | None = None, vs_base: bool = False) -> dict:
+    s = _setup(host, batch, microbatches, n_frames)
+    cfg, batch, microbatches, dtype, train_step, state, host_batch = (
+        s.cfg, s.batch, s.microbatches, s.dtype, s.train_step, s.state, s.host_batch)
+    base = None
+    if vs_base:  # the host's base at the same batch and slices, its step timed in the same loop
+        if cfg.graft is None or f"{host}_base" not in HOST_PRESETS:
+            raise ValueError(f"vs_base: expected a grafted host with a *_base preset, got {host!r}")
+        base = _setup(f"{host}_base", batch, microbatches, n_frames)
+        base.compiled = jax.jit(base.train_step, compiler_options=cpu_compiler_options()).lower(
+            base.state, base.host_batch(0)).compile()
+        base_cost = base.compiled.cost_analysis()
+        base_cost = base_cost[0] if isinstance(base_cost, list) else base_cost
+        base.flops_xla = float(base_cost.get("flops", float("nan"))) if base_cost else float("nan")
+        base.resident = jax.device_put(base.host_batch(0))
+        jax.block_until_ready(base.compiled(base.state, base.resident))
+        base.step_s = []
 
     # The trainer compiles with benchmarks.sim.cpu_compiler_options (no YNNPACK fusions on the CPU);
     # XLA's defaults are timed beside it.
@@ -113,12 +140,16 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
     for fn in compiled.values():
         jax.block_until_ready(fn(state, resident))
     step_s, loop_s, assemble_s = {n: [] for n in compiled}, [], []
-    for i in range(steps):  # interleaved: every variant sees the same machine load
+    for i in range(steps):  # interleaved: every variant (and the base) sees the same machine load
         for name, fn in compiled.items():
             t0 = time.perf_counter()
             out = fn(state, resident)  # not donated: each variant steps from the same state
             jax.block_until_ready(out)
             step_s[name].append(time.perf_counter() - t0)
+        if base is not None:
+            t0 = time.perf_counter()
+            jax.block_until_ready(base.compiled(base.state, base.resident))
+            base.step_s.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         host_batch(i + 1)
         assemble_s.append(time.perf_counter() - t0)
@@ -169,6 +200,11 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
         "xla_default_step_s_median": xla_default,
         "xla_default_over_trainer": None if xla_default is None else xla_default / med_step,
         "compile_s_by_variant": compile_s, "step_s": step_s, "trainer_iteration_s": loop_s,
+        **({} if base is None else {
+            "base_host": f"{host}_base", "base_step_s_median": statistics.median(base.step_s),
+            "graft_over_base": med_step / statistics.median(base.step_s), "base_step_s": base.step_s,
+            # XLA's counts of the two compiled steps (a scan's body counted once in both: same slices)
+            "base_flops_xla": base.flops_xla, "flops_xla_graft_over_base": xla_flops / base.flops_xla}),
     }
 
 
@@ -181,11 +217,13 @@ class StepArgs:
     """default: the preset's (benchmarks.train TrainConfig.microbatches)"""
     steps: int = 10
     out: str | None = None
+    vs_base: bool = False
+    """also time the grafted host's *_base step, interleaved in the same loop: graft_over_base in the JSON"""
 
 
 def main(argv: list[str] | None = None) -> dict:
     a = tyro.cli(StepArgs, args=argv, description=__doc__.splitlines()[0])
-    rec = run(a.host, a.batch, a.steps, microbatches=a.microbatches)
+    rec = run(a.host, a.batch, a.steps, microbatches=a.microbatches, vs_base=a.vs_base)
     kind = re.sub(r"[^a-z0-9]+", "_", rec["device"]["platform"]).strip("_")
     path = a.out or os.path.join("benchmarks", "results", f"train_step_{kind}_{a.host}.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -202,6 +240,10 @@ def main(argv: list[str] | None = None) -> dict:
     if rec["xla_default_step_s_median"] is not None:
         print(f"XLA default options (YNNPACK fusions on): step {rec['xla_default_step_s_median']:.3f} s, "
               f"{rec['xla_default_over_trainer']:.2f}x the trainer's step")
+    if "graft_over_base" in rec:
+        print(f"{rec['base_host']} step {rec['base_step_s_median']:.3f} s, timed beside it: "
+              f"graft / base {rec['graft_over_base']:.2f}x "
+              f"(XLA FLOPs {rec['flops_xla_graft_over_base']:.2f}x)")
     print(f"wrote {path}")
     return rec
 
