@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)
 # Fewer threads fight over 2 CI cores; XLA's CPU client is used everywhere here.
 export JAX_PLATFORMS ?= cpu
 
-.PHONY: setup demo experiment ablate base test test-slow bench notebooks lint invariant cost
+.PHONY: setup demo experiment ablate base test test-all bench notebooks lint invariant cost
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -33,11 +33,14 @@ ablate: setup
 base: setup
 	$(PY) -m benchmarks.base_asset cpu
 
+# The fast suite (pyproject's addopts deselect `slow`): minutes on 2 cores; prints its 15 slowest tests.
 test: setup
 	$(PY) -m pytest -q --durations=15
 
-test-slow: setup
-	$(PY) -m pytest -q -m slow
+# The heavy end-to-end tests (marker `slow`), the rest of the suite: `make test` + `make test-all` run
+# every test once. CI (.ci/run) runs both.
+test-all: setup
+	$(PY) -m pytest -q -m slow --durations=15
 
 bench: setup
 	$(PY) -m benchmarks.perf.graft_bench --quick
@@ -47,7 +50,7 @@ bench: setup
 	$(PY) -m benchmarks.perf.train_step
 
 notebooks: setup
-	$(PY) -m pytest -q tests/test_notebooks.py
+	$(PY) -m pytest -q -m slow tests/test_notebooks.py
 
 lint: setup
 	$(PY) -m ruff check .

@@ -394,9 +394,9 @@ def train(
         raise ValueError("exp_name: expected a non-empty run name (--exp-name NAME)")
     if cfg.overwrite and not cfg.resume and os.path.exists(cfg.run_dir):
         shutil.rmtree(cfg.run_dir)
-    ckpt = CheckpointManager(os.path.join(cfg.run_dir, "checkpoints"), max_to_keep=cfg.keep)
-    if ckpt.latest_step() is not None and not cfg.resume:
-        raise ValueError(f"run dir {cfg.run_dir} already has checkpoints; pass --resume or --overwrite")
+    with CheckpointManager(os.path.join(cfg.run_dir, "checkpoints")) as probe:  # closed before any refusal
+        if probe.latest_step() is not None and not cfg.resume:
+            raise ValueError(f"run dir {cfg.run_dir} already has checkpoints; pass --resume or --overwrite")
     host_cfg = cfg.host_config()
     called = time.perf_counter()  # stop_after_s counts from here: a budget covers loading and compiling
     if frames is None:
@@ -482,8 +482,13 @@ def train(
         "grafted": grafted,
         "backbone": cfg.backbone if grafted else None,
     }
+    ckpt = CheckpointManager(os.path.join(cfg.run_dir, "checkpoints"), max_to_keep=cfg.keep)
     if cfg.resume and ckpt.latest_step() is not None:
-        state, saved = ckpt.restore(state)
+        try:
+            state, saved = ckpt.restore(state)
+        except BaseException:
+            ckpt.close()  # a refusal is the last thing printed: no orbax thread of this manager left running
+            raise
         state = jax.device_put(state, shardings)
         meta["data_position"] = saved["data_position"]
 

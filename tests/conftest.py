@@ -1,5 +1,6 @@
-"""Shared pytest set-up: CPU JAX, a deterministic hypothesis profile, the no_pickle fixture, and the tiny
-trained checkpoints of test_evaluate and test_serve."""
+"""Shared pytest set-up: CPU JAX, a deterministic hypothesis profile, one XLA compile cache per session, the
+no_pickle fixture, the tiny trained checkpoints of test_evaluate, test_serve and test_diagnostics, and the
+truncated base run whose refusal the evaluate and serve CLIs must print last."""
 
 import contextlib
 import os
@@ -15,6 +16,17 @@ from hypothesis import settings  # noqa: E402
 # Compiles dominate example time on 2 CI cores; deadlines would only measure that.
 settings.register_profile("ci", deadline=None, derandomize=True, print_blob=True)
 settings.load_profile("ci")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def session_compile_cache(tmp_path_factory):
+    """The session's one XLA compile cache from the first test on (the directory and floor of
+    tests.test_train.use_compile_cache, which the trained fixtures call again): a program that several modules
+    compile with the same HLO compiles once. jax alone is imported here, not the benchmarks."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.getbasetemp() / "xla_cache"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 @pytest.fixture
@@ -45,8 +57,10 @@ def no_pickle(monkeypatch):
 
 @pytest.fixture(scope="session")
 def checkpoints(tmp_path_factory):
-    """(tmp, base, graft): a tiny trained base and a graft on it (2 steps each), shared by test_evaluate
-    and test_serve (one session fixture: each would otherwise train its own)."""
+    """(tmp, base, graft): a tiny trained base and a graft on it (2 steps each, the graft saved at both),
+    shared by test_evaluate, test_serve and test_diagnostics (one session fixture: each would otherwise train
+    its own). No graft-only warmup (graft_warmup_steps 0): a second stage is a second jitted train step, a
+    second compile of the graft's training (test_train's DiT graft_only run, slow, holds the host fixed)."""
     from benchmarks import train as T
     from tests.test_train import synth_frames, tiny, tiny_backbone, use_compile_cache
 
@@ -63,9 +77,37 @@ def checkpoints(tmp_path_factory):
             host="pi05_tiny",
             init_from=base["run_dir"],
             backbone=backbone,
-            graft_warmup_steps=1,
+            save_interval=1,  # keep 2: both steps stay (test_diagnostics' delta ratio reads each)
         ),
         frames,
     )
     assert graft["invariant"]["passed"] and graft["invariant"]["drift"] == 0.0
     return tmp, base, graft
+
+
+@pytest.fixture(scope="session")
+def truncated_base_run(tmp_path_factory) -> str:
+    """A pi05_tiny_base run (zero weights plus a 32 MiB ballast group, step 0) with every array file but the
+    largest halved: load_policy refuses it at the arrays (benchmarks.evaluate and benchmarks.serve, whose
+    refusal must be the last line they print; tests.test_invariant.refused_last)."""
+    import json
+
+    import jax
+    import jax.numpy as jnp
+
+    from benchmarks import policy
+    from graft_jax.config import config_to_dict
+    from graft_jax.train import CheckpointManager, TrainState
+    from tests.test_invariant import FRAME, ballast, truncate_all_but_largest
+
+    cfg = policy.host_config("pi05_tiny_base")
+    _, abstract = policy.abstract_params(cfg)
+    host = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), abstract["host"])
+    params = {"host": host, "ballast": ballast()}
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state={}, rng=jax.random.PRNGKey(0))
+    meta = {"config": {"host": "pi05_tiny_base"}, "host_config": config_to_dict(cfg),
+            "frame": json.loads(FRAME.to_json()), "norm_stats": {}, "data_position": 0}
+    run = str(tmp_path_factory.mktemp("truncated") / "base")
+    CheckpointManager(os.path.join(run, "checkpoints")).save(state, meta)
+    truncate_all_but_largest(run)
+    return run

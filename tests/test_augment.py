@@ -20,6 +20,7 @@ def two_colour_views(b: int = 4, h: int = 72, w: int = 96) -> np.ndarray:
     return x
 
 
+@pytest.mark.slow
 def test_overhead_view_moves_and_wrist_views_are_only_recoloured():
     x = two_colour_views()
     out = np.asarray(jax.jit(augment_images, static_argnums=2)(jax.random.key(0), jnp.asarray(x), WRISTS))
@@ -62,6 +63,7 @@ def test_augment_observation_touches_only_the_host_images():
     np.testing.assert_array_equal(out.taps[0], obs.taps[0])
 
 
+@pytest.mark.slow
 def test_augment_shift_stays_within_the_crop_and_rotation_bound_and_wrists_do_not_move(tmp_path):
     """benchmarks.augment_shift: a dot moves by more than half a pixel on average but never further than a
     95 % crop resized back plus a 5° rotation can take it (closed form, +1 px for resampling); a wrist view

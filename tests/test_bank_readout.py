@@ -69,6 +69,7 @@ def setup():
     return cfg, frame, data, y
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("arm", ["frozen_cosine", "sqrt_head_dim"])
 def test_arm_trains_what_it_says(setup, arm):
     cfg, frame, data, y = setup
@@ -93,6 +94,7 @@ def test_arm_trains_what_it_says(setup, arm):
     assert all(not np.array_equal(flat[k], init[k]) for k in attn)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("arm,gain", [("frozen_cosine_gain10_clamp100", 10.0),
                                       ("frozen_cosine_gain20_clamp100", 20.0)])
 def test_raised_clamp_arm_attends_with_its_gain(arm, gain):

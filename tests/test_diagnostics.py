@@ -4,8 +4,8 @@ trained graft run.
 
     JAX_PLATFORMS=cpu PYTHONPATH=. .venv/bin/python -m pytest tests/test_diagnostics.py -q
 
-The tiny run (a 2-step graft saved at both steps, from a random-weight base) and 16 rendered reset
-frames of touch_top dominate the time (compiles); the closed-form tests take milliseconds.
+The tiny run (tests/conftest.py's session graft: 2 steps saved at both, on a 2-step base) and 16 rendered
+reset frames of touch_top dominate the time (compiles); the closed-form tests take milliseconds.
 """
 
 import functools
@@ -18,9 +18,7 @@ import numpy as np
 import pytest
 
 from benchmarks import diagnostics as D
-from benchmarks import train as T
 from graft_jax import geometry
-from tests.test_train import synth_frames, tiny, use_compile_cache
 
 GRID, IMAGE = (18, 24), (72, 96)
 P = GRID[0] * GRID[1]
@@ -139,43 +137,11 @@ def test_probe_frames_target_geometry(frames):
 
 
 @pytest.fixture(scope="module")
-def graft_run(tmp_path_factory):
-    from flax import nnx
-
-    from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
-
-    tmp = tmp_path_factory.mktemp("diag")
-    use_compile_cache(tmp_path_factory)
-    cfg = MiniReconConfig(width=16, num_blocks=2, num_heads=2, tap_layers=(0, 1), head_width=16)
-    make = lambda: MiniRecon(cfg, rngs=nnx.Rngs(0))  # built in one jit: eager init compiles op by op
-    bb = nnx.merge(nnx.graphdef(nnx.eval_shape(make)), jax.jit(lambda: nnx.state(make()))())
-    save_backbone(tmp / "backbone", bb)
-    data = synth_frames()
-    base = random_base(str(tmp / "base"), data)
-    run_cfg = tiny(tmp, "graft", steps=2, host="pi05_tiny", init_from=base, backbone=str(tmp / "backbone"),
-                   save_interval=1)  # keep 2: both steps stay
-    graft = T.train(run_cfg, data)
+def graft_run(checkpoints):
+    """The session's tiny graft run (tests/conftest.py's checkpoints: a 2-step pi05_tiny graft saved at both
+    steps, on a 2-step base), shared with test_evaluate and test_serve instead of training one of its own."""
+    tmp, _, graft = checkpoints
     return tmp, graft["run_dir"]
-
-
-def random_base(run_dir: str, data: dict) -> str:
-    """A base checkpoint of random host weights, written with the trainer's CheckpointManager: the graft
-    run starts from it as from a trained base, and the test compiles no base training step."""
-    from benchmarks import policy
-    from graft_jax.train import CheckpointManager, TrainState
-    from graft_jax.train.normalize import fit_norm_stats
-
-    _, abstract = policy.abstract_params(policy.host_config("pi05_tiny_base"))
-    r = np.random.default_rng(0)
-    host = jax.tree.map(lambda x: jnp.asarray(0.05 * r.standard_normal(x.shape), x.dtype), abstract["host"])
-    frame = geometry.FrameParams(centre=np.zeros(3), scale=np.ones(()), hand_centres=np.zeros((2, 3)),
-                                 hand_scales=np.ones(2))
-    meta = {"config": {"host": "pi05_tiny_base"}, "frame": json.loads(frame.to_json()), "data_position": 0,
-            "norm_stats": fit_norm_stats(data["state"], data["actions"]).to_json()}
-    state = TrainState(step=jnp.zeros((), jnp.int32), params={"host": host}, opt_state={},
-                       rng=jax.random.PRNGKey(0))
-    CheckpointManager(os.path.join(run_dir, "checkpoints")).save(state, meta)
-    return run_dir
 
 
 def test_delta_ratio_and_attention_on_a_tiny_run(graft_run, frames):

@@ -134,7 +134,7 @@ def lora_like():
     return cfg, perturb_params(hosts.create_host(cfg, seed=0), seed=2, std=0.2)
 
 
-@pytest.mark.parametrize("which", ["trained_like", "lora_like"])
+@pytest.mark.parametrize("which", ["trained_like", pytest.param("lora_like", marks=pytest.mark.slow)])
 def test_velocity_matches_a_float64_reference(which, request):
     cfg, model = request.getfixturevalue(which)
     obs = make_obs(cfg)
@@ -171,6 +171,7 @@ def test_observation_tokens_are_their_definition(trained_like):
     np.testing.assert_array_equal(np.asarray(mask)[:, -1 - cfg.max_text_tokens:-1], obs.token_mask)
 
 
+@pytest.mark.slow
 def test_lora_adapters_start_as_the_base_and_count_in_closed_form(trained_like):
     """Rank-r adapters on the 7 attention/MLP projections of every block: r (in + out) parameters each,
     outside the host group (so the base's checkpoint restores into the host), and at init (B = 0) the
@@ -202,9 +203,10 @@ def test_fresh_dit_outputs_zero_velocity():
 
 
 # ----------------------------------------------------------------------------- invariant on every host
-# CI runs the DiT; the bridged DiT and pi05 (whose velocity-level twin is test_pi05's) compile ~1-2 min each
-@pytest.mark.parametrize("grafted", ["dit_tiny", pytest.param("dit_tiny_wide", marks=pytest.mark.slow),
-                                     pytest.param("pi05_tiny", marks=pytest.mark.slow)])
+# All slow (`make test-all`): the DiT compiles ~40 s, the bridged DiT and pi05 (whose velocity-level twin is
+# test_pi05's) ~1-2 min each; `make test` keeps a host preset's strict invariant through the CLI (next test)
+@pytest.mark.slow
+@pytest.mark.parametrize("grafted", ["dit_tiny", "dit_tiny_wide", "pi05_tiny"])
 def test_zero_banks_give_the_ungrafted_hosts_actions_bitwise(grafted):
     cfg, model = fresh(grafted)
     model = perturb_params(model, seed=2, std=0.05)  # trained-like weights
@@ -235,7 +237,8 @@ def test_invariant_cli_passes_strictly_on_each_host_preset(preset, capsys):
 
 
 # ----------------------------------------------------------------------------- the contract
-@pytest.mark.parametrize("preset", ["dit_tiny", "dit_tiny_wide", "pi05_tiny"])
+@pytest.mark.parametrize("preset", ["dit_tiny", pytest.param("dit_tiny_wide", marks=pytest.mark.slow),
+                                    pytest.param("pi05_tiny", marks=pytest.mark.slow)])
 def test_both_hosts_implement_the_contract_and_the_graft_sees_h_before_its_blocks(preset):
     cfg, model = fresh(preset)
     assert isinstance(model, GraftedHost)
@@ -258,6 +261,7 @@ def test_both_hosts_implement_the_contract_and_the_graft_sees_h_before_its_block
         check_host(model, dataclasses.replace(cfg.graft, num_blocks=cfg.graft.num_blocks + 1))
 
 
+@pytest.mark.slow
 def test_full_size_grafts_match_the_papers_table():
     fastwam, wide = hosts.get_preset("dit_fastwam"), hosts.get_preset("dit_wide_full")
     assert fastwam.grafted_blocks == tuple(range(20, 30)) == wide.grafted_blocks  # "attaches to blocks 20-29"
@@ -309,6 +313,7 @@ def test_bad_batches_are_refused_by_name_before_jit():
         hosts.check_batch(cfg, dataclasses.replace(obs, taps=None), model)
 
 
+@pytest.mark.slow
 def test_oracle_token_is_the_fourier_encoded_offsets_projected_and_refused_without_them():
     """cfg.oracle "token" (the oracle_token ablation): one more observation token, the projection of
     fourier(clip(offset / ORACLE_SCALE)) of both end effectors (float64 reference); a batch without the
@@ -334,6 +339,7 @@ def test_oracle_token_is_the_fourier_encoded_offsets_projected_and_refused_witho
         hosts.get_preset("pi05_tiny_base", hosts.HostOverrides(oracle="token"))
 
 
+@pytest.mark.slow
 def test_oracle_attention_host_reads_its_weights_through_the_sampler():
     """cfg.oracle "attention": hosts.bank_kv hands the observation's weights to the graft, so the sampled
     chunk depends on where they point (and the graft's own softmax no longer matters)."""
@@ -353,7 +359,10 @@ def test_oracle_attention_host_reads_its_weights_through_the_sampler():
         hosts.check_batch(cfg, make_obs(cfg), model)
 
 
-@pytest.mark.parametrize("preset", ["dit_tiny", pytest.param("pi05_tiny", marks=pytest.mark.slow)])
+# slow: op-by-op through the host's loss (~20 s on 2 cores; jitted, its 4 compiles take longer); make test
+# keeps the loss's closed forms (test_graft) and its target cells (test_train)
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", ["dit_tiny", "pi05_tiny"])
 def test_attention_loss_adds_minus_log_target_mass_of_every_grafted_block(preset):
     """GraftConfig.attention_loss (issue 38's attention_loss arm): the training loss is the flow loss plus
     weight x the mean over grafted blocks of -log(primary attention mass on the target cells), that mass
@@ -363,8 +372,9 @@ def test_attention_loss_adds_minus_log_target_mass_of_every_grafted_block(preset
 
     cfg0 = hosts.get_preset(preset)
     cfg = cfg0.replace(graft=dataclasses.replace(cfg0.graft, attention_loss=0.5))
-    model0 = perturb_params(hosts.create_host(cfg0, seed=0), seed=6, std=0.2)
-    model = nnx.merge(nnx.graphdef(hosts.create_host(cfg, seed=0)), nnx.state(model0))
+    model0 = perturb_params(fresh(preset)[1], seed=6, std=0.2)  # a copy of the session's fresh host
+    # the taught host's structure only (eval_shape: no second eager init), with model0's weights
+    model = nnx.merge(nnx.graphdef(nnx.eval_shape(lambda: hosts.create_host(cfg, seed=0))), nnx.state(model0))
     p = cfg.graft.bank.num_tokens
     w = np.zeros((2, p), np.float32)
     w[0, [3, 4, 5]] = 1 / 3

@@ -19,6 +19,7 @@ from benchmarks.tasks import batched_env
 from graft_jax.modes import MODES
 
 
+@pytest.mark.slow
 def test_all_modes_on_two_seeds_and_report(checkpoints):
     tmp, base, graft = checkpoints
     seeds = E.load_seeds("touch_top", "clean")
@@ -67,26 +68,12 @@ def _first_observation(n: int = 2):
     return raw, state
 
 
-def test_evaluate_cli_refusal_of_a_truncated_checkpoint_is_the_last_line(tmp_path):
+def test_evaluate_cli_refusal_of_a_truncated_checkpoint_is_the_last_line(truncated_base_run, tmp_path):
     """python -m benchmarks.evaluate --checkpoint on a base run with truncated array files: load_policy's
     refusal (before any simulator is built) is the last line of stderr, no read of orbax's after it."""
-    import jax
-    import jax.numpy as jnp
+    from tests.test_invariant import refused_last
 
-    from graft_jax.config import config_to_dict
-    from graft_jax.train import CheckpointManager, TrainState
-    from tests.test_invariant import FRAME, ballast, refused_last, truncate_all_but_largest
-
-    cfg = policy.host_config("pi05_tiny_base")
-    _, abstract = policy.abstract_params(cfg)
-    host = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), abstract["host"])
-    params = {"host": host, "ballast": ballast()}
-    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state={}, rng=jax.random.PRNGKey(0))
-    meta = {"config": {"host": "pi05_tiny_base"}, "host_config": config_to_dict(cfg),
-            "frame": json.loads(FRAME.to_json()), "norm_stats": {}, "data_position": 0}
-    run = str(tmp_path / "base")
-    CheckpointManager(os.path.join(run, "checkpoints")).save(state, meta)
-    truncate_all_but_largest(run)
+    run = truncated_base_run
     out = str(tmp_path / "e.json")
     refused_last(["benchmarks.evaluate", "--checkpoint", run, "--mode", "base", "--tasks", "touch_top",
                   "--config", "clean", "--num-seeds", "1", "--num-steps", "2", "--out", out], run, 0)
@@ -111,6 +98,7 @@ def test_preflight_fails_loudly(checkpoints):
         E.evaluate(policy.load_policy(base["run_dir"]), "bank_off", ["touch_top"], ["clean"], num_seeds=2)
 
 
+@pytest.mark.slow
 def test_bank_off_actor_skips_the_backbone_and_acts_as_with_taps(checkpoints, monkeypatch):
     """bank_off banks are zero whatever the taps, so its actor never runs the backbone; its chunk equals,
     bitwise, the chunk that the same actor computes from the real taps."""
@@ -163,6 +151,7 @@ def _no_precompile(*args, **kwargs):
     return thread
 
 
+@pytest.mark.slow
 def test_one_batched_env_per_task_config_and_image_size_steps_frozen_once_done():
     """Collection, every evaluation and the diagnostics of a task/config share one BatchedEnv (its compiles
     are paid once); execute runs n_exec compiled steps of each world's chunk and leaves a done world as it

@@ -83,6 +83,7 @@ COUNTS = {"base": {"clean": 1, "randomized": 0}, "graft": {"clean": 5, "randomiz
 DIAG = os.path.join(X.ROOT, "benchmarks", "results", "screen_touch_top", "diagnostics.json")  # a real one
 
 
+@pytest.mark.slow
 def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     tmp, data, run, asset, _ = setup
     monkeypatch.chdir(tmp)  # runs/<run> and its compile cache land in tmp
@@ -318,6 +319,7 @@ ABLATE = {"graft": (5, 3, 0.0), "bank_off": (2, 1, 1.0), "other_backbone": (4, 3
           "fair_base": (1, 0, 2.0)}
 
 
+@pytest.mark.slow
 def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, monkeypatch, capsys, request):
     import jax
 

@@ -75,6 +75,7 @@ def _prop1_outputs(cfg, dtype, seed):
     return [np.asarray(x.astype(jnp.float32)) for x in run(state, H, banks, cot)]
 
 
+@pytest.mark.slow
 @settings(max_examples=10, deadline=None)
 @given(
     n=st.sampled_from([1, 2, 3, 4]),

@@ -23,6 +23,7 @@ def test_slope_matches_numpy_polyfit():
     assert got["r2"] == pytest.approx(np.corrcoef(x, y)[0, 1] ** 2, rel=1e-12)
 
 
+@pytest.mark.slow
 def test_expert_closes_on_the_cube_and_captures_exactly_inside_the_capture_box():
     """The expert with its left TCP shifted per episode (not the first): it closes at its planned step, and
     the weld takes iff the cube is within CAPTURE of the TCP then (Clean place_relative: the cube is the one

@@ -50,6 +50,7 @@ def test_observation_shapes_and_values(image_env):
     np.testing.assert_allclose(obs["T_cam_to_world"][0, :3, 3], [0.0, 0.0, 0.95], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_check_env_randomized_state_only():
     env = gym.make("SpatialGraft/TouchTopRandomized-v0", images=False).unwrapped
     check_env(env, skip_render_check=True)
@@ -59,6 +60,7 @@ def test_check_env_randomized_state_only():
         env.step(np.zeros(7, np.float32))
 
 
+@pytest.mark.slow
 def test_vector_env_steps_and_autoresets():
     venv = gym.make_vec("SpatialGraft/TouchTop-v0", num_envs=2, vectorization_mode="vector_entry_point",
                         images=False)

@@ -65,7 +65,8 @@ def test_check_invariant_accepts_a_state_and_fails_on_biases():
     assert paper.drift == strict.drift > 1e-3
 
 
-@pytest.mark.parametrize("mode", ["strict", "paper"])
+# paper slow: its criterion on a checkpoint is the next test's (make test), each mode is its own compile
+@pytest.mark.parametrize("mode", ["strict", pytest.param("paper", marks=pytest.mark.slow)])
 def test_cli_fresh_params(mode, capsys):
     """Fresh (initialised) params: both modes give Delta == 0 with zero banks (paper biases init at 0)."""
     assert main(["--preset", "mini", "--mode", mode, "--tokens", "4"]) == 0
@@ -112,7 +113,8 @@ def refused_last(cmd: list[str], run_dir, step: int) -> str:
     """Run a CLI on a truncated run: it fails, and its stderr ends with the refusal (the checkpoint, the
     step, the entry; nothing printed after it: no traceback of orbax's reads ending after the refusal)."""
     env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
-    res = subprocess.run([sys.executable, "-m", *cmd], cwd=ROOT, env=env, capture_output=True, text=True,
+    args = cmd if cmd[0] == "-c" else ["-m", *cmd]  # a module and its arguments, or -c CODE
+    res = subprocess.run([sys.executable, *args], cwd=ROOT, env=env, capture_output=True, text=True,
                          timeout=600)
     assert res.returncode != 0, res.stdout[-2000:]
     lines = [x for x in res.stderr.splitlines() if x.strip()]

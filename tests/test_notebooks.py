@@ -12,6 +12,7 @@ import jupytext
 import nbclient
 import pytest
 
+pytestmark = pytest.mark.slow  # executes every notebook: `make notebooks`, `make test-all`
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.py"))
 

@@ -144,6 +144,7 @@ def test_round_trip_identity(host, tree):
         assert back[k].dtype == tree[k].dtype and np.array_equal(back[k], tree[k]), k
 
 
+@pytest.mark.slow
 def test_grafted_host_zero_banks_is_bitwise_the_host(tree, ref, out):
     """The graft attaches to the loaded host unchanged (last third = block 3 of 4); strict zero banks
     give Delta == 0, so every output equals the ungrafted host's bitwise (and openpi's to 1e-5)."""

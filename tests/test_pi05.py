@@ -176,6 +176,7 @@ def test_bank_switches(probe):
     assert np.max(np.abs(b[0] - b[1])) > 1e-3  # a roll of identical banks would prove nothing
 
 
+@pytest.mark.slow
 def test_adarms_gates_zero_at_init():
     """Fresh host: every modulation Dense is 0, so gates are 0 and every expert residual branch is off;
     v = action_out_proj(RMSNorm(action_in_proj(x_t))) (float64 NumPy), whatever the observation."""
@@ -198,6 +199,7 @@ def test_adarms_gates_zero_at_init():
     assert np.max(np.abs(vs[0] - want)) < 1e-5 and np.max(np.abs(vs[1] - want)) < 1e-5
 
 
+@pytest.mark.slow
 def test_learns_conditional_bimodal():
     """Flow matching on a tiny host: action = c +- 0.4 (p = 1/2 each) with c = +-0.3 read from the state
     token; after training, Euler samples put each mode within 0.05 and split mass within 10%."""
@@ -335,8 +337,8 @@ def test_parameter_counts():
 
 
 def test_lora_and_partitions():
-    """LoRA: B = 0 so the effective weights equal the base bitwise; adapters = L * r * (in + out) per
-    einsum. Partitions: HOST, GRAFT, LORA, BACKBONE are disjoint and cover every Param."""
+    """LoRA: adapters = L * r * (in + out) per einsum. Partitions: HOST, GRAFT, LORA, BACKBONE are disjoint
+    and cover every Param (eval_shape: nothing allocated)."""
     cfg = TINY.replace(lora_rank=2)
     m = nnx.eval_shape(lambda: Pi05(cfg, rngs=nnx.Rngs(0), backbone=TinyTaps()))
     D, F, N, H, L = 32, 64, 2, 16, 3
@@ -344,6 +346,12 @@ def test_lora_and_partitions():
     assert count_params(cfg)["lora"] == want
     n = lambda f: sum(x.size for x in jax.tree.leaves(nnx.state(m, f)))  # noqa: E731
     assert n(LORA) == want and n(nnx.Param) == n(HOST) + n(GRAFT) + n(LORA) + n(nnx.PathContains("backbone"))
+
+
+@pytest.mark.slow  # an eager init of the host (~15 s on 2 cores)
+def test_lora_effective_weights_are_the_base_plus_a_b():
+    """The expert's effective weight is the base's plus the adapters' A B, exactly (float64)."""
+    cfg = TINY.replace(lora_rank=2)
     real = create_host(cfg.replace(graft=None), seed=0)
     _perturb(real, 0.05, 7)  # B != 0 now: the adapters change the weight by (A B) exactly
     ex = real.expert

@@ -16,6 +16,7 @@ import sys
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.slow  # a subprocess compiling three training runs: `make test-all`
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Two CPU devices; LLVM at -O0 roughly halves the three compiles (the numbers are not timed here).
 XLA_FLAGS = (

@@ -1,5 +1,6 @@
-"""benchmarks.serve on the tiny trained graft of tests/test_evaluate.py: the openpi wire protocol, served
-chunks equal to in-process sampling, batching of concurrent clients, every bad request answered, SIGTERM.
+"""benchmarks.serve on the tiny trained graft of tests/conftest.py: the openpi wire protocol, served
+chunks equal to in-process sampling, batching of concurrent clients, every bad request answered, SIGTERM,
+and a truncated checkpoint's refusal as the CLI's last line.
 
     PYTHONPATH=$PWD JAX_PLATFORMS=cpu python -m pytest -q tests/test_serve.py [-m slow]
 
@@ -55,7 +56,8 @@ def served(checkpoints):
     """A PolicyServer on the tiny graft in a background thread: (server, port, policy, compiles)."""
     _, _, graft = checkpoints
     pol = policy.load_policy(graft["run_dir"])
-    server = serve.PolicyServer(pol, "graft", num_steps=NUM_STEPS, batch_sizes=(1, 2, 4), batch_window_ms=50)
+    # two compiled sizes (start-up compiles dominate this file): a batch of 2 or 3 requests is padded to 4
+    server = serve.PolicyServer(pol, "graft", num_steps=NUM_STEPS, batch_sizes=(1, 4), batch_window_ms=50)
     server.warmup()
     compiles = Compiles()
     loop, stop, port, started = asyncio.new_event_loop(), None, [], threading.Event()
@@ -160,7 +162,7 @@ def test_concurrent_clients_are_batched_and_each_gets_its_own_chunk(served):
     assert len(replies) == n_clients * n_requests and compiles.count == 0
     sizes = [r["server_timing"]["batch_size"] for r in replies.values()]
     assert max(sizes) >= 2
-    assert all(r["server_timing"]["padded_batch_size"] in (1, 2, 4) for r in replies.values())
+    assert all(r["server_timing"]["padded_batch_size"] in (1, 4) for r in replies.values())
     for (c, i), r in replies.items():  # batched rows match one-request sampling to float32 rounding
         np.testing.assert_allclose(r["actions"], in_process(pol, obs[c], i), rtol=0, atol=1e-5)
 
@@ -236,6 +238,15 @@ def test_server_refuses_bad_settings(checkpoints):
         serve.PolicyServer(pol, "sideways")
     base_server = serve.PolicyServer(policy.load_policy(base["run_dir"]), "graft")  # ungrafted: its base
     assert base_server.metadata["mode"] == "base" and base_server.metadata["grafted"] is False
+
+
+def test_serve_cli_refusal_of_a_truncated_checkpoint_is_the_last_line(truncated_base_run):
+    """python -m benchmarks.serve --checkpoint on a run with truncated array files: load_policy's refusal
+    (before anything is compiled or listens) is the last line of stderr, no read of orbax's after it."""
+    from tests.test_invariant import refused_last
+
+    run = truncated_base_run
+    refused_last(["benchmarks.serve", "--checkpoint", run, "--port", "0"], run, 0)
 
 
 # ------------------------------------------------------------------------------ separate processes

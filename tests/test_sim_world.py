@@ -62,6 +62,7 @@ def test_camera_poses_closed_form():
         np.testing.assert_allclose(d.cam_xpos[c] - palm, W.WRIST_CAM_POS, atol=1e-12)
 
 
+@pytest.mark.slow
 def test_randomized_changes_table_camera_colours_and_clean_does_not(place_env):
     keys = jax.random.split(jax.random.PRNGKey(3), 6)
     for config in ("clean", "randomized"):
@@ -99,6 +100,7 @@ def test_randomized_changes_table_camera_colours_and_clean_does_not(place_env):
             assert np.all(np.where(active, (dz > 0.005) & (dz < 0.03), dz < -1.0))
 
 
+@pytest.mark.slow
 def test_weld_grasp_holds_while_closed_and_releases_on_open(place_env):
     """Close on the cube, lift 10 cm: it follows within 5 mm; open: it drops back to the table."""
     env, resets, run = place_env
@@ -129,6 +131,7 @@ def test_weld_grasp_holds_while_closed_and_releases_on_open(place_env):
     assert abs(fallen[2] - half) < 0.003 and np.linalg.norm(fallen[:2] - cube[:2]) < 0.01
 
 
+@pytest.mark.slow  # compiles MJX's reset and a 5-step chunk (test_gym_env's check_env steps MJX in make test)
 def test_speed_limit_and_workspace_clip(place_env):
     env, resets, run = place_env
     s = _first(resets(jax.random.split(jax.random.PRNGKey(0), 6)))
@@ -173,6 +176,7 @@ print("ok", int(s.t.min()), bool(np.isfinite(np.asarray(s.data.qpos)).all()))
 """
 
 
+@pytest.mark.slow
 def test_batch64_step_returns_under_sim_jit():
     """jit(vmap(env.step)) over 64 worlds runs: plain jax.jit compiled it, then slept forever on this
     2-core CPU (XLA:CPU YNNPACK fusions; benchmarks.sim.sim_jit turns them off). A subprocess, so a

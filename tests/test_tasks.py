@@ -171,6 +171,7 @@ def test_samplers_on_table_disjoint_and_not_yet_solved(task):
                     assert np.linalg.norm(pos[i, :2] - pos[j, :2]) > r[i] + r[j], (b, i, j)
 
 
+@pytest.mark.slow
 def test_touch_top_expert_succeeds_and_random_fails_on_committed_seeds():
     for config in ("clean", "randomized"):
         seeds = success_table.load_seeds("touch_top", config)[:3]

@@ -112,6 +112,22 @@ def test_existing_run_needs_resume_or_overwrite(runs):
         T.train(tiny(tmp, "full"), frames)
 
 
+def test_resume_refusal_of_a_truncated_checkpoint_is_the_last_line(runs, tmp_path):
+    """train(resume=True), as `python -m benchmarks.train ... --resume` runs it, in a fresh process on a copy
+    of the 4-step run with every array file but the largest halved: the restore's refusal (the checkpoint,
+    step 4, the entry) is the last line of stderr, the run's checkpoint manager closed before it is raised."""
+    import shutil
+
+    from tests.test_invariant import refused_last, truncate_all_but_largest
+
+    tmp, *_ = runs
+    shutil.copytree(tmp / "full", tmp_path / "full")
+    truncate_all_but_largest(tmp_path / "full")
+    code = ("from benchmarks import train as T; from tests.test_train import synth_frames, tiny; "
+            f"T.train(tiny({str(tmp_path)!r}, 'full', steps=6, resume=True), synth_frames())")
+    refused_last(["-c", code], str(tmp_path / "full"), 4)
+
+
 def test_strict_load_names_missing_graft_params(runs):
     """A base checkpoint restored as a grafted host: every graft parameter is named missing."""
     from benchmarks import policy
@@ -150,6 +166,7 @@ def test_delta_actions_are_relative_to_the_state_and_inherited_from_the_base(run
     assert policy.load_policy(str(tmp / "from_delta")).delta_actions
 
 
+@pytest.mark.slow
 def test_augment_images_is_a_data_switch_recorded_with_the_run(runs):
     tmp, frames, full, *_ = runs
     aug = T.train(tiny(tmp, "augmented", steps=2, data=T.DataConfig(augment_images=True)), frames)
@@ -162,6 +179,7 @@ def test_augment_images_is_a_data_switch_recorded_with_the_run(runs):
         T.DataConfig(augment_images="yes")
 
 
+@pytest.mark.slow
 def test_bank_switches_train_and_are_stored_with_the_run(runs):
     """bank_coordinates="camera" and bank_depth_source="predicted" (two ablation arms' switches, one run:
     one compile) train from the base; the stored configs hold both, evaluate reads the run back, and its
@@ -244,6 +262,7 @@ def test_preset_registry_and_cli_overrides():
     assert lines[1].split() == ["pi05_mini_conv", "12", "2", "2", "3", "3"]
 
 
+@pytest.mark.slow
 def test_init_params_are_create_hosts_weights():
     """The trainer's fresh host (policy.init_params) is hosts.pi05.create_host's for the same seed, leaf
     for leaf bitwise (one construction, threefry keys); another seed draws every random leaf anew."""
@@ -286,6 +305,7 @@ TWO = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_two_forced_host_devices_match_one_device(runs):
     """Data parallel over 2 CPU devices (batch split over the `data` axis) gives the 1-device losses."""
     tmp, _, full, *_ = runs
@@ -312,6 +332,7 @@ def test_two_forced_host_devices_match_one_device(runs):
     np.testing.assert_allclose(two_l, one_l, rtol=2e-4)
 
 
+@pytest.mark.slow
 def test_dit_host_trains_through_the_same_trainer_and_graft_only_keeps_the_host_frozen(runs):
     """The DiT host by preset name alone (no host branch in benchmarks.train): a base, then the paper's
     Fast-WAM recipe (finetune graft_only): the host's weights stay bitwise the base's, the graft's move, the
@@ -395,6 +416,7 @@ def test_taps_reach_the_bank_as_stored_and_give_the_banks_of_float32_taps():
     assert np.abs(np.asarray(banks(params, other)) - np.asarray(banks(params, stored))).max() > 0.1
 
 
+@pytest.mark.slow
 def test_oracle_token_run_restores_its_base_and_keeps_the_new_projection_fresh(tmp_path):
     """init_from a base without the oracle token: every base weight is restored (a learning rate of 1e-9
     leaves them where the base left them), the token's projection starts at its fresh init."""
