@@ -160,8 +160,12 @@ ARMS: dict[str, Arm] = {
                                     train={"graft_attention_loss": 0.1, "seed": 1}),
     "attention_loss_seed1": Arm("the attention_loss candidate retrained with training seed 1",
                                 train={"graft_attention_loss": 0.01, "seed": 1}),
+    # Fewer, coarser cells (issue 38, step 2): the same 18x24 taps mean-pooled 2x2 onto a 9x12 bank, so
+    # attention picks among 108 cells, not 432 (the target's 3x3 cells are 1/12 of the mass when uniform)
+    "pooled_bank": Arm("a 2x2-pooled bank: the 18x24 taps mean-pooled onto 9x12 = 108 cells per view",
+                       train={"graft_tap_pool": 2}),
 }
-SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection", "attention_loss")
+SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection", "attention_loss", "pooled_bank")
 # The sweep `make ablate` runs (the paper's ablations and ours); the oracle, selection and retrain arms of
 # issue 38 are for the validation preset, where recipe choices are made.
 PAPER_ARMS = tuple(ARMS)[:tuple(ARMS).index("graft_seed1") + 1]

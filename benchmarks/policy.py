@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 import hosts
 from graft_jax import geometry
 from graft_jax.backbone import load_backbone
-from graft_jax.config import config_from_dict
+from graft_jax.config import BankConfig, config_from_dict, is_int
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.modes import MODES
 from graft_jax.nnx_utils import jit_split
@@ -62,12 +62,14 @@ def host_config(
     coordinates: str | None = None,
     fourier_bands: int | None = None,
     depth_source: str | None = None,
+    tap_pool: int | None = None,
 ) -> Any:
     """A host preset (hosts.PRESETS; ValueError naming `host` for another name) with a run's host
     fields replaced (`overrides`) and its graft switches (p_drop, output-projection init, LoRA, tap widths,
     logit scale and gain init, the attention loss; the bank's coordinates, Fourier bands and depth
-    source). None keeps the preset's. benchmarks.train's TrainConfig.host_config calls it with the run's
-    fields."""
+    source; tap_pool k: the bank on the taps' grid / k, each tap mean-pooled k x k onto it, so the same
+    backbone feeds it: grid_hw (18, 24) -> (9, 12) at k = 2). None keeps the preset's.
+    benchmarks.train's TrainConfig.host_config calls it with the run's fields."""
     cfg = hosts.get_preset(name, overrides).refit(tap_channels, lora_rank=lora_rank)
     if cfg.graft is not None:
         g = cfg.graft
@@ -79,6 +81,8 @@ def host_config(
             depth_source=g.bank.depth_source if depth_source is None else depth_source,
             center_sample=g.bank.center_sample if center is None else center == "bank",
         )
+        if tap_pool is not None:
+            bank = pooled_bank(bank, tap_pool)
         g = dataclasses.replace(
             g,
             bank=bank,
@@ -93,6 +97,17 @@ def host_config(
         )
         cfg = cfg.replace(graft=g)
     return cfg
+
+
+def pooled_bank(bank: BankConfig, tap_pool: int) -> BankConfig:
+    """bank with tap_pool k over the same taps' grid (bank.tap_grid_hw): grid_hw = that grid / k
+    (ValueError naming tap_pool where k does not divide it)."""
+    taps_hw = bank.tap_grid_hw
+    if not is_int(tap_pool) or taps_hw[0] % tap_pool or taps_hw[1] % tap_pool:
+        raise ValueError(f"tap_pool: expected a positive divisor of the taps' grid {taps_hw}, "
+                         f"got {tap_pool!r}")
+    grid = (taps_hw[0] // tap_pool, taps_hw[1] // tap_pool)
+    return dataclasses.replace(bank, grid_hw=grid, tap_pool=tap_pool)
 
 
 def init_params(cfg: Any, frame: geometry.FrameParams | None, seed: int, dtype=jnp.float32):

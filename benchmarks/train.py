@@ -139,6 +139,9 @@ class TrainConfig:
     # weight of the auxiliary loss that pulls the graft's primary attention onto the target's 3x3 cells
     # (GraftConfig.attention_loss; needs shards with the privileged target); 0: the paper's loss alone
     graft_attention_loss: float = 0.0
+    # k > 1: the bank on the backbone's grid / k (dit_mini: 18x24 taps -> 9x12 = 108 cells), each tap
+    # mean-pooled k x k (BankConfig.tap_pool; issue 38's "2x2-pooled bank"); 1: the paper's bank
+    graft_tap_pool: int = 1
     # the bank's geometry (graft_jax BankConfig; the geometry ablations): what u encodes ("world_hand", the
     # paper's; "world", "camera", "none"), its Fourier bands B (None: the preset's, 10; 0: the raw
     # coordinates) and its depth ("measured"; "predicted": the frozen backbone's own, computed once per frame)
@@ -170,7 +173,7 @@ class TrainConfig:
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = (
         "host_overrides", "graft_logit_gain_init", "graft_logit_gain_max", "graft_logit_gain_param",
         "graft_center", "graft_attention_loss", "microbatches", "bank_coordinates", "bank_fourier_bands",
-        "bank_depth_source")
+        "bank_depth_source", "graft_tap_pool")
 
     def __post_init__(self):
         require(self.host in HOST_PRESETS, "host", self.host, f"a hosts preset: {sorted(HOST_PRESETS)}")
@@ -195,6 +198,8 @@ class TrainConfig:
                 self.graft_lr_scale, "a finite factor > 0 (of the optimizer's learning rates)")
         require(is_real(self.graft_attention_loss) and self.graft_attention_loss >= 0, "graft_attention_loss",
                 self.graft_attention_loss, "a finite weight >= 0")
+        require(is_int(self.graft_tap_pool), "graft_tap_pool", self.graft_tap_pool,
+                "a positive int (1: the unpooled bank)")
         gain = self.graft_logit_gain_init
         require(is_real(gain) and gain > 0, "graft_logit_gain_init", gain,
                 "a finite gain > 0, at most the graft's logit_gain_max")
@@ -213,8 +218,8 @@ class TrainConfig:
     def host_config(self, tap_channels: tuple[int, ...] | None = None) -> Any:
         """The run's host, resolved in this one place: the preset `host` with `host_overrides` and the
         run's graft switches (p_drop, output-projection init, logit scale and gain init, the bank's
-        coordinates, Fourier bands and depth source, the LoRA rank when finetune is "lora"); tap_channels:
-        the widths of the backbone's taps (None: the preset's)."""
+        coordinates, Fourier bands, depth source and tap pooling, the LoRA rank when finetune is "lora");
+        tap_channels: the widths of the backbone's taps (None: the preset's)."""
         return policy.host_config(
             self.host,
             overrides=self.host_overrides,
@@ -229,6 +234,7 @@ class TrainConfig:
             coordinates=self.bank_coordinates,
             fourier_bands=self.bank_fourier_bands,
             depth_source=self.bank_depth_source,
+            tap_pool=self.graft_tap_pool,
             lora_rank=self.lora_rank if self.finetune == "lora" else 0,
             tap_channels=tap_channels,
         )

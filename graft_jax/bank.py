@@ -41,7 +41,10 @@ class BankBuilder(nnx.Module):
       grid_embed    P x d, std 1 (added x embed_scale)                 P d
       view_embed    V x d, std 1 (added x embed_scale)                 V d
 
-    Only tap_proj depends on the tap widths. Order (Alg. 1 lines 3-8): h_l = LN(P_l F_l) * gain_l,
+    Only tap_proj depends on the tap widths. With cfg.tap_pool = k > 1 the taps arrive on the k-times
+    finer grid (cfg.tap_tokens per view) and F_l is each tap mean-pooled k x k onto the P cells first
+    (pool_taps: in float32, then the builder's dtype); nothing else sees the finer grid.
+    Order (Alg. 1 lines 3-8): h_l = LN(P_l F_l) * gain_l,
     centred over tokens (center_taps: removes each tap's DC component), + eta_l; phi = W_fuse concat_l h_l,
     centred over tokens (center_fused); s = MLP(u); f' = FiLM(phi, s); z = LN(W_out [s; f'])
     + embed_scale (grid + view embeddings); z centred over tokens (center_sample).
@@ -97,12 +100,13 @@ class BankBuilder(nnx.Module):
             z = z - jnp.mean(z, axis=-2, keepdims=True)
         return z.astype(self.dtype)
 
-    def appearance(self, taps: Sequence[Float[Array, "b v p c"]]) -> Float[Array, "b v p d"]:
-        """phi = W_fuse concat_l(LN(P_l F_l) * gain_l [- mean_tokens] + eta_l) [- mean_tokens]."""
+    def appearance(self, taps: Sequence[Float[Array, "b v pk c"]]) -> Float[Array, "b v p d"]:
+        """phi = W_fuse concat_l(LN(P_l F_l) * gain_l [- mean_tokens] + eta_l) [- mean_tokens], F_l the
+        taps pooled onto the grid (pool_taps; the taps themselves when tap_pool is 1)."""
         cfg = self.cfg
         parts = []
-        for i, (proj, tap) in enumerate(zip(self.tap_proj, taps, strict=True)):
-            h = self.tap_norm(proj(tap.astype(self.dtype))) * self.tap_gain[i].astype(self.dtype)
+        for i, (proj, tap) in enumerate(zip(self.tap_proj, pool_taps(taps, cfg, self.dtype), strict=True)):
+            h = self.tap_norm(proj(tap)) * self.tap_gain[i].astype(self.dtype)
             if cfg.center_taps:
                 h = _center_tokens(h)
             parts.append(h + self.layer_embed[i].astype(self.dtype))
@@ -112,6 +116,23 @@ class BankBuilder(nnx.Module):
     def film(self, phi: Float[Array, "... d"], s: Float[Array, "... d"]) -> Float[Array, "... d"]:
         """FiLM binding f' = (1 + Gamma(s)) * phi + beta(s) (Alg. 1 line 6)."""
         return (1 + self.film_gamma(s)) * phi + self.film_beta(s)
+
+
+def pool_taps(
+    taps: Sequence[Float[Array, "*lead pk c"]], cfg: BankConfig, dtype=jnp.float32
+) -> tuple[Float[Array, "*lead p c"], ...]:
+    """Each tap on cfg.tap_grid_hw (row-major, (gh k)(gw k) tokens) mean-pooled k x k onto cfg.grid_hw
+    (k = cfg.tap_pool): [..., gh k gw k, c] -> [..., gh, k, gw, k, c], the mean over both k axes in
+    float32, cast to dtype. k = 1: the taps cast to dtype (no mean taken)."""
+    k, (gh, gw) = cfg.tap_pool, cfg.grid_hw
+    if k == 1:
+        return tuple(t.astype(dtype) for t in taps)
+    out = []
+    for t in taps:
+        lead, c = t.shape[:-2], t.shape[-1]
+        x = t.astype(jnp.float32).reshape(*lead, gh, k, gw, k, c)
+        out.append(jnp.mean(x, axis=(-4, -2)).reshape(*lead, gh * gw, c).astype(dtype))
+    return tuple(out)
 
 
 def spatial_dim(cfg: BankConfig) -> int:
@@ -188,8 +209,9 @@ def check_bank_inputs(
         raise ValueError(f"taps: expected a tuple of {want} arrays (cfg.tap_channels), got {n}")
     first = expect_array(taps[0], "taps[0]", None)
     b = first[0] if first else None
+    pooled = f", the {cfg.tap_grid_hw} grid of tap_pool {cfg.tap_pool}" if cfg.tap_pool > 1 else ""
     for i, (tap, c) in enumerate(zip(taps, cfg.tap_channels, strict=True)):
-        _expect(tap, f"taps[{i}]", (b, v, cfg.num_tokens, c), "b v p c_l")
+        _expect(tap, f"taps[{i}]", (b, v, cfg.tap_tokens, c), f"b v p c_l{pooled}")
     _expect(depth, "depth", (b, v, gh, gw), "b v gh gw (metres, already on the grid)")
     _expect(K, "K", (b, v, 3, 3), "b v 3 3")
     _expect(T_cam_to_world, "T_cam_to_world", (b, v, 4, 4), "b v 4 4")

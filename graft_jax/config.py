@@ -104,8 +104,12 @@ class BankConfig:
     # and its E end-effector-relative points; "world", the world point alone; "camera", the point in its
     # own camera's frame alone (SpatialVLA's ego-3D); "none", no geometry (u = 0: appearance only).
     coordinates: Coordinates = "world_hand"
-    # absent from configs written before it existed: those ran "world_hand"
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("coordinates",)
+    # k: the backbone's taps arrive on the k-times finer grid (grid_hw * k, tap_tokens per view) and the
+    # builder mean-pools each tap k x k onto grid_hw before its projections (issue 38's "2x2-pooled bank":
+    # P = 108 cells of 18x24 taps with grid_hw (9, 12)); depth, geometry and attention stay on grid_hw.
+    tap_pool: int = 1
+    # absent from configs written before they existed: those ran "world_hand", taps on grid_hw
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("coordinates", "tap_pool")
 
     def __post_init__(self):
         require_ints(self, "width", "num_views")
@@ -117,6 +121,10 @@ class BankConfig:
         g, i = self.grid_hw, self.image_hw
         require(is_ints(g, 2) and g[0] <= i[0] and g[1] <= i[1], "grid_hw", g,
                 f"(gh, gw) of positive ints, at most image_hw {tuple(i)}")
+        # the taps' grid is a grid of the same images, so it cannot be finer than them either
+        k = self.tap_pool
+        require(is_int(k) and g[0] * k <= i[0] and g[1] * k <= i[1], "tap_pool", k,
+                f"a positive int with grid_hw {tuple(g)} x tap_pool at most image_hw {tuple(i)}")
         require(self.geometry_hidden is None or is_int(self.geometry_hidden), "geometry_hidden",
                 self.geometry_hidden, "None (= width) or a positive int")
         for name in ("film_init_std", "out_init_std"):
@@ -129,7 +137,18 @@ class BankConfig:
 
     @property
     def num_tokens(self) -> int:
+        """P: bank tokens (grid cells) per view."""
         return self.grid_hw[0] * self.grid_hw[1]
+
+    @property
+    def tap_grid_hw(self) -> tuple[int, int]:
+        """The grid the backbone's taps (and its predicted depth) come on: grid_hw x tap_pool."""
+        return (self.grid_hw[0] * self.tap_pool, self.grid_hw[1] * self.tap_pool)
+
+    @property
+    def tap_tokens(self) -> int:
+        """Tokens of each tap per view: (gh k) (gw k); num_tokens when tap_pool is 1."""
+        return self.tap_grid_hw[0] * self.tap_grid_hw[1]
 
 
 @dataclasses.dataclass(frozen=True)

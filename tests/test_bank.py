@@ -341,3 +341,71 @@ def test_builder_checks_concrete_inputs_before_computing(built):
     assert BAD_CASES[8][0] == "K"
     with pytest.raises(ValueError, match="^K: singular"):
         nnx.merge(graphdef, state)(args["taps"], args["depth"], args["K"], args["T_cam_to_world"], FRAME)
+
+
+# ----------------------------------------------------------------------------- the pooled bank (tap_pool)
+POOLED = dataclasses.replace(CFG, grid_hw=(9, 12), tap_pool=2)  # 18 x 24 taps onto 9 x 12 = 108 cells
+
+
+def numpy_pool(tap: np.ndarray, grid_hw: tuple[int, int], k: int) -> np.ndarray:
+    """float64 reference: cell (i, j) of the grid is the mean of the fine cells (k i + a, k j + b), a, b < k,
+    of the row-major (gh k) x (gw k) taps' grid."""
+    gh, gw = grid_hw
+    t = np.asarray(tap, np.float64)
+    out = np.zeros((*t.shape[:-2], gh * gw, t.shape[-1]))
+    for i in range(gh):
+        for j in range(gw):
+            fine = [(k * i + a) * (gw * k) + (k * j + b) for a in range(k) for b in range(k)]
+            out[..., i * gw + j, :] = t[..., fine, :].mean(-2)
+    return out
+
+
+def pooled_inputs(seed=0, cfg=POOLED, b=B):
+    """make_inputs of the pooled grid, taps on its k-times finer grid (tap_tokens per view)."""
+    rng = np.random.default_rng(seed + 100)
+    _, depth, K, T = make_inputs(seed, cfg, b)
+    taps = tuple(jnp.asarray(rng.normal(size=(b, V, cfg.tap_tokens, c)) * 10.0 ** i, jnp.float32)
+                 for i, c in enumerate(cfg.tap_channels))
+    return taps, depth, K, T
+
+
+def test_pooled_bank_is_the_unpooled_bank_of_numpy_pooled_taps():
+    """tap_pool = 2 on 18 x 24 taps equals the same builder (tap_pool 1, grid 9 x 12, the same parameters) on
+    the taps mean-pooled 2 x 2 in float64 NumPy and cast to float32: the pooling is all that differs."""
+    from graft_jax.bank import pool_taps
+
+    assert (POOLED.num_tokens, POOLED.tap_tokens, POOLED.tap_grid_hw) == (108, 432, (18, 24))
+    graphdef, state = build(POOLED)
+    taps, depth, K, T = pooled_inputs(seed=7)
+    pooled_np = tuple(numpy_pool(t, POOLED.grid_hw, 2) for t in taps)
+    for got, want in zip(pool_taps(taps, POOLED), pooled_np, strict=True):
+        assert got.dtype == jnp.float32 and got.shape == want.shape
+        np.testing.assert_allclose(np.asarray(got, np.float64), want, rtol=1e-6,
+                                   atol=1e-6 * np.abs(want).max())
+    unpooled = dataclasses.replace(POOLED, tap_pool=1)
+    z = bank_fn(graphdef)(state, taps, depth, K, T)
+    pre_pooled = tuple(jnp.asarray(t.astype(np.float32)) for t in pooled_np)
+    z_ref = bank_fn(graphdef_for(unpooled))(state, pre_pooled, depth, K, T)
+    assert z.shape == (B, V, 108, CFG.width)
+    np.testing.assert_allclose(np.asarray(z), np.asarray(z_ref), atol=1e-5)
+    # every fine token reaches its cell: moving one changes the bank token of the cell it pools into
+    bumped = (taps[0].at[:, :, 1].add(5.0), taps[1])
+    dz = np.abs(np.asarray(bank_fn(graphdef)(state, bumped, depth, K, T) - z)).max(-1)  # [b v p]
+    assert dz[:, :, 0].min() > 1e-3 and np.all(dz.argmax(-1) == 0)  # fine token 1 (row 0, column 1): cell 0
+
+
+def test_pooled_bank_refuses_taps_of_the_bank_grid_by_name():
+    """With tap_pool 2 the taps must come on the 18 x 24 grid: taps of the bank's 108 cells (or any other
+    count) are a ValueError naming the tap, before anything is computed; the taps' grid is in the message."""
+    taps, depth, K, T = pooled_inputs()
+    args = dict(depth=depth, K=K, T_cam_to_world=T, frame=FRAME)
+    check_bank_inputs(taps, cfg=POOLED, **args)
+    coarse = tuple(jnp.asarray(numpy_pool(t, POOLED.grid_hw, 2), jnp.float32) for t in taps)
+    with pytest.raises(ValueError, match=r"^taps\[0\]: expected shape \(2, 3, 432, 16\) "
+                                         r".*\(18, 24\).*tap_pool 2.*got \(2, 3, 108, 16\)"):
+        check_bank_inputs(coarse, cfg=POOLED, **args)
+    graphdef, state = build(POOLED)
+    with pytest.raises(ValueError, match=r"^taps\[1\]: expected shape"):
+        nnx.merge(graphdef, state)((taps[0], taps[1][:, :, :431]), depth, K, T, FRAME)
+    with pytest.raises(ValueError, match=r"^taps\[0\]: expected shape \(2, 3, 108, 16\)"):  # unpooled: P
+        check_bank_inputs(taps, cfg=dataclasses.replace(POOLED, tap_pool=1), **args)

@@ -54,6 +54,11 @@ CASES = [
     (lambda: BankConfig(depth_source="lidar"), "depth_source"),
     (lambda: BankConfig(coordinates="polar"), "coordinates"),
     (lambda: rep(MINI.bank, coordinates=None), "coordinates"),
+    (lambda: BankConfig(tap_pool=0), "tap_pool"),
+    (lambda: BankConfig(tap_pool=2.0), "tap_pool"),  # a pooling factor is an int
+    (lambda: BankConfig(tap_pool=True), "tap_pool"),
+    (lambda: BankConfig(tap_pool=5), "tap_pool"),  # 18 x 24 taps pooled by 5: a 90 x 120 taps' grid > image
+    (lambda: BankConfig(grid_hw=(9, 12), tap_pool=9), "tap_pool"),  # 81 rows of taps > 72 image rows
     (lambda: BankConfig(film_init_std=-0.1), "film_init_std"),
     (lambda: BankConfig(embed_scale=math.inf), "embed_scale"),
     (lambda: rep(MINI.bank, width=0), "width"),  # replace re-validates
@@ -142,6 +147,8 @@ CASES = [
     (lambda: T.TrainConfig(bank_fourier_bands=-1), "bank_fourier_bands"),
     (lambda: T.TrainConfig(bank_fourier_bands=2.5), "bank_fourier_bands"),
     (lambda: T.TrainConfig(bank_depth_source="lidar"), "bank_depth_source"),
+    (lambda: T.TrainConfig(graft_tap_pool=0), "graft_tap_pool"),
+    (lambda: T.TrainConfig(host="pi05_mini", graft_tap_pool=5), "tap_pool"),  # 5 divides neither of 18, 24
     (lambda: T.TrainConfig(optimizer=OptimizerConfig(peak_lr=0.0)), "peak_lr"),
     (lambda: T.TrainConfig(host="pi05_mini_bass"), "host"),  # one registry: hosts.pi05.PRESETS
     (lambda: T.TrainConfig(host_overrides={"horizon": 8}), "host_overrides"),
@@ -267,6 +274,29 @@ def test_configs_written_before_the_bank_switches_load_as_the_paper_bank():
     run = T.get_preset("pi05_mini_graft")
     old = {k: v for k, v in config_to_dict(run).items() if not k.startswith("bank_")}
     assert len(old) == len(config_to_dict(run)) - 3 and config_from_dict(T.TrainConfig, old) == run
+
+
+def test_tap_pool_pools_the_same_taps_onto_a_coarser_bank_and_old_configs_read_it_as_one():
+    """--graft-tap-pool k (the pooled_bank arm): the bank's grid is the taps' grid / k, the taps' grid stays
+    the backbone's (18 x 24) and nothing else of the graft changes; a stored config without tap_pool
+    (written before it) reads back with 1, the unpooled bank it ran."""
+    default = T.TrainConfig(host="pi05_tiny").host_config().graft
+    assert (default.bank.tap_pool, default.bank.grid_hw, default.bank.tap_tokens) == (1, (18, 24), 432)
+    g = T.TrainConfig(host="pi05_tiny", graft_tap_pool=2).host_config().graft
+    assert (g.bank.tap_pool, g.bank.grid_hw, g.bank.tap_grid_hw) == (2, (9, 12), (18, 24))
+    assert (g.bank.num_tokens, g.bank.tap_tokens) == (108, 432)
+    assert rep(g, bank=rep(g.bank, grid_hw=(18, 24), tap_pool=1)) == default
+    three = T.TrainConfig(host="pi05_tiny", graft_tap_pool=3).host_config().graft.bank
+    assert (three.grid_hw, three.tap_grid_hw) == ((6, 8), (18, 24))
+    old = config_to_dict(g.bank)
+    del old["tap_pool"]
+    assert config_from_dict(BankConfig, old) == rep(g.bank, tap_pool=1)
+    host = config_to_dict(HOST)
+    del host["graft"]["bank"]["tap_pool"]
+    assert config_from_dict(HostConfig, host) == HOST and HOST.graft.bank.tap_pool == 1
+    run = config_to_dict(T.get_preset("pi05_mini_graft"))
+    del run["graft_tap_pool"]
+    assert config_from_dict(T.TrainConfig, run).graft_tap_pool == 1
 
 
 def test_shipped_base_config_resolves_to_its_stored_host():

@@ -55,7 +55,7 @@ def make_obs(cfg, b: int = 2, seed: int = 0) -> hosts.Observation:
     T[..., 2, 3] = 0.9
     g = cfg.graft.bank if cfg.graft is not None else None
     taps = None if g is None else tuple(
-        r.normal(size=(b, v, g.num_tokens, c)).astype(np.float32) for c in g.tap_channels)
+        r.normal(size=(b, v, g.tap_tokens, c)).astype(np.float32) for c in g.tap_channels)
     return hosts.Observation(
         images=r.uniform(-1, 1, (b, v, h, w, 3)).astype(np.float32), image_masks=np.ones((b, v), bool),
         state=r.uniform(-1, 1, (b, cfg.state_dim)).astype(np.float32), tokens=tok, token_mask=tmask,
@@ -223,6 +223,79 @@ def test_zero_banks_give_the_ungrafted_hosts_actions_bitwise(grafted):
     graft = jitted(sample("graft"), model)(obs, key)
     np.testing.assert_array_equal(np.asarray(bank_off), np.asarray(ungrafted))
     assert np.abs(np.asarray(graft) - np.asarray(ungrafted)).max() > 1e-4  # the banks do reach the actions
+
+
+def pooled(preset: str, tap_channels: tuple[int, ...] | None = None):
+    """The preset with its bank pooled 2 x 2 (the pooled_bank arm): 18 x 24 taps onto 9 x 12 = 108 cells."""
+    cfg = hosts.get_preset(preset).refit(tap_channels)
+    bank = dataclasses.replace(cfg.graft.bank, grid_hw=(9, 12), tap_pool=2)
+    return cfg.replace(graft=dataclasses.replace(cfg.graft, bank=bank))
+
+
+def test_zero_banks_of_a_pooled_bank_host_give_the_ungrafted_hosts_actions_bitwise():
+    """Proposition 1 on a host whose bank pools its taps 2 x 2: with zero banks its actions are the
+    ungrafted host's bitwise (trained-like weights, 18 x 24 taps in the batch), and its graft passes the
+    strict check; its banks, of 108 cells, do reach the actions."""
+    from graft_jax.invariant import check_invariant
+
+    cfg = pooled("dit_tiny")
+    model = perturb_params(hosts.create_host(cfg, seed=0), seed=2, std=0.05)
+    base = perturb_params(fresh("dit_tiny_base")[1], seed=9, std=0.05)
+    nnx.update(base, nnx.state(model, hosts.HOST))
+    obs = make_obs(cfg)
+    assert obs.taps[0].shape == (2, 3, 432, 16)
+    hosts.check_batch(cfg, obs, model)
+    key = jax.random.key(7)
+
+    def sample(mode):
+        return lambda m, o, k: hosts.sample_actions(m, o, k, num_steps=3, mode=mode)
+
+    ungrafted = jitted(sample("graft"), base)(dataclasses.replace(obs, taps=None), key)
+    bank_off = jitted(sample("bank_off"), model)(obs, key)
+    graft = jitted(sample("graft"), model)(obs, key)
+    np.testing.assert_array_equal(np.asarray(bank_off), np.asarray(ungrafted))
+    assert np.abs(np.asarray(graft) - np.asarray(ungrafted)).max() > 1e-4
+    report = check_invariant(model.graft, cfg.graft, 0)
+    assert report.passed and report.drift == 0.0 and all(b.bitwise_zero for b in report.blocks)
+
+
+def test_a_pooled_bank_host_reads_the_shipped_backbones_18x24_taps():
+    """hosts built with tap_pool 2 on a 9 x 12 grid take the shipped MiniRecon (its 18 x 24 grid is the
+    bank's x 2): the banks it builds from the backbone are the bank of its taps, 108 cells a view; a 9 x 12
+    bank without pooling is refused the same backbone by name."""
+    from graft_jax.backbone import load_backbone
+    from graft_jax.geometry import resample_depth_nearest
+
+    bb = load_backbone("benchmarks/assets/minirecon_cpu")
+    assert bb.grid_hw == (18, 24)
+    cfg = pooled("dit_tiny", tap_channels=tuple(bb.tap_channels))
+    model = hosts.create_host(cfg, seed=0, backbone=bb)
+    obs = dataclasses.replace(make_obs(cfg), taps=None)
+    hosts.check_batch(cfg, obs, model)
+    banks = np.asarray(jitted(lambda m, o: hosts.make_banks(m, o), model)(obs))
+    assert banks.shape == (2, 3, 108, cfg.graft.width)
+    taps = bb.taps(jnp.asarray(obs.images))
+    assert taps[0].shape == (2, 3, 432, bb.tap_channels[0])
+    direct = model.graft.bank(taps, resample_depth_nearest(jnp.asarray(obs.depth), (9, 12)), obs.K,
+                              obs.T_cam_to_world, model.frame(), obs.wrist_view_ids)
+    # eager against jitted backbone and bank: float32 reorderings through the layer norms reach ~1e-4,
+    # far below a mix-up of cells or taps (O(1) tokens)
+    np.testing.assert_allclose(banks, np.asarray(direct), atol=1e-3)
+    # the backbone's predicted depth comes on its 18 x 24 grid too: nearest onto the bank's, as measured depth
+    pred = cfg.replace(graft=dataclasses.replace(
+        cfg.graft, bank=dataclasses.replace(cfg.graft.bank, depth_source="predicted")))
+    model = hosts.create_host(pred, seed=0, backbone=bb)
+    depth = bb.depth(jnp.asarray(obs.images))
+    assert depth.shape == (2, 3, 18, 24)
+    hosts.check_batch(pred, dataclasses.replace(obs, predicted_depth=np.asarray(depth)), model)
+    banks = np.asarray(jitted(lambda m, o: hosts.make_banks(m, o), model)(obs))
+    direct = model.graft.bank(taps, resample_depth_nearest(depth, (9, 12)), obs.K, obs.T_cam_to_world,
+                              model.frame(), obs.wrist_view_ids)
+    np.testing.assert_allclose(banks, np.asarray(direct), atol=1e-3)
+    unpooled = cfg.replace(graft=dataclasses.replace(
+        cfg.graft, bank=dataclasses.replace(cfg.graft.bank, tap_pool=1)))
+    with pytest.raises(ValueError, match=r"^backbone.grid_hw: the graft expects \(9, 12\), got \(18, 24\)"):
+        hosts.create_host(unpooled, seed=0, backbone=bb)
 
 
 @pytest.mark.parametrize("preset", ["dit_tiny_wide", pytest.param("dit_tiny", marks=pytest.mark.slow),

@@ -536,8 +536,9 @@ def test_ablate_oracle_arms_and_their_reading():
     assert A.PRESETS["validation"][1].experiment.seeds.startswith("3000000")  # recipes: validation seeds
     # make ablate (cpu) keeps its 19 arms; the validation preset runs issue 38's arms too
     assert "oracle_token" not in A.AblateArgs().arms and A.AblateArgs().arms[-1] == "graft_seed1"
-    assert {"oracle_token", "oracle_attention", "selection", "attention_loss"} <= set(
+    assert {"oracle_token", "oracle_attention", "selection", "attention_loss", "pooled_bank"} <= set(
         A.PRESETS["validation"][1].arms)
+    assert set(A.SELECTION_ARMS) <= set(A.PRESETS["validation"][1].arms) - set(A.AblateArgs().arms)
     long = A._longer(cfg, 1500)  # the 1500-step arms: the schedule and the saves stretched, nothing else
     assert (long.steps, long.optimizer.decay_steps, long.save_interval) == (1500, 1500, 375)
     assert dataclasses.replace(long, steps=cfg.steps, optimizer=cfg.optimizer,
@@ -582,5 +583,11 @@ def test_selection_arms_reach_the_graft_config():
     assert (sel.logit_gain_param, sel.center_keys, sel.bank.center_sample) == ("log", True, False)
     assert A.ARMS["selection"].train["graft_lr_scale"] == 10.0 == A.ARMS["graft_lr10"].train["graft_lr_scale"]
     assert (ref.attention_loss, graft("attention_loss").attention_loss) == (0.0, 0.01)
+    # the pooled bank: the same 18 x 24 taps (the backbone's grid), a 9 x 12 bank; nothing else changes
+    pool = graft("pooled_bank")
+    assert (pool.bank.tap_pool, pool.bank.grid_hw, pool.bank.tap_grid_hw) == (2, (9, 12), (18, 24))
+    assert (ref.bank.tap_pool, ref.bank.grid_hw) == (1, (18, 24)) and "pooled_bank" in A.SELECTION_ARMS
+    unpooled = dataclasses.replace(pool.bank, grid_hw=ref.bank.grid_hw, tap_pool=1)
+    assert dataclasses.replace(pool, bank=unpooled) == ref
     with pytest.raises(ValueError, match="logit_gain_init"):
         T.TrainConfig(host="dit_mini", backbone=None, graft_logit_gain_init=10.0)  # above the paper's clamp 8

@@ -285,7 +285,7 @@ def _random_obs(cfg, b: int, dtype) -> Observation:
         depth=jnp.asarray(r.uniform(0.3, 1.5, (b, 3, *g.grid_hw)), jnp.float32),
         K=jnp.asarray(K),
         T_cam_to_world=jnp.asarray(T),
-        taps=tuple(jnp.asarray(r.normal(size=(b, 3, g.num_tokens, ch)), dtype) for ch in g.tap_channels),
+        taps=tuple(jnp.asarray(r.normal(size=(b, 3, g.tap_tokens, ch)), dtype) for ch in g.tap_channels),
     )
 
 

@@ -261,7 +261,7 @@ class _Setup:
                 c = self.host_cfg.graft.bank
                 taps = tuple(
                     np.random.default_rng([self.cfg.seed, global_batch, i, t])
-                    .standard_normal((global_batch, self.host_cfg.num_views, c.num_tokens, ch))
+                    .standard_normal((global_batch, self.host_cfg.num_views, c.tap_tokens, ch))
                     .astype(np.float16)
                     for t, ch in enumerate(c.tap_channels)
                 )

@@ -82,7 +82,7 @@ def _setup(host: str, batch: int | None, microbatches: int | None, n_frames: int
     taps = None
     if cfg.graft is not None:
         rng = np.random.default_rng(1)
-        taps = tuple(rng.standard_normal((n_frames, cfg.num_views, cfg.graft.bank.num_tokens, ch))
+        taps = tuple(rng.standard_normal((n_frames, cfg.num_views, cfg.graft.bank.tap_tokens, ch))
                      .astype(np.float16) for ch in cfg.graft.bank.tap_channels)
     graphdef, params = policy.init_params(cfg, frame, 0, dtype)
     groups = ("graft", "host") if cfg.graft is not None else ("host",)

@@ -49,7 +49,8 @@ class Backbone(Protocol):
 
     images are float32 in [-1, 1] (openpi convention), layout [..., H, W, 3]; any leading
     dimensions (samples, views) are batch dimensions. Taps are returned on the common grid
-    (P = gh * gw cells, row-major, the cells of `graft_jax.geometry.grid_pixels`).
+    (P = gh * gw cells, row-major, the cells of `graft_jax.geometry.grid_pixels`): the bank's grid_hw,
+    or grid_hw x BankConfig.tap_pool for a bank that pools them.
     """
 
     tap_layers: tuple[int, ...]  # layer ids of the taps, shallow to deep

@@ -78,7 +78,7 @@ def make_banks(model, obs, mode: Mode = "graft") -> Float[Array, "b v p d"]:
     else:
         raise ValueError("a grafted host needs obs.taps or a backbone")
     grid = gcfg.bank.grid_hw
-    if gcfg.bank.depth_source == "predicted":  # the backbone's own metric depth, already on the grid
+    if gcfg.bank.depth_source == "predicted":  # the backbone's own metric depth, on the taps' grid
         if obs.predicted_depth is not None:  # precomputed once per frame, as the taps are
             depth = jax.lax.stop_gradient(obs.predicted_depth)
         elif model.backbone is not None:
@@ -86,6 +86,8 @@ def make_banks(model, obs, mode: Mode = "graft") -> Float[Array, "b v p d"]:
         else:
             raise ValueError("depth_source: 'predicted' needs obs.predicted_depth or a backbone with "
                              "depth(images); got neither")
+        if depth.shape[-2:] != grid:  # tap_pool > 1: nearest onto the bank's grid, as measured depth is
+            depth = resample_depth_nearest(depth, grid)
     elif obs.depth.shape[-2:] == grid:
         depth = obs.depth
     else:

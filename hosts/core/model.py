@@ -48,7 +48,8 @@ class Observation:
     depth: Float[Array, "b v dh dw"] | None = None
     K: Float[Array, "b v 3 3"] | None = None
     T_cam_to_world: Float[Array, "b v 4 4"] | None = None
-    taps: tuple[Float[Array, "b v p c"], ...] | None = None  # precomputed backbone taps (else backbone.taps)
+    # precomputed backbone taps (else backbone.taps), on the bank's grid x BankConfig.tap_pool
+    taps: tuple[Float[Array, "b v p c"], ...] | None = None
     predicted_depth: Float[Array, "b v gh gw"] | None = None  # precomputed (else backbone.depth)
     oracle_attention: Float[Array, "b p"] | None = None  # rows sum to 1 (oracle "attention")
     oracle_offset: Float[Array, "b e 3"] | None = None  # target - end effector e (oracle "token")
@@ -180,9 +181,9 @@ def check_batch(cfg, batch, model: GraftedPolicy | None = None) -> None:
                 raise ValueError("predicted_depth: depth_source 'predicted' needs obs.predicted_depth (the "
                                  "backbone's depth, precomputed) or a backbone with depth(images), got "
                                  "neither")
-            if obs.predicted_depth is not None:
-                expect_array(obs.predicted_depth, "predicted_depth", (b, cfg.num_views, *g.grid_hw),
-                             "b v gh gw (metres, on the grid)", kind="floating")
+            if obs.predicted_depth is not None:  # the backbone's grid: the bank's x tap_pool
+                expect_array(obs.predicted_depth, "predicted_depth", (b, cfg.num_views, *g.tap_grid_hw),
+                             "b v gh gw (metres, on the backbone's grid)", kind="floating")
         dshape = tuple(obs.depth.shape)
         if dshape[-2:] not in (tuple(g.grid_hw), (h, w)):
             raise ValueError(
@@ -267,9 +268,11 @@ def check_backbone(cfg, backbone) -> None:
         got, want = tuple(backbone.tap_channels), tuple(cfg.graft.bank.tap_channels)
         if got != want:
             raise ValueError(f"backbone.tap_channels: the graft expects {want}, got {got}")
-        if tuple(backbone.grid_hw) != tuple(cfg.graft.bank.grid_hw):
+        bank = cfg.graft.bank  # the taps come on the bank's grid x tap_pool (the bank pools them onto it)
+        if tuple(backbone.grid_hw) != tuple(bank.tap_grid_hw):
+            pooled = f" (grid_hw {bank.grid_hw} x tap_pool {bank.tap_pool})" if bank.tap_pool > 1 else ""
             raise ValueError(
-                f"backbone.grid_hw: the graft expects {cfg.graft.bank.grid_hw}, got {backbone.grid_hw}"
+                f"backbone.grid_hw: the graft expects {bank.tap_grid_hw}{pooled}, got {backbone.grid_hw}"
             )
 
 
