@@ -211,8 +211,13 @@ def test_zero_banks_give_the_ungrafted_hosts_actions_bitwise(grafted):
     cfg, model = fresh(grafted)
     model = perturb_params(model, seed=2, std=0.05)  # trained-like weights
     base = perturb_params(fresh(grafted + "_base")[1], seed=9, std=0.05)  # other weights, then the host's
+    assert_zero_banks_act_as_the_ungrafted_host(model, base, make_obs(cfg))
+
+
+def assert_zero_banks_act_as_the_ungrafted_host(model, base, obs):
+    """base given model's host weights: bank_off's actions are its (ungrafted) actions bitwise, graft's are
+    not (the banks do reach the actions)."""
     nnx.update(base, nnx.state(model, hosts.HOST))
-    obs = make_obs(cfg)
     key = jax.random.key(7)
 
     def sample(mode):
@@ -222,7 +227,7 @@ def test_zero_banks_give_the_ungrafted_hosts_actions_bitwise(grafted):
     bank_off = jitted(sample("bank_off"), model)(obs, key)
     graft = jitted(sample("graft"), model)(obs, key)
     np.testing.assert_array_equal(np.asarray(bank_off), np.asarray(ungrafted))
-    assert np.abs(np.asarray(graft) - np.asarray(ungrafted)).max() > 1e-4  # the banks do reach the actions
+    assert np.abs(np.asarray(graft) - np.asarray(ungrafted)).max() > 1e-4
 
 
 def pooled(preset: str, tap_channels: tuple[int, ...] | None = None):
@@ -241,20 +246,10 @@ def test_zero_banks_of_a_pooled_bank_host_give_the_ungrafted_hosts_actions_bitwi
     cfg = pooled("dit_tiny")
     model = perturb_params(hosts.create_host(cfg, seed=0), seed=2, std=0.05)
     base = perturb_params(fresh("dit_tiny_base")[1], seed=9, std=0.05)
-    nnx.update(base, nnx.state(model, hosts.HOST))
     obs = make_obs(cfg)
     assert obs.taps[0].shape == (2, 3, 432, 16)
     hosts.check_batch(cfg, obs, model)
-    key = jax.random.key(7)
-
-    def sample(mode):
-        return lambda m, o, k: hosts.sample_actions(m, o, k, num_steps=3, mode=mode)
-
-    ungrafted = jitted(sample("graft"), base)(dataclasses.replace(obs, taps=None), key)
-    bank_off = jitted(sample("bank_off"), model)(obs, key)
-    graft = jitted(sample("graft"), model)(obs, key)
-    np.testing.assert_array_equal(np.asarray(bank_off), np.asarray(ungrafted))
-    assert np.abs(np.asarray(graft) - np.asarray(ungrafted)).max() > 1e-4
+    assert_zero_banks_act_as_the_ungrafted_host(model, base, obs)
     report = check_invariant(model.graft, cfg.graft, 0)
     assert report.passed and report.drift == 0.0 and all(b.bitwise_zero for b in report.blocks)
 
