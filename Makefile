@@ -6,7 +6,7 @@ export PYTHONPATH := $(CURDIR)
 # Fewer threads fight over 2 CI cores; XLA's CPU client is used everywhere here.
 export JAX_PLATFORMS ?= cpu
 
-.PHONY: setup demo experiment ablate base test test-all bench notebooks lint invariant cost
+.PHONY: setup demo experiment ablate base test test-all test-long bench notebooks lint invariant cost
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -37,10 +37,13 @@ base: setup
 test: setup
 	$(PY) -m pytest -q --durations=15
 
-# The heavy end-to-end tests (marker `slow`), the rest of the suite: `make test` + `make test-all` run
-# every test once. CI (.ci/run) runs both.
+# The heavy end-to-end tests (marker `slow`) but the `long` ones: CI (.ci/run) runs `make test` and this.
 test-all: setup
-	$(PY) -m pytest -q -m slow --durations=15
+	$(PY) -m pytest -q -m "slow and not long" --durations=15
+
+# The expert success tables (marker `long`): over an hour on 2 cores, more than CI's budget; by hand.
+test-long: setup
+	$(PY) -m pytest -q -m long --durations=15
 
 bench: setup
 	$(PY) -m benchmarks.perf.graft_bench --quick

@@ -172,6 +172,7 @@ def test_samplers_on_table_disjoint_and_not_yet_solved(task):
 
 
 @pytest.mark.slow
+@pytest.mark.long  # hundreds of simulated episodes: `make test-long`, by hand (not CI's 90 minutes)
 def test_touch_top_expert_succeeds_and_random_fails_on_committed_seeds():
     for config in ("clean", "randomized"):
         seeds = success_table.load_seeds("touch_top", config)[:3]
@@ -180,6 +181,7 @@ def test_touch_top_expert_succeeds_and_random_fails_on_committed_seeds():
 
 
 @pytest.mark.slow
+@pytest.mark.long  # the expert and a random policy over every committed seed: `make test-long`, by hand
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_success_table_expert_95_random_5(task):
     """The README table: expert >= 95 %, random <= 5 % on all 20 committed seeds of both configs."""
