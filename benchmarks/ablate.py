@@ -164,6 +164,10 @@ ARMS: dict[str, Arm] = {
     # attention picks among 108 cells, not 432 (the target's 3x3 cells are 1/12 of the mass when uniform)
     "pooled_bank": Arm("a 2x2-pooled bank: the 18x24 taps mean-pooled onto 9x12 = 108 cells per view",
                        train={"graft_tap_pool": 2}),
+    # The two together: supervision moved attention (6x uniform) but not success; on 108 coarser cells the
+    # target's 3x3 cells cover 4x the table, so the taught attention may land on it, at a quarter of the cost
+    "pooled_attention_loss": Arm("the pooled bank with the attention loss at weight 0.1",
+                                 train={"graft_tap_pool": 2, "graft_attention_loss": 0.1}),
 }
 SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection", "attention_loss", "pooled_bank")
 # The sweep `make ablate` runs (the paper's ablations and ours); the oracle, selection and retrain arms of

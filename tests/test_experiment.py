@@ -589,5 +589,7 @@ def test_selection_arms_reach_the_graft_config():
     assert (ref.bank.tap_pool, ref.bank.grid_hw) == (1, (18, 24)) and "pooled_bank" in A.SELECTION_ARMS
     unpooled = dataclasses.replace(pool.bank, grid_hw=ref.bank.grid_hw, tap_pool=1)
     assert dataclasses.replace(pool, bank=unpooled) == ref
+    both = graft("pooled_attention_loss")  # the pooled bank and the weight-0.1 loss, nothing else
+    assert dataclasses.replace(both, attention_loss=0.0) == pool and both.attention_loss == 0.1
     with pytest.raises(ValueError, match="logit_gain_init"):
         T.TrainConfig(host="dit_mini", backbone=None, graft_logit_gain_init=10.0)  # above the paper's clamp 8
