@@ -98,7 +98,7 @@ def truncated_base_run(tmp_path_factory) -> str:
     from benchmarks import policy
     from graft_jax.config import config_to_dict
     from graft_jax.train import CheckpointManager, TrainState
-    from tests.test_invariant import FRAME, ballast, truncate_all_but_largest
+    from tests.test_invariant import FRAME, ballast, truncate_array_files
 
     cfg = policy.host_config("pi05_tiny_base")
     _, abstract = policy.abstract_params(cfg)
@@ -109,5 +109,5 @@ def truncated_base_run(tmp_path_factory) -> str:
             "frame": json.loads(FRAME.to_json()), "norm_stats": {}, "data_position": 0}
     run = str(tmp_path_factory.mktemp("truncated") / "base")
     CheckpointManager(os.path.join(run, "checkpoints")).save(state, meta)
-    truncate_all_but_largest(run)
+    truncate_array_files(run)
     return run

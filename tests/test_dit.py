@@ -254,7 +254,7 @@ def test_zero_banks_of_a_pooled_bank_host_give_the_ungrafted_hosts_actions_bitwi
     assert report.passed and report.drift == 0.0 and all(b.bitwise_zero for b in report.blocks)
 
 
-@pytest.mark.slow  # loads and runs the shipped backbone end to end (30 s); the pooled invariant above stays fast
+@pytest.mark.slow  # runs the shipped backbone end to end (30 s); the pooled invariant above stays fast
 def test_a_pooled_bank_host_reads_the_shipped_backbones_18x24_taps():
     """hosts built with tap_pool 2 on a 9 x 12 grid take the shipped MiniRecon (its 18 x 24 grid is the
     bank's x 2): the banks it builds from the backbone are the bank of its taps, 108 cells a view; a 9 x 12

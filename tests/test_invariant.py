@@ -100,13 +100,16 @@ def ballast(mb: int = 32) -> dict:
     return {f"w{i}": jnp.asarray(r.standard_normal((1024, 1024)), jnp.float32) for i in range(mb // 4)}
 
 
-def truncate_all_but_largest(run_dir) -> None:
-    """Halve every orbax data file of the run's checkpoint but the largest (the ballast's reads go on)."""
+def truncate_array_files(run_dir, *, spare_largest: bool = True) -> None:
+    """Halve every orbax data file of the run's checkpoint but the largest (the ballast's reads go on while
+    a small array's read fails). A restore of every group reads every file, so it fails whatever file each
+    array went to; a restore of some groups (the graft's) may find them all in the spared file (OCDBT packs
+    arrays into files as its writers finish), so `spare_largest=False` empties every file instead."""
     files = sorted((Path(run_dir) / "checkpoints").rglob("ocdbt.process_0/d/*"),
                    key=lambda f: f.stat().st_size)
     assert len(files) > 2
-    for f in files[:-1]:
-        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])
+    for f in files[:-1] if spare_largest else files:
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2] if spare_largest else b"")
 
 
 def refused_last(cmd: list[str], run_dir, step: int) -> str:
@@ -129,11 +132,11 @@ def refused_last(cmd: list[str], run_dir, step: int) -> str:
 
 
 def test_cli_refusal_of_a_truncated_checkpoint_is_the_last_line(tmp_path):
-    """python -m graft_jax.invariant --checkpoint on a run with truncated array files: orbax's reads of the
-    other arrays end before the refusal is raised, so nothing prints after it (they printed `RuntimeError:
-    Event loop is closed` and `Exception ignored in <coroutine>` tracebacks after it)."""
-    run = save_run(tmp_path / "run", random_graft(MINI, 2), MINI, extra={"ballast": ballast()})
-    truncate_all_but_largest(run)
+    """python -m graft_jax.invariant --checkpoint on a run with emptied array files: orbax's reads of the
+    graft's other arrays end before the refusal is raised, so nothing prints after it (they printed
+    `RuntimeError: Event loop is closed` and `Exception ignored in <coroutine>` tracebacks after it)."""
+    run = save_run(tmp_path / "run", random_graft(MINI, 2), MINI)
+    truncate_array_files(run, spare_largest=False)  # it reads only the graft's group: none may be spared
     refused_last(["graft_jax.invariant", "--checkpoint", run], run, 0)
 
 

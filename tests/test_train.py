@@ -118,11 +118,11 @@ def test_resume_refusal_of_a_truncated_checkpoint_is_the_last_line(runs, tmp_pat
     step 4, the entry) is the last line of stderr, the run's checkpoint manager closed before it is raised."""
     import shutil
 
-    from tests.test_invariant import refused_last, truncate_all_but_largest
+    from tests.test_invariant import refused_last, truncate_array_files
 
     tmp, *_ = runs
     shutil.copytree(tmp / "full", tmp_path / "full")
-    truncate_all_but_largest(tmp_path / "full")
+    truncate_array_files(tmp_path / "full")
     code = ("from benchmarks import train as T; from tests.test_train import synth_frames, tiny; "
             f"T.train(tiny({str(tmp_path)!r}, 'full', steps=6, resume=True), synth_frames())")
     refused_last(["-c", code], str(tmp_path / "full"), 4)
