@@ -168,6 +168,12 @@ ARMS: dict[str, Arm] = {
     # target's 3x3 cells cover 4x the table, so the taught attention may land on it, at a quarter of the cost
     "pooled_attention_loss": Arm("the pooled bank with the attention loss at weight 0.1",
                                  train={"graft_tap_pool": 2, "graft_attention_loss": 0.1}),
+    # Taught and sharpened: pooled_attention_loss reached 4.5x uniform where the oracle's mask is 12x on
+    # 9x12; the log gain (from 10, clamp 100) lets the softmax concentrate that far
+    "pooled_selection_attention_loss": Arm("pooled_attention_loss with the selection arm's log gain, "
+                                           "keys-only centring and 10x graft learning rate",
+                                           train={**SELECTION, "graft_tap_pool": 2,
+                                                  "graft_attention_loss": 0.1}),
 }
 SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection", "attention_loss", "pooled_bank")
 # The sweep `make ablate` runs (the paper's ablations and ours); the oracle, selection and retrain arms of

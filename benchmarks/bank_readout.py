@@ -52,6 +52,7 @@ from benchmarks.diagnostics import (
     _cell_masks,
     attention_stats,
     linear_probe,
+    object_masks,
     probe_frames,
     target_cells,
 )
@@ -231,9 +232,9 @@ def selection_oracle(
     alpha: float = 1.0,
 ) -> dict[str, float]:
     """Could a linear key pick the target's cells? A float64 ridge of the 3x3 indicator on one cell's token
-    (standardised with the fit statistics; penalty alpha * rows), fit on the fit frames and scored on the
-    held-out ones (frames with the target in view): ROC AUC over all cells, and the fraction of the true
-    cells among the k top-scored of each frame (k its number of true cells; chance k / P)."""
+    (ridge_scores), fit on the fit frames and scored on the held-out ones (frames with the target in
+    view): ROC AUC over all cells, and the fraction of the true cells among the k top-scored of each frame
+    (k its number of true cells; chance k / P)."""
     def rows(x, cell):
         ok = np.asarray(cell) >= 0
         y = np.asarray(_cell_masks(jnp.asarray(cell[ok]), grid_hw)[1], np.float64)
@@ -241,19 +242,59 @@ def selection_oracle(
     X, y = rows(fit, fit_cell)
     Xh, yh = rows(held, held_cell)
     f = X.shape[-1]
-    X, Xh = X.reshape(-1, f), Xh.reshape(-1, f)
-    mu, sd = X.mean(0), np.where(X.std(0) > 0, X.std(0), 1.0)
-    Z = (X - mu) / sd
-    w = np.linalg.solve(Z.T @ Z + alpha * len(Z) * np.eye(f), Z.T @ (y.ravel() - y.mean()))
-    score = (((Xh - mu) / sd) @ w).reshape(yh.shape)
-    ranks = np.argsort(np.argsort(score.ravel())) + 1.0  # Mann-Whitney U from the ranks of the positives
-    pos = yh.ravel() > 0
-    auc = (ranks[pos].sum() - pos.sum() * (pos.sum() + 1) / 2) / (pos.sum() * (~pos).sum())
+    score = ridge_scores(X.reshape(-1, f), y.ravel(), Xh.reshape(-1, f), alpha).reshape(yh.shape)
     k = yh.sum(1).astype(int)
     top = [yh[i, np.argsort(-score[i])[: k[i]]].mean() for i in range(len(yh))]
-    return {"auc": float(auc), "top_k_hit": float(np.mean(top)),
+    return {"auc": roc_auc(score.ravel(), yh.ravel() > 0), "top_k_hit": float(np.mean(top)),
             "chance_top_k": float((k / yh.shape[1]).mean()),
             "frames_fit": int(len(y)), "frames_held_out": int(len(yh))}
+
+
+def distractor_oracle(
+    fit: Float[np.ndarray, "n p f"], fit_masks, held: Float[np.ndarray, "m p f"], held_masks,
+    alpha: float = 1.0,
+) -> dict[str, float]:
+    """Could a linear key tell the target from the distractors (not from the table)? The ridge of
+    selection_oracle fit only on the cells of objects: 1 on the target's 3x3 cells, 0 on the active
+    distractors' (diagnostics.object_masks, (target [n p], distractors [n d p])), on the frames showing
+    both. Held out: ROC AUC of target cells against distractor cells, and how often the target's mean score
+    beats every distractor's (chance 1 / (1 + distractors))."""
+    def rows(x, masks):
+        t, d = masks
+        shown = d.sum(-1) > 0
+        ok = (t.sum(-1) > 0) & shown.any(-1)
+        return np.asarray(x, np.float64)[ok], t[ok], d[ok], shown[ok]
+    X, t, d, _ = rows(fit, fit_masks)
+    Xh, th, dh, shown = rows(held, held_masks)
+    if not len(X) or not len(Xh):
+        return {"frames_fit": int(len(X)), "frames_held_out": int(len(Xh))}
+    on = (t + d.sum(1)) > 0
+    w = ridge_scores(X[on], t[on], Xh.reshape(-1, Xh.shape[-1]), alpha).reshape(th.shape)
+    on_h = (th + dh.sum(1)) > 0
+    mean_t = (w * th).sum(-1) / th.sum(-1)
+    mean_d = np.where(shown, (w[:, None] * dh).sum(-1) / np.maximum(dh.sum(-1), 1.0), -np.inf)
+    return {"auc": roc_auc(w[on_h], th[on_h] > 0), "target_first": float(np.mean(mean_t > mean_d.max(-1))),
+            "chance_first": float(np.mean(1.0 / (1.0 + shown.sum(-1)))),
+            "frames_fit": int(len(X)), "frames_held_out": int(len(Xh))}
+
+
+def ridge_scores(X: Float[np.ndarray, "r f"], y: Float[np.ndarray, " r"], Xh: Float[np.ndarray, "s f"],
+                 alpha: float) -> Float[np.ndarray, " s"]:
+    """Held-out scores of a float64 ridge of y on X (standardised with the fit statistics; penalty
+    alpha * rows)."""
+    f = X.shape[-1]
+    mu, sd = X.mean(0), np.where(X.std(0) > 0, X.std(0), 1.0)
+    Z = (X - mu) / sd
+    w = np.linalg.solve(Z.T @ Z + alpha * len(Z) * np.eye(f), Z.T @ (y - y.mean()))
+    return ((Xh - mu) / sd) @ w
+
+
+def roc_auc(score: Float[np.ndarray, " s"], positive) -> float:
+    """ROC AUC: the Mann-Whitney U of the positives' ranks (tied scores share their mean rank)."""
+    _, group, counts = np.unique(score, return_inverse=True, return_counts=True)
+    ranks = (np.cumsum(counts) - (counts - 1) / 2.0)[group.ravel()]
+    pos = np.asarray(positive, bool)
+    return float((ranks[pos].sum() - pos.sum() * (pos.sum() + 1) / 2) / (pos.sum() * (~pos).sum()))
 
 
 def run(a: ReadoutArgs, command: str) -> dict[str, Any]:
@@ -281,19 +322,18 @@ def run(a: ReadoutArgs, command: str) -> dict[str, Any]:
                           fit_frames["rel"], seed=a.seed)  # its own held-out split of the fit frames
     primary = jax.jit(lambda i, d: banks_of(fresh, d, i, frame)[:, 0])
     sub = np.arange(0, len(y_fit), max(1, len(y_fit) // 256))  # 256 fit frames: rows x features in memory
-    select = {
-        "bank": selection_oracle(
-            np.asarray(_batched(lambda i: primary(jnp.asarray(sub)[i], fit), len(sub), a.batch)),
-            np.asarray(fit["cell"])[sub],
-            np.asarray(_batched(lambda i: primary(i, held), len(y_held), a.batch)), np.asarray(held["cell"]),
-            grid),
-        "taps": selection_oracle(
-            np.concatenate([np.asarray(t[sub][:, 0], np.float32) for t in fit["taps"]], -1),
-            np.asarray(fit["cell"])[sub],
-            np.concatenate([np.asarray(t[:, 0], np.float32) for t in held["taps"]], -1),
-            np.asarray(held["cell"]), grid),
+    keys = {  # one cell's candidate key features, (fit frames, held-out frames) of the primary view
+        "bank": (np.asarray(_batched(lambda i: primary(jnp.asarray(sub)[i], fit), len(sub), a.batch)),
+                 np.asarray(_batched(lambda i: primary(i, held), len(y_held), a.batch))),
+        "taps": (np.concatenate([np.asarray(t[sub][:, 0], np.float32) for t in fit["taps"]], -1),
+                 np.concatenate([np.asarray(t[:, 0], np.float32) for t in held["taps"]], -1)),
     }
-    print(f"selection oracle: {select}", flush=True)
+    fit_masks = tuple(m[sub] for m in object_masks(fit_frames, grid, image_hw))
+    held_masks = object_masks(held_frames, grid, image_hw)
+    select = {k: selection_oracle(f, np.asarray(fit["cell"])[sub], h, np.asarray(held["cell"]), grid)
+              for k, (f, h) in keys.items()}
+    distract = {k: distractor_oracle(f, fit_masks, h, held_masks) for k, (f, h) in keys.items()}
+    print(f"selection oracle: {select}\ntarget vs distractors: {distract}", flush=True)
     arms = {}
     for name in a.arms:
         print(f"arm {name}", flush=True)
@@ -312,6 +352,7 @@ def run(a: ReadoutArgs, command: str) -> dict[str, Any]:
         "mean_predictor_cm": mean_cm,
         "oracle_cells_ridge": {k: v for k, v in oracle.items() if k not in ("coef", "intercept")},
         "selection_oracle": select,
+        "distractor_oracle": distract,
         "arms": arms,
     }
 

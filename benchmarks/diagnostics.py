@@ -78,7 +78,8 @@ def probe_frames(
 ) -> dict[str, Any]:
     """Reset frames of every task x config x seed, in benchmarks.policy.to_batch layout plus privileged
     geometry: target [N 3], ee [N 2 3] (left, right TCP), arm [N], rel [N 3] = target - ee[arm] (metres),
-    and task / config / seed per frame."""
+    distractors [N D 3] (every distractor slot's body centre; D = the most slots of any part) with
+    distractor_on [N D] (active in this scene: the Randomized config's 1-3), and task / config / seed."""
     test_lo, test_n = (int(x) for x in TEST_SEEDS.split(":"))
     parts = []
     unknown = [t for t in tasks if t not in TASKS]
@@ -95,7 +96,10 @@ def probe_frames(
             for b in seed_batches(s):  # the evaluation's batch shapes: its reset/observe compiles serve here
                 state = sim.reset(jnp.stack([jax.random.PRNGKey(x) for x in b]))
                 batches.append({k: np.asarray(v) for k, v in sim.observe(state).items()}
-                               | {"target": np.asarray(sim.oracle_target(state))})
+                               | {"target": np.asarray(sim.oracle_target(state)),
+                                  "distractors": np.asarray(state.data.xpos[:, env.world.dis_body]),
+                                  # an inactive distractor's parking weld is on (benchmarks.sim.task)
+                                  "distractor_on": ~np.asarray(state.data.eq_active[:, env.world.dis_eq])})
             raw = {k: np.concatenate([b[k] for b in batches])[:n] for k in batches[0]}
             target = raw.pop("target").astype(np.float64)
             ee = np.stack([raw["state"][:, 0:3], raw["state"][:, 4:7]], 1).astype(np.float64)
@@ -103,6 +107,11 @@ def probe_frames(
                     "seed": np.asarray(s), "instruction": [env.instruction] * n, "task": [task] * n,
                     "config": [config] * n}
             parts.append(raw)
+    slots = max(p["distractors"].shape[1] for p in parts)  # pad the parts without distractors (Clean)
+    for p in parts:
+        pad = ((0, 0), (0, slots - p["distractors"].shape[1]))
+        p["distractors"] = np.pad(p["distractors"].astype(np.float64), (*pad, (0, 0)))
+        p["distractor_on"] = np.pad(p["distractor_on"], pad)
     return {k: _concat([p[k] for p in parts]) for k in parts[0]}
 
 
@@ -229,16 +238,59 @@ def diagnose(
         ok, p_tok = cells["in_view"], g.bank.num_tokens
         nbr = np.asarray(_cell_masks(jnp.asarray(cells["cell"]), g.bank.grid_hw)[1], np.float64).sum(1)
         mean = lambda x: (x[ok].mean(0).tolist() if ok.any() else None)  # over frames in view: [M, h]
+        objects = object_masks(frames, g.bank.grid_hw, last.host_cfg.image_hw)
         out["attention"] = {
             "step": steps[-1], "blocks": blocks, "num_tokens": p_tok, "frames_in_view": int(ok.sum()),
             "mass_cell": mean(per[-1]["mass_cell"]), "mass_3x3": mean(per[-1]["mass_3x3"]),
             "uniform_cell": 1.0 / p_tok, "uniform_3x3": float(nbr[ok].mean() / p_tok) if ok.any() else None,
             "entropy": mean(per[-1]["entropy"]), "entropy_max": float(np.log(p_tok)),
+            "distractors": distractor_attention(per[-1]["view_attention"][:, :, 0], *objects),
         }
     if pictures > 0:
         out["pictures"] = _pictures(frames, steps, per, blocks, g.bank.grid_hw, last.host_cfg.image_hw,
                                     pictures)
     return out
+
+
+def object_masks(
+    frames: Mapping[str, Any], grid_hw: tuple[int, int], image_hw: tuple[int, int]
+) -> tuple[Float[np.ndarray, "n p"], Float[np.ndarray, "n d p"]]:
+    """Primary-view 3x3 cell masks of the target and of each active distractor (zeros when out of view or
+    inactive); a distractor's cells that are also the target's are left out of its mask."""
+    n, d = frames["distractor_on"].shape
+    rep = lambda x: np.repeat(np.asarray(x)[:, None], d, 1).reshape(n * d, *np.shape(x)[1:])  # noqa: E731
+    K, T = frames["K"][:, 0], frames["T_cam_to_world"][:, 0]
+    target = np.asarray(_cell_masks(jnp.asarray(target_cells(frames["target"], K, T, grid_hw,
+                                                             image_hw)["cell"]), grid_hw)[1], np.float64)
+    if d == 0:
+        return target, np.zeros((n, 0, target.shape[1]))
+    cells = target_cells(frames["distractors"].reshape(n * d, 3), rep(K), rep(T), grid_hw, image_hw)["cell"]
+    dis = np.asarray(_cell_masks(jnp.asarray(cells), grid_hw)[1], np.float64).reshape(n, d, -1)
+    return target, dis * frames["distractor_on"][:, :, None] * (1.0 - target[:, None])
+
+
+def distractor_attention(
+    probs: Float[np.ndarray, "n m p"], target: Float[np.ndarray, "n p"], dis: Float[np.ndarray, "n d p"]
+) -> dict[str, Any]:
+    """Does the attention find the target or any object? On the frames with the target and >= 1 distractor
+    in view, per grafted block: the mass on the target's 3x3 cells, the mean mass on one distractor's, and
+    how often the target's cells get more attention per cell than every distractor's (chance: 1 / (1 +
+    distractors); per cell because a mask clipped at the grid's edge has fewer cells)."""
+    shown = dis.sum(-1) > 0  # [n d]
+    ok = (target.sum(-1) > 0) & shown.any(-1)
+    if not ok.any():
+        return {"frames": 0}
+    target, dis, shown = target[ok], dis[ok], shown[ok]
+    m_t = np.einsum("nmp,np->nm", probs[ok], target)
+    m_d = np.einsum("nmp,ndp->nmd", probs[ok], dis)
+    per_dis = (m_d * shown[:, None]).sum(-1) / shown.sum(-1)[:, None]
+    dens_d = m_d / np.maximum(dis.sum(-1), 1.0)[:, None]
+    best = np.where(shown[:, None], dens_d, -1.0).max(-1)
+    m_t_dens = m_t / target.sum(-1)[:, None]
+    return {"frames": int(ok.sum()), "mass_3x3_target": m_t.mean(0).tolist(),
+            "mass_3x3_per_distractor": per_dis.mean(0).tolist(),
+            "target_first": (m_t_dens > best).mean(0).tolist(),
+            "chance_first": float((1.0 / (1.0 + shown.sum(-1))).mean())}
 
 
 def picture_frames(n_frames: int, pictures: int) -> list[int]:
@@ -567,6 +619,12 @@ def run(
     print(f"||delta||/||H|| per block {diag['blocks']}: {diag['delta_ratio']['ratio']}")
     print(f"attention (step {at['step']}): 3x3 mass {at['mass_3x3']} vs uniform {at['uniform_3x3']}, "
           f"entropy {at['entropy']} vs ln P {at['entropy_max']:.3f}")
+    dis = at["distractors"]
+    if dis["frames"]:
+        print(f"target vs distractors on {dis['frames']} frames, per block: 3x3 mass target "
+              f"{np.round(dis['mass_3x3_target'], 3).tolist()} vs one distractor "
+              f"{np.round(dis['mass_3x3_per_distractor'], 3).tolist()}; target first "
+              f"{np.round(dis['target_first'], 2).tolist()} (chance {dis['chance_first']:.2f})")
     for ck in diag.get("pictures", {}).get("checkpoints", []):
         print(f"attention picture (step {ck['step']}): {ck['png']}")
     print(f"wrote {path}")

@@ -55,6 +55,31 @@ def test_selection_oracle_closed_forms():
     assert abs(noise["auc"] - 0.5) < 0.1 and noise["top_k_hit"] < 0.25
 
 
+def test_distractor_oracle_closed_forms():
+    """A token feature that is 1 on the target's cells: AUC 1 against the distractors' cells and the target
+    first on every frame; the table's cells (neither) play no part, so a feature that tells only objects
+    from the table scores AUC 0.5 (all ties) and never puts the target first. Frames without a distractor
+    are left out; chance is the mean 1 / (1 + distractors)."""
+    grid, n = (6, 8), 40
+    p_tok = grid[0] * grid[1]
+    rng = np.random.default_rng(1)
+    nbr = lambda c: np.asarray(R._cell_masks(jnp.asarray(c), grid)[1], np.float64)  # noqa: E731
+    target = nbr(np.full(n, 1 * 8 + 1))
+    dis = np.stack([nbr(np.full(n, 4 * 8 + 5)), nbr(np.full(n, 1 * 8 + 6))], 1)
+    dis[::2, 1] = 0.0  # every other frame shows one distractor
+    dis[3] = 0.0  # and one frame none
+    obj = target + dis.sum(1)
+    tokens = np.concatenate([target[..., None], obj[..., None], rng.normal(size=(n, p_tok, 2))], -1)
+    res = R.distractor_oracle(tokens[:20], (target[:20], dis[:20]), tokens[20:], (target[20:], dis[20:]),
+                              alpha=1e-6)
+    assert res["auc"] == 1.0 and res["target_first"] == 1.0
+    assert res["frames_fit"] == 19 and res["frames_held_out"] == 20
+    assert res["chance_first"] == pytest.approx((1 / 2 + 1 / 3) / 2)
+    blind = R.distractor_oracle(tokens[:20, :, 1:2], (target[:20], dis[:20]), tokens[20:, :, 1:2],
+                                (target[20:], dis[20:]))
+    assert blind["auc"] == 0.5 and blind["target_first"] == 0.0
+
+
 @pytest.fixture(scope="module")
 def setup():
     backbone = load_backbone("benchmarks/assets/minirecon_cpu")

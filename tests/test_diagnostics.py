@@ -112,6 +112,38 @@ def test_attention_stats_closed_forms():
     assert np.all(np.asarray(ent) == 0.0)
 
 
+def test_object_masks_and_distractor_attention_closed_forms():
+    """object_masks: each active distractor's mask is the 3x3 of its projected cell minus the target's
+    cells, an inactive one's is empty. distractor_attention: uniform attention gives every object its
+    cells' share and never puts the target first (ties); attention on the target's cells alone puts it
+    first on every frame; chance is the mean 1 / (1 + distractors shown)."""
+    r = np.random.default_rng(5)
+    n = 6
+    K, T = _camera(r, n)
+    K, T = np.repeat(K[:1], n, 0), np.repeat(T[:1], n, 0)  # one camera: cells from known points below
+    pix = np.asarray(geometry.grid_pixels(GRID, IMAGE))
+    at = lambda cell: np.asarray(geometry.backproject(  # noqa: E731  the world point a cell stands for
+        jnp.full((1,), 0.9), jnp.asarray(K[0]), jnp.asarray(T[0]), jnp.asarray(pix[cell][None]))[0][0])
+    t_cell, d_cells = 5 * 24 + 7, [[5 * 24 + 9, 12 * 24 + 3, 0], [9 * 24 + 12, 0, 0]] * 3
+    frames = {"K": K[:, None], "T_cam_to_world": T[:, None], "target": np.stack([at(t_cell)] * n),
+              "distractors": np.array([[at(c) for c in row] for row in d_cells]),
+              "distractor_on": np.array([[True, True, False], [True, False, False]] * 3)}
+    target, dis = D.object_masks(frames, GRID, IMAGE)
+    nbr = lambda c: np.asarray(D._cell_masks(jnp.array([c]), GRID)[1][0], np.float64)  # noqa: E731
+    np.testing.assert_array_equal(target, np.stack([nbr(t_cell)] * n))
+    np.testing.assert_array_equal(dis[0, 0], nbr(5 * 24 + 9) * (1 - nbr(t_cell)))  # 3 cells overlap
+    assert dis[0, 0].sum() == 6 and dis[0, 1].sum() == 9 and dis[0, 2].sum() == 0 and dis[1, 1].sum() == 0
+    uniform = np.full((n, 2, P), 1.0 / P)
+    res = D.distractor_attention(uniform, target, dis)
+    assert res["frames"] == n and res["target_first"] == [0.0, 0.0]
+    np.testing.assert_allclose(res["mass_3x3_target"], 9 / P)
+    np.testing.assert_allclose(res["mass_3x3_per_distractor"], (7.5 + 9) / 2 / P)  # (6 + 9) / 2, then 9
+    assert res["chance_first"] == pytest.approx((1 / 3 + 1 / 2) / 2)
+    on_target = np.broadcast_to((target / 9.0)[:, None], (n, 2, P))
+    assert D.distractor_attention(on_target, target, dis)["target_first"] == [1.0, 1.0]
+    assert D.distractor_attention(uniform, target, np.zeros((n, 0, P))) == {"frames": 0}
+
+
 @pytest.fixture(scope="module")
 def frames():
     return D.probe_frames(["touch_top"], ["clean"], "3000000:16", IMAGE)
@@ -134,6 +166,27 @@ def test_probe_frames_target_geometry(frames):
         D.probe_frames(["touch_top"], ["clean"], "4000000:2", IMAGE)
     with pytest.raises(ValueError, match="tasks"):
         D.probe_frames(["no_such_task"], ["clean"], "3000000:2", IMAGE)
+
+
+@pytest.mark.slow  # compiles the Randomized world's reset and renderer (~30 s)
+def test_probe_frames_record_the_randomized_distractors():
+    """Randomized scenes activate distractor slots 0..count-1 (count 1-3: slot 0 always) and rest them on
+    the table, clear of the target; parked ones sit at benchmarks.sim.world.PARK. Clean ones have none,
+    padded to the same slots when both configs are probed together."""
+    from benchmarks.sim.world import PARK
+
+    f = D.probe_frames(["touch_top"], ["clean", "randomized"], "3000000:6", IMAGE)
+    on, xyz, clean = f["distractor_on"], f["distractors"], np.asarray(f["config"]) == "clean"
+    assert on.shape == (12, 3) and xyz.shape == (12, 3, 3)
+    assert not on[clean].any() and np.all(xyz[clean] == 0.0)
+    r_on, r_xyz = on[~clean], xyz[~clean]
+    assert r_on[:, 0].all() and np.all(np.diff(r_on.astype(int), axis=1) <= 0)  # a prefix of the slots
+    parked = np.array(PARK) + np.array([[0.2 * i, 0.0, 0.0] for i in range(3)])  # world.py's parking poses
+    np.testing.assert_allclose(np.where(r_on[..., None], parked, r_xyz), np.broadcast_to(parked, r_xyz.shape),
+                               atol=1e-5)
+    assert np.all(np.abs(r_xyz[r_on][:, 2]) < 0.1)  # on the table (its top is near z = 0)
+    gap = np.linalg.norm(r_xyz[:, :, :2] - f["target"][~clean, None, :2], axis=-1)
+    assert np.all(gap[r_on] > 0.115 - 1e-6)  # reset keeps them 11.5 cm from the box's centre
 
 
 @pytest.fixture(scope="module")

@@ -67,6 +67,14 @@ HOST_PRESETS = {
 }
 
 
+def xla_flops_of(compiled) -> float:
+    """XLA's FLOP count of a compiled executable (NaN where the backend reports none; older jax returns a
+    list of one dict per device program)."""
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float(cost.get("flops", float("nan"))) if cost else float("nan")
+
+
 def _setup(host: str, batch: int | None, microbatches: int | None, n_frames: int) -> SimpleNamespace:
     """The host's train step as benchmarks.train builds it, on n_frames synthetic frames (random taps for
     a grafted host), with its initial state and the trainer's per-step batch assembly host_batch(i)."""
@@ -116,9 +124,7 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
         base = _setup(f"{host}_base", batch, microbatches, n_frames)
         base.compiled = jax.jit(base.train_step, compiler_options=cpu_compiler_options()).lower(
             base.state, base.host_batch(0)).compile()
-        base_cost = base.compiled.cost_analysis()
-        base_cost = base_cost[0] if isinstance(base_cost, list) else base_cost
-        base.flops_xla = float(base_cost.get("flops", float("nan"))) if base_cost else float("nan")
+        base.flops_xla = xla_flops_of(base.compiled)
         base.resident = jax.device_put(base.host_batch(0))
         jax.block_until_ready(base.compiled(base.state, base.resident))
         base.step_s = []
@@ -132,9 +138,7 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
         t0 = time.perf_counter()
         compiled[name] = jax.jit(train_step, compiler_options=options).lower(state, host_batch(0)).compile()
         compile_s[name] = time.perf_counter() - t0
-    cost = compiled["trainer"].cost_analysis()
-    cost = cost[0] if isinstance(cost, list) else cost
-    xla_flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    xla_flops = xla_flops_of(compiled["trainer"])
 
     resident = jax.device_put(host_batch(0))
     for fn in compiled.values():
