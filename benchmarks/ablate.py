@@ -123,6 +123,11 @@ ARMS: dict[str, Arm] = {
     # state (Task.oracle_target) reach the policy in training and evaluation alike.
     "oracle_attention": Arm("the graft with its primary attention replaced by the target's 3x3 cells "
                             "(perfect selection: its upper bound)", host={"oracle": "attention"}),
+    # As sharp as the taught attention (attention_loss_w01: 0.12 of the mass on the 3x3 cells) and never
+    # wrong: 0.1 on the target's cells plus the uniform share (3x3 mass 0.1 + 0.9 x 9/432 = 0.119)
+    "oracle_attention_soft": Arm("oracle_attention with 0.1 of the mass on the target's cells, the rest "
+                                 "uniform (a taught attention's sharpness, never wrong)",
+                                 host={"oracle": "attention", "oracle_mass": 0.1}),
     "oracle_token": Arm("no graft; the true target - end-effector offsets as one extra observation token "
                         "(what the geometry could buy)", recipe="mini_base_fair", mode="base",
                         host={"oracle": "token"}),

@@ -228,7 +228,8 @@ def oracle_inputs(raw: Mapping[str, Any], cfg: Any) -> dict[str, np.ndarray]:
     target xyz raw["target"] [b 3] (a shard's, or the env's at evaluation: Task.oracle_target).
 
     "attention": uniform weights over the 3x3 primary-view cells around the target's projection (the
-    diagnostics' target neighbourhood), over every cell where the target is out of view (mean pooling).
+    diagnostics' target neighbourhood), over every cell where the target is out of view (mean pooling);
+    with cfg.oracle_mass m < 1, m times those weights plus (1 - m) / P on every cell.
     "token": oracle_offset, the target minus each end effector [b 2 3] (state xyz of the left, right TCP).
     A graft with an attention_loss gets the same weights as its loss's target wherever raw has a target
     (training frames); evaluation passes none to it.
@@ -255,7 +256,11 @@ def oracle_inputs(raw: Mapping[str, Any], cfg: Any) -> dict[str, np.ndarray]:
                         cfg.image_hw)["cell"]
     w = np.asarray(cell_masks(jnp.asarray(cell), grid)[1], np.float64)
     w[cell < 0] = 1.0
-    return {"oracle_attention": (w / w.sum(1, keepdims=True)).astype(np.float32)}
+    w /= w.sum(1, keepdims=True)
+    if oracle == "attention":  # an attention_loss's target stays the sharp mask
+        m = float(getattr(cfg, "oracle_mass", 1.0))
+        w = m * w + (1.0 - m) / w.shape[1]
+    return {"oracle_attention": w.astype(np.float32)}
 
 
 def delta_actions(

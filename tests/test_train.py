@@ -378,6 +378,14 @@ def test_oracle_inputs_are_their_closed_forms_and_need_the_target():
     grid[8:11, 11:14] = 1 / 9  # pixel (48, 36) -> cell (36 * 18 // 72, 48 * 24 // 96) = (9, 12)
     np.testing.assert_allclose(w[0], grid.ravel(), rtol=1e-6)
     np.testing.assert_allclose(w[1], np.full(432, 1 / 432), rtol=1e-6)
+    soft = T.TrainConfig(host="dit_tiny", backbone=None,
+                         host_overrides=HostOverrides(oracle="attention", oracle_mass=0.1)).host_config()
+    ws = policy.oracle_inputs(f, soft)["oracle_attention"]  # 0.1 on the cells, 0.9 spread uniformly
+    np.testing.assert_allclose(ws[0], 0.1 * grid.ravel() + 0.9 / 432, rtol=1e-6)
+    np.testing.assert_allclose(ws[1], np.full(432, 1 / 432), rtol=1e-6)
+    with pytest.raises(ValueError, match="oracle_mass"):
+        T.TrainConfig(host="dit_tiny", backbone=None,
+                      host_overrides=HostOverrides(oracle="attention", oracle_mass=0.0)).host_config()
     with pytest.raises(ValueError, match="target"):
         policy.oracle_inputs({k: v for k, v in f.items() if k != "target"}, cfg.host_config())
     assert policy.oracle_inputs(f, T.TrainConfig(host="dit_tiny", backbone=None).host_config()) == {}

@@ -61,7 +61,8 @@ class HostOverrides:
     # the oracle ablations (benchmarks.ablate): "attention" replaces the graft's primary attention by the
     # target's cells, "token" adds the true target offsets as one observation token (families with `oracle`)
     oracle: Literal["none", "attention", "token"] | None = None
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("oracle",)  # absent from configs written before it
+    oracle_mass: float | None = None  # "attention": the share on the target's cells (the rest uniform)
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("oracle", "oracle_mass")  # absent from older configs
 
     def __post_init__(self):
         for name in ("horizon", "num_steps"):
@@ -73,9 +74,10 @@ class HostOverrides:
         does not fit."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         fields = {k: v for k, v in fields.items() if v is not None}
-        if "oracle" in fields and not hasattr(cfg, "oracle"):
-            raise ValueError(f"oracle: the {type(cfg).__name__} host has no oracle inputs (the dit family "
-                             f"has), got {fields['oracle']!r}")
+        for name in ("oracle", "oracle_mass"):
+            if name in fields and not hasattr(cfg, name):
+                raise ValueError(f"{name}: the {type(cfg).__name__} host has no oracle inputs (the dit "
+                                 f"family has), got {fields[name]!r}")
         if "stem_strides" in fields:
             fields["image"] = dataclasses.replace(cfg.image, stem_strides=fields.pop("stem_strides"))
         return cfg.refit(**fields) if fields else cfg

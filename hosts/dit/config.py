@@ -51,7 +51,10 @@ class DiTConfig:
     # the target's cells as its primary attention; "token" appends one observation token of the true
     # target offsets (hosts.core.model.oracle_features)
     oracle: Literal["none", "attention", "token"] = "none"
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("oracle",)  # absent from configs written before it: "none"
+    # "attention" only: the share of the mass on the target's cells, the rest uniform over every cell
+    # (1: perfect selection; below it, a selection as sharp as a taught one, and never wrong)
+    oracle_mass: float = 1.0
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("oracle", "oracle_mass")  # absent from older configs
 
     def __post_init__(self):
         require(isinstance(self.image, ImageEncoderConfig), "image", self.image, "an ImageEncoderConfig")
@@ -66,6 +69,8 @@ class DiTConfig:
                 "image_hw", self.image_hw, f"(H, W) of positive multiples of image.patch {p}")
         check_graft(self, self.depth, self.width, "DiT width")
         require(self.oracle in ORACLES, "oracle", self.oracle, f"one of {ORACLES}")
+        require(isinstance(self.oracle_mass, (int, float)) and 0.0 < self.oracle_mass <= 1.0, "oracle_mass",
+                self.oracle_mass, "a fraction in (0, 1]")
 
     @property
     def grafted_blocks(self) -> tuple[int, ...]:
