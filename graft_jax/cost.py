@@ -28,10 +28,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from typing import Annotated, Literal
+from typing import Literal
 
 import jax
-import tyro
 from flax import nnx
 
 from graft_jax.config import PRESETS, GraftConfig, preset
@@ -153,11 +152,13 @@ class CostArgs:
     json: bool = False
     """print JSON instead of the table"""
     mode: Literal["strict", "paper"] = "strict"
-    preset: Annotated[tuple[Literal[tuple(sorted(PRESETS))], ...], tyro.conf.UseAppendAction] = ()  # type: ignore[valid-type]
-    """repeatable; default: the table"""
+    preset: tuple[Literal[tuple(sorted(PRESETS))], ...] = ()  # type: ignore[valid-type]
+    """one or more presets; default: the table"""
 
 
 def main(argv=None) -> int:
+    import tyro  # the CLI's parser (the [bench] extra); cost_table needs only the core install
+
     args = tyro.cli(CostArgs, args=argv, description=__doc__.split("\n")[0])
     rows = cost_table(tuple(args.preset or PAPER_TABLE), mode=args.mode)
     print(json.dumps(rows, indent=2) if args.json else format_table(rows))

@@ -23,7 +23,6 @@ from typing import Literal
 import jax
 import jax.numpy as jnp
 import numpy as np
-import tyro
 from flax import nnx
 
 from graft_jax.config import PRESETS, GraftConfig, preset
@@ -183,6 +182,8 @@ class InvariantArgs:
 
 
 def main(argv=None) -> int:
+    import tyro  # the CLI's parser (the [bench] extra); check_invariant needs only the core install
+
     args = tyro.cli(InvariantArgs, args=argv)
     if args.checkpoint:
         graft, cfg, _ = load_graft(args.checkpoint, args.step)

@@ -14,30 +14,56 @@ from pathlib import Path
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-# Poison the two packages, then import every graft_jax and hosts module: any import of them fails.
-_SCRIPT = """
+# The core install (pyproject's dependencies) is jax, flax, optax, orbax, jaxtyping and numpy. Poison every
+# package the extras bring, import every graft_jax and hosts module, then run the invariant on a random
+# graft: any import of an extra fails, and Proposition 1's zero drift must come out bitwise.
+# (msgpack is not among them: flax itself imports it.)
+EXTRAS = ("mujoco", "rerun", "cv2", "tyro", "tqdm", "augmax", "gymnasium", "websockets", "matplotlib",
+          "pyarrow", "safetensors", "benchmarks")
+_SCRIPT = f"""
 import importlib, pkgutil, sys
-for name in ("mujoco", "rerun"):
+for name in {EXTRAS!r}:
     sys.modules[name] = None
 import graft_jax, hosts
 mods = []
 for pkg in (graft_jax, hosts):
     for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
-        if not m.name.endswith("__main__"):
+        if not m.name.endswith("__main__"):  # the CLIs parse with tyro, an extra
             importlib.import_module(m.name)
             mods.append(m.name)
-assert not any(k.startswith(("benchmarks", "mujoco", "rerun")) and sys.modules[k] is not None
-               for k in sys.modules), sorted(k for k in sys.modules if k.startswith("benchmarks"))
+assert not any(k.split(".")[0] in {EXTRAS!r} and sys.modules[k] is not None for k in sys.modules), \
+    sorted(k for k in sys.modules if k.split(".")[0] in {EXTRAS!r})
+from graft_jax.config import preset
+from graft_jax.invariant import check_invariant, random_graft
+report = check_invariant(random_graft(preset("mini"), 3), preset("mini"), 0)
+assert report.criterion == "strict" and len(report.blocks) == preset("mini").num_blocks
+assert all(b.bitwise_zero and b.max_abs_zero == 0.0 and b.min_norm_nonzero > 0 for b in report.blocks)
 print(len(mods))
 """
 
 
-def test_graft_jax_and_hosts_import_without_mujoco_rerun_or_benchmarks():
+def test_graft_jax_and_hosts_import_and_run_the_invariant_on_the_core_install():
     env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
     cmd = [sys.executable, "-c", _SCRIPT]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert int(out.stdout.strip().splitlines()[-1]) >= 15  # every module of both packages was imported
+
+
+def test_the_core_dependencies_are_the_six_the_extras_are_the_rest():
+    """pyproject: the core install lists jax, flax, optax, orbax-checkpoint, jaxtyping and numpy only; every
+    package poisoned above comes from an extra, and dev (what make installs) pulls in every extra."""
+    import tomllib
+
+    project = tomllib.loads((Path(ROOT) / "pyproject.toml").read_text())["project"]
+    name = lambda req: re.split(r"[<>=\[ ;]", req, maxsplit=1)[0]  # noqa: E731
+    assert sorted(map(name, project["dependencies"])) == sorted(
+        ["jax", "flax", "optax", "orbax-checkpoint", "jaxtyping", "numpy"])
+    extras = project["optional-dependencies"]
+    assert "spatial-graft[bench,viz,serve]" in extras["dev"]
+    provided = {name(r) for k in ("bench", "viz", "serve", "dev") for r in extras[k]}
+    imports = {"cv2": "opencv-python-headless", "rerun": "rerun-sdk"}
+    assert {imports.get(m, m) for m in EXTRAS if m != "benchmarks"} <= provided
 
 
 PACKAGES = ("graft_jax", "hosts", "benchmarks")

@@ -12,7 +12,6 @@ from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from tqdm.auto import tqdm
 
 
 class MetricsLog:
@@ -38,6 +37,8 @@ class Progress:
     """tqdm over [start, total) steps; `update(step, metrics)` shows loss and steps/s (tqdm gives ETA)."""
 
     def __init__(self, total: int, start: int = 0, desc: str = "train", disable: bool | None = None):
+        from tqdm.auto import tqdm  # the [bench] extra: a training run's bar, not the core install
+
         self._bar = tqdm(total=total, initial=start, desc=desc, dynamic_ncols=True, disable=disable)
         self._t0, self._s0, self._last = time.perf_counter(), start, start
 

@@ -10,12 +10,16 @@ come from the backbone's taps and the measured depth, whose geometry a crop woul
 
 from __future__ import annotations
 
-import augmax
+from typing import TYPE_CHECKING
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from hosts.core.model import Observation
+
+if TYPE_CHECKING:
+    import augmax
 
 CROP_FRACTION = 0.95
 ROTATION_DEG = 5.0
@@ -23,6 +27,8 @@ ROTATION_DEG = 5.0
 
 def view_augmentation(h: int, w: int, wrist: bool) -> augmax.Chain:
     """The augmax chain of one view [h w 3] in [0, 1] (openpi's: geometry off for wrist views)."""
+    import augmax  # the [bench] extra: the core install (graft_jax, hosts) runs without it
+
     geometric = [] if wrist else [
         augmax.RandomCrop(int(w * CROP_FRACTION), int(h * CROP_FRACTION)),
         augmax.Resize(w, h),
