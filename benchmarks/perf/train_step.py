@@ -64,6 +64,8 @@ HOST_PRESETS = {
     "pi05_tiny_base": "pi05_mini_base",  # pi05_tiny's --vs-base
     "dit_mini_base": "dit_mini_base",  # floor from XLA's FLOP count (no analytic DiT count yet)
     "dit_mini": "dit_mini_graft",  # the experiment's grafted host (--vs-base: beside dit_mini_base)
+    "dit_tiny": "dit_mini_graft",  # tests (benchmarks.perf.graft_cost)
+    "dit_tiny_base": "dit_mini_base",
 }
 
 
@@ -75,15 +77,31 @@ def xla_flops_of(compiled) -> float:
     return float(cost.get("flops", float("nan"))) if cost else float("nan")
 
 
-def _setup(host: str, batch: int | None, microbatches: int | None, n_frames: int) -> SimpleNamespace:
+def provenance(module: str) -> dict:
+    """command (this process's arguments after `python -m module`), date, device and versions: the head of
+    every JSON the perf scripts here write."""
+    dev = jax.devices()[0]
+    return {
+        "command": f"python -m {module} " + " ".join(sys.argv[1:]),
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "device": {"platform": dev.platform, "kind": dev.device_kind, "cpus": os.cpu_count(),
+                   "machine": platform.machine(), "load_avg_end": list(os.getloadavg())},
+        "versions": {"python": platform.python_version(), "jax": jax.__version__},
+    }
+
+
+def _setup(host: str, batch: int | None, microbatches: int | None, n_frames: int,
+           tap_pool: int | None = None) -> SimpleNamespace:
     """The host's train step as benchmarks.train builds it, on n_frames synthetic frames (random taps for
-    a grafted host), with its initial state and the trainer's per-step batch assembly host_batch(i)."""
+    a grafted host), with its initial state, graphdef and the trainer's per-step batch assembly
+    host_batch(i). tap_pool: the bank's (benchmarks.train's graft_tap_pool; None: the preset's)."""
     tcfg = T.get_preset(HOST_PRESETS[host])
     batch = batch or tcfg.batch_size
     microbatches = microbatches or tcfg.microbatches
     dtype = jnp.bfloat16 if tcfg.dtype == "bfloat16" else jnp.float32  # as benchmarks.train
-    cfg = policy.host_config(host)
-    probe = cfg if cfg.graft is not None else policy.host_config(host.removesuffix("_base"))
+    cfg = policy.host_config(host, tap_pool=tap_pool)
+    probe = cfg if cfg.graft is not None else policy.host_config(host.removesuffix("_base"),
+                                                                 tap_pool=tap_pool)
     frames = synthetic_frames(probe, n_frames, 0)
     norm = fit_norm_stats(frames["state"], frames["actions"])
     frame = policy.fit_frame_from(frames, probe.graft.bank.grid_hw)
@@ -107,14 +125,14 @@ def _setup(host: str, batch: int | None, microbatches: int | None, n_frames: int
         raw["instruction"] = [frames["instruction"][j] for j in idx]
         return policy.to_batch(raw, cfg, norm, None if taps is None else tuple(t[idx] for t in taps))
 
-    return SimpleNamespace(cfg=cfg, batch=batch, microbatches=microbatches, dtype=dtype,
+    return SimpleNamespace(cfg=cfg, batch=batch, microbatches=microbatches, dtype=dtype, graphdef=graphdef,
                            train_step=make_train_step(loss, opts, groups, 1.0, microbatches),
                            state=init_train_state(params, opts, 0), host_batch=host_batch)
 
 
 def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
-        microbatches: int | None = None, vs_base: bool = False) -> dict:
-    s = _setup(host, batch, microbatches, n_frames)
+        microbatches: int | None = None, vs_base: bool = False, tap_pool: int | None = None) -> dict:
+    s = _setup(host, batch, microbatches, n_frames, tap_pool)
     cfg, batch, microbatches, dtype, train_step, state, host_batch = (
         s.cfg, s.batch, s.microbatches, s.dtype, s.train_step, s.state, s.host_batch)
     base = None
@@ -182,14 +200,10 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
     med = {n: statistics.median(v) for n, v in step_s.items()}
     med_step, med_loop = med["trainer"], statistics.median(loop_s)
     xla_default = med.get("xla_default")
-    dev = jax.devices()[0]
     return {
-        "command": "python -m benchmarks.perf.train_step " + " ".join(sys.argv[1:]),
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "device": {"platform": dev.platform, "kind": dev.device_kind, "cpus": os.cpu_count(),
-                   "machine": platform.machine(), "load_avg_end": list(os.getloadavg())},
-        "versions": {"python": platform.python_version(), "jax": jax.__version__},
-        "host": host, "train_preset": HOST_PRESETS[host], "batch": batch, "microbatches": microbatches,
+        **provenance("benchmarks.perf.train_step"),
+        "host": host, "tap_pool": None if cfg.graft is None else cfg.graft.bank.tap_pool,
+        "train_preset": HOST_PRESETS[host], "batch": batch, "microbatches": microbatches,
         "dtype": jnp.dtype(dtype).name,
         "steps_timed": steps, "params": counts,
         "flops_floor": train_flops, "flops_source": flops_source, "flops_xla": xla_flops,
@@ -223,11 +237,14 @@ class StepArgs:
     out: str | None = None
     vs_base: bool = False
     """also time the grafted host's *_base step, interleaved in the same loop: graft_over_base in the JSON"""
+    tap_pool: int | None = None
+    """the bank's tap_pool (benchmarks.train's graft_tap_pool: 2 pools the 18x24 taps onto a 9x12 bank);
+    default: the preset's"""
 
 
 def main(argv: list[str] | None = None) -> dict:
     a = tyro.cli(StepArgs, args=argv, description=__doc__.splitlines()[0])
-    rec = run(a.host, a.batch, a.steps, microbatches=a.microbatches, vs_base=a.vs_base)
+    rec = run(a.host, a.batch, a.steps, microbatches=a.microbatches, vs_base=a.vs_base, tap_pool=a.tap_pool)
     kind = re.sub(r"[^a-z0-9]+", "_", rec["device"]["platform"]).strip("_")
     path = a.out or os.path.join("benchmarks", "results", f"train_step_{kind}_{a.host}.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
