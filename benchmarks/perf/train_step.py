@@ -82,7 +82,7 @@ def provenance(module: str) -> dict:
     every JSON the perf scripts here write."""
     dev = jax.devices()[0]
     return {
-        "command": f"python -m {module} " + " ".join(sys.argv[1:]),
+        "command": " ".join([f"python -m {module}", *sys.argv[1:]]),
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "device": {"platform": dev.platform, "kind": dev.device_kind, "cpus": os.cpu_count(),
                    "machine": platform.machine(), "load_avg_end": list(os.getloadavg())},
