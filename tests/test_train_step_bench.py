@@ -67,6 +67,7 @@ def test_graft_cost_analytic_counts_are_two_flops_per_weight_per_token():
     assert jax.tree.leaves(ana) and all(v > 0 for v in jax.tree.leaves(ana))
 
 
+@pytest.mark.slow  # compiles the K/V projection and two hosts' steps (~25 s on 2 loaded cores)
 def test_graft_cost_xla_counts_the_kv_projection_as_its_closed_form():
     """XLA's count of dit_tiny's bank K/V projection, forward and forward + backward: the analytic matmul
     FLOPs plus under 20 % of norms; one train step calls the bank and its K/V once, delta once a block."""
