@@ -179,6 +179,13 @@ ARMS: dict[str, Arm] = {
                                            "keys-only centring and 10x graft learning rate",
                                            train={**SELECTION, "graft_tap_pool": 2,
                                                   "graft_attention_loss": 0.1}),
+    # Where the taught pooled selection (0.8 of the mass, the target first on 90 %) falls short of the
+    # oracle: perfect selection on the same pooled bank, and the taught sharp selection on the paper's grid
+    "pooled_oracle_attention": Arm("oracle_attention on the 2x2-pooled bank (9x12 cells)",
+                                   host={"oracle": "attention"}, train={"graft_tap_pool": 2}),
+    "selection_attention_loss": Arm("the attention loss at weight 0.1 with the selection arm's log gain, "
+                                    "keys-only centring and 10x graft learning rate (18x24)",
+                                    train={**SELECTION, "graft_attention_loss": 0.1}),
 }
 SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection", "attention_loss", "pooled_bank")
 # The sweep `make ablate` runs (the paper's ablations and ours); the oracle, selection and retrain arms of
