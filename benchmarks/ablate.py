@@ -58,17 +58,20 @@ from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
 from graft_jax.config import config_to_dict
 from graft_jax.modes import Mode
+from hosts import GraftOverrides
 
 REFERENCE = "graft"
 
 
 @dataclasses.dataclass(frozen=True)
 class Arm:
-    """One ablation: TrainConfig fields changed over the reference graft (`train`), or an evaluation of
-    another arm's weights (`of`) in another mode or with another sampler step count."""
+    """One ablation: graft switches (`graft`), host fields (`host`) or other TrainConfig fields (`train`)
+    changed over the reference graft, or an evaluation of another arm's weights (`of`) in another mode or
+    with another sampler step count."""
 
     doc: str
-    train: dict = dataclasses.field(default_factory=dict)  # TrainConfig fields of the graft arm replaced
+    graft: dict = dataclasses.field(default_factory=dict)  # hosts.GraftOverrides fields replaced
+    train: dict = dataclasses.field(default_factory=dict)  # other TrainConfig fields replaced (seed, ...)
     host: dict = dataclasses.field(default_factory=dict)  # HostOverrides fields replaced (grafted, oracle)
     of: str | None = None  # evaluate this arm's weights instead of training (None: trains)
     mode: Mode = "graft"  # graft_jax.modes
@@ -84,17 +87,17 @@ class Arm:
 RANDOM_BACKBONE = "random:benchmarks/assets/minirecon_cpu"
 # the three selection switches together (issue 38, step 2): log gain from 10 under a clamp of 100, keys-only
 # centring, the graft's learning rate 10x
-SELECTION = {"graft_logit_gain_param": "log", "graft_logit_gain_init": 10.0, "graft_logit_gain_max": 100.0,
-             "graft_center": "keys", "graft_lr_scale": 10.0}
+SELECTION = {"logit_gain_param": "log", "logit_gain_init": 10.0, "logit_gain_max": 100.0, "center": "keys",
+             "lr_scale": 10.0}
 ARMS: dict[str, Arm] = {
     REFERENCE: Arm("the full graft (the reference arm)"),
     "bank_off": Arm("the reference graft evaluated with zero banks", of=REFERENCE, mode="bank_off"),
     "bank_shuffle": Arm("the reference graft evaluated with another episode's banks", of=REFERENCE,
                         mode="bank_shuffle"),
     "all_blocks": Arm("injection into every block instead of the last third", host={"grafted": "all"}),
-    "no_dropout": Arm("no whole-graft dropout (p_drop = 0)", train={"p_drop": 0.0}),
+    "no_dropout": Arm("no whole-graft dropout (p_drop = 0)", graft={"p_drop": 0.0}),
     "no_warmup": Arm("no graft-only warmup: the host adapts from the first update",
-                     train={"graft_warmup_steps": 0}),
+                     graft={"warmup_steps": 0}),
     "lora": Arm("LoRA host fine-tuning (rank 8) instead of full fine-tuning",
                 train={"finetune": "lora", "lora_rank": 8}),
     "backbone_conv": Arm("the MiniRecon conv variant as the frozen backbone",
@@ -102,17 +105,17 @@ ARMS: dict[str, Arm] = {
     "backbone_random": Arm("the MiniRecon ViT frozen at random init: geometry without learned features",
                            train={"backbone": RANDOM_BACKBONE}),
     "depth_predicted": Arm("the backbone's predicted metric depth instead of the measured one",
-                           train={"bank_depth_source": "predicted"}),
+                           graft={"depth_source": "predicted"}),
     "logits_sqrt": Arm("attention logits gain x q.k / sqrt(head_dim) instead of gain x cosine",
-                       train={"graft_logit_scale": "sqrt_head_dim"}),
+                       graft={"logit_scale": "sqrt_head_dim"}),
     "sampler_5": Arm("the reference graft sampled with 5 Euler steps", of=REFERENCE, num_steps=5),
     "sampler_30": Arm("the reference graft sampled with 30 Euler steps (the paper's)", of=REFERENCE,
                       num_steps=30),
     "world_only": Arm("no end-effector-relative coordinates (world frame only)",
-                      train={"bank_coordinates": "world"}),
-    "camera_only": Arm("camera-frame coordinates only, as SpatialVLA", train={"bank_coordinates": "camera"}),
-    "no_fourier": Arm("raw coordinates, no Fourier features (B = 0)", train={"bank_fourier_bands": 0}),
-    "appearance_only": Arm("appearance only: the taps without geometry", train={"bank_coordinates": "none"}),
+                      graft={"coordinates": "world"}),
+    "camera_only": Arm("camera-frame coordinates only, as SpatialVLA", graft={"coordinates": "camera"}),
+    "no_fourier": Arm("raw coordinates, no Fourier features (B = 0)", graft={"fourier_bands": 0}),
+    "appearance_only": Arm("appearance only: the taps without geometry", graft={"coordinates": "none"}),
     "fair_base": Arm("the base continued for the same steps on the same data (no graft)",
                      recipe="mini_base_fair", mode="base"),
     # Last, so the shards of the arms above keep their arms. Every arm is one trained run, so its difference
@@ -129,19 +132,18 @@ ARMS: dict[str, Arm] = {
     # Candidates that make selection learnable (issue 38, step 2), one switch each, then together. At the
     # paper's gain 3 (clamp 8) even a perfect cosine margin puts 4.5% of the mass on one of 432 cells.
     "log_gain": Arm("the logit gain in log space, g = exp(s), from 10, clamped at 100 (Swin-v2's)",
-                    train={"graft_logit_gain_param": "log", "graft_logit_gain_init": 10.0,
-                           "graft_logit_gain_max": 100.0}),
+                    graft={"logit_gain_param": "log", "logit_gain_init": 10.0, "logit_gain_max": 100.0}),
     "center_keys": Arm("only the keys read centred bank tokens: uniform attention is a mean-pooled path",
-                       train={"graft_center": "keys"}),
-    "graft_lr10": Arm("the graft's learning rate 10x the host's", train={"graft_lr_scale": 10.0}),
+                       graft={"center": "keys"}),
+    "graft_lr10": Arm("the graft's learning rate 10x the host's", graft={"lr_scale": 10.0}),
     "selection": Arm("log gain from 10 (clamp 100), keys-only centring and the graft's 10x learning rate",
-                     train=SELECTION),
+                     graft=SELECTION),
     # Selection taught (issue 38, step 2): the demonstrations' privileged target pulls the primary attention
     # onto its 3x3 cells in training (-log of their mass, every grafted block); the policy acts without it.
     # At uniform attention the term is log(432 / 9) = 3.87, so 0.01 gives it about twice the flow loss.
     "attention_loss": Arm("an auxiliary loss, weight 0.01, pulls the primary attention onto the target's "
                           "3x3 cells in training (no target at test time)",
-                          train={"graft_attention_loss": 0.01}),
+                          graft={"attention_loss": 0.01}),
     # Is it the suite or the budget? The fair base and the oracle token trained 5x longer on the same frames.
     "fair_base_1500": Arm("the fair base trained for 1500 steps (5x) on the same frames",
                           recipe="mini_base_fair", mode="base", steps=1500),
@@ -152,22 +154,22 @@ ARMS: dict[str, Arm] = {
     "fair_base_seed1": Arm("the fair base retrained with training seed 1", recipe="mini_base_fair",
                            mode="base", train={"seed": 1}),
     "selection_seed1": Arm("the selection candidate retrained with training seed 1",
-                           train={**SELECTION, "seed": 1}),
+                           graft=SELECTION, train={"seed": 1}),
     "attention_loss_w01": Arm("the attention_loss candidate at weight 0.1 (10x): does more selection buy "
                               "more?",
-                              train={"graft_attention_loss": 0.1}),
+                              graft={"attention_loss": 0.1}),
     "attention_loss_w01_seed1": Arm("the attention_loss candidate at weight 0.1, training seed 1",
-                                    train={"graft_attention_loss": 0.1, "seed": 1}),
+                                    graft={"attention_loss": 0.1}, train={"seed": 1}),
     "attention_loss_seed1": Arm("the attention_loss candidate retrained with training seed 1",
-                                train={"graft_attention_loss": 0.01, "seed": 1}),
+                                graft={"attention_loss": 0.01}, train={"seed": 1}),
     # Fewer, coarser cells (issue 38, step 2): the same 18x24 taps mean-pooled 2x2 onto a 9x12 bank, so
     # attention picks among 108 cells, not 432 (the target's 3x3 cells are 1/12 of the mass when uniform)
     "pooled_bank": Arm("a 2x2-pooled bank: the 18x24 taps mean-pooled onto 9x12 = 108 cells per view",
-                       train={"graft_tap_pool": 2}),
+                       graft={"tap_pool": 2}),
     # The two together: supervision moved attention (6x uniform) but not success; on 108 coarser cells the
     # target's 3x3 cells cover 4x the table, so the taught attention may land on it, at a quarter of the cost
     "pooled_attention_loss": Arm("the pooled bank with the attention loss at weight 0.1",
-                                 train={"graft_tap_pool": 2, "graft_attention_loss": 0.1}),
+                                 graft={"tap_pool": 2, "attention_loss": 0.1}),
 }
 SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection", "attention_loss", "pooled_bank")
 # The sweep `make ablate` runs (the paper's ablations and ours); the oracle, selection and retrain arms of
@@ -186,7 +188,8 @@ class AblateArgs:
     run: str = "ablate_cpu"  # results: benchmarks/results/<run>/, checkpoints: runs/<run>/<arm>
     # base, data, steps, batch, learning rate, seeds and sampler of every arm (benchmarks.experiment's)
     experiment: ExperimentArgs = ExperimentArgs(
-        data=dataclasses.replace(T.SUITE_DATA, tasks=DEMO_TASKS), steps=300, graft_warmup_steps=50,
+        data=dataclasses.replace(T.SUITE_DATA, tasks=DEMO_TASKS), steps=300,
+        graft=GraftOverrides(warmup_steps=50),
         seeds=f"{TEST_SEEDS.split(':')[0]}:30", diagnostics_seeds=None,
     )
     arms: tuple[str, ...] = PAPER_ARMS
@@ -217,8 +220,8 @@ PRESETS = {
             AblateArgs()),
     "gpu": ("one GPU: the whole suite x 2 configs x 100 test seeds, 3000 steps x batch 128 an arm.",
             AblateArgs(run="ablate_gpu", experiment=dataclasses.replace(
-                ExperimentArgs(), steps=3000, graft_warmup_steps=300, batch_size=128, microbatches=1,
-                diagnostics_seeds=None))),
+                ExperimentArgs(), steps=3000, graft=GraftOverrides(warmup_steps=300), batch_size=128,
+                microbatches=1, diagnostics_seeds=None))),
     "validation": ("the CPU sweep on the validation seeds, every arm (issue 38's too): where recipe choices "
                    "are made.",
                    AblateArgs(run="ablate_validation", arms=tuple(ARMS), experiment=dataclasses.replace(
@@ -230,12 +233,12 @@ def arm_config(a: AblateArgs, name: str, runs: str) -> T.TrainConfig:
     """The TrainConfig of a trained arm: experiment's recipe on the base's host with the arm's switch."""
     arm, x = ARMS[name], a.experiment
     if arm.recipe == "mini_base_fair":
-        cfg = dataclasses.replace(_arm(x, arm.recipe, name, runs), **arm.train)
-        return _longer(_with_host(cfg, arm.host), arm.steps)
-    cfg = _arm(x, arm.recipe, "graft", runs, graft_warmup_steps=x.graft_warmup_steps, backbone=x.backbone,
-               graft_lr_scale=x.graft_lr_scale, graft_logit_scale=x.graft_logit_scale,
-               graft_logit_gain_init=x.graft_logit_gain_init, finetune=x.finetune)
-    return _longer(_with_host(dataclasses.replace(cfg, exp_name=name, **arm.train), arm.host), arm.steps)
+        cfg = _arm(x, arm.recipe, name, runs)
+    else:
+        cfg = _arm(x, arm.recipe, "graft", runs, graft=x.graft, backbone=x.backbone, finetune=x.finetune)
+    cfg = dataclasses.replace(cfg, exp_name=name, **arm.train,
+                              graft=dataclasses.replace(cfg.graft, **arm.graft))
+    return _longer(_with_host(cfg, arm.host), arm.steps)
 
 
 def _longer(cfg: T.TrainConfig, steps: int | None) -> T.TrainConfig:
@@ -323,7 +326,7 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
             cfg, kw = configs[name], {}
             if cfg.backbone and ARMS[name].recipe != "mini_base_fair":
                 bb = _backbone(backbones, cfg.backbone)
-                key = (cfg.backbone, cfg.bank_depth_source == "predicted")
+                key = (cfg.backbone, cfg.graft.depth_source == "predicted")
                 if key not in taps:
                     with clock.stage(f"taps_{name}"):
                         # memory-mapped, one cache per backbone under the sweep's runs: a resumed sweep (or

@@ -25,6 +25,7 @@ import tyro
 from benchmarks import train as T
 from benchmarks.base_asset import ASSET
 from benchmarks.experiment import ExperimentArgs, run_experiment
+from hosts import GraftOverrides
 
 DEMO_TASKS = ("touch_top", "place_relative", "stack_on")
 BUDGET_MIN = 15  # of wall on a quiet 2-core CPU from a fresh clone; the report's stage table checks it
@@ -41,7 +42,7 @@ class DemoArgs:
     data_dir: str = "data/demo"
     backbone: str = "benchmarks/assets/minirecon_cpu"
     steps: int = 120  # of each arm
-    graft_warmup_steps: int = 20
+    graft: GraftOverrides = GraftOverrides(warmup_steps=20)  # the graft arm's switches (hosts.GraftOverrides)
     batch_size: int = 16
     seeds: str = "4000000:30"  # the first 30 seeds of the test range (benchmarks.tasks.seeds)
     num_steps: int = 10  # sampler (Euler) steps at evaluation
@@ -54,13 +55,13 @@ class DemoArgs:
 
 def to_experiment(a: DemoArgs) -> ExperimentArgs:
     if a.fast:
-        a = dataclasses.replace(a, episodes=2, steps=4, graft_warmup_steps=1, batch_size=4,
-                                seeds=f"{a.seeds.split(':')[0]}:2", num_steps=2,
+        a = dataclasses.replace(a, episodes=2, steps=4, graft=dataclasses.replace(a.graft, warmup_steps=1),
+                                batch_size=4, seeds=f"{a.seeds.split(':')[0]}:2", num_steps=2,
                                 data_dir=f"{a.data_dir}_fast", tasks=a.tasks[:1], diagnostics_seeds=None)
     return ExperimentArgs(
         run=a.run, base=a.base, data=T.DataConfig(root=a.data_dir, tasks=a.tasks, configs=a.configs,
                                           frame_stride=a.frame_stride),
-        episodes=a.episodes, backbone=a.backbone, steps=a.steps, graft_warmup_steps=a.graft_warmup_steps,
+        episodes=a.episodes, backbone=a.backbone, steps=a.steps, graft=a.graft,
         batch_size=a.batch_size, seeds=a.seeds, num_steps=a.num_steps, n_exec=a.n_exec,
         collect_batch=a.episodes, record=a.record, diagnostics_seeds=a.diagnostics_seeds,
         budget_min=None if a.fast else BUDGET_MIN,

@@ -48,7 +48,7 @@ from graft_jax.backbone import load_backbone
 from graft_jax.config import config_from_dict, config_to_dict
 from graft_jax.modes import MODES, Mode
 from graft_jax.train import CheckpointManager, fingerprint
-from hosts import HostOverrides, family_name
+from hosts import GraftOverrides, HostOverrides, family_name
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -62,17 +62,15 @@ class ExperimentArgs:
     episodes: int = SUITE_EPISODES  # demonstrations per task per config (the base's), collected when missing
     backbone: str = "benchmarks/assets/minirecon_cpu"
     steps: int = 600  # training steps of each arm (graft and fair base)
-    graft_warmup_steps: int = 100  # of the graft's steps: graft only, the host held fixed
+    # the graft arm's switches (hosts.GraftOverrides): 100 of its steps train the graft alone
+    graft: GraftOverrides = GraftOverrides(warmup_steps=100)
     batch_size: int = 32
     # the batch's gradient over this many slices (TrainConfig.microbatches); None: the arm's preset's, or
     # 1 where that would differentiate a conv stem in a loop (benchmarks.train.conv_stem_in_loop)
     microbatches: int | None = None
     peak_lr: float = 3e-4
-    graft_lr_scale: float = 1.0  # the graft group's learning rate x peak_lr (an ablation arm when != 1)
     # "graft_only": the graft alone trains, the host frozen for the whole run (the paper's Fast-WAM recipe)
     finetune: Literal["full", "graft_only"] = "full"
-    graft_logit_scale: str = "cosine"  # or "sqrt_head_dim" (graft_jax GraftConfig.logit_scale)
-    graft_logit_gain_init: float = 3.0  # the clamped logit gain's init (an ablation arm when != 3)
     eval_tasks: tuple[str, ...] | None = None  # None: every task of the data
     seeds: str = TEST_SEEDS  # "committed" or "START:COUNT" (benchmarks.tasks.seeds)
     num_steps: int = 10  # sampler (Euler) steps at evaluation
@@ -97,8 +95,8 @@ PRESETS = {
             ExperimentArgs(budget_min=180)),
     "gpu": (
         "one GPU (<= 25 min): 5 tasks x 2 configs x 100 test seeds, longer training.",
-        ExperimentArgs(run="experiment_gpu", steps=3000, graft_warmup_steps=300, batch_size=128,
-                       microbatches=1, budget_min=25),
+        ExperimentArgs(run="experiment_gpu", steps=3000, graft=GraftOverrides(warmup_steps=300),
+                       batch_size=128, microbatches=1, budget_min=25),
     ),
     "validation": (
         "the CPU protocol on the validation seeds: where recipe choices are made.",
@@ -119,10 +117,7 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
             a, data=dataclasses.replace(a.data, max_frames=a.steps * a.batch_size))
     runs = os.path.join("runs", a.run)
     arms = {
-        "graft": _arm(a, "mini_graft", "graft", runs, graft_warmup_steps=a.graft_warmup_steps,
-                      backbone=a.backbone, graft_lr_scale=a.graft_lr_scale,
-                      graft_logit_scale=a.graft_logit_scale, graft_logit_gain_init=a.graft_logit_gain_init,
-                      finetune=a.finetune,
+        "graft": _arm(a, "mini_graft", "graft", runs, graft=a.graft, backbone=a.backbone, finetune=a.finetune,
                       keep=4),  # 4 points of the Delta/H curve
         "base": _arm(a, "mini_base_fair", "base_fair", runs),
     }

@@ -31,13 +31,13 @@ from tqdm.auto import tqdm
 import hosts
 from graft_jax import geometry
 from graft_jax.backbone import load_backbone
-from graft_jax.config import BankConfig, config_from_dict, is_int
+from graft_jax.config import config_from_dict
 from graft_jax.contract import MAX_DEPTH, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.modes import MODES
 from graft_jax.nnx_utils import jit_split
 from graft_jax.train import CheckpointManager, fingerprint
 from graft_jax.train.normalize import NormStats
-from hosts import GRAFT, HOST, LORA, Actions, HostOverrides, Observation, make_banks, tokenize
+from hosts import GRAFT, HOST, LORA, Actions, GraftOverrides, HostOverrides, Observation, make_banks, tokenize
 
 GROUPS = ("graft", "lora", "host", "frozen")  # nnx.split order: first matching filter wins
 # openpi's DeltaActions / AbsoluteActions: each arm's xyz target relative to its TCP in the state at the
@@ -49,65 +49,17 @@ def host_config(
     name: str,
     *,
     overrides: HostOverrides | None = None,
-    p_drop: float | None = None,
-    out_init_std: float | None = None,
+    graft: GraftOverrides | None = None,
     lora_rank: int = 0,
     tap_channels: tuple[int, ...] | None = None,
-    logit_scale: str | None = None,
-    logit_gain_init: float | None = None,
-    logit_gain_max: float | None = None,
-    logit_gain_param: str | None = None,
-    center: str | None = None,
-    attention_loss: float | None = None,
-    coordinates: str | None = None,
-    fourier_bands: int | None = None,
-    depth_source: str | None = None,
-    tap_pool: int | None = None,
 ) -> Any:
-    """A host preset (hosts.PRESETS; ValueError naming `host` for another name) with a run's host
-    fields replaced (`overrides`) and its graft switches (p_drop, output-projection init, LoRA, tap widths,
-    logit scale and gain init, the attention loss; the bank's coordinates, Fourier bands and depth
-    source; tap_pool k: the bank on the taps' grid / k, each tap mean-pooled k x k onto it, so the same
-    backbone feeds it: grid_hw (18, 24) -> (9, 12) at k = 2). None keeps the preset's.
-    benchmarks.train's TrainConfig.host_config calls it with the run's fields."""
+    """A host preset (hosts.PRESETS; ValueError naming `host` for another name) with a run's host fields
+    (`overrides`) and graft switches (`graft`; None keeps the preset's graft) replaced, its LoRA rank and
+    the widths of the taps it reads (None: the preset's). TrainConfig.host_config calls it with a run's."""
     cfg = hosts.get_preset(name, overrides).refit(tap_channels, lora_rank=lora_rank)
-    if cfg.graft is not None:
-        g = cfg.graft
-        bank = dataclasses.replace(
-            g.bank,
-            out_init_std=g.bank.out_init_std if out_init_std is None else out_init_std,
-            coordinates=g.bank.coordinates if coordinates is None else coordinates,
-            fourier_bands=g.bank.fourier_bands if fourier_bands is None else fourier_bands,
-            depth_source=g.bank.depth_source if depth_source is None else depth_source,
-            center_sample=g.bank.center_sample if center is None else center == "bank",
-        )
-        if tap_pool is not None:
-            bank = pooled_bank(bank, tap_pool)
-        g = dataclasses.replace(
-            g,
-            bank=bank,
-            p_drop=g.p_drop if p_drop is None else p_drop,
-            out_init_std=g.out_init_std if out_init_std is None else out_init_std,
-            logit_scale=g.logit_scale if logit_scale is None else logit_scale,
-            logit_gain_init=g.logit_gain_init if logit_gain_init is None else logit_gain_init,
-            logit_gain_max=g.logit_gain_max if logit_gain_max is None else logit_gain_max,
-            logit_gain_param=g.logit_gain_param if logit_gain_param is None else logit_gain_param,
-            center_keys=g.center_keys if center is None else center == "keys",
-            attention_loss=g.attention_loss if attention_loss is None else attention_loss,
-        )
-        cfg = cfg.replace(graft=g)
+    if cfg.graft is not None and graft is not None:
+        cfg = cfg.replace(graft=graft.apply(cfg.graft))
     return cfg
-
-
-def pooled_bank(bank: BankConfig, tap_pool: int) -> BankConfig:
-    """bank with tap_pool k over the same taps' grid (bank.tap_grid_hw): grid_hw = that grid / k
-    (ValueError naming tap_pool where k does not divide it)."""
-    taps_hw = bank.tap_grid_hw
-    if not is_int(tap_pool) or taps_hw[0] % tap_pool or taps_hw[1] % tap_pool:
-        raise ValueError(f"tap_pool: expected a positive divisor of the taps' grid {taps_hw}, "
-                         f"got {tap_pool!r}")
-    grid = (taps_hw[0] // tap_pool, taps_hw[1] // tap_pool)
-    return dataclasses.replace(bank, grid_hw=grid, tap_pool=tap_pool)
 
 
 def init_params(cfg: Any, frame: geometry.FrameParams | None, seed: int, dtype=jnp.float32):

@@ -4,21 +4,15 @@
     python -m benchmarks.train pi05_mini_graft --exp-name demo_graft --init-from runs/demo_base
     python -m benchmarks.train pi05_mini_graft --exp-name demo_graft --resume   # continue the latest step
 
-Presets (PRESETS below) are frozen TrainConfigs; every field can be overridden on the command line
-(tyro): the host by name (`--host pi05_mini_conv_base`, `--host dit_mini`: a hosts.PRESETS preset) and
-its fields over that (`--host-overrides.horizon 8`; TrainConfig.host_config resolves both). The paper's
-recipe, each switch a field: the host's own flow-matching loss with the banks in its conditioning, no
-auxiliary loss; the graft starts from the trained base (`init_from`); graft output projections at std
-1e-2 (`graft_out_init_std`); a graft-only warmup with the host fixed (`graft_warmup_steps`), then full
-fine-tuning (or LoRA, `finetune="lora"`, the ablation; or the graft alone with the host frozen for the
-whole run, `finetune="graft_only"`, the paper's Fast-WAM recipe); whole-graft dropout (`p_drop` 0.1);
-openpi's AdamW + warmup/cosine + global-norm clipping. The frozen backbone never trains: its taps (and,
-with `bank_depth_source="predicted"`, its depth) are computed once per frame. The bank's geometry is a
-switch too (`bank_coordinates`, `bank_fourier_bands`: the geometry ablations). The fair base
-(`*_base_fair`) continues the base for the graft run's number of steps on the same data. Frame params
-and action/state normalisation are fitted on the training split before training (or inherited from
-`init_from`) and stored in every checkpoint with the optimizer state, step, RNG, config and data position
-(= step).
+Presets (PRESETS below) are frozen TrainConfigs; tyro overrides any field: the host by name (`--host
+dit_mini`, a hosts.PRESETS preset), its fields (`--host-overrides.horizon 8`) and the graft's switches
+(`--graft.p-drop 0`, `--graft.tap-pool 2`: hosts.GraftOverrides), resolved in TrainConfig.host_config. The
+paper's recipe: the host's own flow loss with the banks in its conditioning; the graft starts from the
+trained base (`--init-from`), trains alone for `graft.warmup_steps`, then with the host (`finetune`: full,
+lora, or graft_only, Fast-WAM's); openpi's AdamW + warmup/cosine + global-norm clipping. The frozen
+backbone's taps (and predicted depth) are computed once per frame. Frame params and normalisation are fitted
+on the training split (or inherited from init_from) and stored in every checkpoint with the optimizer
+state, step, RNG, config and data position (= step).
 """
 
 from __future__ import annotations
@@ -45,8 +39,6 @@ from benchmarks.data import BatchSampler
 from benchmarks.sim import cpu_compiler_options
 from graft_jax.backbone import load_backbone
 from graft_jax.config import (
-    Coordinates,
-    DepthSource,
     config_to_dict,
     is_int,
     is_real,
@@ -70,7 +62,7 @@ from graft_jax.train import (
 )
 from graft_jax.train.normalize import NormStats, fit_norm_stats
 from hosts import PRESETS as HOST_PRESETS
-from hosts import HostOverrides, augment_observation
+from hosts import GraftOverrides, HostOverrides, augment_observation
 
 AUGMENT_KEY = 0x41554721  # folded into a step's key for its augmentation draws
 
@@ -122,38 +114,18 @@ class TrainConfig:
         None  # checkpoint dir whose "host" params start this run (graft: the trained base)
     )
     steps: int = 400
-    graft_warmup_steps: int = 0  # first steps: only the graft trains, the host is held fixed
-    # after the warmup: host + graft, LoRA adapters + graft, or the graft alone (host frozen: Fast-WAM's)
+    # the graft's switches, each declared once in hosts.GraftOverrides (--graft.tap-pool 2,
+    # --graft.warmup-steps 60, --graft.lr-scale 10); resolved into the host by host_config()
+    graft: GraftOverrides = GraftOverrides()
+    # after the graft's warmup: host + graft, LoRA adapters + graft, or the graft alone (host frozen:
+    # Fast-WAM's recipe)
     finetune: Literal["full", "lora", "graft_only"] = "full"
     lora_rank: int = 8  # used when finetune == "lora"
-    p_drop: float = 0.1  # whole-graft dropout, one Bernoulli per sample shared by every grafted block
-    graft_out_init_std: float = 1e-2  # graft output projections (W_O, W_merge, W_out) init std
-    graft_logit_scale: Literal["cosine", "sqrt_head_dim"] = "cosine"  # graft_jax GraftConfig.logit_scale
-    # the clamped logit gain's init (GraftConfig.logit_gain_init; the paper's 3, at most its clamp 8)
-    graft_logit_gain_init: float = 3.0
-    graft_logit_gain_max: float = 8.0  # its clamp (the paper's 8)
-    graft_logit_gain_param: Literal["linear", "log"] = "linear"  # GraftConfig.logit_gain_param
-    # "bank": the builder centres the tokens both keys and values read (the paper's); "keys": only the
-    # keys read them centred (GraftConfig.center_keys), so uniform attention is a mean-pooled path
-    graft_center: Literal["bank", "keys"] = "bank"
-    # weight of the auxiliary loss that pulls the graft's primary attention onto the target's 3x3 cells
-    # (GraftConfig.attention_loss; needs shards with the privileged target); 0: the paper's loss alone
-    graft_attention_loss: float = 0.0
-    # k > 1: the bank on the backbone's grid / k (dit_mini: 18x24 taps -> 9x12 = 108 cells), each tap
-    # mean-pooled k x k (BankConfig.tap_pool; issue 38's "2x2-pooled bank"); 1: the paper's bank
-    graft_tap_pool: int = 1
-    # the bank's geometry (graft_jax BankConfig; the geometry ablations): what u encodes ("world_hand", the
-    # paper's; "world", "camera", "none"), its Fourier bands B (None: the preset's, 10; 0: the raw
-    # coordinates) and its depth ("measured"; "predicted": the frozen backbone's own, computed once per frame)
-    bank_coordinates: Coordinates = "world_hand"
-    bank_fourier_bands: int | None = None
-    bank_depth_source: DepthSource = "measured"
     batch_size: int = 32
     # the batch's gradient averaged over this many sequential slices, one update (graft_jax.train
     # make_train_step): the CPU presets' 4 keeps a slice in cache (benchmarks/perf/train_step.py); a
     # conv-stem host wants 1 (conv_stem_in_loop)
     microbatches: int = 1
-    graft_lr_scale: float = 1.0  # the graft group's peak and end learning rates, x the optimizer's
     optimizer: OptimizerConfig = OptimizerConfig(
         peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4
     )
@@ -170,10 +142,17 @@ class TrainConfig:
     overwrite: bool = False  # delete runs_dir/exp_name first
     progress: bool = True
     # absent from configs written before it existed (the shipped base): those ran their preset as it is
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = (
-        "host_overrides", "graft_logit_gain_init", "graft_logit_gain_max", "graft_logit_gain_param",
-        "graft_center", "graft_attention_loss", "microbatches", "bank_coordinates", "bank_fourier_bands",
-        "bank_depth_source", "graft_tap_pool")
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("host_overrides", "microbatches")
+    # the graft's switches were flat fields before GraftOverrides: a stored config of that layout reads in
+    MOVED_FIELDS: ClassVar[dict[str, str]] = {
+        "p_drop": "graft.p_drop", "graft_out_init_std": "graft.out_init_std",
+        "graft_logit_scale": "graft.logit_scale", "graft_logit_gain_init": "graft.logit_gain_init",
+        "graft_logit_gain_max": "graft.logit_gain_max", "graft_logit_gain_param": "graft.logit_gain_param",
+        "graft_center": "graft.center", "graft_attention_loss": "graft.attention_loss",
+        "graft_tap_pool": "graft.tap_pool", "bank_coordinates": "graft.coordinates",
+        "bank_fourier_bands": "graft.fourier_bands", "bank_depth_source": "graft.depth_source",
+        "graft_warmup_steps": "graft.warmup_steps", "graft_lr_scale": "graft.lr_scale",
+    }
 
     def __post_init__(self):
         require(self.host in HOST_PRESETS, "host", self.host, f"a hosts preset: {sorted(HOST_PRESETS)}")
@@ -185,27 +164,12 @@ class TrainConfig:
         require_ints(self, "steps", "batch_size", "fsdp_devices", "log_interval", "save_interval", "keep")
         require(is_int(self.microbatches) and self.batch_size % self.microbatches == 0, "microbatches",
                 self.microbatches, f"a positive divisor of batch_size {self.batch_size}")
+        require(isinstance(self.graft, GraftOverrides), "graft", self.graft, "a hosts GraftOverrides")
         # The warmup is the graft-only head of the run: at least one step must be left for the full stage.
-        require(is_int(self.graft_warmup_steps, low=0) and self.graft_warmup_steps < self.steps,
-                "graft_warmup_steps", self.graft_warmup_steps, f"an int in [0, steps {self.steps})")
+        require(self.graft.warmup_steps < self.steps, "graft.warmup_steps", self.graft.warmup_steps,
+                f"an int in [0, steps {self.steps})")
         if self.finetune == "lora":
             require_ints(self, "lora_rank")
-        require(is_real(self.p_drop) and 0 <= self.p_drop < 1, "p_drop", self.p_drop,
-                "a probability in [0, 1)")
-        require(is_real(self.graft_out_init_std) and self.graft_out_init_std >= 0, "graft_out_init_std",
-                self.graft_out_init_std, "a finite std >= 0")
-        require(is_real(self.graft_lr_scale) and self.graft_lr_scale > 0, "graft_lr_scale",
-                self.graft_lr_scale, "a finite factor > 0 (of the optimizer's learning rates)")
-        require(is_real(self.graft_attention_loss) and self.graft_attention_loss >= 0, "graft_attention_loss",
-                self.graft_attention_loss, "a finite weight >= 0")
-        require(is_int(self.graft_tap_pool), "graft_tap_pool", self.graft_tap_pool,
-                "a positive int (1: the unpooled bank)")
-        gain = self.graft_logit_gain_init
-        require(is_real(gain) and gain > 0, "graft_logit_gain_init", gain,
-                "a finite gain > 0, at most the graft's logit_gain_max")
-        bands = self.bank_fourier_bands
-        require(bands is None or is_int(bands, low=0), "bank_fourier_bands", bands,
-                "None (the preset's) or an int >= 0")
         require(self.stop_after_s is None or (is_real(self.stop_after_s) and self.stop_after_s >= 0),
                 "stop_after_s", self.stop_after_s, "None or seconds >= 0 (0: stop after the first step)")
         require_literals(self)
@@ -216,28 +180,12 @@ class TrainConfig:
         return os.path.join(self.runs_dir, self.exp_name)
 
     def host_config(self, tap_channels: tuple[int, ...] | None = None) -> Any:
-        """The run's host, resolved in this one place: the preset `host` with `host_overrides` and the
-        run's graft switches (p_drop, output-projection init, logit scale and gain init, the bank's
-        coordinates, Fourier bands, depth source and tap pooling, the LoRA rank when finetune is "lora");
-        tap_channels: the widths of the backbone's taps (None: the preset's)."""
-        return policy.host_config(
-            self.host,
-            overrides=self.host_overrides,
-            p_drop=self.p_drop,
-            out_init_std=self.graft_out_init_std,
-            logit_scale=self.graft_logit_scale,
-            logit_gain_init=self.graft_logit_gain_init,
-            logit_gain_max=self.graft_logit_gain_max,
-            logit_gain_param=self.graft_logit_gain_param,
-            center=self.graft_center,
-            attention_loss=self.graft_attention_loss,
-            coordinates=self.bank_coordinates,
-            fourier_bands=self.bank_fourier_bands,
-            depth_source=self.bank_depth_source,
-            tap_pool=self.graft_tap_pool,
-            lora_rank=self.lora_rank if self.finetune == "lora" else 0,
-            tap_channels=tap_channels,
-        )
+        """The run's host, resolved in this one place: the preset `host` with `host_overrides`, the
+        graft's switches (`graft`) and the LoRA rank when finetune is "lora"; tap_channels: the widths of
+        the backbone's taps (None: the preset's)."""
+        return policy.host_config(self.host, overrides=self.host_overrides, graft=self.graft,
+                                  lora_rank=self.lora_rank if self.finetune == "lora" else 0,
+                                  tap_channels=tap_channels)
 
 
 SUITE_TASKS = ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
@@ -275,7 +223,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         TrainConfig(
             host="pi05_mini",
             steps=300,
-            graft_warmup_steps=60,
+            graft=GraftOverrides(warmup_steps=60),
             optimizer=dataclasses.replace(_MINI_OPT, decay_steps=300),
             microbatches=4,
         ),
@@ -314,7 +262,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         TrainConfig(
             host="pi05_gpu",
             steps=10_000,
-            graft_warmup_steps=1000,
+            graft=GraftOverrides(warmup_steps=1000),
             batch_size=128,
             dtype="bfloat16",
             optimizer=dataclasses.replace(_GPU_OPT, decay_steps=10_000),
@@ -355,7 +303,7 @@ PRESETS.update({name: (doc, dataclasses.replace(PRESETS[recipe][1], host=host))
 PRESETS["dit_mini_graft_only"] = (
     "CPU DiT graft, Fast-WAM's recipe: from the DiT base, only the graft trains (host frozen), 300 steps.",
     dataclasses.replace(PRESETS["pi05_mini_graft"][1], host="dit_mini", finetune="graft_only",
-                        graft_warmup_steps=0),
+                        graft=GraftOverrides(warmup_steps=0)),
 )
 
 
@@ -393,7 +341,7 @@ def train(
 
     frames: in-memory training frames (benchmarks.policy.to_batch layout plus "actions"); None reads
     cfg.data from disk. backbone/taps: a loaded MiniRecon or its precomputed taps (grafted hosts);
-    predicted_depth [n v gh gw]: the backbone's depth of every frame, beside taps, for bank_depth_source
+    predicted_depth [n v gh gw]: the backbone's depth of every frame, beside taps, for graft.depth_source
     "predicted" (else computed here with the taps, in one encoder pass).
     """
     if not cfg.exp_name:
@@ -411,10 +359,10 @@ def train(
         load_s = time.perf_counter() - called
         print(f"data: {len(frames['state'])} frames, {gb:.1f} GB, loaded in {load_s:.0f} s", flush=True)
     grafted = host_cfg.graft is not None
-    # bank_depth_source "predicted": the backbone's depth of every frame, computed once as its taps are
+    # graft.depth_source "predicted": the backbone's depth of every frame, computed once as its taps are
     predicted = grafted and host_cfg.graft.bank.depth_source == "predicted"
     if predicted_depth is not None and (not predicted or taps is None):
-        raise ValueError("predicted_depth: expected only beside taps, for bank_depth_source 'predicted'")
+        raise ValueError("predicted_depth: expected only beside taps, for graft.depth_source 'predicted'")
     if grafted and (taps is None or (predicted and predicted_depth is None)):
         backbone = backbone if backbone is not None else _load_backbone(cfg)
         if predicted:  # one encoder pass gives both; taps given by the caller are kept
@@ -426,10 +374,10 @@ def train(
         host_cfg = cfg.host_config(tap_channels=tuple(t.shape[-1] for t in taps))
     if grafted and host_cfg.graft.attention_loss > 0:
         if "target" not in frames:
-            raise ValueError("graft_attention_loss: needs the frames' privileged target (shards collected "
+            raise ValueError("graft.attention_loss: needs the frames' privileged target (shards collected "
                              "before it lack it: collect them again)")
         if getattr(host_cfg, "oracle", "none") == "attention":
-            raise ValueError("graft_attention_loss: the oracle 'attention' host's attention is fixed; "
+            raise ValueError("graft.attention_loss: the oracle 'attention' host's attention is fixed; "
                              "expected 0 with it")
     if grafted and not cfg.init_from:
         raise ValueError(
@@ -534,7 +482,7 @@ def train(
 
     batches = reader.prefetch(device_batch, range(start, cfg.steps), PREFETCH_DEPTH)
     for i, batch in enumerate(batches, start):
-        stage = "warmup" if "warmup" in steps and i < cfg.graft_warmup_steps else "main"
+        stage = "warmup" if "warmup" in steps and i < cfg.graft.warmup_steps else "main"
         state, m = steps[stage](state, batch)
         if (i + 1) % cfg.log_interval == 0 or i + 1 == cfg.steps or i == start:
             rec = {
@@ -585,19 +533,19 @@ def _stages(cfg: TrainConfig, grafted: bool) -> dict[str, tuple[str, ...]]:
         return {"main": ("host",)}
     main = {"full": ("graft", "host"), "lora": ("graft", "lora"), "graft_only": ("graft",)}[cfg.finetune]
     stages = {"main": main}
-    if cfg.graft_warmup_steps > 0 and main != ("graft",):  # graft_only: the whole run is the warmup's
+    if cfg.graft.warmup_steps > 0 and main != ("graft",):  # graft_only: the whole run is the warmup's
         stages["warmup"] = ("graft",)
     return stages
 
 
 def _group_steps(cfg: TrainConfig, group: str, grafted: bool) -> int:
     """Updates a group receives: the host/LoRA skip the warmup (their schedule starts after it)."""
-    return cfg.steps if group == "graft" or not grafted else cfg.steps - cfg.graft_warmup_steps
+    return cfg.steps if group == "graft" or not grafted else cfg.steps - cfg.graft.warmup_steps
 
 
 def _group_optimizer(cfg: TrainConfig, group: str, grafted: bool) -> OptimizerConfig:
-    """A group's schedule spans the steps it trains; the graft's rates are scaled by graft_lr_scale."""
-    o, scale = cfg.optimizer, cfg.graft_lr_scale if group == "graft" else 1.0
+    """A group's schedule spans the steps it trains; the graft's rates are scaled by graft.lr_scale."""
+    o, scale = cfg.optimizer, cfg.graft.lr_scale if group == "graft" else 1.0
     return dataclasses.replace(o, decay_steps=max(_group_steps(cfg, group, grafted), o.warmup_steps + 1),
                                peak_lr=o.peak_lr * scale, decay_lr=o.decay_lr * scale)
 

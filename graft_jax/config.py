@@ -263,7 +263,9 @@ def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
     """Strict inverse of config_to_dict for nested frozen dataclasses (the type hints rebuild tuples
     and nested configs): an unknown or a missing field is a ValueError naming it. A field the class lists
     in its ClassVar ADDED_FIELDS (added after checkpoints were written) may be absent: it takes its
-    default, which must be the behaviour from before it existed."""
+    default, which must be the behaviour from before it existed. A field moved into a nested config is in
+    its ClassVar MOVED_FIELDS ({old name: "nested.name"}): a dict of the old layout reads into the new one."""
+    data = _moved(data, getattr(cls, "MOVED_FIELDS", {}))
     names = {f.name for f in dataclasses.fields(cls) if f.init}
     added = set(getattr(cls, "ADDED_FIELDS", ()))
     unknown, missing = sorted(set(data) - names), sorted(names - set(data) - added)
@@ -271,6 +273,22 @@ def config_from_dict(cls: type, data: Mapping[str, Any]) -> Any:
         raise ValueError(f"{cls.__name__}: unknown config fields {unknown}, missing config fields {missing}")
     hints = typing.get_type_hints(cls)
     return cls(**{k: _from_json(hints[k], v) for k, v in data.items()})
+
+
+def _moved(data: Mapping[str, Any], moved: Mapping[str, str]) -> Mapping[str, Any]:
+    """data with each old flat field of `moved` put at its nested place (ValueError if both are given)."""
+    if not any(k in data for k in moved):
+        return data
+    out = dict(data)
+    for old, path in moved.items():
+        if old not in out:
+            continue
+        parent, leaf = path.split(".")
+        nested = out[parent] = dict(out.get(parent) or {})
+        if leaf in nested:
+            raise ValueError(f"{old}: given both as {old!r} and as {path!r}")
+        nested[leaf] = out.pop(old)
+    return out
 
 
 def _from_json(tp: Any, v: Any) -> Any:

@@ -24,7 +24,7 @@ from typing import Any
 
 from hosts import dit, pi05
 from hosts.core.augment import augment_images, augment_observation
-from hosts.core.config import HostOverrides
+from hosts.core.config import GraftOverrides, HostOverrides
 from hosts.core.encoders import tokenize
 from hosts.core.flow import MODES, bank_kv, make_banks
 from hosts.core.model import BACKBONE, GRAFT, HOST, LORA, Actions, ObsContext, Observation, check_batch
@@ -93,6 +93,7 @@ __all__ = [
     "MODES",
     "PRESETS",
     "Actions",
+    "GraftOverrides",
     "HostOverrides",
     "ObsContext",
     "Observation",

@@ -59,7 +59,7 @@ def no_pickle(monkeypatch):
 def checkpoints(tmp_path_factory):
     """(tmp, base, graft): a tiny trained base and a graft on it (2 steps each, the graft saved at both),
     shared by test_evaluate, test_serve and test_diagnostics (one session fixture: each would otherwise train
-    its own). No graft-only warmup (graft_warmup_steps 0): a second stage is a second jitted train step, a
+    its own). No graft-only warmup (graft.warmup_steps 0): a second stage is a second jitted train step, a
     second compile of the graft's training (test_train's DiT graft_only run, slow, holds the host fixed)."""
     from benchmarks import train as T
     from tests.test_train import synth_frames, tiny, tiny_backbone, use_compile_cache

@@ -16,6 +16,7 @@ import pytest
 
 import benchmarks.train as T
 import benchmarks.train_backbone as TB
+import hosts
 from graft_jax import config as C
 from graft_jax.backbone.minirecon import PRESETS as RECON_PRESETS
 from graft_jax.backbone.minirecon import MiniReconConfig
@@ -23,6 +24,7 @@ from graft_jax.config import BankConfig, GraftConfig, config_from_dict, config_t
 from graft_jax.graft import init_graft
 from graft_jax.train import CheckpointManager
 from graft_jax.train.optimizer import OptimizerConfig
+from hosts import GraftOverrides as G
 from hosts.pi05 import GEMMA_VARIANTS, GemmaConfig, HostConfig, HostOverrides, ImageEncoderConfig
 from hosts.pi05 import PRESETS as HOST_PRESETS
 
@@ -126,29 +128,32 @@ CASES = [
     (lambda: T.TrainConfig(steps=0), "steps"),
     (lambda: T.TrainConfig(batch_size=0), "batch_size"),
     (lambda: T.TrainConfig(batch_size=32, microbatches=3), "microbatches"),
-    (lambda: T.TrainConfig(graft_warmup_steps=-1), "graft_warmup_steps"),
-    (lambda: T.TrainConfig(steps=400, graft_warmup_steps=400), "graft_warmup_steps"),  # no full stage left
-    (lambda: rep(T.get_preset("pi05_mini_graft"), steps=50), "graft_warmup_steps"),  # its warmup is 60
+    (lambda: T.TrainConfig(graft=G(warmup_steps=-1)), "warmup_steps"),
+    (lambda: T.TrainConfig(steps=400, graft=G(warmup_steps=400)), "graft.warmup_steps"),  # no full stage left
+    (lambda: rep(T.get_preset("pi05_mini_graft"), steps=50), "graft.warmup_steps"),  # its warmup is 60
     (lambda: T.TrainConfig(log_interval=0), "log_interval"),
     (lambda: T.TrainConfig(save_interval=0), "save_interval"),
     (lambda: T.TrainConfig(keep=0), "keep"),
     (lambda: T.TrainConfig(fsdp_devices=0), "fsdp_devices"),
     (lambda: T.TrainConfig(finetune="lora", lora_rank=0), "lora_rank"),
-    (lambda: T.TrainConfig(p_drop=1.0), "p_drop"),
-    (lambda: T.TrainConfig(graft_lr_scale=0.0), "graft_lr_scale"),
-    (lambda: T.TrainConfig(graft_out_init_std=-0.01), "graft_out_init_std"),
+    (lambda: T.TrainConfig(graft=G(p_drop=1.0)), "p_drop"),
+    (lambda: T.TrainConfig(graft=G(lr_scale=0.0)), "lr_scale"),
+    (lambda: T.TrainConfig(graft=G(out_init_std=-0.01)), "out_init_std"),
     (lambda: T.TrainConfig(stop_after_s=-1.0), "stop_after_s"),
     (lambda: T.TrainConfig(finetune="partial"), "finetune"),
-    (lambda: T.TrainConfig(graft_logit_scale="dot"), "graft_logit_scale"),
-    (lambda: T.TrainConfig(graft_logit_gain_init=0.0), "graft_logit_gain_init"),
-    (lambda: T.TrainConfig(host="pi05_mini", graft_logit_gain_init=9.0), "logit_gain_init"),  # over the clamp
+    (lambda: T.TrainConfig(graft=G(logit_scale="dot")), "logit_scale"),
+    (lambda: T.TrainConfig(graft=G(logit_gain_init=0.0)), "logit_gain_init"),
+    (lambda: T.TrainConfig(host="pi05_mini", graft=G(logit_gain_init=9.0)), "logit_gain_init"),  # > clamp
+    (lambda: T.TrainConfig(graft=G(center="values")), "center"),
+    (lambda: T.TrainConfig(graft=G(attention_loss=-1.0)), "attention_loss"),
+    (lambda: T.TrainConfig(graft={"p_drop": 0.0}), "graft"),
     (lambda: T.TrainConfig(dtype="float16"), "dtype"),
-    (lambda: T.TrainConfig(bank_coordinates="polar"), "bank_coordinates"),
-    (lambda: T.TrainConfig(bank_fourier_bands=-1), "bank_fourier_bands"),
-    (lambda: T.TrainConfig(bank_fourier_bands=2.5), "bank_fourier_bands"),
-    (lambda: T.TrainConfig(bank_depth_source="lidar"), "bank_depth_source"),
-    (lambda: T.TrainConfig(graft_tap_pool=0), "graft_tap_pool"),
-    (lambda: T.TrainConfig(host="pi05_mini", graft_tap_pool=5), "tap_pool"),  # 5 divides neither of 18, 24
+    (lambda: T.TrainConfig(graft=G(coordinates="polar")), "coordinates"),
+    (lambda: T.TrainConfig(graft=G(fourier_bands=-1)), "fourier_bands"),
+    (lambda: T.TrainConfig(graft=G(fourier_bands=2.5)), "fourier_bands"),
+    (lambda: T.TrainConfig(graft=G(depth_source="lidar")), "depth_source"),
+    (lambda: T.TrainConfig(graft=G(tap_pool=0)), "tap_pool"),
+    (lambda: T.TrainConfig(host="pi05_mini", graft=G(tap_pool=5)), "tap_pool"),  # 5 divides neither 18, 24
     (lambda: T.TrainConfig(optimizer=OptimizerConfig(peak_lr=0.0)), "peak_lr"),
     (lambda: T.TrainConfig(host="pi05_mini_bass"), "host"),  # one registry: hosts.pi05.PRESETS
     (lambda: T.TrainConfig(host_overrides={"horizon": 8}), "host_overrides"),
@@ -201,6 +206,7 @@ PRESETS = [
     *((f"graft:{k}", GraftConfig, v) for k, v in C.PRESETS.items()),
     *((f"host:{k}", HostConfig, v) for k, v in HOST_PRESETS.items()),
     *((f"train:{k}", T.TrainConfig, v) for k, (_, v) in T.PRESETS.items()),
+    ("train:graft", T.TrainConfig, T.TrainConfig(graft=G(tap_pool=2, center="keys", fourier_bands=0))),
     ("train:host_overrides", T.TrainConfig,
      T.TrainConfig(host_overrides=HostOverrides(horizon=8, num_steps=4, grafted=(3, 4, 5),
                                                 stem_strides=(6, 2)))),
@@ -243,9 +249,9 @@ def test_host_overrides_replace_fields_and_the_graft_follows():
 
 
 def test_graft_logit_gain_init_reaches_the_graft_and_nothing_else():
-    """--graft-logit-gain-init (an ablation arm): the resolved graft starts every head's gain there, and the
+    """--graft.logit-gain-init (an ablation arm): the resolved graft starts every head's gain there, and the
     graft config differs from the preset's in that field only; the default is the paper's 3."""
-    g = T.TrainConfig(host="pi05_tiny", graft_logit_gain_init=8.0).host_config().graft
+    g = T.TrainConfig(host="pi05_tiny", graft=G(logit_gain_init=8.0)).host_config().graft
     assert g.logit_gain_init == 8.0 and g.logit_gain_max == 8.0
     assert rep(g, logit_gain_init=3.0) == T.TrainConfig(host="pi05_tiny").host_config().graft
     gains = [b.primary.logit_gain[...] for b in init_graft(g).blocks]
@@ -253,40 +259,40 @@ def test_graft_logit_gain_init_reaches_the_graft_and_nothing_else():
 
 
 def test_bank_switches_reach_the_bank_and_nothing_else():
-    """--bank-coordinates, --bank-fourier-bands, --bank-depth-source (the geometry and depth ablation arms):
-    each sets its BankConfig field and the resolved graft differs from the default run's in that field
+    """--graft.coordinates, --graft.fourier-bands, --graft.depth-source (the geometry and depth ablation
+    arms): each sets its BankConfig field and the resolved graft differs from the default run's in that field
     only; the defaults are the paper's bank (world + hand coordinates, B = 10, measured depth)."""
     default = T.TrainConfig(host="pi05_tiny").host_config().graft
     assert (default.bank.coordinates, default.bank.fourier_bands, default.bank.depth_source) == (
         "world_hand", 10, "measured")
     for field, value in (("coordinates", "camera"), ("fourier_bands", 0), ("depth_source", "predicted")):
-        g = T.TrainConfig(host="pi05_tiny", **{f"bank_{field}": value}).host_config().graft
+        g = T.TrainConfig(host="pi05_tiny", graft=G(**{field: value})).host_config().graft
         assert getattr(g.bank, field) == value
         assert rep(g, bank=rep(g.bank, **{field: getattr(default.bank, field)})) == default
 
 
 def test_configs_written_before_the_bank_switches_load_as_the_paper_bank():
     """A stored host config without BankConfig.coordinates (checkpoints before it) loads as "world_hand";
-    a TrainConfig without the bank_* fields loads as the run it was."""
+    a TrainConfig of the flat layout without the bank_* fields loads as the run it was."""
     old = config_to_dict(HOST)
     del old["graft"]["bank"]["coordinates"]
     assert config_from_dict(HostConfig, old) == HOST and HOST.graft.bank.coordinates == "world_hand"
     run = T.get_preset("pi05_mini_graft")
-    old = {k: v for k, v in config_to_dict(run).items() if not k.startswith("bank_")}
-    assert len(old) == len(config_to_dict(run)) - 3 and config_from_dict(T.TrainConfig, old) == run
+    old = {k: v for k, v in flat_config(run).items() if not k.startswith("bank_")}
+    assert len(old) == len(flat_config(run)) - 3 and config_from_dict(T.TrainConfig, old) == run
 
 
 def test_tap_pool_pools_the_same_taps_onto_a_coarser_bank_and_old_configs_read_it_as_one():
-    """--graft-tap-pool k (the pooled_bank arm): the bank's grid is the taps' grid / k, the taps' grid stays
+    """--graft.tap-pool k (the pooled_bank arm): the bank's grid is the taps' grid / k, the taps' grid stays
     the backbone's (18 x 24) and nothing else of the graft changes; a stored config without tap_pool
     (written before it) reads back with 1, the unpooled bank it ran."""
     default = T.TrainConfig(host="pi05_tiny").host_config().graft
     assert (default.bank.tap_pool, default.bank.grid_hw, default.bank.tap_tokens) == (1, (18, 24), 432)
-    g = T.TrainConfig(host="pi05_tiny", graft_tap_pool=2).host_config().graft
+    g = T.TrainConfig(host="pi05_tiny", graft=G(tap_pool=2)).host_config().graft
     assert (g.bank.tap_pool, g.bank.grid_hw, g.bank.tap_grid_hw) == (2, (9, 12), (18, 24))
     assert (g.bank.num_tokens, g.bank.tap_tokens) == (108, 432)
     assert rep(g, bank=rep(g.bank, grid_hw=(18, 24), tap_pool=1)) == default
-    three = T.TrainConfig(host="pi05_tiny", graft_tap_pool=3).host_config().graft.bank
+    three = T.TrainConfig(host="pi05_tiny", graft=G(tap_pool=3)).host_config().graft.bank
     assert (three.grid_hw, three.tap_grid_hw) == ((6, 8), (18, 24))
     old = config_to_dict(g.bank)
     del old["tap_pool"]
@@ -295,8 +301,8 @@ def test_tap_pool_pools_the_same_taps_onto_a_coarser_bank_and_old_configs_read_i
     del host["graft"]["bank"]["tap_pool"]
     assert config_from_dict(HostConfig, host) == HOST and HOST.graft.bank.tap_pool == 1
     run = config_to_dict(T.get_preset("pi05_mini_graft"))
-    del run["graft_tap_pool"]
-    assert config_from_dict(T.TrainConfig, run).graft_tap_pool == 1
+    del run["graft"]["tap_pool"]
+    assert config_from_dict(T.TrainConfig, run).graft.tap_pool == 1
 
 
 def test_shipped_base_config_resolves_to_its_stored_host():
@@ -306,3 +312,76 @@ def test_shipped_base_config_resolves_to_its_stored_host():
     assert meta["config"]["host"] == "pi05_mini_base" and "host_overrides" not in meta["config"]
     cfg = config_from_dict(T.TrainConfig, meta["config"])
     assert cfg.host_config() == config_from_dict(HostConfig, meta["host_config"])  # (stem_strides: added)
+
+
+# The flat TrainConfig layout of checkpoints written before GraftOverrides (the shipped bases, the committed
+# ablation evaluations' recipes): each graft switch a top-level field of its own name.
+FLAT_NAMES = {"p_drop": "p_drop", "out_init_std": "graft_out_init_std", "logit_scale": "graft_logit_scale",
+              "logit_gain_init": "graft_logit_gain_init", "logit_gain_max": "graft_logit_gain_max",
+              "logit_gain_param": "graft_logit_gain_param", "center": "graft_center",
+              "attention_loss": "graft_attention_loss", "tap_pool": "graft_tap_pool",
+              "coordinates": "bank_coordinates", "fourier_bands": "bank_fourier_bands",
+              "depth_source": "bank_depth_source", "warmup_steps": "graft_warmup_steps",
+              "lr_scale": "graft_lr_scale"}
+
+
+def flat_config(cfg) -> dict:
+    """config_to_dict(cfg) in the flat layout (written out by hand, not through MOVED_FIELDS)."""
+    d = config_to_dict(cfg)
+    graft = d.pop("graft")
+    return {**d, **{FLAT_NAMES[k]: v for k, v in graft.items()}}
+
+
+def test_a_flat_config_of_the_old_layout_reads_into_the_nested_graft():
+    """A stored TrainConfig of the flat layout (graft_tap_pool, bank_coordinates, p_drop, ... at the top)
+    reads back as the nested TrainConfig.graft with the same values, so old checkpoints load, resume and
+    keep their evaluations (whose keys compare recipes read back through config_from_dict)."""
+    run = rep(T.get_preset("pi05_mini_graft"), graft=G(tap_pool=2, lr_scale=10.0, center="keys", p_drop=0.0,
+                                                      coordinates="camera", warmup_steps=7))
+    flat = flat_config(run)
+    assert "graft" not in flat and flat["graft_tap_pool"] == 2 and flat["bank_coordinates"] == "camera"
+    assert config_from_dict(T.TrainConfig, flat) == run
+    assert config_to_dict(config_from_dict(T.TrainConfig, flat)) == config_to_dict(run)
+    assert set(FLAT_NAMES) == {f.name for f in dataclasses.fields(G)}  # every switch has its old name
+    assert set(T.TrainConfig.MOVED_FIELDS) == set(FLAT_NAMES.values())
+    with pytest.raises(ValueError, match="graft_tap_pool: given both"):
+        config_from_dict(T.TrainConfig, {**config_to_dict(run), "graft_tap_pool": 2})
+    with pytest.raises(ValueError, match=r"unknown config fields \['graft_tap_pools'\]"):
+        config_from_dict(T.TrainConfig, {**flat, "graft_tap_pools": 2})
+
+
+def test_the_default_graft_overrides_are_every_presets_graft():
+    """GraftOverrides() applied to any host preset's graft changes nothing, so a run with the defaults is
+    the preset (and `policy.host_config(name)`, which applies none, agrees with TrainConfig's)."""
+    for name, cfg in hosts.PRESETS.items():
+        if cfg.graft is not None:
+            assert G().apply(cfg.graft) == cfg.graft, name
+    g = G(tap_pool=2, center="keys", p_drop=0.0).apply(HOST.graft)
+    assert (g.bank.grid_hw, g.bank.center_sample, g.center_keys, g.p_drop) == ((9, 12), False, True, 0.0)
+
+
+def test_committed_ablation_recipes_read_as_todays_arms():
+    """The recipes kept in committed evaluations (benchmarks/results/ablate_validation/eval_*.json, written
+    in the flat layout) read back equal to today's arm configs: the kept evaluations stay valid."""
+    import json
+
+    import benchmarks.ablate as A
+    from benchmarks.experiment import _kept_key
+
+    a = A.PRESETS["validation"][1]
+    x = a.experiment
+    x = rep(x, data=rep(x.data, max_frames=x.steps * x.batch_size))  # run_sweep's rule
+    a = rep(a, experiment=x)
+    folder = os.path.join(ROOT, "benchmarks/results/ablate_validation")
+    checked = 0
+    for name in ("graft", "pooled_bank", "selection_seed1", "log_gain", "center_keys", "fair_base_seed1"):
+        path = os.path.join(folder, f"eval_{name}.json")
+        if not os.path.exists(path):
+            continue
+        with open(path) as fh:
+            saved = json.load(fh)
+        assert "graft" not in saved["eval"]["recipe"]  # the flat layout
+        want = json.loads(json.dumps(config_to_dict(A.arm_config(a, name, os.path.join("runs", a.run)))))
+        assert _kept_key(saved)["recipe"] == want, name
+        checked += 1
+    assert checked == 6

@@ -21,6 +21,7 @@ from benchmarks import experiment as X
 from benchmarks import shards as S
 from benchmarks import train as T
 from graft_jax.train import CheckpointManager, fingerprint
+from hosts import GraftOverrides
 from tests.test_train import synth_frames, tiny, use_compile_cache
 
 
@@ -118,7 +119,8 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     monkeypatch.setattr(X.diagnostics, "run", fake_diagnostics)
     monkeypatch.setattr(X.E, "precompile_env_fns", fake_precompile)
     args = X.ExperimentArgs(run="smoke", base=asset, data=data, backbone=str(tmp / "backbone"), steps=2,
-                            graft_warmup_steps=0, batch_size=4, seeds="3000000:6", num_steps=2, n_exec=4,
+                            graft=GraftOverrides(warmup_steps=0), batch_size=4, seeds="3000000:6",
+                            num_steps=2, n_exec=4,
                             episodes=1)  # write_demos' one episode per dir: reused, nothing collected
     # --train-only base: that arm alone, no evaluation; the full run below finds it finished and keeps it.
     only = X.run_experiment(dataclasses.replace(args, train_only="base"))
@@ -136,7 +138,7 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
                          for m in X.MODES]
     assert diagnosed == [("graft", args.diagnostics_seeds)]
     # The evaluated pairs' simulator compiles were started before training, at the evaluation's settings.
-    host = X._arm(args, "mini_graft", "graft", "runs/smoke", graft_warmup_steps=0).host_config()
+    host = X._arm(args, "mini_graft", "graft", "runs/smoke", graft=args.graft).host_config()
     assert precompiled == [([("touch_top", c) for c in data.configs], "3000000:6", tuple(host.image_hw))]
     for arm in ("graft", "base_fair"):
         meta = CheckpointManager(str(tmp / "runs" / "smoke" / arm / "checkpoints")).read_meta()
@@ -168,7 +170,7 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     # training next to committed results must be; the fair base's evaluation is kept.
     shutil.rmtree(tmp / "runs" / "smoke" / "graft")
     n = len(evaluated)
-    X.run_experiment(dataclasses.replace(later, graft_lr_scale=2.0))
+    X.run_experiment(dataclasses.replace(later, graft=dataclasses.replace(later.graft, lr_scale=2.0)))
     assert [e[1] for e in evaluated[n:]] == ["graft", "bank_off", "bank_shuffle"] and len(diagnosed) == 2
     # One half of a run split over two cores: `--modes base` trains and evaluates the fair base alone.
     shutil.rmtree(tmp / "runs" / "smoke" / "graft")
@@ -355,9 +357,9 @@ def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, mo
 
     monkeypatch.setattr(X.E, "evaluate", fake_evaluate)
     # 3 steps: a schedule no other test compiled, so the reference's compiles are new and cached here
-    x = X.ExperimentArgs(base=asset, data=data, backbone=str(tmp / "backbone"), steps=3, graft_warmup_steps=0,
-                         batch_size=4, seeds="3000000:6", num_steps=2, n_exec=4, episodes=1,
-                         diagnostics_seeds=None)
+    x = X.ExperimentArgs(base=asset, data=data, backbone=str(tmp / "backbone"), steps=3,
+                         graft=GraftOverrides(warmup_steps=0), batch_size=4, seeds="3000000:6", num_steps=2,
+                         n_exec=4, episodes=1, diagnostics_seeds=None)
     args = A.AblateArgs(run="ablate_smoke", experiment=x,
                         arms=("graft", "fair_base", "bank_off", "other_backbone"))
     cache = jax.config.jax_compilation_cache_dir
@@ -416,7 +418,7 @@ def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, mo
     fresh = A.run_sweep(args)
     assert len(evaluated) == n and fresh["raw"] == out["raw"] and not (tmp / "runs" / "ablate_smoke").exists()
     arms["other_backbone"] = dataclasses.replace(arms["other_backbone"],
-                                                 train={**arms["other_backbone"].train, "p_drop": 0.0})
+                                                 graft={"p_drop": 0.0})
     A.run_sweep(args)
     assert [e[0] for e in evaluated[n:]] == ["other_backbone"]
     assert sorted(os.listdir(tmp / "runs" / "ablate_smoke")) == ["other_backbone", "taps"]
@@ -443,9 +445,9 @@ def test_ablate_predicted_depth_arm_gets_its_depth_with_the_taps_from_its_own_ca
         raise Stop
 
     monkeypatch.setattr(T, "train", fake_train)
-    x = X.ExperimentArgs(base=asset, data=data, backbone=str(tmp / "backbone"), steps=3, graft_warmup_steps=0,
-                         batch_size=4, seeds="3000000:6", num_steps=2, n_exec=4, episodes=1,
-                         diagnostics_seeds=None)
+    x = X.ExperimentArgs(base=asset, data=data, backbone=str(tmp / "backbone"), steps=3,
+                         graft=GraftOverrides(warmup_steps=0), batch_size=4, seeds="3000000:6", num_steps=2,
+                         n_exec=4, episodes=1, diagnostics_seeds=None)
     args = A.AblateArgs(run="ablate_depth", experiment=x, arms=("graft", "depth_predicted"), shard="1/2")
     with pytest.raises(Stop):
         A.run_sweep(args)
@@ -478,8 +480,12 @@ def test_ablate_args_name_bad_arms_and_shards():
         changed = {f.name for f in dataclasses.fields(cfg) if getattr(cfg, f.name) != getattr(ref, f.name)}
         expected = {k for k, v in arm.train.items() if getattr(ref, k) != v}
         expected |= {"host_overrides"} if arm.host else set()
+        expected |= {"graft"} if arm.graft else set()
         expected |= {"steps", "optimizer", "save_interval"} if arm.steps else set()
         assert changed - {"exp_name"} == expected, name
+        graft = {f.name for f in dataclasses.fields(cfg.graft)
+                 if getattr(cfg.graft, f.name) != getattr(ref.graft, f.name)}
+        assert graft == {k for k, v in arm.graft.items() if getattr(ref.graft, k) != v}, name
 
 
 def test_ablate_paired_success_and_the_holm_family_closed_form():
@@ -573,7 +579,9 @@ def test_selection_arms_reach_the_graft_config():
     from benchmarks import ablate as A
 
     def graft(name):
-        return T.TrainConfig(host="dit_mini", backbone=None, **A.ARMS[name].train).host_config().graft
+        g = GraftOverrides(**A.ARMS[name].graft)
+        cfg = T.TrainConfig(host="dit_mini", backbone=None, graft=g, **A.ARMS[name].train)
+        return cfg.host_config().graft
 
     ref, log, keys, sel = graft("graft"), graft("log_gain"), graft("center_keys"), graft("selection")
     assert (ref.logit_gain_param, ref.logit_gain_init, ref.logit_gain_max) == ("linear", 3.0, 8.0)
@@ -581,7 +589,7 @@ def test_selection_arms_reach_the_graft_config():
     assert (log.logit_gain_param, log.logit_gain_init, log.logit_gain_max) == ("log", 10.0, 100.0)
     assert (keys.center_keys, keys.bank.center_sample) == (True, False) and keys.logit_gain_param == "linear"
     assert (sel.logit_gain_param, sel.center_keys, sel.bank.center_sample) == ("log", True, False)
-    assert A.ARMS["selection"].train["graft_lr_scale"] == 10.0 == A.ARMS["graft_lr10"].train["graft_lr_scale"]
+    assert A.ARMS["selection"].graft["lr_scale"] == 10.0 == A.ARMS["graft_lr10"].graft["lr_scale"]
     assert (ref.attention_loss, graft("attention_loss").attention_loss) == (0.0, 0.01)
     # the pooled bank: the same 18 x 24 taps (the backbone's grid), a 9 x 12 bank; nothing else changes
     pool = graft("pooled_bank")
@@ -592,4 +600,4 @@ def test_selection_arms_reach_the_graft_config():
     both = graft("pooled_attention_loss")  # the pooled bank and the weight-0.1 loss, nothing else
     assert dataclasses.replace(both, attention_loss=0.0) == pool and both.attention_loss == 0.1
     with pytest.raises(ValueError, match="logit_gain_init"):
-        T.TrainConfig(host="dit_mini", backbone=None, graft_logit_gain_init=10.0)  # above the paper's clamp 8
+        T.TrainConfig(host="dit_mini", backbone=None, graft=GraftOverrides(logit_gain_init=10.0))  # > clamp 8

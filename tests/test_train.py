@@ -18,6 +18,7 @@ import pytest
 
 from benchmarks import train as T
 from graft_jax.train import CheckpointManager
+from hosts import GraftOverrides
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -181,7 +182,7 @@ def test_augment_images_is_a_data_switch_recorded_with_the_run(runs):
 
 @pytest.mark.slow
 def test_bank_switches_train_and_are_stored_with_the_run(runs):
-    """bank_coordinates="camera" and bank_depth_source="predicted" (two ablation arms' switches, one run:
+    """graft coordinates "camera" and depth_source "predicted" (two ablation arms' switches, one run:
     one compile) train from the base; the stored configs hold both, evaluate reads the run back, and its
     banks are built from the backbone's depth, precomputed per frame: the measured depth is not read."""
     from flax import nnx
@@ -190,14 +191,15 @@ def test_bank_switches_train_and_are_stored_with_the_run(runs):
 
     tmp, frames, *_ = runs
     cfg = tiny(tmp, "camera_predicted", host="pi05_tiny", steps=1, init_from=str(tmp / "full"),
-               backbone=tiny_backbone(tmp), bank_coordinates="camera", bank_depth_source="predicted")
+               backbone=tiny_backbone(tmp),
+               graft=GraftOverrides(coordinates="camera", depth_source="predicted"))
     out = T.train(cfg, frames)
     assert out["finished"] and np.isfinite(out["losses"][1]) and out["invariant"]["passed"]
     meta = CheckpointManager(tmp / "camera_predicted" / "checkpoints").read_meta()
     bank = meta["host_config"]["graft"]["bank"]
     assert (bank["coordinates"], bank["depth_source"], bank["fourier_bands"]) == ("camera", "predicted", 10)
     run = meta["config"]
-    assert (run["bank_coordinates"], run["bank_depth_source"]) == ("camera", "predicted")
+    assert (run["graft"]["coordinates"], run["graft"]["depth_source"]) == ("camera", "predicted")
     # its centre and scale are fitted on camera-frame points; the hand frames stay the base's
     base_frame = CheckpointManager(tmp / "full" / "checkpoints").read_meta()["frame"]
     cam = policy.fit_frame_from(frames, cfg.host_config().graft.bank.grid_hw, camera_frame=True)
@@ -237,13 +239,16 @@ def test_graft_needs_the_base(runs):
 def test_preset_registry_and_cli_overrides():
     assert {"pi05_mini_base", "pi05_mini_graft", "pi05_gpu_base", "pi05_gpu_graft"} <= set(T.PRESETS)
     g = T.get_preset("pi05_mini_graft")
-    assert (g.p_drop, g.graft_out_init_std, g.finetune) == (0.1, 1e-2, "full") and g.graft_warmup_steps > 0
+    assert (g.graft.p_drop, g.graft.out_init_std, g.finetune) == (0.1, 1e-2, "full")
+    assert g.graft.warmup_steps > 0
     assert T.get_preset("pi05_mini_base_fair").steps == g.steps  # the fair base matches the graft's steps
     # 70 steps: more than the preset's graft-only warmup (TrainConfig refuses a run with no full stage)
     code = (
         "import tyro, benchmarks.train as T; c = tyro.extras.overridable_config_cli(T.PRESETS, "
-        "args=['pi05_mini_graft', '--exp-name', 'x', '--steps', '70', '--optimizer.peak-lr', '0.5']); "
-        "print(c.exp_name, c.steps, c.optimizer.peak_lr, c.graft_warmup_steps); "
+        "args=['pi05_mini_graft', '--exp-name', 'x', '--steps', '70', '--optimizer.peak-lr', '0.5', "
+        "'--graft.tap-pool', '2']); "
+        "print(c.exp_name, c.steps, c.optimizer.peak_lr, c.graft.warmup_steps, "
+        "c.host_config().graft.bank.grid_hw); "
         # the host by name, then typed host fields over it; the graft follows the grafted blocks
         "c = tyro.extras.overridable_config_cli(T.PRESETS, args=['pi05_mini_base', '--host', "
         "'pi05_mini_conv', '--host-overrides.horizon', '12', '--host-overrides.grafted', '3', '4', '5']); "
@@ -258,7 +263,8 @@ def test_preset_registry_and_cli_overrides():
         env=dict(os.environ, PYTHONPATH=ROOT),
     )
     lines = out.stdout.splitlines()
-    assert lines[0].split() == ["x", "70", "0.5", str(g.graft_warmup_steps)]
+    # the preset's warmup kept beside the flag's pooling
+    assert lines[0].split() == ["x", "70", "0.5", str(g.graft.warmup_steps), "(9,", "12)"]
     assert lines[1].split() == ["pi05_mini_conv", "12", "2", "2", "3", "3"]
 
 
@@ -343,8 +349,8 @@ def test_dit_host_trains_through_the_same_trainer_and_graft_only_keeps_the_host_
     tmp, frames, *_ = runs
     T.train(tiny(tmp, "dit_base", host="dit_tiny_base", steps=1), frames)
     taps = tuple(np.random.default_rng(1).normal(size=(8, 3, 432, 16)).astype(np.float16) for _ in range(2))
-    out = T.train(tiny(tmp, "dit_graft", host="dit_tiny", steps=2, finetune="graft_only", p_drop=0.0,
-                       init_from=str(tmp / "dit_base")), frames, taps=taps)
+    out = T.train(tiny(tmp, "dit_graft", host="dit_tiny", steps=2, finetune="graft_only",
+                       graft=GraftOverrides(p_drop=0.0), init_from=str(tmp / "dit_base")), frames, taps=taps)
     assert out["invariant"]["passed"] and out["invariant"]["drift"] == 0.0
     base = policy.load_policy(str(tmp / "dit_base"))
     graft = policy.load_policy(str(tmp / "dit_graft"), backbone=object())  # trained on given taps
@@ -382,12 +388,13 @@ def test_oracle_inputs_are_their_closed_forms_and_need_the_target():
         policy.oracle_inputs({k: v for k, v in f.items() if k != "target"}, cfg.host_config())
     assert policy.oracle_inputs(f, T.TrainConfig(host="dit_tiny", backbone=None).host_config()) == {}
     # a graft with an attention loss gets the same cells as its loss's target, where frames carry a target
-    taught = T.TrainConfig(host="dit_tiny", backbone=None, graft_attention_loss=0.01).host_config()
+    taught = T.TrainConfig(host="dit_tiny", backbone=None,
+                           graft=GraftOverrides(attention_loss=0.01)).host_config()
     assert taught.graft.attention_loss == 0.01 and taught.oracle == "none"
     np.testing.assert_array_equal(policy.oracle_inputs(f, taught)["oracle_attention"], w)
     assert policy.oracle_inputs({k: v for k, v in f.items() if k != "target"}, taught) == {}  # evaluation
-    with pytest.raises(ValueError, match="graft_attention_loss"):
-        T.TrainConfig(host="dit_tiny", graft_attention_loss=-1.0)
+    with pytest.raises(ValueError, match="attention_loss"):
+        T.TrainConfig(host="dit_tiny", graft=GraftOverrides(attention_loss=-1.0))
 
 
 def test_taps_reach_the_bank_as_stored_and_give_the_banks_of_float32_taps():

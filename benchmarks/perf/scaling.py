@@ -224,9 +224,7 @@ class _Setup:
         gpu = jax.devices()[0].platform == "gpu"
         self.dtype_name = cfg.dtype or ("bfloat16" if gpu else "float32")
         self.param_dtype_name = cfg.param_dtype or ("bfloat16" if cfg.preset == "pi05_full" else "float32")
-        self.host_cfg = policy.host_config(
-            cfg.preset, p_drop=tcfg.p_drop, out_init_std=tcfg.graft_out_init_std
-        )
+        self.host_cfg = policy.host_config(cfg.preset, graft=tcfg.graft)
         self.opt_cfg = tcfg.optimizer
         fit = synthetic_frames(self.host_cfg, 32, cfg.seed)  # the "training split" of frame + norm fits
         self.norm = fit_norm_stats(fit["state"], fit["actions"])
