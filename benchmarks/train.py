@@ -18,6 +18,7 @@ state, step, RNG, config and data position (= step).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import operator
 import os
@@ -337,13 +338,148 @@ def train(
     taps: tuple[np.ndarray, ...] | None = None,
     predicted_depth: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Run cfg; returns {"run_dir", "step", "losses" (per logged step), "invariant"}.
+    """Run cfg; returns {"run_dir", "step", "losses" (per logged step), "invariant", "finished"}.
 
     frames: in-memory training frames (benchmarks.policy.to_batch layout plus "actions"); None reads
     cfg.data from disk. backbone/taps: a loaded MiniRecon or its precomputed taps (grafted hosts);
     predicted_depth [n v gh gw]: the backbone's depth of every frame, beside taps, for graft.depth_source
     "predicted" (else computed here with the taps, in one encoder pass).
     """
+    _prepare_run_dir(cfg)
+    called = time.perf_counter()  # stop_after_s counts from here: a budget covers loading and compiling
+    run = init_run(cfg, frames, backbone=backbone, taps=taps, predicted_depth=predicted_depth)
+    cfg, grafted = run.cfg, run.host_cfg.graft is not None
+    stages = _stages(cfg, grafted)
+    groups = sorted({g for s in stages.values() for g in s})
+    opts = {g: make_optimizer(_group_optimizer(cfg, g, grafted)) for g in groups}
+    mesh = make_mesh(cfg.fsdp_devices)
+    state = init_train_state(run.params, opts, cfg.seed)
+    # fsdp_devices > 1 splits parameters and optimizer moments over "fsdp"; 1 replicates everything.
+    shardings = fsdp_sharding(state, mesh)
+    state = jax.device_put(state, shardings)
+    ckpt = CheckpointManager(os.path.join(cfg.run_dir, "checkpoints"), max_to_keep=cfg.keep)
+    if cfg.resume and ckpt.latest_step() is not None:
+        state = _resume(ckpt, state, shardings, run.meta)
+    steps = jit_steps(cfg, run.graphdef, opts, stages, shardings, mesh)
+    log = MetricsLog(os.path.join(cfg.run_dir, "metrics.jsonl"))
+    state, losses, stop = _loop(cfg, run, state, steps, ckpt, log, mesh, called)
+    ckpt.close()
+    out = {"run_dir": cfg.run_dir, "step": int(state.step), "losses": losses, "invariant": None,
+           "finished": stop == cfg.steps}
+    if grafted:
+        out["invariant"] = _invariant(run.graphdef, state.params, run.host_cfg)
+        log.write({"step": int(state.step), "invariant_passed": out["invariant"]["passed"],
+                   "invariant_drift": out["invariant"]["drift"]})
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """What a run trains from, resolved before anything compiles (init_run)."""
+
+    cfg: TrainConfig  # data.delta_actions as its base was trained
+    host_cfg: Any  # resolved, the graft fitted to the taps it reads
+    frames: Mapping[str, np.ndarray]  # the actions as the host learns them (delta or absolute)
+    frozen: tuple[tuple[np.ndarray, ...] | None, np.ndarray | None]  # (taps, predicted depth) per frame
+    norm: NormStats
+    frame: Any  # graft_jax.geometry.FrameParams
+    graphdef: Any
+    params: dict[str, Any]  # {group: nnx.State} (benchmarks.policy.GROUPS)
+    meta: dict[str, Any]  # what every checkpoint stores beside the arrays
+
+
+def init_run(
+    cfg: TrainConfig,
+    frames: Mapping[str, np.ndarray] | None = None,
+    *,
+    backbone=None,
+    taps: tuple[np.ndarray, ...] | None = None,
+    predicted_depth: np.ndarray | None = None,
+) -> Run:
+    """The frames and frozen taps, the norm stats and frame (the base's, else fitted), the fresh (or the
+    base's) parameters and the checkpoint meta of cfg; refuses a graft without its base or inputs."""
+    host_cfg = cfg.host_config()
+    if frames is None:
+        frames = _read_frames(cfg.data, host_cfg.horizon)
+    host_cfg, taps, predicted_depth = _frozen_inputs(cfg, host_cfg, frames, backbone, taps, predicted_depth)
+    cfg, frames, norm, frame = _norm_and_frame(cfg, host_cfg, frames)
+    graphdef, params = _init_params(cfg, host_cfg, frame)
+    grafted = host_cfg.graft is not None
+    meta = {
+        "config": config_to_dict(cfg),
+        "host_config": config_to_dict(host_cfg),
+        "frame": json.loads(frame.to_json()),
+        "norm_stats": norm.to_json(),
+        "data_position": 0,
+        "grafted": grafted,
+        "backbone": cfg.backbone if grafted else None,
+    }
+    return Run(cfg, host_cfg, frames, (taps, predicted_depth), norm, frame, graphdef, params, meta)
+
+
+def jit_steps(cfg: TrainConfig, graphdef, opts: dict, stages: dict, shardings, mesh) -> dict[str, Any]:
+    """One jitted train step per stage ("warmup": the graft alone; "main"), donating the state."""
+
+    def loss(p, batch, key):
+        if cfg.data.augment_images:  # its own key: the flow's noise draws are those of an unaugmented run
+            obs, actions = batch
+            batch = (augment_observation(jax.random.fold_in(key, AUGMENT_KEY), obs), actions)
+        return hosts.loss_fn(policy.merge(graphdef, p), batch, key, train=True)
+
+    if jax.default_backend() == "cpu" and conv_stem_in_loop(cfg):
+        print(f"microbatches {cfg.microbatches} on a conv-stem host: on the CPU each step is ~7x slower than "
+              "with --microbatches 1 (benchmarks.train.conv_stem_in_loop)")
+    return {
+        name: jax.jit(
+            make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm, cfg.microbatches),
+            out_shardings=(shardings, replicated(mesh)),
+            donate_argnums=0,
+            compiler_options=cpu_compiler_options(),  # no YNNPACK fusions: faster (benchmarks.sim)
+        )
+        for name, trainable in stages.items()
+    }
+
+
+def _loop(cfg: TrainConfig, run: Run, state, steps: dict, ckpt, log, mesh, called: float):
+    """Steps from state's to cfg.steps (or until stop_after_s): log, save; (state, losses, last step)."""
+    sampler = BatchSampler(len(run.frames["state"]), cfg.batch_size, cfg.seed)
+    start = int(state.step)
+    bar = Progress(cfg.steps, start, desc=cfg.exp_name, disable=not cfg.progress)
+    losses, t0, stop = {}, time.perf_counter(), cfg.steps
+    batch_of = functools.partial(_device_batch, run, sampler, mesh)
+    batches = reader.prefetch(batch_of, range(start, cfg.steps), PREFETCH_DEPTH)
+    for i, batch in enumerate(batches, start):
+        stage = "warmup" if "warmup" in steps and i < cfg.graft.warmup_steps else "main"
+        state, m = steps[stage](state, batch)
+        if (i + 1) % cfg.log_interval == 0 or i + 1 == cfg.steps or i == start:
+            rec = {"step": i + 1, "stage": stage, **{k: float(v) for k, v in m.items()},
+                   "steps_per_s": bar.update(i + 1, {"loss": m["loss"]}), "wall_s": time.perf_counter() - t0}
+            losses[i + 1] = rec["loss"]
+            log.write(rec)
+        if i == start:
+            print(f"first step (compiled) at {time.perf_counter() - called:.0f} s", flush=True)
+        out_of_time = cfg.stop_after_s is not None and time.perf_counter() - called > cfg.stop_after_s
+        if (i + 1) % cfg.save_interval == 0 or i + 1 == cfg.steps or out_of_time:
+            ckpt.save(state, {**run.meta, "data_position": i + 1})
+        if out_of_time:
+            stop = i + 1
+            print(f"stop_after_s={cfg.stop_after_s}: saved step {stop} of {cfg.steps}; --resume continues")
+            break
+    batches.close()  # stopped early: the workers are joined and the batches still queued dropped
+    bar.close()
+    return state, losses, stop
+
+
+def load_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
+    """Every training frame of data.tasks x data.configs in memory, with its action chunk of `horizon`."""
+    return reader.load_frames(
+        data.root, tasks=data.tasks, configs=data.configs, horizon=horizon, max_frames=data.max_frames,
+        frame_stride=data.frame_stride,
+    )
+
+
+def _prepare_run_dir(cfg: TrainConfig) -> None:
+    """A named run dir, emptied by --overwrite; one with checkpoints needs --resume."""
     if not cfg.exp_name:
         raise ValueError("exp_name: expected a non-empty run name (--exp-name NAME)")
     if cfg.overwrite and not cfg.resume and os.path.exists(cfg.run_dir):
@@ -351,15 +487,22 @@ def train(
     with CheckpointManager(os.path.join(cfg.run_dir, "checkpoints")) as probe:  # closed before any refusal
         if probe.latest_step() is not None and not cfg.resume:
             raise ValueError(f"run dir {cfg.run_dir} already has checkpoints; pass --resume or --overwrite")
-    host_cfg = cfg.host_config()
-    called = time.perf_counter()  # stop_after_s counts from here: a budget covers loading and compiling
-    if frames is None:
-        frames = load_frames(cfg.data, host_cfg.horizon)
-        gb = sum(v.nbytes for v in frames.values()) / 1e9
-        load_s = time.perf_counter() - called
-        print(f"data: {len(frames['state'])} frames, {gb:.1f} GB, loaded in {load_s:.0f} s", flush=True)
+
+
+def _read_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
+    t0 = time.perf_counter()
+    frames = load_frames(data, horizon)
+    gb = sum(v.nbytes for v in frames.values()) / 1e9
+    print(f"data: {len(frames['state'])} frames, {gb:.1f} GB, loaded in {time.perf_counter() - t0:.0f} s",
+          flush=True)
+    return frames
+
+
+def _frozen_inputs(cfg: TrainConfig, host_cfg, frames, backbone, taps, predicted_depth):
+    """(host_cfg fitted to the taps, taps, predicted depth): the frozen backbone's outputs of every frame,
+    computed here unless given; the graft's inputs checked before anything compiles."""
     grafted = host_cfg.graft is not None
-    # graft.depth_source "predicted": the backbone's depth of every frame, computed once as its taps are
+    # depth_source "predicted": the backbone's depth of every frame, computed once as its taps are
     predicted = grafted and host_cfg.graft.bank.depth_source == "predicted"
     if predicted_depth is not None and (not predicted or taps is None):
         raise ValueError("predicted_depth: expected only beside taps, for graft.depth_source 'predicted'")
@@ -384,10 +527,12 @@ def train(
             "init_from: a graft starts from the trained base checkpoint (the paper's recipe); "
             "pass --init-from RUN_DIR of the base"
         )
-    dtype = jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
+    return host_cfg, taps, predicted_depth
 
-    # Action space, frame and normalisation: inherited from init_from (the host was trained with them),
-    # else fitted here.
+
+def _norm_and_frame(cfg: TrainConfig, host_cfg, frames):
+    """(cfg, frames, norm, frame): the action space, normalisation and frame inherited from init_from (the
+    host was trained with them), else fitted here on the training frames."""
     base_meta = None
     if cfg.init_from:
         with CheckpointManager(os.path.join(cfg.init_from, "checkpoints")) as base_ckpt:
@@ -405,12 +550,17 @@ def train(
         norm = fit_norm_stats(frames["state"], frames["actions"])
         grid = (host_cfg.graft or HOST_PRESETS["pi05_mini"].graft).bank.grid_hw  # a base: the mini grid
         frame = policy.fit_frame_from(frames, grid)
-    if grafted and host_cfg.graft.bank.coordinates == "camera":
+    if host_cfg.graft is not None and host_cfg.graft.bank.coordinates == "camera":
         # camera-frame points get a centre and scale fitted on them, as world points do (the base's frame
         # is of world points): the ablation then differs in the frame alone, not in how finely it resolves
         cam = policy.fit_frame_from(frames, host_cfg.graft.bank.grid_hw, camera_frame=True)
         frame = frame.replace(centre=cam.centre, scale=cam.scale)
+    return cfg, frames, norm, frame
 
+
+def _init_params(cfg: TrainConfig, host_cfg, frame):
+    """(graphdef, {group: state}) of a fresh host, its "host" group restored from init_from when given."""
+    dtype = jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
     graphdef, params = policy.init_params(host_cfg, frame, cfg.seed, dtype)
     if cfg.init_from:
         # the oracle token's projection is new over its base: it keeps its fresh init, the rest is restored
@@ -418,114 +568,28 @@ def train(
         with CheckpointManager(os.path.join(cfg.init_from, "checkpoints")) as base_ckpt:
             loaded, _ = base_ckpt.restore_groups(["host"], {"host": kept})
         params["host"] = nnx.merge_state(jax.tree.map(jnp.asarray, loaded["host"]), fresh)
-
-    stages = _stages(cfg, grafted)
-    groups = sorted({g for s in stages.values() for g in s})
-    opts = {g: make_optimizer(_group_optimizer(cfg, g, grafted)) for g in groups}
-    mesh = make_mesh(cfg.fsdp_devices)
-    state = init_train_state(params, opts, cfg.seed)
-    # fsdp_devices > 1 splits parameters and optimizer moments over "fsdp"; 1 replicates everything.
-    shardings = fsdp_sharding(state, mesh)
-    state = jax.device_put(state, shardings)
-    meta = {
-        "config": config_to_dict(cfg),
-        "host_config": config_to_dict(host_cfg),
-        "frame": json.loads(frame.to_json()),
-        "norm_stats": norm.to_json(),
-        "data_position": 0,
-        "grafted": grafted,
-        "backbone": cfg.backbone if grafted else None,
-    }
-    ckpt = CheckpointManager(os.path.join(cfg.run_dir, "checkpoints"), max_to_keep=cfg.keep)
-    if cfg.resume and ckpt.latest_step() is not None:
-        try:
-            state, saved = ckpt.restore(state)
-        except BaseException:
-            ckpt.close()  # a refusal is the last thing printed: no orbax thread of this manager left running
-            raise
-        state = jax.device_put(state, shardings)
-        meta["data_position"] = saved["data_position"]
-
-    def loss(p, batch, key):
-        if cfg.data.augment_images:  # its own key: the flow's noise draws are those of an unaugmented run
-            obs, actions = batch
-            batch = (augment_observation(jax.random.fold_in(key, AUGMENT_KEY), obs), actions)
-        return hosts.loss_fn(policy.merge(graphdef, p), batch, key, train=True)
-
-    if jax.default_backend() == "cpu" and conv_stem_in_loop(cfg):
-        print(f"microbatches {cfg.microbatches} on a conv-stem host: on the CPU each step is ~7x slower than "
-              "with --microbatches 1 (benchmarks.train.conv_stem_in_loop)")
-
-    steps = {
-        name: jax.jit(
-            make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm, cfg.microbatches),
-            out_shardings=(shardings, replicated(mesh)),
-            donate_argnums=0,
-            compiler_options=cpu_compiler_options(),  # no YNNPACK fusions: faster (benchmarks.sim)
-        )
-        for name, trainable in stages.items()
-    }
-    sampler = BatchSampler(len(frames["state"]), cfg.batch_size, cfg.seed)
-    log = MetricsLog(os.path.join(cfg.run_dir, "metrics.jsonl"))
-    start = int(state.step)
-    bar = Progress(cfg.steps, start, desc=cfg.exp_name, disable=not cfg.progress)
-    losses, t0 = {}, time.perf_counter()
-    stop = cfg.steps
-
-    def device_batch(i: int):
-        idx = sampler.indices(i)
-        raw = {k: v[idx] for k, v in frames.items() if k != "instruction"}
-        if "instruction" in frames:
-            raw["instruction"] = [frames["instruction"][j] for j in idx]
-        frozen = jax.tree.map(operator.itemgetter(idx), (taps, predicted_depth))  # None stays None
-        return shard_batch(policy.to_batch(raw, host_cfg, norm, *frozen), mesh)
-
-    batches = reader.prefetch(device_batch, range(start, cfg.steps), PREFETCH_DEPTH)
-    for i, batch in enumerate(batches, start):
-        stage = "warmup" if "warmup" in steps and i < cfg.graft.warmup_steps else "main"
-        state, m = steps[stage](state, batch)
-        if (i + 1) % cfg.log_interval == 0 or i + 1 == cfg.steps or i == start:
-            rec = {
-                "step": i + 1,
-                "stage": stage,
-                **{k: float(v) for k, v in m.items()},
-                "steps_per_s": bar.update(i + 1, {"loss": m["loss"]}),
-                "wall_s": time.perf_counter() - t0,
-            }
-            losses[i + 1] = rec["loss"]
-            log.write(rec)
-        if i == start:
-            print(f"first step (compiled) at {time.perf_counter() - called:.0f} s", flush=True)
-        out_of_time = cfg.stop_after_s is not None and time.perf_counter() - called > cfg.stop_after_s
-        if (i + 1) % cfg.save_interval == 0 or i + 1 == cfg.steps or out_of_time:
-            ckpt.save(state, {**meta, "data_position": i + 1})
-        if out_of_time:
-            stop = i + 1
-            print(f"stop_after_s={cfg.stop_after_s}: saved step {stop} of {cfg.steps}; --resume continues")
-            break
-    batches.close()  # stopped early: the workers are joined and the batches still queued dropped
-    bar.close()
-    ckpt.close()
-    out = {"run_dir": cfg.run_dir, "step": int(state.step), "losses": losses, "invariant": None,
-           "finished": stop == cfg.steps}
-    if grafted:
-        out["invariant"] = _invariant(graphdef, state.params, host_cfg)
-        log.write(
-            {
-                "step": int(state.step),
-                "invariant_passed": out["invariant"]["passed"],
-                "invariant_drift": out["invariant"]["drift"],
-            }
-        )
-    return out
+    return graphdef, params
 
 
-def load_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
-    """Every training frame of data.tasks x data.configs in memory, with its action chunk of `horizon`."""
-    return reader.load_frames(
-        data.root, tasks=data.tasks, configs=data.configs, horizon=horizon, max_frames=data.max_frames,
-        frame_stride=data.frame_stride,
-    )
+def _resume(ckpt: CheckpointManager, state, shardings, meta: dict):
+    """state restored from the latest checkpoint (strict, verified) and placed as shardings say."""
+    try:
+        state, saved = ckpt.restore(state)
+    except BaseException:
+        ckpt.close()  # a refusal is the last thing printed: no orbax thread of this manager left running
+        raise
+    meta["data_position"] = saved["data_position"]
+    return jax.device_put(state, shardings)
+
+
+def _device_batch(run: Run, sampler: BatchSampler, mesh, i: int):
+    """Step i's batch (the sampler's indices), on the devices."""
+    idx = sampler.indices(i)
+    raw = {k: v[idx] for k, v in run.frames.items() if k != "instruction"}
+    if "instruction" in run.frames:
+        raw["instruction"] = [run.frames["instruction"][j] for j in idx]
+    frozen = jax.tree.map(operator.itemgetter(idx), run.frozen)  # None stays None
+    return shard_batch(policy.to_batch(raw, run.host_cfg, run.norm, *frozen), mesh)
 
 
 def _stages(cfg: TrainConfig, grafted: bool) -> dict[str, tuple[str, ...]]:
