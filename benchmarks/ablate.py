@@ -166,8 +166,8 @@ ARMS: dict[str, Arm] = {
     # attention picks among 108 cells, not 432 (the target's 3x3 cells are 1/12 of the mass when uniform)
     "pooled_bank": Arm("a 2x2-pooled bank: the 18x24 taps mean-pooled onto 9x12 = 108 cells per view",
                        graft={"tap_pool": 2}),
-    # The two together: supervision moved attention (6x uniform) but not success; on 108 coarser cells the
-    # target's 3x3 cells cover 4x the table, so the taught attention may land on it, at a quarter of the cost
+    # The two together: on 108 coarser cells the target's 3x3 cells cover 4x the table, so taught attention
+    # may land on it, at a quarter of the cost (what it found: benchmarks/results/ablate_validation/README.md)
     "pooled_attention_loss": Arm("the pooled bank with the attention loss at weight 0.1",
                                  graft={"tap_pool": 2, "attention_loss": 0.1}),
 }

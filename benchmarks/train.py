@@ -77,11 +77,9 @@ class DataConfig:
     configs: tuple[str, ...] = ("clean", "randomized")
     max_frames: int | None = None  # subsample the training frames (CPU budget); None = all
     frame_stride: int = 1  # every frame_stride-th observation of an episode (benchmarks.data.load_frames)
-    # True: openpi's delta actions (benchmarks.policy.DELTA_MASK), the arms' targets relative to the state
-    # the chunk starts from. Off by default: this suite's targets are places in the world, and a delta
-    # policy that reads its state badly (discrete tokens learnt from scratch) drifts off when closed-loop,
-    # ending 10-12 cm further from the goal on the validation seeds (benchmarks/results/stem_touch_top).
-    # A run from init_from always takes its base's choice (with its norm stats).
+    # True: openpi's delta actions (benchmarks.policy.DELTA_MASK), targets relative to the chunk's start
+    # state. Off: this suite's targets are places in the world, and delta policies drift closed-loop
+    # (benchmarks/results/stem_touch_top/README.md). A run from init_from takes its base's choice.
     delta_actions: bool = False
     # True: openpi's training-time image augmentation of the host's views (hosts.core.augment: crop,
     # rotation, colour jitter); the graft's banks read the unaugmented taps and depth.
@@ -190,9 +188,8 @@ class TrainConfig:
 
 
 SUITE_TASKS = ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
-# 256 demonstrations per task and config (benchmarks.base_asset), every 4th frame: the frames of 64 whole
-# episodes in memory, 4x the scenes, which a from-scratch encoder lacks more than steps (python -m
-# benchmarks.localization_probe: touch_top's box placed 5.5 cm off held out from 64 episodes, 3.7 from 256)
+# 256 demonstrations per task and config (benchmarks.base_asset), every 4th frame: a from-scratch encoder
+# lacks scenes more than steps (benchmarks/results/localization_probe_touch_top_clean.json)
 SUITE_DATA = DataConfig(root="data/suite", tasks=SUITE_TASKS, frame_stride=4)
 _MINI_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4)
 _SUITE_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=4000, decay_lr=5e-5)
@@ -296,9 +293,8 @@ _DIT = {
     "dit_mini_base_fair": ("CPU DiT fair base: continues the DiT base for the graft's steps.",
                            "pi05_mini_base_fair", "dit_mini_base"),
 }
-# The recipes' 4 gradient slices: dit_mini_base's step is 1.56x faster with them (0.458 against 0.713 s,
-# batch 32, one core). With a conv stem (--host-overrides.stem-strides) slices are 7x slower: see
-# conv_stem_in_loop below.
+# The recipes' 4 gradient slices speed up a patchify host's step, not a conv stem's (conv_stem_in_loop;
+# benchmarks/results/train_step/README.md).
 PRESETS.update({name: (doc, dataclasses.replace(PRESETS[recipe][1], host=host))
                 for name, (doc, recipe, host) in _DIT.items()})
 PRESETS["dit_mini_graft_only"] = (
@@ -309,12 +305,10 @@ PRESETS["dit_mini_graft_only"] = (
 
 
 def conv_stem_in_loop(cfg: TrainConfig) -> bool:
-    """Whether cfg's gradient slices would differentiate a conv stem inside the step's scan: on XLA:CPU a
-    convolution's gradient in a loop runs 7.5x slower than outside one (benchmarks/results/
-    conv_in_loop_cpu.json), so pi05_mini_conv_base's step takes 10.4 s with 4 slices against 1.41 s with 1
-    (benchmarks/results/train_step/README.md). The patchify hosts gain from slices (dit_mini_base 1.56x,
-    pi05_mini_base 1.26x). A frozen host (graft_only, or lora: the adapters are in the blocks) takes no
-    stem gradient. benchmarks.experiment then uses 1 slice, and train() says so."""
+    """Whether cfg's gradient slices would differentiate a conv stem inside the step's scan, which XLA:CPU
+    runs several times slower than outside one (benchmarks/results/train_step/README.md); a frozen host
+    (graft_only, or lora: the adapters are in the blocks) takes no stem gradient. benchmarks.experiment
+    then uses 1 slice, and train() says so."""
     host_trains = cfg.finetune == "full"
     return cfg.microbatches > 1 and host_trains and bool(cfg.host_config().image.stem_strides)
 
