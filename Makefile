@@ -18,20 +18,20 @@ setup: $(VENV)/.installed
 
 # The main job on the embedded default suite (CPU is enough); see README.
 demo: setup
-	$(PY) -m benchmarks.demo
+	$(PY) -m benchmarks.run.demo
 
 # The paper's protocol on the whole suite (<= 3 h on the 2-core CPU, resumable; `gpu` preset for one GPU).
 experiment: setup
-	$(PY) -m benchmarks.experiment cpu
+	$(PY) -m benchmarks.run.experiment cpu
 
 # The ablations (Fig. ablations) as one sweep of trained arms: hours on the 2-core CPU, resumable.
 ablate: setup
-	$(PY) -m benchmarks.ablate cpu
+	$(PY) -m benchmarks.run.ablate cpu
 
 # Rebuild the CPU recipe's base (benchmarks/assets/pi05_mini_base): hours on the 2-core CPU, resumable. The
 # shipped default, benchmarks/assets/dit_mini_base, is built on one GPU: benchmarks/gpu/base_asset.sh.
 base: setup
-	$(PY) -m benchmarks.base_asset cpu
+	$(PY) -m benchmarks.run.base_asset cpu
 
 # The fast suite (pyproject's addopts deselect `slow`): minutes on 2 cores; prints its 15 slowest tests.
 test: setup

@@ -1,8 +1,8 @@
 """A host (any family of the hosts registry) as a trainable/evaluable policy of the MJX benchmark: build,
 split, feed, load.
 
-Shared by benchmarks.train, benchmarks.evaluate and benchmarks.serve (one way to do each thing): a host
-preset of the one registry (hosts.PRESETS: pi05 and dit presets by name) with a run's switches, the nnx
+Shared by benchmarks.run.train, benchmarks.run.evaluate and benchmarks.run.serve (one way to do each thing): a
+host preset of the one registry (hosts.PRESETS: pi05 and dit presets by name) with a run's switches, the nnx
 split into the trainer's parameter groups (graft / lora / host / frozen), raw benchmark frames -> hosts
 Observation/Actions (RGB to [-1, 1], depth mm -> m, quantile-normalised state/actions, instruction
 tokens, precomputed frozen taps), fitting the frame on training frames, and loading a checkpoint back
@@ -369,7 +369,7 @@ class LoadedPolicy:
 
     @property
     def delta_actions(self) -> bool:
-        """Whether the policy's chunks are relative to the state (benchmarks.train DataConfig)."""
+        """Whether the policy's chunks are relative to the state (benchmarks.run.train DataConfig)."""
         return bool(self.meta["config"].get("data", {}).get("delta_actions", False))  # older runs: absolute
 
     @property
@@ -409,7 +409,7 @@ class LoadedPolicy:
 
 
 def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedPolicy:
-    """Strictly restore a benchmarks.train run (every group of the host it was trained as)."""
+    """Strictly restore a benchmarks.run.train run (every group of the host it was trained as)."""
     with CheckpointManager(os.path.join(run_dir, "checkpoints")) as ckpt:
         meta = ckpt.read_meta(step)
         host_cfg = host_config_from_meta(meta)

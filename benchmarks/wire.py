@@ -1,4 +1,4 @@
-"""openpi's wire format and this project's observation layout on it (the server is benchmarks.serve).
+"""openpi's wire format and this project's observation layout on it (the server is benchmarks.run.serve).
 
     from benchmarks.wire import Client, to_wire
     client = Client("127.0.0.1", 8000)                 # or openpi_client's WebsocketClientPolicy: same bytes

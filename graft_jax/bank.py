@@ -160,7 +160,7 @@ def spatial_vector(
       "world"       [gamma(p_hat); q; m]: no end-effector-relative terms;
       "camera"      [gamma(pc_hat); q_c; m]: p_c = D K^-1 [u, v, 1] and its unit ray q_c in the cell's own
                     camera frame (no world quantity at all, as SpatialVLA); pc_hat = clip((p_c - c) / lambda,
-                    -1, 1) with frame's c and lambda fitted on camera-frame points (benchmarks.train does:
+                    -1, 1) with frame's c and lambda fitted on camera-frame points (benchmarks.run.train does:
                     policy.fit_frame_from(camera_frame=True)), so it resolves them as finely as p_hat does;
       "none"        all zeros, m too: the taps without geometry, s = MLP(0) is one constant.
     """

@@ -8,7 +8,7 @@ Feeds zero banks and random nonzero banks, with random action states, through ev
     python -m graft_jax.invariant --checkpoint RUN_DIR [--step N] [--mode strict|paper]
 
 prints a per-block table and exits 1 on a violation under the strict criterion. --checkpoint reads the
-graft of a training run (python -m benchmarks.train; graft_jax.train.checkpoint.load_graft): its
+graft of a training run (python -m benchmarks.run.train; graft_jax.train.checkpoint.load_graft): its
 architecture and dtype come from the checkpoint, and --mode picks only the criterion (default: the
 checkpoint's mode). The check runs in the graft's own dtype (bank and action-state inputs too).
 --perturb adds N(0, STD^2) noise to every parameter, standing in for trained weights.
@@ -172,7 +172,7 @@ class InvariantArgs:
     mode: Literal["strict", "paper"] | None = None
     """fresh params: architecture and criterion (default strict); checkpoint: criterion only"""
     checkpoint: str | None = None
-    """run directory of a grafted training run (holding checkpoints/, as benchmarks.train writes)"""
+    """run directory of a grafted training run (holding checkpoints/, as benchmarks.run.train writes)"""
     step: int | None = None
     """checkpoint step of the run (default: its latest)"""
     perturb: float = 0.0

@@ -31,7 +31,7 @@ import numpy as np
 from flax import nnx
 
 from benchmarks import policy
-from benchmarks.record import pca_colors
+from benchmarks.analysis.record import pca_colors
 from benchmarks.sim.observe import make_observe
 from benchmarks.tasks import make_env
 from graft_jax import geometry

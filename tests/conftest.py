@@ -61,7 +61,7 @@ def checkpoints(tmp_path_factory):
     shared by test_evaluate, test_serve and test_diagnostics (one session fixture: each would otherwise train
     its own). No graft-only warmup (graft.warmup_steps 0): a second stage is a second jitted train step, a
     second compile of the graft's training (test_train's DiT graft_only run, slow, holds the host fixed)."""
-    from benchmarks import train as T
+    from benchmarks.run import train as T
     from tests.test_train import synth_frames, tiny, tiny_backbone, use_compile_cache
 
     tmp = tmp_path_factory.mktemp("eval")
@@ -88,8 +88,8 @@ def checkpoints(tmp_path_factory):
 @pytest.fixture(scope="session")
 def truncated_base_run(tmp_path_factory) -> str:
     """A pi05_tiny_base run (zero weights plus a 32 MiB ballast group, step 0) with every array file but the
-    largest halved: load_policy refuses it at the arrays (benchmarks.evaluate and benchmarks.serve, whose
-    refusal must be the last line they print; tests.test_invariant.refused_last)."""
+    largest halved: load_policy refuses it at the arrays (benchmarks.run.evaluate and benchmarks.run.serve,
+    whose refusal must be the last line they print; tests.test_invariant.refused_last)."""
     import json
 
     import jax

@@ -65,12 +65,13 @@ def test_augment_observation_touches_only_the_host_images():
 
 @pytest.mark.slow
 def test_augment_shift_stays_within_the_crop_and_rotation_bound_and_wrists_do_not_move(tmp_path):
-    """benchmarks.augment_shift: a dot moves by more than half a pixel on average but never further than a
+    """benchmarks.analysis.augment_shift: a dot moves by more than half a pixel on average but never further
+    than a
     95 % crop resized back plus a 5° rotation can take it (closed form, +1 px for resampling); a wrist view
     (colour only) does not move it at all; cm a pixel is the overhead camera's height / focal length."""
     import math
 
-    from benchmarks import augment_shift as S
+    from benchmarks.analysis import augment_shift as S
 
     def crop_bound(p, n):  # offset o in [0, n - int(0.95 n)], scale n / int(0.95 n), pixel centres
         m = int(n * 0.95)

@@ -282,7 +282,7 @@ def test_config_json_round_trip():
 
 
 def test_depth_loss_matches_float64_reference():
-    from benchmarks.train_backbone import depth_loss
+    from benchmarks.run.train_backbone import depth_loss
 
     rng = np.random.default_rng(0)
     depth = rng.uniform(0.1, 2.0, (3, 18, 24))
@@ -302,7 +302,7 @@ def test_depth_loss_matches_float64_reference():
 
 def test_ridge_probe_r2_closed_form():
     """y = x w + noise: the held-out R^2 of the probe approaches 1 - var(noise) / var(y)."""
-    from benchmarks.train_backbone import ridge_r2
+    from benchmarks.run.train_backbone import ridge_r2
 
     rng = np.random.default_rng(1)
     w = rng.normal(size=8)
@@ -317,7 +317,7 @@ def test_ridge_probe_r2_closed_form():
 @pytest.mark.slow
 def test_train_backbone_smoke_end_to_end(tmp_path):
     """The trainer renders sim scenes, trains, checkpoints, and reports every config x camera (minutes)."""
-    from benchmarks.train_backbone import main
+    from benchmarks.run.train_backbone import main
 
     res = main("smoke", out=tmp_path / "ck", results_dir=tmp_path / "results")
     assert sorted(res["depth"]) == sorted(f"{c}/{v}" for c in ("clean", "randomized") for v in VIEW_NAMES)

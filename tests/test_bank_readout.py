@@ -1,5 +1,5 @@
-"""benchmarks.bank_readout at smoke size: the R^2 convention against float64 closed forms, then two arms of
-a few steps on synthetic frames through the shipped MiniRecon (no rendering).
+"""benchmarks.analysis.bank_readout at smoke size: the R^2 convention against float64 closed forms, then two
+arms of a few steps on synthetic frames through the shipped MiniRecon (no rendering).
 
     JAX_PLATFORMS=cpu PYTHONPATH=. .venv/bin/python -m pytest tests/test_bank_readout.py -q
 
@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from benchmarks import bank_readout as R
 from benchmarks import policy
+from benchmarks.analysis import bank_readout as R
 from graft_jax.backbone import load_backbone
 from graft_jax.graft import init_graft
 from tests.test_train import synth_frames

@@ -1,5 +1,5 @@
-"""benchmarks.collect (writer), benchmarks.shards (the format, atomic shards) and benchmarks.data (samples,
-chunks, shuffling).
+"""benchmarks.data.collect (writer), benchmarks.data.shards (the format, atomic shards) and
+benchmarks.data.loader (samples, chunks, shuffling).
 
 Fast tests build shards from step records of our own rendered test scene (tests/test_render.py)
 with known states/actions, so every read-back value has a closed form. The end-to-end expert
@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 from test_render import make_scene, to_mjx
 
-from benchmarks import collect, data
-from benchmarks import shards as S
+from benchmarks.data import collect
+from benchmarks.data import loader as data
+from benchmarks.data import shards as S
 from benchmarks.sim import render, sim_jit
 
 H, W, HORIZON = 24, 32, 4
@@ -80,7 +81,7 @@ def test_shard_round_trip_dtypes_and_chunks(tmp_path, views):
 
 
 def test_written_shard_holds_the_format_arrays_and_dtypes(tmp_path, views):
-    """What the writer writes is what benchmarks.shards declares: the arrays, and their dtypes."""
+    """What the writer writes is what benchmarks.data.shards declares: the arrays, and their dtypes."""
     _write(str(tmp_path), views, lengths=[5, 3, 6], success=[True, False, True])
     arrays = S.read_shard(str(tmp_path), S.read_meta(str(tmp_path))["shards"][0])
     dtypes = {**S.FRAME_DTYPES, **S.EPISODE_DTYPES}
@@ -272,13 +273,13 @@ def test_collect_end_to_end(tmp_path):
 
 @pytest.mark.slow
 def test_collect_killed_mid_run_resumes_without_losing_or_repeating_an_episode(tmp_path):
-    """SIGKILL `python -m benchmarks.collect` after its first shard; the rerun of the same command keeps
+    """SIGKILL `python -m benchmarks.data.collect` after its first shard; the rerun of the same command keeps
     that shard, collects the rest, and holds exactly the episodes of an uninterrupted collection."""
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu")
 
     def cmd(out):
-        return [sys.executable, "-m", "benchmarks.collect", "--task", "touch_top", "--config", "clean",
+        return [sys.executable, "-m", "benchmarks.data.collect", "--task", "touch_top", "--config", "clean",
                 "--episodes", "6", "--batch", "2", "--height", str(H), "--width", str(W), "--out", str(out)]
 
     killed, whole = tmp_path / "killed", tmp_path / "whole"

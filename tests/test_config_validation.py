@@ -14,8 +14,8 @@ import re
 
 import pytest
 
-import benchmarks.train as T
-import benchmarks.train_backbone as TB
+import benchmarks.run.train as T
+import benchmarks.run.train_backbone as TB
 import hosts
 from graft_jax import config as C
 from graft_jax.backbone.minirecon import PRESETS as RECON_PRESETS
@@ -124,7 +124,7 @@ CASES = [
     (lambda: OptimizerConfig(b1=1.0), "b1"),
     (lambda: OptimizerConfig(eps=-1.0), "eps"),
     (lambda: OptimizerConfig(clip_gradient_norm=0.0), "clip_gradient_norm"),
-    # TrainConfig (benchmarks.train)
+    # TrainConfig (benchmarks.run.train)
     (lambda: T.TrainConfig(steps=0), "steps"),
     (lambda: T.TrainConfig(batch_size=0), "batch_size"),
     (lambda: T.TrainConfig(batch_size=32, microbatches=3), "microbatches"),
@@ -365,8 +365,8 @@ def test_committed_ablation_recipes_read_as_todays_arms():
     in the flat layout) read back equal to today's arm configs: the kept evaluations stay valid."""
     import json
 
-    import benchmarks.ablate as A
-    from benchmarks.experiment import _kept_key
+    import benchmarks.run.ablate as A
+    from benchmarks.run.experiment import _kept_key
 
     a = A.PRESETS["validation"][1]
     x = a.experiment

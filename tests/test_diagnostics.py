@@ -1,4 +1,4 @@
-"""benchmarks.diagnostics: the ridge probe, the target-cell projection and the attention statistics
+"""benchmarks.analysis.diagnostics: the ridge probe, the target-cell projection and the attention statistics
 against float64 closed forms, then delta_ratio / attention / the attention pictures / the CLI on a tiny
 trained graft run.
 
@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks import diagnostics as D
+from benchmarks.analysis import diagnostics as D
 from graft_jax import geometry
 
 GRID, IMAGE = (18, 24), (72, 96)
@@ -176,7 +176,8 @@ def test_cli_writes_json_and_png(graft_run):
     D.main(["--run-dir", run, "--seeds", "3000000:16", "--num-steps", "2", "--batch-size", "8",
             "--tasks", "touch_top", "--configs", "clean", "--out", str(out)])
     res = json.loads(out.read_text())
-    assert res["seeds"] == "3000000:16" and res["command"].startswith("python -m benchmarks.diagnostics")
+    assert res["seeds"] == "3000000:16"
+    assert res["command"].startswith("python -m benchmarks.analysis.diagnostics")
     assert set(res) >= {"readout", "delta_ratio", "attention", "device", "date"}
     assert not os.path.isabs(res["plot"]) and res["plot"].endswith("diagnostics.png")  # repo-relative
     assert os.path.getsize(os.path.join(D.ROOT, res["plot"])) > 10_000
@@ -186,15 +187,15 @@ def test_cli_writes_json_and_png(graft_run):
         assert not os.path.isabs(c["png"]) and c["png"].endswith(f"attention_step{c['step']}.png")
         assert os.path.getsize(os.path.join(D.ROOT, c["png"])) > 10_000
         assert np.asarray(c["maps"]).shape == (4, 1, 3, *GRID)
-    from benchmarks.experiment import diagnostics_markdown  # report.md's lines read this very file
+    from benchmarks.run.experiment import diagnostics_markdown  # report.md's lines read this very file
 
     text = diagnostics_markdown(res)
     assert f"bank tokens {res['readout']['bank']['r2']:.3f}" in text and f"block {res['blocks']}" in text
 
 
 def test_invariant_cli_reads_the_run_benchmarks_train_wrote(graft_run, capsys):
-    """python -m graft_jax.invariant --checkpoint on this module's trained graft run (benchmarks.train's own
-    checkpoint format), at the latest step and by number: strict, exactly zero drift with zero banks."""
+    """python -m graft_jax.invariant --checkpoint on this module's trained graft run (benchmarks.run.train's
+    own checkpoint format), at the latest step and by number: strict, exactly zero drift with zero banks."""
     from benchmarks import policy
     from graft_jax.invariant import main as invariant_main
 

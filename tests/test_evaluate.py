@@ -1,4 +1,4 @@
-"""benchmarks.evaluate on a tiny trained checkpoint: all three bank modes on two committed seeds,
+"""benchmarks.run.evaluate on a tiny trained checkpoint: all three bank modes on two committed seeds,
 the preflight contract, and the report files with the table's numbers; a truncated checkpoint's refusal
 is the last line the CLI prints."""
 
@@ -13,8 +13,9 @@ import time
 import numpy as np
 import pytest
 
-from benchmarks import evaluate as E
-from benchmarks import policy, report
+from benchmarks import policy
+from benchmarks.analysis import report
+from benchmarks.run import evaluate as E
 from benchmarks.tasks import batched_env
 from graft_jax.modes import MODES
 
@@ -69,13 +70,13 @@ def _first_observation(n: int = 2):
 
 
 def test_evaluate_cli_refusal_of_a_truncated_checkpoint_is_the_last_line(truncated_base_run, tmp_path):
-    """python -m benchmarks.evaluate --checkpoint on a base run with truncated array files: load_policy's
+    """python -m benchmarks.run.evaluate --checkpoint on a base run with truncated array files: load_policy's
     refusal (before any simulator is built) is the last line of stderr, no read of orbax's after it."""
     from tests.test_invariant import refused_last
 
     run = truncated_base_run
     out = str(tmp_path / "e.json")
-    refused_last(["benchmarks.evaluate", "--checkpoint", run, "--mode", "base", "--tasks", "touch_top",
+    refused_last(["benchmarks.run.evaluate", "--checkpoint", run, "--mode", "base", "--tasks", "touch_top",
                   "--config", "clean", "--num-seeds", "1", "--num-steps", "2", "--out", out], run, 0)
     assert not (tmp_path / "e.json").exists() and not (tmp_path / "e.json.partial").exists()
 
@@ -225,11 +226,11 @@ def test_a_killed_evaluation_resumes_with_the_pairs_it_had_left(checkpoints, mon
 
 @pytest.mark.slow
 def test_evaluate_cli_killed_mid_run_finishes_the_remaining_seeds(checkpoints, tmp_path):
-    """SIGKILL `python -m benchmarks.evaluate` after its first task: no result file, the finished task
+    """SIGKILL `python -m benchmarks.run.evaluate` after its first task: no result file, the finished task
     kept; the rerun writes the result an uninterrupted in-process evaluation gives, and no partial."""
     _, base, _ = checkpoints
     out, root = tmp_path / "e.json", os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    cmd = [sys.executable, "-m", "benchmarks.evaluate", "--checkpoint", base["run_dir"], "--mode", "base",
+    cmd = [sys.executable, "-m", "benchmarks.run.evaluate", "--checkpoint", base["run_dir"], "--mode", "base",
            "--tasks", "touch_top", "stack_on", "--config", "clean", "--num-seeds", "2", "--num-steps", "2",
            "--out", str(out)]
     env = dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu")

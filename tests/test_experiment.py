@@ -1,6 +1,7 @@
-"""benchmarks.experiment and benchmarks.base_asset at smoke size, on the tiny host and synthetic demos.
+"""benchmarks.run.experiment and benchmarks.run.base_asset at smoke size, on the tiny host and synthetic
+demos.
 
-The demonstrations are well-formed synthetic shards (benchmarks.collect's writer), the base a 2-step
+The demonstrations are well-formed synthetic shards (benchmarks.data.collect's writer), the base a 2-step
 tiny run; what is checked is the plumbing: the exported base (bf16 host, exact frame params) is what
 both arms start from, finished stages are kept, evaluation seeds come from the command line, and
 the report's claims and pooled SEs equal closed forms of the per-task counts.
@@ -16,10 +17,13 @@ import threading
 import numpy as np
 import pytest
 
-from benchmarks import base_asset, collect, demo, policy, report
-from benchmarks import experiment as X
-from benchmarks import shards as S
-from benchmarks import train as T
+from benchmarks import policy
+from benchmarks.analysis import report
+from benchmarks.data import collect
+from benchmarks.data import shards as S
+from benchmarks.run import base_asset, demo
+from benchmarks.run import experiment as X
+from benchmarks.run import train as T
 from graft_jax.train import CheckpointManager, fingerprint
 from hosts import GraftOverrides
 from tests.test_train import synth_frames, tiny, use_compile_cache
@@ -132,7 +136,7 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     out = X.run_experiment(args)
     assert os.path.getmtime(fair / "2") == fair_mtime  # kept, not retrained
     printed = capsys.readouterr().out
-    assert printed.count("demonstrations: reusing") == 2 and "benchmarks.collect" not in printed
+    assert printed.count("demonstrations: reusing") == 2 and "benchmarks.data.collect" not in printed
     # Each mode scored once, on the command line's seeds, by its own arm (trained from the shipped base).
     assert evaluated == [("base_fair" if m == "base" else "graft", m, ("touch_top",), "3000000:6", 2, 4)
                          for m in X.MODES]
@@ -243,8 +247,8 @@ def test_resumed_curve_drops_replaced_steps_and_sums_walls():
 
 
 def test_openloop_references_match_numpy(setup, tmp_path):
-    from benchmarks import data as reader
-    from benchmarks import openloop
+    from benchmarks.analysis import openloop
+    from benchmarks.data import loader as reader
 
     _, data, run, _, _ = setup
     out = openloop.run(openloop.OpenLoopArgs(run_dir=run["run_dir"], frames=4, num_steps=2,
@@ -295,7 +299,7 @@ def test_collect_suite_runs_at_most_workers_and_names_a_failed_dir(tmp_path, mon
     assert peak[0] == 2 and all(base_asset._collected(a.out) == 5 for a in started)
     # 5 episodes at batch <= 2: 3 equal shards of 2 (one compiled shape); the image size of the suite
     assert {(a.episodes, a.batch, a.height, a.width) for a in started} == {(5, 2, 72, 96)}
-    assert started[0].command().startswith("python -m benchmarks.collect --task ")
+    assert started[0].command().startswith("python -m benchmarks.data.collect --task ")
     with pytest.raises(RuntimeError, match="handover/clean failed: OSError: disk full"):
         base_asset.collect_suite(root, ("handover",), ("clean",), 4, 2, workers=2)
 
@@ -311,12 +315,13 @@ def test_budget_line_checks_the_stage_total():
 
 
 def test_build_command_drops_the_stage():
-    assert base_asset._build_command(["cpu", "--stage", "export"]) == "python -m benchmarks.base_asset cpu"
+    assert base_asset._build_command(["cpu", "--stage", "export"]) == (
+        "python -m benchmarks.run.base_asset cpu")
     assert base_asset._build_command(["gpu", "--stage=train", "--seeds", "1:2"]) == (
-        "python -m benchmarks.base_asset gpu --seeds 1:2")
+        "python -m benchmarks.run.base_asset gpu --seeds 1:2")
 
 
-# benchmarks.ablate: arm -> successes per config of 6 episodes, and a per-episode goal error (cm) offset
+# benchmarks.run.ablate: arm -> successes per config of 6 episodes, and a per-episode goal error (cm) offset
 ABLATE = {"graft": (5, 3, 0.0), "bank_off": (2, 1, 1.0), "other_backbone": (4, 3, 0.5),
           "fair_base": (1, 0, 2.0)}
 
@@ -325,7 +330,7 @@ ABLATE = {"graft": (5, 3, 0.0), "bank_off": (2, 1, 1.0), "other_backbone": (4, 3
 def test_ablate_sweep_trains_each_arm_once_shares_compiles_and_reports(setup, monkeypatch, capsys, request):
     import jax
 
-    from benchmarks import ablate as A
+    from benchmarks.run import ablate as A
     from graft_jax.backbone import MiniRecon, MiniReconConfig, save_backbone
 
     tmp, data, run, asset, _ = setup
@@ -428,7 +433,7 @@ def test_ablate_predicted_depth_arm_gets_its_depth_with_the_taps_from_its_own_ca
     """The predicted-depth arm's taps and depth come from one encoder pass, cached in a directory of their
     own, and reach train, which then computes neither again; the random-init backbone's cache is not the
     reference's (both once lived in runs/taps/<basename>, each overwriting the other's)."""
-    from benchmarks import ablate as A
+    from benchmarks.run import ablate as A
 
     tmp, data, _, asset, _ = setup
     monkeypatch.chdir(tmp)
@@ -462,7 +467,7 @@ def test_ablate_predicted_depth_arm_gets_its_depth_with_the_taps_from_its_own_ca
 
 
 def test_ablate_args_name_bad_arms_and_shards():
-    from benchmarks import ablate as A
+    from benchmarks.run import ablate as A
 
     bad = ((dict(arms=("graft", "nope")), "arms"), (dict(arms=("no_dropout",)), "arms"),
            (dict(arms=("bank_off",)), "arms"), (dict(shard="2/2"), "shard"), (dict(shard="a"), "shard"))
@@ -491,8 +496,8 @@ def test_ablate_args_name_bad_arms_and_shards():
 def test_ablate_paired_success_and_the_holm_family_closed_form():
     """The report's paired success (points) and cm differences equal a float64 NumPy reference over the same
     seeds, and the family of paired tests carries Holm's adjusted p (a closed form on 4 p-values)."""
-    from benchmarks import ablate as A
-    from benchmarks import report as R
+    from benchmarks.analysis import report as R
+    from benchmarks.run import ablate as A
 
     assert R.holm([0.01, 0.04, 0.03, 0.005]) == pytest.approx([0.03, 0.06, 0.06, 0.02])
     assert R.z_two_sided_p(1.959963984540054) == pytest.approx(0.05)
@@ -530,8 +535,8 @@ def test_ablate_oracle_arms_and_their_reading():
     """The oracle arms' recipes (issue 38): oracle_attention is the graft with the host's oracle
     "attention"; oracle_token is the fair base with the oracle token. The reading compares them with the
     fair base per config and names the broken link by the issue's rule."""
-    from benchmarks import ablate as A
-    from benchmarks import report as R
+    from benchmarks.analysis import report as R
+    from benchmarks.run import ablate as A
 
     assert A.ARMS["oracle_attention"].host == {"oracle": "attention"} and A.ARMS["oracle_attention"].trains
     tok = A.ARMS["oracle_token"]
@@ -576,7 +581,7 @@ def test_ablate_oracle_arms_and_their_reading():
 
 def test_selection_arms_reach_the_graft_config():
     """Each selection candidate's TrainConfig switches land in the GraftConfig the run builds."""
-    from benchmarks import ablate as A
+    from benchmarks.run import ablate as A
 
     def graft(name):
         g = GraftOverrides(**A.ARMS[name].graft)

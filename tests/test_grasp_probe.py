@@ -1,5 +1,5 @@
-"""benchmarks.grasp_probe: the expert's close in closed form and its captures against the capture box, the
-slope against NumPy.
+"""benchmarks.analysis.grasp_probe: the expert's close in closed form and its captures against the capture
+box, the slope against NumPy.
 
   pytest tests/test_grasp_probe.py
 """
@@ -7,7 +7,7 @@ slope against NumPy.
 import numpy as np
 import pytest
 
-from benchmarks import grasp_probe as G
+from benchmarks.analysis import grasp_probe as G
 from benchmarks.sim.env import CAPTURE, GRIP_CLOSE, GRIP_RATE
 from benchmarks.tasks import base
 

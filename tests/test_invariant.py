@@ -1,7 +1,7 @@
 """graft_jax.invariant and the graft of a checkpoint (graft_jax.train.load_graft): the checker's numbers, its
 CLI on fresh params and on checkpoints of the one (training-run) format: strict passes, paper drift is
 reported, a biased graft under the strict criterion exits 1, a bfloat16 graft is checked in bfloat16, a
-run trained by benchmarks.train is read as it was written, a truncated checkpoint's refusal is the last
+run trained by benchmarks.run.train is read as it was written, a truncated checkpoint's refusal is the last
 line the CLI prints; and strict loading of the graft."""
 
 from __future__ import annotations

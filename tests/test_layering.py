@@ -1,7 +1,7 @@
 """The layering that docs/architecture.md states, checked statically (ast, no import runs): graft_jax imports
 neither hosts nor benchmarks; hosts imports no benchmarks; benchmarks.sim imports nothing of
-benchmarks.tasks; benchmarks.serve imports no simulator (benchmarks.sim, benchmarks.tasks, mujoco). Each is
-checked through the transitive closure over the project's own modules (imports inside functions count),
+benchmarks.tasks; benchmarks.run.serve imports no simulator (benchmarks.sim, benchmarks.tasks, mujoco). Each
+is checked through the transitive closure over the project's own modules (imports inside functions count),
 and a breach is named by its import chain."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ RULES = (
     ("graft_jax", ("hosts", "benchmarks", "mujoco", "rerun")),
     ("hosts", ("benchmarks", "mujoco", "rerun")),
     ("benchmarks.sim", ("benchmarks.tasks",)),
-    ("benchmarks.serve", ("benchmarks.sim", "benchmarks.tasks", "mujoco")),
+    ("benchmarks.run.serve", ("benchmarks.sim", "benchmarks.tasks", "mujoco")),
 )
 
 
@@ -70,9 +70,10 @@ def test_breach_finder_names_the_chain_of_each_old_breach(tmp_path):
         "graft_jax/__init__.py": "", "graft_jax/a.py": "import numpy\n",
         "hosts/__init__.py": "from graft_jax import a\n",
         "benchmarks/__init__.py": "",
-        "benchmarks/serve.py": "from benchmarks import evaluate, wire\n",
+        "benchmarks/run/__init__.py": "",
+        "benchmarks/run/serve.py": "from benchmarks import wire\nfrom benchmarks.run import evaluate\n",
         "benchmarks/wire.py": "import msgpack\n",
-        "benchmarks/evaluate.py": "from benchmarks.tasks import batched_env\n",
+        "benchmarks/run/evaluate.py": "from benchmarks.tasks import batched_env\n",
         "benchmarks/sim/__init__.py": "",
         "benchmarks/sim/env.py": "import mujoco\nfrom mujoco import mjx\n",
         "benchmarks/sim/gym_env.py": "def make():\n    from benchmarks.tasks import TASKS\n",
@@ -80,9 +81,9 @@ def test_breach_finder_names_the_chain_of_each_old_breach(tmp_path):
     })
     graph = import_graph(tmp_path, ("graft_jax", "hosts", "benchmarks"), external=True)
     assert breaches(graph) == ["benchmarks.sim.gym_env -> benchmarks.tasks",
-                               "benchmarks.serve -> benchmarks.evaluate -> benchmarks.tasks"]
-    assert import_chain(graph, "benchmarks.serve", ("mujoco",)) == [
-        "benchmarks.serve", "benchmarks.evaluate", "benchmarks.tasks", "benchmarks.sim.env", "mujoco"]
+                               "benchmarks.run.serve -> benchmarks.run.evaluate -> benchmarks.tasks"]
+    assert import_chain(graph, "benchmarks.run.serve", ("mujoco",)) == [
+        "benchmarks.run.serve", "benchmarks.run.evaluate", "benchmarks.tasks", "benchmarks.sim.env", "mujoco"]
     _tree(tmp_path, {"graft_jax/a.py": "def f():\n    import hosts\n", "hosts/__init__.py": "import rerun\n"})
     graph = import_graph(tmp_path, ("graft_jax", "hosts", "benchmarks"), external=True)
     assert breaches(graph)[:2] == ["graft_jax.a -> hosts", "hosts -> rerun"]
@@ -90,6 +91,6 @@ def test_breach_finder_names_the_chain_of_each_old_breach(tmp_path):
 
 def test_the_project_keeps_the_documented_layering():
     graph = import_graph(external=True)
-    assert {"benchmarks.serve", "benchmarks.sim.env", "benchmarks.tasks.gym_env", "graft_jax.modes"} <= set(
-        graph)  # every package was parsed
+    parsed = {"benchmarks.run.serve", "benchmarks.sim.env", "benchmarks.tasks.gym_env", "graft_jax.modes"}
+    assert parsed <= set(graph)  # every package was parsed
     assert breaches(graph) == []

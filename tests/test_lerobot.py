@@ -1,12 +1,12 @@
-"""benchmarks.lerobot: shards -> LeRobot v2.1 -> shards exactly, the layout against LeRobot's v2.1 schema,
-and benchmarks.train reading the same frames from either.
+"""benchmarks.data.lerobot: shards -> LeRobot v2.1 -> shards exactly, the layout against LeRobot's v2.1
+schema, and benchmarks.run.train reading the same frames from either.
 
     PYTHONPATH=. python -m pytest tests/test_lerobot.py -q
 
-The shards are synthetic step records through benchmarks.collect's own writer: random RGB, depth over
+The shards are synthetic step records through benchmarks.data.collect's own writer: random RGB, depth over
 the whole uint16 range (0 = invalid and 65535 included), K/T/state/actions that are not round floats.
 The schema test encodes what lerobot 0.3.3 (the last v2.1 release; src/lerobot/datasets/utils.py and
-lerobot_dataset.py) writes and checks on load, independently of benchmarks.lerobot's code: the
+lerobot_dataset.py) writes and checks on load, independently of benchmarks.data.lerobot's code: the
 lerobot-dataset package cannot be the reader here (0.4.4 and 0.5.0 import torch and read v3.0 only).
 """
 
@@ -20,9 +20,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from benchmarks import collect, data, lerobot, lerobot_format
-from benchmarks import shards as S
-from benchmarks import train as T
+from benchmarks.data import collect, lerobot, lerobot_format
+from benchmarks.data import loader as data
+from benchmarks.data import shards as S
+from benchmarks.run import train as T
 
 H, W, HORIZON = 6, 8, 4
 VIEWS = ["overhead", "left_wrist", "right_wrist"]

@@ -1,4 +1,4 @@
-"""benchmarks.localization_probe at smoke size: synthetic demonstrations, the tiny host's encoder.
+"""benchmarks.analysis.localization_probe at smoke size: synthetic demonstrations, the tiny host's encoder.
 
 What is checked: episodes are taken by seed, every 5th held out, the target is each episode's last action,
 and the held-out error of the training-mean predictor equals its float64 NumPy closed form.
@@ -9,9 +9,9 @@ import os
 
 import numpy as np
 
-from benchmarks import collect
-from benchmarks import localization_probe as P
-from benchmarks import shards as S
+from benchmarks.analysis import localization_probe as P
+from benchmarks.data import collect
+from benchmarks.data import shards as S
 from tests.test_train import synth_frames
 
 LENGTHS = (3, 4, 2, 5, 3, 4)  # six episodes, seeds 100..105

@@ -181,7 +181,8 @@ def machine_paths(root: Path) -> list[str]:
     """'file:line: text' of every source, test or doc line that names a path of one machine."""
     files = [root / n for n in ("Makefile", "pyproject.toml", "README.md") if (root / n).exists()]
     for d in _SOURCE_DIRS:
-        files += [p for p in (root / d).rglob("*") if p.suffix in _SOURCE_SUFFIXES or p.name == "run"]
+        files += [p for p in (root / d).rglob("*")
+                  if p.is_file() and (p.suffix in _SOURCE_SUFFIXES or p.name == "run")]  # .ci/run, not run/
     hits = []
     for path in sorted(files):
         for i, line in enumerate(path.read_text(errors="replace").splitlines(), 1):

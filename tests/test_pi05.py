@@ -400,7 +400,7 @@ def test_predicted_depth_mode_reads_the_backbone_depth():
     np.testing.assert_allclose(banks, np.asarray(want), atol=1e-6)
     moved = obs.replace(depth=obs.depth * 2.0)
     assert np.array_equal(np.asarray(make_banks(model, moved, "graft")), banks)
-    # precomputed, as benchmarks.train and evaluate give it: a host without a backbone reads
+    # precomputed, as benchmarks.run.train and evaluate give it: a host without a backbone reads
     # obs.predicted_depth (and the measured depth still not), and check_batch asks for one of the two
     bare = create_host(cfg, seed=0)
     pre = obs.replace(taps=tuple(bb.taps(obs.images)), predicted_depth=bb.depth(obs.images))

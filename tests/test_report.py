@@ -1,11 +1,11 @@
-"""benchmarks.report: binomial SEs (closed form), the paper-style table, report files."""
+"""benchmarks.analysis.report: binomial SEs (closed form), the paper-style table, report files."""
 
 import json
 import math
 
 import pytest
 
-from benchmarks import report
+from benchmarks.analysis import report
 
 
 def _raw():
@@ -136,8 +136,9 @@ def test_goal_error_pairs_episodes_by_task_and_seed():
 
 
 def test_compare_pairs_two_evaluations_of_the_same_seeds():
-    """benchmarks.compare: a - b per episode (closed form), successes summed over tasks; seeds must match."""
-    from benchmarks.compare import compare
+    """benchmarks.analysis.compare: a - b per episode (closed form), successes summed over tasks; seeds must
+    match."""
+    from benchmarks.analysis.compare import compare
 
     def raw(errs, successes):
         task = {"successes": successes, "n": len(errs), "seeds": [7, 8, 9], "goal_error_cm": errs}

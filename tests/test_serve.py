@@ -1,11 +1,11 @@
-"""benchmarks.serve on the tiny trained graft of tests/conftest.py: the openpi wire protocol, served
+"""benchmarks.run.serve on the tiny trained graft of tests/conftest.py: the openpi wire protocol, served
 chunks equal to in-process sampling, batching of concurrent clients, every bad request answered, SIGTERM,
 and a truncated checkpoint's refusal as the CLI's last line.
 
     PYTHONPATH=$PWD JAX_PLATFORMS=cpu python -m pytest -q tests/test_serve.py [-m slow]
 
 The fast tests run the server in a thread of this process (its own event loop) and talk to it over
-loopback with benchmarks.wire.Client. The slow ones start `python -m benchmarks.serve` and drive it from
+loopback with benchmarks.wire.Client. The slow ones start `python -m benchmarks.run.serve` and drive it from
 another process: the full MJX episode uses the published openpi-client 0.1.2, installed with
 `pip install --no-deps --target <tmp> openpi-client==0.1.2` (it pins numpy<2; its modules run on this
 numpy 2) and put on that process's PYTHONPATH only; that route works here (2026-12-17: PyPI reachable,
@@ -28,8 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from benchmarks import evaluate as E
-from benchmarks import policy, serve, wire
+from benchmarks import policy, wire
+from benchmarks.run import evaluate as E
+from benchmarks.run import serve
 from benchmarks.tasks import batched_env
 from tests.test_train import synth_frames
 
@@ -86,7 +87,7 @@ _ACTORS: dict = {}
 
 
 def in_process(pol, obs: dict, index: int, seed: int = 0) -> np.ndarray:
-    """The chunk benchmarks.evaluate's actor gives for one request, with the server's key for it."""
+    """The chunk benchmarks.run.evaluate's actor gives for one request, with the server's key for it."""
     if id(pol) not in _ACTORS:  # one actor (one jit) per policy
         _ACTORS[id(pol)] = policy.make_actor(pol, "graft", NUM_STEPS)
     raw = wire.stack_frames([wire.parse_observation(obs, serve.PolicyServer.spec_of(pol))])
@@ -241,12 +242,12 @@ def test_server_refuses_bad_settings(checkpoints):
 
 
 def test_serve_cli_refusal_of_a_truncated_checkpoint_is_the_last_line(truncated_base_run):
-    """python -m benchmarks.serve --checkpoint on a run with truncated array files: load_policy's refusal
+    """python -m benchmarks.run.serve --checkpoint on a run with truncated array files: load_policy's refusal
     (before anything is compiled or listens) is the last line of stderr, no read of orbax's after it."""
     from tests.test_invariant import refused_last
 
     run = truncated_base_run
-    refused_last(["benchmarks.serve", "--checkpoint", run, "--port", "0"], run, 0)
+    refused_last(["benchmarks.run.serve", "--checkpoint", run, "--port", "0"], run, 0)
 
 
 # ------------------------------------------------------------------------------ separate processes
@@ -301,8 +302,8 @@ def test_openpi_client_drives_a_full_episode_equal_to_in_process_sampling(checkp
     env = dict(os.environ, JAX_PLATFORMS="cpu",
                PYTHONPATH=os.pathsep.join([ROOT] + ([openpi_client_path] if openpi_client_path else [])))
     try:
-        cmd = [sys.executable, "-m", "benchmarks.serve_client", "--port", str(port), "--task", "touch_top",
-               "--seed", str(seed), "--n-exec", "4", "--client", kind, "--out", str(out)]
+        cmd = [sys.executable, "-m", "benchmarks.run.serve_client", "--port", str(port), "--task",
+               "touch_top", "--seed", str(seed), "--n-exec", "4", "--client", kind, "--out", str(out)]
         subprocess.run(cmd, cwd=ROOT, env=env, check=True, capture_output=True, timeout=600)
     finally:
         proc.send_signal(signal.SIGTERM)

@@ -1,4 +1,4 @@
-"""benchmarks.train on the tiny test host: a few steps, checkpoint, resume, strict loading, 2 devices.
+"""benchmarks.run.train on the tiny test host: a few steps, checkpoint, resume, strict loading, 2 devices.
 
 The synthetic frames are random but well-formed (pinhole K, rigid T, depth in mm), so every number
 checked here is about the trainer (resumed losses equal uninterrupted ones bitwise; two forced host
@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from benchmarks import train as T
+from benchmarks.run import train as T
 from graft_jax.train import CheckpointManager
 from hosts import GraftOverrides
 
@@ -114,7 +114,8 @@ def test_existing_run_needs_resume_or_overwrite(runs):
 
 
 def test_resume_refusal_of_a_truncated_checkpoint_is_the_last_line(runs, tmp_path):
-    """train(resume=True), as `python -m benchmarks.train ... --resume` runs it, in a fresh process on a copy
+    """train(resume=True), as `python -m benchmarks.run.train ... --resume` runs it, in a fresh process on a
+    copy
     of the 4-step run with every array file but the largest halved: the restore's refusal (the checkpoint,
     step 4, the entry) is the last line of stderr, the run's checkpoint manager closed before it is raised."""
     import shutil
@@ -244,7 +245,7 @@ def test_preset_registry_and_cli_overrides():
     assert T.get_preset("pi05_mini_base_fair").steps == g.steps  # the fair base matches the graft's steps
     # 70 steps: more than the preset's graft-only warmup (TrainConfig refuses a run with no full stage)
     code = (
-        "import tyro, benchmarks.train as T; c = tyro.extras.overridable_config_cli(T.PRESETS, "
+        "import tyro, benchmarks.run.train as T; c = tyro.extras.overridable_config_cli(T.PRESETS, "
         "args=['pi05_mini_graft', '--exp-name', 'x', '--steps', '70', '--optimizer.peak-lr', '0.5', "
         "'--graft.tap-pool', '2']); "
         "print(c.exp_name, c.steps, c.optimizer.peak_lr, c.graft.warmup_steps, "
@@ -302,7 +303,7 @@ TWO = textwrap.dedent("""
     import json, sys
     sys.path.insert(0, {root!r})
     from tests.test_train import synth_frames, tiny
-    from benchmarks import train as T
+    from benchmarks.run import train as T
     out = T.train(tiny({tmp!r}, "two_dev"), synth_frames())
     import jax
     from graft_jax.train import fsdp_sharding, make_mesh
@@ -340,7 +341,7 @@ def test_two_forced_host_devices_match_one_device(runs):
 
 @pytest.mark.slow
 def test_dit_host_trains_through_the_same_trainer_and_graft_only_keeps_the_host_frozen(runs):
-    """The DiT host by preset name alone (no host branch in benchmarks.train): a base, then the paper's
+    """The DiT host by preset name alone (no host branch in benchmarks.run.train): a base, then the paper's
     Fast-WAM recipe (finetune graft_only): the host's weights stay bitwise the base's, the graft's move, the
     strict invariant holds on the checkpoint (graft_jax.invariant's CLI too), and evaluate reads it back."""
     from benchmarks import policy

@@ -10,7 +10,7 @@ for t in touch_top place_relative stack_on rank_by_size handover; do
   for c in clean randomized; do
     d=data/suite/$t/$c
     python3 -c "import json,sys; sys.exit(json.load(open('$d/meta.json'))['n_attempted'] < $EPISODES)" 2>/dev/null && continue
-    XLA_PYTHON_CLIENT_MEM_FRACTION=0.06 python3 -m benchmarks.collect --task $t --config $c \
+    XLA_PYTHON_CLIENT_MEM_FRACTION=0.06 python3 -m benchmarks.data.collect --task $t --config $c \
       --episodes $EPISODES --batch 64 --out $d > "/tmp/collect_${t}_${c}.log" 2>&1 &
     pids+=($!)
   done

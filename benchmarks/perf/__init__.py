@@ -9,7 +9,7 @@ import sys
 import flax
 import jax
 
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
 
 
 def write_record(name: str, argv: list[str] | None, out: str | None, **fields) -> dict:

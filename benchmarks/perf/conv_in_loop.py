@@ -5,7 +5,7 @@
 
 The first stem conv of pi05_mini_conv_base (3x3, stride 2, 3 -> 32 channels, 72x96 images, batch 96 = 32
 observations x 3 views): the gradient wrt its kernel of sum(sin(conv)), over the whole batch at once and as
-benchmarks.train's 4 gradient slices do it (a lax.scan over 4 slices, gradients summed). The same for the
+benchmarks.run.train's 4 gradient slices do it (a lax.scan over 4 slices, gradients summed). The same for the
 convolution written as 9 strided slices and one matmul (im2col). Each row is the median of --reps calls.
 Writes benchmarks/results/conv_in_loop_<platform>.json (command, device, versions, date, rows).
 """

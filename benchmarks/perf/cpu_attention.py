@@ -5,7 +5,8 @@
 
 Rows, each the median of --reps calls, the two forms interleaved so that both see the same load:
 - `minirecon_attention`: the MiniRecon backbone's self-attention (jax.nn.dot_product_attention) at the
-  shipped backbone's shapes, for --worlds x 3 views images (one chunk of benchmarks.evaluate's CPU rollout);
+  shipped backbone's shapes, for --worlds x 3 views images (one chunk of benchmarks.run.evaluate's CPU
+  rollout);
 - `minirecon_taps`: the shipped backbone's taps of as many uint8 images (benchmarks.policy.make_tap_fn),
   as the code now runs them (per-sample attention), with the batched attention patched in beside it.
 Writes benchmarks/results/cpu_attention_<device>.json (command, device, versions, date, rows).
@@ -32,7 +33,7 @@ from graft_jax.nnx_utils import per_sample_on_cpu
 @dataclasses.dataclass(frozen=True)
 class Args:
     backbone: str = "benchmarks/assets/minirecon_cpu"
-    worlds: int = 10  # benchmarks.evaluate.MAX_WORLDS["cpu"]: the worlds of one CPU rollout batch
+    worlds: int = 10  # benchmarks.run.evaluate.MAX_WORLDS["cpu"]: the worlds of one CPU rollout batch
     views: int = 3  # the suite's cameras (overhead, left wrist, right wrist)
     reps: int = 7
     out: str | None = None  # default: benchmarks/results/cpu_attention_<platform>.json

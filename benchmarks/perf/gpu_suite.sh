@@ -11,7 +11,7 @@
 #      the 3.3B host again)
 #   c  graft_bench, GPU defaults (pi05 graft shapes, batch 1 and 16, f32 and bf16)
 #   d  sim_bench at batch 1, 64, 256, 1024, 4096
-#   e  train_step pi05_gpu (its benchmarks.train preset: bf16, batch 128): samples/s, step time, MFU
+#   e  train_step pi05_gpu (its benchmarks.run.train preset: bf16, batch 128): samples/s, step time, MFU
 #      against 800 TFLOP/s, peak memory
 #   f  the trace packed: its .xplane.pb files only, OUT/trace.tar.gz, dropped if over 16 MB
 #   g  pytest -q -x of tests/ with JAX_PLATFORMS unset, for what is left (stops at the first failure; not the

@@ -31,7 +31,7 @@ import numpy as np
 import tyro
 from flax import nnx
 
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
 from benchmarks.perf import peaks as P
 from graft_jax.config import preset
 from graft_jax.geometry import FrameParams

@@ -36,7 +36,7 @@ import numpy as np
 import tyro
 from flax import nnx
 
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
 from benchmarks.perf.peaks import peaks
 from graft_jax.bank import BankBuilder
 from graft_jax.nnx_utils import jit_split

@@ -1,4 +1,5 @@
-"""What the in-memory loader (benchmarks.data.load_frames) costs in RAM, against the bytes of its arrays.
+"""What the in-memory loader (benchmarks.data.loader.load_frames) costs in RAM, against the bytes of its
+arrays.
 
     python -m benchmarks.perf.loader_memory --root data/touch2k --tasks touch_top --frame-stride 2
 
@@ -17,7 +18,7 @@ import time
 
 import tyro
 
-from benchmarks import data as reader
+from benchmarks.data import loader as reader
 from benchmarks.perf import write_record
 
 

@@ -7,7 +7,7 @@
 
 For every device count n (jax.devices()[:n]) and strategy ("dp": mesh (n, 1), parameters replicated;
 "fsdp": mesh (1, n), parameters and optimizer moments split by graft_jax.train.fsdp_sharding) it builds
-the host + graft of `--preset` with benchmarks.policy (as benchmarks.train does) and trains the graft
+the host + graft of `--preset` with benchmarks.policy (as benchmarks.run.train does) and trains the graft
 stage with full fine-tuning (groups "graft" + "host"; the frozen backbone is replaced by synthetic
 precomputed taps, as train.py precomputes them) through graft_jax.train.make_train_step, on synthetic
 batches: random RGB/depth/state/actions, pinhole K of the bank's image, random rigid T. Weak scaling:
@@ -56,9 +56,10 @@ import jaxlib  # noqa: E402
 import numpy as np  # noqa: E402
 import tyro  # noqa: E402
 
-import benchmarks.collect as collect  # noqa: E402
-from benchmarks import fileio, policy  # noqa: E402
-from benchmarks import train as train_cli  # noqa: E402
+import benchmarks.data.collect as collect  # noqa: E402
+from benchmarks import policy  # noqa: E402
+from benchmarks.data import fileio  # noqa: E402
+from benchmarks.run import train as train_cli  # noqa: E402
 from graft_jax.train import (  # noqa: E402
     fsdp_sharding,
     init_train_state,
@@ -72,9 +73,9 @@ from graft_jax.train.normalize import fit_norm_stats  # noqa: E402
 from hosts.pi05 import check_batch, loss_fn  # noqa: E402
 
 ENV_VARS = ("NCCL_NVLS_ENABLE", "TORCH_SYMM_MEM_DISABLE_MULTICAST", "NVSHMEM_DISABLE_NVLS", "XLA_FLAGS")
-TRAINABLE = ("graft", "host")  # benchmarks.train's main stage with finetune="full"
+TRAINABLE = ("graft", "host")  # benchmarks.run.train's main stage with finetune="full"
 STRATEGIES = ("dp", "fsdp")
-# Host preset -> (benchmarks.train preset whose optimizer and graft switches it uses, batch per device,
+# Host preset -> (benchmarks.run.train preset whose optimizer and graft switches it uses, batch per device,
 # FSDP min array size in MB: openpi's 4 for the GPU sizes; 0 on the CPU sizes, whose arrays are all < 4 MB).
 PRESETS: dict[str, tuple[str, int, float]] = {
     "pi05_tiny": ("pi05_mini_graft", 1, 0.0),  # tests only
@@ -144,10 +145,11 @@ def run_scaling(cfg: ScalingConfig) -> dict[str, Any]:
 
 
 def collect_scaling(counts: list[int]) -> dict[str, Any]:
-    """MJX demonstration collection sharded over devices, if benchmarks.collect exposes a batched rollout."""
-    if importlib.util.find_spec("benchmarks.collect") is None:
+    """MJX demonstration collection sharded over devices, if benchmarks.data.collect exposes a batched
+    rollout."""
+    if importlib.util.find_spec("benchmarks.data.collect") is None:
         msg = (
-            "skipped: benchmarks/collect.py does not exist yet; sharded collection needs a jit-able "
+            "skipped: benchmarks/data/collect.py does not exist yet; sharded collection needs a jit-able "
             "batched rollout there (keys [b] -> episodes with a success flag) to time over devices"
         )
         print(msg)
@@ -155,7 +157,7 @@ def collect_scaling(counts: list[int]) -> dict[str, Any]:
 
     names = [n for n in dir(collect) if "rollout" in n.lower() and callable(getattr(collect, n))]
     msg = (
-        "skipped: benchmarks.collect builds its jit(vmap) reset/chunk functions inside collect() and "
+        "skipped: benchmarks.data.collect builds its jit(vmap) reset/chunk functions inside collect() and "
         f"exposes no batched rollout (module callables with 'rollout' in the name: {names}); sharding "
         "collection over devices needs e.g. make_rollout(args) -> (reset, run_chunk) taking a batch of keys"
     )
@@ -241,7 +243,7 @@ class _Setup:
         self.opts = {g: make_optimizer(self.opt_cfg) for g in TRAINABLE}
         graphdef = self.graphdef
 
-        def loss(p, batch, key):  # benchmarks.train's loss closure
+        def loss(p, batch, key):  # benchmarks.run.train's loss closure
             return loss_fn(policy.merge(graphdef, p), batch, key, train=True)
 
         self.step_fn = make_train_step(loss, self.opts, TRAINABLE, self.opt_cfg.clip_gradient_norm)
@@ -284,7 +286,7 @@ class _Setup:
         )
         total_bytes = sum(x.nbytes for x in jax.tree.leaves(state))
         # Batches placed on the mesh before timing: the step (compute + gradient collectives) is what
-        # scales with n; the host data pipeline and its copies are benchmarks.train's, not measured here.
+        # scales with n; the host data pipeline and its copies are benchmarks.run.train's, not measured here.
         pool = [shard_batch(b, mesh) for b in self.batches(global_batch)]
         jitted = jax.jit(self.step_fn, out_shardings=(shardings, replicated(mesh)), donate_argnums=0)
         t0 = time.perf_counter()

@@ -1,9 +1,9 @@
-"""Round-trip latency and throughput of benchmarks.serve against the number of concurrent clients.
+"""Round-trip latency and throughput of benchmarks.run.serve against the number of concurrent clients.
 
     python -m benchmarks.perf.serve_latency --quick     # the 2-core CPU: the shipped mini base, ~10 min
     python -m benchmarks.perf.serve_latency --checkpoint runs/x --clients 1 4 16 --requests 20
 
-The server runs as its own process (`python -m benchmarks.serve`, every batch size compiled before it
+The server runs as its own process (`python -m benchmarks.run.serve`, every batch size compiled before it
 listens); each client is a thread of this process with its own connection (benchmarks.wire.Client,
 openpi's bytes), sending one observation after another (closed loop) after one warm-up request. Per
 request: the round trip the client sees (pack + send + wait + unpack), split into serialisation
@@ -32,14 +32,15 @@ import numpy as np
 import tyro
 import websockets
 
-from benchmarks import serve, wire
+from benchmarks import wire
+from benchmarks.run import serve
 
 PARTS = ("round_trip", "serialisation", "queueing", "inference", "other")
 
 
 @dataclasses.dataclass(frozen=True)
 class ServeLatencyArgs:
-    checkpoint: str = "benchmarks/assets/pi05_mini_base"  # a benchmarks.train run dir
+    checkpoint: str = "benchmarks/assets/pi05_mini_base"  # a benchmarks.run.train run dir
     clients: tuple[int, ...] = (1, 4, 16)
     requests: int = 20  # per client, after one warm-up request
     num_steps: int = 10  # Euler steps per chunk

@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 import tyro
 
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
 from benchmarks.sim import CPU_COMPILER_OPTIONS, sim_jit
 from benchmarks.sim import render as R
 from benchmarks.sim import world as W

@@ -11,13 +11,13 @@ Floor = 3 x the forward FLOPs (forward + backward), counted analytically for pi0
 no analytic count yet, XLA's count x the gradient slices: "flops_source" in the JSON), divided by the
 matmul rate measured here on a large float32 matmul. Timed, side by side in one run: the jitted
 step alone on a device-resident batch (compiled as the trainer does, and with XLA's default
-options), and the trainer's whole iteration (benchmarks.train: sample indices, build the batch on the
+options), and the trainer's whole iteration (benchmarks.run.train: sample indices, build the batch on the
 host and copy it in, ahead of the step in threads, step; batch assembly alone timed beside it; XLA's
 defaults only on the CPU, where the trainer's options differ). Throughput:
 samples/s of the step alone, MFU = floor FLOPs / step time / peak (800 TFLOP/s bf16, an H100's
 nominal, on a GPU; the measured matmul rate on the CPU), and the device's peak memory
 (memory_stats()["peak_bytes_in_use"], None where the backend has none). Batch and dtype default to
-the host's benchmarks.train preset (HOST_PRESETS), and so does `microbatches` (the CPU presets' 4:
+the host's benchmarks.run.train preset (HOST_PRESETS), and so does `microbatches` (the CPU presets' 4:
 the gradient over 4 sequential slices of the batch, so a slice's activations stay in cache).
 JSON: benchmarks/results/train_step_<device>_<host>.json.
 """
@@ -42,22 +42,22 @@ import tyro
 
 import hosts
 from benchmarks import policy
-from benchmarks import train as T
-from benchmarks.data import BatchSampler, prefetch
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
+from benchmarks.data.loader import BatchSampler, prefetch
 from benchmarks.perf.host_latency import host_flops
 from benchmarks.perf.peaks import H100_FLOPS, matmul_rate
 from benchmarks.perf.scaling import synthetic_frames
+from benchmarks.run import train as T
 from benchmarks.sim import cpu_compiler_options
 from graft_jax.train import init_train_state, make_optimizer, make_train_step
 from graft_jax.train.normalize import fit_norm_stats
 
-# host -> the benchmarks.train preset whose optimizer, batch and dtype its step uses (pi05_tiny: tests and
+# host -> the benchmarks.run.train preset whose optimizer, batch and dtype its step uses (pi05_tiny: tests and
 # the CPU dry run of benchmarks/perf/gpu_suite.sh)
 HOST_PRESETS = {
     "pi05_mini_base": "pi05_mini_base",
     "pi05_mini": "pi05_mini_graft",
-    "pi05_mini_conv_base": "pi05_mini_base",  # the conv stem (benchmarks.train.conv_stem_in_loop)
+    "pi05_mini_conv_base": "pi05_mini_base",  # the conv stem (benchmarks.run.train.conv_stem_in_loop)
     "pi05_gpu_base": "pi05_gpu_base",
     "pi05_gpu": "pi05_gpu_graft",
     "pi05_tiny": "pi05_mini_graft",
@@ -68,12 +68,12 @@ HOST_PRESETS = {
 
 
 def _setup(host: str, batch: int | None, microbatches: int | None, n_frames: int) -> SimpleNamespace:
-    """The host's train step as benchmarks.train builds it, on n_frames synthetic frames (random taps for
+    """The host's train step as benchmarks.run.train builds it, on n_frames synthetic frames (random taps for
     a grafted host), with its initial state and the trainer's per-step batch assembly host_batch(i)."""
     tcfg = T.get_preset(HOST_PRESETS[host])
     batch = batch or tcfg.batch_size
     microbatches = microbatches or tcfg.microbatches
-    dtype = jnp.bfloat16 if tcfg.dtype == "bfloat16" else jnp.float32  # as benchmarks.train
+    dtype = jnp.bfloat16 if tcfg.dtype == "bfloat16" else jnp.float32  # as benchmarks.run.train
     cfg = policy.host_config(host)
     probe = cfg if cfg.graft is not None else policy.host_config(host.removesuffix("_base"))
     frames = synthetic_frames(probe, n_frames, 0)
@@ -88,12 +88,12 @@ def _setup(host: str, batch: int | None, microbatches: int | None, n_frames: int
     groups = ("graft", "host") if cfg.graft is not None else ("host",)
     opts = {g: make_optimizer(tcfg.optimizer) for g in groups}
 
-    def loss(p, b, key):  # benchmarks.train's loss closure
+    def loss(p, b, key):  # benchmarks.run.train's loss closure
         return hosts.loss_fn(policy.merge(graphdef, p), b, key, train=True)
 
     sampler = BatchSampler(n_frames, batch, 0)
 
-    def host_batch(i):  # the trainer's per-step batch assembly (benchmarks.train.train)
+    def host_batch(i):  # the trainer's per-step batch assembly (benchmarks.run.train.train)
         idx = sampler.indices(i)
         raw = {k: v[idx] for k, v in frames.items() if k != "instruction"}
         raw["instruction"] = [frames["instruction"][j] for j in idx]
@@ -153,7 +153,8 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
         t0 = time.perf_counter()
         host_batch(i + 1)
         assemble_s.append(time.perf_counter() - t0)
-    # The trainer's loop: its batches built ahead in threads (benchmarks.data.prefetch, as benchmarks.train),
+    # The trainer's loop: its batches built ahead in threads (benchmarks.data.loader.prefetch, as
+    # benchmarks.run.train),
     # the loss read back every step (the trainer only when it logs: this is the slower bound).
     batches = prefetch(lambda i: jax.device_put(host_batch(i)), range(1, steps + 1), T.PREFETCH_DEPTH)
     t0 = time.perf_counter()
@@ -212,9 +213,9 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
 class StepArgs:
     host: Literal[tuple(HOST_PRESETS)] = "pi05_mini_base"  # type: ignore[valid-type]
     batch: int | None = None
-    """default: the host's benchmarks.train preset's batch_size"""
+    """default: the host's benchmarks.run.train preset's batch_size"""
     microbatches: int | None = None
-    """default: the preset's (benchmarks.train TrainConfig.microbatches)"""
+    """default: the preset's (benchmarks.run.train TrainConfig.microbatches)"""
     steps: int = 10
     out: str | None = None
     vs_base: bool = False

@@ -7,7 +7,7 @@
     metres = sim.goal_error(state)                # Task.goal_error [b]
     xyz = sim.oracle_target(state)                # Task.oracle_target [b 3] (privileged)
 
-Collection (benchmarks.collect), evaluation, the diagnostics, the grasp probe and the serving client all
+Collection (benchmarks.data.collect), evaluation, the diagnostics, the grasp probe and the serving client all
 step through the one cached BatchedEnv of a task, config and image size, so its XLA compiles are paid once
 per process and batch shape. They are what the CPU pays for: on one core of the 2-core machine reset
 takes ~7 s to compile, observe ~2 s and a step ~24 s, while a whole 10-world episode rolls out in 1.5 s.

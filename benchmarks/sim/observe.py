@@ -1,7 +1,7 @@
 """What a policy sees of one env state: calibration, proprioception and (optionally) the rendered views.
 
 The observation dict (unbatched, jit-able; vmap for a batch) every consumer reads (the gymnasium
-adapter benchmarks.tasks.gym_env, benchmarks.collect, benchmarks.evaluate, the backbone trainer):
+adapter benchmarks.tasks.gym_env, benchmarks.data.collect, benchmarks.run.evaluate, the backbone trainer):
 K float32 [3, 3, 3], T_cam_to_world float32 [3, 4, 4] (OpenCV camera axes, metres), state float32 [8], and
 with images rgb uint8 [3, H, W, 3] and depth_mm uint16 [3, H, W] (millimetres, 0 = invalid); views in
 graft_jax.contract.VIEW_NAMES order. Imports benchmarks.sim (env, render, world) only.

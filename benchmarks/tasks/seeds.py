@@ -1,7 +1,7 @@
 """Episode seeds: the committed evaluation seeds (seeds.json) and the named seed ranges.
 
 A seed is the reset key jax.random.PRNGKey(seed) of one episode. Demonstrations use seeds from 0 up
-(demo_seeds; benchmarks.collect refuses to reach FIRST_EVAL_SEED), hyperparameters are chosen on
+(demo_seeds; benchmarks.data.collect refuses to reach FIRST_EVAL_SEED), hyperparameters are chosen on
 VALIDATION_SEEDS, and reported numbers use the committed seeds or TEST_SEEDS, on which nothing is tuned.
 "demos:START:COUNT" names the demonstrations' own scenes: a fit check (does the policy do what it was
 shown?), never a result. JSON only.
@@ -13,7 +13,7 @@ import json
 import os
 
 SEEDS_PATH = os.path.join(os.path.dirname(__file__), "seeds.json")
-# Above the backbone's scene seeds (benchmarks.train_backbone: train from 0, held out from 1_000_000).
+# Above the backbone's scene seeds (benchmarks.run.train_backbone: train from 0, held out from 1_000_000).
 VALIDATION_SEEDS = "3000000:50"
 TEST_SEEDS = "4000000:100"
 FIRST_EVAL_SEED = 3_000_000
@@ -33,7 +33,7 @@ def load_seeds(task: str, config: str, path: str = SEEDS_PATH) -> list[int]:
 
 
 def demo_seeds(task: str, config: str, start: int, n: int, field: str = "seed_start + episodes") -> list[int]:
-    """The seeds of n demonstrations from start (benchmarks.collect's): start, start+1, ... skipping the
+    """The seeds of n demonstrations from start (benchmarks.data.collect's): start, start+1, ... skipping the
     committed evaluation seeds of (task, config), all below FIRST_EVAL_SEED. field: what an error names."""
     held_out = set(committed_seeds().get(task, {}).get(config, []))
     if start + n > FIRST_EVAL_SEED:  # a generous bound: skipped committed seeds only lower the top

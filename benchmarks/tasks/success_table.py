@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
 from benchmarks.sim import env as E
 from benchmarks.sim import sim_jit
 from benchmarks.tasks import TASKS, make_env

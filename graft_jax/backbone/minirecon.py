@@ -5,7 +5,7 @@ encoder: `vit` (patch-4 ViT: 72x96 images -> the paper's 18x24 grid, taps at 4 o
 DA3 taps 4 of its layers) and `conv` (a 4-stage convolutional pyramid, strides 2..16, each
 stage resized to the grid). Depth is metric, in metres, on the grid: exp of a clipped log-depth.
 
-Trained by `benchmarks/train_backbone.py`; `load_backbone(dir)` restores a checkpoint (config
+Trained by `benchmarks/run/train_backbone.py`; `load_backbone(dir)` restores a checkpoint (config
 JSON + orbax params), `load_backbone("random:dir")` builds its architecture at a fixed random init.
 Must not import hosts, benchmarks, mujoco or rerun.
 """
@@ -184,7 +184,7 @@ def load_backbone(directory: str | Path, *, dtype=jnp.float32) -> MiniRecon:
 
     "random:DIR" (a string): the architecture of DIR's config.json with the parameters
     MiniRecon(cfg, rngs=nnx.Rngs(RANDOM_SEED)) draws (threefry keys: bitwise the same on every load), frozen
-    like any backbone; DIR's params are not read (benchmarks.train_backbone starts from this init at its
+    like any backbone; DIR's params are not read (benchmarks.run.train_backbone starts from this init at its
     default seed 0). The backbone-swap ablation's arm "the same architecture frozen at random init": is it
     the geometry or the features? A run stores this string as its backbone, so evaluation loads the same
     weights again.

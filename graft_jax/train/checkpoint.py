@@ -204,7 +204,7 @@ def verify_checksums(restored: Any, meta: Mapping[str, Any], where: str) -> None
 
 
 def load_graft(run_dir: str | os.PathLike, step: int | None = None) -> tuple[Graft, GraftConfig, FrameParams]:
-    """The graft of a training run (RUN_DIR/checkpoints, e.g. of benchmarks.train), strictly and verified.
+    """The graft of a training run (RUN_DIR/checkpoints, e.g. of benchmarks.run.train), strictly and verified.
 
     Config: meta["host_config"]["graft"]. Weights: the "graft" parameter group, which holds the host's
     Graft under one key (hosts.pi05: its `graft` attribute). Dtypes: the parameters stay in their saved

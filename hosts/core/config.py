@@ -64,14 +64,14 @@ def grafted_blocks(grafted: Grafted, depth: int) -> tuple[int, ...]:
 
 @dataclasses.dataclass(frozen=True)
 class HostOverrides:
-    """Fields of a host preset that a run replaces; None keeps the preset's (benchmarks.train:
+    """Fields of a host preset that a run replaces; None keeps the preset's (benchmarks.run.train:
     ``--host-overrides.horizon 8``, ``--host-overrides.stem-strides 2 2 3``). The graft follows (refit)."""
 
     horizon: int | None = None
     num_steps: int | None = None  # Euler steps of sample_actions
     grafted: Grafted | None = None
     stem_strides: tuple[int, ...] | None = None  # image.stem_strides: () patchifies
-    # the oracle ablations (benchmarks.ablate): "attention" replaces the graft's primary attention by the
+    # the oracle ablations (benchmarks.run.ablate): "attention" replaces the graft's primary attention by the
     # target's cells, "token" adds the true target offsets as one observation token (families with `oracle`)
     oracle: Literal["none", "attention", "token"] | None = None
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("oracle",)  # absent from configs written before it
@@ -96,8 +96,8 @@ class HostOverrides:
 
 @dataclasses.dataclass(frozen=True)
 class GraftOverrides:
-    """A run's graft switches, the one place each is declared (benchmarks.train's ``--graft.tap-pool 2``,
-    benchmarks.experiment's and the ablation arms' too). ``apply`` sets the GraftConfig/BankConfig fields;
+    """A run's graft switches, the one place each is declared (benchmarks.run.train's ``--graft.tap-pool 2``,
+    benchmarks.run.experiment's and the ablation arms' too). ``apply`` sets the GraftConfig/BankConfig fields;
     warmup_steps and lr_scale are the graft group's schedule, which the trainer reads. The defaults are
     every preset's graft (tests/test_config_validation.py checks it), so GraftOverrides() changes nothing."""
 

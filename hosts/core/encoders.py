@@ -55,8 +55,8 @@ class ImageEncoderConfig:
     stem_strides: () patchifies linearly (SigLIP's). Otherwise a convolutional stem (Xiao et al. 2021,
     "Early convolutions help transformers see better"): one 3x3 conv + GELU per stride, channels
     doubling up to `width` at the last, whose strides multiply to `patch`; the same tokens come out.
-    Measured by benchmarks.localization_probe (touch_top, 256 scenes, 600 steps, one seed): the box top
-    placed to 3.20 cm held-out with the conv stem, 3.66 cm with patchify (benchmarks/results/).
+    Measured by benchmarks.analysis.localization_probe (touch_top, 256 scenes, 600 steps, one seed): the box
+    top placed to 3.20 cm held-out with the conv stem, 3.66 cm with patchify (benchmarks/results/).
     """
 
     patch: int

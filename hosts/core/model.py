@@ -69,8 +69,8 @@ class ObsContext:
 
     cache: what the host's velocity reads (pi05: the prefix K/V and mask; dit: the observation tokens);
     probes: name -> (tokens [b s d], mask [b s]), the host's own tokens a linear probe reads
-    (benchmarks.diagnostics: "prefix_out" = what the action expert attends to, "prefix_embed" = the raw
-    embeddings before the host's encoder).
+    (benchmarks.analysis.diagnostics: "prefix_out" = what the action expert attends to, "prefix_embed" = the
+    raw embeddings before the host's encoder).
     """
 
     cache: Any
@@ -241,7 +241,7 @@ def init_split(
 
     The one construction of fresh weights (every host's create_host and benchmarks.policy.init_params):
     the key is jax.random.key(seed), JAX's default threefry, whose bits are the same on CPU, GPU and TPU
-    (rbg's are not, and compile ~2-4x faster on the CPU); every run of benchmarks.train was initialised
+    (rbg's are not, and compile ~2-4x faster on the CPU); every run of benchmarks.run.train was initialised
     with it.
     """
 

@@ -4,7 +4,7 @@ Blocks: adaLN-Zero flow-time conditioning, self-attention over the action tokens
 observation tokens of its own small encoder (per-view image encoder, instruction embeddings, a state
 token); the graft adds ``kappa * Delta_i`` to the action states before each grafted block (default: the
 last third), through graft_jax.host.inject, exactly as on hosts.pi05. The paper's Fast-WAM recipe (graft
-only, host frozen) is benchmarks.train's ``--finetune graft_only``.
+only, host frozen) is benchmarks.run.train's ``--finetune graft_only``.
 
 API (the same as hosts.pi05's; benchmarks take it through ``hosts`` by preset name)::
 
@@ -18,7 +18,7 @@ API (the same as hosts.pi05's; benchmarks take it through ``hosts`` by preset na
   (tests), gpu, and the full sizes fastwam and wide_full (counts: ``python -m hosts --preset dit_fastwam
   --count``); ``*_base`` without a graft.
 * LoRA: ``cfg.replace(lora_rank=r)`` adds rank-r adapters (``nnx.LoRALinear``, B = 0 at init) on every
-  block's attention and MLP projections (``LORA``; benchmarks.train's ``--finetune lora``).
+  block's attention and MLP projections (``LORA``; benchmarks.run.train's ``--finetune lora``).
 
 Imports nothing of benchmarks, mujoco or rerun.
 """

@@ -128,7 +128,7 @@ _TINY = HostConfig(  # tests only: compiles in seconds; grafted on its last bloc
     horizon=8,
 )
 
-# The one registry of host presets (benchmarks.train's `--host`, stored by name in every run's config).
+# The one registry of host presets (benchmarks.run.train's `--host`, stored by name in every run's config).
 PRESETS: dict[str, HostConfig] = {
     # CPU demo host, grafted on its last 2 of 6 blocks; a 18x24 bank of the in-project backbone's taps.
     "pi05_mini": _MINI.replace(graft=graft_config_for(_MINI, tap_channels=(96,) * 4)),  # MiniRecon vit taps
@@ -138,7 +138,7 @@ PRESETS: dict[str, HostConfig] = {
     # openpi's pi0.5 (3.3B) with the paper's graft on blocks 12-17 (DA3-Giant taps, 4 x 1536 channels).
     "pi05_full": _FULL.replace(graft=graft_config_for(_FULL, tap_channels=(1536,) * 4)),
     "pi05_full_base": _FULL,
-    # the training sizes of benchmarks.train: tests (tiny) and one GPU (width 512, 12 blocks)
+    # the training sizes of benchmarks.run.train: tests (tiny) and one GPU (width 512, 12 blocks)
     "pi05_tiny": _TINY.replace(graft=graft_config_for(_TINY, tap_channels=(16,) * 2, num_heads=2)),
     "pi05_tiny_base": _TINY,
     "pi05_gpu": _GPU.replace(graft=graft_config_for(_GPU, tap_channels=(96,) * 4)),

@@ -1,9 +1,9 @@
 """The LeRobot v2.1 layout of our demonstrations (what openpi reads): names, features and the checked reader.
 
-    for shard in read_shards("data/lerobot/touch_top_clean"): ...   # benchmarks.data.read_dataset calls it
+    for shard in read_shards("data/lerobot/touch_top_clean"): ...   # benchmarks.data.loader.read_dataset's
 
-Written by `python -m benchmarks.lerobot export` (usage, statistics there). Layout (LeRobot codebase_version
-"v2.1", as lerobot 0.3.3's LeRobotDataset writes and reads it):
+Written by `python -m benchmarks.data.lerobot export` (usage, statistics there). Layout (LeRobot
+codebase_version "v2.1", as lerobot 0.3.3's LeRobotDataset writes and reads it):
   DIR/data/chunk-000/episode_000000.parquet  one row per frame, one column per feature (info.json "features")
   DIR/meta/info.json             codebase_version, robot_type, totals, chunks_size, fps, splits, data_path,
                                  video_path (null: no videos), features {name: {dtype, shape, names}}
@@ -23,7 +23,7 @@ Features (V = camera name: overhead, left_wrist, right_wrist):
   observation.anchors            float32 [2, 3]   wrist-camera optical centres (world metres)
   observation.state, action      float32 [8]      the layouts of benchmarks/README.md
   timestamp (frame_index / fps), frame_index, episode_index, index, task_index: LeRobot's own columns
-Imports numpy, opencv, pyarrow, tqdm; nothing of the project (benchmarks.data imports it lazily).
+Imports numpy, opencv, pyarrow, tqdm; nothing of the project (benchmarks.data.loader imports it lazily).
 """
 
 from __future__ import annotations
@@ -94,15 +94,15 @@ def read_info(directory: str) -> dict:
 
 
 def read_shards(directory: str, progress: bool = True) -> Iterator[dict[str, np.ndarray]]:
-    """The shards (benchmarks.collect's arrays, PER_FRAME + PER_EPISODE of benchmarks.shards) of a dataset
-    that `export` wrote, one at a time, each checked: every parquet must hold exactly the features of
+    """The shards (benchmarks.data.collect's arrays, PER_FRAME + PER_EPISODE of benchmarks.data.shards) of a
+    dataset that `export` wrote, one at a time, each checked: every parquet must hold exactly the features of
     info.json, as many rows as episodes.jsonl says, its episode's index, frame_index 0..n-1."""
     info, side = read_info(directory), read_sidecar(directory)
     views = side["meta"]["camera_names"]
     expected = features(views, info["features"][f"{PER_VIEW['rgb']}.{views[0]}"]["shape"][:2])
     if info["features"] != expected:
         raise ValueError(f"meta/info.json features: expected {sorted(expected)} with their dtypes and shapes "
-                         f"(benchmarks.lerobot.features), got {sorted(info['features'])}")
+                         f"(benchmarks.data.lerobot.features), got {sorted(info['features'])}")
     episodes = _read_jsonl(os.path.join(directory, "meta", "episodes.jsonl"))
     tasks = {t["task_index"]: t["task"] for t in _read_jsonl(os.path.join(directory, "meta", "tasks.jsonl"))}
     if [ep["episode_index"] for ep in episodes] != list(range(info["total_episodes"])):
@@ -128,7 +128,7 @@ def read_sidecar(directory: str) -> dict:
     path = os.path.join(directory, SIDECAR)
     if not os.path.isfile(path):
         raise ValueError(f"{path}: missing; shards are read back from the LeRobot datasets that "
-                         "`python -m benchmarks.lerobot export` wrote")
+                         "`python -m benchmarks.data.lerobot export` wrote")
     with open(path) as f:
         side = json.load(f)
     if side.get("format") != SIDECAR_FORMAT:
@@ -198,7 +198,8 @@ def _unpng(blob: bytes | None, where: str) -> np.ndarray:
 
 def _shard_arrays(eps: Sequence[Mapping], meta_eps: Sequence[Mapping],
                   shard: Mapping) -> dict[str, np.ndarray]:
-    """Episodes' frames and episodes.jsonl entries -> one shard's arrays, as benchmarks.collect wrote them."""
+    """Episodes' frames and episodes.jsonl entries -> one shard's arrays, as benchmarks.data.collect wrote
+    them."""
     lengths = np.array([len(ep["step"]) for ep in eps], np.int32)
     out = {k: np.concatenate([ep[k] for ep in eps]) for k in (*PER_VIEW, *PER_FRAME, "step")}
     out["episode"] = np.repeat(np.arange(len(eps), dtype=np.int32), lengths)

@@ -1,13 +1,13 @@
 """`make experiment`: the paper's protocol on our suite: graft vs a fair base from one trained base.
 
-    python -m benchmarks.experiment cpu      # 2-core CPU, resumable (run it again after a kill)
-    python -m benchmarks.experiment gpu      # one GPU
-    python -m benchmarks.experiment cpu --seeds 5000000:100   # check the result on other seeds
-    python -m benchmarks.experiment cpu --train-only base &   # the fair base on the free core, beside:
-    python -m benchmarks.experiment cpu                       # ... which keeps it and trains the graft
-    python -m benchmarks.experiment cpu --modes base &        # or split it: the fair base and its evaluation,
-    python -m benchmarks.experiment cpu --modes graft bank_off bank_shuffle  # beside the graft's; then the
-    python -m benchmarks.experiment cpu                       # whole run keeps every stage, writes the report
+    python -m benchmarks.run.experiment cpu      # 2-core CPU, resumable (run it again after a kill)
+    python -m benchmarks.run.experiment gpu      # one GPU
+    python -m benchmarks.run.experiment cpu --seeds 5000000:100   # check the result on other seeds
+    python -m benchmarks.run.experiment cpu --train-only base &   # the fair base on the free core, beside:
+    python -m benchmarks.run.experiment cpu                       # ... which keeps it and trains the graft
+    python -m benchmarks.run.experiment cpu --modes base &   # or split it: the fair base and its evaluation,
+    python -m benchmarks.run.experiment cpu --modes graft bank_off bank_shuffle  # beside the graft's; then
+    python -m benchmarks.run.experiment cpu                  # the whole run keeps every stage, reports
 
 From the base at `--base` (default: the shipped benchmarks/assets/dit_mini_base, post-trained on the
 suite as the paper's WAM hosts are; point it at a generic base for the paper's pi0.5 protocol), the
@@ -37,12 +37,13 @@ import jax
 import numpy as np
 import tyro
 
-from benchmarks import diagnostics, policy, report
-from benchmarks import evaluate as E
-from benchmarks import train as T
-from benchmarks.base_asset import ASSET, SUITE_EPISODES, collect_suite
-from benchmarks.fileio import write_json
-from benchmarks.record import rerun_available
+from benchmarks import policy
+from benchmarks.analysis import diagnostics, report
+from benchmarks.analysis.record import rerun_available
+from benchmarks.data.fileio import write_json
+from benchmarks.run import evaluate as E
+from benchmarks.run import train as T
+from benchmarks.run.base_asset import ASSET, SUITE_EPISODES, collect_suite
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
 from graft_jax.config import config_from_dict, config_to_dict
@@ -50,14 +51,14 @@ from graft_jax.modes import MODES, Mode
 from graft_jax.train import CheckpointManager, fingerprint
 from hosts import GraftOverrides, HostOverrides, family_name
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 @dataclasses.dataclass(frozen=True)
 class ExperimentArgs:
     run: str = "experiment_cpu"  # results: benchmarks/results/<run>/, checkpoints: runs/<run>/
     results_dir: str | None = None  # None: benchmarks/results/<run>/ (the GPU script keeps them under runs/)
-    base: str = ASSET  # the trained base both arms start from (a benchmarks.train run dir)
+    base: str = ASSET  # the trained base both arms start from (a benchmarks.run.train run dir)
     data: T.DataConfig = T.SUITE_DATA
     episodes: int = SUITE_EPISODES  # demonstrations per task per config (the base's), collected when missing
     backbone: str = "benchmarks/assets/minirecon_cpu"
@@ -66,7 +67,7 @@ class ExperimentArgs:
     graft: GraftOverrides = GraftOverrides(warmup_steps=100)
     batch_size: int = 32
     # the batch's gradient over this many slices (TrainConfig.microbatches); None: the arm's preset's, or
-    # 1 where that would differentiate a conv stem in a loop (benchmarks.train.conv_stem_in_loop)
+    # 1 where that would differentiate a conv stem in a loop (benchmarks.run.train.conv_stem_in_loop)
     microbatches: int | None = None
     peak_lr: float = 3e-4
     # "graft_only": the graft alone trains, the host frozen for the whole run (the paper's Fast-WAM recipe)
@@ -79,8 +80,8 @@ class ExperimentArgs:
     dtype: str = "float32"
     # worlds per collection rollout: the evaluation's CPU batch (evaluate.MAX_WORLDS); they share compiles
     collect_batch: int = 10
-    # benchmarks.diagnostics of the trained graft (probe, ||Delta||/||H||, attention on the target) on
-    # these seeds (validation: never the test range); None skips them.
+    # benchmarks.analysis.diagnostics of the trained graft (probe, ||Delta||/||H||, attention on the target)
+    # on these seeds (validation: never the test range); None skips them.
     diagnostics_seeds: str | None = VALIDATION_SEEDS
     record: bool = False  # episode.rrd of the first graft episode (rerun-sdk, optional)
     # the wall budget of this run, in minutes, that the report's stage table checks its total against
@@ -110,7 +111,7 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     if not os.path.isdir(os.path.join(a.base, "checkpoints")):
         raise FileNotFoundError(
             f"base: no trained base at {a.base!r}; build the shipped one with "
-            "`python -m benchmarks.base_asset cpu` (hours, in the background) or pass --base RUN_DIR"
+            "`python -m benchmarks.run.base_asset cpu` (hours, in the background) or pass --base RUN_DIR"
         )
     if a.data.max_frames is None:  # both arms train on the same steps x batch frames, each seen once, so the
         a = dataclasses.replace(  # frozen taps are computed for no frame that no arm trains on
@@ -178,7 +179,7 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     summary = report.summarize_all(raw)
     info = {
         "title": f"spatial-graft experiment ({a.run})",
-        "command": command or "python -m benchmarks.experiment " + " ".join(sys.argv[1:]),
+        "command": command or "python -m benchmarks.run.experiment " + " ".join(sys.argv[1:]),
         "args": dataclasses.asdict(a),
         "base": f"{a.base}, continued for {a.steps} steps on the same data (the fair base)",
         "seeds": a.seeds,
@@ -226,7 +227,7 @@ def evaluate_kept(path: str, run_dir: str, mode: str, tasks, configs, ev: dict, 
     finished task/config pairs in path.partial (resumed here); path, which reports read, appears only once
     the mode is complete. backbone: the loaded one of run_dir's graft (None: load_policy loads its own).
     recipe: the trained arm's TrainConfig (config_to_dict), kept in the file's key: what lets
-    kept_evaluation reuse the file where the weights are gone (benchmarks.ablate, across checkouts).
+    kept_evaluation reuse the file where the weights are gone (benchmarks.run.ablate, across checkouts).
     """
     key = _eval_key(ev, tasks, configs, recipe) | {"checkpoint": fingerprint(_meta(run_dir))}
     if os.path.exists(path):
@@ -274,7 +275,7 @@ def _eval_key(ev: dict, tasks, configs, recipe: dict | None) -> dict:
 
 
 def _diagnostics(a: ExperimentArgs, graft_run: str, tasks, out_dir: str, clock) -> dict | None:
-    """benchmarks.diagnostics of the trained graft, kept in out_dir/diagnostics.json (+ .png)."""
+    """benchmarks.analysis.diagnostics of the trained graft, kept in out_dir/diagnostics.json (+ .png)."""
     if not a.diagnostics_seeds:
         return None
 
@@ -288,7 +289,7 @@ def _diagnostics(a: ExperimentArgs, graft_run: str, tasks, out_dir: str, clock) 
     with clock.stage("diagnostics"):
         return diagnostics.run(graft_run, path, tasks=tasks, configs=a.data.configs,
                                seeds=a.diagnostics_seeds, num_steps=a.num_steps,
-                               command=f"benchmarks.experiment ({a.run})")
+                               command=f"benchmarks.run.experiment ({a.run})")
 
 
 def diagnostics_markdown(diag: dict) -> str:
@@ -338,7 +339,7 @@ def _base_host(base: str) -> tuple[str, HostOverrides]:
 
 
 def _meta(run_dir: str) -> dict:
-    """The meta of a benchmarks.train run's latest checkpoint."""
+    """The meta of a benchmarks.run.train run's latest checkpoint."""
     return CheckpointManager(os.path.join(run_dir, "checkpoints")).read_meta()
 
 

@@ -1,6 +1,6 @@
 """Serve a trained checkpoint over openpi's websocket protocol, for the published `openpi-client`.
 
-    python -m benchmarks.serve --checkpoint RUN [--port 8000] [--mode graft|bank_off]
+    python -m benchmarks.run.serve --checkpoint RUN [--port 8000] [--mode graft|bank_off]
         [--host 127.0.0.1] [--batch-sizes 1 2 4 8] [--batch-window-ms 5] [--num-steps 10] [--seed 0]
 
     # robot / simulator side (openpi-client 0.1.2, or benchmarks.wire.Client: the same bytes):
@@ -241,9 +241,9 @@ class PolicyServer:
 
 def spawn(checkpoint: str, *args: str, env: Mapping[str, str] | None = None,
           cwd: str | None = None) -> tuple[subprocess.Popen, int]:
-    """Start `python -m benchmarks.serve --checkpoint checkpoint --port 0 *args` and wait until it listens:
-    (process, its port). Its output stays readable on process.stdout; stop it with SIGTERM."""
-    cmd = [sys.executable, "-m", "benchmarks.serve", "--checkpoint", checkpoint, "--port", "0", *args]
+    """Start `python -m benchmarks.run.serve --checkpoint checkpoint --port 0 *args` and wait until it
+    listens: (process, its port). Its output stays readable on process.stdout; stop it with SIGTERM."""
+    cmd = [sys.executable, "-m", "benchmarks.run.serve", "--checkpoint", checkpoint, "--port", "0", *args]
     proc = subprocess.Popen(cmd, cwd=cwd, env=None if env is None else dict(env), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     lines = []
@@ -269,7 +269,7 @@ def _health_check(connection, request):
 
 @dataclasses.dataclass(frozen=True)
 class ServeArgs:
-    checkpoint: str  # a benchmarks.train run dir (holds checkpoints/)
+    checkpoint: str  # a benchmarks.run.train run dir (holds checkpoints/)
     port: int = 8000  # 0: any free port (printed)
     mode: Literal["graft", "bank_off"] = "graft"  # an ungrafted checkpoint always serves its base
     host: str = "127.0.0.1"  # loopback; 0.0.0.0 serves the network (openpi's default)

@@ -1,8 +1,8 @@
 """Train a host (pi0.5-like or DiT), ungrafted or grafted, on MJX demonstrations (openpi-style CLI).
 
-    python -m benchmarks.train pi05_mini_base --exp-name demo_base
-    python -m benchmarks.train pi05_mini_graft --exp-name demo_graft --init-from runs/demo_base
-    python -m benchmarks.train pi05_mini_graft --exp-name demo_graft --resume   # continue the latest step
+    python -m benchmarks.run.train pi05_mini_base --exp-name demo_base
+    python -m benchmarks.run.train pi05_mini_graft --exp-name demo_graft --init-from runs/demo_base
+    python -m benchmarks.run.train pi05_mini_graft --exp-name demo_graft --resume   # continue the latest step
 
 Presets (PRESETS below) are frozen TrainConfigs; tyro overrides any field: the host by name (`--host
 dit_mini`, a hosts.PRESETS preset), its fields (`--host-overrides.horizon 8`) and the graft's switches
@@ -34,9 +34,9 @@ import tyro
 from flax import nnx
 
 import hosts
-from benchmarks import data as reader
 from benchmarks import policy
-from benchmarks.data import BatchSampler
+from benchmarks.data import loader as reader
+from benchmarks.data.loader import BatchSampler
 from benchmarks.sim import cpu_compiler_options
 from graft_jax.backbone import load_backbone
 from graft_jax.config import (
@@ -70,13 +70,13 @@ AUGMENT_KEY = 0x41554721  # folded into a step's key for its augmentation draws
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    """Demonstrations written by `python -m benchmarks.collect` (see benchmarks/README.md)."""
+    """Demonstrations written by `python -m benchmarks.data.collect` (see benchmarks/README.md)."""
 
     root: str = "data/demo"
     tasks: tuple[str, ...] = ("touch_top",)
     configs: tuple[str, ...] = ("clean", "randomized")
     max_frames: int | None = None  # subsample the training frames (CPU budget); None = all
-    frame_stride: int = 1  # every frame_stride-th observation of an episode (benchmarks.data.load_frames)
+    frame_stride: int = 1  # every frame_stride-th observation of an episode (benchmarks.data.loader)
     # True: openpi's delta actions (benchmarks.policy.DELTA_MASK), targets relative to the chunk's start
     # state. Off: this suite's targets are places in the world, and delta policies drift closed-loop
     # (benchmarks/results/stem_touch_top/README.md). A run from init_from takes its base's choice.
@@ -188,7 +188,7 @@ class TrainConfig:
 
 
 SUITE_TASKS = ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
-# 256 demonstrations per task and config (benchmarks.base_asset), every 4th frame: a from-scratch encoder
+# 256 demonstrations per task and config (benchmarks.run.base_asset), every 4th frame: a from-scratch encoder
 # lacks scenes more than steps (benchmarks/results/localization_probe_touch_top_clean.json)
 SUITE_DATA = DataConfig(root="data/suite", tasks=SUITE_TASKS, frame_stride=4)
 _MINI_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4)
@@ -205,8 +205,9 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     ),
     "pi05_mini_suite_base": (
         (
-            "The shipped base (benchmarks/assets/pi05_mini_base, python -m benchmarks.base_asset): pi05_mini "
-            "from scratch on all 5 tasks, Clean and Randomized, 4k steps x batch 32 (2-core CPU, background)."
+            "The shipped base (benchmarks/assets/pi05_mini_base, python -m benchmarks.run.base_asset): "
+            "pi05_mini from scratch on all 5 tasks, Clean and Randomized, 4k steps x batch 32 (2-core CPU, "
+            "background)."
         ),
         TrainConfig(
             host="pi05_mini_base", data=SUITE_DATA, steps=4000, optimizer=_SUITE_OPT, backbone=None,
@@ -307,7 +308,7 @@ PRESETS["dit_mini_graft_only"] = (
 def conv_stem_in_loop(cfg: TrainConfig) -> bool:
     """Whether cfg's gradient slices would differentiate a conv stem inside the step's scan, which XLA:CPU
     runs several times slower than outside one (benchmarks/results/train_step/README.md); a frozen host
-    (graft_only, or lora: the adapters are in the blocks) takes no stem gradient. benchmarks.experiment
+    (graft_only, or lora: the adapters are in the blocks) takes no stem gradient. benchmarks.run.experiment
     then uses 1 slice, and train() says so."""
     host_trains = cfg.finetune == "full"
     return cfg.microbatches > 1 and host_trains and bool(cfg.host_config().image.stem_strides)
@@ -319,8 +320,8 @@ def get_preset(name: str) -> TrainConfig:
     return PRESETS[name][1]
 
 
-# batches built ahead of the step in worker threads (benchmarks.data.prefetch): the same batches, off the
-# step's critical path
+# batches built ahead of the step in worker threads (benchmarks.data.loader.prefetch): the same batches, off
+# the step's critical path
 PREFETCH_DEPTH = 3
 
 
@@ -422,7 +423,7 @@ def jit_steps(cfg: TrainConfig, graphdef, opts: dict, stages: dict, shardings, m
 
     if jax.default_backend() == "cpu" and conv_stem_in_loop(cfg):
         print(f"microbatches {cfg.microbatches} on a conv-stem host: on the CPU each step is ~7x slower than "
-              "with --microbatches 1 (benchmarks.train.conv_stem_in_loop)")
+              "with --microbatches 1 (benchmarks.run.train.conv_stem_in_loop)")
     return {
         name: jax.jit(
             make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm, cfg.microbatches),

@@ -1,6 +1,7 @@
 """Open loop on training frames: a policy's first action against the expert's, and which input moves it.
 
-    python -m benchmarks.openloop [--run-dir benchmarks/assets/pi05_mini_base] [--step N] [--task touch_top]
+    python -m benchmarks.analysis.openloop [--run-dir benchmarks/assets/pi05_mini_base] [--step N] \
+        [--task touch_top]
 
 On `--frames` random frames of one task and config from the run's own training data: the Euclidean
 distance (cm) from the predicted first action's left-arm xyz to the expert's, beside two references
@@ -23,13 +24,13 @@ import jax
 import numpy as np
 import tyro
 
-from benchmarks import data as reader
 from benchmarks import policy
-from benchmarks.fileio import write_json
+from benchmarks.data import loader as reader
+from benchmarks.data.fileio import write_json
 from benchmarks.sim.env import GRIP_CLOSE
 from benchmarks.tasks import TASKS
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 LEFT_GRIPPER = 3  # action and state layout: left xyz, left gripper, right xyz, right gripper
 
 
@@ -79,7 +80,7 @@ def run(a: OpenLoopArgs) -> dict:
     switches = np.ptp(grip_expert, axis=1) > GRIP_CLOSE  # the command crosses the close threshold
     mae = lambda x, keep: float(np.abs(x - grip_expert)[keep].mean()) if keep.any() else None  # noqa: E731
     every = np.ones(len(idx), bool)
-    rec = {"command": "python -m benchmarks.openloop " + " ".join(sys.argv[1:]),
+    rec = {"command": "python -m benchmarks.analysis.openloop " + " ".join(sys.argv[1:]),
            "args": dataclasses.asdict(a),
            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
            "device": str(jax.devices()[0]), "frames_available": int(len(fr["state"])),

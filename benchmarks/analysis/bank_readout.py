@@ -1,6 +1,6 @@
 """Can the graft's own cross-attention find a task's target in its banks when it is told the answer?
 
-    python -m benchmarks.bank_readout [--tasks touch_top] [--configs clean randomized] \
+    python -m benchmarks.analysis.bank_readout [--tasks touch_top] [--configs clean randomized] \
         [--fit-seeds 3100000:384] [--seeds 3000000:50] [--steps 600] [--arms frozen_cosine ...] [--out F]
 
 Cost on one core of the 2-core CPU (pi05_mini's graft, 768 fit + 100 held-out frames): 2 min to render
@@ -8,9 +8,9 @@ the frames and run the backbone, then ~0.65 s a step for a frozen-bank arm and ~
 
 The upper bound of what the flow loss could teach the graft in a run (issue 12's "is there a learning
 signal"): a fresh graft of the host preset (its bank builder and first grafted block, initialised as
-benchmarks.train initialises them, on the shipped MiniRecon's frozen taps) reads its banks with one
+benchmarks.run.train initialises them, on the shipped MiniRecon's frozen taps) reads its banks with one
 learned query token, and a linear head on LayerNorm(Delta) regresses the target relative to the acting
-end effector (Task.oracle_target, as benchmarks.diagnostics.probe_frames). LayerNorm makes the head
+end effector (Task.oracle_target, as benchmarks.analysis.diagnostics.probe_frames). LayerNorm makes the head
 blind to the scale of W_O (init std 0.01), so what is measured is whether attention and values carry the
 target, not how fast W_O grows. Trained with Adam on the MSE of the standardised target on the reset
 frames of fit_seeds, scored on those of `seeds` (validation; never the test seeds): held-out R^2 and cm
@@ -48,27 +48,27 @@ from flax import nnx
 from jaxtyping import Array, Float
 
 from benchmarks import policy
-from benchmarks.diagnostics import (
+from benchmarks.analysis.diagnostics import (
     _cell_masks,
     attention_stats,
     linear_probe,
     probe_frames,
     target_cells,
 )
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
 from benchmarks.tasks.seeds import VALIDATION_SEEDS
 from graft_jax import geometry
 from graft_jax.backbone import load_backbone
 from graft_jax.contract import depth_mm_to_m
 from graft_jax.graft import Graft, init_graft
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 @dataclasses.dataclass(frozen=True)
 class Arm:
     logit_scale: str = "cosine"  # graft_jax GraftConfig.logit_scale
-    lr: float = 1e-3  # Adam peak (benchmarks.train's mini and suite presets use 1e-3)
+    lr: float = 1e-3  # Adam peak (benchmarks.run.train's mini and suite presets use 1e-3)
     train_bank: bool = True  # False: the bank builder stays at its init, only attention and head train
     logit_gain_init: float = 3.0  # the paper's init
     logit_gain_max: float = 8.0  # the paper's clamp on the learned gain (min(g, g_max) scales the logits)
@@ -85,7 +85,7 @@ ARMS: dict[str, Arm] = {
     "frozen_cosine_gain10_clamp100": Arm(logit_gain_init=10.0, logit_gain_max=100.0, train_bank=False),
     # the same, starting sharper still: gain 20 lets a cosine margin of 0.3 alone give the cell 50% mass
     "frozen_cosine_gain20_clamp100": Arm(logit_gain_init=20.0, logit_gain_max=100.0, train_bank=False),
-    "cosine": Arm(),  # the whole graft trains, as in benchmarks.train (a bank build per step: slow)
+    "cosine": Arm(),  # the whole graft trains, as in benchmarks.run.train (a bank build per step: slow)
     "sqrt_head_dim": Arm(logit_scale="sqrt_head_dim"),
 }
 
@@ -318,7 +318,7 @@ def run(a: ReadoutArgs, command: str) -> dict[str, Any]:
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     a = tyro.cli(ReadoutArgs, args=argv)
-    command = "python -m benchmarks.bank_readout " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = "python -m benchmarks.analysis.bank_readout " + " ".join(sys.argv[1:] if argv is None else argv)
     res = run(a, command)
     path = a.out or os.path.join(ROOT, "benchmarks", "results", "bank_readout", f"{'_'.join(a.tasks)}.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

@@ -1,4 +1,5 @@
-"""Training samples from the demonstration shards of benchmarks.collect (format, reader: benchmarks.shards).
+"""Training samples from the demonstration shards of benchmarks.data.collect (format, reader:
+benchmarks.data.shards).
 
 A training sample is (observation at step t, action chunk of `horizon` actions from t): actions
 t..t+horizon-1 of the same episode; past the episode's end the chunk repeats its last action
@@ -7,10 +8,10 @@ observation/action contract (benchmarks.policy.to_batch): rgb uint8 [v h w 3],
 depth_mm uint16 [v h w] (0 = invalid), K [v 3 3], T_cam_to_world [v 4 4], anchors [2 3], state [8],
 actions [horizon 8], action_is_pad [horizon], instruction str, task str, plus episode/step ids.
 
-Every shard is checked whole before any of it is used (benchmarks.shards.read_shard).
+Every shard is checked whole before any of it is used (benchmarks.data.shards.read_shard).
 
 A dataset directory may also be a LeRobot v2.1 export of the shards (meta/info.json; written and read
-back exactly by benchmarks.lerobot, which needs pyarrow and opencv): the same samples come out.
+back exactly by benchmarks.data.lerobot, which needs pyarrow and opencv): the same samples come out.
 NumPy only otherwise (no jax, never hosts or graft_jax models); normalisation statistics reuse
 graft_jax.train.normalize.fit_norm_stats.
 """
@@ -26,14 +27,14 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
-from benchmarks.shards import FRAME_KEYS, OPTIONAL_FRAME_KEYS, read_meta, read_shard
+from benchmarks.data.shards import FRAME_KEYS, OPTIONAL_FRAME_KEYS, read_meta, read_shard
 from graft_jax.train.normalize import fit_norm_stats
 
 
 def dataset_dirs(root: str, tasks: Sequence[str] | None = None,
                  configs: Sequence[str] | None = None) -> list[str]:
     """Dataset directories: root itself, or root/<task>/<config>, each holding our shards (meta.json) or a
-    LeRobot v2.1 export of them (meta/info.json, benchmarks.lerobot)."""
+    LeRobot v2.1 export of them (meta/info.json, benchmarks.data.lerobot)."""
     if is_dataset(root):
         return [root]
     tasks = sorted(os.listdir(root)) if tasks is None else list(tasks)
@@ -45,7 +46,7 @@ def dataset_dirs(root: str, tasks: Sequence[str] | None = None,
                 dirs.append(d)
             elif tasks is not None and configs is not None:
                 raise ValueError(f"root: no dataset (meta.json or meta/info.json) at {d}; run python -m "
-                                 f"benchmarks.collect --task {t} --config {c} --out {d}")
+                                 f"benchmarks.data.collect --task {t} --config {c} --out {d}")
     if not dirs:
         raise ValueError(f"root: no dataset (meta.json or meta/info.json) under {root!r}")
     return dirs
@@ -57,12 +58,12 @@ def is_dataset(directory: str) -> bool:
 
 def read_dataset(directory: str) -> Iterator[dict[str, np.ndarray]]:
     """The shards of one dataset directory, one at a time, each checked whole (read_shard), or those of its
-    LeRobot v2.1 export (benchmarks.lerobot_format.read_shards: the same arrays, exactly)."""
+    LeRobot v2.1 export (benchmarks.data.lerobot_format.read_shards: the same arrays, exactly)."""
     if os.path.isfile(os.path.join(directory, "meta.json")):
         for entry in read_meta(directory)["shards"]:
             yield read_shard(directory, entry)
     else:
-        from benchmarks import lerobot_format  # pyarrow and opencv: only for LeRobot datasets
+        from benchmarks.data import lerobot_format  # pyarrow and opencv: only for LeRobot datasets
 
         yield from lerobot_format.read_shards(directory)
 

@@ -1,15 +1,15 @@
 """`make demo`: the main job at CPU size: graft onto the shipped base and measure what it changes.
 
-    python -m benchmarks.demo [--tasks touch_top place_relative stack_on] [--seeds 4000000:30] [--fast]
+    python -m benchmarks.run.demo [--tasks touch_top place_relative stack_on] [--seeds 4000000:30] [--fast]
 
-The experiment (benchmarks.experiment) on a small slice, sized for <= 15 min on a quiet 2-core CPU:
+The experiment (benchmarks.run.experiment) on a small slice, sized for <= 15 min on a quiet 2-core CPU:
 1. collect a few scripted demonstrations per task and config (kept when the data dir has them; the
    same seeds the shipped base was trained on, so both arms continue on the base's own data);
 2. from the shipped base (benchmarks/assets/dit_mini_base, trained on all 5 tasks on one GPU by
-   `python -m benchmarks.base_asset gpu_dit`): train the graft (graft-only warmup, then full fine-tuning,
+   `python -m benchmarks.run.base_asset gpu_dit`): train the graft (graft-only warmup, then full fine-tuning,
    p_drop 0.1) and the fair base (the base continued) for the same steps on the same data;
 3. evaluate base, graft, bank-off and bank-shuffle on Clean and Randomized over the first seeds of the
-   test range, and the diagnostics of the trained graft (benchmarks.diagnostics) on 10 validation
+   test range, and the diagnostics of the trained graft (benchmarks.analysis.diagnostics) on 10 validation
    seeds; 4. write benchmarks/results/<run>/ report.md (table, per task, the claims, a plain verdict
    with pooled SEs, the diagnostics, the stage table with wall and CPU seconds), results.json,
    ablations.png, diagnostics.png and episode.rrd (rerun, optional).
@@ -22,9 +22,9 @@ import sys
 
 import tyro
 
-from benchmarks import train as T
-from benchmarks.base_asset import ASSET
-from benchmarks.experiment import ExperimentArgs, run_experiment
+from benchmarks.run import train as T
+from benchmarks.run.base_asset import ASSET
+from benchmarks.run.experiment import ExperimentArgs, run_experiment
 from hosts import GraftOverrides
 
 DEMO_TASKS = ("touch_top", "place_relative", "stack_on")
@@ -47,7 +47,8 @@ class DemoArgs:
     seeds: str = "4000000:30"  # the first 30 seeds of the test range (benchmarks.tasks.seeds)
     num_steps: int = 10  # sampler (Euler) steps at evaluation
     n_exec: int = 12  # executed prefix of each predicted chunk (horizon 16)
-    # validation seeds of benchmarks.diagnostics (None: skip): 10, one evaluation batch, reuses its compiles
+    # validation seeds of benchmarks.analysis.diagnostics (None: skip): 10, one evaluation batch, reuses
+    # its compiles
     diagnostics_seeds: str | None = "3000000:10"
     fast: bool = False  # a smoke run: few demos, steps and seeds (numbers are not meaningful)
     record: bool = True  # write episode.rrd when rerun is installed
@@ -70,7 +71,7 @@ def to_experiment(a: DemoArgs) -> ExperimentArgs:
 
 def main() -> None:
     run_experiment(to_experiment(tyro.cli(DemoArgs)),
-                   command="python -m benchmarks.demo " + " ".join(sys.argv[1:]))
+                   command="python -m benchmarks.run.demo " + " ".join(sys.argv[1:]))
 
 
 if __name__ == "__main__":

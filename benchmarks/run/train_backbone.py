@@ -1,8 +1,8 @@
 """Train the frozen MiniRecon backbone on rendered MJX RGB-D, measure its depth and probe its taps.
 
-    PYTHONPATH=. python -m benchmarks.train_backbone cpu --out benchmarks/assets/minirecon_cpu
-    PYTHONPATH=. python -m benchmarks.train_backbone cpu_conv --out benchmarks/assets/minirecon_cpu_conv
-    PYTHONPATH=. python -m benchmarks.train_backbone gpu --out /tmp/minirecon_gpu      # the device machine
+    PYTHONPATH=. python -m benchmarks.run.train_backbone cpu --out benchmarks/assets/minirecon_cpu
+    PYTHONPATH=. python -m benchmarks.run.train_backbone cpu_conv --out benchmarks/assets/minirecon_cpu_conv
+    PYTHONPATH=. python -m benchmarks.run.train_backbone gpu --out /tmp/minirecon_gpu   # the device machine
 
 Data: random resets of the sim envs (every task of the preset, both configs, all three cameras), with the
 end effectors moved to random workspace positions so the wrist views vary; train and held-out scenes come
@@ -33,7 +33,7 @@ import tyro
 from flax import nnx
 from tqdm import tqdm
 
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
 from benchmarks.sim import env as E
 from benchmarks.sim import world as W
 from benchmarks.sim.observe import make_observe
@@ -97,7 +97,7 @@ def main(
     t1 = time.time()
     model, losses = train_backbone(cfg, train)
     train_s = time.time() - t1
-    command = " ".join(["python -m benchmarks.train_backbone", *sys.argv[1:]])
+    command = " ".join(["python -m benchmarks.run.train_backbone", *sys.argv[1:]])
     save_backbone(out, model, metadata={"preset": preset, "command": command, "steps": cfg.steps})
     depth = depth_metrics(model, held)
     random_model = MiniRecon(cfg.model, rngs=nnx.Rngs(cfg.seed + 1))

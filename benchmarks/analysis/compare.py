@@ -1,8 +1,9 @@
 """Two evaluations of the same seeds, episode by episode: which run ends closer to the goal, and by how much.
 
-    python -m benchmarks.compare runs/a/eval.json runs/b/eval.json --out benchmarks/results/x/a_vs_b.json
+    python -m benchmarks.analysis.compare runs/a/eval.json runs/b/eval.json \
+        --out benchmarks/results/x/a_vs_b.json
 
-Each file is a `benchmarks.evaluate --out` JSON (or an experiment's eval_<mode>.json). Per config both
+Each file is a `benchmarks.run.evaluate --out` JSON (or an experiment's eval_<mode>.json). Per config both
 hold: success of each, Task.goal_error (cm) of each (mean ± SE, median), and the paired difference a - b
 over the same (task, seed) episodes (mean ± SE of the per-episode difference, and in how many a is closer),
 the comparison the results READMEs report between training runs.
@@ -17,8 +18,8 @@ from typing import Any
 
 import tyro
 
-from benchmarks.fileio import write_json
-from benchmarks.report import CONFIGS, episode_values, mean_se_median, paired_difference
+from benchmarks.analysis.report import CONFIGS, episode_values, mean_se_median, paired_difference
+from benchmarks.data.fileio import write_json
 
 
 def compare(a: dict, b: dict) -> dict[str, Any]:
@@ -45,7 +46,7 @@ def compare(a: dict, b: dict) -> dict[str, Any]:
 
 @dataclasses.dataclass(frozen=True)
 class CompareArgs:
-    a: tyro.conf.Positional[str]  # an evaluation JSON (benchmarks.evaluate --out)
+    a: tyro.conf.Positional[str]  # an evaluation JSON (benchmarks.run.evaluate --out)
     b: tyro.conf.Positional[str]  # another, of the same seeds
     out: str | None = None  # write the comparison here (JSON, with the command)
 
@@ -63,7 +64,7 @@ def main() -> None:
               f"b {r['b']['mean']:.2f} ± {r['b']['se']:.2f} cm ({r['b']['successes']}/{r['b']['n']}), "
               f"a - b {p['mean']:+.2f} ± {p['se']:.2f} (a closer in {p['a_closer']}/{p['n']})")
     if args.out:
-        write_json(args.out, {"command": "python -m benchmarks.compare " + " ".join(sys.argv[1:]),
+        write_json(args.out, {"command": "python -m benchmarks.analysis.compare " + " ".join(sys.argv[1:]),
                               "a": args.a, "b": args.b, "compare": result})
         print(f"wrote {args.out}")
 

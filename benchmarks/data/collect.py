@@ -1,6 +1,7 @@
-"""Scripted-expert demonstrations in batched MJX, written as NumPy shards (benchmarks.shards).
+"""Scripted-expert demonstrations in batched MJX, written as NumPy shards (benchmarks.data.shards).
 
-    python -m benchmarks.collect --task touch_top --config clean --episodes 64 --out data/demo/touch_top/clean
+    python -m benchmarks.data.collect --task touch_top --config clean --episodes 64 \
+        --out data/demo/touch_top/clean
 
 Runs `--episodes` episodes of the task's scripted expert, `--batch` worlds at a time (the process's shared
 benchmarks.tasks.batched_env, whose compiles an evaluation at the same batch size reuses): the expert
@@ -10,7 +11,7 @@ may observe at any step; chunk boundaries are a subset). Only successful episode
 printed and stored in meta.json. Seeds: episode i resets with jax.random.PRNGKey(seed_start + i),
 skipping the task's committed evaluation seeds (seeds.json).
 
-The shard format (arrays, dtypes, meta.json) and its writer are benchmarks.shards'.
+The shard format (arrays, dtypes, meta.json) and its writer are benchmarks.data.shards'.
 Imports benchmarks.sim/tasks, graft_jax.geometry, jax, numpy, tqdm, tyro (never hosts).
 """
 
@@ -29,7 +30,7 @@ import numpy as np
 import tyro
 from tqdm import tqdm
 
-from benchmarks.shards import EPISODE_DTYPES, FORMAT, write_meta, write_shard
+from benchmarks.data.shards import EPISODE_DTYPES, FORMAT, write_meta, write_shard
 from benchmarks.sim.batched import BatchedEnv
 from benchmarks.tasks import batched_env
 from benchmarks.tasks.seeds import demo_seeds
@@ -53,7 +54,7 @@ class CollectArgs:
     def command(self) -> str:
         """The command line that collects this (what meta.json records, whoever called collect)."""
         flags = (f"--{f.name.replace('_', '-')} {getattr(self, f.name)}" for f in dataclasses.fields(self))
-        return "python -m benchmarks.collect " + " ".join(flags)
+        return "python -m benchmarks.data.collect " + " ".join(flags)
 
 
 def collect(args: CollectArgs) -> dict:

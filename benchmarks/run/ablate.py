@@ -1,12 +1,13 @@
 """The ablations of the paper's Fig. ablations, and a few of ours, as one resumable sweep.
 
-    setsid nohup python -m benchmarks.ablate cpu > ablate.log 2>&1 &   # 2-core CPU, 3 tasks, background
-    python -m benchmarks.ablate cpu --shard 0/2 & python -m benchmarks.ablate cpu --shard 1/2  # a job a core
-    python -m benchmarks.ablate gpu                                     # one GPU, the whole suite
-    python -m benchmarks.ablate cpu --arms graft no_dropout fair_base --experiment.seeds 5000000:30
+    setsid nohup python -m benchmarks.run.ablate cpu > ablate.log 2>&1 &   # 2-core CPU, 3 tasks, background
+    python -m benchmarks.run.ablate cpu --shard 0/2 &   # a job a core, with:
+    python -m benchmarks.run.ablate cpu --shard 1/2
+    python -m benchmarks.run.ablate gpu                                     # one GPU, the whole suite
+    python -m benchmarks.run.ablate cpu --arms graft no_dropout fair_base --experiment.seeds 5000000:30
 
-Every trained arm is benchmarks.experiment's graft recipe with one switch changed (`ARMS`), trained from the
-same base on the same frames for the same steps into runs/<run>/<arm>; evaluation-only arms (bank-off,
+Every trained arm is benchmarks.run.experiment's graft recipe with one switch changed (`ARMS`), trained from
+the same base on the same frames for the same steps into runs/<run>/<arm>; evaluation-only arms (bank-off,
 bank-shuffle, the sampler's step count) re-evaluate the reference graft. All arms are evaluated on the same
 seeds (default: the first seeds of the test range, as `make experiment`'s). Writes benchmarks/results/<run>/:
 eval_<arm>.json, results.json, report.md (the table and a reading of it: what the geometry buys against what
@@ -37,11 +38,13 @@ from typing import Any
 import numpy as np
 import tyro
 
-from benchmarks import policy, report
-from benchmarks import train as T
-from benchmarks.base_asset import collect_suite
-from benchmarks.demo import DEMO_TASKS
-from benchmarks.experiment import (
+from benchmarks import policy
+from benchmarks.analysis import report
+from benchmarks.data.fileio import write_json, write_text
+from benchmarks.run import train as T
+from benchmarks.run.base_asset import collect_suite
+from benchmarks.run.demo import DEMO_TASKS
+from benchmarks.run.experiment import (
     ROOT,
     ExperimentArgs,
     StageClock,
@@ -53,7 +56,6 @@ from benchmarks.experiment import (
     evaluate_kept,
     kept_evaluation,
 )
-from benchmarks.fileio import write_json, write_text
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
 from graft_jax.config import config_to_dict
@@ -76,7 +78,7 @@ class Arm:
     of: str | None = None  # evaluate this arm's weights instead of training (None: trains)
     mode: Mode = "graft"  # graft_jax.modes
     num_steps: int | None = None  # sampler steps at evaluation (None: the sweep's)
-    recipe: str = "mini_graft"  # benchmarks.experiment recipe: "mini_base_fair" is the fair base
+    recipe: str = "mini_graft"  # benchmarks.run.experiment recipe: "mini_base_fair" is the fair base
     steps: int | None = None  # training steps (None: the sweep's), the schedule stretched to them
 
     @property
@@ -186,7 +188,7 @@ RETRAIN_ARMS = ("graft_seed1",)
 @dataclasses.dataclass(frozen=True)
 class AblateArgs:
     run: str = "ablate_cpu"  # results: benchmarks/results/<run>/, checkpoints: runs/<run>/<arm>
-    # base, data, steps, batch, learning rate, seeds and sampler of every arm (benchmarks.experiment's)
+    # base, data, steps, batch, learning rate, seeds and sampler of every arm (benchmarks.run.experiment's)
     experiment: ExperimentArgs = ExperimentArgs(
         data=dataclasses.replace(T.SUITE_DATA, tasks=DEMO_TASKS), steps=300,
         graft=GraftOverrides(warmup_steps=50),
@@ -268,7 +270,7 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
     """Train this process's arms (kept when finished), evaluate them (kept), report when all are in."""
     x = a.experiment
     if not os.path.isdir(os.path.join(x.base, "checkpoints")):
-        raise FileNotFoundError(f"experiment.base: no trained base at {x.base!r} (benchmarks.base_asset)")
+        raise FileNotFoundError(f"experiment.base: no trained base at {x.base!r} (benchmarks.run.base_asset)")
     if x.data.max_frames is None:  # every arm trains on the same steps x batch frames (experiment's rule)
         x = dataclasses.replace(x, data=dataclasses.replace(x.data, max_frames=x.steps * x.batch_size))
         a = dataclasses.replace(a, experiment=x)
@@ -350,7 +352,7 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
     partial = f" (partial: {len(raw)} of {len(a.arms)} arms; not yet evaluated: {', '.join(missing)})"
     info = {
         "title": f"spatial-graft ablations ({a.run}){partial if missing else ''}",
-        "command": command or "python -m benchmarks.ablate " + " ".join(sys.argv[1:]),
+        "command": command or "python -m benchmarks.run.ablate " + " ".join(sys.argv[1:]),
         "base": x.base, "steps": x.steps, "batch_size": x.batch_size, "seeds": x.seeds,
         "seed_ranges": (f"evaluated on {x.seeds}, the seed range of `make experiment`'s test seeds "
                         f"{TEST_SEEDS}; recipe choices are made on the validation range {VALIDATION_SEEDS}"),

@@ -1,5 +1,6 @@
-"""The demonstration shard format, one definition that its writer (benchmarks.collect, benchmarks.lerobot's
-import) and its reader (benchmarks.data) share: the format string, the arrays and their dtypes, and
+"""The demonstration shard format, one definition that its writer (benchmarks.data.collect,
+benchmarks.data.lerobot's
+import) and its reader (benchmarks.data.loader) share: the format string, the arrays and their dtypes, and
 write_shard / write_meta / read_meta / read_shard.
 
 On-disk format (NumPy only: np.load(path) without pickle, json):
@@ -21,7 +22,7 @@ On-disk format (NumPy only: np.load(path) without pickle, json):
     ep_seed int64 [E], ep_start int64 [E], ep_length int32 [E], ep_success bool [E],
     ep_expert_chunks float32 [E, C, h, 8]    every expert chunk predicted (C chunks of h actions)
     instruction <U [E], task <U [E]
-Shards and meta.json are written atomically (benchmarks.fileio: a temporary name, then os.replace), so an
+Shards and meta.json are written atomically (benchmarks.data.fileio: a temporary name, then os.replace), so an
 interrupted run leaves no partial file; a shard is written before the meta that lists it.
 
 A shard is read whole and checked before any of it is used (read_shard): it must open as a complete
@@ -39,7 +40,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from benchmarks.fileio import atomic_open, file_sha256, write_json
+from benchmarks.data.fileio import atomic_open, file_sha256, write_json
 
 FORMAT = "spatial-graft-demos/1"
 FRAME_KEYS = ("rgb", "depth_mm", "K", "T_cam_to_world", "anchors", "state")  # a frame's observation

@@ -1,6 +1,6 @@
 """Why (or whether) the graft helps: three diagnostics of a trained graft run, measured and plotted.
 
-    python -m benchmarks.diagnostics --run-dir runs/X [--seeds 3000000:50] [--tasks touch_top ...]
+    python -m benchmarks.analysis.diagnostics --run-dir runs/X [--seeds 3000000:50] [--tasks touch_top ...]
         [--configs clean randomized] [--num-steps 10] [--pictures 4]
         [--out benchmarks/results/X/diagnostics.json]
 
@@ -17,7 +17,7 @@ with the privileged target of each task (Task.oracle_target) and both end effect
    embeddings), all pooled alike (pool_tokens: mean and max over tokens, concatenated).
 2. delta_ratio: ||Delta|| / ||H|| per grafted block (H the action states entering the block, Delta the
    graft's update before kappa), mean over action tokens, Euler steps and frames, for every checkpoint
-   benchmarks.train kept (its CheckpointManager keeps the last `keep` = 2 saves by default).
+   benchmarks.run.train kept (its CheckpointManager keeps the last `keep` = 2 saves by default).
 3. attention_on_target: the primary-view (overhead) attention of each grafted block and head, re-run
    by graft.view_attention (its primary slice) on the captured H: mass on the target's grid cell and its 3x3
    neighbourhood vs the uniform baseline (cells / P), entropy vs ln P.
@@ -53,16 +53,16 @@ from jaxtyping import Array, Bool, Float, Int
 
 import hosts
 from benchmarks import policy
-from benchmarks.evaluate import seed_batches
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
 from benchmarks.policy import cell_masks as _cell_masks
 from benchmarks.policy import load_policy, target_cells
+from benchmarks.run.evaluate import seed_batches
 from benchmarks.tasks import TASKS, batched_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, resolve_seeds
 from graft_jax.contract import VIEW_NAMES
 from graft_jax.train import CheckpointManager, fingerprint
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 ALPHAS = np.logspace(-8, 4, 25)  # ridge strengths per training sample, on standardised features
 # attention pictures: colour map and opacity of the map over the RGB, pixels per image pixel
 PICTURE_CMAP, PICTURE_ALPHA, PICTURE_SCALE = "turbo", 0.5, 2
@@ -217,8 +217,8 @@ def diagnose(
                              for k in ("bank", "prefix_out", "prefix_embed")}}
     if "delta_ratio" in parts:
         cfg = last.meta["config"]
-        note = (f"checkpoints kept: {steps} (benchmarks.train keeps the last {cfg.get('keep')} saves, one "
-                f"every {cfg.get('save_interval')} steps)")
+        note = (f"checkpoints kept: {steps} (benchmarks.run.train keeps the last {cfg.get('keep')} saves, "
+                f"one every {cfg.get('save_interval')} steps)")
         if len(steps) == 1:
             note += "; only the last is kept, so the curve is one point"
         ratio = {str(s): p["ratio"].mean(0).tolist() for s, p in zip(steps, per, strict=True)}
@@ -515,7 +515,7 @@ def _concat(xs: list) -> Any:
 
 @dataclasses.dataclass(frozen=True)
 class DiagArgs:
-    run_dir: str  # a benchmarks.train graft run (holds checkpoints/)
+    run_dir: str  # a benchmarks.run.train graft run (holds checkpoints/)
     seeds: str = VALIDATION_SEEDS  # "START:COUNT" per task and config; never the test seeds
     tasks: tuple[str, ...] | None = None  # None: the run's training tasks
     configs: tuple[str, ...] | None = None  # None: the run's training configs
@@ -556,7 +556,7 @@ def run(
         plot_attention(diag, frames, os.path.splitext(os.path.abspath(path))[0])
         for ck in diag["pictures"]["checkpoints"]:
             ck["png"] = ck["png"] and os.path.relpath(ck["png"], ROOT)
-    diag |= {"command": command or f"benchmarks.diagnostics.run({run_dir!r})",
+    diag |= {"command": command or f"benchmarks.analysis.diagnostics.run({run_dir!r})",
              "device": str(jax.devices()[0]), "date": datetime.datetime.now().isoformat(timespec="seconds"),
              "seeds": seeds, "tasks": list(tasks), "configs": list(configs),
              "checkpoint": fingerprint(meta)}
@@ -575,7 +575,7 @@ def run(
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     a = tyro.cli(DiagArgs, args=argv)
-    command = "python -m benchmarks.diagnostics " + " ".join(sys.argv[1:] if argv is None else argv)
+    command = "python -m benchmarks.analysis.diagnostics " + " ".join(sys.argv[1:] if argv is None else argv)
     return run(a.run_dir, a.out, tasks=a.tasks, configs=a.configs, seeds=a.seeds, num_steps=a.num_steps,
                batch_size=a.batch_size, seed=a.seed, pictures=a.pictures, command=command)
 

@@ -1,6 +1,6 @@
 """Where the gripper is when it closes, in closed loop on a pick task: the grasp funnel of a policy.
 
-    python -m benchmarks.grasp_probe [--checkpoint RUN_DIR [--step N] [--mode bank_off]]
+    python -m benchmarks.analysis.grasp_probe [--checkpoint RUN_DIR [--step N] [--mode bank_off]]
         [--task place_relative] [--config clean] [--seeds 3000000:50] [--num-steps 10] [--n-exec 12]
         [--out PATH]
 
@@ -31,27 +31,27 @@ import numpy as np
 import tyro
 
 from benchmarks import policy
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
 from benchmarks.sim.env import CAPTURE, GRIP_CLOSE
 from benchmarks.tasks import TASKS, base, batched_env, make_env
 from benchmarks.tasks.seeds import VALIDATION_SEEDS, resolve_seeds
 from graft_jax.modes import Mode
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 PICKS = {"place_relative": (0, 0), "stack_on": (0, 0)}  # task -> (arm, object) its expert picks
 LIFTED_M = 0.02  # the cube's rise above its start that counts as lifted
-EXPERT_HORIZON = 32  # the expert's chunk when it collected the demonstrations (benchmarks.collect)
+EXPERT_HORIZON = 32  # the expert's chunk when it collected the demonstrations (benchmarks.data.collect)
 
 
 @dataclasses.dataclass(frozen=True)
 class GraspProbeArgs:
-    checkpoint: str | None = None  # a benchmarks.train run dir; None: the scripted expert
+    checkpoint: str | None = None  # a benchmarks.run.train run dir; None: the scripted expert
     step: int | None = None  # the run's checkpoint step (None: its latest)
-    # as benchmarks.evaluate; None: graft on a grafted checkpoint, base on an ungrafted one
+    # as benchmarks.run.evaluate; None: graft on a grafted checkpoint, base on an ungrafted one
     mode: Mode | None = None
     task: Literal["place_relative", "stack_on"] = "place_relative"
     config: Literal["clean", "randomized"] = "clean"
-    seeds: str = VALIDATION_SEEDS  # as benchmarks.evaluate: "START:COUNT" or "demos:START:COUNT"
+    seeds: str = VALIDATION_SEEDS  # as benchmarks.run.evaluate: "START:COUNT" or "demos:START:COUNT"
     num_steps: int = 10  # sampler steps
     n_exec: int = 12  # executed prefix of each chunk
     out: str | None = None
@@ -158,7 +158,7 @@ def run(a: GraspProbeArgs) -> dict:
         pol = policy.load_policy(a.checkpoint, a.step)
         chunks, image_hw = policy_chunks(pol, a.task, a.num_steps, a.mode), tuple(pol.host_cfg.image_hw)
     r = probe(chunks, a.task, a.config, seeds, a.n_exec, image_hw)
-    rec = {"command": "python -m benchmarks.grasp_probe " + " ".join(sys.argv[1:]),
+    rec = {"command": "python -m benchmarks.analysis.grasp_probe " + " ".join(sys.argv[1:]),
            "args": dataclasses.asdict(a),
            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
            "device": str(jax.devices()[0]), "summary": summarize(r),

@@ -1,6 +1,6 @@
 """Evaluate a trained checkpoint in batched MJX rollouts on the committed seeds.
 
-    python -m benchmarks.evaluate --checkpoint runs/demo_graft --mode graft [--tasks touch_top]
+    python -m benchmarks.run.evaluate --checkpoint runs/demo_graft --mode graft [--tasks touch_top]
         [--config clean|randomized|both] [--num-steps 10] [--n-exec 8] [--out results.json]
 
 Per task and config, all seeds of benchmarks/tasks/seeds.json (20 per task per config) run as one
@@ -9,7 +9,7 @@ flow-matching sampler (prefix and bank K/V once per chunk) -> unnormalise -> exe
 chunk. Modes: graft | bank_off (zero banks) | bank_shuffle (another episode's banks) on a grafted
 checkpoint, base on an ungrafted one. A preflight contract check (view order, RGB/depth
 preprocessing, calibration, chunk sizes, a live bank is nonzero) runs first and fails loudly.
-Output: per-task successes, rates, averages, binomial SEs (benchmarks.report), JSON.
+Output: per-task successes, rates, averages, binomial SEs (benchmarks.analysis.report), JSON.
 """
 
 from __future__ import annotations
@@ -26,10 +26,11 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from benchmarks import policy, report
-from benchmarks.fileio import write_json
+from benchmarks import policy
+from benchmarks.analysis import report
+from benchmarks.analysis.record import record_episode
+from benchmarks.data.fileio import write_json
 from benchmarks.policy import LoadedPolicy, check_mode, load_policy, make_actor
-from benchmarks.record import record_episode
 from benchmarks.tasks import batched_env
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS, load_seeds, resolve_seeds  # noqa: F401
 from graft_jax import geometry
@@ -165,7 +166,7 @@ def precompile_env_fns(pairs, seeds: str, image_hw: tuple[int, int], num_seeds: 
 
     An env's reset/observe/step compile (tens of seconds each on the CPU, mostly single-threaded XLA)
     would otherwise stall its first rollout; compiled here while earlier pairs roll out (or while
-    benchmarks.experiment trains), they land in jit's cache (an ahead-of-time compile is what a later call
+    benchmarks.run.experiment trains), they land in jit's cache (an ahead-of-time compile is what a later call
     with the same shapes reuses; one that collection already made is not made again). A failure here only
     means that pair compiles on first use.
     """
@@ -305,7 +306,7 @@ def _frame(pol: LoadedPolicy, raw, chunk, banks) -> dict[str, np.ndarray]:
 
 @dataclasses.dataclass(frozen=True)
 class EvalArgs:
-    checkpoint: str  # a benchmarks.train run dir (holds checkpoints/)
+    checkpoint: str  # a benchmarks.run.train run dir (holds checkpoints/)
     step: int | None = None  # which saved step; None: the latest
     mode: Mode = "graft"
     tasks: tuple[str, ...] = ("touch_top",)

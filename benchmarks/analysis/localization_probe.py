@@ -1,13 +1,13 @@
 """Can the host's image encoder, trained from scratch, place a task's target from its views, and how
 does that scale with the number of demonstrated scenes?
 
-    python -m benchmarks.localization_probe [--task touch_top] [--config clean] [--episodes 64 256]
+    python -m benchmarks.analysis.localization_probe [--task touch_top] [--config clean] [--episodes 64 256]
 
-A data-recipe check for the shipped base (benchmarks.base_asset), cheaper than training the policy:
+A data-recipe check for the shipped base (benchmarks.run.base_asset), cheaper than training the policy:
 the pi05_mini image encoder (hosts.pi05 ImageEncoder, the same sizes, fresh weights) on the three views,
 max-pooled over patches per view, then a linear head, regresses the episode's final left-arm target
 (for touch_top: the top of the box) from every frame of the first `episodes` demonstrations of the
-suite's data (benchmarks.base_asset collects them). Every 5th episode is held out; the error is the
+suite's data (benchmarks.run.base_asset collects them). Every 5th episode is held out; the error is the
 mean 3-D distance (cm) on the held-out frames, beside the predictor of the training mean. A gap between
 the training and held-out errors that shrinks with more episodes means the scenes, not the steps, are
 what the encoder lacks. JSON: benchmarks/results/localization_probe_<task>_<config>.json.
@@ -28,12 +28,12 @@ import numpy as np
 import optax
 from flax import nnx
 
-from benchmarks import data as reader
 from benchmarks import policy
-from benchmarks.fileio import write_json
+from benchmarks.data import loader as reader
+from benchmarks.data.fileio import write_json
 from hosts.pi05 import ImageEncoder
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -113,7 +113,7 @@ def probe(a: ProbeArgs, episodes: int) -> dict:
 
 def main(a: ProbeArgs) -> dict:
     runs = [probe(a, n) for n in a.episodes]
-    rec = {"command": "python -m benchmarks.localization_probe " + " ".join(sys.argv[1:]),
+    rec = {"command": "python -m benchmarks.analysis.localization_probe " + " ".join(sys.argv[1:]),
            "args": dataclasses.asdict(a),
            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
            "device": f"{platform.node() or 'host'}: {os.cpu_count()} CPUs, {jax.devices()[0].device_kind}",

@@ -1,11 +1,11 @@
 """Evaluation results -> numbers, the paper-style table, the ablation bar chart, report files.
 
-Results schema (what `benchmarks.evaluate` writes and this module reads), per mode and config:
+Results schema (what `benchmarks.run.evaluate` writes and this module reads), per mode and config:
   {"per_task": {task: {"successes": k, "n": n}}}   -> rate, binomial SE, averages.
 Rates are in percent. The average over tasks weighs tasks equally (as the paper's averages) and
 its SE is sqrt(sum_t SE_t^2) / T (independent tasks). matplotlib is imported only when plotting.
 
-    python -m benchmarks.report --results benchmarks/results/<run>   # a run's eval files: tables, goal errors
+    python -m benchmarks.analysis.report --results benchmarks/results/<run>   # tables, goal errors
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.fileio import write_json, write_text
+from benchmarks.data.fileio import write_json, write_text
 from graft_jax.modes import MODES
 
 CONFIGS = ("clean", "randomized")
@@ -46,7 +46,7 @@ def summarize(per_task: Mapping[str, Mapping[str, int]]) -> dict[str, Any]:
     for task, r in per_task.items():
         k, n = int(r["successes"]), int(r["n"])
         tasks[task] = {"successes": k, "n": n, "rate": 100.0 * k / n, "se": binomial_se(k, n)}
-        if "median_goal_error_cm" in r:  # how near the failures came (benchmarks.evaluate)
+        if "median_goal_error_cm" in r:  # how near the failures came (benchmarks.run.evaluate)
             tasks[task]["median_goal_error_cm"] = float(r["median_goal_error_cm"])
     T = len(tasks)
     avg = sum(t["rate"] for t in tasks.values()) / T
@@ -446,7 +446,8 @@ def main() -> None:
     ge = goal_error(raw)
     print(table_markdown(summarize_all(raw)), goal_error_markdown(ge), sep="\n\n")
     out = args.out or os.path.join(args.results, "goal_error.json")
-    write_json(out, {"command": "python -m benchmarks.report " + " ".join(sys.argv[1:]), "goal_error": ge})
+    command = "python -m benchmarks.analysis.report " + " ".join(sys.argv[1:])
+    write_json(out, {"command": command, "goal_error": ge})
     print(f"wrote {out}")
 
 

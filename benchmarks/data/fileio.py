@@ -4,7 +4,7 @@
 
 A file is written under a temporary name in its own directory, flushed to disk and os.replace'd over
 the target: a reader sees the old file or the new one, never half of one, and an interrupted writer
-(an exception, Ctrl-C) leaves nothing behind. file_sha256 is the checksum benchmarks.shards records
+(an exception, Ctrl-C) leaves nothing behind. file_sha256 is the checksum benchmarks.data.shards records
 for each shard and verifies. Standard library only (imports nothing of the project).
 """
 

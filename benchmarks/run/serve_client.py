@@ -1,7 +1,7 @@
-"""Drive one MJX episode through a policy server (benchmarks.serve): the robot side of the protocol.
+"""Drive one MJX episode through a policy server (benchmarks.run.serve): the robot side of the protocol.
 
     pip install --no-deps --target /tmp/openpi_client openpi-client==0.1.2   # pins numpy<2, runs on 2
-    PYTHONPATH=$PWD:/tmp/openpi_client python -m benchmarks.serve_client --port 8000 --task touch_top \
+    PYTHONPATH=$PWD:/tmp/openpi_client python -m benchmarks.run.serve_client --port 8000 --task touch_top \
         [--config clean] [--seed 4000000] [--n-exec 8] [--client openpi|wire] [--out ep.npz] [--wait-s 600]
 
 Each chunk: observe the world (render RGB-D + calibration, benchmarks.tasks.batched_env with one world),
@@ -78,7 +78,7 @@ class ClientArgs:
     task: str = "touch_top"
     config: Literal["clean", "randomized"] = "clean"
     seed: int = 4_000_000  # the reset key's seed (the first test seed)
-    n_exec: int | None = None  # executed prefix of each chunk; None: horizon // 2 (as benchmarks.evaluate)
+    n_exec: int | None = None  # executed prefix of each chunk; None: horizon // 2 (benchmarks.run.evaluate's)
     client: Literal["openpi", "wire"] = "openpi"
     out: str | None = None  # npz of the observations sent and the chunks received
     wait_s: float = 600.0  # how long to retry while the server is still starting

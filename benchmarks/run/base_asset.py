@@ -1,14 +1,14 @@
 """Build a shipped base policy: collect, train, export, score.
 
-    python -m benchmarks.base_asset gpu_dit      # one GPU, minutes: benchmarks/assets/dit_mini_base (ASSET)
-    setsid nohup python -m benchmarks.base_asset cpu > base_asset.log 2>&1 &   # 2-core CPU, hours
-    python -m benchmarks.base_asset cpu --stage export                        # re-export a finished run
+    python -m benchmarks.run.base_asset gpu_dit      # one GPU, minutes: assets/dit_mini_base (ASSET)
+    setsid nohup python -m benchmarks.run.base_asset cpu > base_asset.log 2>&1 &   # 2-core CPU, hours
+    python -m benchmarks.run.base_asset cpu --stage export                        # re-export a finished run
 
 Stages (each resumable; `--stage` runs one): `collect` the scripted demonstrations of all 5 tasks,
-Clean and Randomized (benchmarks.collect, kept when present); `train` the preset's host from scratch
-on them (benchmarks.train, orbax checkpoints, `--resume` after a kill);
+Clean and Randomized (benchmarks.data.collect, kept when present); `train` the preset's host from scratch
+on them (benchmarks.run.train, orbax checkpoints, `--resume` after a kill);
 `export` its host weights without optimizer state, stored in bfloat16 so the asset stays under 10 MB
-(`--init-from benchmarks/assets/dit_mini_base` and `benchmarks.evaluate` read it as any run);
+(`--init-from benchmarks/assets/dit_mini_base` and `benchmarks.run.evaluate` read it as any run);
 `score` the exported weights per task on the validation seeds (benchmarks.tasks.seeds). The asset's
 base.json records the command, commit, machine, wall time, loss curve and per-task success.
 
@@ -35,16 +35,18 @@ import jax
 import jax.numpy as jnp
 import tyro
 
-from benchmarks import collect, policy, report
-from benchmarks import evaluate as E
-from benchmarks import train as T
-from benchmarks.fileio import write_json
+from benchmarks import policy
+from benchmarks.analysis import report
+from benchmarks.data import collect
+from benchmarks.data.fileio import write_json
+from benchmarks.run import evaluate as E
+from benchmarks.run import train as T
 from benchmarks.tasks.seeds import VALIDATION_SEEDS
 from graft_jax.train import CheckpointManager, MetricsLog
 from graft_jax.train.state import TrainState
 from hosts import HostOverrides
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 # the shipped default base (demo, experiment): the gpu_dit preset's export, the first base that learns the
 # suite (38.4 % Clean on the validation seeds: benchmarks/results/gpu_dit_base)
 ASSET = "benchmarks/assets/dit_mini_base"
@@ -61,7 +63,7 @@ class BaseAssetArgs:
     num_steps: int = 10  # sampler steps when scoring
     n_exec: int = 12  # executed prefix of each 16-action chunk when scoring
     # worlds per collection rollout; on the 2-core CPU, 16 worlds of rank_by_size randomized hung with
-    # every XLA thread asleep (as 50-world evaluation did: benchmarks.evaluate.rollout), 8 run
+    # every XLA thread asleep (as 50-world evaluation did: benchmarks.run.evaluate.rollout), 8 run
     collect_batch: int = 8
 
 
@@ -259,7 +261,7 @@ def _build_command(argv: list[str]) -> str:
             skip = arg == "--stage"  # "--stage X" is two words, "--stage=X" one
             continue
         keep.append(arg)
-    return " ".join(["python -m benchmarks.base_asset", *keep])
+    return " ".join(["python -m benchmarks.run.base_asset", *keep])
 
 
 def _resumed_curve(log: list[dict]) -> tuple[list[list], float]:

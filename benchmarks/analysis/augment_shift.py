@@ -1,6 +1,6 @@
 """How far openpi's image augmentation moves a scene point in the overhead view, in pixels and in cm.
 
-    python -m benchmarks.augment_shift [--draws 400] [--seed 0]
+    python -m benchmarks.analysis.augment_shift [--draws 400] [--seed 0]
 
 Bright 3x3 dots on a black overhead image (72x96, the hosts' image_hw) go through openpi's training-time
 chain (hosts.augment_images: 95 % crop resized back, rotation within ±5°, colour jitter) `--draws` times;
@@ -26,10 +26,10 @@ import tyro
 from jaxtyping import Float
 
 import hosts
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
 from benchmarks.sim import world as W
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 IMAGE_HW = tuple(hosts.get_preset("dit_mini_base").image_hw)  # what the CPU bases see (72x96)
 DOTS = ((36, 48), (18, 24), (18, 72), (54, 24), (54, 72))  # (row, col): the centre and four off-centre points
 
@@ -83,7 +83,7 @@ def run(a: ShiftArgs) -> dict:
         mean = float(px[:, j].mean())
         rows.append({"dot_row_col": list(d), "mean_px": mean, "p90_px": p90, "max_px": float(px[:, j].max()),
                      "mean_cm": mean * cm, "p90_cm": p90 * cm})
-    rec = {"command": "python -m benchmarks.augment_shift " + " ".join(sys.argv[1:]),
+    rec = {"command": "python -m benchmarks.analysis.augment_shift " + " ".join(sys.argv[1:]),
            "args": dataclasses.asdict(a),
            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
            "device": str(jax.devices()[0]),

@@ -1,17 +1,20 @@
 """Demonstration shards as a LeRobot v2.1 dataset (what openpi reads), and back, exactly.
 
-    python -m benchmarks.lerobot export --shards data/demo/touch_top/clean --out data/lerobot/touch_top_clean
-    python -m benchmarks.lerobot import --dataset data/lerobot/touch_top_clean --out data/demo/touch_top/again
-    python -m benchmarks.train pi05_mini_base --exp-name x --data.root data/lerobot/touch_top_clean
+    python -m benchmarks.data.lerobot export --shards data/demo/touch_top/clean \
+        --out data/lerobot/touch_top_clean
+    python -m benchmarks.data.lerobot import --dataset data/lerobot/touch_top_clean \
+        --out data/demo/touch_top/again
+    python -m benchmarks.run.train pi05_mini_base --exp-name x --data.root data/lerobot/touch_top_clean
 
-The layout and its features: benchmarks/lerobot_format.py (which also reads it; benchmarks.data reads
-either kind of dataset directory). Statistics follow LeRobot's compute_episode_stats over every frame:
+The layout and its features: benchmarks/data/lerobot_format.py (which also reads it; benchmarks.data.loader
+reads either kind of dataset directory). Statistics follow LeRobot's compute_episode_stats over every frame:
 RGB per channel [3, 1, 1] in [0, 1] (/255); depth per channel [1, 1, 1] in mm (not scaled); every other
 feature per element; count [1]; stats.json aggregates them as LeRobot's aggregate_stats does. Each
 parquet carries the `huggingface` schema metadata (its `datasets` features), so
 `datasets.load_dataset("parquet")` decodes the images as LeRobot does. Both commands write to
 OUT.partial-PID and rename it to OUT once complete, so an interrupted run leaves no half dataset.
-Imports numpy, opencv, pyarrow, tqdm, tyro (no jax); the shards are read and written by benchmarks.shards.
+Imports numpy, opencv, pyarrow, tqdm, tyro (no jax); the shards are read and written by
+benchmarks.data.shards.
 """
 
 from __future__ import annotations
@@ -31,8 +34,8 @@ import pyarrow.parquet as pq
 import tyro
 from tqdm import tqdm
 
-from benchmarks.fileio import write_json
-from benchmarks.lerobot_format import (
+from benchmarks.data.fileio import write_json
+from benchmarks.data.lerobot_format import (
     CHUNKS_SIZE,
     CODEBASE_VERSION,
     DATA_PATH,
@@ -45,22 +48,23 @@ from benchmarks.lerobot_format import (
     read_shards,
     read_sidecar,
 )
-from benchmarks.shards import read_meta, read_shard, write_meta, write_shard
+from benchmarks.data.shards import read_meta, read_shard, write_meta, write_shard
 
 
 @dataclasses.dataclass(frozen=True)
 class ExportArgs:
-    shards: str = "data/demo/touch_top/clean"  # a benchmarks.collect dataset dir (meta.json + shards)
+    shards: str = "data/demo/touch_top/clean"  # a benchmarks.data.collect dataset dir (meta.json + shards)
     out: str = "data/lerobot/touch_top_clean"
     overwrite: bool = False  # replace an existing OUT
 
 
 def export(shards: str, out: str, overwrite: bool = False) -> dict:
-    """The shards of one benchmarks.collect dataset dir as a LeRobot v2.1 dataset at `out`; returns info."""
+    """The shards of one benchmarks.data.collect dataset dir as a LeRobot v2.1 dataset at `out`; returns
+    info."""
     meta = read_meta(shards)
     for key in ("camera_names", "control_hz"):
         if key not in meta:
-            raise ValueError(f"meta.json {key}: missing in {shards} (benchmarks.collect writes it)")
+            raise ValueError(f"meta.json {key}: missing in {shards} (benchmarks.data.collect writes it)")
     fps, views = round(meta["control_hz"]), list(meta["camera_names"])
     if abs(meta["control_hz"] - fps) > 1e-6:  # 1 / control_dt in floating point: 20 Hz may be 19.999...
         raise ValueError(f"meta.json control_hz: expected a whole number of frames per second (LeRobot's fps "
