@@ -66,9 +66,8 @@ def test_augment_observation_touches_only_the_host_images():
 @pytest.mark.slow
 def test_augment_shift_stays_within_the_crop_and_rotation_bound_and_wrists_do_not_move(tmp_path):
     """benchmarks.analysis.augment_shift: a dot moves by more than half a pixel on average but never further
-    than a
-    95 % crop resized back plus a 5° rotation can take it (closed form, +1 px for resampling); a wrist view
-    (colour only) does not move it at all; cm a pixel is the overhead camera's height / focal length."""
+    than a 95 % crop resized back plus a 5° rotation can take it (closed form, +1 px for resampling); a wrist
+    view (colour only) does not move it at all; cm a pixel is the overhead camera's height / focal length."""
     import math
 
     from benchmarks.analysis import augment_shift as S

@@ -115,9 +115,9 @@ def test_existing_run_needs_resume_or_overwrite(runs):
 
 def test_resume_refusal_of_a_truncated_checkpoint_is_the_last_line(runs, tmp_path):
     """train(resume=True), as `python -m benchmarks.run.train ... --resume` runs it, in a fresh process on a
-    copy
-    of the 4-step run with every array file but the largest halved: the restore's refusal (the checkpoint,
-    step 4, the entry) is the last line of stderr, the run's checkpoint manager closed before it is raised."""
+    copy of the 4-step run with every array file but the largest halved: the restore's refusal (the
+    checkpoint, step 4, the entry) is the last line of stderr, the run's checkpoint manager closed before it
+    is raised."""
     import shutil
 
     from tests.test_invariant import refused_last, truncate_array_files
@@ -125,7 +125,7 @@ def test_resume_refusal_of_a_truncated_checkpoint_is_the_last_line(runs, tmp_pat
     tmp, *_ = runs
     shutil.copytree(tmp / "full", tmp_path / "full")
     truncate_array_files(tmp_path / "full")
-    code = ("from benchmarks import train as T; from tests.test_train import synth_frames, tiny; "
+    code = ("from benchmarks.run import train as T; from tests.test_train import synth_frames, tiny; "
             f"T.train(tiny({str(tmp_path)!r}, 'full', steps=6, resume=True), synth_frames())")
     refused_last(["-c", code], str(tmp_path / "full"), 4)
 

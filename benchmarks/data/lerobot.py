@@ -12,9 +12,8 @@ RGB per channel [3, 1, 1] in [0, 1] (/255); depth per channel [1, 1, 1] in mm (n
 feature per element; count [1]; stats.json aggregates them as LeRobot's aggregate_stats does. Each
 parquet carries the `huggingface` schema metadata (its `datasets` features), so
 `datasets.load_dataset("parquet")` decodes the images as LeRobot does. Both commands write to
-OUT.partial-PID and rename it to OUT once complete, so an interrupted run leaves no half dataset.
-Imports numpy, opencv, pyarrow, tqdm, tyro (no jax); the shards are read and written by
-benchmarks.data.shards.
+OUT.partial-PID and rename it to OUT once complete, so an interrupted run leaves no half dataset. Imports
+numpy, opencv, pyarrow, tqdm, tyro (no jax); the shards are read and written by benchmarks.data.shards.
 """
 
 from __future__ import annotations

@@ -1,7 +1,6 @@
 """The demonstration shard format, one definition that its writer (benchmarks.data.collect,
-benchmarks.data.lerobot's
-import) and its reader (benchmarks.data.loader) share: the format string, the arrays and their dtypes, and
-write_shard / write_meta / read_meta / read_shard.
+benchmarks.data.lerobot's import) and its reader (benchmarks.data.loader) share: the format string, the arrays
+and their dtypes, and write_shard / write_meta / read_meta / read_shard.
 
 On-disk format (NumPy only: np.load(path) without pickle, json):
   OUT/meta.json    format "spatial-graft-demos/1"; task, config, instruction, image_hw, camera_names,

@@ -154,8 +154,8 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
         host_batch(i + 1)
         assemble_s.append(time.perf_counter() - t0)
     # The trainer's loop: its batches built ahead in threads (benchmarks.data.loader.prefetch, as
-    # benchmarks.run.train),
-    # the loss read back every step (the trainer only when it logs: this is the slower bound).
+    # benchmarks.run.train), the loss read back every step (the trainer only when it logs: this is the slower
+    # bound).
     batches = prefetch(lambda i: jax.device_put(host_batch(i)), range(1, steps + 1), T.PREFETCH_DEPTH)
     t0 = time.perf_counter()
     for b in batches:

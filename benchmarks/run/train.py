@@ -383,16 +383,10 @@ class Run:
     meta: dict[str, Any]  # what every checkpoint stores beside the arrays
 
 
-def init_run(
-    cfg: TrainConfig,
-    frames: Mapping[str, np.ndarray] | None = None,
-    *,
-    backbone=None,
-    taps: tuple[np.ndarray, ...] | None = None,
-    predicted_depth: np.ndarray | None = None,
-) -> Run:
+def init_run(cfg: TrainConfig, frames=None, *, backbone=None, taps=None, predicted_depth=None) -> Run:
     """The frames and frozen taps, the norm stats and frame (the base's, else fitted), the fresh (or the
-    base's) parameters and the checkpoint meta of cfg; refuses a graft without its base or inputs."""
+    base's) parameters and the checkpoint meta of cfg; refuses a graft without its base or inputs. The
+    arguments are train()'s."""
     host_cfg = cfg.host_config()
     if frames is None:
         frames = _read_frames(cfg.data, host_cfg.horizon)
