@@ -1,4 +1,4 @@
-"""benchmarks.train on the tiny test host: a few steps, checkpoint, resume, strict loading, 2 devices.
+"""benchmarks.run.train on the tiny test host: a few steps, checkpoint, resume, strict loading, 2 devices.
 
 The synthetic frames are random but well-formed (pinhole K, rigid T, depth in mm), so every number
 checked here is about the trainer (resumed losses equal uninterrupted ones bitwise; two forced host
@@ -16,8 +16,9 @@ import jax
 import numpy as np
 import pytest
 
-from benchmarks import train as T
+from benchmarks.run import train as T
 from graft_jax.train import CheckpointManager
+from hosts import GraftOverrides
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -113,9 +114,10 @@ def test_existing_run_needs_resume_or_overwrite(runs):
 
 
 def test_resume_refusal_of_a_truncated_checkpoint_is_the_last_line(runs, tmp_path):
-    """train(resume=True), as `python -m benchmarks.train ... --resume` runs it, in a fresh process on a copy
-    of the 4-step run with every array file but the largest halved: the restore's refusal (the checkpoint,
-    step 4, the entry) is the last line of stderr, the run's checkpoint manager closed before it is raised."""
+    """train(resume=True), as `python -m benchmarks.run.train ... --resume` runs it, in a fresh process on a
+    copy of the 4-step run with every array file but the largest halved: the restore's refusal (the
+    checkpoint, step 4, the entry) is the last line of stderr, the run's checkpoint manager closed before it
+    is raised."""
     import shutil
 
     from tests.test_invariant import refused_last, truncate_array_files
@@ -123,7 +125,7 @@ def test_resume_refusal_of_a_truncated_checkpoint_is_the_last_line(runs, tmp_pat
     tmp, *_ = runs
     shutil.copytree(tmp / "full", tmp_path / "full")
     truncate_array_files(tmp_path / "full")
-    code = ("from benchmarks import train as T; from tests.test_train import synth_frames, tiny; "
+    code = ("from benchmarks.run import train as T; from tests.test_train import synth_frames, tiny; "
             f"T.train(tiny({str(tmp_path)!r}, 'full', steps=6, resume=True), synth_frames())")
     refused_last(["-c", code], str(tmp_path / "full"), 4)
 
@@ -181,7 +183,7 @@ def test_augment_images_is_a_data_switch_recorded_with_the_run(runs):
 
 @pytest.mark.slow
 def test_bank_switches_train_and_are_stored_with_the_run(runs):
-    """bank_coordinates="camera" and bank_depth_source="predicted" (two ablation arms' switches, one run:
+    """graft coordinates "camera" and depth_source "predicted" (two ablation arms' switches, one run:
     one compile) train from the base; the stored configs hold both, evaluate reads the run back, and its
     banks are built from the backbone's depth, precomputed per frame: the measured depth is not read."""
     from flax import nnx
@@ -190,14 +192,15 @@ def test_bank_switches_train_and_are_stored_with_the_run(runs):
 
     tmp, frames, *_ = runs
     cfg = tiny(tmp, "camera_predicted", host="pi05_tiny", steps=1, init_from=str(tmp / "full"),
-               backbone=tiny_backbone(tmp), bank_coordinates="camera", bank_depth_source="predicted")
+               backbone=tiny_backbone(tmp),
+               graft=GraftOverrides(coordinates="camera", depth_source="predicted"))
     out = T.train(cfg, frames)
     assert out["finished"] and np.isfinite(out["losses"][1]) and out["invariant"]["passed"]
     meta = CheckpointManager(tmp / "camera_predicted" / "checkpoints").read_meta()
     bank = meta["host_config"]["graft"]["bank"]
     assert (bank["coordinates"], bank["depth_source"], bank["fourier_bands"]) == ("camera", "predicted", 10)
     run = meta["config"]
-    assert (run["bank_coordinates"], run["bank_depth_source"]) == ("camera", "predicted")
+    assert (run["graft"]["coordinates"], run["graft"]["depth_source"]) == ("camera", "predicted")
     # its centre and scale are fitted on camera-frame points; the hand frames stay the base's
     base_frame = CheckpointManager(tmp / "full" / "checkpoints").read_meta()["frame"]
     cam = policy.fit_frame_from(frames, cfg.host_config().graft.bank.grid_hw, camera_frame=True)
@@ -237,13 +240,16 @@ def test_graft_needs_the_base(runs):
 def test_preset_registry_and_cli_overrides():
     assert {"pi05_mini_base", "pi05_mini_graft", "pi05_gpu_base", "pi05_gpu_graft"} <= set(T.PRESETS)
     g = T.get_preset("pi05_mini_graft")
-    assert (g.p_drop, g.graft_out_init_std, g.finetune) == (0.1, 1e-2, "full") and g.graft_warmup_steps > 0
+    assert (g.graft.p_drop, g.graft.out_init_std, g.finetune) == (0.1, 1e-2, "full")
+    assert g.graft.warmup_steps > 0
     assert T.get_preset("pi05_mini_base_fair").steps == g.steps  # the fair base matches the graft's steps
     # 70 steps: more than the preset's graft-only warmup (TrainConfig refuses a run with no full stage)
     code = (
-        "import tyro, benchmarks.train as T; c = tyro.extras.overridable_config_cli(T.PRESETS, "
-        "args=['pi05_mini_graft', '--exp-name', 'x', '--steps', '70', '--optimizer.peak-lr', '0.5']); "
-        "print(c.exp_name, c.steps, c.optimizer.peak_lr, c.graft_warmup_steps); "
+        "import tyro, benchmarks.run.train as T; c = tyro.extras.overridable_config_cli(T.PRESETS, "
+        "args=['pi05_mini_graft', '--exp-name', 'x', '--steps', '70', '--optimizer.peak-lr', '0.5', "
+        "'--graft.tap-pool', '2']); "
+        "print(c.exp_name, c.steps, c.optimizer.peak_lr, c.graft.warmup_steps, "
+        "c.host_config().graft.bank.grid_hw); "
         # the host by name, then typed host fields over it; the graft follows the grafted blocks
         "c = tyro.extras.overridable_config_cli(T.PRESETS, args=['pi05_mini_base', '--host', "
         "'pi05_mini_conv', '--host-overrides.horizon', '12', '--host-overrides.grafted', '3', '4', '5']); "
@@ -258,7 +264,8 @@ def test_preset_registry_and_cli_overrides():
         env=dict(os.environ, PYTHONPATH=ROOT),
     )
     lines = out.stdout.splitlines()
-    assert lines[0].split() == ["x", "70", "0.5", str(g.graft_warmup_steps)]
+    # the preset's warmup kept beside the flag's pooling
+    assert lines[0].split() == ["x", "70", "0.5", str(g.graft.warmup_steps), "(9,", "12)"]
     assert lines[1].split() == ["pi05_mini_conv", "12", "2", "2", "3", "3"]
 
 
@@ -296,7 +303,7 @@ TWO = textwrap.dedent("""
     import json, sys
     sys.path.insert(0, {root!r})
     from tests.test_train import synth_frames, tiny
-    from benchmarks import train as T
+    from benchmarks.run import train as T
     out = T.train(tiny({tmp!r}, "two_dev"), synth_frames())
     import jax
     from graft_jax.train import fsdp_sharding, make_mesh
@@ -334,7 +341,7 @@ def test_two_forced_host_devices_match_one_device(runs):
 
 @pytest.mark.slow
 def test_dit_host_trains_through_the_same_trainer_and_graft_only_keeps_the_host_frozen(runs):
-    """The DiT host by preset name alone (no host branch in benchmarks.train): a base, then the paper's
+    """The DiT host by preset name alone (no host branch in benchmarks.run.train): a base, then the paper's
     Fast-WAM recipe (finetune graft_only): the host's weights stay bitwise the base's, the graft's move, the
     strict invariant holds on the checkpoint (graft_jax.invariant's CLI too), and evaluate reads it back."""
     from benchmarks import policy
@@ -343,8 +350,8 @@ def test_dit_host_trains_through_the_same_trainer_and_graft_only_keeps_the_host_
     tmp, frames, *_ = runs
     T.train(tiny(tmp, "dit_base", host="dit_tiny_base", steps=1), frames)
     taps = tuple(np.random.default_rng(1).normal(size=(8, 3, 432, 16)).astype(np.float16) for _ in range(2))
-    out = T.train(tiny(tmp, "dit_graft", host="dit_tiny", steps=2, finetune="graft_only", p_drop=0.0,
-                       init_from=str(tmp / "dit_base")), frames, taps=taps)
+    out = T.train(tiny(tmp, "dit_graft", host="dit_tiny", steps=2, finetune="graft_only",
+                       graft=GraftOverrides(p_drop=0.0), init_from=str(tmp / "dit_base")), frames, taps=taps)
     assert out["invariant"]["passed"] and out["invariant"]["drift"] == 0.0
     base = policy.load_policy(str(tmp / "dit_base"))
     graft = policy.load_policy(str(tmp / "dit_graft"), backbone=object())  # trained on given taps
@@ -390,12 +397,13 @@ def test_oracle_inputs_are_their_closed_forms_and_need_the_target():
         policy.oracle_inputs({k: v for k, v in f.items() if k != "target"}, cfg.host_config())
     assert policy.oracle_inputs(f, T.TrainConfig(host="dit_tiny", backbone=None).host_config()) == {}
     # a graft with an attention loss gets the same cells as its loss's target, where frames carry a target
-    taught = T.TrainConfig(host="dit_tiny", backbone=None, graft_attention_loss=0.01).host_config()
+    taught = T.TrainConfig(host="dit_tiny", backbone=None,
+                           graft=GraftOverrides(attention_loss=0.01)).host_config()
     assert taught.graft.attention_loss == 0.01 and taught.oracle == "none"
     np.testing.assert_array_equal(policy.oracle_inputs(f, taught)["oracle_attention"], w)
     assert policy.oracle_inputs({k: v for k, v in f.items() if k != "target"}, taught) == {}  # evaluation
-    with pytest.raises(ValueError, match="graft_attention_loss"):
-        T.TrainConfig(host="dit_tiny", graft_attention_loss=-1.0)
+    with pytest.raises(ValueError, match="attention_loss"):
+        T.TrainConfig(host="dit_tiny", graft=GraftOverrides(attention_loss=-1.0))
 
 
 def test_taps_reach_the_bank_as_stored_and_give_the_banks_of_float32_taps():

@@ -5,7 +5,7 @@
 
 No timing, so a loaded machine does not matter: every number is XLA's cost_analysis of a compiled
 function (benchmarks.perf.train_step.xla_flops_of), built through train_step's own setup (_setup: the
-benchmarks.train preset's host, optimizer and batch, on synthetic frames and random taps).
+benchmarks.run.train preset's host, optimizer and batch, on synthetic frames and random taps).
 
 * step: the whole train step of the grafted host and of its *_base, as --vs-base compiles them, but over
   the batch in one pass (microbatches 1: XLA counts a scan's body once, so the preset's 4 slices would
@@ -13,7 +13,7 @@ benchmarks.train preset's host, optimizer and batch, on synthetic frames and ran
 * pieces, forward alone and forward + backward (jax.vjp against a random cotangent, for the inputs the
   step differentiates: the graft's parameters always; the banks for the K/V, the host states H and the
   K/V for delta, since the host and the bank train too):
-    bank             hosts.core.flow.make_banks: the whole bank build from the stop-gradient taps
+    bank             hosts.make_banks: the whole bank build from the stop-gradient taps
     bank.appearance  BankBuilder.appearance: tap projections (after pooling), norms, W_fuse
     bank.geometry    bank.spatial_vector + the geometry MLP s = MLP(u)
     bank.film_out    bank - appearance - geometry: FiLM, W_out, out_norm, embeddings, centring
@@ -46,13 +46,12 @@ import tyro
 
 import hosts
 from benchmarks import policy
-from benchmarks.fileio import write_json
+from benchmarks.data.fileio import write_json
 from benchmarks.perf.train_step import HOST_PRESETS, _setup, provenance, xla_flops_of
 from benchmarks.sim import cpu_compiler_options
 from graft_jax.bank import BankBuilder, spatial_dim, spatial_vector
 from graft_jax.geometry import resample_depth_nearest
 from graft_jax.graft import Graft
-from hosts.core.flow import bank_kv, make_banks
 
 GRAFTED = tuple(h for h in HOST_PRESETS if f"{h}_base" in HOST_PRESETS)
 PIECES = ("bank", "bank.appearance", "bank.geometry", "bank.film_out", "bank_kv", "delta")
@@ -154,7 +153,7 @@ def piece_fns(s: SimpleNamespace) -> tuple[dict[str, tuple], dict[str, int]]:
     taps = tuple(jax.lax.stop_gradient(t) for t in obs.taps)
 
     def bank(gp, o):
-        return make_banks(model_with(gp), o)
+        return hosts.make_banks(model_with(gp), o)
 
     def appearance(gp, t):
         return model_with(gp).graft.bank.appearance(t)
@@ -166,7 +165,7 @@ def piece_fns(s: SimpleNamespace) -> tuple[dict[str, tuple], dict[str, int]]:
         return bb.geo_out(jax.nn.gelu(bb.geo_in(u.astype(bb.dtype))))  # as BankBuilder.__call__
 
     def kv_of(gp, banks, o):
-        return bank_kv(model_with(gp), o, banks)
+        return hosts.bank_kv(model_with(gp), o, banks)
 
     blocks = cfg.graft.num_blocks
 

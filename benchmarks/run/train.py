@@ -1,29 +1,24 @@
 """Train a host (pi0.5-like or DiT), ungrafted or grafted, on MJX demonstrations (openpi-style CLI).
 
-    python -m benchmarks.train pi05_mini_base --exp-name demo_base
-    python -m benchmarks.train pi05_mini_graft --exp-name demo_graft --init-from runs/demo_base
-    python -m benchmarks.train pi05_mini_graft --exp-name demo_graft --resume   # continue the latest step
+    python -m benchmarks.run.train pi05_mini_base --exp-name demo_base
+    python -m benchmarks.run.train pi05_mini_graft --exp-name demo_graft --init-from runs/demo_base
+    python -m benchmarks.run.train pi05_mini_graft --exp-name demo_graft --resume   # continue the latest step
 
-Presets (PRESETS below) are frozen TrainConfigs; every field can be overridden on the command line
-(tyro): the host by name (`--host pi05_mini_conv_base`, `--host dit_mini`: a hosts.PRESETS preset) and
-its fields over that (`--host-overrides.horizon 8`; TrainConfig.host_config resolves both). The paper's
-recipe, each switch a field: the host's own flow-matching loss with the banks in its conditioning, no
-auxiliary loss; the graft starts from the trained base (`init_from`); graft output projections at std
-1e-2 (`graft_out_init_std`); a graft-only warmup with the host fixed (`graft_warmup_steps`), then full
-fine-tuning (or LoRA, `finetune="lora"`, the ablation; or the graft alone with the host frozen for the
-whole run, `finetune="graft_only"`, the paper's Fast-WAM recipe); whole-graft dropout (`p_drop` 0.1);
-openpi's AdamW + warmup/cosine + global-norm clipping. The frozen backbone never trains: its taps (and,
-with `bank_depth_source="predicted"`, its depth) are computed once per frame. The bank's geometry is a
-switch too (`bank_coordinates`, `bank_fourier_bands`: the geometry ablations). The fair base
-(`*_base_fair`) continues the base for the graft run's number of steps on the same data. Frame params
-and action/state normalisation are fitted on the training split before training (or inherited from
-`init_from`) and stored in every checkpoint with the optimizer state, step, RNG, config and data position
-(= step).
+Presets (PRESETS below) are frozen TrainConfigs; tyro overrides any field: the host by name (`--host
+dit_mini`, a hosts.PRESETS preset), its fields (`--host-overrides.horizon 8`) and the graft's switches
+(`--graft.p-drop 0`, `--graft.tap-pool 2`: hosts.GraftOverrides), resolved in TrainConfig.host_config. The
+paper's recipe: the host's own flow loss with the banks in its conditioning; the graft starts from the
+trained base (`--init-from`), trains alone for `graft.warmup_steps`, then with the host (`finetune`: full,
+lora, or graft_only, Fast-WAM's); openpi's AdamW + warmup/cosine + global-norm clipping. The frozen
+backbone's taps (and predicted depth) are computed once per frame. Frame params and normalisation are fitted
+on the training split (or inherited from init_from) and stored in every checkpoint with the optimizer
+state, step, RNG, config and data position (= step).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import operator
 import os
@@ -39,14 +34,12 @@ import tyro
 from flax import nnx
 
 import hosts
-from benchmarks import data as reader
 from benchmarks import policy
-from benchmarks.data import BatchSampler
+from benchmarks.data import loader as reader
+from benchmarks.data.loader import BatchSampler
 from benchmarks.sim import cpu_compiler_options
 from graft_jax.backbone import load_backbone
 from graft_jax.config import (
-    Coordinates,
-    DepthSource,
     config_to_dict,
     is_int,
     is_real,
@@ -70,25 +63,23 @@ from graft_jax.train import (
 )
 from graft_jax.train.normalize import NormStats, fit_norm_stats
 from hosts import PRESETS as HOST_PRESETS
-from hosts import HostOverrides, augment_observation
+from hosts import GraftOverrides, HostOverrides, augment_observation
 
 AUGMENT_KEY = 0x41554721  # folded into a step's key for its augmentation draws
 
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
-    """Demonstrations written by `python -m benchmarks.collect` (see benchmarks/README.md)."""
+    """Demonstrations written by `python -m benchmarks.data.collect` (see benchmarks/README.md)."""
 
     root: str = "data/demo"
     tasks: tuple[str, ...] = ("touch_top",)
     configs: tuple[str, ...] = ("clean", "randomized")
     max_frames: int | None = None  # subsample the training frames (CPU budget); None = all
-    frame_stride: int = 1  # every frame_stride-th observation of an episode (benchmarks.data.load_frames)
-    # True: openpi's delta actions (benchmarks.policy.DELTA_MASK), the arms' targets relative to the state
-    # the chunk starts from. Off by default: this suite's targets are places in the world, and a delta
-    # policy that reads its state badly (discrete tokens learnt from scratch) drifts off when closed-loop,
-    # ending 10-12 cm further from the goal on the validation seeds (benchmarks/results/stem_touch_top).
-    # A run from init_from always takes its base's choice (with its norm stats).
+    frame_stride: int = 1  # every frame_stride-th observation of an episode (benchmarks.data.loader)
+    # True: openpi's delta actions (benchmarks.policy.DELTA_MASK), targets relative to the chunk's start
+    # state. Off: this suite's targets are places in the world, and delta policies drift closed-loop
+    # (benchmarks/results/stem_touch_top/README.md). A run from init_from takes its base's choice.
     delta_actions: bool = False
     # True: openpi's training-time image augmentation of the host's views (hosts.core.augment: crop,
     # rotation, colour jitter); the graft's banks read the unaugmented taps and depth.
@@ -122,38 +113,18 @@ class TrainConfig:
         None  # checkpoint dir whose "host" params start this run (graft: the trained base)
     )
     steps: int = 400
-    graft_warmup_steps: int = 0  # first steps: only the graft trains, the host is held fixed
-    # after the warmup: host + graft, LoRA adapters + graft, or the graft alone (host frozen: Fast-WAM's)
+    # the graft's switches, each declared once in hosts.GraftOverrides (--graft.tap-pool 2,
+    # --graft.warmup-steps 60, --graft.lr-scale 10); resolved into the host by host_config()
+    graft: GraftOverrides = GraftOverrides()
+    # after the graft's warmup: host + graft, LoRA adapters + graft, or the graft alone (host frozen:
+    # Fast-WAM's recipe)
     finetune: Literal["full", "lora", "graft_only"] = "full"
     lora_rank: int = 8  # used when finetune == "lora"
-    p_drop: float = 0.1  # whole-graft dropout, one Bernoulli per sample shared by every grafted block
-    graft_out_init_std: float = 1e-2  # graft output projections (W_O, W_merge, W_out) init std
-    graft_logit_scale: Literal["cosine", "sqrt_head_dim"] = "cosine"  # graft_jax GraftConfig.logit_scale
-    # the clamped logit gain's init (GraftConfig.logit_gain_init; the paper's 3, at most its clamp 8)
-    graft_logit_gain_init: float = 3.0
-    graft_logit_gain_max: float = 8.0  # its clamp (the paper's 8)
-    graft_logit_gain_param: Literal["linear", "log"] = "linear"  # GraftConfig.logit_gain_param
-    # "bank": the builder centres the tokens both keys and values read (the paper's); "keys": only the
-    # keys read them centred (GraftConfig.center_keys), so uniform attention is a mean-pooled path
-    graft_center: Literal["bank", "keys"] = "bank"
-    # weight of the auxiliary loss that pulls the graft's primary attention onto the target's 3x3 cells
-    # (GraftConfig.attention_loss; needs shards with the privileged target); 0: the paper's loss alone
-    graft_attention_loss: float = 0.0
-    # k > 1: the bank on the backbone's grid / k (dit_mini: 18x24 taps -> 9x12 = 108 cells), each tap
-    # mean-pooled k x k (BankConfig.tap_pool; issue 38's "2x2-pooled bank"); 1: the paper's bank
-    graft_tap_pool: int = 1
-    # the bank's geometry (graft_jax BankConfig; the geometry ablations): what u encodes ("world_hand", the
-    # paper's; "world", "camera", "none"), its Fourier bands B (None: the preset's, 10; 0: the raw
-    # coordinates) and its depth ("measured"; "predicted": the frozen backbone's own, computed once per frame)
-    bank_coordinates: Coordinates = "world_hand"
-    bank_fourier_bands: int | None = None
-    bank_depth_source: DepthSource = "measured"
     batch_size: int = 32
     # the batch's gradient averaged over this many sequential slices, one update (graft_jax.train
     # make_train_step): the CPU presets' 4 keeps a slice in cache (benchmarks/perf/train_step.py); a
     # conv-stem host wants 1 (conv_stem_in_loop)
     microbatches: int = 1
-    graft_lr_scale: float = 1.0  # the graft group's peak and end learning rates, x the optimizer's
     optimizer: OptimizerConfig = OptimizerConfig(
         peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4
     )
@@ -170,10 +141,17 @@ class TrainConfig:
     overwrite: bool = False  # delete runs_dir/exp_name first
     progress: bool = True
     # absent from configs written before it existed (the shipped base): those ran their preset as it is
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = (
-        "host_overrides", "graft_logit_gain_init", "graft_logit_gain_max", "graft_logit_gain_param",
-        "graft_center", "graft_attention_loss", "microbatches", "bank_coordinates", "bank_fourier_bands",
-        "bank_depth_source", "graft_tap_pool")
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("host_overrides", "microbatches")
+    # the graft's switches were flat fields before GraftOverrides: a stored config of that layout reads in
+    MOVED_FIELDS: ClassVar[dict[str, str]] = {
+        "p_drop": "graft.p_drop", "graft_out_init_std": "graft.out_init_std",
+        "graft_logit_scale": "graft.logit_scale", "graft_logit_gain_init": "graft.logit_gain_init",
+        "graft_logit_gain_max": "graft.logit_gain_max", "graft_logit_gain_param": "graft.logit_gain_param",
+        "graft_center": "graft.center", "graft_attention_loss": "graft.attention_loss",
+        "graft_tap_pool": "graft.tap_pool", "bank_coordinates": "graft.coordinates",
+        "bank_fourier_bands": "graft.fourier_bands", "bank_depth_source": "graft.depth_source",
+        "graft_warmup_steps": "graft.warmup_steps", "graft_lr_scale": "graft.lr_scale",
+    }
 
     def __post_init__(self):
         require(self.host in HOST_PRESETS, "host", self.host, f"a hosts preset: {sorted(HOST_PRESETS)}")
@@ -185,27 +163,12 @@ class TrainConfig:
         require_ints(self, "steps", "batch_size", "fsdp_devices", "log_interval", "save_interval", "keep")
         require(is_int(self.microbatches) and self.batch_size % self.microbatches == 0, "microbatches",
                 self.microbatches, f"a positive divisor of batch_size {self.batch_size}")
+        require(isinstance(self.graft, GraftOverrides), "graft", self.graft, "a hosts GraftOverrides")
         # The warmup is the graft-only head of the run: at least one step must be left for the full stage.
-        require(is_int(self.graft_warmup_steps, low=0) and self.graft_warmup_steps < self.steps,
-                "graft_warmup_steps", self.graft_warmup_steps, f"an int in [0, steps {self.steps})")
+        require(self.graft.warmup_steps < self.steps, "graft.warmup_steps", self.graft.warmup_steps,
+                f"an int in [0, steps {self.steps})")
         if self.finetune == "lora":
             require_ints(self, "lora_rank")
-        require(is_real(self.p_drop) and 0 <= self.p_drop < 1, "p_drop", self.p_drop,
-                "a probability in [0, 1)")
-        require(is_real(self.graft_out_init_std) and self.graft_out_init_std >= 0, "graft_out_init_std",
-                self.graft_out_init_std, "a finite std >= 0")
-        require(is_real(self.graft_lr_scale) and self.graft_lr_scale > 0, "graft_lr_scale",
-                self.graft_lr_scale, "a finite factor > 0 (of the optimizer's learning rates)")
-        require(is_real(self.graft_attention_loss) and self.graft_attention_loss >= 0, "graft_attention_loss",
-                self.graft_attention_loss, "a finite weight >= 0")
-        require(is_int(self.graft_tap_pool), "graft_tap_pool", self.graft_tap_pool,
-                "a positive int (1: the unpooled bank)")
-        gain = self.graft_logit_gain_init
-        require(is_real(gain) and gain > 0, "graft_logit_gain_init", gain,
-                "a finite gain > 0, at most the graft's logit_gain_max")
-        bands = self.bank_fourier_bands
-        require(bands is None or is_int(bands, low=0), "bank_fourier_bands", bands,
-                "None (the preset's) or an int >= 0")
         require(self.stop_after_s is None or (is_real(self.stop_after_s) and self.stop_after_s >= 0),
                 "stop_after_s", self.stop_after_s, "None or seconds >= 0 (0: stop after the first step)")
         require_literals(self)
@@ -216,34 +179,17 @@ class TrainConfig:
         return os.path.join(self.runs_dir, self.exp_name)
 
     def host_config(self, tap_channels: tuple[int, ...] | None = None) -> Any:
-        """The run's host, resolved in this one place: the preset `host` with `host_overrides` and the
-        run's graft switches (p_drop, output-projection init, logit scale and gain init, the bank's
-        coordinates, Fourier bands, depth source and tap pooling, the LoRA rank when finetune is "lora");
-        tap_channels: the widths of the backbone's taps (None: the preset's)."""
-        return policy.host_config(
-            self.host,
-            overrides=self.host_overrides,
-            p_drop=self.p_drop,
-            out_init_std=self.graft_out_init_std,
-            logit_scale=self.graft_logit_scale,
-            logit_gain_init=self.graft_logit_gain_init,
-            logit_gain_max=self.graft_logit_gain_max,
-            logit_gain_param=self.graft_logit_gain_param,
-            center=self.graft_center,
-            attention_loss=self.graft_attention_loss,
-            coordinates=self.bank_coordinates,
-            fourier_bands=self.bank_fourier_bands,
-            depth_source=self.bank_depth_source,
-            tap_pool=self.graft_tap_pool,
-            lora_rank=self.lora_rank if self.finetune == "lora" else 0,
-            tap_channels=tap_channels,
-        )
+        """The run's host, resolved in this one place: the preset `host` with `host_overrides`, the
+        graft's switches (`graft`) and the LoRA rank when finetune is "lora"; tap_channels: the widths of
+        the backbone's taps (None: the preset's)."""
+        return policy.host_config(self.host, overrides=self.host_overrides, graft=self.graft,
+                                  lora_rank=self.lora_rank if self.finetune == "lora" else 0,
+                                  tap_channels=tap_channels)
 
 
 SUITE_TASKS = ("touch_top", "place_relative", "stack_on", "rank_by_size", "handover")
-# 256 demonstrations per task and config (benchmarks.base_asset), every 4th frame: the frames of 64 whole
-# episodes in memory, 4x the scenes, which a from-scratch encoder lacks more than steps (python -m
-# benchmarks.localization_probe: touch_top's box placed 5.5 cm off held out from 64 episodes, 3.7 from 256)
+# 256 demonstrations per task and config (benchmarks.run.base_asset), every 4th frame: a from-scratch encoder
+# lacks scenes more than steps (benchmarks/results/localization_probe_touch_top_clean.json)
 SUITE_DATA = DataConfig(root="data/suite", tasks=SUITE_TASKS, frame_stride=4)
 _MINI_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=40, decay_steps=400, decay_lr=1e-4)
 _SUITE_OPT = OptimizerConfig(peak_lr=1e-3, warmup_steps=200, decay_steps=4000, decay_lr=5e-5)
@@ -259,8 +205,9 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
     ),
     "pi05_mini_suite_base": (
         (
-            "The shipped base (benchmarks/assets/pi05_mini_base, python -m benchmarks.base_asset): pi05_mini "
-            "from scratch on all 5 tasks, Clean and Randomized, 4k steps x batch 32 (2-core CPU, background)."
+            "The shipped base (benchmarks/assets/pi05_mini_base, python -m benchmarks.run.base_asset): "
+            "pi05_mini from scratch on all 5 tasks, Clean and Randomized, 4k steps x batch 32 (2-core CPU, "
+            "background)."
         ),
         TrainConfig(
             host="pi05_mini_base", data=SUITE_DATA, steps=4000, optimizer=_SUITE_OPT, backbone=None,
@@ -275,7 +222,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         TrainConfig(
             host="pi05_mini",
             steps=300,
-            graft_warmup_steps=60,
+            graft=GraftOverrides(warmup_steps=60),
             optimizer=dataclasses.replace(_MINI_OPT, decay_steps=300),
             microbatches=4,
         ),
@@ -314,7 +261,7 @@ PRESETS: dict[str, tuple[str, TrainConfig]] = {
         TrainConfig(
             host="pi05_gpu",
             steps=10_000,
-            graft_warmup_steps=1000,
+            graft=GraftOverrides(warmup_steps=1000),
             batch_size=128,
             dtype="bfloat16",
             optimizer=dataclasses.replace(_GPU_OPT, decay_steps=10_000),
@@ -347,25 +294,22 @@ _DIT = {
     "dit_mini_base_fair": ("CPU DiT fair base: continues the DiT base for the graft's steps.",
                            "pi05_mini_base_fair", "dit_mini_base"),
 }
-# The recipes' 4 gradient slices: dit_mini_base's step is 1.56x faster with them (0.458 against 0.713 s,
-# batch 32, one core). With a conv stem (--host-overrides.stem-strides) slices are 7x slower: see
-# conv_stem_in_loop below.
+# The recipes' 4 gradient slices speed up a patchify host's step, not a conv stem's (conv_stem_in_loop;
+# benchmarks/results/train_step/README.md).
 PRESETS.update({name: (doc, dataclasses.replace(PRESETS[recipe][1], host=host))
                 for name, (doc, recipe, host) in _DIT.items()})
 PRESETS["dit_mini_graft_only"] = (
     "CPU DiT graft, Fast-WAM's recipe: from the DiT base, only the graft trains (host frozen), 300 steps.",
     dataclasses.replace(PRESETS["pi05_mini_graft"][1], host="dit_mini", finetune="graft_only",
-                        graft_warmup_steps=0),
+                        graft=GraftOverrides(warmup_steps=0)),
 )
 
 
 def conv_stem_in_loop(cfg: TrainConfig) -> bool:
-    """Whether cfg's gradient slices would differentiate a conv stem inside the step's scan: on XLA:CPU a
-    convolution's gradient in a loop runs 7.5x slower than outside one (benchmarks/results/
-    conv_in_loop_cpu.json), so pi05_mini_conv_base's step takes 10.4 s with 4 slices against 1.41 s with 1
-    (benchmarks/results/train_step/README.md). The patchify hosts gain from slices (dit_mini_base 1.56x,
-    pi05_mini_base 1.26x). A frozen host (graft_only, or lora: the adapters are in the blocks) takes no
-    stem gradient. benchmarks.experiment then uses 1 slice, and train() says so."""
+    """Whether cfg's gradient slices would differentiate a conv stem inside the step's scan, which XLA:CPU
+    runs several times slower than outside one (benchmarks/results/train_step/README.md); a frozen host
+    (graft_only, or lora: the adapters are in the blocks) takes no stem gradient. benchmarks.run.experiment
+    then uses 1 slice, and train() says so."""
     host_trains = cfg.finetune == "full"
     return cfg.microbatches > 1 and host_trains and bool(cfg.host_config().image.stem_strides)
 
@@ -376,8 +320,8 @@ def get_preset(name: str) -> TrainConfig:
     return PRESETS[name][1]
 
 
-# batches built ahead of the step in worker threads (benchmarks.data.prefetch): the same batches, off the
-# step's critical path
+# batches built ahead of the step in worker threads (benchmarks.data.loader.prefetch): the same batches, off
+# the step's critical path
 PREFETCH_DEPTH = 3
 
 
@@ -389,13 +333,142 @@ def train(
     taps: tuple[np.ndarray, ...] | None = None,
     predicted_depth: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """Run cfg; returns {"run_dir", "step", "losses" (per logged step), "invariant"}.
+    """Run cfg; returns {"run_dir", "step", "losses" (per logged step), "invariant", "finished"}.
 
     frames: in-memory training frames (benchmarks.policy.to_batch layout plus "actions"); None reads
     cfg.data from disk. backbone/taps: a loaded MiniRecon or its precomputed taps (grafted hosts);
-    predicted_depth [n v gh gw]: the backbone's depth of every frame, beside taps, for bank_depth_source
+    predicted_depth [n v gh gw]: the backbone's depth of every frame, beside taps, for graft.depth_source
     "predicted" (else computed here with the taps, in one encoder pass).
     """
+    _prepare_run_dir(cfg)
+    called = time.perf_counter()  # stop_after_s counts from here: a budget covers loading and compiling
+    run = init_run(cfg, frames, backbone=backbone, taps=taps, predicted_depth=predicted_depth)
+    cfg, grafted = run.cfg, run.host_cfg.graft is not None
+    stages = _stages(cfg, grafted)
+    groups = sorted({g for s in stages.values() for g in s})
+    opts = {g: make_optimizer(_group_optimizer(cfg, g, grafted)) for g in groups}
+    mesh = make_mesh(cfg.fsdp_devices)
+    state = init_train_state(run.params, opts, cfg.seed)
+    # fsdp_devices > 1 splits parameters and optimizer moments over "fsdp"; 1 replicates everything.
+    shardings = fsdp_sharding(state, mesh)
+    state = jax.device_put(state, shardings)
+    ckpt = CheckpointManager(os.path.join(cfg.run_dir, "checkpoints"), max_to_keep=cfg.keep)
+    if cfg.resume and ckpt.latest_step() is not None:
+        state = _resume(ckpt, state, shardings, run.meta)
+    steps = jit_steps(cfg, run.graphdef, opts, stages, shardings, mesh)
+    log = MetricsLog(os.path.join(cfg.run_dir, "metrics.jsonl"))
+    state, losses, stop = _loop(cfg, run, state, steps, ckpt, log, mesh, called)
+    ckpt.close()
+    out = {"run_dir": cfg.run_dir, "step": int(state.step), "losses": losses, "invariant": None,
+           "finished": stop == cfg.steps}
+    if grafted:
+        out["invariant"] = _invariant(run.graphdef, state.params, run.host_cfg)
+        log.write({"step": int(state.step), "invariant_passed": out["invariant"]["passed"],
+                   "invariant_drift": out["invariant"]["drift"]})
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """What a run trains from, resolved before anything compiles (init_run)."""
+
+    cfg: TrainConfig  # data.delta_actions as its base was trained
+    host_cfg: Any  # resolved, the graft fitted to the taps it reads
+    frames: Mapping[str, np.ndarray]  # the actions as the host learns them (delta or absolute)
+    frozen: tuple[tuple[np.ndarray, ...] | None, np.ndarray | None]  # (taps, predicted depth) per frame
+    norm: NormStats
+    frame: Any  # graft_jax.geometry.FrameParams
+    graphdef: Any
+    params: dict[str, Any]  # {group: nnx.State} (benchmarks.policy.GROUPS)
+    meta: dict[str, Any]  # what every checkpoint stores beside the arrays
+
+
+def init_run(cfg: TrainConfig, frames=None, *, backbone=None, taps=None, predicted_depth=None) -> Run:
+    """The frames and frozen taps, the norm stats and frame (the base's, else fitted), the fresh (or the
+    base's) parameters and the checkpoint meta of cfg; refuses a graft without its base or inputs. The
+    arguments are train()'s."""
+    host_cfg = cfg.host_config()
+    if frames is None:
+        frames = _read_frames(cfg.data, host_cfg.horizon)
+    host_cfg, taps, predicted_depth = _frozen_inputs(cfg, host_cfg, frames, backbone, taps, predicted_depth)
+    cfg, frames, norm, frame = _norm_and_frame(cfg, host_cfg, frames)
+    graphdef, params = _init_params(cfg, host_cfg, frame)
+    grafted = host_cfg.graft is not None
+    meta = {
+        "config": config_to_dict(cfg),
+        "host_config": config_to_dict(host_cfg),
+        "frame": json.loads(frame.to_json()),
+        "norm_stats": norm.to_json(),
+        "data_position": 0,
+        "grafted": grafted,
+        "backbone": cfg.backbone if grafted else None,
+    }
+    return Run(cfg, host_cfg, frames, (taps, predicted_depth), norm, frame, graphdef, params, meta)
+
+
+def jit_steps(cfg: TrainConfig, graphdef, opts: dict, stages: dict, shardings, mesh) -> dict[str, Any]:
+    """One jitted train step per stage ("warmup": the graft alone; "main"), donating the state."""
+
+    def loss(p, batch, key):
+        if cfg.data.augment_images:  # its own key: the flow's noise draws are those of an unaugmented run
+            obs, actions = batch
+            batch = (augment_observation(jax.random.fold_in(key, AUGMENT_KEY), obs), actions)
+        return hosts.loss_fn(policy.merge(graphdef, p), batch, key, train=True)
+
+    if jax.default_backend() == "cpu" and conv_stem_in_loop(cfg):
+        print(f"microbatches {cfg.microbatches} on a conv-stem host: on the CPU each step is ~7x slower than "
+              "with --microbatches 1 (benchmarks.run.train.conv_stem_in_loop)")
+    return {
+        name: jax.jit(
+            make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm, cfg.microbatches),
+            out_shardings=(shardings, replicated(mesh)),
+            donate_argnums=0,
+            compiler_options=cpu_compiler_options(),  # no YNNPACK fusions: faster (benchmarks.sim)
+        )
+        for name, trainable in stages.items()
+    }
+
+
+def _loop(cfg: TrainConfig, run: Run, state, steps: dict, ckpt, log, mesh, called: float):
+    """Steps from state's to cfg.steps (or until stop_after_s): log, save; (state, losses, last step)."""
+    sampler = BatchSampler(len(run.frames["state"]), cfg.batch_size, cfg.seed)
+    start = int(state.step)
+    bar = Progress(cfg.steps, start, desc=cfg.exp_name, disable=not cfg.progress)
+    losses, t0, stop = {}, time.perf_counter(), cfg.steps
+    batch_of = functools.partial(_device_batch, run, sampler, mesh)
+    batches = reader.prefetch(batch_of, range(start, cfg.steps), PREFETCH_DEPTH)
+    for i, batch in enumerate(batches, start):
+        stage = "warmup" if "warmup" in steps and i < cfg.graft.warmup_steps else "main"
+        state, m = steps[stage](state, batch)
+        if (i + 1) % cfg.log_interval == 0 or i + 1 == cfg.steps or i == start:
+            rec = {"step": i + 1, "stage": stage, **{k: float(v) for k, v in m.items()},
+                   "steps_per_s": bar.update(i + 1, {"loss": m["loss"]}), "wall_s": time.perf_counter() - t0}
+            losses[i + 1] = rec["loss"]
+            log.write(rec)
+        if i == start:
+            print(f"first step (compiled) at {time.perf_counter() - called:.0f} s", flush=True)
+        out_of_time = cfg.stop_after_s is not None and time.perf_counter() - called > cfg.stop_after_s
+        if (i + 1) % cfg.save_interval == 0 or i + 1 == cfg.steps or out_of_time:
+            ckpt.save(state, {**run.meta, "data_position": i + 1})
+        if out_of_time:
+            stop = i + 1
+            print(f"stop_after_s={cfg.stop_after_s}: saved step {stop} of {cfg.steps}; --resume continues")
+            break
+    batches.close()  # stopped early: the workers are joined and the batches still queued dropped
+    bar.close()
+    return state, losses, stop
+
+
+def load_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
+    """Every training frame of data.tasks x data.configs in memory, with its action chunk of `horizon`."""
+    return reader.load_frames(
+        data.root, tasks=data.tasks, configs=data.configs, horizon=horizon, max_frames=data.max_frames,
+        frame_stride=data.frame_stride,
+    )
+
+
+def _prepare_run_dir(cfg: TrainConfig) -> None:
+    """A named run dir, emptied by --overwrite; one with checkpoints needs --resume."""
     if not cfg.exp_name:
         raise ValueError("exp_name: expected a non-empty run name (--exp-name NAME)")
     if cfg.overwrite and not cfg.resume and os.path.exists(cfg.run_dir):
@@ -403,18 +476,25 @@ def train(
     with CheckpointManager(os.path.join(cfg.run_dir, "checkpoints")) as probe:  # closed before any refusal
         if probe.latest_step() is not None and not cfg.resume:
             raise ValueError(f"run dir {cfg.run_dir} already has checkpoints; pass --resume or --overwrite")
-    host_cfg = cfg.host_config()
-    called = time.perf_counter()  # stop_after_s counts from here: a budget covers loading and compiling
-    if frames is None:
-        frames = load_frames(cfg.data, host_cfg.horizon)
-        gb = sum(v.nbytes for v in frames.values()) / 1e9
-        load_s = time.perf_counter() - called
-        print(f"data: {len(frames['state'])} frames, {gb:.1f} GB, loaded in {load_s:.0f} s", flush=True)
+
+
+def _read_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
+    t0 = time.perf_counter()
+    frames = load_frames(data, horizon)
+    gb = sum(v.nbytes for v in frames.values()) / 1e9
+    print(f"data: {len(frames['state'])} frames, {gb:.1f} GB, loaded in {time.perf_counter() - t0:.0f} s",
+          flush=True)
+    return frames
+
+
+def _frozen_inputs(cfg: TrainConfig, host_cfg, frames, backbone, taps, predicted_depth):
+    """(host_cfg fitted to the taps, taps, predicted depth): the frozen backbone's outputs of every frame,
+    computed here unless given; the graft's inputs checked before anything compiles."""
     grafted = host_cfg.graft is not None
-    # bank_depth_source "predicted": the backbone's depth of every frame, computed once as its taps are
+    # depth_source "predicted": the backbone's depth of every frame, computed once as its taps are
     predicted = grafted and host_cfg.graft.bank.depth_source == "predicted"
     if predicted_depth is not None and (not predicted or taps is None):
-        raise ValueError("predicted_depth: expected only beside taps, for bank_depth_source 'predicted'")
+        raise ValueError("predicted_depth: expected only beside taps, for graft.depth_source 'predicted'")
     if grafted and (taps is None or (predicted and predicted_depth is None)):
         backbone = backbone if backbone is not None else _load_backbone(cfg)
         if predicted:  # one encoder pass gives both; taps given by the caller are kept
@@ -426,20 +506,22 @@ def train(
         host_cfg = cfg.host_config(tap_channels=tuple(t.shape[-1] for t in taps))
     if grafted and host_cfg.graft.attention_loss > 0:
         if "target" not in frames:
-            raise ValueError("graft_attention_loss: needs the frames' privileged target (shards collected "
+            raise ValueError("graft.attention_loss: needs the frames' privileged target (shards collected "
                              "before it lack it: collect them again)")
         if getattr(host_cfg, "oracle", "none") == "attention":
-            raise ValueError("graft_attention_loss: the oracle 'attention' host's attention is fixed; "
+            raise ValueError("graft.attention_loss: the oracle 'attention' host's attention is fixed; "
                              "expected 0 with it")
     if grafted and not cfg.init_from:
         raise ValueError(
             "init_from: a graft starts from the trained base checkpoint (the paper's recipe); "
             "pass --init-from RUN_DIR of the base"
         )
-    dtype = jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
+    return host_cfg, taps, predicted_depth
 
-    # Action space, frame and normalisation: inherited from init_from (the host was trained with them),
-    # else fitted here.
+
+def _norm_and_frame(cfg: TrainConfig, host_cfg, frames):
+    """(cfg, frames, norm, frame): the action space, normalisation and frame inherited from init_from (the
+    host was trained with them), else fitted here on the training frames."""
     base_meta = None
     if cfg.init_from:
         with CheckpointManager(os.path.join(cfg.init_from, "checkpoints")) as base_ckpt:
@@ -457,12 +539,17 @@ def train(
         norm = fit_norm_stats(frames["state"], frames["actions"])
         grid = (host_cfg.graft or HOST_PRESETS["pi05_mini"].graft).bank.grid_hw  # a base: the mini grid
         frame = policy.fit_frame_from(frames, grid)
-    if grafted and host_cfg.graft.bank.coordinates == "camera":
+    if host_cfg.graft is not None and host_cfg.graft.bank.coordinates == "camera":
         # camera-frame points get a centre and scale fitted on them, as world points do (the base's frame
         # is of world points): the ablation then differs in the frame alone, not in how finely it resolves
         cam = policy.fit_frame_from(frames, host_cfg.graft.bank.grid_hw, camera_frame=True)
         frame = frame.replace(centre=cam.centre, scale=cam.scale)
+    return cfg, frames, norm, frame
 
+
+def _init_params(cfg: TrainConfig, host_cfg, frame):
+    """(graphdef, {group: state}) of a fresh host, its "host" group restored from init_from when given."""
+    dtype = jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
     graphdef, params = policy.init_params(host_cfg, frame, cfg.seed, dtype)
     if cfg.init_from:
         # the oracle token's projection is new over its base: it keeps its fresh init, the rest is restored
@@ -470,114 +557,28 @@ def train(
         with CheckpointManager(os.path.join(cfg.init_from, "checkpoints")) as base_ckpt:
             loaded, _ = base_ckpt.restore_groups(["host"], {"host": kept})
         params["host"] = nnx.merge_state(jax.tree.map(jnp.asarray, loaded["host"]), fresh)
-
-    stages = _stages(cfg, grafted)
-    groups = sorted({g for s in stages.values() for g in s})
-    opts = {g: make_optimizer(_group_optimizer(cfg, g, grafted)) for g in groups}
-    mesh = make_mesh(cfg.fsdp_devices)
-    state = init_train_state(params, opts, cfg.seed)
-    # fsdp_devices > 1 splits parameters and optimizer moments over "fsdp"; 1 replicates everything.
-    shardings = fsdp_sharding(state, mesh)
-    state = jax.device_put(state, shardings)
-    meta = {
-        "config": config_to_dict(cfg),
-        "host_config": config_to_dict(host_cfg),
-        "frame": json.loads(frame.to_json()),
-        "norm_stats": norm.to_json(),
-        "data_position": 0,
-        "grafted": grafted,
-        "backbone": cfg.backbone if grafted else None,
-    }
-    ckpt = CheckpointManager(os.path.join(cfg.run_dir, "checkpoints"), max_to_keep=cfg.keep)
-    if cfg.resume and ckpt.latest_step() is not None:
-        try:
-            state, saved = ckpt.restore(state)
-        except BaseException:
-            ckpt.close()  # a refusal is the last thing printed: no orbax thread of this manager left running
-            raise
-        state = jax.device_put(state, shardings)
-        meta["data_position"] = saved["data_position"]
-
-    def loss(p, batch, key):
-        if cfg.data.augment_images:  # its own key: the flow's noise draws are those of an unaugmented run
-            obs, actions = batch
-            batch = (augment_observation(jax.random.fold_in(key, AUGMENT_KEY), obs), actions)
-        return hosts.loss_fn(policy.merge(graphdef, p), batch, key, train=True)
-
-    if jax.default_backend() == "cpu" and conv_stem_in_loop(cfg):
-        print(f"microbatches {cfg.microbatches} on a conv-stem host: on the CPU each step is ~7x slower than "
-              "with --microbatches 1 (benchmarks.train.conv_stem_in_loop)")
-
-    steps = {
-        name: jax.jit(
-            make_train_step(loss, opts, trainable, cfg.optimizer.clip_gradient_norm, cfg.microbatches),
-            out_shardings=(shardings, replicated(mesh)),
-            donate_argnums=0,
-            compiler_options=cpu_compiler_options(),  # no YNNPACK fusions: faster (benchmarks.sim)
-        )
-        for name, trainable in stages.items()
-    }
-    sampler = BatchSampler(len(frames["state"]), cfg.batch_size, cfg.seed)
-    log = MetricsLog(os.path.join(cfg.run_dir, "metrics.jsonl"))
-    start = int(state.step)
-    bar = Progress(cfg.steps, start, desc=cfg.exp_name, disable=not cfg.progress)
-    losses, t0 = {}, time.perf_counter()
-    stop = cfg.steps
-
-    def device_batch(i: int):
-        idx = sampler.indices(i)
-        raw = {k: v[idx] for k, v in frames.items() if k != "instruction"}
-        if "instruction" in frames:
-            raw["instruction"] = [frames["instruction"][j] for j in idx]
-        frozen = jax.tree.map(operator.itemgetter(idx), (taps, predicted_depth))  # None stays None
-        return shard_batch(policy.to_batch(raw, host_cfg, norm, *frozen), mesh)
-
-    batches = reader.prefetch(device_batch, range(start, cfg.steps), PREFETCH_DEPTH)
-    for i, batch in enumerate(batches, start):
-        stage = "warmup" if "warmup" in steps and i < cfg.graft_warmup_steps else "main"
-        state, m = steps[stage](state, batch)
-        if (i + 1) % cfg.log_interval == 0 or i + 1 == cfg.steps or i == start:
-            rec = {
-                "step": i + 1,
-                "stage": stage,
-                **{k: float(v) for k, v in m.items()},
-                "steps_per_s": bar.update(i + 1, {"loss": m["loss"]}),
-                "wall_s": time.perf_counter() - t0,
-            }
-            losses[i + 1] = rec["loss"]
-            log.write(rec)
-        if i == start:
-            print(f"first step (compiled) at {time.perf_counter() - called:.0f} s", flush=True)
-        out_of_time = cfg.stop_after_s is not None and time.perf_counter() - called > cfg.stop_after_s
-        if (i + 1) % cfg.save_interval == 0 or i + 1 == cfg.steps or out_of_time:
-            ckpt.save(state, {**meta, "data_position": i + 1})
-        if out_of_time:
-            stop = i + 1
-            print(f"stop_after_s={cfg.stop_after_s}: saved step {stop} of {cfg.steps}; --resume continues")
-            break
-    batches.close()  # stopped early: the workers are joined and the batches still queued dropped
-    bar.close()
-    ckpt.close()
-    out = {"run_dir": cfg.run_dir, "step": int(state.step), "losses": losses, "invariant": None,
-           "finished": stop == cfg.steps}
-    if grafted:
-        out["invariant"] = _invariant(graphdef, state.params, host_cfg)
-        log.write(
-            {
-                "step": int(state.step),
-                "invariant_passed": out["invariant"]["passed"],
-                "invariant_drift": out["invariant"]["drift"],
-            }
-        )
-    return out
+    return graphdef, params
 
 
-def load_frames(data: DataConfig, horizon: int) -> dict[str, np.ndarray]:
-    """Every training frame of data.tasks x data.configs in memory, with its action chunk of `horizon`."""
-    return reader.load_frames(
-        data.root, tasks=data.tasks, configs=data.configs, horizon=horizon, max_frames=data.max_frames,
-        frame_stride=data.frame_stride,
-    )
+def _resume(ckpt: CheckpointManager, state, shardings, meta: dict):
+    """state restored from the latest checkpoint (strict, verified) and placed as shardings say."""
+    try:
+        state, saved = ckpt.restore(state)
+    except BaseException:
+        ckpt.close()  # a refusal is the last thing printed: no orbax thread of this manager left running
+        raise
+    meta["data_position"] = saved["data_position"]
+    return jax.device_put(state, shardings)
+
+
+def _device_batch(run: Run, sampler: BatchSampler, mesh, i: int):
+    """Step i's batch (the sampler's indices), on the devices."""
+    idx = sampler.indices(i)
+    raw = {k: v[idx] for k, v in run.frames.items() if k != "instruction"}
+    if "instruction" in run.frames:
+        raw["instruction"] = [run.frames["instruction"][j] for j in idx]
+    frozen = jax.tree.map(operator.itemgetter(idx), run.frozen)  # None stays None
+    return shard_batch(policy.to_batch(raw, run.host_cfg, run.norm, *frozen), mesh)
 
 
 def _stages(cfg: TrainConfig, grafted: bool) -> dict[str, tuple[str, ...]]:
@@ -585,19 +586,19 @@ def _stages(cfg: TrainConfig, grafted: bool) -> dict[str, tuple[str, ...]]:
         return {"main": ("host",)}
     main = {"full": ("graft", "host"), "lora": ("graft", "lora"), "graft_only": ("graft",)}[cfg.finetune]
     stages = {"main": main}
-    if cfg.graft_warmup_steps > 0 and main != ("graft",):  # graft_only: the whole run is the warmup's
+    if cfg.graft.warmup_steps > 0 and main != ("graft",):  # graft_only: the whole run is the warmup's
         stages["warmup"] = ("graft",)
     return stages
 
 
 def _group_steps(cfg: TrainConfig, group: str, grafted: bool) -> int:
     """Updates a group receives: the host/LoRA skip the warmup (their schedule starts after it)."""
-    return cfg.steps if group == "graft" or not grafted else cfg.steps - cfg.graft_warmup_steps
+    return cfg.steps if group == "graft" or not grafted else cfg.steps - cfg.graft.warmup_steps
 
 
 def _group_optimizer(cfg: TrainConfig, group: str, grafted: bool) -> OptimizerConfig:
-    """A group's schedule spans the steps it trains; the graft's rates are scaled by graft_lr_scale."""
-    o, scale = cfg.optimizer, cfg.graft_lr_scale if group == "graft" else 1.0
+    """A group's schedule spans the steps it trains; the graft's rates are scaled by graft.lr_scale."""
+    o, scale = cfg.optimizer, cfg.graft.lr_scale if group == "graft" else 1.0
     return dataclasses.replace(o, decay_steps=max(_group_steps(cfg, group, grafted), o.warmup_steps + 1),
                                peak_lr=o.peak_lr * scale, decay_lr=o.decay_lr * scale)
 

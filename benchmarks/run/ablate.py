@@ -1,12 +1,13 @@
 """The ablations of the paper's Fig. ablations, and a few of ours, as one resumable sweep.
 
-    setsid nohup python -m benchmarks.ablate cpu > ablate.log 2>&1 &   # 2-core CPU, 3 tasks, background
-    python -m benchmarks.ablate cpu --shard 0/2 & python -m benchmarks.ablate cpu --shard 1/2  # a job a core
-    python -m benchmarks.ablate gpu                                     # one GPU, the whole suite
-    python -m benchmarks.ablate cpu --arms graft no_dropout fair_base --experiment.seeds 5000000:30
+    setsid nohup python -m benchmarks.run.ablate cpu > ablate.log 2>&1 &   # 2-core CPU, 3 tasks, background
+    python -m benchmarks.run.ablate cpu --shard 0/2 &   # a job a core, with:
+    python -m benchmarks.run.ablate cpu --shard 1/2
+    python -m benchmarks.run.ablate gpu                                     # one GPU, the whole suite
+    python -m benchmarks.run.ablate cpu --arms graft no_dropout fair_base --experiment.seeds 5000000:30
 
-Every trained arm is benchmarks.experiment's graft recipe with one switch changed (`ARMS`), trained from the
-same base on the same frames for the same steps into runs/<run>/<arm>; evaluation-only arms (bank-off,
+Every trained arm is benchmarks.run.experiment's graft recipe with one switch changed (`ARMS`), trained from
+the same base on the same frames for the same steps into runs/<run>/<arm>; evaluation-only arms (bank-off,
 bank-shuffle, the sampler's step count) re-evaluate the reference graft. All arms are evaluated on the same
 seeds (default: the first seeds of the test range, as `make experiment`'s). Writes benchmarks/results/<run>/:
 eval_<arm>.json, results.json, report.md (the table and a reading of it: what the geometry buys against what
@@ -37,11 +38,13 @@ from typing import Any
 import numpy as np
 import tyro
 
-from benchmarks import policy, report
-from benchmarks import train as T
-from benchmarks.base_asset import collect_suite
-from benchmarks.demo import DEMO_TASKS
-from benchmarks.experiment import (
+from benchmarks import policy
+from benchmarks.analysis import report
+from benchmarks.data.fileio import write_json, write_text
+from benchmarks.run import train as T
+from benchmarks.run.base_asset import collect_suite
+from benchmarks.run.demo import DEMO_TASKS
+from benchmarks.run.experiment import (
     ROOT,
     ExperimentArgs,
     StageClock,
@@ -53,27 +56,29 @@ from benchmarks.experiment import (
     evaluate_kept,
     kept_evaluation,
 )
-from benchmarks.fileio import write_json, write_text
 from benchmarks.tasks.seeds import TEST_SEEDS, VALIDATION_SEEDS
 from graft_jax.backbone import load_backbone
 from graft_jax.config import config_to_dict
 from graft_jax.modes import Mode
+from hosts import GraftOverrides
 
 REFERENCE = "graft"
 
 
 @dataclasses.dataclass(frozen=True)
 class Arm:
-    """One ablation: TrainConfig fields changed over the reference graft (`train`), or an evaluation of
-    another arm's weights (`of`) in another mode or with another sampler step count."""
+    """One ablation: graft switches (`graft`), host fields (`host`) or other TrainConfig fields (`train`)
+    changed over the reference graft, or an evaluation of another arm's weights (`of`) in another mode or
+    with another sampler step count."""
 
     doc: str
-    train: dict = dataclasses.field(default_factory=dict)  # TrainConfig fields of the graft arm replaced
+    graft: dict = dataclasses.field(default_factory=dict)  # hosts.GraftOverrides fields replaced
+    train: dict = dataclasses.field(default_factory=dict)  # other TrainConfig fields replaced (seed, ...)
     host: dict = dataclasses.field(default_factory=dict)  # HostOverrides fields replaced (grafted, oracle)
     of: str | None = None  # evaluate this arm's weights instead of training (None: trains)
     mode: Mode = "graft"  # graft_jax.modes
     num_steps: int | None = None  # sampler steps at evaluation (None: the sweep's)
-    recipe: str = "mini_graft"  # benchmarks.experiment recipe: "mini_base_fair" is the fair base
+    recipe: str = "mini_graft"  # benchmarks.run.experiment recipe: "mini_base_fair" is the fair base
     steps: int | None = None  # training steps (None: the sweep's), the schedule stretched to them
 
     @property
@@ -84,17 +89,17 @@ class Arm:
 RANDOM_BACKBONE = "random:benchmarks/assets/minirecon_cpu"
 # the three selection switches together (issue 38, step 2): log gain from 10 under a clamp of 100, keys-only
 # centring, the graft's learning rate 10x
-SELECTION = {"graft_logit_gain_param": "log", "graft_logit_gain_init": 10.0, "graft_logit_gain_max": 100.0,
-             "graft_center": "keys", "graft_lr_scale": 10.0}
+SELECTION = {"logit_gain_param": "log", "logit_gain_init": 10.0, "logit_gain_max": 100.0, "center": "keys",
+             "lr_scale": 10.0}
 ARMS: dict[str, Arm] = {
     REFERENCE: Arm("the full graft (the reference arm)"),
     "bank_off": Arm("the reference graft evaluated with zero banks", of=REFERENCE, mode="bank_off"),
     "bank_shuffle": Arm("the reference graft evaluated with another episode's banks", of=REFERENCE,
                         mode="bank_shuffle"),
     "all_blocks": Arm("injection into every block instead of the last third", host={"grafted": "all"}),
-    "no_dropout": Arm("no whole-graft dropout (p_drop = 0)", train={"p_drop": 0.0}),
+    "no_dropout": Arm("no whole-graft dropout (p_drop = 0)", graft={"p_drop": 0.0}),
     "no_warmup": Arm("no graft-only warmup: the host adapts from the first update",
-                     train={"graft_warmup_steps": 0}),
+                     graft={"warmup_steps": 0}),
     "lora": Arm("LoRA host fine-tuning (rank 8) instead of full fine-tuning",
                 train={"finetune": "lora", "lora_rank": 8}),
     "backbone_conv": Arm("the MiniRecon conv variant as the frozen backbone",
@@ -102,17 +107,17 @@ ARMS: dict[str, Arm] = {
     "backbone_random": Arm("the MiniRecon ViT frozen at random init: geometry without learned features",
                            train={"backbone": RANDOM_BACKBONE}),
     "depth_predicted": Arm("the backbone's predicted metric depth instead of the measured one",
-                           train={"bank_depth_source": "predicted"}),
+                           graft={"depth_source": "predicted"}),
     "logits_sqrt": Arm("attention logits gain x q.k / sqrt(head_dim) instead of gain x cosine",
-                       train={"graft_logit_scale": "sqrt_head_dim"}),
+                       graft={"logit_scale": "sqrt_head_dim"}),
     "sampler_5": Arm("the reference graft sampled with 5 Euler steps", of=REFERENCE, num_steps=5),
     "sampler_30": Arm("the reference graft sampled with 30 Euler steps (the paper's)", of=REFERENCE,
                       num_steps=30),
     "world_only": Arm("no end-effector-relative coordinates (world frame only)",
-                      train={"bank_coordinates": "world"}),
-    "camera_only": Arm("camera-frame coordinates only, as SpatialVLA", train={"bank_coordinates": "camera"}),
-    "no_fourier": Arm("raw coordinates, no Fourier features (B = 0)", train={"bank_fourier_bands": 0}),
-    "appearance_only": Arm("appearance only: the taps without geometry", train={"bank_coordinates": "none"}),
+                      graft={"coordinates": "world"}),
+    "camera_only": Arm("camera-frame coordinates only, as SpatialVLA", graft={"coordinates": "camera"}),
+    "no_fourier": Arm("raw coordinates, no Fourier features (B = 0)", graft={"fourier_bands": 0}),
+    "appearance_only": Arm("appearance only: the taps without geometry", graft={"coordinates": "none"}),
     "fair_base": Arm("the base continued for the same steps on the same data (no graft)",
                      recipe="mini_base_fair", mode="base"),
     # Last, so the shards of the arms above keep their arms. Every arm is one trained run, so its difference
@@ -134,19 +139,18 @@ ARMS: dict[str, Arm] = {
     # Candidates that make selection learnable (issue 38, step 2), one switch each, then together. At the
     # paper's gain 3 (clamp 8) even a perfect cosine margin puts 4.5% of the mass on one of 432 cells.
     "log_gain": Arm("the logit gain in log space, g = exp(s), from 10, clamped at 100 (Swin-v2's)",
-                    train={"graft_logit_gain_param": "log", "graft_logit_gain_init": 10.0,
-                           "graft_logit_gain_max": 100.0}),
+                    graft={"logit_gain_param": "log", "logit_gain_init": 10.0, "logit_gain_max": 100.0}),
     "center_keys": Arm("only the keys read centred bank tokens: uniform attention is a mean-pooled path",
-                       train={"graft_center": "keys"}),
-    "graft_lr10": Arm("the graft's learning rate 10x the host's", train={"graft_lr_scale": 10.0}),
+                       graft={"center": "keys"}),
+    "graft_lr10": Arm("the graft's learning rate 10x the host's", graft={"lr_scale": 10.0}),
     "selection": Arm("log gain from 10 (clamp 100), keys-only centring and the graft's 10x learning rate",
-                     train=SELECTION),
+                     graft=SELECTION),
     # Selection taught (issue 38, step 2): the demonstrations' privileged target pulls the primary attention
     # onto its 3x3 cells in training (-log of their mass, every grafted block); the policy acts without it.
     # At uniform attention the term is log(432 / 9) = 3.87, so 0.01 gives it about twice the flow loss.
     "attention_loss": Arm("an auxiliary loss, weight 0.01, pulls the primary attention onto the target's "
                           "3x3 cells in training (no target at test time)",
-                          train={"graft_attention_loss": 0.01}),
+                          graft={"attention_loss": 0.01}),
     # Is it the suite or the budget? The fair base and the oracle token trained 5x longer on the same frames.
     "fair_base_1500": Arm("the fair base trained for 1500 steps (5x) on the same frames",
                           recipe="mini_base_fair", mode="base", steps=1500),
@@ -157,35 +161,35 @@ ARMS: dict[str, Arm] = {
     "fair_base_seed1": Arm("the fair base retrained with training seed 1", recipe="mini_base_fair",
                            mode="base", train={"seed": 1}),
     "selection_seed1": Arm("the selection candidate retrained with training seed 1",
-                           train={**SELECTION, "seed": 1}),
+                           graft=SELECTION, train={"seed": 1}),
     "attention_loss_w01": Arm("the attention_loss candidate at weight 0.1 (10x): does more selection buy "
                               "more?",
-                              train={"graft_attention_loss": 0.1}),
+                              graft={"attention_loss": 0.1}),
     "attention_loss_w01_seed1": Arm("the attention_loss candidate at weight 0.1, training seed 1",
-                                    train={"graft_attention_loss": 0.1, "seed": 1}),
+                                    graft={"attention_loss": 0.1}, train={"seed": 1}),
     "attention_loss_seed1": Arm("the attention_loss candidate retrained with training seed 1",
-                                train={"graft_attention_loss": 0.01, "seed": 1}),
+                                graft={"attention_loss": 0.01}, train={"seed": 1}),
     # Fewer, coarser cells (issue 38, step 2): the same 18x24 taps mean-pooled 2x2 onto a 9x12 bank, so
     # attention picks among 108 cells, not 432 (the target's 3x3 cells are 1/12 of the mass when uniform)
     "pooled_bank": Arm("a 2x2-pooled bank: the 18x24 taps mean-pooled onto 9x12 = 108 cells per view",
-                       train={"graft_tap_pool": 2}),
-    # The two together: supervision moved attention (6x uniform) but not success; on 108 coarser cells the
-    # target's 3x3 cells cover 4x the table, so the taught attention may land on it, at a quarter of the cost
+                       graft={"tap_pool": 2}),
+    # The two together: on 108 coarser cells the target's 3x3 cells cover 4x the table, so taught attention
+    # may land on it, at a quarter of the cost (what it found: benchmarks/results/ablate_validation/README.md)
     "pooled_attention_loss": Arm("the pooled bank with the attention loss at weight 0.1",
-                                 train={"graft_tap_pool": 2, "graft_attention_loss": 0.1}),
+                                 graft={"tap_pool": 2, "attention_loss": 0.1}),
     # Taught and sharpened: pooled_attention_loss reached 4.5x uniform where the oracle's mask is 12x on
     # 9x12; the log gain (from 10, clamp 100) lets the softmax concentrate that far
     "pooled_selection_attention_loss": Arm("pooled_attention_loss with the selection arm's log gain, "
                                            "keys-only centring and 10x graft learning rate",
-                                           train={**SELECTION, "graft_tap_pool": 2,
-                                                  "graft_attention_loss": 0.1}),
+                                           graft={**SELECTION, "tap_pool": 2,
+                                                  "attention_loss": 0.1}),
     # Where the taught pooled selection (0.8 of the mass, the target first on 90 %) falls short of the
     # oracle: perfect selection on the same pooled bank, and the taught sharp selection on the paper's grid
     "pooled_oracle_attention": Arm("oracle_attention on the 2x2-pooled bank (9x12 cells)",
-                                   host={"oracle": "attention"}, train={"graft_tap_pool": 2}),
+                                   host={"oracle": "attention"}, graft={"tap_pool": 2}),
     "selection_attention_loss": Arm("the attention loss at weight 0.1 with the selection arm's log gain, "
                                     "keys-only centring and 10x graft learning rate (18x24)",
-                                    train={**SELECTION, "graft_attention_loss": 0.1}),
+                                    graft={**SELECTION, "attention_loss": 0.1}),
 }
 SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection", "attention_loss", "pooled_bank")
 # The sweep `make ablate` runs (the paper's ablations and ours); the oracle, selection and retrain arms of
@@ -202,9 +206,10 @@ RETRAIN_ARMS = ("graft_seed1",)
 @dataclasses.dataclass(frozen=True)
 class AblateArgs:
     run: str = "ablate_cpu"  # results: benchmarks/results/<run>/, checkpoints: runs/<run>/<arm>
-    # base, data, steps, batch, learning rate, seeds and sampler of every arm (benchmarks.experiment's)
+    # base, data, steps, batch, learning rate, seeds and sampler of every arm (benchmarks.run.experiment's)
     experiment: ExperimentArgs = ExperimentArgs(
-        data=dataclasses.replace(T.SUITE_DATA, tasks=DEMO_TASKS), steps=300, graft_warmup_steps=50,
+        data=dataclasses.replace(T.SUITE_DATA, tasks=DEMO_TASKS), steps=300,
+        graft=GraftOverrides(warmup_steps=50),
         seeds=f"{TEST_SEEDS.split(':')[0]}:30", diagnostics_seeds=None,
     )
     arms: tuple[str, ...] = PAPER_ARMS
@@ -235,8 +240,8 @@ PRESETS = {
             AblateArgs()),
     "gpu": ("one GPU: the whole suite x 2 configs x 100 test seeds, 3000 steps x batch 128 an arm.",
             AblateArgs(run="ablate_gpu", experiment=dataclasses.replace(
-                ExperimentArgs(), steps=3000, graft_warmup_steps=300, batch_size=128, microbatches=1,
-                diagnostics_seeds=None))),
+                ExperimentArgs(), steps=3000, graft=GraftOverrides(warmup_steps=300), batch_size=128,
+                microbatches=1, diagnostics_seeds=None))),
     "validation": ("the CPU sweep on the validation seeds, every arm (issue 38's too): where recipe choices "
                    "are made.",
                    AblateArgs(run="ablate_validation", arms=tuple(ARMS), experiment=dataclasses.replace(
@@ -248,12 +253,12 @@ def arm_config(a: AblateArgs, name: str, runs: str) -> T.TrainConfig:
     """The TrainConfig of a trained arm: experiment's recipe on the base's host with the arm's switch."""
     arm, x = ARMS[name], a.experiment
     if arm.recipe == "mini_base_fair":
-        cfg = dataclasses.replace(_arm(x, arm.recipe, name, runs), **arm.train)
-        return _longer(_with_host(cfg, arm.host), arm.steps)
-    cfg = _arm(x, arm.recipe, "graft", runs, graft_warmup_steps=x.graft_warmup_steps, backbone=x.backbone,
-               graft_lr_scale=x.graft_lr_scale, graft_logit_scale=x.graft_logit_scale,
-               graft_logit_gain_init=x.graft_logit_gain_init, finetune=x.finetune)
-    return _longer(_with_host(dataclasses.replace(cfg, exp_name=name, **arm.train), arm.host), arm.steps)
+        cfg = _arm(x, arm.recipe, name, runs)
+    else:
+        cfg = _arm(x, arm.recipe, "graft", runs, graft=x.graft, backbone=x.backbone, finetune=x.finetune)
+    cfg = dataclasses.replace(cfg, exp_name=name, **arm.train,
+                              graft=dataclasses.replace(cfg.graft, **arm.graft))
+    return _longer(_with_host(cfg, arm.host), arm.steps)
 
 
 def _longer(cfg: T.TrainConfig, steps: int | None) -> T.TrainConfig:
@@ -283,7 +288,7 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
     """Train this process's arms (kept when finished), evaluate them (kept), report when all are in."""
     x = a.experiment
     if not os.path.isdir(os.path.join(x.base, "checkpoints")):
-        raise FileNotFoundError(f"experiment.base: no trained base at {x.base!r} (benchmarks.base_asset)")
+        raise FileNotFoundError(f"experiment.base: no trained base at {x.base!r} (benchmarks.run.base_asset)")
     if x.data.max_frames is None:  # every arm trains on the same steps x batch frames (experiment's rule)
         x = dataclasses.replace(x, data=dataclasses.replace(x.data, max_frames=x.steps * x.batch_size))
         a = dataclasses.replace(a, experiment=x)
@@ -341,7 +346,7 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
             cfg, kw = configs[name], {}
             if cfg.backbone and ARMS[name].recipe != "mini_base_fair":
                 bb = _backbone(backbones, cfg.backbone)
-                key = (cfg.backbone, cfg.bank_depth_source == "predicted")
+                key = (cfg.backbone, cfg.graft.depth_source == "predicted")
                 if key not in taps:
                     with clock.stage(f"taps_{name}"):
                         # memory-mapped, one cache per backbone under the sweep's runs: a resumed sweep (or
@@ -365,7 +370,7 @@ def run_sweep(a: AblateArgs, clock: StageClock | None = None, command: str | Non
     partial = f" (partial: {len(raw)} of {len(a.arms)} arms; not yet evaluated: {', '.join(missing)})"
     info = {
         "title": f"spatial-graft ablations ({a.run}){partial if missing else ''}",
-        "command": command or "python -m benchmarks.ablate " + " ".join(sys.argv[1:]),
+        "command": command or "python -m benchmarks.run.ablate " + " ".join(sys.argv[1:]),
         "base": x.base, "steps": x.steps, "batch_size": x.batch_size, "seeds": x.seeds,
         "seed_ranges": (f"evaluated on {x.seeds}, the seed range of `make experiment`'s test seeds "
                         f"{TEST_SEEDS}; recipe choices are made on the validation range {VALIDATION_SEEDS}"),
