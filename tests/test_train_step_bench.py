@@ -44,6 +44,7 @@ def test_graft_cost_analytic_counts_are_two_flops_per_weight_per_token():
 
     from benchmarks import policy
     from graft_jax.graft import Graft
+    from hosts import GraftOverrides
 
     batch, cfg = 32, policy.host_config("dit_mini")
     g = nnx.eval_shape(lambda: Graft(cfg.graft, rngs=nnx.Rngs(0)))
@@ -59,7 +60,8 @@ def test_graft_cost_analytic_counts_are_two_flops_per_weight_per_token():
                      for x in (ca.w_k, ca.w_v))  # [views, d, d] each: one view's matrices per token
     assert ana["bank_kv"]["fwd"] == 2 * (tokens // V) * kv_weights
     assert ana["bank_kv"]["fwd_bwd"] == 3 * ana["bank_kv"]["fwd"]
-    pooled = graft_cost.analytic_flops(policy.host_config("dit_mini", tap_pool=2), batch, 2)
+    pooled_cfg = policy.host_config("dit_mini", graft=GraftOverrides(tap_pool=2))
+    pooled = graft_cost.analytic_flops(pooled_cfg, batch, 2)
     for piece in ("bank", "bank.appearance", "bank.geometry", "bank.film_out", "bank_kv"):
         assert pooled[piece]["fwd"] * 4 == ana[piece]["fwd"], piece
     # delta: the d^2 terms do not shrink with the grid, the attention's P terms do
