@@ -39,6 +39,7 @@ from flax import nnx
 from benchmarks.data.fileio import write_json
 from benchmarks.perf.peaks import peaks
 from graft_jax.bank import BankBuilder
+from graft_jax.contract import WRIST_VIEW_IDS
 from graft_jax.nnx_utils import jit_split
 from hosts.pi05 import (
     PRESETS,
@@ -269,23 +270,26 @@ def _bank_params(c: dict, cfg, kernels_only: bool = False) -> int:
 
 
 def _random_obs(cfg, b: int, dtype) -> Observation:
+    """Random inputs of cfg's num_views views. Below 3 views a missing wrist view's id is the last view's (the
+    bank's world_hand geometry reads one anchor per wrist id: the same shapes and FLOPs as real wrists)."""
     r = np.random.default_rng(0)
     h, w = cfg.image_hw
-    g = cfg.graft.bank
+    g, v = cfg.graft.bank, cfg.num_views
     fx = 0.8 * w
-    K = np.tile(np.array([[fx, 0, w / 2], [0, fx, h / 2], [0, 0, 1]], np.float32), (b, 3, 1, 1))
-    T = np.tile(np.eye(4, dtype=np.float32), (b, 3, 1, 1))
-    T[..., :3, 3] = r.uniform(-0.3, 0.3, (b, 3, 3))
+    K = np.tile(np.array([[fx, 0, w / 2], [0, fx, h / 2], [0, 0, 1]], np.float32), (b, v, 1, 1))
+    T = np.tile(np.eye(4, dtype=np.float32), (b, v, 1, 1))
+    T[..., :3, 3] = r.uniform(-0.3, 0.3, (b, v, 3))
     return Observation(
-        images=jnp.asarray(r.uniform(-1, 1, (b, 3, h, w, 3)), jnp.float32),
-        image_masks=jnp.ones((b, 3), bool),
+        images=jnp.asarray(r.uniform(-1, 1, (b, v, h, w, 3)), jnp.float32),
+        image_masks=jnp.ones((b, v), bool),
         state=jnp.asarray(r.uniform(-1, 1, (b, cfg.state_dim)), jnp.float32),
         tokens=jnp.ones((b, cfg.max_text_tokens), jnp.int32),
         token_mask=jnp.ones((b, cfg.max_text_tokens), bool),
-        depth=jnp.asarray(r.uniform(0.3, 1.5, (b, 3, *g.grid_hw)), jnp.float32),
+        depth=jnp.asarray(r.uniform(0.3, 1.5, (b, v, *g.grid_hw)), jnp.float32),
         K=jnp.asarray(K),
         T_cam_to_world=jnp.asarray(T),
-        taps=tuple(jnp.asarray(r.normal(size=(b, 3, g.tap_tokens, ch)), dtype) for ch in g.tap_channels),
+        taps=tuple(jnp.asarray(r.normal(size=(b, v, g.tap_tokens, ch)), dtype) for ch in g.tap_channels),
+        wrist_view_ids=tuple(min(i, v - 1) for i in WRIST_VIEW_IDS),
     )
 
 

@@ -51,13 +51,8 @@ def run(args: BenchArgs) -> dict:
     batches = args.batches or ((1, 16, 64) if on_cpu else (1, 64, 256, 1024, 4096))
     step_batches = args.step_batches or batches
     repeats = 3 if args.quick else args.repeats
-    env = make_env(args.task, args.config)
+    env, reset, renderer = render_fns(args.task, args.config)
     m0 = env.world.mjx_model
-    reset = sim_jit(jax.vmap(env.reset))
-
-    def renderer(method, jit=sim_jit):
-        return jit(jax.vmap(lambda s: R.render_views(W.model_for(m0, s.params), s.data, method=method)))
-
     step = sim_jit(jax.vmap(lambda s: env.step(s, s.obs["state"])))  # hold still: a valid action
     render = renderer("analytic")
     rows, drivers = [], {}
@@ -102,6 +97,18 @@ def run(args: BenchArgs) -> dict:
     write_json(path, record)
     print(f"wrote {path}")
     return record
+
+
+def render_fns(task: str, config: str):
+    """(env, reset, renderer): reset(keys) the batched initial states; renderer(method, jit=sim_jit) the
+    jitted, vmapped render of a batch of states' 3 views (what this benchmark times)."""
+    env = make_env(task, config)
+    m0 = env.world.mjx_model
+
+    def renderer(method, jit=sim_jit):
+        return jit(jax.vmap(lambda s: R.render_views(W.model_for(m0, s.params), s.data, method=method)))
+
+    return env, sim_jit(jax.vmap(env.reset)), renderer
 
 
 def _time(fn, state, repeats: int) -> dict[str, float]:
