@@ -28,8 +28,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import statistics
-import time
 from typing import Literal
 
 import jax
@@ -55,14 +53,7 @@ GRIDS = {3: "6x8", 2: "9x12", 1: "18x24"}  # tap_pool on the 18x24 taps -> the b
 
 def median_s(fn, reps: int, *args) -> float:
     """Median wall seconds of fn(*args) over reps calls, after a compiling call and one warm-up call."""
-    jax.block_until_ready(fn(*args))
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
+    return HL._time(fn, reps, *args) / 1e3  # host_latency's timer, in ms
 
 
 def _point(seconds: float, flops: float | None, rate: float, **fields) -> dict:
