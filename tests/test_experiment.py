@@ -187,6 +187,59 @@ def test_experiment_keeps_stages_and_reports_claims(setup, monkeypatch, capsys):
     assert len(evaluated) == k and len(precompiled) == n
 
 
+def test_eval_only_evaluates_the_shipped_arms_and_trains_nothing(setup, monkeypatch, tmp_path):
+    _, data, _, asset, _ = setup
+    monkeypatch.setattr(X, "ROOT", str(tmp_path))
+    monkeypatch.setattr(X, "_enable_compile_cache", lambda path: None)
+    monkeypatch.setattr(X.T, "train", lambda *a, **k: pytest.fail("eval_only trained an arm"))
+    monkeypatch.setattr(X, "collect_suite", lambda *a, **k: pytest.fail("eval_only collected"))
+    monkeypatch.setattr(X, "load_backbone", lambda path: ("backbone", path))
+    evaluated, loaded, load = [], [], policy.load_policy
+
+    def fake_evaluate(pol, mode, tasks, configs, *, seeds, num_steps, n_exec, record_to=None, partial=None):
+        evaluated.append((loaded[-1], mode, seeds))
+        open(partial, "w").close()  # as E.evaluate leaves it (the experiment removes it)
+        return {c: {"per_task": {t: {"successes": 1, "n": 2, "seeds": [5_000_000, 5_000_001]} for t in tasks}}
+                for c in configs}
+
+    monkeypatch.setattr(X.E, "evaluate", fake_evaluate)
+    monkeypatch.setattr(X.policy, "load_policy",
+                        lambda run_dir, backbone=None: loaded.append(run_dir) or load(run_dir))
+    args = X.ExperimentArgs(run="shipped", data=data, seeds="5000000:2", eval_only=True, budget_min=25)
+    with pytest.raises(FileNotFoundError, match="eval_only: no shipped base arm of run 'shipped'"):
+        X.run_experiment(dataclasses.replace(args, modes=("base",)))
+    assets = tmp_path / "benchmarks" / "assets"
+    for arm in ("graft", "base_fair"):  # the tiny base stands in for both arms: what is read is the plumbing
+        shutil.copytree(asset, assets / f"shipped_{arm}")
+    out = X.run_experiment(args)
+    assert [(os.path.basename(d), m, s) for d, m, s in evaluated] == [
+        ("shipped_base_fair" if m == "base" else "shipped_graft", m, "5000000:2") for m in X.MODES]
+    results = tmp_path / "benchmarks" / "results" / "shipped" / "eval_only_5000000_2"
+    assert out["paths"]["report"] == str(results / "report.md") and set(out["raw"]) == set(X.MODES)
+    text = open(results / "report.md").read()
+    assert "the shipped fair base benchmarks/assets/shipped_base_fair" in text and "Budget" not in text
+
+
+def test_shipped_gpu_arms_are_the_gpu_taught_preset():
+    """--eval-only of gpu_taught evaluates what the preset trains: the shipped arms' TrainConfigs are the
+    preset's arms (run dirs aside), so the assets and the preset cannot drift apart unnoticed."""
+    from graft_jax.config import config_to_dict
+
+    a = X.PRESETS["gpu_taught"][1]
+    a = dataclasses.replace(a, data=dataclasses.replace(a.data, max_frames=a.steps * a.batch_size))
+    runs = os.path.join("runs", a.run)
+    want = {"graft": X._arm(a, "mini_graft", "graft", runs, graft=a.graft, backbone=a.backbone,
+                            finetune=a.finetune, keep=4),
+            "base_fair": X._arm(a, "mini_base_fair", "base_fair", runs)}
+    for arm, cfg in want.items():
+        meta = X._meta(os.path.join(X.ROOT, "benchmarks", "assets", f"experiment_gpu_taught_{arm}"))
+        assert meta["stored_dtype"] == "bfloat16" and meta["config"]["steps"] == 3000
+        assert meta["config"] == json.loads(json.dumps(config_to_dict(cfg))), arm
+    graft = want["graft"].graft
+    assert (graft.attention_loss, graft.logit_gain_param, graft.center, graft.lr_scale) == (
+        0.1, "log", "keys", 10.0)
+
+
 @pytest.mark.parametrize("base_host, graft_host, stem, finetune, microbatches", [
     ("pi05_mini_base", "pi05_mini", None, "full", 4), ("dit_mini_base", "dit_mini", None, "full", 4),
     ("dit_mini_base", "dit_mini", (2, 2, 3), "full", 1),  # a conv stem's gradient in the scan: 1 slice
@@ -312,6 +365,23 @@ def test_budget_line_checks_the_stage_total():
     assert demo.to_experiment(demo.DemoArgs()).budget_min == 15  # the issue's 15 minutes
     assert demo.to_experiment(demo.DemoArgs(fast=True)).budget_min is None
     assert X.PRESETS["cpu"][1].budget_min == 180 and X.PRESETS["gpu"][1].budget_min == 25
+
+
+def test_demo_evaluates_the_shipped_gpu_arms_on_its_own_tasks_and_seeds():
+    a = demo.DemoArgs()
+    own, shipped = demo.to_experiment(a), demo.shipped_experiment(a)
+    assert shipped.eval_only and shipped.run == "experiment_gpu_taught" and shipped.modes == ("base", "graft")
+    # the issue's floor: >= 3 tasks x >= 30 seeds per config, the demo's own (so the two tables pair)
+    assert shipped.eval_tasks == own.data.tasks == demo.DEMO_TASKS
+    assert shipped.seeds == own.seeds == "4000000:30"
+    assert shipped.data.configs == ("clean", "randomized") and shipped.diagnostics_seeds is None
+    assert shipped.results_dir.endswith("benchmarks/results/demo/shipped_experiment_gpu_taught")
+    for arm in ("graft", "base_fair"):  # what it evaluates is shipped
+        assert os.path.isdir(os.path.join(X.ROOT, "benchmarks", "assets", f"experiment_gpu_taught_{arm}"))
+    assert demo.shipped_machine("experiment_gpu_taught").startswith("vm: 16 CPUs, gpu NVIDIA H100")
+    assert "3000 steps x 128" in demo.shipped_machine("experiment_gpu_taught")
+    assert demo.shipped_experiment(demo.DemoArgs(fast=True)) is None
+    assert demo.shipped_experiment(demo.DemoArgs(shipped=None)) is None
 
 
 def test_build_command_drops_the_stage():

@@ -46,6 +46,7 @@ from benchmarks.run.base_asset import collect_suite
 from benchmarks.run.demo import DEMO_TASKS
 from benchmarks.run.experiment import (
     ROOT,
+    SELECTION,
     ExperimentArgs,
     StageClock,
     _arm,
@@ -87,10 +88,6 @@ class Arm:
 
 
 RANDOM_BACKBONE = "random:benchmarks/assets/minirecon_cpu"
-# the three selection switches together (issue 38, step 2): log gain from 10 under a clamp of 100, keys-only
-# centring, the graft's learning rate 10x
-SELECTION = {"logit_gain_param": "log", "logit_gain_init": 10.0, "logit_gain_max": 100.0, "center": "keys",
-             "lr_scale": 10.0}
 ARMS: dict[str, Arm] = {
     REFERENCE: Arm("the full graft (the reference arm)"),
     "bank_off": Arm("the reference graft evaluated with zero banks", of=REFERENCE, mode="bank_off"),

@@ -211,8 +211,9 @@ def _collected(out: str) -> int:
         return 0
 
 
-def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
-    """The run's final host weights (bfloat16, no optimizer state) as a checkpoint at `out`, + base.json."""
+def export(run_dir: str, out: str, build_s: float | None = None, command: str | None = None) -> dict:
+    """The run's final host weights (bfloat16, no optimizer state) as a checkpoint at `out`, + base.json.
+    command: what built the run, for the record (None: this process's base_asset command line)."""
     src = CheckpointManager(os.path.join(run_dir, "checkpoints"))
     step = src.latest_step()
     meta = src.read_meta(step)
@@ -237,7 +238,7 @@ def export(run_dir: str, out: str, build_s: float | None = None) -> dict:
                 + f" on {', '.join(cfg['data']['tasks'])}, "
                 f"{' and '.join(cfg['data']['configs'])} "
                 "(host weights only, stored in bfloat16; evaluated as stored)",
-        "command": _build_command(sys.argv[1:]),
+        "command": command or _build_command(sys.argv[1:]),
         "train_config": meta["config"],
         "step": int(step),
         "commit": _git_commit(),

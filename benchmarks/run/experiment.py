@@ -2,6 +2,7 @@
 
     python -m benchmarks.run.experiment cpu      # 2-core CPU, resumable (run it again after a kill)
     python -m benchmarks.run.experiment gpu      # one GPU
+    python -m benchmarks.run.experiment gpu_taught --eval-only --seeds 5000000:30   # shipped GPU arms, CPU
     python -m benchmarks.run.experiment cpu --seeds 5000000:100   # check the result on other seeds
     python -m benchmarks.run.experiment cpu --train-only base &   # the fair base on the free core, beside:
     python -m benchmarks.run.experiment cpu                       # ... which keeps it and trains the graft
@@ -89,6 +90,18 @@ class ExperimentArgs:
     # Train this one arm and stop: run `--train-only base` on the free core beside the full experiment,
     # which then finds that arm finished (the same TrainConfig) and keeps it.
     train_only: Literal["graft", "base"] | None = None
+    # Train nothing: evaluate the shipped assets of this run's arms (benchmarks/assets/<run>_graft and
+    # <run>_base_fair, which benchmarks/gpu/experiment.sh exports), e.g. on other seeds on a CPU. Results go
+    # to benchmarks/results/<run>/eval_only_<seeds>/ unless --results-dir says otherwise; no diagnostics
+    # (an asset keeps one checkpoint, not the Delta/H curve's four).
+    eval_only: bool = False
+
+
+# the three selection switches together (issue 38, step 2): log gain from 10 under a clamp of 100, keys-only
+# centring, the graft's learning rate 10x (benchmarks.run.ablate's `selection` arms)
+SELECTION = {"logit_gain_param": "log", "logit_gain_init": 10.0, "logit_gain_max": 100.0, "center": "keys",
+             "lr_scale": 10.0}
+GPU = dict(steps=3000, batch_size=128, microbatches=1, budget_min=25)
 
 
 PRESETS = {
@@ -96,8 +109,13 @@ PRESETS = {
             ExperimentArgs(budget_min=180)),
     "gpu": (
         "one GPU (<= 25 min): 5 tasks x 2 configs x 100 test seeds, longer training.",
-        ExperimentArgs(run="experiment_gpu", steps=3000, graft=GraftOverrides(warmup_steps=300),
-                       batch_size=128, microbatches=1, budget_min=25),
+        ExperimentArgs(run="experiment_gpu", graft=GraftOverrides(warmup_steps=300), **GPU),
+    ),
+    "gpu_taught": (
+        "the gpu preset with the graft taught to select (the validation arm selection_attention_loss: "
+        "SELECTION and the 0.1 attention loss); its arms are shipped (--eval-only).",
+        ExperimentArgs(run="experiment_gpu_taught",
+                       graft=GraftOverrides(warmup_steps=300, attention_loss=0.1, **SELECTION), **GPU),
     ),
     "validation": (
         "the CPU protocol on the validation seeds: where recipe choices are made.",
@@ -108,6 +126,8 @@ PRESETS = {
 
 def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) -> dict:
     """Train both arms (kept when finished), evaluate every mode (kept), write the report."""
+    if a.eval_only:
+        return evaluate_assets(a, clock, command)
     if not os.path.isdir(os.path.join(a.base, "checkpoints")):
         raise FileNotFoundError(
             f"base: no trained base at {a.base!r}; build the shipped one with "
@@ -160,11 +180,42 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     if a.train_only:
         print(f"trained {a.train_only}: {trained[a.train_only]} (--train-only: no evaluation)")
         return {"runs": trained}
-    raw = {}
     if compiling is not None:
         with clock.stage("sim_compile"):  # what is left of it: the diagnostics and evaluations use it
             compiling.join()
     diag = _diagnostics(a, trained["graft"], tasks, out_dir, clock) if "graft" in trained else None
+    base = f"{a.base}, continued for {a.steps} steps on the same data (the fair base)"
+    return _evaluate_and_report(a, trained, tasks, out_dir, backbone, clock, command, diag, base)
+
+
+def evaluate_assets(a: ExperimentArgs, clock=None, command: str | None = None) -> dict:
+    """--eval-only: the modes of a's run evaluated from its shipped assets, nothing trained or collected."""
+    arms = {"graft": os.path.join(ROOT, "benchmarks", "assets", f"{a.run}_graft"),
+            "base": os.path.join(ROOT, "benchmarks", "assets", f"{a.run}_base_fair")}
+    trained = {n: d for n, d in arms.items() if n in {"base" if m == "base" else "graft" for m in a.modes}}
+    for name, run_dir in trained.items():
+        if not os.path.isdir(os.path.join(run_dir, "checkpoints")):
+            raise FileNotFoundError(
+                f"eval_only: no shipped {name} arm of run {a.run!r} at {os.path.relpath(run_dir, ROOT)!r}; "
+                "benchmarks/gpu/experiment.sh exports both arms (runs/<run>/assets) to ship there")
+    clock = clock or StageClock()
+    _enable_compile_cache(os.path.join("runs", "jax_cache"))
+    out_dir = a.results_dir or os.path.join(ROOT, "benchmarks", "results", a.run,
+                                            "eval_only_" + a.seeds.replace(":", "_"))
+    os.makedirs(out_dir, exist_ok=True)
+    tasks = a.eval_tasks or a.data.tasks
+    # the graft's own backbone (the base's modes need none); the GPU preset's wall budget is not this run's
+    backbone = load_backbone(_meta(trained["graft"])["config"]["backbone"]) if "graft" in trained else None
+    a = dataclasses.replace(a, budget_min=None)
+    base = (f"the shipped fair base {os.path.relpath(arms['base'], ROOT)} (trained: its base.json), "
+            "evaluated as stored (bf16 host weights)")
+    return _evaluate_and_report(a, trained, tasks, out_dir, backbone, clock, command, None, base)
+
+
+def _evaluate_and_report(a: ExperimentArgs, trained: dict, tasks, out_dir: str, backbone, clock,
+                         command: str | None, diag: dict | None, base: str) -> dict:
+    """Every mode of a evaluated from the trained run dirs (kept), then the report under out_dir."""
+    raw = {}
     record_to = None
     if a.record:
         record_to = os.path.join(out_dir, "episode.rrd") if rerun_available() else None
@@ -181,11 +232,11 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
         "title": f"spatial-graft experiment ({a.run})",
         "command": command or "python -m benchmarks.run.experiment " + " ".join(sys.argv[1:]),
         "args": dataclasses.asdict(a),
-        "base": f"{a.base}, continued for {a.steps} steps on the same data (the fair base)",
+        "base": base,
         "seeds": a.seeds,
         "seed_ranges": (f"evaluated on {a.seeds}; recipe choices are made on the validation range "
                         f"{VALIDATION_SEEDS}, never on the test range {TEST_SEEDS} (benchmarks.tasks.seeds)"),
-            "machine": _machine(),
+        "machine": _machine(),
     }
     if record_to:
         info["episode_rrd"] = os.path.relpath(record_to, ROOT)

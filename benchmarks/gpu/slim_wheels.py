@@ -1,0 +1,58 @@
+"""Drop from the carried wheels what the GPU scripts never import, so that the working tree and `.whl` fit
+the device's 64 MiB carry:
+
+    python3 benchmarks/gpu/slim_wheels.py .whl     # in place; a second run finds nothing left to drop
+
+mujoco's wheel carries the experimental Studio viewer (about 16 of its 27 MB: `mujoco/experimental/`),
+and mujoco-mjx's its own test models (`mujoco/mjx/test_data/`, 6.5 of 7.2 MB). Neither is imported by
+`import mujoco` or `from mujoco import mjx` (their optional viewers are try-imported). Each slimmed
+wheel keeps its name, its other members byte for byte, and a RECORD without the dropped files.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import sys
+import zipfile
+
+# wheel glob -> member prefixes dropped from it
+DROPPED = {
+    "mujoco-3.*.whl": ("mujoco/experimental/",),
+    "mujoco_mjx-3.*.whl": ("mujoco/mjx/test_data/",),
+}
+
+
+def slim(path: str, prefixes: tuple[str, ...]) -> tuple[int, int]:
+    """Rewrite the wheel at path without the members under prefixes; (members dropped, bytes saved)."""
+    with zipfile.ZipFile(path) as src:
+        infos = src.infolist()
+        drop = [i for i in infos if i.filename.startswith(prefixes)]
+        if not drop:
+            return 0, 0
+        tmp = path + ".slim"
+        with zipfile.ZipFile(tmp, "w") as dst:
+            for info in infos:
+                if info.filename.startswith(prefixes):
+                    continue
+                data = src.read(info)
+                if info.filename.endswith(".dist-info/RECORD"):  # RECORD lists every file: drop theirs too
+                    data = b"".join(line for line in data.splitlines(keepends=True)
+                                    if not line.decode().split(",", 1)[0].startswith(prefixes))
+                dst.writestr(info, data, compress_type=info.compress_type)
+    before = os.path.getsize(path)
+    os.replace(tmp, path)
+    return len(drop), before - os.path.getsize(path)
+
+
+def main(argv: list[str]) -> None:
+    if len(argv) != 1 or not os.path.isdir(argv[0]):
+        raise SystemExit("usage: python3 benchmarks/gpu/slim_wheels.py WHEEL_DIR")
+    for pattern, prefixes in DROPPED.items():
+        for path in sorted(glob.glob(os.path.join(argv[0], pattern))):
+            n, saved = slim(path, prefixes)
+            print(f"{os.path.basename(path)}: dropped {n} members, {saved / 1e6:.1f} MB")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

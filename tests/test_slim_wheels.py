@@ -1,0 +1,30 @@
+"""benchmarks/gpu/slim_wheels.py on a synthetic wheel: the dropped prefixes leave the archive and its RECORD,
+every other member stays byte for byte, and a second run drops nothing."""
+
+import importlib.util
+import os
+import zipfile
+
+SPEC = importlib.util.spec_from_file_location(
+    "slim_wheels", os.path.join(os.path.dirname(__file__), "..", "benchmarks", "gpu", "slim_wheels.py"))
+slim_wheels = importlib.util.module_from_spec(SPEC)
+SPEC.loader.exec_module(slim_wheels)
+
+
+def test_slim_drops_the_prefixes_from_the_archive_and_its_record(tmp_path):
+    kept = {"mujoco/__init__.py": b"import os\n", "mujoco/libmujoco.so.3": bytes(range(256)) * 40}
+    dropped = {"mujoco/experimental/studio/web/app.js": b"x" * 5000, "mujoco/experimental/__init__.py": b""}
+    record = "".join(f"{name},sha256=abc,{len(data)}\n" for name, data in {**kept, **dropped}.items())
+    record += "mujoco-3.17.0.dist-info/RECORD,,\n"
+    path = tmp_path / "mujoco-3.17.0-cp312-cp312-manylinux_2_28_x86_64.whl"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, data in {**kept, **dropped}.items():
+            z.writestr(name, data)
+        z.writestr("mujoco-3.17.0.dist-info/RECORD", record)
+    slim_wheels.main([str(tmp_path)])
+    with zipfile.ZipFile(path) as z:
+        assert sorted(z.namelist()) == sorted([*kept, "mujoco-3.17.0.dist-info/RECORD"])
+        assert all(z.read(name) == data for name, data in kept.items())
+        lines = z.read("mujoco-3.17.0.dist-info/RECORD").decode().splitlines()
+    assert [line.split(",")[0] for line in lines] == [*kept, "mujoco-3.17.0.dist-info/RECORD"]
+    assert slim_wheels.slim(str(path), slim_wheels.DROPPED["mujoco-3.*.whl"]) == (0, 0)
