@@ -1,22 +1,27 @@
-"""benchmarks.data.lerobot: shards -> LeRobot v2.1 -> shards exactly, the layout against LeRobot's v2.1
-schema, and benchmarks.run.train reading the same frames from either.
+"""benchmarks.data.lerobot: shards -> LeRobot v2.1 or v3.0 -> shards exactly, each layout against LeRobot's
+schema for it, and benchmarks.run.train reading the same frames from shards and from either.
 
     PYTHONPATH=. python -m pytest tests/test_lerobot.py -q
 
 The shards are synthetic step records through benchmarks.data.collect's own writer: random RGB, depth over
 the whole uint16 range (0 = invalid and 65535 included), K/T/state/actions that are not round floats.
-The schema test encodes what lerobot 0.3.3 (the last v2.1 release; src/lerobot/datasets/utils.py and
-lerobot_dataset.py) writes and checks on load, independently of benchmarks.data.lerobot's code: the
-lerobot-dataset package cannot be the reader here (0.4.4 and 0.5.0 import torch and read v3.0 only).
+The schema tests encode what LeRobot writes and checks on load, independently of benchmarks.data.lerobot's
+code, with pyarrow alone: v2.1 as lerobot 0.3.3 (its last v2.1 release; src/lerobot/datasets/utils.py and
+lerobot_dataset.py) has it, v3.0 as LeRobot 0.4+ does (utils.py's DEFAULT_DATA_PATH, DEFAULT_EPISODES_PATH,
+DEFAULT_TASKS_PATH, create_empty_dataset_info, flatten_dict; the episode columns that
+LeRobotDatasetMetadata.save_episode writes). The lerobot-dataset package cannot be the reader here (0.4.4
+and 0.5.0 import torch).
 """
 
 from __future__ import annotations
 
+import glob
 import json
 import os
 import re
 
 import numpy as np
+import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
@@ -66,10 +71,25 @@ def exported(tmp_path_factory):
     return tmp, meta, info
 
 
-def test_round_trip_is_exact(exported, tmp_path):
-    """Every array of every shard comes back with its dtype and values (depth bit-exact), and meta.json."""
-    tmp, meta, info = exported
-    back = lerobot.import_shards(str(tmp / "lr"), str(tmp_path / "back"))
+# v3.0 at sizes that split it: data files of 16 KB in memory hold episodes 0-1, 2 and 3 (about 1.9 KB a
+# frame), two files a chunk folder, so the third is chunk-001; meta/episodes rows take ~5 KB: 3 + 1 a file
+V30_FILE_MB, V30_CHUNKS = 0.016, 2
+
+
+@pytest.fixture(scope="module")
+def exported_v30(exported):
+    tmp, meta, _ = exported
+    info = lerobot.export(str(tmp / "shards"), str(tmp / "lr3"), format="v3.0",
+                          data_files_size_in_mb=V30_FILE_MB, chunks_size=V30_CHUNKS)
+    return tmp, meta, info
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_round_trip_is_exact(version, exported, exported_v30, tmp_path):
+    """Every array of every shard comes back with its dtype and values (depth bit-exact, K and T per frame,
+    actions, states, episode boundaries), and meta.json, from either version."""
+    tmp, meta, info = exported if version == "v2.1" else exported_v30
+    back = lerobot.import_shards(str(tmp / ("lr" if version == "v2.1" else "lr3")), str(tmp_path / "back"))
     assert [(e["file"], e["episodes"], e["frames"]) for e in back["shards"]] == [
         ("shard_00000.npz", 3, 14), ("shard_00003.npz", 1, 4)]
     rest = lambda m: {k: v for k, v in m.items() if k != "shards"}  # noqa: E731
@@ -81,11 +101,15 @@ def test_round_trip_is_exact(exported, tmp_path):
         for k in a:
             assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        for k in ("depth_mm", "K", "T_cam_to_world", "action", "state", "ep_start", "ep_length", "episode"):
+            assert np.array_equal(a[k], b[k]), k
+        assert not np.array_equal(a["K"][0], a["K"][1])  # calibration differs frame to frame
     d = S.read_shard(str(tmp_path / "back"), back["shards"][0])["depth_mm"]
     assert d.dtype == np.uint16 and d.min() == 0 and d.max() == 65535
     assert list(S.read_shard(str(tmp_path / "back"), back["shards"][1])["instruction"]) == [
         "touch the top — again"]
     assert info["total_episodes"] == 4 and info["total_frames"] == 18 and info["total_tasks"] == 2
+    assert info["codebase_version"] == version
 
 
 def test_layout_matches_lerobot_v21_schema(exported):
@@ -170,13 +194,14 @@ def test_layout_matches_lerobot_v21_schema(exported):
         stats["index"]["std"], [np.std(np.arange(18))])
 
 
-def test_train_reads_the_same_frames_from_shards_and_lerobot(exported, no_pickle):
-    tmp, _, _ = exported
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_train_reads_the_same_frames_from_shards_and_lerobot(version, exported, exported_v30, no_pickle):
+    tmp, _, _ = exported if version == "v2.1" else exported_v30
     cfg = lambda root, **kw: T.DataConfig(root=str(root), **kw)  # noqa: E731
     for kw in ({}, {"frame_stride": 2}):
         a = T.load_frames(cfg(tmp / "shards", **kw), HORIZON)
         with no_pickle():
-            b = T.load_frames(cfg(tmp / "lr", **kw), HORIZON)
+            b = T.load_frames(cfg(tmp / ("lr" if version == "v2.1" else "lr3"), **kw), HORIZON)
         assert sorted(a) == sorted(b)
         for k in a:
             assert a[k].dtype == b[k].dtype, k
@@ -196,8 +221,13 @@ def test_bad_input_is_refused_by_name(exported, tmp_path):
     lerobot.export(str(tmp / "shards"), str(bad))
     info_path = bad / "meta" / "info.json"
     info = json.loads(info_path.read_text())
-    info_path.write_text(json.dumps(dict(info, codebase_version="v3.0")))
-    with pytest.raises(ValueError, match=r"meta/info.json codebase_version: expected 'v2.1', got 'v3.0'"):
+    info_path.write_text(json.dumps(dict(info, codebase_version="v2.0")))
+    with pytest.raises(ValueError, match=r"meta/info.json codebase_version: expected one of \['v2.1', "
+                                         r"'v3.0'\], got 'v2.0'"):
+        data.load_frames(str(bad))
+    info_path.write_text(json.dumps(dict(info, codebase_version="v3.0")))  # v2.1 files, v3.0's name
+    with pytest.raises(ValueError, match=r"meta/info.json: missing keys \['data_files_size_in_mb', "
+                                         r"'video_files_size_in_mb'\] \(LeRobot v3.0\)"):
         data.load_frames(str(bad))
     info_path.write_text(json.dumps({k: v for k, v in info.items() if k != "fps"}))
     with pytest.raises(ValueError, match=r"meta/info.json: missing keys \['fps'\]"):
@@ -217,3 +247,191 @@ def test_bad_input_is_refused_by_name(exported, tmp_path):
     _write_shards(str(tmp_path / "hz"), control_hz=12.5)
     with pytest.raises(ValueError, match="meta.json control_hz: expected a whole number"):
         lerobot.export(str(tmp_path / "hz"), str(tmp_path / "hz_lr"))
+
+
+# LeRobot v3.0, as its utils.py defines it: create_empty_dataset_info's keys, the path templates, and the
+# columns of a meta/episodes row (LeRobotDatasetMetadata.save_episode: the episode, where its frames are,
+# where its own row is, and its stats flattened with '/')
+V30_INFO_KEYS = {"codebase_version", "robot_type", "total_episodes", "total_frames", "total_tasks",
+                 "chunks_size", "data_files_size_in_mb", "video_files_size_in_mb", "fps", "splits",
+                 "data_path", "video_path", "features"}
+V30_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+V30_EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+V30_EPISODE_COLUMNS = {"episode_index", "tasks", "length", "data/chunk_index", "data/file_index",
+                       "dataset_from_index", "dataset_to_index", "meta/episodes/chunk_index",
+                       "meta/episodes/file_index"}
+
+
+def _parquets(root, under):
+    return sorted(os.path.relpath(p, root) for p in glob.glob(os.path.join(root, under, "*", "*.parquet")))
+
+
+def test_layout_matches_lerobot_v30_schema(exported, exported_v30):
+    """What LeRobotDatasetMetadata / LeRobotDataset (v3.0) read, with pyarrow alone: info.json's keys and
+    templates, chunked data files of consecutive episodes, meta/episodes rows pointing at them (file, index
+    range) and at themselves, stats columns, tasks.parquet as pandas stores LeRobot's task-indexed frame;
+    the frames, features and stats.json are those of the v2.1 export."""
+    tmp, _, _ = exported
+    root, v21 = str(tmp / "lr3"), str(tmp / "lr")
+    info = json.loads(open(os.path.join(root, "meta", "info.json")).read())
+    info21 = json.loads(open(os.path.join(v21, "meta", "info.json")).read())
+    assert set(info) == V30_INFO_KEYS  # no total_chunks, total_videos (v3.0 dropped them)
+    assert info["codebase_version"] == "v3.0" and info["data_path"] == V30_DATA_PATH
+    assert info["video_path"] is None and info["fps"] == 20 and info["splits"] == {"train": "0:4"}
+    assert info["chunks_size"] == V30_CHUNKS and info["data_files_size_in_mb"] == V30_FILE_MB
+    assert info["video_files_size_in_mb"] == 200
+    assert (info["total_episodes"], info["total_frames"], info["total_tasks"]) == (4, 18, 2)
+    assert info["features"] == info21["features"]
+    ft = info["features"]
+    data_files = _parquets(root, "data")
+    assert data_files == [V30_DATA_PATH.format(chunk_index=c, file_index=f)
+                          for c, f in ((0, 0), (0, 1), (1, 0))]
+    ep_files = _parquets(root, "meta/episodes")
+    assert ep_files == [V30_EPISODES_PATH.format(chunk_index=0, file_index=f) for f in (0, 1)]
+    assert not glob.glob(os.path.join(root, "data", "*", "episode_*")) and not os.path.exists(
+        os.path.join(root, "meta", "episodes.jsonl"))
+
+    rows = []
+    for i, path in enumerate(ep_files):
+        t = pq.read_table(os.path.join(root, path))
+        assert V30_EPISODE_COLUMNS <= set(t.column_names)
+        assert pa.types.is_list(t.schema.field("tasks").type)
+        for r in t.to_pylist():
+            assert (r["meta/episodes/chunk_index"], r["meta/episodes/file_index"]) == (0, i)  # its own file
+            rows.append(r)
+    assert [len([r for r in rows if r["meta/episodes/file_index"] == i]) for i in (0, 1)] == [3, 1]
+    assert [(r["episode_index"], r["length"], r["seed"]) for r in rows] == [
+        (0, 5, 100), (1, 3, 101), (2, 6, 102), (3, 4, 103)]
+    assert [(r["data/chunk_index"], r["data/file_index"]) for r in rows] == [(0, 0), (0, 0), (0, 1), (1, 0)]
+
+    tasks = pq.read_table(os.path.join(root, "meta", "tasks.parquet"))
+    assert tasks.to_pylist() == [{"task_index": 0, "task": "touch the top of the box"},
+                                 {"task_index": 1, "task": "touch the top — again"}]
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]  # read_parquet's index
+    task_of = {t["task"]: t["task_index"] for t in tasks.to_pylist()}
+
+    tables = {p: pq.read_table(os.path.join(root, p)) for p in data_files}
+    covered = {p: 0 for p in data_files}
+    index = 0
+    for r in rows:
+        e, n = r["episode_index"], r["length"]
+        assert (r["dataset_from_index"], r["dataset_to_index"]) == (index, index + n)
+        path = V30_DATA_PATH.format(chunk_index=r["data/chunk_index"], file_index=r["data/file_index"])
+        t = tables[path]
+        assert set(t.column_names) == set(ft)
+        ep = np.asarray(t.column("episode_index"))
+        at = np.flatnonzero(ep == e)
+        assert at.size == n and np.array_equal(at, np.arange(at[0], at[0] + n))  # contiguous rows
+        cols = t.slice(int(at[0]), n).to_pydict()
+        assert cols["index"] == list(range(index, index + n)) and cols["frame_index"] == list(range(n))
+        assert cols["task_index"] == [task_of[r["tasks"][0]]] * n and len(r["tasks"]) == 1
+        np.testing.assert_allclose(np.diff(cols["timestamp"]), 1 / 20, atol=1e-4)
+        covered[path] += n
+        index += n
+        for k, f in ft.items():  # flatten_dict({"stats": {feature: {stat: ...}}}, sep="/")
+            st = {m: r[f"stats/{k}/{m}"] for m in ("min", "max", "mean", "std", "count")}
+            assert st["count"] == [n], k
+            if f["dtype"] == "image":
+                c = f["shape"][2]
+                assert np.shape(st["mean"]) == (c, 1, 1) and np.shape(st["std"]) == (c, 1, 1), k
+            else:
+                assert np.shape(st["min"]) == tuple(f["shape"]), k
+    assert index == info["total_frames"]
+    assert covered == {p: t.num_rows for p, t in tables.items()}  # every row of every file is an episode's
+    assert rows[1]["stats/frame_index/max"] == [2.0] and rows[1]["stats/frame_index/mean"] == [1.0]
+    for t in tables.values():
+        hf = json.loads(t.schema.metadata[b"huggingface"])["info"]["features"]
+        assert set(hf) == set(ft) and hf["observation.images.overhead"] == {"_type": "Image"}
+        image = t.schema.field("observation.images.overhead").type
+        assert str(image) == "struct<bytes: binary, path: string>"
+    # the same frames as the v2.1 export's per-episode files, row for row, and the same statistics
+    frames3 = pa.concat_tables([tables[p] for p in data_files])
+    frames2 = pa.concat_tables([pq.read_table(os.path.join(v21, p)) for p in _parquets(v21, "data")])
+    assert frames3.equals(frames2.select(frames3.column_names))
+    stats = lambda d: json.loads(open(os.path.join(d, "meta", "stats.json")).read())  # noqa: E731
+    assert stats(root) == stats(v21)
+
+
+def test_bad_v30_input_is_refused_by_name(exported, exported_v30, tmp_path):
+    tmp, _, _ = exported
+    with pytest.raises(ValueError, match=r"format: expected one of \['v2.1', 'v3.0'\], got 'v4.0'"):
+        lerobot.export(str(tmp / "shards"), str(tmp_path / "v4"), format="v4.0")
+    with pytest.raises(ValueError, match=r"data_files_size_in_mb: expected > 0, got 0"):
+        lerobot.export(str(tmp / "shards"), str(tmp_path / "v4"), format="v3.0", data_files_size_in_mb=0)
+    assert not os.path.exists(tmp_path / "v4")
+    bad = tmp_path / "bad"
+    lerobot.export(str(tmp / "shards"), str(bad), format="v3.0", data_files_size_in_mb=V30_FILE_MB,
+                   chunks_size=V30_CHUNKS)
+    info = json.loads((bad / "meta" / "info.json").read_text())
+    (bad / "meta" / "info.json").write_text(json.dumps(dict(info, data_path="data/{chunk_index}.parquet")))
+    with pytest.raises(ValueError, match=r"meta/info.json data_path: expected a v3.0 template with "
+                                         r"\{file_index...\}"):
+        data.load_frames(str(bad))
+    (bad / "meta" / "info.json").write_text(json.dumps(info))
+    eps = bad / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    good = pq.read_table(eps)
+    shifted = good.set_column(good.column_names.index("dataset_from_index"), "dataset_from_index",
+                              pa.array([0, 6, 8], pa.int64()))
+    pq.write_table(shifted, eps)
+    with pytest.raises(ValueError, match=r"meta/episodes episode 1: dataset_from_index 6 .. dataset_to_index "
+                                         r"8 is not its length 3"):
+        data.load_frames(str(bad))
+    pq.write_table(good.drop_columns(["data/file_index"]), eps)
+    with pytest.raises(ValueError, match=r"file-000.parquet: missing episode columns \['data/file_index'\]"):
+        data.load_frames(str(bad))
+    pq.write_table(good, eps)
+    f1 = bad / "data" / "chunk-000" / "file-001.parquet"
+    pq.write_table(pq.read_table(f1).slice(0, 5), f1)  # episode 2 lost its last frame
+    with pytest.raises(ValueError, match=r"file-001.parquet: 5 rows, meta/episodes puts 6 frames in it"):
+        data.load_frames(str(bad))
+    f1.write_bytes(f1.read_bytes()[:100])
+    with pytest.raises(ValueError, match=r"episode 2 .*file-001.parquet: unreadable or truncated parquet"):
+        data.load_frames(str(bad))
+    os.remove(f1)
+    with pytest.raises(ValueError, match=r"episode 2 .*file-001.parquet: listed in meta/episodes but "
+                                         "missing"):
+        data.load_frames(str(bad))
+    os.makedirs(bad / "data" / "chunk-009")
+    (bad / "data" / "chunk-009" / "file-000.parquet").write_bytes(b"")
+    with pytest.raises(ValueError, match=r"data: files .*chunk-009/file-000.parquet'\] hold no episode"):
+        data.load_frames(str(bad))
+    os.remove(bad / "meta" / "tasks.parquet")
+    with pytest.raises(ValueError, match=r"tasks.parquet: listed in a LeRobot v3.0 dataset but missing"):
+        data.load_frames(str(bad))
+    for p in glob.glob(str(bad / "meta" / "episodes" / "*" / "*")):
+        os.remove(p)
+    with pytest.raises(ValueError, match=r"a LeRobot v3.0 dataset has "
+                                         r"meta/episodes/chunk-XXX/file-XXX.parquet; found none"):
+        lerobot.import_shards(str(bad), str(tmp_path / "x"))
+    assert not os.path.exists(tmp_path / "x") and not list(tmp_path.glob("*.partial-*"))
+
+
+def test_v30_loads_with_datasets_and_pandas(exported, exported_v30):
+    """LeRobot v3.0's own load path where `datasets` and pandas are installed (not project dependencies;
+    skipped without them): load_nested_dataset's Dataset.from_parquet over data/*/*.parquet decodes the
+    images (RGB, 16-bit depth) to the shards' values, row i being frame `index` i; load_episodes' rows;
+    load_tasks' pd.read_parquet gives the frame indexed by task that get_task_index looks up."""
+    datasets, pd = pytest.importorskip("datasets"), pytest.importorskip("pandas")
+    tmp, meta, _ = exported
+    root = str(tmp / "lr3")
+    files = [os.path.join(root, p) for p in _parquets(root, "data")]
+    cache = str(tmp / "hf_cache")  # not ~/.cache/huggingface
+    ds = datasets.Dataset.from_parquet(files, cache_dir=cache)
+    assert isinstance(ds.features["observation.images.overhead"], datasets.Image)
+    assert isinstance(ds.features["observation.depth_mm.left_wrist"], datasets.Image)
+    shards = [S.read_shard(str(tmp / "shards"), e) for e in meta["shards"]]
+    kept = {k: np.concatenate([a[k] for a in shards]) for k in ("rgb", "depth_mm", "K", "state")}
+    assert ds.num_rows == len(kept["rgb"]) == 18 and ds["index"][:] == list(range(18))
+    for i in (0, 7, 17):
+        row = ds[i]
+        assert np.array_equal(np.asarray(row["observation.images.right_wrist"]), kept["rgb"][i, 2])
+        depth = row["observation.depth_mm.overhead"]
+        assert depth.mode == "I;16" and np.array_equal(np.asarray(depth), kept["depth_mm"][i, 0])
+        assert np.array_equal(np.asarray(row["observation.K.left_wrist"], np.float32), kept["K"][i, 1])
+        assert np.array_equal(np.asarray(row["observation.state"], np.float32), kept["state"][i])
+    eps = datasets.Dataset.from_parquet([os.path.join(root, p) for p in _parquets(root, "meta/episodes")],
+                                        cache_dir=cache)
+    assert eps["dataset_from_index"][:] == [0, 5, 8, 14] and eps["dataset_to_index"][:] == [5, 8, 14, 18]
+    tasks = pd.read_parquet(os.path.join(root, "meta", "tasks.parquet"))
+    assert tasks.index.name == "task" and list(tasks.columns) == ["task_index"]
+    assert int(tasks.loc["touch the top — again"].task_index) == 1

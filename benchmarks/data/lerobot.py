@@ -1,19 +1,26 @@
-"""Demonstration shards as a LeRobot v2.1 dataset (what openpi reads), and back, exactly.
+"""Demonstration shards as a LeRobot dataset, v2.1 (what openpi reads) or v3.0 (LeRobot 0.4+), and back,
+exactly.
 
     python -m benchmarks.data.lerobot export --shards data/demo/touch_top/clean \
-        --out data/lerobot/touch_top_clean
+        --out data/lerobot/touch_top_clean [--format v2.1|v3.0]
     python -m benchmarks.data.lerobot import --dataset data/lerobot/touch_top_clean \
         --out data/demo/touch_top/again
     python -m benchmarks.run.train pi05_mini_base --exp-name x --data.root data/lerobot/touch_top_clean
 
-The layout and its features: benchmarks/data/lerobot_format.py (which also reads it; benchmarks.data.loader
-reads either kind of dataset directory). Statistics follow LeRobot's compute_episode_stats over every frame:
-RGB per channel [3, 1, 1] in [0, 1] (/255); depth per channel [1, 1, 1] in mm (not scaled); every other
-feature per element; count [1]; stats.json aggregates them as LeRobot's aggregate_stats does. Each
-parquet carries the `huggingface` schema metadata (its `datasets` features), so
-`datasets.load_dataset("parquet")` decodes the images as LeRobot does. Both commands write to
-OUT.partial-PID and rename it to OUT once complete, so an interrupted run leaves no half dataset. Imports
-numpy, opencv, pyarrow, tqdm, tyro (no jax); the shards are read and written by benchmarks.data.shards.
+`--format` is the codebase_version (default v2.1); v3.0 also takes `--data-files-size-in-mb` (100: a data
+file holds consecutive episodes until the next would pass it) and `--chunks-size` (1000 files a chunk
+folder; in v2.1, episodes a chunk folder). `import` and benchmarks.data.loader read either version, told
+apart by meta/info.json's codebase_version. The layouts and their features: benchmarks/data/lerobot_format.py
+(which also reads them). Both versions hold the same frames, features, statistics and sidecar; they differ in
+where the frames go (a parquet per episode, or chunked files of many) and in the episode and task metadata
+(jsonl, or parquet). Statistics follow LeRobot's compute_episode_stats over every frame: RGB per channel
+[3, 1, 1] in [0, 1] (/255); depth per channel [1, 1, 1] in mm (not scaled); every other feature per element;
+count [1]; stats.json aggregates them as LeRobot's aggregate_stats does (v2.1 keeps the per-episode ones in
+episodes_stats.jsonl, v3.0 in the stats/<feature>/<stat> columns of meta/episodes). Each data parquet
+carries the `huggingface` schema metadata (its `datasets` features), so `datasets` decodes the images as
+LeRobot does. Both commands write to OUT.partial-PID and rename it to OUT once complete, so an interrupted
+run leaves no half dataset. Imports numpy, opencv, pyarrow, tqdm, tyro (no jax); the shards are read and
+written by benchmarks.data.shards.
 """
 
 from __future__ import annotations
@@ -24,7 +31,6 @@ import json
 import os
 import shutil
 from collections.abc import Iterator, Mapping, Sequence
-from typing import Any
 
 import cv2
 import numpy as np
@@ -36,13 +42,20 @@ from tqdm import tqdm
 from benchmarks.data.fileio import write_json
 from benchmarks.data.lerobot_format import (
     CHUNKS_SIZE,
-    CODEBASE_VERSION,
+    CODEBASE_VERSIONS,
+    DATA_FILE_MB,
     DATA_PATH,
+    EPISODES_PATH,
     PER_FRAME,
     PER_VIEW,
     ROBOT_TYPE,
     SIDECAR,
     SIDECAR_FORMAT,
+    STATS,
+    TASKS_PATH,
+    V21,
+    V30,
+    VIDEO_FILE_MB,
     features,
     read_shards,
     read_sidecar,
@@ -54,12 +67,22 @@ from benchmarks.data.shards import read_meta, read_shard, write_meta, write_shar
 class ExportArgs:
     shards: str = "data/demo/touch_top/clean"  # a benchmarks.data.collect dataset dir (meta.json + shards)
     out: str = "data/lerobot/touch_top_clean"
+    format: str = V21  # LeRobot codebase_version: v2.1 (openpi's; a parquet per episode), or v3.0
     overwrite: bool = False  # replace an existing OUT
+    data_files_size_in_mb: float = DATA_FILE_MB  # v3.0: a data file takes episodes until it would pass this
+    chunks_size: int = CHUNKS_SIZE  # episodes (v2.1) or files (v3.0) per chunk-XXX folder
 
 
-def export(shards: str, out: str, overwrite: bool = False) -> dict:
-    """The shards of one benchmarks.data.collect dataset dir as a LeRobot v2.1 dataset at `out`; returns
-    info."""
+def export(shards: str, out: str, overwrite: bool = False, format: str = V21,
+           data_files_size_in_mb: float = DATA_FILE_MB, chunks_size: int = CHUNKS_SIZE) -> dict:
+    """The shards of one benchmarks.data.collect dataset dir as a LeRobot dataset of codebase_version
+    `format` (v2.1 or v3.0) at `out`; returns info."""
+    if format not in CODEBASE_VERSIONS:
+        raise ValueError(f"format: expected one of {list(CODEBASE_VERSIONS)}, got {format!r}")
+    if not (isinstance(chunks_size, int) and chunks_size >= 1):
+        raise ValueError(f"chunks_size: expected a positive int, got {chunks_size!r}")
+    if not data_files_size_in_mb > 0:
+        raise ValueError(f"data_files_size_in_mb: expected > 0, got {data_files_size_in_mb!r}")
     meta = read_meta(shards)
     for key in ("camera_names", "control_hz"):
         if key not in meta:
@@ -70,6 +93,8 @@ def export(shards: str, out: str, overwrite: bool = False) -> dict:
                          f"is an int), got {meta['control_hz']}")
     total = sum(int(s.get("episodes", 0)) for s in meta["shards"]) or None  # older entries lack counts
     with _staged(out, overwrite) as tmp:
+        data = (_EpisodeFiles(tmp, chunks_size) if format == V21 else
+                _ChunkedFiles(tmp, DATA_PATH[V30], chunks_size, data_files_size_in_mb))
         tasks: dict[str, int] = {}
         episodes, ep_stats, side_shards, feats, n_frames = [], [], [], None, 0
         bar = tqdm(total=total, desc=f"export {os.path.basename(os.path.normpath(shards))}", unit="ep")
@@ -85,35 +110,121 @@ def export(shards: str, out: str, overwrite: bool = False) -> dict:
                 e, instruction = len(episodes), str(arr["instruction"][j])
                 task_index = tasks.setdefault(instruction, len(tasks))
                 cols = _episode_columns(arr, j, e, n_frames, task_index, fps, views)
-                path = os.path.join(tmp, DATA_PATH.format(episode_chunk=e // CHUNKS_SIZE, episode_index=e))
-                os.makedirs(os.path.dirname(path), exist_ok=True)
-                pq.write_table(_table(cols, feats), path)
-                ep_stats.append({"episode_index": e, "stats": _jsonable(_stats(cols, feats))})
-                episodes.append({"episode_index": e, "tasks": [instruction],
-                                 "length": int(arr["ep_length"][j]), "seed": int(arr["ep_seed"][j]),
-                                 "success": bool(arr["ep_success"][j]), "task_name": str(arr["task"][j])})
-                n_frames += episodes[-1]["length"]
+                where = data.add(_table(cols, feats), e)
+                ep_stats.append(_stats(cols, feats))
+                n = int(arr["ep_length"][j])
+                episodes.append({"episode_index": e, "tasks": [instruction], "length": n,
+                                 "seed": int(arr["ep_seed"][j]), "success": bool(arr["ep_success"][j]),
+                                 "task_name": str(arr["task"][j]), **where,
+                                 "dataset_from_index": n_frames, "dataset_to_index": n_frames + n})
+                n_frames += n
                 bar.update(1)
+        data.close()
         bar.close()
         if not episodes:
             raise ValueError(f"meta.json shards: {shards} holds no episodes to export")
-        info = {"codebase_version": CODEBASE_VERSION, "robot_type": ROBOT_TYPE,
-                "total_episodes": len(episodes), "total_frames": n_frames, "total_tasks": len(tasks),
-                "total_videos": 0,
-                "total_chunks": -(-len(episodes) // CHUNKS_SIZE), "chunks_size": CHUNKS_SIZE, "fps": fps,
-                "splits": {"train": f"0:{len(episodes)}"}, "data_path": DATA_PATH, "video_path": None,
-                "features": feats}
+        info = {"codebase_version": format, "robot_type": ROBOT_TYPE, "total_episodes": len(episodes),
+                "total_frames": n_frames, "total_tasks": len(tasks)}
+        if format == V21:
+            info |= {"total_videos": 0, "total_chunks": -(-len(episodes) // chunks_size)}
+        info |= {"chunks_size": chunks_size}
+        if format == V30:
+            info |= {"data_files_size_in_mb": data_files_size_in_mb, "video_files_size_in_mb": VIDEO_FILE_MB}
+        info |= {"fps": fps, "splits": {"train": f"0:{len(episodes)}"}, "data_path": DATA_PATH[format],
+                 "video_path": None, "features": feats}
         write_json(os.path.join(tmp, "meta", "info.json"), info, indent=4)
-        _write_jsonl(os.path.join(tmp, "meta", "episodes.jsonl"), episodes)
-        _write_jsonl(os.path.join(tmp, "meta", "tasks.jsonl"),
-                     [{"task_index": i, "task": t} for t, i in tasks.items()])
-        _write_jsonl(os.path.join(tmp, "meta", "episodes_stats.jsonl"), ep_stats)
-        write_json(os.path.join(tmp, "meta", "stats.json"),
-                   _jsonable(_aggregate([_array_stats(s["stats"]) for s in ep_stats])), indent=4)
+        write_json(os.path.join(tmp, "meta", "stats.json"), _jsonable(_aggregate(ep_stats)), indent=4)
+        (_write_meta_v21 if format == V21 else _write_meta_v30)(tmp, episodes, tasks, ep_stats, chunks_size,
+                                                                data_files_size_in_mb)
         write_json(os.path.join(tmp, SIDECAR), {"format": SIDECAR_FORMAT, "shards": side_shards,
                                                 "meta": {k: v for k, v in meta.items() if k != "shards"}})
-    print(f"exported {len(episodes)} episodes, {n_frames} frames -> {out} (LeRobot {CODEBASE_VERSION})")
+    print(f"exported {len(episodes)} episodes, {n_frames} frames -> {out} (LeRobot {format})")
     return info
+
+
+class _EpisodeFiles:
+    """v2.1's data files: a parquet per episode, chunks_size episodes per chunk folder."""
+
+    def __init__(self, root: str, chunks_size: int):
+        self.root, self.chunks_size = root, chunks_size
+
+    def add(self, table: pa.Table, e: int) -> dict:
+        path = os.path.join(self.root, DATA_PATH[V21].format(episode_chunk=e // self.chunks_size,
+                                                             episode_index=e))
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        pq.write_table(table, path)
+        return {}
+
+    def close(self) -> None:
+        pass
+
+
+class _ChunkedFiles:
+    """v3.0's files (data and meta/episodes): consecutive tables in file-XXX.parquet until the next would
+    take the file past `file_mb` (in-memory arrow size, as LeRobot measures an episode), chunks_size files
+    per chunk-XXX folder (LeRobot's update_chunk_file_indices)."""
+
+    def __init__(self, root: str, template: str, chunks_size: int, file_mb: float, prefix: str = "data"):
+        self.root, self.template, self.chunks_size, self.limit = root, template, chunks_size, file_mb * 2**20
+        self.prefix, self.chunk, self.file, self.tables, self.size = prefix, 0, 0, [], 0
+
+    def add(self, table: pa.Table, e: int | None = None) -> dict:
+        """Queue `table` for the current file, or the next one; returns where it goes."""
+        where = self.place(table.nbytes)
+        self.queue(table)
+        return where
+
+    def queue(self, table: pa.Table) -> None:
+        self.tables.append(table)
+
+    def place(self, nbytes: int) -> dict:
+        """Where a table of nbytes goes ({prefix}/chunk_index, {prefix}/file_index), starting the next file
+        if it would not fit this one; the caller then queues it."""
+        if self.tables and self.size + nbytes > self.limit:
+            self._flush()
+            self.chunk, self.file = ((self.chunk + 1, 0) if self.file == self.chunks_size - 1 else
+                                     (self.chunk, self.file + 1))
+        self.size += nbytes
+        return {f"{self.prefix}/chunk_index": self.chunk, f"{self.prefix}/file_index": self.file}
+
+    def close(self) -> None:
+        if self.tables:
+            self._flush()
+
+    def _flush(self) -> None:
+        path = os.path.join(self.root, self.template.format(chunk_index=self.chunk, file_index=self.file))
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        pq.write_table(pa.concat_tables(self.tables), path)
+        self.tables, self.size = [], 0
+
+
+def _write_meta_v21(root: str, episodes: Sequence[Mapping], tasks: Mapping[str, int],
+                    ep_stats: Sequence[Mapping], chunks_size: int, file_mb: float) -> None:
+    """episodes.jsonl, tasks.jsonl and episodes_stats.jsonl."""
+    keys = ("episode_index", "tasks", "length", "seed", "success", "task_name")
+    _write_jsonl(os.path.join(root, "meta", "episodes.jsonl"), [{k: ep[k] for k in keys} for ep in episodes])
+    _write_jsonl(os.path.join(root, "meta", "tasks.jsonl"), [{"task_index": i, "task": t}
+                                                             for t, i in tasks.items()])
+    _write_jsonl(os.path.join(root, "meta", "episodes_stats.jsonl"),
+                 [{"episode_index": ep["episode_index"], "stats": _jsonable(s)}
+                  for ep, s in zip(episodes, ep_stats, strict=True)])
+
+
+def _write_meta_v30(root: str, episodes: Sequence[Mapping], tasks: Mapping[str, int],
+                    ep_stats: Sequence[Mapping], chunks_size: int, file_mb: float) -> None:
+    """meta/episodes/chunk-XXX/file-XXX.parquet (a row per episode, its stats flattened to
+    stats/<feature>/<stat> columns as LeRobot's flatten_dict does) and meta/tasks.parquet."""
+    files = _ChunkedFiles(root, EPISODES_PATH, chunks_size, file_mb, prefix="meta/episodes")
+    for ep, stats in zip(episodes, ep_stats, strict=True):
+        row = dict(ep) | {f"stats/{k}/{m}": s[m].tolist() for k, s in stats.items() for m in STATS}
+        where = files.place(pa.Table.from_pylist([row]).nbytes)
+        files.queue(pa.Table.from_pylist([row | where]))
+    files.close()
+    names = list(tasks)
+    table = pa.table({"task_index": pa.array([tasks[t] for t in names], pa.int64()),
+                      "task": pa.array(names, pa.string())})
+    pq.write_table(table.replace_schema_metadata({"pandas": json.dumps(_PANDAS_TASKS)}),
+                   os.path.join(root, TASKS_PATH))
 
 
 def _episode_columns(arr: Mapping[str, np.ndarray], j: int, e: int, first: int, task_index: int, fps: int,
@@ -215,13 +326,9 @@ def _jsonable(stats: Mapping[str, Mapping[str, np.ndarray]]) -> dict:
     return {k: {m: np.asarray(v).tolist() for m, v in s.items()} for k, s in stats.items()}
 
 
-def _array_stats(stats: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, np.ndarray]]:
-    return {k: {m: np.asarray(v) for m, v in s.items()} for k, s in stats.items()}
-
-
 @dataclasses.dataclass(frozen=True)
 class ImportArgs:
-    dataset: str = "data/lerobot/touch_top_clean"  # a LeRobot v2.1 dir that `export` wrote
+    dataset: str = "data/lerobot/touch_top_clean"  # a LeRobot v2.1 or v3.0 dir that `export` wrote
     out: str = "data/demo/touch_top/clean_imported"
     overwrite: bool = False  # replace an existing OUT
 
@@ -256,6 +363,17 @@ def _staged(out: str, overwrite: bool) -> Iterator[str]:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
+# pandas' schema metadata for meta/tasks.parquet: pd.read_parquet gives LeRobot's DataFrame, indexed by task
+_PANDAS_TASKS = {"index_columns": ["task"], "column_indexes": [{
+    "name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+    "metadata": {"encoding": "UTF-8"}}], "columns": [
+    {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+     "metadata": None},
+    {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
+     "metadata": None}],
+    "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.3"}
+
+
 def _write_jsonl(path: str, rows: Sequence[Mapping]) -> None:
     with open(path, "w") as f:
         f.writelines(json.dumps(r) + "\n" for r in rows)
@@ -264,7 +382,8 @@ def _write_jsonl(path: str, rows: Sequence[Mapping]) -> None:
 def main() -> None:
     args = tyro.extras.subcommand_cli_from_dict({"export": ExportArgs, "import": ImportArgs})
     if isinstance(args, ExportArgs):
-        export(args.shards, args.out, args.overwrite)
+        export(args.shards, args.out, args.overwrite, args.format, args.data_files_size_in_mb,
+               args.chunks_size)
     else:
         import_shards(args.dataset, args.out, args.overwrite)
 

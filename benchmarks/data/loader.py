@@ -10,8 +10,8 @@ actions [horizon 8], action_is_pad [horizon], instruction str, task str, plus ep
 
 Every shard is checked whole before any of it is used (benchmarks.data.shards.read_shard).
 
-A dataset directory may also be a LeRobot v2.1 export of the shards (meta/info.json; written and read
-back exactly by benchmarks.data.lerobot, which needs pyarrow and opencv): the same samples come out.
+A dataset directory may also be a LeRobot v2.1 or v3.0 export of the shards (meta/info.json; written and
+read back exactly by benchmarks.data.lerobot, which needs pyarrow and opencv): the same samples come out.
 NumPy only otherwise (no jax, never hosts or graft_jax models); normalisation statistics reuse
 graft_jax.train.normalize.fit_norm_stats.
 """
@@ -34,7 +34,7 @@ from graft_jax.train.normalize import fit_norm_stats
 def dataset_dirs(root: str, tasks: Sequence[str] | None = None,
                  configs: Sequence[str] | None = None) -> list[str]:
     """Dataset directories: root itself, or root/<task>/<config>, each holding our shards (meta.json) or a
-    LeRobot v2.1 export of them (meta/info.json, benchmarks.data.lerobot)."""
+    LeRobot v2.1 or v3.0 export of them (meta/info.json, benchmarks.data.lerobot)."""
     if is_dataset(root):
         return [root]
     tasks = sorted(os.listdir(root)) if tasks is None else list(tasks)
@@ -58,7 +58,7 @@ def is_dataset(directory: str) -> bool:
 
 def read_dataset(directory: str) -> Iterator[dict[str, np.ndarray]]:
     """The shards of one dataset directory, one at a time, each checked whole (read_shard), or those of its
-    LeRobot v2.1 export (benchmarks.data.lerobot_format.read_shards: the same arrays, exactly)."""
+    LeRobot v2.1 or v3.0 export (benchmarks.data.lerobot_format.read_shards: the same arrays, exactly)."""
     if os.path.isfile(os.path.join(directory, "meta.json")):
         for entry in read_meta(directory)["shards"]:
             yield read_shard(directory, entry)
