@@ -1,6 +1,7 @@
 """Every notebook under notebooks/ executes top to bottom (jupytext percent format -> nbclient).
 
-The bank-anatomy notebook ends with the invariant table; its outputs must report a strict PASS.
+The bank-anatomy and graft-attention notebooks print the invariant table; their outputs must report a strict
+PASS.
 """
 
 from __future__ import annotations
@@ -28,3 +29,6 @@ def test_notebook_executes(path, monkeypatch):
     if path.stem == "01_bank_anatomy":
         assert "criterion strict: PASS" in text
         assert "finite True" in text
+    if path.stem == "02_graft_attention":
+        assert "criterion strict: PASS" in text
+        assert "attention mass on the target's 3x3 cells" in text
