@@ -110,7 +110,7 @@ maps = per["view_attention"][0, :, 0].reshape(len(blocks), *grid)  # [M gh gw], 
 vmax = float(maps.max()) * grid[0] * grid[1]
 fig, axes = plt.subplots(1, len(blocks), figsize=(4.2 * len(blocks), 3))
 for m, ax in enumerate(np.atleast_1d(axes)):
-    ax.imshow(diagnostics._overlay(frames["rgb"][0, 0], maps[m], vmax, int(cells["cell"][0]),
+    ax.imshow(diagnostics.attention_overlay(frames["rgb"][0, 0], maps[m], vmax, int(cells["cell"][0]),
                                    matplotlib.colormaps[diagnostics.PICTURE_CMAP]))
     ax.set_title(f"block {blocks[m]}: 3x3 mass {per['mass_3x3'][0, m].mean():.2f}", fontsize=9)
     ax.axis("off")

@@ -473,7 +473,7 @@ def plot_attention(diag: Mapping[str, Any], frames: Mapping[str, Any], prefix: s
             for m in range(len(blocks)):
                 for v in range(nv):
                     cell = pic["cells"][f] if v == 0 else -1
-                    panel = _overlay(rgb[f, v], maps[f, m, v], vmax, cell, cmap)
+                    panel = attention_overlay(rgb[f, v], maps[f, m, v], vmax, cell, cmap)
                     canvas[rows[f]:rows[f] + ph, cols[m * nv + v]:cols[m * nv + v] + pw] = panel
         bar_w = min(240, W - left - right)
         canvas[H - 30:H - 18, left:left + bar_w] = cmap(np.linspace(0, 1, bar_w))[None, :, :3]
@@ -523,7 +523,7 @@ def _pictures(frames, steps, per, blocks, grid_hw, image_hw, n) -> dict[str, Any
                             for st, p in zip(steps, per, strict=True)]}
 
 
-def _overlay(rgb: np.ndarray, amap: np.ndarray, vmax: float, cell: int, cmap) -> np.ndarray:
+def attention_overlay(rgb: np.ndarray, amap: np.ndarray, vmax: float, cell: int, cmap) -> np.ndarray:
     """One panel [h*s w*s 3] in [0, 1]: rgb blended with cmap(amap x P / vmax), nearest upsampling by the
     geometry's grid rule (image row r lies in grid row r * gh // h); the 3x3 cells around cell outlined."""
     (h, w), (gh, gw), s = rgb.shape[:2], amap.shape, PICTURE_SCALE
