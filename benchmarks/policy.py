@@ -392,15 +392,18 @@ class LoadedPolicy:
         out = self._cache["frozen"](rgb)
         return out if predicted else (out, None)
 
-    def sampler(self, mode: str, num_steps: int):
+    def sampler(self, mode: str, num_steps: int, attention: bool = False):
         """(params, obs, key) -> normalised action chunk, jitted once per mode and step count: a rollout
         batch makes a new actor, and a new jitted closure would trace and compile the sampler again
-        (~7 s a batch on the CPU, ~1.2 s even from the persistent compile cache)."""
-        key = ("sampler", mode, num_steps)
+        (~7 s a batch on the CPU, ~1.2 s even from the persistent compile cache). attention: the sampler
+        that also returns where the graft looked, (chunk, attention [b M V P]) (hosts.sample_attention:
+        the same noise, encode, bank K/V and Euler loop, so the same chunk)."""
+        key = ("sampler", mode, num_steps, attention)
         if key not in self._cache:
             def run(params, obs, rng):
                 model = merge(self.graphdef, params)
-                return hosts.sample_actions(model, obs, rng, num_steps=num_steps, mode=mode)
+                fn = hosts.sample_attention if attention else hosts.sample_actions
+                return fn(model, obs, rng, num_steps=num_steps, mode=mode)
 
             self._cache[key] = jax.jit(run)
         return self._cache[key]
@@ -432,7 +435,12 @@ def load_policy(run_dir: str, step: int | None = None, backbone=None) -> LoadedP
 
 def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
     """raw observation batch -> (action chunk [b h 8] in world units, banks or None); one jit per mode.
-    A mode the checkpoint cannot run is a ValueError here, before anything compiles."""
+    A mode the checkpoint cannot run is a ValueError here, before anything compiles.
+
+    with_attention (the rerun recording): (chunk, banks, attention [b M V P] float32 or None), the
+    attention from the sampler's attention variant (LoadedPolicy.sampler) on the same observation and
+    key: each grafted block's over each view's bank cells, mean over heads, action tokens and Euler
+    steps; None for a base host or mode. The chunk is still the plain sampler's (what is executed)."""
     check_mode(pol, mode)
     steps = num_steps or pol.host_cfg.num_steps
     host_mode = "base" if not pol.grafted else mode
@@ -442,13 +450,20 @@ def make_actor(pol: LoadedPolicy, mode: str, num_steps: int | None):
     # its actor never runs the backbone: the largest cost of a grafted rollout on the CPU
     needs_taps = pol.grafted and host_mode != "bank_off"
 
-    def act(raw, key, with_banks: bool = False):
+    def act(raw, key, with_banks: bool = False, with_attention: bool = False):
         frozen = pol.frozen(raw["rgb"]) if needs_taps else ()
         obs, _ = to_batch(raw, pol.host_cfg, pol.norm, *frozen)
         a = run(pol.params, obs, key)
         banks = pol.banks(obs, host_mode) if with_banks and pol.grafted else None
         a = pol.norm.actions.unnormalize(np.asarray(a, np.float32))
-        return (absolute_actions(a, raw["state"]) if pol.delta_actions else a), banks
+        chunk = absolute_actions(a, raw["state"]) if pol.delta_actions else a
+        if not with_attention:
+            return chunk, banks
+        att = None
+        if pol.grafted and host_mode != "base":
+            _, att = pol.sampler(host_mode, steps, attention=True)(pol.params, obs, key)
+            att = np.asarray(att, np.float32)
+        return chunk, banks, att
 
     return act
 

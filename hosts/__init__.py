@@ -3,9 +3,11 @@ DiT-style action expert, the world-action-model side). hosts/core holds what the
 
 Every family module offers the same API: ``PRESETS``, ``HostConfig`` (its config class), ``Model`` (its
 module class), ``get_preset``, ``init_split``, ``create_host``, ``count_params``, ``loss_fn``,
-``sample_actions``, ``encode`` and ``velocity``; the pytrees (Observation, Actions, ObsContext), the
-partitions (GRAFT, HOST, LORA, BACKBONE), ``check_batch``, the banks (``make_banks``) and openpi's train-time
-image augmentation (``augment_observation``, and ``augment_images`` on pixels alone) are hosts.core's.
+``sample_actions``, ``encode`` and ``velocity``; ``sample_attention`` (sample_actions plus each grafted
+block's attention over every view, hosts.core.flow.sample_attention_with) is built on the last two; the
+pytrees (Observation, Actions, ObsContext), the partitions (GRAFT, HOST, LORA, BACKBONE), ``check_batch``,
+the banks (``make_banks``) and openpi's train-time image augmentation (``augment_observation``, and
+``augment_images`` on pixels alone) are hosts.core's.
 This module routes each call by preset name, config or model to its family, so benchmarks name a host
 (``--host dit_mini_base``) and never branch on which one it is::
 
@@ -26,7 +28,7 @@ from hosts import dit, pi05
 from hosts.core.augment import augment_images, augment_observation
 from hosts.core.config import GraftOverrides, HostOverrides
 from hosts.core.encoders import tokenize
-from hosts.core.flow import MODES, bank_kv, make_banks
+from hosts.core.flow import MODES, bank_kv, make_banks, sample_attention_with
 from hosts.core.model import BACKBONE, GRAFT, HOST, LORA, Actions, ObsContext, Observation, check_batch
 
 FAMILIES: dict[str, ModuleType] = {"pi05": pi05, "dit": dit}
@@ -76,6 +78,13 @@ def sample_actions(model, obs, key, num_steps: int | None = None, mode: str = "g
     return family(model).sample_actions(model, obs, key, num_steps=num_steps, mode=mode)
 
 
+def sample_attention(model, obs, key, num_steps: int | None = None, mode: str = "graft"):
+    """(sample_actions' actions, attention [b M V P]): hosts.core.flow.sample_attention_with on the
+    family's own encode and velocity."""
+    fam = family(model)
+    return sample_attention_with(fam.encode, fam.velocity, model, obs, key, num_steps=num_steps, mode=mode)
+
+
 def encode(model, obs) -> ObsContext:
     return family(model).encode(model, obs)
 
@@ -110,6 +119,7 @@ __all__ = [
     "loss_fn",
     "make_banks",
     "sample_actions",
+    "sample_attention",
     "tokenize",
     "velocity",
 ]

@@ -523,10 +523,12 @@ def _pictures(frames, steps, per, blocks, grid_hw, image_hw, n) -> dict[str, Any
                             for st, p in zip(steps, per, strict=True)]}
 
 
-def attention_overlay(rgb: np.ndarray, amap: np.ndarray, vmax: float, cell: int, cmap) -> np.ndarray:
-    """One panel [h*s w*s 3] in [0, 1]: rgb blended with cmap(amap x P / vmax), nearest upsampling by the
-    geometry's grid rule (image row r lies in grid row r * gh // h); the 3x3 cells around cell outlined."""
-    (h, w), (gh, gw), s = rgb.shape[:2], amap.shape, PICTURE_SCALE
+def attention_overlay(rgb: np.ndarray, amap: np.ndarray, vmax: float, cell: int, cmap,
+                      scale: int = PICTURE_SCALE) -> np.ndarray:
+    """One panel [h*s w*s 3] in [0, 1] (s = scale): rgb blended with cmap(amap x P / vmax), nearest
+    upsampling by the geometry's grid rule (image row r lies in grid row r * gh // h); the 3x3 cells around
+    cell outlined (cell -1: none). The rerun recording draws its attention layers with it at scale 1."""
+    (h, w), (gh, gw), s = rgb.shape[:2], amap.shape, scale
     r = np.arange(h * s) // s * gh // h  # grid row of every panel row
     c = np.arange(w * s) // s * gw // w
     colour = cmap(np.clip(amap[r[:, None], c[None, :]] * gh * gw / vmax, 0.0, 1.0))[..., :3]

@@ -1,9 +1,16 @@
 """An evaluation episode as a rerun recording (episode.rrd), and PCA colours of bank tokens.
 
-Per time step: the three cameras as Transform3D + Pinhole (OpenCV RDF frame), RGB and depth
-images, each view's bank as a 3D point cloud at its back-projected grid points coloured by a PCA
-of its tokens, the end-effector anchors, and the predicted action chunk as line strips (one per
-arm). rerun is optional: `rerun_available()` says whether recording is possible.
+Per time step (one per control step where the policy samples a chunk): the three cameras as Transform3D +
+Pinhole (OpenCV RDF frame), RGB and depth images, each view's bank as a 3D point cloud at its
+back-projected grid points coloured by a PCA of its tokens, the end-effector anchors, and the predicted
+action chunk as line strips (one per arm). With the sampler's attention in the frame (a grafted policy:
+benchmarks.policy.make_actor(with_attention=True), hosts.sample_attention, the jitted sampler that also
+returns it): per grafted block and view an image layer beside the RGB, world/<view>/image/attention/
+block_<B> (B the host block), that view's RGB blended with the attention over its bank grid (mean over
+heads, action tokens and Euler steps, diagnostics' view_attention; diagnostics.attention_overlay at
+scale 1, colour = attention / uniform on one scale for the episode), and the bank's points again,
+world/bank/<view>/attention, coloured by the mean over grafted blocks of that attention.
+rerun is optional: `rerun_available()` says whether recording is possible.
 """
 
 from __future__ import annotations
@@ -45,20 +52,69 @@ def pca_colors(features: np.ndarray, valid: np.ndarray | None = None) -> np.ndar
     return (255 * rgb).astype(np.uint8)
 
 
+def attention_vmax(frames: Sequence[Mapping[str, Any]]) -> float:
+    """The colour scale of an episode's attention layers: the largest attention / uniform (x P) of every
+    frame's maps (1.0 when no frame has any)."""
+    peaks = [float(np.max(fr["attention"])) * np.shape(fr["attention"])[-1] for fr in frames
+             if fr.get("attention") is not None]
+    return max(peaks, default=1.0)
+
+
+def attention_layers(fr: Mapping[str, Any], vmax: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{entity path: (map [gh gw] float32, image [h w 3] uint8)} of one frame: for every grafted block m
+    and view v, fr["attention"][m, v] (the sampler's weights [M V P]) on fr["grid_hw"], drawn over
+    fr["rgb"][v] by diagnostics.attention_overlay (scale 1, PICTURE_CMAP, colour max vmax), at
+    world/<view>/image/attention/block_<fr["attention_blocks"][m]>; {} without attention."""
+    if fr.get("attention") is None:
+        return {}
+    import matplotlib  # lazy: the [viz] extra, as rerun
+
+    from benchmarks.analysis import diagnostics  # lazy: diagnostics imports evaluate, which imports us
+
+    att = np.asarray(fr["attention"], np.float32)
+    gh, gw = fr["grid_hw"]
+    cmap = matplotlib.colormaps[diagnostics.PICTURE_CMAP]
+    out = {}
+    for m, blk in enumerate(fr["attention_blocks"]):
+        for v in range(att.shape[1]):
+            amap = att[m, v].reshape(gh, gw)
+            panel = diagnostics.attention_overlay(np.asarray(fr["rgb"][v]), amap, vmax, -1, cmap, scale=1)
+            image = np.floor(panel * 255 + 0.5).astype(np.uint8)
+            out[f"world/{_view(v)}/image/attention/block_{blk}"] = (amap, image)
+    return out
+
+
+def attention_colors(att: np.ndarray, vmax: float) -> np.ndarray:
+    """uint8 RGB [p, 3] of one view's attention [p] (x P / vmax through PICTURE_CMAP)."""
+    import matplotlib
+
+    from benchmarks.analysis import diagnostics
+
+    a = np.asarray(att, np.float64)
+    rgb = matplotlib.colormaps[diagnostics.PICTURE_CMAP](np.clip(a * len(a) / vmax, 0.0, 1.0))[:, :3]
+    return np.floor(rgb * 255 + 0.5).astype(np.uint8)
+
+
+def _view(v: int) -> str:
+    return VIEW_NAMES[v] if v < len(VIEW_NAMES) else f"view{v}"
+
+
 def record_episode(path: str, frames: Sequence[Mapping[str, Any]], app_id: str = "spatial-graft") -> str:
     """Write frames to `path` (.rrd). Each frame holds numpy arrays:
     rgb [v h w 3] uint8, depth [v h w] metres, K [v 3 3], T_cam_to_world [v 4 4],
-    bank_points [v p 3], bank_valid [v p], bank_tokens [v p d], anchors [e 3], chunk [h 8];
-    missing keys are skipped. Raises ImportError when rerun is not installed."""
+    bank_points [v p 3], bank_valid [v p], bank_tokens [v p d], anchors [e 3], chunk [h 8],
+    attention [m v p] float32 with attention_blocks [m] (host block indices) and grid_hw (gh, gw)
+    (attention_layers); missing keys are skipped. Raises ImportError when rerun is not installed."""
     import rerun as rr  # lazy: optional dependency
 
     rec = rr.RecordingStream(app_id)
     rec.save(path)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    vmax = attention_vmax(frames)
     for t, fr in enumerate(frames):
         rec.set_time("step", sequence=t)
         for v in range(len(fr["K"])):
-            name = VIEW_NAMES[v] if v < len(VIEW_NAMES) else f"view{v}"
+            name = _view(v)
             T = np.asarray(fr["T_cam_to_world"][v], np.float64)
             rec.log(f"world/{name}", rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
             h, w = np.shape(fr["rgb"][v])[:2]
@@ -84,6 +140,12 @@ def record_episode(path: str, frames: Sequence[Mapping[str, Any]], app_id: str =
                 colours = pca_colors(np.asarray(fr["bank_tokens"][v]), valid)
                 pts = np.asarray(fr["bank_points"][v])
                 rec.log(f"world/bank/{name}", rr.Points3D(pts[valid], colors=colours[valid], radii=0.004))
+                if fr.get("attention") is not None:
+                    mass = attention_colors(np.asarray(fr["attention"], np.float32)[:, v].mean(0), vmax)
+                    rec.log(f"world/bank/{name}/attention",
+                            rr.Points3D(pts[valid], colors=mass[valid], radii=0.004))
+        for path, (_, image) in attention_layers(fr, vmax).items():
+            rec.log(path, rr.Image(image))
         if "anchors" in fr:
             rec.log("world/anchors", rr.Points3D(np.asarray(fr["anchors"]), colors=[255, 200, 0], radii=0.01))
         if "chunk" in fr:

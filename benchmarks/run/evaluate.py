@@ -201,9 +201,11 @@ def _rollout_batch(pol, mode, task, config, seeds, *, num_steps, n_exec, seed, r
             raw["target"] = np.asarray(sim.oracle_target(state))
         if c == 0:
             preflight(pol, mode, raw, n_exec, table_z=np.asarray(state.info["table_z"]))
-        chunk, banks = act(raw, jax.random.fold_in(key, c), with_banks=bool(record_to))
-        if record_to:
-            frames.append(_frame(pol, raw, chunk, banks))
+        if record_to:  # the attention from the sampler's attention variant; the chunk stays the plain one
+            chunk, banks, att = act(raw, jax.random.fold_in(key, c), with_banks=True, with_attention=True)
+            frames.append(_frame(pol, raw, chunk, banks, att))
+        else:
+            chunk, _ = act(raw, jax.random.fold_in(key, c))
         state = sim.execute(state, jnp.asarray(chunk), n_exec)
         if bool(np.all(np.asarray(state.done))):
             break
@@ -284,8 +286,9 @@ def preflight(pol: LoadedPolicy, mode: str, raw: dict[str, Any], n_exec: int, ta
         raise RuntimeError("evaluation preflight failed:\n  " + "\n  ".join(errs))
 
 
-def _frame(pol: LoadedPolicy, raw, chunk, banks) -> dict[str, np.ndarray]:
-    """First episode of the batch, for the rerun recording."""
+def _frame(pol: LoadedPolicy, raw, chunk, banks, attention=None) -> dict[str, np.ndarray]:
+    """First episode of the batch, for the rerun recording; attention [b M V P] (make_actor's, None for
+    a base policy) adds its maps, the grafted host blocks and the bank grid (record.attention_layers)."""
     fr = {
         "rgb": raw["rgb"][0],
         "depth": depth_mm_to_m(raw["depth_mm"][0]),
@@ -301,6 +304,10 @@ def _frame(pol: LoadedPolicy, raw, chunk, banks) -> dict[str, np.ndarray]:
         )
         fr.update(bank_points=np.asarray(pts), bank_valid=np.asarray(valid),
                   bank_tokens=np.asarray(banks[0], np.float32))
+    if attention is not None:
+        fr.update(attention=np.asarray(attention[0], np.float32),
+                  attention_blocks=list(pol.host_cfg.grafted_blocks),
+                  grid_hw=tuple(pol.host_cfg.graft.bank.grid_hw))
     return fr
 
 

@@ -5,12 +5,15 @@ x_t = t eps + (1 - t) A, the velocity target u_t = eps - A, and Euler from t = 1
 dt = -1/n. A host supplies only its velocity v(x_t, t | observation); ``flow_pair``, ``flow_loss``,
 ``draw_noise`` and ``euler`` do the rest. The graft enters through ``graft_inputs`` (bank K/V once per
 observation, kappa once per sample) and ``graft_at`` before every grafted block (graft_jax.host.inject).
+``sample_attention_with`` is ``sample_with`` that also returns where the graft looked (the rerun
+recording's attention layers): ``euler_sum``, euler's loop summing each step's graft.view_attention.
 Imports nothing of benchmarks.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -62,6 +65,26 @@ def euler(
 
     x0, _ = jax.lax.while_loop(lambda c: c[1] >= -dt / 2, step, (noise, jnp.asarray(1.0, jnp.float32)))
     return x0
+
+
+def euler_sum(
+    velocity: Callable[[Array, Array], tuple[Array, Any]], noise: Float[Array, "b h a"], num_steps: int,
+    init: Any,
+) -> tuple[Float[Array, "b h a"], Any, Array]:
+    """euler's loop (the same steps, condition and dtypes) whose velocity(x, t [b]) -> (v, terms) also
+    returns terms (a pytree shaped like init) summed over the steps: (x0, sums, number of steps). A test
+    checks that its x0 equals euler's bitwise."""
+    dt = -1.0 / num_steps
+    b = noise.shape[0]
+
+    def step(carry):
+        x, t, acc, n = carry
+        v, terms = velocity(x, jnp.broadcast_to(t, (b,)))
+        return x + dt * v.astype(x.dtype), t + dt, jax.tree.map(jnp.add, acc, terms), n + 1
+
+    x0, _, acc, n = jax.lax.while_loop(lambda c: c[1] >= -dt / 2, step,
+                                       (noise, jnp.asarray(1.0, jnp.float32), init, jnp.int32(0)))
+    return x0, acc, n
 
 
 def make_banks(model, obs, mode: Mode = "graft") -> Float[Array, "b v p d"]:
@@ -147,6 +170,35 @@ def sample_with(encode: Callable, velocity: Callable, model, obs, key: Array, nu
     ctx = encode(model, obs)
     gkv, kappa = graft_inputs(model, obs, mode, None)
     return euler(lambda x, t: velocity(model, ctx, x, t, gkv, kappa), noise, num_steps or cfg.num_steps)
+
+
+def sample_attention_with(encode: Callable, velocity: Callable, model, obs, key: Array,
+                          num_steps: int | None = None, mode: Mode = "graft"
+                          ) -> tuple[Float[Array, "b horizon a"], Float[Array, "b m v p"]]:
+    """sample_with plus where the graft looked while sampling: (actions, attention [b M V P]), the
+    attention every grafted block's heads put on each view's P bank tokens (graft.view_attention, view 0
+    the primary) on the H that the sampler's own velocity passes it (capture), mean over heads, action
+    tokens and Euler steps, float32. Per view, a map sums to 1 over its P cells (softmax per view).
+    The same noise, encode, bank K/V and loop as sample_with (euler_sum), so the actions are its actions.
+    A ValueError on a host without a graft or in mode "base" (no bank is read)."""
+    cfg = model.cfg
+    gkv, kappa = graft_inputs(model, obs, mode, None)
+    if gkv is None:
+        raise ValueError(f"mode: attention needs a grafted host in a bank mode, got mode {mode!r} "
+                         f"{'with' if model.graft is not None else 'without'} a graft")
+    noise = draw_noise(key, obs.images.shape[0], cfg.horizon, cfg.action_dim)
+    ctx = encode(model, obs)
+
+    def v_and_maps(x, t):
+        cap: list = []
+        v = velocity(model, ctx, x, t, gkv, kappa, cap)
+        maps = [model.graft.view_attention(i, H, gkv).mean((2, 3)) for i, (H, _) in enumerate(cap)]
+        return v, jnp.stack(maps, axis=1)  # [b M V P]
+
+    b, m = obs.images.shape[0], len(model.grafted_blocks)
+    init = jnp.zeros((b, m, cfg.graft.num_views, cfg.graft.bank.num_tokens), jnp.float32)
+    x0, total, n = euler_sum(v_and_maps, noise, num_steps or cfg.num_steps, init)
+    return x0, total / n.astype(jnp.float32)
 
 
 def loss_with(encode: Callable, velocity: Callable, model, batch, key: Array, train: bool = True,
