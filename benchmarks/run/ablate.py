@@ -187,6 +187,12 @@ ARMS: dict[str, Arm] = {
     "selection_attention_loss": Arm("the attention loss at weight 0.1 with the selection arm's log gain, "
                                     "keys-only centring and 10x graft learning rate (18x24)",
                                     graft={**SELECTION, "attention_loss": 0.1}),
+    # Selection first (issue 38, step 2: a warmup long enough to matter): the taught graft alone for 200 of
+    # the 300 steps, so the host's fine-tuning starts from a graft that already looks at the target
+    "selection_attention_loss_warmup200": Arm("selection_attention_loss with 200 graft-only warmup steps "
+                                              "(of 300; the reference: 50)",
+                                              graft={**SELECTION, "attention_loss": 0.1,
+                                                     "warmup_steps": 200}),
 }
 SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection", "attention_loss", "pooled_bank")
 # The sweep `make ablate` runs (the paper's ablations and ours); the oracle, selection and retrain arms of
