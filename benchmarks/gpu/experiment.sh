@@ -34,6 +34,9 @@ part base --modes base "${@:2}" &
 base=$!
 # the graft's evaluations start only from a finished graft (each would otherwise train its own)
 part train_graft --train-only graft "${@:2}" || { wait "$base"; pack; exit 1; }
+# the frozen taps of every training frame (memory-mapped, the bulk of a run on disk) serve only a resumed
+# training: a second run on the same 64 GB disk otherwise dies of a bus error when its own cache fills it
+rm -rf "runs/$RUN/graft_taps"
 part eval_graft --modes graft "${@:2}" &
 graft=$!
 part eval_bank_off --modes bank_off --diagnostics-seeds None "${@:2}" &
