@@ -32,7 +32,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from benchmarks import policy
-from benchmarks.analysis import diagnostics
+from benchmarks.analysis import attention_pictures, diagnostics
 from graft_jax import geometry
 from graft_jax.contract import MAX_DEPTH, VIEW_NAMES, WRIST_VIEW_IDS, depth_mm_to_m
 from graft_jax.invariant import check_invariant
@@ -110,8 +110,8 @@ maps = per["view_attention"][0, :, 0].reshape(len(blocks), *grid)  # [M gh gw], 
 vmax = float(maps.max()) * grid[0] * grid[1]
 fig, axes = plt.subplots(1, len(blocks), figsize=(4.2 * len(blocks), 3))
 for m, ax in enumerate(np.atleast_1d(axes)):
-    ax.imshow(diagnostics.attention_overlay(frames["rgb"][0, 0], maps[m], vmax, int(cells["cell"][0]),
-                                   matplotlib.colormaps[diagnostics.PICTURE_CMAP]))
+    ax.imshow(attention_pictures.attention_overlay(frames["rgb"][0, 0], maps[m], vmax, int(cells["cell"][0]),
+                                                   matplotlib.colormaps[attention_pictures.PICTURE_CMAP]))
     ax.set_title(f"block {blocks[m]}: 3x3 mass {per['mass_3x3'][0, m].mean():.2f}", fontsize=9)
     ax.axis("off")
 plt.tight_layout()

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from benchmarks.analysis import attention_pictures as AP
 from benchmarks.analysis import diagnostics as D
 from graft_jax import geometry
 
@@ -321,14 +322,14 @@ def test_attention_pictures_draw_the_view_attention(graft_run, frames):
         np.testing.assert_allclose(got, want[:, frame], rtol=1e-4, atol=0)  # 5 significant digits
     # The PNG: the left-wrist panel of frame 0, block 0, at grid cell (5, 7) (4x4 image pixels a cell)
     ck = pic["checkpoints"][1]
-    lay, s = ck["layout"], D.PICTURE_SCALE
+    lay, s = ck["layout"], AP.PICTURE_SCALE
     png = matplotlib.image.imread(paths[1])[..., :3]
     assert png.shape[:2] == tuple(lay["size_hw"]) and lay["panel_hw"] == [IMAGE[0] * s, IMAGE[1] * s]
     y, x = lay["rows"][0] + (5 * 4 + 1) * s, lay["cols"][1] + (7 * 4 + 1) * s
     value = ck["maps"][0][0][1][5][7] * P / pic["colour_max"]
-    colour = np.asarray(matplotlib.colormaps[D.PICTURE_CMAP](min(value, 1.0))[:3])
+    colour = np.asarray(matplotlib.colormaps[AP.PICTURE_CMAP](min(value, 1.0))[:3])
     rgb = frames["rgb"][0, 1, 5 * 4 + 1, 7 * 4 + 1] / 255.0
-    np.testing.assert_allclose(png[y, x], (1 - D.PICTURE_ALPHA) * rgb + D.PICTURE_ALPHA * colour,
+    np.testing.assert_allclose(png[y, x], (1 - AP.PICTURE_ALPHA) * rgb + AP.PICTURE_ALPHA * colour,
                                atol=1.01 / 255)
     ci, cj = divmod(pic["cells"][0], GRID[1])  # the 3x3 outline's top-left corner on the overhead panel
     y0, x0 = lay["rows"][0] + max(ci - 1, 0) * 4 * s, lay["cols"][0] + max(cj - 1, 0) * 4 * s

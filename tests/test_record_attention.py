@@ -15,7 +15,7 @@ import pytest
 
 import hosts
 from benchmarks import policy
-from benchmarks.analysis import diagnostics, record
+from benchmarks.analysis import attention_pictures, diagnostics, record
 from hosts.core.flow import draw_noise
 from tests.test_dit import make_obs
 
@@ -86,7 +86,7 @@ def test_recorded_attention_layers_are_drawn_from_the_samplers_weights(tmp_path,
     monkeypatch.setattr(rr.RecordingStream, "log", log)
     record.record_episode(str(tmp_path / "e.rrd"), frames)
     assert (tmp_path / "e.rrd").stat().st_size > 1000
-    cmap = matplotlib.colormaps[diagnostics.PICTURE_CMAP]
+    cmap = matplotlib.colormaps[attention_pictures.PICTURE_CMAP]
     for i, fr in enumerate(frames):
         layers = record.attention_layers(fr, vmax)
         assert len(layers) == len(blocks) * 3
@@ -96,7 +96,7 @@ def test_recorded_attention_layers_are_drawn_from_the_samplers_weights(tmp_path,
                 np.testing.assert_array_equal(amap.ravel(), att[i, m, v])  # the drawn map is the weights
                 assert amap.sum() == pytest.approx(1.0, abs=1e-5)
                 grid = att[i, m, v].reshape(gh, gw)
-                want = diagnostics.attention_overlay(rgb[i, v], grid, vmax, -1, cmap, scale=1)
+                want = attention_pictures.attention_overlay(rgb[i, v], grid, vmax, -1, cmap, scale=1)
                 np.testing.assert_array_equal(image, np.floor(want * 255 + 0.5).astype(np.uint8))
     paths = [p for p, _ in logged]
     n_att = sum(p.startswith("world/") and "/image/attention/block_" in p for p in paths)

@@ -197,3 +197,26 @@ def test_batch64_step_returns_under_sim_jit():
         pytest.fail(f"batch-64 reset/step did not return in 900 s; output so far: {reached[-500:]!r}")
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split()[-3:] == ["ok", "2", "True"]
+
+
+def test_wide_camera_probe_config_moves_only_the_overhead_camera_further():
+    """randomized_wide_camera (issue 38, step 3's probe) is Randomized with the overhead camera jittered up to
+    PROBE_CONFIGS' bounds: the same scene draws (table, layout, distractors, colours) as Randomized for the
+    same key, the camera offset within +-0.10 m per axis and beyond Randomized's 0.03 somewhere, its tilt
+    within 2 x 10 deg x sqrt(3) between two worlds."""
+    from benchmarks.tasks import PROBE_CONFIGS
+
+    shift, tilt = PROBE_CONFIGS["randomized_wide_camera"]
+    keys = jax.random.split(jax.random.PRNGKey(5), 16)
+    wide_env, base_env = make_env("touch_top", "randomized_wide_camera"), make_env("touch_top", "randomized")
+    assert wide_env.randomized and wide_env.camera_jitter == (shift, tilt) == (0.10, 10.0)
+    wide, base = (sim_jit(jax.vmap(e.reset))(keys) for e in (wide_env, base_env))
+    np.testing.assert_array_equal(np.asarray(wide.data.qpos), np.asarray(base.data.qpos))
+    np.testing.assert_array_equal(np.asarray(wide.params.geom_rgba), np.asarray(base.params.geom_rgba))
+    off = np.asarray(wide.data.cam_xpos[:, 0]) - np.array(W.OVERHEAD_POS)
+    assert np.all(np.abs(off) <= shift + 1e-6) and np.abs(off).max() > 0.03 + 0.02
+    z = np.asarray(wide.data.cam_xmat[:, 0]).reshape(-1, 3, 3)[:, :, 2]
+    ang = np.degrees(np.arccos(np.clip(z @ z[0], -1, 1)))
+    assert np.max(ang) > 2 * 2.5 * np.sqrt(3) and np.max(ang) < 2 * tilt * np.sqrt(3) + 1e-3
+    with pytest.raises(ValueError, match="config: expected one of"):
+        make_env("touch_top", "wide")

@@ -53,6 +53,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 import hosts
 from benchmarks import policy
+from benchmarks.analysis.attention_pictures import PICTURE_CMAP, PICTURE_SCALE, attention_overlay
 from benchmarks.data.fileio import write_json
 from benchmarks.policy import cell_masks as _cell_masks
 from benchmarks.policy import load_policy, target_cells
@@ -64,8 +65,6 @@ from graft_jax.train import CheckpointManager, fingerprint
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 ALPHAS = np.logspace(-8, 4, 25)  # ridge strengths per training sample, on standardised features
-# attention pictures: colour map and opacity of the map over the RGB, pixels per image pixel
-PICTURE_CMAP, PICTURE_ALPHA, PICTURE_SCALE = "turbo", 0.5, 2
 
 
 # Every expert starts with the left arm (0) on what the instruction is about (Task.oracle_target: the box
@@ -521,28 +520,6 @@ def _pictures(frames, steps, per, blocks, grid_hw, image_hw, n) -> dict[str, Any
                     "tokens and Euler steps; cells: the target's primary-view cell (-1: out of view)",
             "checkpoints": [{"step": st, "png": None, "maps": sig(p["view_attention"][idx])}
                             for st, p in zip(steps, per, strict=True)]}
-
-
-def attention_overlay(rgb: np.ndarray, amap: np.ndarray, vmax: float, cell: int, cmap,
-                      scale: int = PICTURE_SCALE) -> np.ndarray:
-    """One panel [h*s w*s 3] in [0, 1] (s = scale): rgb blended with cmap(amap x P / vmax), nearest
-    upsampling by the geometry's grid rule (image row r lies in grid row r * gh // h); the 3x3 cells around
-    cell outlined (cell -1: none). The rerun recording draws its attention layers with it at scale 1."""
-    (h, w), (gh, gw), s = rgb.shape[:2], amap.shape, scale
-    r = np.arange(h * s) // s * gh // h  # grid row of every panel row
-    c = np.arange(w * s) // s * gw // w
-    colour = cmap(np.clip(amap[r[:, None], c[None, :]] * gh * gw / vmax, 0.0, 1.0))[..., :3]
-    img = np.repeat(np.repeat(rgb.astype(np.float64) / 255.0, s, 0), s, 1)
-    out = (1.0 - PICTURE_ALPHA) * img + PICTURE_ALPHA * colour
-    if cell >= 0:
-        ci, cj = divmod(cell, gw)
-        ys = np.nonzero(np.abs(r - ci) <= 1)[0]
-        xs = np.nonzero(np.abs(c - cj) <= 1)[0]
-        y0, y1, x0, x1 = ys[0], ys[-1] + 1, xs[0], xs[-1] + 1
-        for sl in ((slice(y0, y0 + s), slice(x0, x1)), (slice(y1 - s, y1), slice(x0, x1)),
-                   (slice(y0, y1), slice(x0, x0 + s)), (slice(y0, y1), slice(x1 - s, x1))):
-            out[sl] = 1.0
-    return out
 
 
 def _ridge(X: np.ndarray, Y: np.ndarray, alphas: Sequence[float]) -> list[tuple[np.ndarray, np.ndarray]]:

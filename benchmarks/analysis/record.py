@@ -7,7 +7,7 @@ action chunk as line strips (one per arm). With the sampler's attention in the f
 benchmarks.policy.make_actor(with_attention=True), hosts.sample_attention, the jitted sampler that also
 returns it): per grafted block and view an image layer beside the RGB, world/<view>/image/attention/
 block_<B> (B the host block), that view's RGB blended with the attention over its bank grid (mean over
-heads, action tokens and Euler steps, diagnostics' view_attention; diagnostics.attention_overlay at
+heads, action tokens and Euler steps, diagnostics' view_attention; attention_pictures.attention_overlay at
 scale 1, colour = attention / uniform on one scale for the episode), and the bank's points again,
 world/bank/<view>/attention, coloured by the mean over grafted blocks of that attention.
 rerun is optional: `rerun_available()` says whether recording is possible.
@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.analysis.attention_pictures import PICTURE_CMAP, attention_overlay
 from graft_jax.contract import VIEW_NAMES
 
 
@@ -63,22 +64,20 @@ def attention_vmax(frames: Sequence[Mapping[str, Any]]) -> float:
 def attention_layers(fr: Mapping[str, Any], vmax: float) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{entity path: (map [gh gw] float32, image [h w 3] uint8)} of one frame: for every grafted block m
     and view v, fr["attention"][m, v] (the sampler's weights [M V P]) on fr["grid_hw"], drawn over
-    fr["rgb"][v] by diagnostics.attention_overlay (scale 1, PICTURE_CMAP, colour max vmax), at
+    fr["rgb"][v] by attention_pictures.attention_overlay (scale 1, PICTURE_CMAP, colour max vmax), at
     world/<view>/image/attention/block_<fr["attention_blocks"][m]>; {} without attention."""
     if fr.get("attention") is None:
         return {}
     import matplotlib  # lazy: the [viz] extra, as rerun
 
-    from benchmarks.analysis import diagnostics  # lazy: diagnostics imports evaluate, which imports us
-
     att = np.asarray(fr["attention"], np.float32)
     gh, gw = fr["grid_hw"]
-    cmap = matplotlib.colormaps[diagnostics.PICTURE_CMAP]
+    cmap = matplotlib.colormaps[PICTURE_CMAP]
     out = {}
     for m, blk in enumerate(fr["attention_blocks"]):
         for v in range(att.shape[1]):
             amap = att[m, v].reshape(gh, gw)
-            panel = diagnostics.attention_overlay(np.asarray(fr["rgb"][v]), amap, vmax, -1, cmap, scale=1)
+            panel = attention_overlay(np.asarray(fr["rgb"][v]), amap, vmax, -1, cmap, scale=1)
             image = np.floor(panel * 255 + 0.5).astype(np.uint8)
             out[f"world/{_view(v)}/image/attention/block_{blk}"] = (amap, image)
     return out
@@ -88,10 +87,8 @@ def attention_colors(att: np.ndarray, vmax: float) -> np.ndarray:
     """uint8 RGB [p, 3] of one view's attention [p] (x P / vmax through PICTURE_CMAP)."""
     import matplotlib
 
-    from benchmarks.analysis import diagnostics
-
     a = np.asarray(att, np.float64)
-    rgb = matplotlib.colormaps[diagnostics.PICTURE_CMAP](np.clip(a * len(a) / vmax, 0.0, 1.0))[:, :3]
+    rgb = matplotlib.colormaps[PICTURE_CMAP](np.clip(a * len(a) / vmax, 0.0, 1.0))[:, :3]
     return np.floor(rgb * 255 + 0.5).astype(np.uint8)
 
 

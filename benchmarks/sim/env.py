@@ -28,7 +28,7 @@ from jaxtyping import Array, Float
 from mujoco import mjx
 
 from benchmarks.sim import world as W
-from benchmarks.sim.task import Task, initial_world
+from benchmarks.sim.task import CAMERA_JITTER, Task, initial_world
 
 MAX_SPEED = 0.5  # m/s: 2.5 cm per control step
 GRIP_RATE = 0.5  # grip state change per control step: open -> closed in 2 steps
@@ -56,6 +56,7 @@ class Env:
     task: Task
     randomized: bool
     world: W.World
+    camera_jitter: tuple[float, float] = CAMERA_JITTER  # Randomized's overhead camera moves (m, degrees)
 
     @property
     def episode_steps(self) -> int:
@@ -66,7 +67,7 @@ class Env:
         return self.task.instruction
 
     def reset(self, key: jax.Array) -> State:
-        data, params, info = initial_world(self.task, self.world, key, self.randomized)
+        data, params, info = initial_world(self.task, self.world, key, self.randomized, self.camera_jitter)
         m = W.model_for(self.world.mjx_model, params)
         data = poses(m, data)
         state = State(

@@ -69,8 +69,14 @@ class Task:
         return jnp.concatenate(arms, -1).astype(jnp.float32)
 
 
-def initial_world(task: Task, world: W.World, key: jax.Array, randomized: bool):
-    """(mjx.Data before forward, WorldParams, info) of a fresh episode; randomisation only if randomized."""
+# Randomized's overhead camera jitter: up to (metres per axis, degrees per axis of the rotation vector)
+CAMERA_JITTER = (0.03, 2.5)
+
+
+def initial_world(task: Task, world: W.World, key: jax.Array, randomized: bool,
+                  camera_jitter: tuple[float, float] = CAMERA_JITTER):
+    """(mjx.Data before forward, WorldParams, info) of a fresh episode; randomisation only if randomized
+    (the overhead camera then moves up to camera_jitter: metres per axis, degrees per rotation axis)."""
     m = world.mjx_model
     k_table, k_cam, k_col, k_light, k_dis, k_task = jax.random.split(key, 6)
     table_z = jax.random.uniform(k_table, (), minval=-0.05, maxval=0.05) if randomized else jnp.float32(0)
@@ -88,10 +94,11 @@ def initial_world(task: Task, world: W.World, key: jax.Array, randomized: bool):
     )
     mquat = jnp.zeros((m.nmocap, 4)).at[:, 0].set(1.0)
     cam_pos, cam_quat = jnp.array(W.OVERHEAD_POS), jnp.array([1.0, 0, 0, 0])
-    if randomized:  # overhead camera jitter: +-3 cm per axis, a rotation of up to ~4 degrees
+    if randomized:  # overhead camera jitter (CAMERA_JITTER: +-3 cm per axis, a rotation of up to ~4 degrees)
         kp, kr = jax.random.split(k_cam)
-        cam_pos = cam_pos + jax.random.uniform(kp, (3,), minval=-0.03, maxval=0.03)
-        rotvec = jax.random.uniform(kr, (3,), minval=-1.0, maxval=1.0) * jnp.deg2rad(2.5)
+        shift, tilt_deg = camera_jitter
+        cam_pos = cam_pos + jax.random.uniform(kp, (3,), minval=-shift, maxval=shift)
+        rotvec = jax.random.uniform(kr, (3,), minval=-1.0, maxval=1.0) * jnp.deg2rad(tilt_deg)
         cam_quat = _quat_from_rotvec(rotvec)
     mpos = mpos.at[world.camera_mocap].set(cam_pos)
     mquat = mquat.at[world.camera_mocap].set(cam_quat)

@@ -14,19 +14,25 @@ from benchmarks.tasks.pick_place import Handover, PlaceRelative, RankBySize, Sta
 from benchmarks.tasks.touch import TouchTop
 
 TASKS = {t.name: t for t in (TouchTop(), PlaceRelative(), StackOn(), RankBySize(), Handover())}
-CONFIGS = ("clean", "randomized")
+CONFIGS = ("clean", "randomized")  # the suite's: every dataset, base, evaluation and report
+# Probe configs (issue 38, step 3), outside the suite until a base is trained on them: Randomized with its
+# overhead camera moved far more per episode (camera jitter: metres per axis, degrees per rotation axis),
+# so that pixel to metric is no fixed map while the bank's calibrated geometry (K, T) follows the camera.
+PROBE_CONFIGS = {"randomized_wide_camera": (0.10, 10.0)}
 
 
 def make_env(task_name: str, config: str | None = None) -> Env:
-    """The env of a registered task in config 'clean' or 'randomized' (None: the task's default_config)."""
+    """The env of a registered task in config 'clean', 'randomized' or a PROBE_CONFIGS one (None: the
+    task's default_config)."""
     if task_name not in TASKS:
         raise ValueError(f"task: expected one of {sorted(TASKS)}, got {task_name!r}")
     task = TASKS[task_name]
     config = task.default_config if config is None else config
-    if config not in CONFIGS:
-        raise ValueError(f"config: expected 'clean' or 'randomized', got {config!r}")
-    randomized = config == "randomized"
-    return Env(task=task, randomized=randomized, world=W.build(task.world_spec(randomized)))
+    if config not in CONFIGS and config not in PROBE_CONFIGS:
+        raise ValueError(f"config: expected one of {list(CONFIGS) + list(PROBE_CONFIGS)}, got {config!r}")
+    randomized = config != "clean"
+    jitter = {"camera_jitter": PROBE_CONFIGS[config]} if config in PROBE_CONFIGS else {}
+    return Env(task=task, randomized=randomized, world=W.build(task.world_spec(randomized)), **jitter)
 
 
 @functools.lru_cache(maxsize=32)
