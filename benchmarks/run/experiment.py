@@ -124,6 +124,11 @@ PRESETS = {
 }
 
 
+def arm_of(mode: Mode) -> str:
+    """The trained arm an evaluated mode runs: the fair base for base, the graft for every other mode."""
+    return "base" if mode == "base" else "graft"
+
+
 def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) -> dict:
     """Train both arms (kept when finished), evaluate every mode (kept), write the report."""
     if a.eval_only:
@@ -151,7 +156,7 @@ def run_experiment(a: ExperimentArgs, clock=None, command: str | None = None) ->
     tasks = a.eval_tasks or a.data.tasks
     # the arms to train: --train-only's, else those the evaluated modes need (base: the fair base; every other
     # mode: the graft), so `--modes base` beside `--modes graft bank_off` splits an experiment over two cores
-    wanted = {a.train_only} if a.train_only else {"base" if m == "base" else "graft" for m in a.modes}
+    wanted = {a.train_only} if a.train_only else {arm_of(m) for m in a.modes}
     compiling = _precompile_evaluation(a, {n: arms[n] for n in wanted}, tasks, out_dir)
     frames = None  # read only when an arm is left to train: an evaluation-only call starts evaluating
     if not all(_finished(arms[n]) for n in wanted):
@@ -192,7 +197,7 @@ def evaluate_assets(a: ExperimentArgs, clock=None, command: str | None = None) -
     """--eval-only: the modes of a's run evaluated from its shipped assets, nothing trained or collected."""
     arms = {"graft": os.path.join(ROOT, "benchmarks", "assets", f"{a.run}_graft"),
             "base": os.path.join(ROOT, "benchmarks", "assets", f"{a.run}_base_fair")}
-    trained = {n: d for n, d in arms.items() if n in {"base" if m == "base" else "graft" for m in a.modes}}
+    trained = {n: d for n, d in arms.items() if n in {arm_of(m) for m in a.modes}}
     for name, run_dir in trained.items():
         if not os.path.isdir(os.path.join(run_dir, "checkpoints")):
             raise FileNotFoundError(
@@ -223,7 +228,7 @@ def _evaluate_and_report(a: ExperimentArgs, trained: dict, tasks, out_dir: str, 
             print("rerun is not installed: skipping episode.rrd (pip install rerun-sdk)")
     ev = dict(seeds=a.seeds, num_steps=a.num_steps, n_exec=a.n_exec)
     for mode in a.modes:
-        run_dir = trained["base" if mode == "base" else "graft"]
+        run_dir = trained[arm_of(mode)]
         raw[mode] = evaluate_kept(os.path.join(out_dir, f"eval_{mode}.json"), run_dir, mode, tasks,
                                   a.data.configs, ev, clock, f"eval_{mode}", backbone=backbone,
                                   record_to=record_to if mode == "graft" else None)

@@ -55,25 +55,15 @@ def euler(
     velocity: Callable[[Array, Array], Array], noise: Float[Array, "b h a"], num_steps: int
 ) -> Float[Array, "b h a"]:
     """openpi's Euler loop: dt = -1/n, x <- x + dt v(x, t) while t >= -dt/2; velocity(x, t [b])."""
-    dt = -1.0 / num_steps
-    b = noise.shape[0]
-
-    def step(carry):
-        x, t = carry
-        v = velocity(x, jnp.broadcast_to(t, (b,)))
-        return x + dt * v.astype(x.dtype), t + dt
-
-    x0, _ = jax.lax.while_loop(lambda c: c[1] >= -dt / 2, step, (noise, jnp.asarray(1.0, jnp.float32)))
-    return x0
+    return euler_sum(lambda x, t: (velocity(x, t), ()), noise, num_steps, ())[0]
 
 
 def euler_sum(
     velocity: Callable[[Array, Array], tuple[Array, Any]], noise: Float[Array, "b h a"], num_steps: int,
     init: Any,
 ) -> tuple[Float[Array, "b h a"], Any, Array]:
-    """euler's loop (the same steps, condition and dtypes) whose velocity(x, t [b]) -> (v, terms) also
-    returns terms (a pytree shaped like init) summed over the steps: (x0, sums, number of steps). A test
-    checks that its x0 equals euler's bitwise."""
+    """The Euler loop (euler's) whose velocity(x, t [b]) -> (v, terms) also returns terms (a pytree shaped
+    like init; () for none) summed over the steps: (x0, sums, number of steps)."""
     dt = -1.0 / num_steps
     b = noise.shape[0]
 
