@@ -35,6 +35,35 @@ def test_setup_keeps_complete_datasets_and_returns(tmp_path):
     assert not list(tmp_path.glob("data/suite/*/*/shard_*.npz"))  # nothing collected
 
 
+def test_setup_collects_the_experiment_preset_s_configs(tmp_path):
+    """EXPERIMENT_PRESET=gpu_geometry: setup.sh wants clean and randomized_geometry (the preset's
+    data.configs), so with those complete it collects nothing, whatever randomized holds; an unknown preset
+    stops it by name."""
+    from benchmarks.run.experiment import PRESETS
+
+    configs = PRESETS["gpu_geometry"][1].data.configs
+    assert configs == ("clean", "randomized_geometry")
+    for t in TASKS:
+        for c in configs:
+            d = tmp_path / "data" / "suite" / t / c
+            d.mkdir(parents=True)
+            (d / "meta.json").write_text(json.dumps({"n_attempted": 4, "n_kept": 4, "shards": []}))
+    out = tmp_path / "out"
+    out.mkdir()
+    env = dict(os.environ, OUT=str(out), EPISODES="4", NO_WHEELS="1", PY=sys.executable,
+               EXPERIMENT_PRESET="gpu_geometry", JAX_PLATFORMS="cpu")
+    env["PATH"] = os.path.dirname(sys.executable) + os.pathsep + env["PATH"]
+    proc = subprocess.run(["bash", "-c", f'source "{SETUP}"'], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert f"{len(TASKS) * 2} datasets" in (out / "log.txt").read_text()
+    assert not list(tmp_path.glob("data/suite/*/*/shard_*.npz"))
+    env["EXPERIMENT_PRESET"] = "nope"
+    proc = subprocess.run(["bash", "-c", f'source "{SETUP}"'], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 1 and "no experiment preset nope" in (out / "log.txt").read_text()
+
+
 FAKE_PY = r'''#!/usr/bin/env bash
 # experiment.sh's interpreter, faked: logs each call; the experiment parts and the export leave what theirs do
 echo "$*" >> "$OUT/calls.txt"

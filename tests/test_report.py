@@ -51,6 +51,23 @@ def test_summary_averages_and_gap():
     assert "| bank-shuffle | 25.0 ±" in table
 
 
+def test_a_probe_config_takes_randomized_s_role_in_every_table():
+    """An experiment on ("clean", "randomized_geometry") reads as one on the suite: the same gap, deltas,
+    claims and tables, under the probe config's name."""
+    raw = {m: {("randomized_geometry" if c == "randomized" else c): r for c, r in by.items()}
+           for m, by in _raw().items()}
+    s, ref = report.summarize_all(raw), report.summarize_all(_raw())
+    assert s["configs"] == ["clean", "randomized_geometry"] and ref["configs"] == ["clean", "randomized"]
+    assert s["modes"]["graft"]["gap"] == pytest.approx(5.0) and s["delta"]["randomized_geometry"] == 30.0
+    assert [c["holds"] for c in report.claims(s)] == [c["holds"] for c in report.claims(ref)]
+    assert "| Model | Clean | Randomized_geometry |" in report.table_markdown(s)
+    assert "50.0 -> **80.0** (+30.0)" in report.table_markdown(s)
+    assert "- randomized_geometry: graft - base = +30.0 points" in report.verdict(s)
+    assert report.config_pair(raw) == ("clean", "randomized_geometry")
+    both = {**raw, "graft": {**raw["graft"], "randomized": _raw()["graft"]["randomized"]}}
+    assert report.config_pair(both) == report.CONFIGS  # more than one besides clean: the suite's pair
+
+
 def test_per_task_cells_carry_the_median_goal_error_when_evaluated():
     raw = _raw()
     raw["base"]["clean"]["per_task"]["touch_top"]["median_goal_error_cm"] = 3.46

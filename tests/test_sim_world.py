@@ -206,13 +206,15 @@ def test_wide_camera_probe_config_moves_only_the_overhead_camera_further():
     within 2 x 10 deg x sqrt(3) between two worlds."""
     from benchmarks.tasks import PROBE_CONFIGS
 
-    shift, tilt = PROBE_CONFIGS["randomized_wide_camera"]
+    shift, tilt = PROBE_CONFIGS["randomized_wide_camera"]["camera_jitter"]
     keys = jax.random.split(jax.random.PRNGKey(5), 16)
     wide_env, base_env = make_env("touch_top", "randomized_wide_camera"), make_env("touch_top", "randomized")
     assert wide_env.randomized and wide_env.camera_jitter == (shift, tilt) == (0.10, 10.0)
+    assert wide_env.fovy_jitter == 0.0
     wide, base = (sim_jit(jax.vmap(e.reset))(keys) for e in (wide_env, base_env))
     np.testing.assert_array_equal(np.asarray(wide.data.qpos), np.asarray(base.data.qpos))
     np.testing.assert_array_equal(np.asarray(wide.params.geom_rgba), np.asarray(base.params.geom_rgba))
+    assert np.all(np.asarray(wide.params.cam_fovy)[:, 0] == W.OVERHEAD_FOVY)
     off = np.asarray(wide.data.cam_xpos[:, 0]) - np.array(W.OVERHEAD_POS)
     assert np.all(np.abs(off) <= shift + 1e-6) and np.abs(off).max() > 0.03 + 0.02
     z = np.asarray(wide.data.cam_xmat[:, 0]).reshape(-1, 3, 3)[:, :, 2]
@@ -220,3 +222,50 @@ def test_wide_camera_probe_config_moves_only_the_overhead_camera_further():
     assert np.max(ang) > 2 * 2.5 * np.sqrt(3) and np.max(ang) < 2 * tilt * np.sqrt(3) + 1e-3
     with pytest.raises(ValueError, match="config: expected one of"):
         make_env("touch_top", "wide")
+
+
+def test_geometry_probe_config_varies_the_overhead_field_of_view_and_the_pixels_follow_it():
+    """randomized_geometry (issue 38, step 3): Randomized's scenes with the overhead camera moved up to
+    0.12 m / 12 deg and its fovy drawn within 45 +- 8 deg per episode; the wrist cameras keep theirs. The
+    rendered depth and camera_calibration's K agree with the drawn fovy: every table pixel of the overhead
+    view back-projects (X = T [d K^-1 [u, v, 1]; 1], float64) onto the table top, z = table_z, to 1 mm,
+    which a K from the nominal 45 deg misses on the worlds whose fovy moved by more than a few degrees."""
+    from benchmarks.sim import render as R
+    from benchmarks.tasks import PROBE_CONFIGS
+
+    cfg = PROBE_CONFIGS["randomized_geometry"]
+    env, base_env = make_env("touch_top", "randomized_geometry"), make_env("touch_top", "randomized")
+    assert (env.camera_jitter, env.fovy_jitter) == (cfg["camera_jitter"], cfg["fovy_jitter"]) == ((0.12, 12.0), 8.0)
+    keys = jax.random.split(jax.random.PRNGKey(7), 8)
+    geo, base = (sim_jit(jax.vmap(e.reset))(keys) for e in (env, base_env))
+    np.testing.assert_array_equal(np.asarray(geo.data.qpos), np.asarray(base.data.qpos))
+    np.testing.assert_array_equal(np.asarray(geo.params.geom_rgba), np.asarray(base.params.geom_rgba))
+    fovy = np.asarray(geo.params.cam_fovy)
+    np.testing.assert_array_equal(fovy[:, 1:], np.asarray(base.params.cam_fovy)[:, 1:])
+    assert np.all(np.abs(fovy[:, 0] - W.OVERHEAD_FOVY) <= 8.0 + 1e-4) and np.ptp(fovy[:, 0]) > 4.0
+
+    def overhead(state):
+        m = W.model_for(env.world.mjx_model, state.params)
+        v = R.render_views(m, state.data, cameras=("overhead",))
+        K, T = R.camera_calibration(m, state.data, cameras=("overhead",))
+        return v.depth[0], v.seg[0], K[0], T[0]
+
+    depth, seg, K, T = (np.asarray(x, np.float64) for x in sim_jit(jax.vmap(overhead))(geo))
+    table_z = np.asarray(geo.info["table_z"], np.float64)
+    h, w = depth.shape[1:]
+    uv1 = np.stack([*np.meshgrid(np.arange(w), np.arange(h)), np.ones((h, w))], -1).reshape(-1, 3)
+    f45 = (h / 2) / np.tan(np.deg2rad(W.OVERHEAD_FOVY) / 2)
+    for i in range(len(keys)):
+        f = (h / 2) / np.tan(np.deg2rad(fovy[i, 0]) / 2)
+        np.testing.assert_allclose(K[i, 0, 0], f, rtol=1e-5)
+        table = (seg[i].reshape(-1) == env.world.table_geom) & (depth[i].reshape(-1) > 0)
+        assert table.sum() > 0.5 * h * w
+
+        def table_height(focal):
+            Kinv = np.linalg.inv(np.array([[focal, 0, K[i, 0, 2]], [0, focal, K[i, 1, 2]], [0, 0, 1]]))
+            cam = (uv1[table] @ Kinv.T) * depth[i].reshape(-1)[table, None]
+            return cam @ T[i, :3, :3].T + T[i, :3, 3]
+
+        np.testing.assert_allclose(table_height(f)[:, 2], table_z[i], atol=1e-3)
+        if abs(fovy[i, 0] - W.OVERHEAD_FOVY) > 3.0:
+            assert np.abs(table_height(f45)[:, 2] - table_z[i]).max() > 5e-3

@@ -24,7 +24,7 @@ from benchmarks.data.fileio import write_json, write_text
 from graft_jax.modes import MODES
 
 CONFIGS = ("clean", "randomized")
-CONFIG_COLOURS = {"clean": "#5a9e6f", "randomized": "#c8674a"}  # the paper's green and terracotta
+CONFIG_COLOURS = ("#5a9e6f", "#c8674a")  # the paper's green (Clean) and terracotta (Randomized)
 LABELS = {"base": "base", "graft": "graft", "bank_off": "bank-off", "bank_shuffle": "bank-shuffle"}
 
 
@@ -54,21 +54,36 @@ def summarize(per_task: Mapping[str, Mapping[str, int]]) -> dict[str, Any]:
     return {"per_task": tasks, "avg": avg, "avg_se": avg_se}
 
 
+def config_pair(raw: Mapping[str, Mapping[str, Any]]) -> tuple[str, str]:
+    """A run's (Clean, Randomized) config names from raw[mode][config]: the suite's CONFIGS, or "clean" and
+    the one probe config (benchmarks.tasks.PROBE_CONFIGS) that stands in Randomized's role."""
+    other = sorted({c for by_cfg in raw.values() for c in by_cfg} - {"clean"})
+    return ("clean", other[0]) if len(other) == 1 else CONFIGS
+
+
 def summarize_all(raw: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> dict[str, Any]:
-    """raw[mode][config]["per_task"] -> the same nesting with summaries, plus gaps and deltas."""
-    out: dict[str, Any] = {"modes": {}}
+    """raw[mode][config]["per_task"] -> the same nesting with summaries, plus gaps and deltas; "configs"
+    names the run's (Clean, Randomized) pair (config_pair), which every table of the summary reads."""
+    configs = config_pair(raw)
+    out: dict[str, Any] = {"configs": list(configs), "modes": {}}
     for mode, by_cfg in raw.items():
         out["modes"][mode] = {cfg: summarize(r["per_task"]) for cfg, r in by_cfg.items()}
-        if all(c in by_cfg for c in CONFIGS):
+        if all(c in by_cfg for c in configs):
             m = out["modes"][mode]
-            m["gap"] = m["clean"]["avg"] - m["randomized"]["avg"]  # Clean - Randomized
+            m["gap"] = m[configs[0]]["avg"] - m[configs[1]]["avg"]  # Clean - Randomized
     if "base" in out["modes"] and "graft" in out["modes"]:
         out["delta"] = {
             cfg: out["modes"]["graft"][cfg]["avg"] - out["modes"]["base"][cfg]["avg"]
-            for cfg in CONFIGS
+            for cfg in configs
             if cfg in out["modes"]["graft"] and cfg in out["modes"]["base"]
         }
     return out
+
+
+def summary_configs(summary: Mapping[str, Any]) -> tuple[str, str]:
+    """The (Clean, Randomized) pair a summarize_all summary was made over (summaries written before the
+    key existed: the suite's)."""
+    return tuple(summary.get("configs", CONFIGS))
 
 
 def pooled_diff_se(a: Mapping[str, Any], b: Mapping[str, Any]) -> float:
@@ -95,9 +110,9 @@ def claims(summary: Mapping[str, Any]) -> list[dict[str, Any]]:
     3. bank-off below graft and 4. bank-shuffle below bank-off (each config's average, both configs);
     5. the graft narrows the Clean - Randomized gap. None: the modes it needs were not evaluated.
     """
-    m = summary["modes"]
+    m, configs = summary["modes"], summary_configs(summary)
     out = []
-    for cfg in CONFIGS:
+    for cfg in configs:
         text = f"graft - base >= 2 pooled SE on the {cfg} average"
         if "graft" in m and "base" in m and cfg in m["graft"] and cfg in m["base"]:
             d = m["graft"][cfg]["avg"] - m["base"][cfg]["avg"]
@@ -109,7 +124,7 @@ def claims(summary: Mapping[str, Any]) -> list[dict[str, Any]]:
     for lo, hi in (("bank_off", "graft"), ("bank_shuffle", "bank_off")):
         text = f"{LABELS[lo]} below {LABELS[hi]} (both configs)"
         if lo in m and hi in m:
-            ds = {c: m[hi][c]["avg"] - m[lo][c]["avg"] for c in CONFIGS if c in m[lo] and c in m[hi]}
+            ds = {c: m[hi][c]["avg"] - m[lo][c]["avg"] for c in configs if c in m[lo] and c in m[hi]}
             detail = ", ".join(f"{c}: {LABELS[hi]} - {LABELS[lo]} = {d:+.1f} (pooled SE "
                                f"{pooled_diff_se(m[hi][c], m[lo][c]):.1f})" for c, d in ds.items())
             holds = bool(ds) and all(d > 0 for d in ds.values())
@@ -135,11 +150,12 @@ def claims_markdown(rows: list[dict[str, Any]]) -> str:
 
 def table_markdown(summary: Mapping[str, Any]) -> str:
     """The paper's Table libero-robotwin row (base -> graft with signed change) + ablations + gap."""
-    modes = summary["modes"]
-    lines = ["| Model | Clean | Randomized | Clean-Rand gap |", "|---|---|---|---|"]
+    modes, configs = summary["modes"], summary_configs(summary)
+    lines = [f"| Model | {configs[0].capitalize()} | {configs[1].capitalize()} | Clean-Rand gap |",
+             "|---|---|---|---|"]
     if "base" in modes and "graft" in modes:
         cells = []
-        for cfg in CONFIGS:
+        for cfg in configs:
             b, g = modes["base"][cfg], modes["graft"][cfg]
             d = g["avg"] - b["avg"]
             cells.append(f"{b['avg']:.1f} -> **{g['avg']:.1f}** ({d:+.1f})")
@@ -147,7 +163,7 @@ def table_markdown(summary: Mapping[str, Any]) -> str:
         lines.append(f"| base -> graft | {cells[0]} | {cells[1]} | {gap} |")
     for mode in MODES:
         if mode in modes:
-            c, r = modes[mode]["clean"], modes[mode]["randomized"]
+            c, r = modes[mode][configs[0]], modes[mode][configs[1]]
             lines.append(
                 f"| {LABELS[mode]} | {c['avg']:.1f} ± {c['avg_se']:.1f} | {r['avg']:.1f} ± {r['avg_se']:.1f} "
                 f"| {modes[mode]['gap']:.1f} |"
@@ -157,15 +173,15 @@ def table_markdown(summary: Mapping[str, Any]) -> str:
 
 def per_task_markdown(summary: Mapping[str, Any]) -> str:
     """One row per task: rate ± SE (successes/n, median final goal error) for every mode and config."""
-    modes = [m for m in MODES if m in summary["modes"]]
+    modes, configs = [m for m in MODES if m in summary["modes"]], summary_configs(summary)
     first = summary["modes"][modes[0]]
-    tasks = list(first[CONFIGS[0]]["per_task"])
-    head = "| Task | " + " | ".join(f"{LABELS[m]} {c[:5]}" for m in modes for c in CONFIGS) + " |"
-    lines = [head, "|---" * (1 + len(modes) * len(CONFIGS)) + "|"]
+    tasks = list(first[configs[0]]["per_task"])
+    head = "| Task | " + " | ".join(f"{LABELS[m]} {c[:5]}" for m in modes for c in configs) + " |"
+    lines = [head, "|---" * (1 + len(modes) * len(configs)) + "|"]
     for t in tasks:
         cells = []
         for m in modes:
-            for c in CONFIGS:
+            for c in configs:
                 r = summary["modes"][m][c]["per_task"][t]
                 err = f", {r['median_goal_error_cm']:.1f} cm" if "median_goal_error_cm" in r else ""
                 cells.append(f"{r['rate']:.0f} ± {r['se']:.0f} ({r['successes']}/{r['n']}{err})")
@@ -183,13 +199,14 @@ def bar_chart(summary: Mapping[str, Any], path: str, title: str = "") -> str:
     import matplotlib.pyplot as plt  # lazy: optional dependency
 
     modes = [m for m in ("graft", "base", "bank_off", "bank_shuffle") if m in summary["modes"]]
-    vals = {c: [summary["modes"][m][c]["avg"] for m in modes] for c in CONFIGS}
-    ses = {c: [summary["modes"][m][c]["avg_se"] for m in modes] for c in CONFIGS}
-    base = 25.0 if min(vals["clean"] + vals["randomized"]) >= 25.0 else 0.0
-    colours = CONFIG_COLOURS
+    configs = summary_configs(summary)
+    vals = {c: [summary["modes"][m][c]["avg"] for m in modes] for c in configs}
+    ses = {c: [summary["modes"][m][c]["avg_se"] for m in modes] for c in configs}
+    base = 25.0 if min(vals[configs[0]] + vals[configs[1]]) >= 25.0 else 0.0
+    colours = dict(zip(configs, CONFIG_COLOURS, strict=True))
     fig, ax = plt.subplots(figsize=(1.3 * len(modes) + 1.5, 3.0), dpi=150)
     x = list(range(len(modes)))
-    for c, off, alpha in (("clean", -0.08, 0.85), ("randomized", 0.08, 0.75)):
+    for c, off, alpha in ((configs[0], -0.08, 0.85), (configs[1], 0.08, 0.75)):
         heights = [v - base for v in vals[c]]
         xs = [i + off for i in x]
         ax.bar(
@@ -299,7 +316,7 @@ def goal_error(raw: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
     scene-to-scene spread both arms share, so it resolves differences that a success rate stuck at 0 cannot.
     """
     out: dict[str, Any] = {}
-    for cfg in CONFIGS:
+    for cfg in config_pair(raw):
         errors = {m: episode_values(r[cfg]["per_task"], "goal_error_cm") for m, r in raw.items() if cfg in r}
         errors = {m: e for m, e in errors.items() if e is not None}
         if not errors:
@@ -395,7 +412,7 @@ def verdict(summary: dict) -> str:
     if "base" not in modes or "graft" not in modes:
         return "no base/graft pair evaluated"
     out = []
-    for cfg in CONFIGS:
+    for cfg in summary_configs(summary):
         if cfg not in modes["graft"] or cfg not in modes["base"]:
             continue
         g, b = modes["graft"][cfg], modes["base"][cfg]

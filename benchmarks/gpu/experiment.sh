@@ -15,9 +15,10 @@
 set -uo pipefail
 OUT=${1:?usage: experiment.sh OUT_DIR [experiment flags]}
 BUDGET_S=${BUDGET_S:-560}  # the whole script; the experiment is stopped in time to pack what it kept
-source "$(dirname "$0")/setup.sh"  # wheels, log, the suite's demonstrations (sets T0)
-export XLA_PYTHON_CLIENT_PREALLOCATE=false  # the processes share the card: each takes what it uses
 PRESET=${PRESET:-gpu}
+EXPERIMENT_PRESET=$PRESET  # setup.sh collects this preset's task configs
+source "$(dirname "$0")/setup.sh"  # wheels, log, the preset's demonstrations (sets T0)
+export XLA_PYTHON_CLIENT_PREALLOCATE=false  # the processes share the card: each takes what it uses
 RUN=experiment_$PRESET  # the preset's run: runs/$RUN (and its results), the assets ${RUN}_{graft,base_fair}
 RES=runs/$RUN/results
 left() {  # seconds of the budget left to a part (timeout 0: none)

@@ -571,7 +571,7 @@ def bar_chart(summary: dict, path: str, title: str = "") -> str:
     import matplotlib.pyplot as plt  # lazy: optional dependency
 
     arms = [n for n in summary if n != REFERENCE]
-    colours = report.CONFIG_COLOURS
+    colours = dict(zip(report.CONFIGS, report.CONFIG_COLOURS, strict=True))
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 0.32 * len(arms) + 1.4), dpi=150, sharey=True)
     y = np.arange(len(arms))
     for c, off in (("clean", -0.1), ("randomized", 0.1)):

@@ -117,6 +117,13 @@ PRESETS = {
         ExperimentArgs(run="experiment_gpu_taught",
                        graft=GraftOverrides(warmup_steps=300, attention_loss=0.1, **SELECTION), **GPU),
     ),
+    "gpu_geometry": (
+        "gpu_taught on a suite where geometry decides (issue 38, step 3): its Randomized is the probe config "
+        "randomized_geometry (camera moved 12 cm / 12 deg, fovy 45 +- 8 deg, table +- 5 cm per episode).",
+        ExperimentArgs(run="experiment_gpu_geometry",
+                       data=dataclasses.replace(T.SUITE_DATA, configs=("clean", "randomized_geometry")),
+                       graft=GraftOverrides(warmup_steps=300, attention_loss=0.1, **SELECTION), **GPU),
+    ),
     "validation": (
         "the CPU protocol on the validation seeds: where recipe choices are made.",
         ExperimentArgs(run="experiment_validation", seeds=VALIDATION_SEEDS),

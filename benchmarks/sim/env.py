@@ -57,6 +57,7 @@ class Env:
     randomized: bool
     world: W.World
     camera_jitter: tuple[float, float] = CAMERA_JITTER  # Randomized's overhead camera moves (m, degrees)
+    fovy_jitter: float = 0.0  # Randomized's overhead field of view, degrees either side of OVERHEAD_FOVY
 
     @property
     def episode_steps(self) -> int:
@@ -67,7 +68,8 @@ class Env:
         return self.task.instruction
 
     def reset(self, key: jax.Array) -> State:
-        data, params, info = initial_world(self.task, self.world, key, self.randomized, self.camera_jitter)
+        data, params, info = initial_world(self.task, self.world, key, self.randomized, self.camera_jitter,
+                                           self.fovy_jitter)
         m = W.model_for(self.world.mjx_model, params)
         data = poses(m, data)
         state = State(

@@ -74,9 +74,10 @@ CAMERA_JITTER = (0.03, 2.5)
 
 
 def initial_world(task: Task, world: W.World, key: jax.Array, randomized: bool,
-                  camera_jitter: tuple[float, float] = CAMERA_JITTER):
+                  camera_jitter: tuple[float, float] = CAMERA_JITTER, fovy_jitter: float = 0.0):
     """(mjx.Data before forward, WorldParams, info) of a fresh episode; randomisation only if randomized
-    (the overhead camera then moves up to camera_jitter: metres per axis, degrees per rotation axis)."""
+    (the overhead camera then moves up to camera_jitter: metres per axis, degrees per rotation axis, and
+    its vertical field of view up to fovy_jitter degrees either side of OVERHEAD_FOVY)."""
     m = world.mjx_model
     k_table, k_cam, k_col, k_light, k_dis, k_task = jax.random.split(key, 6)
     table_z = jax.random.uniform(k_table, (), minval=-0.05, maxval=0.05) if randomized else jnp.float32(0)
@@ -100,6 +101,10 @@ def initial_world(task: Task, world: W.World, key: jax.Array, randomized: bool,
         cam_pos = cam_pos + jax.random.uniform(kp, (3,), minval=-shift, maxval=shift)
         rotvec = jax.random.uniform(kr, (3,), minval=-1.0, maxval=1.0) * jnp.deg2rad(tilt_deg)
         cam_quat = _quat_from_rotvec(rotvec)
+        if fovy_jitter:  # a key folded from k_cam: every other draw stays the one Randomized makes
+            fovy = W.OVERHEAD_FOVY + jax.random.uniform(jax.random.fold_in(k_cam, 1), (), minval=-fovy_jitter,
+                                                        maxval=fovy_jitter)
+            params = params.replace(cam_fovy=params.cam_fovy.at[world.camera_ids[0]].set(fovy))
     mpos = mpos.at[world.camera_mocap].set(cam_pos)
     mquat = mquat.at[world.camera_mocap].set(cam_quat)
     home = jnp.array(W.HOME) + jnp.array([0.0, 0.0, 1.0]) * table_z

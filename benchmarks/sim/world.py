@@ -105,6 +105,7 @@ class WorldParams:
     light_dir: jnp.ndarray  # [nlight, 3]
     light_diffuse: jnp.ndarray  # [nlight, 3]
     eq_data: jnp.ndarray  # [neq, 12]: anchor(3), relpos(3), relquat(4), torquescale, 0
+    cam_fovy: jnp.ndarray  # [ncam] degrees: what the renderer and camera_calibration read as K
 
 
 @dataclasses.dataclass(frozen=True, eq=False)  # identity hash: holds arrays
@@ -210,6 +211,7 @@ def default_params(world: World) -> WorldParams:
         light_dir=jnp.asarray(m.light_dir),
         light_diffuse=jnp.asarray(m.light_diffuse),
         eq_data=jnp.asarray(m.eq_data),
+        cam_fovy=jnp.asarray(m.cam_fovy),
     )
 
 
@@ -221,6 +223,7 @@ def model_for(m: mjx.Model, params: WorldParams) -> mjx.Model:
         light_dir=params.light_dir,
         light_diffuse=params.light_diffuse,
         eq_data=params.eq_data,
+        cam_fovy=params.cam_fovy,
     )
 
 

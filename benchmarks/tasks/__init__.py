@@ -15,10 +15,14 @@ from benchmarks.tasks.touch import TouchTop
 
 TASKS = {t.name: t for t in (TouchTop(), PlaceRelative(), StackOn(), RankBySize(), Handover())}
 CONFIGS = ("clean", "randomized")  # the suite's: every dataset, base, evaluation and report
-# Probe configs (issue 38, step 3), outside the suite until a base is trained on them: Randomized with its
-# overhead camera moved far more per episode (camera jitter: metres per axis, degrees per rotation axis),
-# so that pixel to metric is no fixed map while the bank's calibrated geometry (K, T) follows the camera.
-PROBE_CONFIGS = {"randomized_wide_camera": (0.10, 10.0)}
+# Probe configs (issue 38, step 3), outside the suite until a base is trained on them: Randomized (same
+# scenes, table height +-5 cm) with more of what the bank's calibrated geometry (K, T) follows and the pixels
+# do not: the overhead camera moved more per episode (camera_jitter: metres per axis, degrees per rotation
+# axis) and, in randomized_geometry, its vertical field of view (fovy_jitter: degrees either side of 45).
+PROBE_CONFIGS = {
+    "randomized_wide_camera": {"camera_jitter": (0.10, 10.0)},
+    "randomized_geometry": {"camera_jitter": (0.12, 12.0), "fovy_jitter": 8.0},
+}
 
 
 def make_env(task_name: str, config: str | None = None) -> Env:
@@ -31,8 +35,8 @@ def make_env(task_name: str, config: str | None = None) -> Env:
     if config not in CONFIGS and config not in PROBE_CONFIGS:
         raise ValueError(f"config: expected one of {list(CONFIGS) + list(PROBE_CONFIGS)}, got {config!r}")
     randomized = config != "clean"
-    jitter = {"camera_jitter": PROBE_CONFIGS[config]} if config in PROBE_CONFIGS else {}
-    return Env(task=task, randomized=randomized, world=W.build(task.world_spec(randomized)), **jitter)
+    return Env(task=task, randomized=randomized, world=W.build(task.world_spec(randomized)),
+               **PROBE_CONFIGS.get(config, {}))
 
 
 @functools.lru_cache(maxsize=32)
