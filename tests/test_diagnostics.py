@@ -237,10 +237,13 @@ def test_cli_writes_json_and_png(graft_run):
     assert os.path.getsize(os.path.join(D.ROOT, res["plot"])) > 10_000
     pics = res["pictures"]["checkpoints"]  # --pictures 4 (the default): one PNG per kept checkpoint
     assert [c["step"] for c in pics] == [1, 2] and len(res["pictures"]["frames"]) == 4
+    assert res["pictures"]["maps_file"] == "diagnostics_pictures.npz" and "maps" not in pics[0]
+    maps = D.picture_maps(str(out))  # beside the JSON, float16
     for c in pics:
         assert not os.path.isabs(c["png"]) and c["png"].endswith(f"attention_step{c['step']}.png")
         assert os.path.getsize(os.path.join(D.ROOT, c["png"])) > 10_000
-        assert np.asarray(c["maps"]).shape == (4, 1, 3, *GRID)
+        assert maps[c["step"]].shape == (4, 1, 3, *GRID)
+        np.testing.assert_allclose(maps[c["step"]].sum((-2, -1)), 1.0, rtol=3e-3)  # each view's map sums to 1
     from benchmarks.run.experiment import diagnostics_markdown  # report.md's lines read this very file
 
     text = diagnostics_markdown(res)

@@ -3,7 +3,11 @@ every other member stays byte for byte, and a second run drops nothing."""
 
 import importlib.util
 import os
+import shutil
+import subprocess
 import zipfile
+
+import pytest
 
 SPEC = importlib.util.spec_from_file_location(
     "slim_wheels", os.path.join(os.path.dirname(__file__), "..", "benchmarks", "gpu", "slim_wheels.py"))
@@ -28,3 +32,19 @@ def test_slim_drops_the_prefixes_from_the_archive_and_its_record(tmp_path):
         lines = z.read("mujoco-3.17.0.dist-info/RECORD").decode().splitlines()
     assert [line.split(",")[0] for line in lines] == [*kept, "mujoco-3.17.0.dist-info/RECORD"]
     assert slim_wheels.slim(str(path), slim_wheels.DROPPED["mujoco-3.*.whl"]) == (0, 0)
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_tracked_tree_leaves_room_for_the_wheels_in_the_device_carry():
+    """Every tracked file plus the slimmed wheels fit the GPU machine's 64 MiB carry: a commit of results or
+    assets past it would have the next device call refused (the 2026-12-25 session's diagnostics JSONs
+    and two experiment asset pairs did, until maps_beside moved the attention maps into npz files)."""
+    root = os.path.join(os.path.dirname(__file__), "..")
+    try:
+        names = subprocess.run(["git", "ls-files", "-z"], cwd=root, capture_output=True, check=True).stdout
+    except subprocess.CalledProcessError:
+        pytest.skip("not a git checkout")
+    paths = [os.path.join(root, n) for n in names.decode().split("\0") if n]
+    tracked = sum(os.path.getsize(p) for p in paths if os.path.isfile(p))
+    assert tracked + slim_wheels.SLIM_WHEELS_BYTES <= slim_wheels.CARRY_LIMIT, (
+        f"tracked {tracked / 2**20:.1f} MiB + wheels {slim_wheels.SLIM_WHEELS_BYTES / 2**20:.1f} MiB > 64 MiB")

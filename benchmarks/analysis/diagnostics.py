@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import functools
+import json
 import os
 import sys
 from collections.abc import Mapping, Sequence
@@ -54,7 +55,7 @@ from jaxtyping import Array, Bool, Float, Int
 import hosts
 from benchmarks import policy
 from benchmarks.analysis.attention_pictures import PICTURE_CMAP, PICTURE_SCALE, attention_overlay
-from benchmarks.data.fileio import write_json
+from benchmarks.data.fileio import atomic_open, write_json
 from benchmarks.policy import cell_masks as _cell_masks
 from benchmarks.policy import load_policy, target_cells
 from benchmarks.run.evaluate import seed_batches
@@ -466,7 +467,7 @@ def plot_attention(diag: Mapping[str, Any], frames: Mapping[str, Any], prefix: s
     pic["colour_max"] = vmax
     paths = []
     for ck in pic["checkpoints"]:
-        maps = np.asarray(ck["maps"], np.float64)  # [F M V gh gw], as the JSON keeps them
+        maps = np.asarray(ck["maps"], np.float64)  # [F M V gh gw] (its JSON keeps them in maps_beside's npz)
         canvas = np.ones((H, W, 3))
         for f in range(len(idx)):
             for m in range(len(blocks)):
@@ -500,6 +501,28 @@ def plot_attention(diag: Mapping[str, Any], frames: Mapping[str, Any], prefix: s
         ck["png"], ck["layout"] = path, {"rows": rows, "cols": cols, "panel_hw": [ph, pw], "size_hw": [H, W]}
         paths.append(path)
     return paths
+
+
+def maps_beside(diag: dict[str, Any], path: str) -> dict[str, Any]:
+    """diag as its JSON at path holds it: the pictures' maps go to <path name>_pictures.npz beside it
+    (float16, compressed: a fifteenth of the lists' JSON bytes, which had made the committed results too
+    large for the GPU machine's 64 MiB carry), each checkpoint naming its array (maps_key)."""
+    if "pictures" not in diag:
+        return diag
+    npz = os.path.splitext(path)[0] + "_pictures.npz"
+    cks = diag["pictures"]["checkpoints"]
+    with atomic_open(npz, "wb") as f:
+        np.savez_compressed(f, **{f"step_{c['step']}": np.asarray(c["maps"], np.float16) for c in cks})
+    kept = [{**{k: v for k, v in c.items() if k != "maps"}, "maps_key": f"step_{c['step']}"} for c in cks]
+    return {**diag, "pictures": {**diag["pictures"], "maps_file": os.path.basename(npz), "checkpoints": kept}}
+
+
+def picture_maps(path: str) -> dict[int, np.ndarray]:
+    """{step: maps [F M V gh gw] float32} of the diagnostics JSON at path (maps_beside's npz)."""
+    with open(path) as f:
+        pic = json.load(f)["pictures"]
+    with np.load(os.path.join(os.path.dirname(path), pic["maps_file"])) as z:
+        return {c["step"]: z[c["maps_key"]].astype(np.float32) for c in pic["checkpoints"]}
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -591,7 +614,7 @@ def run(
              "device": str(jax.devices()[0]), "date": datetime.datetime.now().isoformat(timespec="seconds"),
              "seeds": seeds, "tasks": list(tasks), "configs": list(configs),
              "checkpoint": fingerprint(meta)}
-    write_json(path, diag)
+    write_json(path, maps_beside(diag, path))
     ro, at = diag["readout"], diag["attention"]
     print(f"readout R2 of target - EE: bank {ro['bank']['r2']:.3f}, prefix_out {ro['prefix_out']['r2']:.3f}, "
           f"prefix_embed {ro['prefix_embed']['r2']:.3f}")

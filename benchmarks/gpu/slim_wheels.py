@@ -5,7 +5,9 @@ the device's 64 MiB carry:
 
 mujoco's wheel carries the experimental Studio viewer (about 16 of its 27 MB: `mujoco/experimental/`),
 and mujoco-mjx's its own test models (`mujoco/mjx/test_data/`, 6.5 of 7.2 MB). Neither is imported by
-`import mujoco` or `from mujoco import mjx` (their optional viewers are try-imported). Each slimmed
+`import mujoco` or `from mujoco import mjx` (their optional viewers are try-imported); nor are the Filament
+renderer's and the simulate viewer's bindings (`mujoco/_render_filament.*.so`, `mujoco/_simulate.*.so`,
+about 2.4 MB of the slimmed wheel), which only `mujoco.viewer` and `mujoco.mjrf` load. Each slimmed
 wheel keeps its name, its other members byte for byte, and a RECORD without the dropped files.
 """
 
@@ -16,9 +18,16 @@ import os
 import sys
 import zipfile
 
+CARRY_LIMIT = 64 * 2**20  # bytes: the device's working tree, tracked files and carried .whl together
+# the cp312 wheels of DEVELOPERS.md's list after slim() (mujoco 3.17.0 8.6 MB of 11.2), measured 2026-12-25:
+# what the tracked tree must leave room for (tests/test_slim_wheels.py holds the tree to it)
+SLIM_WHEELS_BYTES = 11_189_286
+
 # wheel glob -> member prefixes dropped from it
 DROPPED = {
-    "mujoco-3.*.whl": ("mujoco/experimental/",),
+    # + the Filament renderer and the native simulate viewer's bindings (4.9 + 1.0 MB unpacked): only
+    # mujoco.viewer and mujoco.mjrf import them; this project renders with its own JAX ray caster
+    "mujoco-3.*.whl": ("mujoco/experimental/", "mujoco/_render_filament.", "mujoco/_simulate."),
     "mujoco_mjx-3.*.whl": ("mujoco/mjx/test_data/",),
 }
 
