@@ -103,14 +103,19 @@ class BankBuilder(nnx.Module):
     def appearance(self, taps: Sequence[Float[Array, "b v pk c"]]) -> Float[Array, "b v p d"]:
         """phi = W_fuse concat_l(LN(P_l F_l) * gain_l [- mean_tokens] + eta_l) [- mean_tokens], F_l the
         taps pooled onto the grid (pool_taps; the taps themselves when tap_pool is 1)."""
-        cfg = self.cfg
-        parts = []
-        for i, (proj, tap) in enumerate(zip(self.tap_proj, pool_taps(taps, cfg, self.dtype), strict=True)):
-            h = self.tap_norm(proj(tap)) * self.tap_gain[i].astype(self.dtype)
-            if cfg.center_taps:
-                h = _center_tokens(h)
-            parts.append(h + self.layer_embed[i].astype(self.dtype))
-        phi = self.fuse(jnp.concatenate(parts, axis=-1))
+        cfg, dt = self.cfg, self.dtype
+        # One matmul per tap (stacking the taps themselves would copy the widest tensor of the build), then
+        # the L taps stacked [L b v p d] so that norm, gain, centring and eta run once for all of them (at
+        # batch 1 on a GPU the build is launch-bound: issue 40). Elementwise, per tap, what a loop computes.
+        pooled = pool_taps(taps, cfg, dt)
+        h = jnp.stack([proj(tap) for proj, tap in zip(self.tap_proj, pooled, strict=True)])
+        per_tap = (slice(None), *(None,) * (h.ndim - 2), slice(None))  # [L d] -> [L 1 .. 1 d]
+        h = self.tap_norm(h) * self.tap_gain[...].astype(dt)[per_tap]
+        if cfg.center_taps:
+            h = _center_tokens(h)
+        h = h + self.layer_embed[...].astype(dt)[per_tap]
+        # concat_l h_l along channels == the tap axis moved last and merged with d (l-major, as concat)
+        phi = self.fuse(jnp.moveaxis(h, 0, -2).reshape(*h.shape[1:-1], h.shape[0] * h.shape[-1]))
         return _center_tokens(phi) if cfg.center_fused else phi
 
     def film(self, phi: Float[Array, "... d"], s: Float[Array, "... d"]) -> Float[Array, "... d"]:

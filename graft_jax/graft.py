@@ -43,6 +43,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx, struct
 from jaxtyping import Array, Float
 
@@ -84,11 +85,24 @@ class Graft(nnx.Module):
             ]
         )
 
-    def bank_kv(self, banks: Float[Array, "b v p d"]) -> BankKV:
-        """K/V of every grafted block and view, once per observation (reused by every denoising step)."""
+    def bank_kv(self, banks: Float[Array, "b v p d"], one_matmul: bool | None = None) -> BankKV:
+        """K/V of every grafted block and view, once per observation (reused by every denoising step).
+
+        Fused: the LayerNorm and the key norm run as one pass each for all blocks, and on a GPU every
+        block's and view's W_K and W_V as ONE batched matmul over the weights concatenated inside the
+        call (the parameter tree, so every checkpoint, is unchanged): at batch 1 a GPU's bank build is
+        launch-bound (issue 40: 19.5x its floor on an H200), and this was 4M matmuls, each with its
+        norms. On the CPU, which launches nothing, the matmuls stay per block on the stored weights: XLA's
+        CPU runs a batched matmul ~1.6x slower than the same matmuls apart. The uncached path
+        (InjectionBlock.bank_kv) runs the same function on one block. one_matmul: None, by the backend
+        (True off the CPU); tests and benchmarks set it to run either path anywhere.
+        """
         check_banks(banks, self.cfg)
-        kvs = [blk.bank_kv(banks) for blk in self.blocks]
-        return BankKV(k=tuple(k for k, _ in kvs), v=tuple(v for _, v in kvs))
+        cas = [[blk.primary] + ([blk.aux] if blk.aux is not None else []) for blk in self.blocks]
+        one = _launch_bound() if one_matmul is None else one_matmul
+        k, v = _fused_bank_kv(cas, banks.astype(self.dtype), self.cfg, one_matmul=one)
+        m = self.cfg.num_blocks
+        return BankKV(k=tuple(k[:, i] for i in range(m)), v=tuple(v[:, i] for i in range(m)))
 
     def delta(self, i: int, H: Float[Array, "b t host"], kv: BankKV) -> Float[Array, "b t host"]:
         """Delta of grafted block i (0..M-1) from cached bank K/V."""
@@ -210,7 +224,7 @@ class InjectionBlock(nnx.Module):
 
     def __init__(self, cfg: GraftConfig, *, rngs: nnx.Rngs, dtype, param_dtype):
         d, n_aux, paper = cfg.width, cfg.num_views - 1, cfg.mode == "paper"
-        self.rho, self.dtype, self.n_aux = cfg.residual_scale, dtype, n_aux
+        self.rho, self.dtype, self.n_aux, self.cfg = cfg.residual_scale, dtype, n_aux, cfg
         self.primary = CrossAttention(
             1, cfg, kv_bias=paper, out_bias=paper, rngs=rngs, param_dtype=param_dtype
         )
@@ -230,12 +244,10 @@ class InjectionBlock(nnx.Module):
             self.bridge_down = self.bridge_up = None
 
     def bank_kv(self, banks: Float[Array, "b v p d"]) -> tuple[Array, Array]:
-        banks = banks.astype(self.dtype)
-        k, v = self.primary.bank_kv(banks[:, :1])
-        if self.aux is not None:
-            ka, va = self.aux.bank_kv(banks[:, 1:])
-            k, v = jnp.concatenate([k, ka], axis=1), jnp.concatenate([v, va], axis=1)
-        return k, v
+        """This block's K/V [b v p h k]: Graft.bank_kv's fused code on one block (one implementation)."""
+        cas = [[self.primary] + ([self.aux] if self.aux is not None else [])]
+        k, v = _fused_bank_kv(cas, banks.astype(self.dtype), self.cfg, one_matmul=_launch_bound())
+        return k[:, 0], v[:, 0]
 
     def __call__(
         self, H: Float[Array, "b t host"], k: Array, v: Array, primary_probs: Array | None = None
@@ -285,7 +297,7 @@ class CrossAttention(nnx.Module):
     ):
         d, h = cfg.width, cfg.num_heads
         self.heads, self.gain_max, self.qk_norm = h, cfg.logit_gain_max, cfg.qk_norm
-        self.logit_scale, self.center_keys = cfg.logit_scale, cfg.center_keys
+        self.logit_scale = cfg.logit_scale
         self.log_gain = cfg.logit_gain_param == "log"
         lecun = nnx.initializers.lecun_normal()
         ones = lambda *s: nnx.Param(jnp.ones(s, param_dtype))  # noqa: E731
@@ -303,20 +315,6 @@ class CrossAttention(nnx.Module):
         self.k_head_scale = ones(n, d // h) if cfg.qk_norm else None
         g0 = math.log(cfg.logit_gain_init) if self.log_gain else cfg.logit_gain_init  # "log": s = ln g
         self.logit_gain = nnx.Param(jnp.full((n, h), g0, param_dtype))
-
-    def bank_kv(self, banks: Float[Array, "b n p d"]) -> tuple[Array, Array]:
-        dt = banks.dtype
-        x = _layer_norm(banks, self.kv_ln_scale[...], _opt(self.kv_ln_bias), dt)
-        if self.center_keys:
-            x_keys = _layer_norm(_center_tokens(banks), self.kv_ln_scale[...], _opt(self.kv_ln_bias), dt)
-        else:
-            x_keys = x
-        k = _linear(x_keys, self.w_k[...], _opt(self.b_k), dt)
-        v = _linear(x, self.w_v[...], _opt(self.b_v), dt)
-        k, v = _split_heads(k, self.heads), _split_heads(v, self.heads)
-        if self.qk_norm:
-            k = _rms_heads(k, self.k_head_scale[...])
-        return k, v
 
     def __call__(
         self, q: Float[Array, "b n t d"], k: Array, v: Array, probs: Array | None = None
@@ -350,6 +348,78 @@ class CrossAttention(nnx.Module):
 
 
 # ----------------------------------------------------------------------------- helpers
+def _launch_bound() -> bool:
+    """Whether the backend pays per kernel launched (GPU, TPU): then Graft.bank_kv runs one matmul."""
+    return jax.default_backend() != "cpu"
+
+
+def _fused_bank_kv(
+    cas: list[list[CrossAttention]], x: Float[Array, "b v p d"], cfg: GraftConfig, one_matmul: bool
+) -> tuple[Float[Array, "b m v p h k"], Float[Array, "b m v p h k"]]:
+    """(K, V) of M blocks at once; cas[i] = block i's cross-attentions whose views, concatenated, are the
+    bank's v views (primary, then the auxiliary stack). Per block and view: N(B) (LayerNorm, float32
+    statistics; of the token-centred bank for the keys with center_keys), W_K, W_V (+ biases in paper
+    mode), the key head norm nu. The statistics are per token, so shared by the blocks and computed once;
+    N's scale and bias, W_K, W_V and nu's scale are block i's. N(0) = 0, so zero banks give K = V = 0
+    in strict mode. one_matmul: W_K and W_V of every block and view in one batched matmul over their
+    weights concatenated (one copy of them); else one matmul per cross-attention module and K or V, on
+    the stored weights."""
+
+    def stacked(*names: str) -> Array | None:
+        """[(len(names)) m v ...] of every block's and view's parameters named, ONE concatenate of the
+        whole arrays (one copy of the weights; a stack of stacks, or slices, copy them again); None for
+        an absent (bias-free) one."""
+        if getattr(cas[0][0], names[0]) is None:
+            return None
+        y = jnp.concatenate([getattr(ca, n)[...] for n in names for row in cas for ca in row], axis=0)
+        return y.reshape(*((len(names),) if len(names) > 1 else ()), len(cas), -1, *y.shape[1:])
+
+    dt, heads = x.dtype, cfg.num_heads
+    scale, bias = stacked("kv_ln_scale"), stacked("kv_ln_bias")
+    x_vals = _layer_norm_blocks(x, scale, bias, dt)  # [b m v p d]
+    x_keys = _layer_norm_blocks(_center_tokens(x), scale, bias, dt) if cfg.center_keys else x_vals
+    if not one_matmul:
+        def per_module(x_in: Array, name: str) -> Array:  # [b m v p d]: module by module, view ranges
+            rows = []
+            for i, row in enumerate(cas):
+                starts = np.cumsum([0] + [ca.w_k.shape[0] for ca in row])
+                rows.append(jnp.concatenate([
+                    jnp.einsum("bnpd,nde->bnpe", x_in[:, i, s0:s1], getattr(ca, name)[...].astype(dt))
+                    for ca, s0, s1 in zip(row, starts[:-1], starts[1:], strict=True)], axis=1))
+            return jnp.stack(rows, axis=1)
+
+        k, v = per_module(x_keys, "w_k"), per_module(x_vals, "w_v")
+    else:
+        w = stacked("w_k", "w_v").astype(dt)  # [2 m v d d]: W_K, W_V
+        if cfg.center_keys:  # keys and values read different inputs: batched over (k|v, block, view)
+            y = jnp.einsum("sbmvpd,smvde->sbmvpe", jnp.stack([x_keys, x_vals]), w)
+        else:  # one input for both: batched over (block, view), W_K and W_V its two outputs
+            y = jnp.einsum("bmvpd,smvde->sbmvpe", x_vals, w)
+        k, v = y[0], y[1]
+    b_kv = stacked("b_k", "b_v")  # [2 m v d]
+    if b_kv is not None:
+        b_kv = b_kv.astype(dt)[:, None, :, :, None, :]
+        k, v = k + b_kv[0], v + b_kv[1]
+    k, v = _split_heads(k, heads), _split_heads(v, heads)
+    if cfg.qk_norm:  # _rms_heads with a per-(block, view) scale [m v k]
+        k32 = k.astype(jnp.float32)
+        k = (k32 * jax.lax.rsqrt(jnp.mean(jnp.square(k32), axis=-1, keepdims=True) + _RMS_EPS)).astype(dt)
+        k = k * stacked("k_head_scale").astype(dt)[None, :, :, None, None, :]
+    return k, v
+
+
+def _layer_norm_blocks(x: Array, scale: Array, bias: Array | None, dt) -> Array:
+    """_layer_norm of x [b v p d] under every block's scale (and bias) [m v d] at once: [b m v p d]."""
+    x32 = x.astype(jnp.float32)
+    mu = jnp.mean(x32, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mu), axis=-1, keepdims=True)
+    xhat = ((x32 - mu) * jax.lax.rsqrt(var + _LN_EPS)).astype(dt)
+    y = xhat[:, None] * scale.astype(dt)[None, :, :, None, :]
+    if bias is not None:
+        y = y + bias.astype(dt)[None, :, :, None, :]
+    return y
+
+
 def _center_tokens(x: Array) -> Array:
     """x [b n p d] minus its mean over the p tokens (float32 mean); 0 stays 0."""
     return x - jnp.mean(x.astype(jnp.float32), axis=-2, keepdims=True).astype(x.dtype)

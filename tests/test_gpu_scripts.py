@@ -1,4 +1,5 @@
-"""The one-command GPU scripts (benchmarks/gpu/), run here on the CPU where they need no card.
+"""The one-command GPU scripts (benchmarks/gpu/, benchmarks/perf/gpu_suite.sh), run here on the CPU where
+they need no card.
 
   pytest tests/test_gpu_scripts.py
 """
@@ -7,6 +8,8 @@ import json
 import os
 import subprocess
 import sys
+
+import pytest
 
 from benchmarks.tasks import CONFIGS, TASKS
 
@@ -82,3 +85,86 @@ def test_experiment_runs_the_preset_passes_flags_and_drops_the_taps(tmp_path):
     assert (out / "results.tar").exists() and list(out.glob("assets.tar.part_*"))
     export = (out / "calls.txt").read_text().split("from benchmarks.run.base_asset import export")[1]
     assert "runs/experiment_gpu_taught/{arm}" in export and "command='PRESET=gpu_taught " in export
+
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SUITE = os.path.join(ROOT, "benchmarks/perf/gpu_suite.sh")
+SUITE_PY = r'''#!/usr/bin/env bash
+# gpu_suite.sh's interpreter, faked for the benchmarks and pytest: each call logged, its --out written;
+# install.sh's import check and the versions stage run the real one
+case "$1 $2" in
+  "-m benchmarks.perf."*|"-m pytest")
+    echo "$*" >> "$CALLS"
+    out=$(echo "$*" | sed -n 's/.*--out \([^ ]*\).*/\1/p')
+    [ -n "$out" ] && echo '{}' > "$out"
+    exit 0;;
+esac
+exec "$REAL_PY" "$@"
+'''
+
+
+def _suite(tmp_path, dry: bool) -> tuple[list[str], list[str], str]:
+    """gpu_suite.sh with the faked interpreter: (stages.txt lines, benchmark calls, results.tar names)."""
+    out, fake, calls = tmp_path / "out", tmp_path / "fake_python", tmp_path / "calls.txt"
+    out.mkdir(parents=True)
+    fake.write_text(SUITE_PY)
+    fake.chmod(0o755)
+    env = dict(os.environ, NO_WHEELS="1", PY=str(fake), REAL_PY=sys.executable, CALLS=str(calls),
+               GPU_SUITE_WORK=str(tmp_path / "work"), GPU_SUITE_DRY="1" if dry else "0", JAX_PLATFORMS="cpu")
+    proc = subprocess.run(["bash", SUITE, str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr + proc.stdout
+    stages = (tmp_path / "work" / "results" / "stages.txt").read_text().splitlines()
+    names = subprocess.run(["tar", "-tf", str(out / "results.tar")], capture_output=True, text=True).stdout
+    return stages, calls.read_text().splitlines(), names
+
+
+def test_suite_runs_serve_latency_after_train_step_and_before_pytest(tmp_path):
+    """Both branches of gpu_suite.sh: every stage in order, each under a limit, the serve stage (f) after
+    train_step (e) and before the trace (g) and pytest (h), on the tracked GPU-trained graft, at 1 client,
+    with its in-process reference; its JSON lands in results.tar."""
+    for dry in (True, False):
+        stages, calls, names = _suite(tmp_path / str(dry), dry)
+        assert [s.split()[0] for s in stages] == list("abcdefgh"), stages
+        assert all(" rc=0 " in s for s in stages[:6]), stages  # g, pack_trace: no trace was written
+        assert stages[7] == "h skipped: dry run" if dry else " rc=0 " in stages[7]
+        mods = [c.split()[1] for c in calls]
+        want = ["host_latency", "graft_bench", "sim_bench", "train_step", "serve_latency"]
+        assert mods == [f"benchmarks.perf.{m}" for m in want] + ([] if dry else ["pytest"]), mods
+        serve = calls[4].split()
+        assert serve[serve.index("--checkpoint") + 1] == "benchmarks/assets/experiment_gpu_taught_graft"
+        assert serve[serve.index("--clients") + 1 : serve.index("--clients") + 3] == ["1", "--batch-sizes"]
+        assert int(serve[serve.index("--in-process-requests") + 1]) >= (3 if dry else 100)
+        json_name = "serve_latency.json" if dry else "serve_latency_gpu.json"
+        assert f"results/{json_name}" in names and "results/f.txt" in names
+
+
+def test_dry_serve_stage_runs_and_reports_the_in_process_ratio(tmp_path):
+    """The dry run's serve stage for real, on the CPU: the server process on the tracked graft, one client,
+    then the same chunk in this process; the JSON holds both and their ratio. The checkpoint and flags
+    are the suite's own (read from its dry run), so the stage the GPU runs is the one that parses here."""
+    _, calls, _ = _suite(tmp_path / "suite", dry=True)
+    args = calls[4].split()[2:]
+    out = tmp_path / "serve.json"
+    args[args.index("--out") + 1] = str(out)
+    env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)
+    proc = subprocess.run([sys.executable, "-m", "benchmarks.perf.serve_latency", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rec = json.loads(out.read_text())
+    server = rec["server"]
+    assert server["grafted"] and server["mode"] == "graft" and server["batch_sizes"] == [1]
+    one, local = rec["concurrency"]["1"], rec["in_process"]
+    assert one["requests"] == 3 and local["requests"] == 3
+    assert 0 < local["p50_ms"] <= local["p99_ms"]
+    assert rec["p99_over_in_process"] == one["round_trip"]["p99_ms"] / local["p50_ms"]
+
+
+@pytest.mark.parametrize("argv,field", [(["--in-process-requests=-1"], "in_process_requests"),
+                                        (["--clients", "0"], "clients")])
+def test_serve_latency_refuses_bad_counts_naming_the_field(argv, field):
+    """Refused before the server starts (no process, no compile)."""
+    from benchmarks.perf import serve_latency
+
+    with pytest.raises(ValueError, match=field):
+        serve_latency.main(argv)

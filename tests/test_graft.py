@@ -315,7 +315,51 @@ def test_cached_kv_equals_uncached():
     assert kv.k[1].shape == (2, 3, 6, 2, 8) and kv.v[1].shape == (2, 3, 6, 2, 8)
     cached, uncached = deltas(g, H, banks), deltas(g, H, banks, cached=False)
     assert np.abs(cached).max() > 1e-3
-    np.testing.assert_array_equal(cached, uncached)
+    # Not bitwise: Graft.bank_kv runs every block's K/V as one matmul batched over the M blocks, the
+    # uncached path one block's; XLA's CPU dot sums those in another order (~1 ulp; eager vs jit differ
+    # as much). Both go through one function, _fused_bank_kv.
+    np.testing.assert_allclose(cached, uncached, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("one_matmul", [True, False])
+@pytest.mark.parametrize("mode,center_keys,qk_norm", [("strict", False, True), ("paper", True, True),
+                                                      ("paper", False, False)])
+def test_fused_bank_kv_matches_float64_reference_per_block_in_one_matmul(mode, center_keys, qk_norm,
+                                                                         one_matmul):
+    """Graft.bank_kv (every block's K/V at once): each block's and view's K = nu(W_K N(B) [+ b_K]) and
+    V = W_V N(B) [+ b_V] of the float64 reference, its own parameters (M = 3: the stacking order is
+    tested), on both paths: one_matmul (the GPU's: weights concatenated inside jit) in ONE dot op of the
+    compiled HLO, else (the CPU's) 4 per block; strict zero banks: K = V = 0 bitwise."""
+    from benchmarks.perf.graft_ops import count_ops
+
+    cfg = dataclasses.replace(small_cfg(n=3, d=16, heads=2, m=3, mode=mode), center_keys=center_keys,
+                              qk_norm=qk_norm)
+    g = random_graft(cfg, 4, std=0.2)  # nonzero biases in paper mode
+    _, banks = _inputs(cfg, 5)
+    fn = jax.jit(lambda s, b: nnx.merge(nnx.graphdef(g), s).bank_kv(b, one_matmul=one_matmul))
+    kv = fn(nnx.state(g), banks)
+    hd = cfg.width // cfg.num_heads
+    B = np.asarray(banks, np.float64)
+    to64 = lambda t: jax.tree.map(lambda a: np.asarray(a, np.float64), t)  # noqa: E731
+    for i in range(cfg.num_blocks):
+        p = to64(nnx.state(g.blocks[i], nnx.Param).to_pure_dict())
+        for view in range(cfg.num_views):
+            ca, j = (p["primary"], 0) if view == 0 else (p["aux"], view - 1)
+            par = lambda name: ca[name][j] if name in ca else 0.0  # noqa: B023, E731 -- absent bias == 0
+            bank = B[:, view]
+            kin = bank - bank.mean(-2, keepdims=True) if center_keys else bank
+            ln_scale, ln_bias = par("kv_ln_scale"), par("kv_ln_bias")
+            k = (_ref_ln(kin, ln_scale, ln_bias) @ par("w_k") + par("b_k")).reshape(2, -1, 2, hd)
+            if qk_norm:
+                k = k / np.sqrt((k**2).mean(-1, keepdims=True) + 1e-6) * par("k_head_scale")
+            v = (_ref_ln(bank, ln_scale, ln_bias) @ par("w_v") + par("b_v")).reshape(2, -1, 2, hd)
+            np.testing.assert_allclose(np.asarray(kv.k[i][:, view]), k, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(np.asarray(kv.v[i][:, view]), v, rtol=1e-5, atol=1e-5)
+    hlo = fn.lower(nnx.state(g), banks).compile().as_text()
+    assert count_ops(hlo)["dots"] == (1 if one_matmul else 4 * cfg.num_blocks)
+    if mode == "strict":
+        zero = fn(nnx.state(g), jnp.zeros_like(banks))
+        assert all(np.all(np.asarray(x).view(np.uint32) == 0) for x in zero.k + zero.v)
 
 
 def test_jit_vmap_grad_through_bank_and_graft():

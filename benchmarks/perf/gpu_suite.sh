@@ -13,8 +13,11 @@
 #   d  sim_bench at batch 1, 64, 256, 1024, 4096
 #   e  train_step pi05_gpu (its benchmarks.run.train preset: bf16, batch 128): samples/s, step time, MFU
 #      against 800 TFLOP/s, peak memory
-#   f  the trace packed: its .xplane.pb files only, OUT/trace.tar.gz, dropped if over 16 MB
-#   g  pytest -q -x of tests/ with JAX_PLATFORMS unset, for what is left (stops at the first failure; not the
+#   f  serve_latency of the GPU-trained grafted dit_mini (benchmarks/assets/experiment_gpu_taught_graft,
+#      the experiment's policy; a host whose load and compile fit the stage's share): p99 round trip at 1
+#      client over the same chunk's in-process latency (issue 40: <= 1.2x), one compiled batch size
+#   g  the trace packed: its .xplane.pb files only, OUT/trace.tar.gz, dropped if over 16 MB
+#   h  pytest -q -x of tests/ with JAX_PLATFORMS unset, for what is left (stops at the first failure; not the
 #      notebooks, whose jupytext the GPU image lacks)
 # OUT gets 3 files: results.tar (results/: every stage's JSON and stdout, stages.txt with each stage's rc,
 # wall and limit; rewritten after every stage, so a kill keeps what finished), log.txt (everything),
@@ -25,7 +28,7 @@ OUT=$(realpath "${1:?usage: gpu_suite.sh OUT_DIR}")
 DRY=${GPU_SUITE_DRY:-0}
 BUDGET_S=${BUDGET_S:-540}
 START=$(date +%s)
-WORK=/tmp/gpu_suite
+WORK=${GPU_SUITE_WORK:-/tmp/gpu_suite}  # scratch (a test points it elsewhere)
 RES=$WORK/results
 rm -rf "$WORK" && mkdir -p "$RES" "$WORK/trace"
 source "$(dirname "$0")/../gpu/install.sh"  # wheels, PYTHONPATH, OUT/log.txt, versions; sets PY
@@ -80,6 +83,7 @@ pack_trace() {  # the xplane protos alone (what TensorBoard / xprof read), at mo
 export -f versions pack_trace
 export OUT WORK RES PY
 M="$PY -m benchmarks.perf"
+SERVE_CKPT=benchmarks/assets/experiment_gpu_taught_graft  # tracked, so it travels with the working tree
 if [ "$DRY" = 1 ]; then  # the CPU: tiny presets and batches, every stage but pytest
   stage a 60 versions
   stage b 600 $M.host_latency --preset pi05_tiny --batch 1 2 --quick --out "$RES/host_latency.json" \
@@ -87,8 +91,10 @@ if [ "$DRY" = 1 ]; then  # the CPU: tiny presets and batches, every stage but py
   stage c 300 $M.graft_bench --quick --dtypes float32 --out "$RES/graft_bench.json"
   stage d 400 $M.sim_bench --quick --batches 1 2 --out-dir "$RES"
   stage e 400 $M.train_step --host pi05_tiny --batch 2 --steps 2 --out "$RES/train_step.json"
-  stage f 30 pack_trace
-  echo "g skipped: dry run" | tee -a "$RES/stages.txt"
+  stage f 300 $M.serve_latency --checkpoint "$SERVE_CKPT" --clients 1 --batch-sizes 1 --num-steps 2 \
+    --requests 3 --in-process-requests 3 --out "$RES/serve_latency.json"
+  stage g 30 pack_trace
+  echo "h skipped: dry run" | tee -a "$RES/stages.txt"
 else
   stage a 30 versions
   stage b 170 $M.host_latency --preset pi05_full --dtype bfloat16 --batch 1 16 \
@@ -96,8 +102,10 @@ else
   stage c 60 $M.graft_bench --out "$RES/graft_bench.json"
   stage d 80 $M.sim_bench --batches 1 64 256 1024 4096 --out-dir "$RES"
   stage e 90 $M.train_step --host pi05_gpu --steps 20 --out "$RES/train_step_pi05_gpu.json"
-  stage f 15 pack_trace
-  stage g 600 env -u JAX_PLATFORMS "$PY" -m pytest -q -x tests --ignore=tests/test_notebooks.py
+  stage f 75 $M.serve_latency --checkpoint "$SERVE_CKPT" --clients 1 --batch-sizes 1 --requests 100 \
+    --in-process-requests 100 --out "$RES/serve_latency_gpu.json"
+  stage g 15 pack_trace
+  stage h 600 env -u JAX_PLATFORMS "$PY" -m pytest -q -x tests --ignore=tests/test_notebooks.py
 fi
 pack
 echo "total wall $(( $(date +%s) - START )) s; OUT: $(ls "$OUT" | tr '\n' ' ')"

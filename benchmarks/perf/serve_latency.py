@@ -12,6 +12,12 @@ its batch, batching window included), inference (the batch's actor call) and the
 reply packing, event-loop scheduling). p50 / p99 of each and requests/s per concurrency; JSON under
 benchmarks/results/ with the command, device, versions and date. The observation is synthetic but of
 the checkpoint's real layout and size (3 views of RGB + metric depth, K, rigid T, state, prompt).
+
+Once the server has stopped (one process on the device at a time: a GPU process preallocates most of its
+memory), the same chunk runs in this process (--in-process-requests, 0: skipped): the server's own infer
+(stack, keys, the actor, the copy back) at batch 1 on the same observation, no socket, no queue.
+`p99_over_in_process` is the round trip's p99 at 1 client over that in-process p50 (issue 40's serving
+target: <= 1.2 on the GPU).
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ import numpy as np
 import tyro
 import websockets
 
-from benchmarks import wire
+from benchmarks import policy, wire
 from benchmarks.run import serve
 
 PARTS = ("round_trip", "serialisation", "queueing", "inference", "other")
@@ -46,6 +52,7 @@ class ServeLatencyArgs:
     num_steps: int = 10  # Euler steps per chunk
     batch_sizes: tuple[int, ...] = (1, 2, 4, 8, 16)
     batch_window_ms: float = 5.0
+    in_process_requests: int = 20  # timed in-process chunks at batch 1 after the server stops; 0: none
     quick: bool = False
     """batch sizes 1, 4, 16 and 10 / 5 / 3 requests per client at 1 / 4 / 16 clients, for the CPU"""
     out: str | None = None
@@ -109,6 +116,23 @@ def _split(client: dict, server: dict) -> dict:
     return rec
 
 
+def in_process(checkpoint: str, num_steps: int, n_requests: int) -> dict:
+    """p50 / p99 (ms) of the server's infer at batch 1 called in this process, after one compiling call."""
+    if n_requests < 1:
+        raise ValueError(f"in_process_requests: expected >= 1 here, got {n_requests}")
+    server = serve.PolicyServer(policy.load_policy(checkpoint), num_steps=num_steps, batch_sizes=(1,))
+    # the bytes a client sends, decoded and validated as the server does: the same frame it infers on
+    frame = wire.parse_observation(wire.decode_message(wire.packb(observation(server.metadata))), server.spec)
+    server.infer([frame], [0])  # compile
+    ms = []
+    for i in range(n_requests):
+        t0 = time.perf_counter()
+        server.infer([frame], [i + 1])
+        ms.append(1e3 * (time.perf_counter() - t0))
+    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+            "requests": n_requests}
+
+
 def summarise(records: list[dict], wall: float) -> dict:
     row = {p: {"p50_ms": float(np.percentile([r[p] for r in records], 50)),
                "p99_ms": float(np.percentile([r[p] for r in records], 99))} for p in PARTS}
@@ -120,6 +144,10 @@ def summarise(records: list[dict], wall: float) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     args = tyro.cli(ServeLatencyArgs, args=argv, description=__doc__.splitlines()[0])
+    if args.in_process_requests < 0:
+        raise ValueError(f"in_process_requests: expected >= 0, got {args.in_process_requests}")
+    if not args.clients or min(args.clients) < 1:
+        raise ValueError(f"clients: expected positive ints, got {args.clients}")
     sizes = (1, 4, 16) if args.quick else args.batch_sizes
     per_client = {1: 10, 4: 5, 16: 3} if args.quick else {}
     t0 = time.perf_counter()
@@ -138,7 +166,7 @@ def main(argv: list[str] | None = None) -> dict:
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(120)
-    dev = jax.devices()[0]
+    dev = jax.devices()[0]  # here, not before: the server has let go of the device
     report = {
         "command": "python -m benchmarks.perf.serve_latency "
         + " ".join(argv if argv is not None else sys.argv[1:]),
@@ -152,11 +180,18 @@ def main(argv: list[str] | None = None) -> dict:
         "load_average_1min": os.getloadavg()[0],  # CPU runs on the shared machine are contended
         "startup_seconds": startup_s,  # load + compile every batch size, until the server listens
         "concurrency": rows,
+        "in_process": None,  # the server's infer at batch 1 in this process (module docstring)
+        "p99_over_in_process": None,
     }
     name = Path(args.checkpoint.rstrip("/")).name
     out = Path(args.out or f"benchmarks/results/serve_latency_{name}_{dev.platform}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
+    out.write_text(json.dumps(report, indent=2))  # now and again below: a run cut off keeps the served part
+    if args.in_process_requests:
+        local = report["in_process"] = in_process(args.checkpoint, args.num_steps, args.in_process_requests)
+        if "1" in rows:
+            report["p99_over_in_process"] = rows["1"]["round_trip"]["p99_ms"] / local["p50_ms"]
+        out.write_text(json.dumps(report, indent=2))
     _print(report)
     print(f"wrote {out}")
     return report
@@ -171,6 +206,11 @@ def _print(report: dict) -> None:
     for n, row in report["concurrency"].items():
         parts = " | ".join(f"{row[p]['p50_ms']:.1f} / {row[p]['p99_ms']:.1f}" for p in PARTS)
         print(f"| {n} | {row['requests_per_s']:.2f} | {row['mean_batch_size']:.1f} | {parts} |")
+    if report["in_process"]:
+        ip = report["in_process"]
+        ratio = report["p99_over_in_process"]
+        print(f"in process, batch 1: p50 {ip['p50_ms']:.1f} / p99 {ip['p99_ms']:.1f} ms"
+              + (f"; round trip p99 at 1 client / in-process p50: {ratio:.3f}" if ratio else ""))
 
 
 if __name__ == "__main__":
