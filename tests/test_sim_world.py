@@ -235,7 +235,8 @@ def test_geometry_probe_config_varies_the_overhead_field_of_view_and_the_pixels_
 
     cfg = PROBE_CONFIGS["randomized_geometry"]
     env, base_env = make_env("touch_top", "randomized_geometry"), make_env("touch_top", "randomized")
-    assert (env.camera_jitter, env.fovy_jitter) == (cfg["camera_jitter"], cfg["fovy_jitter"]) == ((0.12, 12.0), 8.0)
+    assert (env.camera_jitter, env.fovy_jitter) == (cfg["camera_jitter"], cfg["fovy_jitter"])
+    assert (env.camera_jitter, env.fovy_jitter) == ((0.12, 12.0), 8.0)
     keys = jax.random.split(jax.random.PRNGKey(7), 8)
     geo, base = (sim_jit(jax.vmap(e.reset))(keys) for e in (env, base_env))
     np.testing.assert_array_equal(np.asarray(geo.data.qpos), np.asarray(base.data.qpos))
@@ -255,17 +256,17 @@ def test_geometry_probe_config_varies_the_overhead_field_of_view_and_the_pixels_
     h, w = depth.shape[1:]
     uv1 = np.stack([*np.meshgrid(np.arange(w), np.arange(h)), np.ones((h, w))], -1).reshape(-1, 3)
     f45 = (h / 2) / np.tan(np.deg2rad(W.OVERHEAD_FOVY) / 2)
+
+    def table_points(i, table, focal):  # world points of world i's table pixels through a K of this focal
+        Kinv = np.linalg.inv(np.array([[focal, 0, K[i, 0, 2]], [0, focal, K[i, 1, 2]], [0, 0, 1]]))
+        cam = (uv1[table] @ Kinv.T) * depth[i].reshape(-1)[table, None]
+        return cam @ T[i, :3, :3].T + T[i, :3, 3]
+
     for i in range(len(keys)):
         f = (h / 2) / np.tan(np.deg2rad(fovy[i, 0]) / 2)
         np.testing.assert_allclose(K[i, 0, 0], f, rtol=1e-5)
         table = (seg[i].reshape(-1) == env.world.table_geom) & (depth[i].reshape(-1) > 0)
         assert table.sum() > 0.5 * h * w
-
-        def table_height(focal):
-            Kinv = np.linalg.inv(np.array([[focal, 0, K[i, 0, 2]], [0, focal, K[i, 1, 2]], [0, 0, 1]]))
-            cam = (uv1[table] @ Kinv.T) * depth[i].reshape(-1)[table, None]
-            return cam @ T[i, :3, :3].T + T[i, :3, 3]
-
-        np.testing.assert_allclose(table_height(f)[:, 2], table_z[i], atol=1e-3)
+        np.testing.assert_allclose(table_points(i, table, f)[:, 2], table_z[i], atol=1e-3)
         if abs(fovy[i, 0] - W.OVERHEAD_FOVY) > 3.0:
-            assert np.abs(table_height(f45)[:, 2] - table_z[i]).max() > 5e-3
+            assert np.abs(table_points(i, table, f45)[:, 2] - table_z[i]).max() > 5e-3

@@ -46,5 +46,6 @@ def test_tracked_tree_leaves_room_for_the_wheels_in_the_device_carry():
         pytest.skip("not a git checkout")
     paths = [os.path.join(root, n) for n in names.decode().split("\0") if n]
     tracked = sum(os.path.getsize(p) for p in paths if os.path.isfile(p))
-    assert tracked + slim_wheels.SLIM_WHEELS_BYTES <= slim_wheels.CARRY_LIMIT, (
-        f"tracked {tracked / 2**20:.1f} MiB + wheels {slim_wheels.SLIM_WHEELS_BYTES / 2**20:.1f} MiB > 64 MiB")
+    wheels = slim_wheels.SLIM_WHEELS_BYTES
+    assert tracked + wheels <= slim_wheels.CARRY_LIMIT, (
+        f"tracked {tracked / 2**20:.1f} MiB + wheels {wheels / 2**20:.1f} MiB > 64 MiB")
