@@ -29,18 +29,34 @@ def hold(pos, grip=0.0, end=10_000):
 
 
 def pick_place(
-    world: W.World, state, arm: int, obj: int, place_centre, t0: int = 0, approach: int = APPROACH
+    world: W.World,
+    state,
+    arm: int,
+    obj: int,
+    place_centre,
+    t0: int = 0,
+    approach: int = APPROACH,
+    carry_z: float = CARRY_Z,
+    weld_offset: bool = False,
 ):
     """Segments of a top-down pick of object obj and place of its centre at place_centre, from step t0.
 
-    The TCP grasps at the object centre; once held, the TCP keeps its measured offset from the object.
+    The TCP grasps at the object centre; once held, the TCP keeps its offset from the object: the one
+    measured now, or with weld_offset the weld's own (its relpose), which leaves out the lag of the soft
+    weld while the TCP moves (up to ~1.5 cm at MAX_SPEED; a placement to 1 cm needs it). The TCP moves
+    between the two at carry_z above the table top.
     """
     d, z = state.data, state.info["table_z"]
     tcp = d.mocap_pos[world.palm_mocap[arm]]
     pos = d.xpos[world.obj_body[obj]]
-    off = jnp.where(held(world, d, obj)[arm], tcp - pos, 0.0)
+    if weld_offset:
+        g = int(np.nonzero(world.graspable == obj)[0][0])
+        measured = -state.params.eq_data[world.weld[arm, g], 3:6]  # relpos = object - TCP at the grasp
+    else:
+        measured = tcp - pos
+    off = jnp.where(held(world, d, obj)[arm], measured, 0.0)
     up = jnp.array([0.0, 0.0, 1.0])
-    carry = z + CARRY_Z
+    carry = z + carry_z
     grasp_at = pos + off
     over_pick = grasp_at.at[2].set(carry)
     place = place_centre + off + up * DROP

@@ -35,9 +35,17 @@ BATCH = 40  # worlds per compiled call: the expert and the random policy on 20 s
 OUT_PATH = os.path.join(os.path.dirname(__file__), "..", "results", "expert_success.json")
 
 
-def evaluate(task: str, config: str, seeds: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """Per-seed episode success (bool [n]) of the expert and of the random policy, in one vmapped batch."""
-    env = make_env(task, config)
+def evaluate(
+    task: str, config: str, seeds: list[int], env: E.Env | None = None, batch: int = BATCH
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-seed episode success (bool [n]) of the expert and of the random policy, in vmapped batches.
+
+    env: an env built elsewhere (a task variant such as RankBySize(metric=True)) instead of make_env's.
+    batch: worlds per compiled call (smaller ones dodge the 2-core CPU's XLA stall: benchmarks.run.evaluate).
+    """
+    if batch < 1:
+        raise ValueError(f"batch: expected >= 1, got {batch}")
+    env = make_env(task, config) if env is None else env
     lo, hi = _action_bounds()
     n_chunks = -(-env.episode_steps // EXECUTE)
 
@@ -54,11 +62,11 @@ def evaluate(task: str, config: str, seeds: list[int]) -> tuple[np.ndarray, np.n
     expert = jnp.arange(2 * len(seeds)) < len(seeds)
     # fixed-size batches (padded): one compile, bounded memory
     fn, n = sim_jit(jax.vmap(run)), keys.shape[0]
-    pad = -n % BATCH
+    pad = -n % batch
     keys = jnp.concatenate([keys, jnp.repeat(keys[:1], pad, 0)])
     expert = jnp.concatenate([expert, jnp.zeros(pad, bool)])
     ok = np.concatenate(
-        [np.asarray(fn(keys[i : i + BATCH], expert[i : i + BATCH])) for i in range(0, n, BATCH)]
+        [np.asarray(fn(keys[i : i + batch], expert[i : i + batch])) for i in range(0, n, batch)]
     )
     return ok[: len(seeds)], ok[len(seeds) : n]
 
