@@ -27,7 +27,7 @@ PLACE_TOL_METRIC = 0.01  # PlaceRelative(metric=True): 1 cm, below the pixel-off
 # a factor 1 + METRIC_STEP), so that the pedestals' depth spread can reorder the apparent (pixel) sizes
 METRIC_HALF, METRIC_STEP = (0.021, 0.024), (0.015, 0.02)
 METRIC_PEDESTAL_TOP, METRIC_PEDESTAL_HALF = (0.02, 0.10), (0.03, 0.04)  # top height; half footprint
-# 1.6 cm above the tallest cube's top for a held cube's bottom; LIFT and LOWER still reach it in time
+# a held cube's bottom passes >= 1.5 cm above the tallest cube's top; LIFT and LOWER still reach it in time
 METRIC_CARRY_Z = 0.19
 HANDOVER_HALF = 0.025  # half side of the target square (the block centre must lie inside)
 HANDOVER_AT = (0.02, 0.0, 0.15)  # handover point (z above the table); both workspaces contain y = 0
