@@ -15,8 +15,8 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
-from jaxtyping import Array, Float
+from flax import nnx, struct
+from jaxtyping import Array, Bool, Float
 
 from graft_jax import geometry
 from graft_jax.config import BankConfig
@@ -177,8 +177,7 @@ def spatial_vector(
     p_hat = geometry.normalize(points, jnp.asarray(frame.centre, ftype), jnp.asarray(frame.scale, ftype))
     parts = [geometry.fourier(p_hat, bands)]
     if mode == "world_hand":
-        anchors = geometry.wrist_anchors(T_cam_to_world, wrist_view_ids)  # [b e 3]
-        rel = points[:, :, :, None, :] - anchors[:, None, None]  # [b v p e 3]
+        rel = hand_relative(points, T_cam_to_world, wrist_view_ids)  # [b v p e 3]
         hand_c, hand_s = jnp.asarray(frame.hand_centres, ftype), jnp.asarray(frame.hand_scales, ftype)
         gamma_rel = geometry.fourier(geometry.normalize(rel, hand_c, hand_s), bands)  # [b v p e 3(2B+1)]
         e, w = gamma_rel.shape[3:]
@@ -187,6 +186,68 @@ def spatial_vector(
     # Invalid cells carry no geometry at all (gamma(0) would not be zero: cos 0 = 1).
     u = jnp.where(m[..., None], u, 0.0)
     return jnp.concatenate([u, m[..., None].astype(ftype)], axis=-1)
+
+
+def hand_relative(
+    points: Float[Array, "b v p 3"], T_cam_to_world: Float[Array, "b v 4 4"], wrist_view_ids: tuple[int, ...]
+) -> Float[Array, "b v p e 3"]:
+    """p - e_k of every cell and end-effector anchor e_k (geometry.wrist_anchors), metres, world axes."""
+    anchors = geometry.wrist_anchors(T_cam_to_world, wrist_view_ids)  # [b e 3]
+    return points[:, :, :, None, :] - anchors[:, None, None]
+
+
+@struct.dataclass
+class BankGeometry:
+    """Where each bank cell is, for the graft's geometric logit bias (GraftConfig.geometric_bias).
+
+    points [b v p e 3]: the cell's metric point relative to each end-effector anchor, p - e_k (the quantity
+    the bank Fourier-encodes with coordinates "world_hand", before its normalisation), 0 where invalid;
+    valid [b v p]: the bank's depth mask m (invalid cells get no attention under the bias).
+    """
+
+    points: Float[Array, "b v p e 3"]
+    valid: Bool[Array, "b v p"]
+
+
+def bank_geometry(
+    depth: Float[Array, "b v gh gw"],
+    K: Float[Array, "b v 3 3"],
+    T_cam_to_world: Float[Array, "b v 4 4"],
+    cfg: BankConfig,
+    wrist_view_ids: tuple[int, ...] = WRIST_VIEW_IDS,
+) -> BankGeometry:
+    """BankGeometry of grid depth (metres, on cfg.grid_hw), float32 or wider, from the same back-projection
+    as spatial_vector's world points whatever cfg.coordinates encodes (the bias always measures in metres
+    from the hands). Once per observation, like the banks."""
+    ftype = jnp.result_type(depth.dtype, K.dtype, T_cam_to_world.dtype, jnp.float32)
+    _expect(depth, "depth", (None, None, *cfg.grid_hw), "b v gh gw (metres, already on the grid)")
+    depth, K, T_cam_to_world = (x.astype(ftype) for x in (depth, K, T_cam_to_world))
+    points, _, m = geometry.grid_geometry(depth, K, T_cam_to_world, cfg.image_hw, cfg.max_depth)
+    rel = hand_relative(points, T_cam_to_world, tuple(wrist_view_ids))
+    return BankGeometry(points=jnp.where(m[..., None, None], rel, 0.0), valid=m)
+
+
+def zero_geometry(cfg: BankConfig, batch: int) -> BankGeometry:
+    """Every cell valid and at every end effector (bank-off: no bank, so no geometry to tell cells apart;
+    the bias is then the same on every cell)."""
+    cells = (batch, cfg.num_views, cfg.num_tokens)
+    points = jnp.zeros((*cells, cfg.num_anchors, 3), jnp.float32)
+    return BankGeometry(points=points, valid=jnp.ones(cells, bool))
+
+
+def check_geometry(geo: BankGeometry | None, cfg: BankConfig, batch: int) -> None:
+    """geo fits banks of this batch (ValueError naming the field); static, so it also runs under jit."""
+    if not isinstance(geo, BankGeometry):
+        raise ValueError(f"geometry: the graft's geometric_bias needs a BankGeometry of the banks' cells "
+                         f"(bank.bank_geometry), got {type(geo).__name__}")
+    want = (batch, cfg.num_views, cfg.num_tokens)
+    if tuple(geo.points.shape) != (*want, cfg.num_anchors, 3) or not jnp.issubdtype(geo.points.dtype,
+                                                                                   jnp.floating):
+        raise ValueError(f"geometry.points: expected a float array [b, v, P, E, 3] = "
+                         f"{[*want, cfg.num_anchors, 3]}, got {geo.points.dtype}{list(geo.points.shape)}")
+    if tuple(geo.valid.shape) != want or geo.valid.dtype != jnp.bool_:
+        raise ValueError(f"geometry.valid: expected a bool array [b, v, P] = {list(want)}, "
+                         f"got {geo.valid.dtype}{list(geo.valid.shape)}")
 
 
 def check_bank_inputs(

@@ -180,7 +180,15 @@ class GraftConfig:
     p_drop: float = 0.1  # whole-graft dropout, one draw per sample
     out_init_std: float = 1e-2  # W_O and W_merge init
     mode: Mode = "strict"
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("logit_gain_param", "center_keys", "attention_loss")
+    # A geometric logit bias (issue 38, step 2): every view's head h adds -||p_j - q_h||^2 / (2 sigma_h^2)
+    # to its logit of cell j, p_j the cell's metric position relative to end effector h mod E
+    # (bank.bank_geometry), q_h a query point W_geo LN(H) (zero-initialised: the end effector itself), sigma_h
+    # learned in log space from geometric_sigma_init (metres). Invalid-depth cells then get no attention.
+    # Not in the paper; False builds no parameter and changes nothing.
+    geometric_bias: bool = False
+    geometric_sigma_init: float = 0.1
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("logit_gain_param", "center_keys", "attention_loss",
+                                               "geometric_bias", "geometric_sigma_init")
 
     def __post_init__(self):
         require(isinstance(self.bank, BankConfig), "bank", self.bank, "a BankConfig")
@@ -205,6 +213,12 @@ class GraftConfig:
                 "a probability in [0, 1)")
         require(is_real(self.out_init_std) and self.out_init_std >= 0, "out_init_std", self.out_init_std,
                 "a finite std >= 0")
+        require(isinstance(self.geometric_bias, bool), "geometric_bias", self.geometric_bias, "a bool")
+        # the bias measures cells from an end effector, so it needs at least one (a wrist anchor)
+        require(not self.geometric_bias or self.bank.num_anchors >= 1, "geometric_bias", self.geometric_bias,
+                f"False with bank.num_anchors {self.bank.num_anchors} (it needs an end-effector anchor)")
+        require(is_real(self.geometric_sigma_init) and self.geometric_sigma_init > 0, "geometric_sigma_init",
+                self.geometric_sigma_init, "a finite length > 0 (metres)")
         require_literals(self)
 
     @property

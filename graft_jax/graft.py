@@ -20,6 +20,10 @@ Design decisions (documented because the paper leaves them open):
   Without qk_norm the logits are min(g, g_max) * <q, k> / sqrt(hd). One gain per head, initialised at 3;
   stored as g, or as s = ln g (logit_gain_param "log", Swin-v2's), so that Adam moves it multiplicatively.
 - center_keys: the keys read the bank tokens centred over the cells, the values the tokens as built.
+- geometric_bias (not the paper's; issue 38): logits + b, b_htj = -||p_j - q_ht||^2 / (2 sigma_h^2), p_j cell
+  j's point relative to end effector h mod E (BankKV.geometry, once per observation), q_ht = W_geo LN(Q)
+  per head (W_geo zero at init: the end effector), sigma_h = exp(s_h). It reads no bank token, so zero
+  banks still give Delta == 0; invalid-depth cells are masked out of the softmax (they have no position).
 - Softmax over the bank tokens runs in float32 whatever the compute dtype.
 - Modes. `strict`: W_K, W_V, W_O of every view and W_merge bias-free, N scale-only -> Proposition 1 holds
   for any weights. `paper` (the paper's JAX pi0.5 code, "Implementation status"): zero-initialised biases on
@@ -46,7 +50,7 @@ import jax.numpy as jnp
 from flax import nnx, struct
 from jaxtyping import Array, Float
 
-from graft_jax.bank import BankBuilder
+from graft_jax.bank import BankBuilder, BankGeometry, check_geometry
 from graft_jax.config import GraftConfig
 from graft_jax.nnx_utils import jit_init
 
@@ -62,11 +66,13 @@ class BankKV:
     primary_probs [b, p] (None: the softmax): weights over the primary view's P tokens that replace every
     block's primary attention, rows summing to 1 (the oracle_attention ablation: perfect selection). They
     multiply values, so zero banks still give Delta == 0.
+    geometry: the cells' end-effector-relative points and depth mask (GraftConfig.geometric_bias; else None).
     """
 
     k: tuple[Array, ...]
     v: tuple[Array, ...]
     primary_probs: Array | None = None
+    geometry: BankGeometry | None = None
 
 
 class Graft(nnx.Module):
@@ -84,26 +90,37 @@ class Graft(nnx.Module):
             ]
         )
 
-    def bank_kv(self, banks: Float[Array, "b v p d"]) -> BankKV:
-        """K/V of every grafted block and view, once per observation (reused by every denoising step)."""
+    def bank_kv(self, banks: Float[Array, "b v p d"], geometry: BankGeometry | None = None) -> BankKV:
+        """K/V of every grafted block and view, once per observation (reused by every denoising step).
+
+        geometry (bank.bank_geometry of the same cells): required with cfg.geometric_bias, else ignored."""
         check_banks(banks, self.cfg)
+        geometry = self._geometry(geometry, banks.shape[0])
         kvs = [blk.bank_kv(banks) for blk in self.blocks]
-        return BankKV(k=tuple(k for k, _ in kvs), v=tuple(v for _, v in kvs))
+        return BankKV(k=tuple(k for k, _ in kvs), v=tuple(v for _, v in kvs), geometry=geometry)
 
     def delta(self, i: int, H: Float[Array, "b t host"], kv: BankKV) -> Float[Array, "b t host"]:
         """Delta of grafted block i (0..M-1) from cached bank K/V."""
         check_block_index(i, self.cfg)
         check_states(H, self.cfg, batch=kv.k[i].shape[0])
-        return self.blocks[i](H, kv.k[i], kv.v[i], kv.primary_probs)
+        return self.blocks[i](H, kv.k[i], kv.v[i], kv.primary_probs, kv.geometry)
 
     def delta_from_banks(
-        self, i: int, H: Float[Array, "b t host"], banks: Float[Array, "b v p d"]
+        self, i: int, H: Float[Array, "b t host"], banks: Float[Array, "b v p d"],
+        geometry: BankGeometry | None = None,
     ) -> Float[Array, "b t host"]:
         """Uncached path (benchmarks, tests): block i projects the banks itself, then the same code."""
         check_block_index(i, self.cfg)
         check_banks(banks, self.cfg)
         check_states(H, self.cfg, batch=banks.shape[0])
-        return self.blocks[i](H, *self.blocks[i].bank_kv(banks))
+        geometry = self._geometry(geometry, banks.shape[0])
+        return self.blocks[i](H, *self.blocks[i].bank_kv(banks), None, geometry)
+
+    def _geometry(self, geometry: BankGeometry | None, batch: int) -> BankGeometry | None:
+        if not self.cfg.geometric_bias:
+            return None  # a graft without the bias reads no geometry: its K/V are what they always were
+        check_geometry(geometry, self.cfg.bank, batch)
+        return geometry
 
     def primary_attention(self, i: int, H: Float[Array, "b t host"], kv: BankKV) -> Float[Array, "b h t p"]:
         """Softmax weights of block i's primary-view (overhead) heads over its P bank tokens, float32.
@@ -114,7 +131,7 @@ class Graft(nnx.Module):
         check_block_index(i, self.cfg)
         check_states(H, self.cfg, batch=kv.k[i].shape[0])
         if kv.primary_probs is None:
-            return self.blocks[i].primary_attention(H, kv.k[i])
+            return self.blocks[i].primary_attention(H, kv.k[i], kv.geometry)
         shape = (H.shape[0], self.cfg.num_heads, H.shape[1], kv.k[i].shape[2])  # [b h t p]
         return jnp.broadcast_to(kv.primary_probs.astype(jnp.float32)[:, None, None, :], shape)
 
@@ -128,7 +145,7 @@ class Graft(nnx.Module):
         primary = self.primary_attention(i, H, kv)[:, None]  # checks i and H
         if self.cfg.num_views == 1:
             return primary
-        aux = self.blocks[i].aux_attention(H, kv.k[i], kv.v[i], kv.primary_probs)
+        aux = self.blocks[i].aux_attention(H, kv.k[i], kv.v[i], kv.primary_probs, kv.geometry)
         return jnp.concatenate([primary, aux], axis=1)
 
 
@@ -238,33 +255,39 @@ class InjectionBlock(nnx.Module):
         return k, v
 
     def __call__(
-        self, H: Float[Array, "b t host"], k: Array, v: Array, primary_probs: Array | None = None
+        self, H: Float[Array, "b t host"], k: Array, v: Array, primary_probs: Array | None = None,
+        geo: BankGeometry | None = None,
     ) -> Float[Array, "b t host"]:
         x = self._down(H)
-        delta, q_in = self._primary_term(x, k, v, primary_probs)
+        delta, q_in = self._primary_term(x, k, v, primary_probs, geo)
         if self.aux is not None:
-            a = self.aux(q_in, k[:, 1:], v[:, 1:])  # [b, n_aux, t, d]: attention outputs, not q_in
+            a = self.aux(q_in, k[:, 1:], v[:, 1:], geo=_views(geo, 1, None))  # [b, n_aux, t, d]: outputs
             w = self.w_merge[...].astype(self.dtype).reshape(self.n_aux, x.shape[-1], x.shape[-1])
             delta = delta + self.rho * jnp.einsum("bnte,nef->btf", a, w)
         if self.bridge_up is not None:
             delta = delta @ self.bridge_up[...].astype(self.dtype)
         return delta
 
-    def primary_attention(self, H: Float[Array, "b t host"], k: Array) -> Float[Array, "b h t p"]:
-        return self.primary.attention(self._down(H)[:, None], k[:, :1])[:, 0]
+    def primary_attention(
+        self, H: Float[Array, "b t host"], k: Array, geo: BankGeometry | None = None
+    ) -> Float[Array, "b h t p"]:
+        return self.primary.attention(self._down(H)[:, None], k[:, :1], _views(geo, 0, 1))[:, 0]
 
     def aux_attention(
-        self, H: Float[Array, "b t host"], k: Array, v: Array, primary_probs: Array | None = None
+        self, H: Float[Array, "b t host"], k: Array, v: Array, primary_probs: Array | None = None,
+        geo: BankGeometry | None = None,
     ) -> Float[Array, "b n h t p"]:
         """The auxiliary views' softmax weights on their own queries P_v Hbar (the ones __call__ uses)."""
-        _, q_in = self._primary_term(self._down(H), k, v, primary_probs)
-        return self.aux.attention(q_in, k[:, 1:])
+        _, q_in = self._primary_term(self._down(H), k, v, primary_probs, geo)
+        return self.aux.attention(q_in, k[:, 1:], _views(geo, 1, None))
 
-    def _primary_term(self, x: Array, k: Array, v: Array, primary_probs: Array | None) -> tuple[Array, Array]:
+    def _primary_term(
+        self, x: Array, k: Array, v: Array, primary_probs: Array | None, geo: BankGeometry | None = None
+    ) -> tuple[Array, Array]:
         """(rho * CA_1(x), the auxiliary queries P_v Hbar [b n t d] or None): one path for Delta and the
         diagnostics, so the aux attention they report is the one Delta used."""
         fixed = None if primary_probs is None else primary_probs[:, None, None, None, :]  # [b 1 1 1 p]
-        delta = self.rho * self.primary(x[:, None], k[:, :1], v[:, :1], fixed)[:, 0]
+        delta = self.rho * self.primary(x[:, None], k[:, :1], v[:, :1], fixed, _views(geo, 0, 1))[:, 0]
         if self.aux is None:
             return delta, None
         hbar = x + delta
@@ -303,6 +326,13 @@ class CrossAttention(nnx.Module):
         self.k_head_scale = ones(n, d // h) if cfg.qk_norm else None
         g0 = math.log(cfg.logit_gain_init) if self.log_gain else cfg.logit_gain_init  # "log": s = ln g
         self.logit_gain = nnx.Param(jnp.full((n, h), g0, param_dtype))
+        if cfg.geometric_bias:  # absent otherwise: the parameter tree (and checkpoints) of today's graft
+            self.geo_query = zeros(n, d, 3 * h)  # W_geo: q_h = W_geo LN(Q) starts at the end effector
+            self.geo_log_sigma = nnx.Param(jnp.full((n, h), math.log(cfg.geometric_sigma_init), param_dtype))
+            # head h measures from anchor h mod E (both hands get heads when E = 2)
+            self.geo_anchor = tuple(i % cfg.bank.num_anchors for i in range(h))
+        else:
+            self.geo_query = self.geo_log_sigma = self.geo_anchor = None
 
     def bank_kv(self, banks: Float[Array, "b n p d"]) -> tuple[Array, Array]:
         dt = banks.dtype
@@ -319,19 +349,23 @@ class CrossAttention(nnx.Module):
         return k, v
 
     def __call__(
-        self, q: Float[Array, "b n t d"], k: Array, v: Array, probs: Array | None = None
+        self, q: Float[Array, "b n t d"], k: Array, v: Array, probs: Array | None = None,
+        geo: BankGeometry | None = None,
     ) -> Float[Array, "b n t d"]:
-        """probs: weights [b, n, h, t, p] (broadcastable) used instead of the softmax (an oracle's)."""
+        """probs: weights [b, n, h, t, p] (broadcastable) used instead of the softmax (an oracle's);
+        geo: these n views' cell geometry (the geometric bias; None without it)."""
         dt = q.dtype
         if probs is None:
-            probs = self.attention(q, k)
+            probs = self.attention(q, k, geo)
         shape = (*q.shape[:2], self.heads, q.shape[2], k.shape[2])
         probs = jnp.broadcast_to(probs, shape).astype(dt)
         out = jnp.einsum("bnhtp,bnphk->bnthk", probs, v)  # convex combination of values
         out = out.reshape(*out.shape[:3], -1)
         return _linear(out, self.w_o[...], _opt(self.b_o), dt)
 
-    def attention(self, q: Float[Array, "b n t d"], k: Array) -> Float[Array, "b n h t p"]:
+    def attention(
+        self, q: Float[Array, "b n t d"], k: Array, geo: BankGeometry | None = None
+    ) -> Float[Array, "b n h t p"]:
         """Softmax weights over the bank tokens, in float32 whatever the compute dtype."""
         dt = q.dtype
         x = _layer_norm(q, self.q_ln_scale[...], self.q_ln_bias[...], dt)
@@ -346,10 +380,44 @@ class CrossAttention(nnx.Module):
         gain = jnp.minimum(jnp.exp(gain) if self.log_gain else gain, self.gain_max)  # [n h], clamped
         logits = jnp.einsum("bnthk,bnphk->bnhtp", qh, k, preferred_element_type=jnp.float32)
         logits = logits * (scale * gain)[None, :, :, None, None]
+        if self.geo_query is not None:
+            if geo is None:
+                raise ValueError("geometry: the graft's geometric_bias needs BankKV.geometry, got None")
+            qp = _linear(x, self.geo_query[...], None, dt)  # [b n t 3h]
+            qp = qp.reshape(*qp.shape[:-1], self.heads, 3)
+            points = geo.points[:, :, :, jnp.asarray(self.geo_anchor)]  # [b n p h 3]: head h's anchor
+            logits = logits + geometric_bias(points, qp, self.geo_log_sigma[...])
+            # a cell without depth has no position: no mass; a finite floor, so a view with no valid cell
+            # is uniform (not NaN, which would break Delta == 0 at zero banks)
+            logits = jnp.where(geo.valid[:, :, None, None, :], logits, _MASKED_LOGIT)
         return jax.nn.softmax(logits, axis=-1)
 
 
+def geometric_bias(
+    points: Float[Array, "b n p h 3"], query: Float[Array, "b n t h 3"], log_sigma: Float[Array, "n h"]
+) -> Float[Array, "b n h t p"]:
+    """-||p_j - q_ht||^2 / (2 sigma_h^2), sigma = exp(log_sigma), float32 [b n h t p].
+
+    Expanded as ||p||^2 - 2 p.q + ||q||^2 (no [b n h t p 3] difference tensor; the rounding is ~1e-7 m^2,
+    clamped at 0) so the bias costs an einsum the size of the logits'."""
+    p, q = points.astype(jnp.float32), query.astype(jnp.float32)
+    pp = jnp.einsum("bnphc,bnphc->bnhp", p, p)[:, :, :, None, :]
+    qq = jnp.einsum("bnthc,bnthc->bnht", q, q)[..., None]
+    pq = jnp.einsum("bnphc,bnthc->bnhtp", p, q)
+    d2 = jnp.maximum(pp + qq - 2.0 * pq, 0.0)
+    inv = 0.5 * jnp.exp(-2.0 * log_sigma.astype(jnp.float32))  # 1 / (2 sigma^2)
+    return -d2 * inv[None, :, :, None, None]
+
+
 # ----------------------------------------------------------------------------- helpers
+_MASKED_LOGIT = -1e30  # exp(-1e30 - max) is exactly 0 in float32
+
+
+def _views(geo: BankGeometry | None, lo: int, hi: int | None) -> BankGeometry | None:
+    """geo of views lo:hi (the primary view, or the auxiliary ones), or None."""
+    return None if geo is None else BankGeometry(points=geo.points[:, lo:hi], valid=geo.valid[:, lo:hi])
+
+
 def _center_tokens(x: Array) -> Array:
     """x [b n p d] minus its mean over the p tokens (float32 mean); 0 stays 0."""
     return x - jnp.mean(x.astype(jnp.float32), axis=-2, keepdims=True).astype(x.dtype)

@@ -1,6 +1,7 @@
 """Numeric checker of the bank-only invariant (Proposition 1, paper "Architectural verification").
 
-Feeds zero banks and random nonzero banks, with random action states, through every grafted block:
+Feeds zero banks and random nonzero banks, with random action states, through every grafted block (with
+GraftConfig.geometric_bias, random cell geometry too, some cells invalid and one view wholly so):
   strict: zero banks must give Delta == 0.0 bitwise and nonzero banks Delta != 0, else a violation;
   paper:  the same numbers are reported as drift (a trained bias can emit a bank-independent constant).
 
@@ -25,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from graft_jax.bank import BankGeometry
 from graft_jax.config import PRESETS, GraftConfig, preset
 from graft_jax.graft import Graft, init_graft, zero_banks
 from graft_jax.nnx_utils import jit_split
@@ -108,8 +110,9 @@ def check_invariant(
     banks = jnp.asarray(
         rng.standard_normal((batch, cfg.num_views, cfg.bank.num_tokens, cfg.width), np.float32)
     )
-    zero = np.asarray(run(state, H, zero_banks(cfg, batch, dt)).astype(jnp.float32))
-    nonzero = np.asarray(run(state, H, banks.astype(dt)).astype(jnp.float32))
+    geo = random_geometry(cfg, rng, batch) if cfg.geometric_bias else None
+    zero = np.asarray(run(state, H, zero_banks(cfg, batch, dt), geo).astype(jnp.float32))
+    nonzero = np.asarray(run(state, H, banks.astype(dt), geo).astype(jnp.float32))
     rows = tuple(
         BlockReport(
             block=i,
@@ -120,6 +123,16 @@ def check_invariant(
         for i in range(cfg.num_blocks)
     )
     return InvariantReport(criterion=criterion, blocks=rows, dtype=jnp.dtype(dt).name)
+
+
+def random_geometry(cfg: GraftConfig, rng: np.random.Generator, batch: int) -> BankGeometry:
+    """Cell points ~ N(0, 0.3^2) m about the hands, a fifth of the cells invalid and every cell of sample
+    0's last view (the masked softmax's all-invalid case): the geometric bias at its edges."""
+    b = cfg.bank
+    points = rng.normal(0.0, 0.3, (batch, b.num_views, b.num_tokens, b.num_anchors, 3)).astype(np.float32)
+    valid = rng.random((batch, b.num_views, b.num_tokens)) > 0.2
+    valid[0, -1] = False
+    return BankGeometry(points=jnp.asarray(points), valid=jnp.asarray(valid))
 
 
 def perturb_params(graft: Graft, seed: int, std: float) -> Graft:
@@ -158,8 +171,8 @@ def _is_scale(path) -> bool:
     return name.endswith("scale") or name.endswith("gain")
 
 
-def _all_deltas(graft: Graft, H, banks) -> jax.Array:
-    kv = graft.bank_kv(banks)
+def _all_deltas(graft: Graft, H, banks, geo: BankGeometry | None) -> jax.Array:
+    kv = graft.bank_kv(banks, geo)
     return jnp.stack([graft.delta(i, H, kv) for i in range(graft.cfg.num_blocks)])
 
 

@@ -10,7 +10,15 @@ import pytest
 from flax import nnx
 
 from graft_jax import geometry
-from graft_jax.bank import BankBuilder, check_bank_inputs, spatial_dim, spatial_vector
+from graft_jax.bank import (
+    BankBuilder,
+    bank_geometry,
+    check_bank_inputs,
+    check_geometry,
+    spatial_dim,
+    spatial_vector,
+    zero_geometry,
+)
 from graft_jax.config import BankConfig
 
 CFG = BankConfig(width=32, tap_channels=(16, 24), geometry_hidden=24)
@@ -175,6 +183,43 @@ def test_each_coordinates_mode_matches_numpy_reference(coordinates, x64):
     np.testing.assert_allclose(u, reference_u(depth, K, T, cfg), atol=1e-9 if x64 else 2e-3)
     if coordinates != "none":
         assert np.sum(u[..., -1] == 0) == 3  # m is the last entry: the three invalid cells
+
+
+@pytest.mark.parametrize("coordinates", ["world_hand", "camera"])
+def test_bank_geometry_is_the_metric_hand_relative_point_of_each_cell(coordinates):
+    """bank_geometry (the geometric logit bias's input): each cell's world point minus each wrist camera's
+    centre, in metres (no frame normalisation), float64 NumPy back-projection as reference_u's; whatever
+    coordinates u encodes; invalid cells are 0 and masked, never NaN. zero_geometry: all cells at the
+    hands, all valid; check_geometry names a misfit field."""
+    cfg = dataclasses.replace(CFG, coordinates=coordinates)
+    _, depth, K, T = make_inputs(seed=11)
+    depth = depth.at[0, 0, 0, 0].set(np.nan).at[1, 2, 5, 7].set(0.0).at[0, 1, 17, 23].set(12.0)
+    geo = jax.jit(lambda d, k, t: bank_geometry(d, k, t, cfg, (1, 2)))(depth, K, T)
+    d64, K64, T64 = (np.asarray(a, np.float64) for a in (depth, K, T))
+    pixels = np.asarray(geometry.grid_pixels(cfg.grid_hw, cfg.image_hw), np.float64)
+    ray = np.concatenate([pixels, np.ones((len(pixels), 1))], -1)
+    want = np.zeros((B, V, cfg.num_tokens, 2, 3))
+    ok = np.isfinite(d64) & (d64 > 0) & (d64 <= cfg.max_depth)
+    ok = ok.reshape(B, V, -1)
+    for b in range(B):
+        for v in range(V):
+            p = (d64[b, v].reshape(-1, 1) * (ray @ np.linalg.inv(K64[b, v]).T)) @ T64[b, v, :3, :3].T
+            p = p + T64[b, v, :3, 3]
+            for k, view in enumerate((1, 2)):
+                want[b, v, :, k] = np.where(ok[b, v, :, None], p - T64[b, view, :3, 3], 0.0)
+    assert geo.points.shape == (B, V, 432, 2, 3) and geo.valid.dtype == jnp.bool_
+    np.testing.assert_array_equal(np.asarray(geo.valid), ok)
+    assert int((~ok).sum()) == 3 and np.all(np.isfinite(np.asarray(geo.points)))
+    np.testing.assert_allclose(np.asarray(geo.points), want, atol=2e-6)  # metres, float32 (~1e-7 relative)
+    zero = zero_geometry(cfg, 2)
+    assert np.all(np.asarray(zero.points) == 0) and np.all(np.asarray(zero.valid))
+    check_geometry(geo, cfg, B)
+    with pytest.raises(ValueError, match="^geometry.points"):
+        check_geometry(dataclasses.replace(geo, points=geo.points[..., :1, :]), cfg, B)
+    with pytest.raises(ValueError, match="^geometry.valid"):
+        check_geometry(dataclasses.replace(geo, valid=geo.valid.astype(jnp.float32)), cfg, B)
+    with pytest.raises(ValueError, match="^geometry:"):
+        check_geometry(None, cfg, B)
 
 
 def test_camera_coordinates_ignore_the_extrinsics_and_none_ignores_all_geometry(built):

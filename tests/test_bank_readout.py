@@ -95,7 +95,7 @@ def setup():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("arm", ["frozen_cosine", "sqrt_head_dim"])
+@pytest.mark.parametrize("arm", ["frozen_cosine", "sqrt_head_dim", "frozen_cosine_geometric_bias"])
 def test_arm_trains_what_it_says(setup, arm):
     cfg, frame, data, y = setup
     a = R.ReadoutArgs(steps=3, batch=4, eval_every=3)
@@ -106,7 +106,7 @@ def test_arm_trains_what_it_says(setup, arm):
     for c in rec["curve"]:
         assert np.isfinite(c["r2"]) and 0.0 <= c["mass_cell"] <= c["mass_3x3"] <= 1.0 + 1e-6
         assert 0.0 <= c["entropy"] <= np.log(p_tok) + 1e-4
-    g0 = init_graft(dataclasses.replace(cfg.graft, logit_scale=R.ARMS[arm].logit_scale), a.seed)
+    g0 = init_graft(R.arm_graft_config(R.ARMS[arm], cfg.graft), a.seed)
     leaves = lambda tree: {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(tree)}  # noqa: E731
     flat, init = leaves(params.to_pure_dict()), leaves({"graft": nnx.state(g0).to_pure_dict()})
     bank = [k for k in init if "'bank'" in k]
@@ -117,6 +117,9 @@ def test_arm_trains_what_it_says(setup, arm):
     else:
         assert not any(k in flat for k in bank)  # frozen: not among the trained parameters at all
     assert all(not np.array_equal(flat[k], init[k]) for k in attn)
+    geo = [k for k in init if "['blocks'][0]['primary']['geo_" in k]  # the bias's query map and sigma
+    assert len(geo) == (2 if R.ARMS[arm].geometric_bias else 0)
+    assert all(not np.array_equal(flat[k], init[k]) for k in geo)  # both train (W_geo moves off zero)
 
 
 @pytest.mark.slow

@@ -305,6 +305,25 @@ def test_tap_pool_pools_the_same_taps_onto_a_coarser_bank_and_old_configs_read_i
     assert config_from_dict(T.TrainConfig, run).graft.tap_pool == 1
 
 
+def test_geometric_bias_switch_reaches_the_graft_and_old_configs_read_it_as_off():
+    """--graft.geometric-bias: the resolved graft has it (and only it changed), with its sigma's init 0.1 m;
+    a stored TrainConfig, host config or GraftConfig without it (written before it) reads back as off;
+    a non-bool is a ValueError naming the field."""
+    default = T.TrainConfig(host="pi05_tiny").host_config().graft
+    g = T.TrainConfig(host="pi05_tiny", graft=G(geometric_bias=True)).host_config().graft
+    assert g == rep(default, geometric_bias=True) and not default.geometric_bias
+    assert g.geometric_sigma_init == 0.1
+    run = config_to_dict(T.get_preset("pi05_mini_graft"))
+    del run["graft"]["geometric_bias"]
+    assert config_from_dict(T.TrainConfig, run).graft.geometric_bias is False
+    host = config_to_dict(HOST)
+    for name in ("geometric_bias", "geometric_sigma_init"):
+        del host["graft"][name]
+    assert config_from_dict(HostConfig, host) == HOST and not HOST.graft.geometric_bias
+    with pytest.raises(ValueError, match="^geometric_bias"):
+        G(geometric_bias="yes")
+
+
 def test_shipped_base_config_resolves_to_its_stored_host():
     """The shipped base stores its host by name (and no host_overrides, delta_actions: written before
     them): its TrainConfig loads, and resolving it gives the host config its checkpoint holds."""
@@ -323,13 +342,16 @@ FLAT_NAMES = {"p_drop": "p_drop", "out_init_std": "graft_out_init_std", "logit_s
               "coordinates": "bank_coordinates", "fourier_bands": "bank_fourier_bands",
               "depth_source": "bank_depth_source", "warmup_steps": "graft_warmup_steps",
               "lr_scale": "graft_lr_scale"}
+# Switches added after the nested layout have no flat name: a flat config predates them and ran their default.
+NESTED_ONLY = ("geometric_bias",)
 
 
 def flat_config(cfg) -> dict:
     """config_to_dict(cfg) in the flat layout (written out by hand, not through MOVED_FIELDS)."""
     d = config_to_dict(cfg)
     graft = d.pop("graft")
-    return {**d, **{FLAT_NAMES[k]: v for k, v in graft.items()}}
+    assert not any(graft[k] != getattr(G(), k) for k in NESTED_ONLY)  # a flat config cannot hold them
+    return {**d, **{FLAT_NAMES[k]: v for k, v in graft.items() if k not in NESTED_ONLY}}
 
 
 def test_a_flat_config_of_the_old_layout_reads_into_the_nested_graft():
@@ -342,7 +364,8 @@ def test_a_flat_config_of_the_old_layout_reads_into_the_nested_graft():
     assert "graft" not in flat and flat["graft_tap_pool"] == 2 and flat["bank_coordinates"] == "camera"
     assert config_from_dict(T.TrainConfig, flat) == run
     assert config_to_dict(config_from_dict(T.TrainConfig, flat)) == config_to_dict(run)
-    assert set(FLAT_NAMES) == {f.name for f in dataclasses.fields(G)}  # every switch has its old name
+    # every switch of the flat layout's time has its old name
+    assert set(FLAT_NAMES) | set(NESTED_ONLY) == {f.name for f in dataclasses.fields(G)}
     assert set(T.TrainConfig.MOVED_FIELDS) == set(FLAT_NAMES.values())
     with pytest.raises(ValueError, match="graft_tap_pool: given both"):
         config_from_dict(T.TrainConfig, {**config_to_dict(run), "graft_tap_pool": 2})

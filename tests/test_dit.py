@@ -254,6 +254,37 @@ def test_zero_banks_of_a_pooled_bank_host_give_the_ungrafted_hosts_actions_bitwi
     assert report.passed and report.drift == 0.0 and all(b.bitwise_zero for b in report.blocks)
 
 
+@pytest.mark.parametrize("preset", ["dit_tiny", pytest.param("pi05_tiny", marks=pytest.mark.slow)])
+def test_geometric_bias_host_keeps_the_invariant_and_reads_its_cells_geometry(preset):
+    """--graft.geometric-bias (GraftOverrides) on both families: the K/V the host builds carry the cells'
+    hand-relative points (bank.bank_geometry of the batch's grid depth; rolled with the banks in
+    bank_shuffle; all at the hands in bank_off); with zero banks the actions are the ungrafted host's
+    bitwise, while its banks reach them; the training loss is finite."""
+    from graft_jax.bank import bank_geometry
+    from graft_jax.geometry import resample_depth_nearest
+
+    cfg0 = hosts.get_preset(preset)
+    cfg = cfg0.replace(graft=hosts.GraftOverrides(geometric_bias=True).apply(cfg0.graft))
+    assert cfg.graft.geometric_bias and cfg.graft == dataclasses.replace(cfg0.graft, geometric_bias=True)
+    model = perturb_params(hosts.create_host(cfg, seed=0), seed=2, std=0.05)
+    obs = make_obs(cfg)
+    kv = {mode: graft_inputs(model, obs, mode, None)[0] for mode in ("graft", "bank_shuffle", "bank_off")}
+    depth = resample_depth_nearest(jnp.asarray(obs.depth), cfg.graft.bank.grid_hw)
+    want = bank_geometry(depth, jnp.asarray(obs.K), jnp.asarray(obs.T_cam_to_world), cfg.graft.bank)
+    np.testing.assert_array_equal(np.asarray(kv["graft"].geometry.points), np.asarray(want.points))
+    assert np.abs(np.asarray(want.points)).max() > 0.1 and np.all(np.asarray(kv["graft"].geometry.valid))
+    np.testing.assert_array_equal(np.asarray(kv["bank_shuffle"].geometry.points),
+                                  np.roll(np.asarray(want.points), 1, axis=0))
+    assert np.all(np.asarray(kv["bank_off"].geometry.points) == 0.0)
+    base = perturb_params(fresh(preset + "_base")[1], seed=9, std=0.05)
+    assert_zero_banks_act_as_the_ungrafted_host(model, base, obs)
+    acts = hosts.Actions(actions=np.random.default_rng(1).normal(size=(2, cfg.horizon, cfg.action_dim))
+                         .astype(np.float32))
+    train_loss = jitted(lambda m, b, k: hosts.loss_fn(m, b, k, train=True), model)
+    loss, _ = train_loss((obs, acts), jax.random.key(0))
+    assert np.isfinite(float(loss))
+
+
 @pytest.mark.slow  # runs the shipped backbone end to end (30 s); the pooled invariant above stays fast
 def test_a_pooled_bank_host_reads_the_shipped_backbones_18x24_taps():
     """hosts built with tap_pool 2 on a 9 x 12 grid take the shipped MiniRecon (its 18 x 24 grid is the

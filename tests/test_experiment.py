@@ -674,5 +674,9 @@ def test_selection_arms_reach_the_graft_config():
     assert dataclasses.replace(pool, bank=unpooled) == ref
     both = graft("pooled_attention_loss")  # the pooled bank and the weight-0.1 loss, nothing else
     assert dataclasses.replace(both, attention_loss=0.0) == pool and both.attention_loss == 0.1
+    # the geometric bias: alone on the reference, and on the selection arm (nothing else changes)
+    assert graft("geometric_bias") == dataclasses.replace(ref, geometric_bias=True)
+    assert graft("selection_geometric_bias") == dataclasses.replace(sel, geometric_bias=True)
+    assert not ref.geometric_bias and not sel.geometric_bias
     with pytest.raises(ValueError, match="logit_gain_init"):
         T.TrainConfig(host="dit_mini", backbone=None, graft=GraftOverrides(logit_gain_init=10.0))  # > clamp 8

@@ -14,10 +14,11 @@ from flax import nnx
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from graft_jax.config import BankConfig, GraftConfig
+from graft_jax.bank import BankGeometry
+from graft_jax.config import BankConfig, GraftConfig, config_from_dict, config_to_dict
 from graft_jax.geometry import FrameParams
-from graft_jax.graft import Graft, draw_kappa, target_attention_loss, zero_banks
-from graft_jax.invariant import random_graft
+from graft_jax.graft import Graft, draw_kappa, geometric_bias, target_attention_loss, zero_banks
+from graft_jax.invariant import check_invariant, random_graft
 
 
 def small_cfg(n=3, e=2, d=16, heads=2, m=2, host=None, mode="strict") -> GraftConfig:
@@ -142,9 +143,10 @@ def _ref_ln(x, s, b, eps=1e-6):
     return (x - mu) / np.sqrt(((x - mu) ** 2).mean(-1, keepdims=True) + eps) * s + b
 
 
-def _ref_ca(p, j, q_in, bank, cfg, probs=None, weights=False):
+def _ref_ca(p, j, q_in, bank, cfg, probs=None, weights=False, geo=None):
     """Eq. crossattn for view j of a stacked CrossAttention parameter dict p (float64); probs [b p]: fixed
-    attention weights instead of the softmax (the oracle's); weights: the attention weights [b h t p]."""
+    attention weights instead of the softmax (the oracle's); weights: the attention weights [b h t p];
+    geo (points [b p e 3], valid [b p]): the geometric bias, invalid cells out of the softmax."""
     hd = cfg.width // cfg.num_heads
     g = lambda name: p[name][j] if name in p else 0.0  # noqa: E731 -- absent bias == 0
 
@@ -164,6 +166,16 @@ def _ref_ca(p, j, q_in, bank, cfg, probs=None, weights=False):
     raw_gain = np.exp(g("logit_gain")) if cfg.logit_gain_param == "log" else g("logit_gain")
     gain = np.minimum(raw_gain, cfg.logit_gain_max)[None, :, None, None]
     logits = np.einsum("bthk,bphk->bhtp", q, k) * scale * gain
+    if geo is not None:
+        points, valid = geo
+        qp = (_ref_ln(q_in, g("q_ln_scale"), g("q_ln_bias")) @ g("geo_query")).reshape(
+            *q_in.shape[:-1], cfg.num_heads, 3)  # [b t h 3]
+        ph = points[:, :, [h % cfg.bank.num_anchors for h in range(cfg.num_heads)]]  # [b p h 3]
+        d2 = ((ph[:, None] - qp[:, :, None]) ** 2).sum(-1).transpose(0, 3, 1, 2)  # [b h t p]
+        logits = logits - d2 / (2 * np.exp(2 * g("geo_log_sigma")))[None, :, None, None]
+        none = ~valid.any(-1)  # a view without a valid cell: uniform (the graft's finite floor)
+        logits = np.where(valid[:, None, None, :], logits, -np.inf)
+        logits = np.where(none[:, None, None, None], 0.0, logits)
     w = np.exp(logits - logits.max(-1, keepdims=True))
     w /= w.sum(-1, keepdims=True)
     if probs is not None:
@@ -174,13 +186,16 @@ def _ref_ca(p, j, q_in, bank, cfg, probs=None, weights=False):
     return out @ g("w_o") + g("b_o")
 
 
-def _ref_delta(p, H, B, cfg, primary_probs=None):
-    """Eqs. primary-injection, aux-attention, multi-view-injection; Delta = Htilde - H (float64)."""
+def _ref_delta(p, H, B, cfg, primary_probs=None, geo=None):
+    """Eqs. primary-injection, aux-attention, multi-view-injection; Delta = Htilde - H (float64); geo
+    (points [b v p e 3], valid [b v p]): the geometric bias of every view."""
+    view = (lambda v: None) if geo is None else (lambda v: (geo[0][:, v], geo[1][:, v]))  # noqa: E731
     x = H @ p["bridge_down"] if "bridge_down" in p else H
-    hbar = x + cfg.residual_scale * _ref_ca(p["primary"], 0, x, B[:, 0], cfg, primary_probs)
+    hbar = x + cfg.residual_scale * _ref_ca(p["primary"], 0, x, B[:, 0], cfg, primary_probs, geo=view(0))
     htilde = hbar
     if cfg.num_views > 1:
-        a = [_ref_ca(p["aux"], j, hbar @ p["proj"][j], B[:, 1 + j], cfg) for j in range(cfg.num_views - 1)]
+        a = [_ref_ca(p["aux"], j, hbar @ p["proj"][j], B[:, 1 + j], cfg, geo=view(1 + j))
+             for j in range(cfg.num_views - 1)]
         htilde = hbar + cfg.residual_scale * np.concatenate(a, -1) @ p["w_merge"]
     delta = htilde - x
     return delta @ p["bridge_up"] if "bridge_up" in p else delta
@@ -305,6 +320,151 @@ def test_oracle_primary_probs_replace_the_softmax_as_a_float64_reference():
         np.testing.assert_allclose(got[i], want, atol=1e-5, rtol=1e-5)
     np.testing.assert_array_equal(off, np.zeros_like(off))
     np.testing.assert_allclose(att, np.broadcast_to(probs[:, None, None, :], att.shape), rtol=1e-6)
+
+
+# ----------------------------------------------------------------------------- the geometric logit bias
+def test_geometric_bias_is_minus_the_squared_distance_over_two_sigma_squared():
+    """graft.geometric_bias against -||p - q||^2 / (2 sigma^2) in float64: a hand-computed case
+    (p = (0.3, 0, 0), q = (0, 0.4, 0), sigma = 0.5: -0.25 / 0.5 = -0.5), then random metric points."""
+    one = geometric_bias(jnp.asarray([0.3, 0.0, 0.0]).reshape(1, 1, 1, 1, 3),
+                         jnp.asarray([0.0, 0.4, 0.0]).reshape(1, 1, 1, 1, 3), jnp.log(jnp.full((1, 1), 0.5)))
+    np.testing.assert_allclose(np.asarray(one).ravel(), [-0.5], rtol=1e-6)
+    rng = np.random.default_rng(0)
+    p = rng.normal(0.0, 0.4, (2, 3, 7, 4, 3))  # [b n p h 3], metres
+    q = rng.normal(0.0, 0.4, (2, 3, 5, 4, 3))  # [b n t h 3]
+    log_sigma = np.log(rng.uniform(0.1, 0.6, (3, 4)))
+    got = np.asarray(geometric_bias(*(jnp.asarray(a, jnp.float32) for a in (p, q, log_sigma))))
+    d2 = ((p[:, :, None, :] - q[:, :, :, None]) ** 2).sum(-1).transpose(0, 1, 4, 2, 3)  # [b n h t p]
+    want = -d2 / (2 * np.exp(log_sigma) ** 2)[None, :, :, None, None]
+    assert got.dtype == np.float32 and got.shape == (2, 3, 4, 5, 7) and np.abs(want).max() > 10
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=2e-5)
+
+
+def _geometry(cfg, seed, b=2, std=0.3):
+    """Random cell points about the hands (metres) and a mask with invalid cells: a fifth of them, and
+    every cell of sample 1's last view."""
+    rng = np.random.default_rng(seed)
+    points = rng.normal(0.0, std, (b, cfg.num_views, cfg.bank.num_tokens, cfg.bank.num_anchors, 3))
+    valid = rng.random((b, cfg.num_views, cfg.bank.num_tokens)) > 0.2
+    valid[1, -1] = False
+    points = np.where(valid[..., None, None], points, 0.0)  # as bank_geometry leaves invalid cells
+    return BankGeometry(points=jnp.asarray(points, jnp.float32), valid=jnp.asarray(valid)), points, valid
+
+
+def test_geometric_bias_block_matches_float64_reference_masks_invalid_cells_and_keeps_the_invariant():
+    """GraftConfig.geometric_bias on random weights (the query map W_geo and log sigma too): every view's
+    weights and Delta equal the float64 reference (logits - ||p_j - q_h||^2 / 2 sigma_h^2, head h on anchor
+    h mod E), invalid cells get exactly 0 mass, a view with no valid cell is uniform and finite; zero banks
+    give Delta == 0 bitwise for any geometry, and the strict invariant check passes."""
+    cfg = dataclasses.replace(small_cfg(n=3, e=2, d=16, heads=4, m=2), geometric_bias=True,
+                              residual_scale=0.7)
+    g = random_graft(cfg, 4, std=0.3)
+    H, banks = _inputs(cfg, 5)
+    geo, points, valid = _geometry(cfg, 6)
+    graphdef, state = nnx.split(g)
+
+    @jax.jit
+    def run(state, H, banks, geo):
+        m = nnx.merge(graphdef, state)
+        kv, kv0 = m.bank_kv(banks, geo), m.bank_kv(jnp.zeros_like(banks), geo)
+        return (jnp.stack([m.delta(i, H, kv) for i in range(2)]), jnp.stack([m.delta(i, H, kv0) for i in
+                range(2)]), jnp.stack([m.view_attention(i, H, kv) for i in range(2)]))
+
+    got, zero, att = (np.asarray(x) for x in run(state, H, banks, geo))
+    to64 = lambda t: jax.tree.map(lambda a: np.asarray(a, np.float64), t)  # noqa: E731
+    H64, B64 = np.asarray(H, np.float64), np.asarray(banks, np.float64)
+    for i in range(2):
+        p = to64(nnx.state(g.blocks[i], nnx.Param).to_pure_dict())
+        want = _ref_delta(p, H64, B64, cfg, geo=(points, valid))
+        plain = _ref_delta(p, H64, B64, dataclasses.replace(cfg, geometric_bias=False))
+        assert np.abs(want - plain).max() > 1e-2  # the bias changes Delta
+        np.testing.assert_allclose(got[i], want, atol=1e-5, rtol=1e-5)
+        x = H64  # no bridges
+        w0 = _ref_ca(p["primary"], 0, x, B64[:, 0], cfg, weights=True, geo=(points[:, 0], valid[:, 0]))
+        np.testing.assert_allclose(att[i, :, 0], w0, atol=1e-6, rtol=1e-5)
+    some = valid.copy()
+    some[1, -1] = True  # the view with no valid cell is checked below
+    mask = np.broadcast_to(~some[None, :, :, None, None, :], att.shape)  # [M b v h t p]
+    assert mask.sum() > 0 and np.all(att[mask] == 0.0) and np.all(np.isfinite(att))
+    np.testing.assert_allclose(att[:, 1, -1], 1.0 / cfg.bank.num_tokens, rtol=1e-6)  # no valid cell: uniform
+    np.testing.assert_allclose(att.sum(-1), 1.0, rtol=1e-6)
+    assert np.all(zero.view(np.uint32) == 0)
+
+    def loss(state):  # masked cells and the all-invalid view leave no NaN in any gradient
+        m = nnx.merge(graphdef, state)
+        kv = m.bank_kv(banks, geo)
+        return sum(jnp.sum(jnp.square(m.delta(i, H, kv))) for i in range(2))
+
+    grads = jax.jit(jax.grad(loss))(state)
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(grads))
+    w_geo = np.asarray(grads["blocks"][0]["primary"]["geo_query"][...])
+    assert np.abs(w_geo).max() > 0  # the query point learns
+    report = check_invariant(g, cfg, 0)
+    assert report.passed and report.drift == 0.0 and all(b.bitwise_zero for b in report.blocks)
+
+
+def test_geometric_bias_at_init_pulls_each_head_toward_its_hand():
+    """A fresh graft with the bias (W_geo = 0, sigma = geometric_sigma_init): the same parameters as the
+    graft without it plus the bias's own (W_geo zero, log sigma = ln 0.1), and its weights are the plain
+    graft's reweighted toward the frame origin, w_on ∝ w_off exp(-||p_j||^2 / (2 0.1^2)), p_j relative
+    to head h's anchor h mod E."""
+    cfg_off = small_cfg(n=2, e=2, d=16, heads=2, m=1)
+    cfg = dataclasses.replace(cfg_off, geometric_bias=True)
+    on, off = Graft(cfg, rngs=nnx.Rngs(3)), Graft(cfg_off, rngs=nnx.Rngs(3))
+    s_on, s_off = (nnx.state(x, nnx.Param).flat_state() for x in (on, off))
+    keys_on, keys_off = {k for k, _ in s_on}, {k for k, _ in s_off}
+    extra = keys_on - keys_off  # primary and aux CrossAttention of the one block: 2 each
+    assert keys_off <= keys_on and len(extra) == 4
+    assert {k[-1] for k in extra} == {"geo_query", "geo_log_sigma"}
+    off_state = dict(s_off)
+    for k, v in s_on:
+        if k in off_state:
+            np.testing.assert_array_equal(np.asarray(v[...]), np.asarray(off_state[k][...]))
+        elif k[-1] == "geo_query":
+            assert np.all(np.asarray(v[...]) == 0.0)
+        else:
+            np.testing.assert_allclose(np.asarray(v[...]), np.log(0.1), rtol=1e-7)
+    H, banks = _inputs(cfg, 4)
+    geo, points, valid = _geometry(cfg, 5, std=0.1)
+    geo = BankGeometry(points=geo.points, valid=jnp.ones_like(geo.valid))  # every cell valid
+    w_on = np.asarray(on.primary_attention(0, H, on.bank_kv(banks, geo)), np.float64)  # [b h t p]
+    w_off = np.asarray(off.primary_attention(0, H, off.bank_kv(banks)), np.float64)
+    pts = np.asarray(geo.points, np.float64)[:, 0]  # [b p e 3], the primary view
+    d2 = (pts[:, :, [0, 1]] ** 2).sum(-1).transpose(0, 2, 1)[:, :, None, :]  # [b h 1 p]: head h, anchor h
+    want = w_off * np.exp(-d2 / (2 * 0.1**2))
+    want /= want.sum(-1, keepdims=True)
+    assert np.abs(want - w_off).max() > 1e-2  # the bias moves the weights at init
+    np.testing.assert_allclose(w_on, want, rtol=2e-4, atol=1e-7)
+
+
+def test_geometric_bias_off_is_todays_graft_and_bad_settings_are_named():
+    """Switch off (the default, and a config dict written before the switch existed): no extra parameter,
+    BankKV without geometry, and Delta bitwise the same with geometry handed to bank_kv or not. On: a graft
+    without anchors, a sigma <= 0 and K/V without geometry are ValueErrors naming the field."""
+    cfg = small_cfg(n=3, m=2)
+    old = config_to_dict(cfg)
+    for name in ("geometric_bias", "geometric_sigma_init"):
+        del old[name]
+    assert config_from_dict(GraftConfig, old) == cfg and not cfg.geometric_bias
+    g = graft_for(cfg)
+    names = {k[-1] for k, _ in nnx.state(g, nnx.Param).flat_state()}
+    assert not names & {"geo_query", "geo_log_sigma"}
+    H, banks = _inputs(cfg, 2)
+    geo = _geometry(cfg, 3)[0]
+    kv = g.bank_kv(banks, geo)
+    assert kv.geometry is None
+    np.testing.assert_array_equal(np.asarray(g.delta(1, H, kv)), np.asarray(g.delta(1, H, g.bank_kv(banks))))
+    with pytest.raises(ValueError, match="^geometric_bias"):
+        dataclasses.replace(small_cfg(e=0), geometric_bias=True)
+    with pytest.raises(ValueError, match="^geometric_sigma_init"):
+        dataclasses.replace(cfg, geometric_bias=True, geometric_sigma_init=0.0)
+    with pytest.raises(ValueError, match="^geometric_bias"):
+        dataclasses.replace(cfg, geometric_bias=1)
+    on = random_graft(dataclasses.replace(cfg, geometric_bias=True), 1)
+    with pytest.raises(ValueError, match="^geometry:"):
+        on.bank_kv(banks)
+    with pytest.raises(ValueError, match="^geometry.points"):
+        on.bank_kv(banks, BankGeometry(points=geo.points[:1], valid=geo.valid[:1]))
 
 
 def test_cached_kv_equals_uncached():

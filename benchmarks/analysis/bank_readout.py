@@ -19,8 +19,11 @@ eval_every steps.
 
 Arms (ARMS; one switch each): cosine logits (the graft as trained today) or q.k/sqrt(hd) logits; the
 logit gain starting at 3 (the paper) or at its clamp 8, or with the clamp raised to 100 and the gain
-starting at 10 or 20 (frozen_cosine_gain10_clamp100, frozen_cosine_gain20_clamp100); Adam at 1e-3 or 10x;
-the bank builder frozen at its init (its banks built once: cheap) or trained with the rest.
+starting at 10 or 20 (frozen_cosine_gain10_clamp100, frozen_cosine_gain20_clamp100); the geometric logit
+bias (GraftConfig.geometric_bias, the *_geometric_bias arms); Adam at 1e-3 or 10x; the bank builder frozen
+at its init (its banks built once: cheap) or trained with the rest. The readout's one query token is a
+constant, so the bias's query point is one fixed offset from the hand: it can favour a region, not follow
+the target (in the policy, the action tokens that move it have read the observation).
 References that need no training: the mean predictor; a float64 ridge (diagnostics.linear_probe) on
 the fresh bank tokens averaged over the target's true 3x3 cells, i.e. what attention would read if it
 found them; and selection_oracle, whether a linear score of one cell's token (fresh bank, or the raw
@@ -60,6 +63,7 @@ from benchmarks.data.fileio import write_json
 from benchmarks.tasks.seeds import VALIDATION_SEEDS
 from graft_jax import geometry
 from graft_jax.backbone import load_backbone
+from graft_jax.bank import BankGeometry, bank_geometry
 from graft_jax.contract import depth_mm_to_m
 from graft_jax.graft import Graft, init_graft
 
@@ -73,6 +77,7 @@ class Arm:
     train_bank: bool = True  # False: the bank builder stays at its init, only attention and head train
     logit_gain_init: float = 3.0  # the paper's init
     logit_gain_max: float = 8.0  # the paper's clamp on the learned gain (min(g, g_max) scales the logits)
+    geometric_bias: bool = False  # GraftConfig.geometric_bias: -||p_j - q_h||^2 / 2 sigma_h^2 on the logits
 
 
 ARMS: dict[str, Arm] = {
@@ -86,6 +91,10 @@ ARMS: dict[str, Arm] = {
     "frozen_cosine_gain10_clamp100": Arm(logit_gain_init=10.0, logit_gain_max=100.0, train_bank=False),
     # the same, starting sharper still: gain 20 lets a cosine margin of 0.3 alone give the cell 50% mass
     "frozen_cosine_gain20_clamp100": Arm(logit_gain_init=20.0, logit_gain_max=100.0, train_bank=False),
+    # the geometric logit bias (issue 38, step 2) at the paper's gain, and with the best clamp arm's
+    "frozen_cosine_geometric_bias": Arm(geometric_bias=True, train_bank=False),
+    "frozen_cosine_gain10_clamp100_geometric_bias": Arm(logit_gain_init=10.0, logit_gain_max=100.0,
+                                                        geometric_bias=True, train_bank=False),
     "cosine": Arm(),  # the whole graft trains, as in benchmarks.run.train (a bank build per step: slow)
     "sqrt_head_dim": Arm(logit_scale="sqrt_head_dim"),
 }
@@ -117,8 +126,10 @@ class Readout(nnx.Module):
         self.norm = nnx.LayerNorm(host_width, use_bias=False, use_scale=False, rngs=rngs)
         self.head = nnx.Linear(host_width, 3, rngs=rngs)
 
-    def __call__(self, banks: Float[Array, "b v p d"]) -> tuple[Float[Array, "b 3"], Float[Array, "b h 1 p"]]:
-        kv = self.graft.bank_kv(banks)
+    def __call__(
+        self, banks: Float[Array, "b v p d"], geo: BankGeometry | None = None
+    ) -> tuple[Float[Array, "b 3"], Float[Array, "b h 1 p"]]:
+        kv = self.graft.bank_kv(banks, geo)
         H = jnp.broadcast_to(self.query[...][None], (banks.shape[0], *self.query.shape))
         delta = self.graft.delta(self.block, H, kv)[:, 0]
         return self.head(self.norm(delta)), self.graft.primary_attention(self.block, H, kv)
@@ -142,9 +153,10 @@ def inputs(frames, backbone, grid_hw, image_hw) -> dict[str, Any]:
 
 
 def arm_graft_config(arm: Arm, gcfg):
-    """gcfg with the arm's logit scale, gain init and clamp, in one replace (GraftConfig: init <= clamp)."""
+    """gcfg with the arm's logit scale, gain init and clamp and geometric bias, in one replace
+    (GraftConfig: init <= clamp)."""
     return dataclasses.replace(gcfg, logit_scale=arm.logit_scale, logit_gain_init=arm.logit_gain_init,
-                               logit_gain_max=arm.logit_gain_max)
+                               logit_gain_max=arm.logit_gain_max, geometric_bias=arm.geometric_bias)
 
 
 def train_arm(arm: Arm, gcfg, host_width: int, frame, fit, held, y_fit, y_held, scale, a: ReadoutArgs):
@@ -155,6 +167,8 @@ def train_arm(arm: Arm, gcfg, host_width: int, frame, fit, held, y_fit, y_held, 
     model = Readout(init_graft(g, a.seed), host_width, a.block, rngs=nnx.Rngs(a.seed + 1))
     trainable = nnx.Param if arm.train_bank else nnx.All(nnx.Param, nnx.Not(nnx.PathContains("bank")))
     graphdef, params, rest = nnx.split(model, trainable, ...)
+    if arm.geometric_bias:  # the cells' hand-relative points: fixed inputs, computed once per frame
+        fit, held = ({**d, "geo": bank_geometry(d["depth"], d["K"], d["T"], g.bank)} for d in (fit, held))
     if not arm.train_bank:
         build = jax.jit(lambda p, d, i: banks_of(nnx.merge(graphdef, p, rest).graft, d, i, frame))
         fit, held = ({**d, "banks": _batched(lambda i, d=d: build(params, d, i), len(d["cell"]), a.batch)}
@@ -165,7 +179,8 @@ def train_arm(arm: Arm, gcfg, host_width: int, frame, fit, held, y_fit, y_held, 
 
     def forward(p, d, idx):
         m = nnx.merge(graphdef, p, rest)
-        return m(d["banks"][idx] if "banks" in d else banks_of(m.graft, d, idx, frame))
+        geo = jax.tree.map(lambda x: x[idx], d["geo"]) if "geo" in d else None
+        return m(d["banks"][idx] if "banks" in d else banks_of(m.graft, d, idx, frame), geo)
 
     @jax.jit
     def step(params, opt, idx):

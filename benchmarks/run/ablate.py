@@ -193,6 +193,13 @@ ARMS: dict[str, Arm] = {
                                               "(of 300; the reference: 50)",
                                               graft={**SELECTION, "attention_loss": 0.1,
                                                      "warmup_steps": 200}),
+    # A geometric prior on selection (issue 38, step 2): each head's logits fall off as -||p_j - q||^2 /
+    # 2 sigma^2 from a query point the action token moves (at the hand at init, sigma 0.1 m, learned)
+    "geometric_bias": Arm("a geometric logit bias: -||p_j - q_h||^2 / 2 sigma_h^2 from a learned per-head "
+                          "query point about the hand (sigma learned, from 0.1 m)",
+                          graft={"geometric_bias": True}),
+    "selection_geometric_bias": Arm("the selection arm with the geometric logit bias",
+                                    graft={**SELECTION, "geometric_bias": True}),
 }
 SELECTION_ARMS = ("log_gain", "center_keys", "graft_lr10", "selection", "attention_loss", "pooled_bank")
 # The sweep `make ablate` runs (the paper's ablations and ours); the oracle, selection and retrain arms of

@@ -123,10 +123,12 @@ class GraftOverrides:
     depth_source: DepthSource = "measured"
     warmup_steps: int = 0  # the run's first steps train the graft alone, the host held fixed
     lr_scale: float = 1.0  # the graft group's peak and end learning rates, x the optimizer's
+    # the geometric logit bias -||p_j - q_h||^2 / (2 sigma_h^2) of every grafted view (GraftConfig)
+    geometric_bias: bool = False
     # absent from configs written before they existed: those ran these defaults
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = (
         "logit_gain_init", "logit_gain_max", "logit_gain_param", "center", "attention_loss", "tap_pool",
-        "coordinates", "fourier_bands", "depth_source")
+        "coordinates", "fourier_bands", "depth_source", "geometric_bias")
 
     def __post_init__(self):
         require(is_real(self.p_drop) and 0 <= self.p_drop < 1, "p_drop", self.p_drop,
@@ -145,6 +147,7 @@ class GraftOverrides:
         require(bands is None or is_int(bands, low=0), "fourier_bands", bands,
                 "None (the preset's) or an int >= 0")
         require(is_int(self.warmup_steps, low=0), "warmup_steps", self.warmup_steps, "an int >= 0")
+        require(isinstance(self.geometric_bias, bool), "geometric_bias", self.geometric_bias, "a bool")
         require_literals(self)
 
     def apply(self, graft: GraftConfig) -> GraftConfig:
@@ -159,6 +162,7 @@ class GraftOverrides:
             logit_scale=self.logit_scale, logit_gain_init=self.logit_gain_init,
             logit_gain_max=self.logit_gain_max, logit_gain_param=self.logit_gain_param,
             center_keys=self.center == "keys", attention_loss=self.attention_loss,
+            geometric_bias=self.geometric_bias,
         )
 
 

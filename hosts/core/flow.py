@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from graft_jax.backbone import frozen_depth, frozen_taps
+from graft_jax.bank import BankGeometry, bank_geometry, zero_geometry
 from graft_jax.geometry import resample_depth_nearest
 from graft_jax.graft import draw_kappa, target_attention_loss, zero_banks
 from graft_jax.host import inject
@@ -80,16 +81,45 @@ def euler_sum(
 def make_banks(model, obs, mode: Mode = "graft") -> Float[Array, "b v p d"]:
     """Banks of a batch: built from stop-gradient taps and grid depth; zero (bank_off) or rolled by one
     sample across the batch (bank_shuffle, so every sample reads another sample's banks)."""
+    return banks_and_geometry(model, obs, mode)[0]
+
+
+def banks_and_geometry(model, obs, mode: Mode = "graft") -> tuple[Array, BankGeometry | None]:
+    """(make_banks, make_geometry) of a batch, the grid depth resolved once for both."""
     gcfg = model.cfg.graft
     b = obs.images.shape[0]
     if mode == "bank_off":
-        return zero_banks(gcfg, b).astype(model.dtype)
+        return zero_banks(gcfg, b).astype(model.dtype), make_geometry(model, obs, mode)
     if obs.taps is not None:
         taps = tuple(jax.lax.stop_gradient(x) for x in obs.taps)
     elif model.backbone is not None:
         taps = frozen_taps(model.backbone, obs.images)
     else:
         raise ValueError("a grafted host needs obs.taps or a backbone")
+    depth = grid_depth(model, obs)
+    banks = model.graft.bank(taps, depth, obs.K, obs.T_cam_to_world, model.frame(), obs.wrist_view_ids)
+    banks = jnp.roll(banks, 1, axis=0) if mode == "bank_shuffle" else banks
+    return banks, make_geometry(model, obs, mode, depth)
+
+
+def make_geometry(model, obs, mode: Mode = "graft", depth: Array | None = None) -> BankGeometry | None:
+    """The cells' end-effector-relative geometry for the graft's geometric bias (None without it): of the
+    grid depth (depth, else grid_depth's), rolled with the banks in bank_shuffle (another sample's bank is
+    its cells where they were), every cell at the hands in bank_off (no bank, no geometry)."""
+    gcfg = model.cfg.graft
+    if gcfg is None or not gcfg.geometric_bias:
+        return None
+    if mode == "bank_off":
+        return zero_geometry(gcfg.bank, obs.images.shape[0])
+    depth = grid_depth(model, obs) if depth is None else depth
+    geo = bank_geometry(depth, obs.K, obs.T_cam_to_world, gcfg.bank, tuple(obs.wrist_view_ids))
+    return jax.tree.map(lambda x: jnp.roll(x, 1, axis=0), geo) if mode == "bank_shuffle" else geo
+
+
+def grid_depth(model, obs) -> Float[Array, "b v gh gw"]:
+    """The bank's depth on its grid (metres): measured (obs.depth, resampled nearest) or, with depth_source
+    "predicted", the frozen backbone's (obs.predicted_depth when precomputed)."""
+    gcfg = model.cfg.graft
     grid = gcfg.bank.grid_hw
     if gcfg.bank.depth_source == "predicted":  # the backbone's own metric depth, on the taps' grid
         if obs.predicted_depth is not None:  # precomputed once per frame, as the taps are
@@ -105,14 +135,17 @@ def make_banks(model, obs, mode: Mode = "graft") -> Float[Array, "b v p d"]:
         depth = obs.depth
     else:
         depth = resample_depth_nearest(obs.depth, grid)
-    banks = model.graft.bank(taps, depth, obs.K, obs.T_cam_to_world, model.frame(), obs.wrist_view_ids)
-    return jnp.roll(banks, 1, axis=0) if mode == "bank_shuffle" else banks
+    return depth
 
 
-def bank_kv(model, obs, banks: Float[Array, "b v p d"]):
+def bank_kv(model, obs, banks: Float[Array, "b v p d"], geometry: BankGeometry | None = None,
+            mode: Mode = "graft"):
     """The graft's bank K/V of these banks; a host whose oracle is "attention" gets the observation's
-    oracle weights as its primary attention (perfect selection, the oracle_attention ablation)."""
-    kv = model.graft.bank_kv(banks)
+    oracle weights as its primary attention (perfect selection, the oracle_attention ablation). A graft
+    with the geometric bias reads geometry (make_geometry(model, obs, mode) when None)."""
+    if geometry is None:
+        geometry = make_geometry(model, obs, mode)
+    kv = model.graft.bank_kv(banks, geometry)
     if getattr(model.cfg, "oracle", "none") == "attention":
         kv = kv.replace(primary_probs=obs.oracle_attention)
     return kv
@@ -124,7 +157,7 @@ def graft_inputs(model, obs, mode: Mode, kappa_key: Array | None):
     if model.graft is None or mode == "base":
         return None, None
     b = obs.images.shape[0]
-    kv = bank_kv(model, obs, make_banks(model, obs, mode))
+    kv = bank_kv(model, obs, *banks_and_geometry(model, obs, mode))
     kappa = (
         jnp.ones((b,), jnp.float32) if kappa_key is None else draw_kappa(kappa_key, b, model.cfg.graft.p_drop)
     )
