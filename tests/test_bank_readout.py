@@ -151,6 +151,20 @@ def test_raised_clamp_arm_attends_with_its_gain(arm, gain):
     np.testing.assert_allclose(centre(logp), gain / 8.0 * centre(logp8), rtol=1e-3, atol=1e-4)
 
 
+def test_geometric_arms_build_the_bias_with_their_sigma():
+    """The *_geometric_bias arms' GraftConfig (arm_graft_config, as train_arm builds it) has the bias, with
+    sigma's init 0.1 m, or 0.5 m for the _sigma05 arm, whose log sigma the fresh graft starts at; the
+    other arms have no bias."""
+    base = policy.host_config("pi05_mini").graft
+    for name, arm in R.ARMS.items():
+        assert R.arm_graft_config(arm, base).geometric_bias == ("geometric_bias" in name), name
+    wide = R.arm_graft_config(R.ARMS["frozen_cosine_geometric_bias_sigma05"], base)
+    assert (wide.geometric_sigma_init, R.arm_graft_config(R.ARMS["frozen_cosine_geometric_bias"], base)
+            .geometric_sigma_init) == (0.5, 0.1)
+    read = init_graft(wide, 0).blocks[0].primary
+    np.testing.assert_allclose(np.exp(np.asarray(read.geo_log_sigma[...])), 0.5, rtol=1e-6)
+
+
 def test_unknown_arm_is_refused_before_any_work():
     with pytest.raises(ValueError, match="arms"):
         R.run(R.ReadoutArgs(arms=("cosine", "no_such_arm")), command="test")

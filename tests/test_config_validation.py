@@ -314,14 +314,19 @@ def test_geometric_bias_switch_reaches_the_graft_and_old_configs_read_it_as_off(
     assert g == rep(default, geometric_bias=True) and not default.geometric_bias
     assert g.geometric_sigma_init == 0.1
     run = config_to_dict(T.get_preset("pi05_mini_graft"))
-    del run["graft"]["geometric_bias"]
-    assert config_from_dict(T.TrainConfig, run).graft.geometric_bias is False
+    for name in ("geometric_bias", "geometric_sigma_init"):
+        del run["graft"][name]
+    assert config_from_dict(T.TrainConfig, run).graft == T.get_preset("pi05_mini_graft").graft
     host = config_to_dict(HOST)
     for name in ("geometric_bias", "geometric_sigma_init"):
         del host["graft"][name]
     assert config_from_dict(HostConfig, host) == HOST and not HOST.graft.geometric_bias
     with pytest.raises(ValueError, match="^geometric_bias"):
         G(geometric_bias="yes")
+    wide = T.TrainConfig(host="pi05_tiny", graft=G(geometric_bias=True, geometric_sigma_init=0.5))
+    assert wide.host_config().graft == rep(g, geometric_sigma_init=0.5)
+    with pytest.raises(ValueError, match="^geometric_sigma_init"):
+        T.TrainConfig(host="pi05_tiny", graft=G(geometric_bias=True, geometric_sigma_init=-0.1)).host_config()
 
 
 def test_shipped_base_config_resolves_to_its_stored_host():
@@ -343,7 +348,7 @@ FLAT_NAMES = {"p_drop": "p_drop", "out_init_std": "graft_out_init_std", "logit_s
               "depth_source": "bank_depth_source", "warmup_steps": "graft_warmup_steps",
               "lr_scale": "graft_lr_scale"}
 # Switches added after the nested layout have no flat name: a flat config predates them and ran their default.
-NESTED_ONLY = ("geometric_bias",)
+NESTED_ONLY = ("geometric_bias", "geometric_sigma_init")
 
 
 def flat_config(cfg) -> dict:

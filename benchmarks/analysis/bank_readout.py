@@ -78,6 +78,7 @@ class Arm:
     logit_gain_init: float = 3.0  # the paper's init
     logit_gain_max: float = 8.0  # the paper's clamp on the learned gain (min(g, g_max) scales the logits)
     geometric_bias: bool = False  # GraftConfig.geometric_bias: -||p_j - q_h||^2 / 2 sigma_h^2 on the logits
+    geometric_sigma_init: float = 0.1  # its sigma's init, metres
 
 
 ARMS: dict[str, Arm] = {
@@ -95,6 +96,9 @@ ARMS: dict[str, Arm] = {
     "frozen_cosine_geometric_bias": Arm(geometric_bias=True, train_bank=False),
     "frozen_cosine_gain10_clamp100_geometric_bias": Arm(logit_gain_init=10.0, logit_gain_max=100.0,
                                                         geometric_bias=True, train_bank=False),
+    # sigma 0.1 m leaves the cells far from the hands at exp(-12) of the nearest: a broad prior instead
+    "frozen_cosine_geometric_bias_sigma05": Arm(geometric_bias=True, geometric_sigma_init=0.5,
+                                                train_bank=False),
     "cosine": Arm(),  # the whole graft trains, as in benchmarks.run.train (a bank build per step: slow)
     "sqrt_head_dim": Arm(logit_scale="sqrt_head_dim"),
 }
@@ -156,7 +160,8 @@ def arm_graft_config(arm: Arm, gcfg):
     """gcfg with the arm's logit scale, gain init and clamp and geometric bias, in one replace
     (GraftConfig: init <= clamp)."""
     return dataclasses.replace(gcfg, logit_scale=arm.logit_scale, logit_gain_init=arm.logit_gain_init,
-                               logit_gain_max=arm.logit_gain_max, geometric_bias=arm.geometric_bias)
+                               logit_gain_max=arm.logit_gain_max, geometric_bias=arm.geometric_bias,
+                               geometric_sigma_init=arm.geometric_sigma_init)
 
 
 def train_arm(arm: Arm, gcfg, host_width: int, frame, fit, held, y_fit, y_held, scale, a: ReadoutArgs):

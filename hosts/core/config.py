@@ -125,10 +125,11 @@ class GraftOverrides:
     lr_scale: float = 1.0  # the graft group's peak and end learning rates, x the optimizer's
     # the geometric logit bias -||p_j - q_h||^2 / (2 sigma_h^2) of every grafted view (GraftConfig)
     geometric_bias: bool = False
+    geometric_sigma_init: float = 0.1  # its sigma_h's init (metres), learned in log space
     # absent from configs written before they existed: those ran these defaults
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = (
         "logit_gain_init", "logit_gain_max", "logit_gain_param", "center", "attention_loss", "tap_pool",
-        "coordinates", "fourier_bands", "depth_source", "geometric_bias")
+        "coordinates", "fourier_bands", "depth_source", "geometric_bias", "geometric_sigma_init")
 
     def __post_init__(self):
         require(is_real(self.p_drop) and 0 <= self.p_drop < 1, "p_drop", self.p_drop,
@@ -148,6 +149,8 @@ class GraftOverrides:
                 "None (the preset's) or an int >= 0")
         require(is_int(self.warmup_steps, low=0), "warmup_steps", self.warmup_steps, "an int >= 0")
         require(isinstance(self.geometric_bias, bool), "geometric_bias", self.geometric_bias, "a bool")
+        require(is_real(self.geometric_sigma_init) and self.geometric_sigma_init > 0, "geometric_sigma_init",
+                self.geometric_sigma_init, "a finite length > 0 (metres)")
         require_literals(self)
 
     def apply(self, graft: GraftConfig) -> GraftConfig:
@@ -162,7 +165,7 @@ class GraftOverrides:
             logit_scale=self.logit_scale, logit_gain_init=self.logit_gain_init,
             logit_gain_max=self.logit_gain_max, logit_gain_param=self.logit_gain_param,
             center_keys=self.center == "keys", attention_loss=self.attention_loss,
-            geometric_bias=self.geometric_bias,
+            geometric_bias=self.geometric_bias, geometric_sigma_init=self.geometric_sigma_init,
         )
 
 
