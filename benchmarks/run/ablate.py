@@ -194,7 +194,9 @@ ARMS: dict[str, Arm] = {
                                               graft={**SELECTION, "attention_loss": 0.1,
                                                      "warmup_steps": 200}),
     # A geometric prior on selection (issue 38, step 2): each head's logits fall off as -||p_j - q||^2 /
-    # 2 sigma^2 from a query point the action token moves (at the hand at init, sigma 0.1 m, learned)
+    # 2 sigma^2 from a query point the action token moves (at the hand at init, sigma 0.1 m, learned). In
+    # benchmarks.analysis.bank_readout (../results/bank_readout/README.md) the bias at the paper's gain 3
+    # locks onto the hands' cells, while with the log gain from 10 it gives the best readout (R^2 0.65)
     "geometric_bias": Arm("a geometric logit bias: -||p_j - q_h||^2 / 2 sigma_h^2 from a learned per-head "
                           "query point about the hand (sigma learned, from 0.1 m)",
                           graft={"geometric_bias": True}),
