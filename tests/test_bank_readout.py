@@ -95,7 +95,7 @@ def setup():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("arm", ["frozen_cosine", "sqrt_head_dim"])
+@pytest.mark.parametrize("arm", ["frozen_cosine", "sqrt_head_dim", "frozen_cosine_geometric_bias"])
 def test_arm_trains_what_it_says(setup, arm):
     cfg, frame, data, y = setup
     a = R.ReadoutArgs(steps=3, batch=4, eval_every=3)
@@ -106,7 +106,7 @@ def test_arm_trains_what_it_says(setup, arm):
     for c in rec["curve"]:
         assert np.isfinite(c["r2"]) and 0.0 <= c["mass_cell"] <= c["mass_3x3"] <= 1.0 + 1e-6
         assert 0.0 <= c["entropy"] <= np.log(p_tok) + 1e-4
-    g0 = init_graft(dataclasses.replace(cfg.graft, logit_scale=R.ARMS[arm].logit_scale), a.seed)
+    g0 = init_graft(R.arm_graft_config(R.ARMS[arm], cfg.graft), a.seed)
     leaves = lambda tree: {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(tree)}  # noqa: E731
     flat, init = leaves(params.to_pure_dict()), leaves({"graft": nnx.state(g0).to_pure_dict()})
     bank = [k for k in init if "'bank'" in k]
@@ -117,6 +117,9 @@ def test_arm_trains_what_it_says(setup, arm):
     else:
         assert not any(k in flat for k in bank)  # frozen: not among the trained parameters at all
     assert all(not np.array_equal(flat[k], init[k]) for k in attn)
+    geo = [k for k in init if "['blocks'][0]['primary']['geo_" in k]  # the bias's query map and sigma
+    assert len(geo) == (2 if R.ARMS[arm].geometric_bias else 0)
+    assert all(not np.array_equal(flat[k], init[k]) for k in geo)  # both train (W_geo moves off zero)
 
 
 @pytest.mark.slow
@@ -146,6 +149,20 @@ def test_raised_clamp_arm_attends_with_its_gain(arm, gain):
     centre = lambda x: x - x.mean(-1, keepdims=True)  # noqa: E731
     assert np.abs(centre(logp8)).max() > 0.1  # the attention is not uniform, so the ratio is measured
     np.testing.assert_allclose(centre(logp), gain / 8.0 * centre(logp8), rtol=1e-3, atol=1e-4)
+
+
+def test_geometric_arms_build_the_bias_with_their_sigma():
+    """The *_geometric_bias arms' GraftConfig (arm_graft_config, as train_arm builds it) has the bias, with
+    sigma's init 0.1 m, or 0.5 m for the _sigma05 arm, whose log sigma the fresh graft starts at; the
+    other arms have no bias."""
+    base = policy.host_config("pi05_mini").graft
+    for name, arm in R.ARMS.items():
+        assert R.arm_graft_config(arm, base).geometric_bias == ("geometric_bias" in name), name
+    wide = R.arm_graft_config(R.ARMS["frozen_cosine_geometric_bias_sigma05"], base)
+    assert (wide.geometric_sigma_init, R.arm_graft_config(R.ARMS["frozen_cosine_geometric_bias"], base)
+            .geometric_sigma_init) == (0.5, 0.1)
+    read = init_graft(wide, 0).blocks[0].primary
+    np.testing.assert_allclose(np.exp(np.asarray(read.geo_log_sigma[...])), 0.5, rtol=1e-6)
 
 
 def test_unknown_arm_is_refused_before_any_work():
