@@ -87,8 +87,8 @@ def checkpoints(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def truncated_base_run(tmp_path_factory) -> str:
-    """A pi05_tiny_base run (zero weights plus a 32 MiB ballast group, step 0) with every array file but the
-    largest halved: load_policy refuses it at the arrays (benchmarks.run.evaluate and benchmarks.run.serve,
+    """A pi05_tiny_base run (zero weights plus a 32 MiB ballast group, step 0) with every array file emptied:
+    load_policy refuses it at the arrays (benchmarks.run.evaluate and benchmarks.run.serve,
     whose refusal must be the last line they print; tests.test_invariant.refused_last)."""
     import json
 
@@ -109,5 +109,8 @@ def truncated_base_run(tmp_path_factory) -> str:
             "frame": json.loads(FRAME.to_json()), "norm_stats": {}, "data_position": 0}
     run = str(tmp_path_factory.mktemp("truncated") / "base")
     CheckpointManager(os.path.join(run, "checkpoints")).save(state, meta)
-    truncate_array_files(run)
+    # every file: load_policy restores the host's groups, not the ballast, and OCDBT may pack all of the
+    # host's arrays into the largest file (make test on 2026-12-25 found them there), which a spared largest
+    # file would leave readable
+    truncate_array_files(run, spare_largest=False)
     return run

@@ -34,7 +34,8 @@ def test_setup_keeps_complete_datasets_and_returns(tmp_path):
     proc = subprocess.run(["bash", "-c", f'source "{SETUP}"'], cwd=tmp_path, env=env, capture_output=True,
                           text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
-    assert f"{len(TASKS) * len(CONFIGS)} datasets" in (out / "log.txt").read_text()
+    log = (out / "log.txt").read_text()
+    assert "configs: clean randomized\n" in log and f"{len(TASKS) * len(CONFIGS)} datasets" in log
     assert not list(tmp_path.glob("data/suite/*/*/shard_*.npz"))  # nothing collected
 
 
@@ -59,7 +60,9 @@ def test_setup_collects_the_experiment_preset_s_configs(tmp_path):
     proc = subprocess.run(["bash", "-c", f'source "{SETUP}"'], cwd=tmp_path, env=env, capture_output=True,
                           text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
-    assert f"{len(TASKS) * 2} datasets" in (out / "log.txt").read_text()
+    log = (out / "log.txt").read_text()
+    # exactly the preset's configs (mjx's notes on stdout once made words of them), so nothing to collect
+    assert "configs: clean randomized_geometry\n" in log and f"{len(TASKS) * 2} datasets" in log
     assert not list(tmp_path.glob("data/suite/*/*/shard_*.npz"))
     env["EXPERIMENT_PRESET"] = "nope"
     proc = subprocess.run(["bash", "-c", f'source "{SETUP}"'], cwd=tmp_path, env=env, capture_output=True,

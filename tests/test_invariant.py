@@ -102,9 +102,9 @@ def ballast(mb: int = 32) -> dict:
 
 def truncate_array_files(run_dir, *, spare_largest: bool = True) -> None:
     """Halve every orbax data file of the run's checkpoint but the largest (the ballast's reads go on while
-    a small array's read fails). A restore of every group reads every file, so it fails whatever file each
-    array went to; a restore of some groups (the graft's) may find them all in the spared file (OCDBT packs
-    arrays into files as its writers finish), so `spare_largest=False` empties every file instead."""
+    a small array's read fails). A restore of some groups (the graft's; load_policy's host groups, without
+    the ballast) may find all of their arrays in the spared file (OCDBT packs arrays into files as its
+    writers finish), so `spare_largest=False` empties every file instead."""
     files = sorted((Path(run_dir) / "checkpoints").rglob("ocdbt.process_0/d/*"),
                    key=lambda f: f.stat().st_size)
     assert len(files) > 2

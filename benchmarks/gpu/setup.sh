@@ -8,10 +8,13 @@ EPISODES=${EPISODES:-256}
 # the task configs: the experiment preset's (EXPERIMENT_PRESET, which experiment.sh sets: gpu_geometry has a
 # probe config in Randomized's place), else the suite's
 if [ -n "${EXPERIMENT_PRESET:-}" ]; then
+  # the last line: importing mujoco.mjx prints its missing-warp notes to stdout first
   CONFIGS=$(python3 -c "from benchmarks.run.experiment import PRESETS
-print(*PRESETS['$EXPERIMENT_PRESET'][1].data.configs)") || { echo "no experiment preset $EXPERIMENT_PRESET"; exit 1; }
+print(*PRESETS['$EXPERIMENT_PRESET'][1].data.configs)" | tail -n 1; exit "${PIPESTATUS[0]}") \
+    || { echo "no experiment preset $EXPERIMENT_PRESET"; exit 1; }
 fi
 CONFIGS=${CONFIGS:-clean randomized}
+echo "configs: $CONFIGS"
 pids=()
 for t in touch_top place_relative stack_on rank_by_size handover; do
   for c in $CONFIGS; do
