@@ -13,13 +13,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from benchmarks.sim import env as E
 from benchmarks.sim import sim_jit
 from benchmarks.sim import world as W
 from benchmarks.sim.task import _quat_from_rotvec
 from benchmarks.tasks import metric_variants as M
 from benchmarks.tasks import pick_place as P
 from benchmarks.tasks import success_table
+from tests.test_tasks import _place  # objects set at rest, poses recomputed (one compile per env)
 
 # sample(PRNGKey(11), table_z=0.031) of the default tasks, before the metric variants existed (b96105c)
 GOLDEN = {
@@ -172,18 +172,6 @@ def _env_state(task, config="clean", seed=0):
         _ENVS[task, config] = (env, sim_jit(env.reset), sim_jit(lambda s: env.task.success(env.world, s)))
     env, reset, ok = _ENVS[task, config]
     return env, reset(jax.random.PRNGKey(seed)), ok
-
-
-def _place(env, s, positions, held=None):
-    w = env.world
-    qpos = s.data.qpos
-    for i, p in positions.items():
-        qpos = qpos.at[w.obj_qadr[i]:w.obj_qadr[i] + 3].set(jnp.asarray(p, jnp.float32))
-    eq = s.data.eq_active
-    for i, arm in (held or {}).items():
-        eq = eq.at[w.weld[arm, list(w.graspable).index(i)]].set(True)
-    d = s.data.replace(qpos=qpos, qvel=jnp.zeros_like(s.data.qvel), eq_active=eq)
-    return s.replace(data=sim_jit(lambda d, p: E.poses(W.model_for(w.mjx_model, p), d))(d, s.params))
 
 
 def test_place_relative_metric_threshold_1cm():
