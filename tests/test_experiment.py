@@ -220,21 +220,25 @@ def test_eval_only_evaluates_the_shipped_arms_and_trains_nothing(setup, monkeypa
     assert "the shipped fair base benchmarks/assets/shipped_base_fair" in text and "Budget" not in text
 
 
-def test_shipped_gpu_arms_are_the_gpu_taught_preset():
-    """--eval-only of gpu_taught evaluates what the preset trains: the shipped arms' TrainConfigs are the
-    preset's arms (run dirs aside), so the assets and the preset cannot drift apart unnoticed."""
-    from graft_jax.config import config_to_dict
+@pytest.mark.parametrize("preset", ["gpu_taught", "gpu_geometry"])
+def test_shipped_gpu_arms_are_their_preset_s(preset):
+    """--eval-only of a shipped preset evaluates what the preset trains: the shipped arms' TrainConfigs are
+    the preset's arms (run dirs aside), so the assets and the preset cannot drift apart unnoticed."""
+    from graft_jax.config import config_from_dict, config_to_dict
 
-    a = X.PRESETS["gpu_taught"][1]
+    a = X.PRESETS[preset][1]
     a = dataclasses.replace(a, data=dataclasses.replace(a.data, max_frames=a.steps * a.batch_size))
     runs = os.path.join("runs", a.run)
     want = {"graft": X._arm(a, "mini_graft", "graft", runs, graft=a.graft, backbone=a.backbone,
                             finetune=a.finetune, keep=4),
             "base_fair": X._arm(a, "mini_base_fair", "base_fair", runs)}
     for arm, cfg in want.items():
-        meta = X._meta(os.path.join(X.ROOT, "benchmarks", "assets", f"experiment_gpu_taught_{arm}"))
+        meta = X._meta(os.path.join(X.ROOT, "benchmarks", "assets", f"experiment_{preset}_{arm}"))
         assert meta["stored_dtype"] == "bfloat16" and meta["config"]["steps"] == 3000
-        assert meta["config"] == json.loads(json.dumps(config_to_dict(cfg))), arm
+        # read back as today's TrainConfig: fields added since the export take their defaults (ADDED_FIELDS)
+        # and resume aside: how the run was continued across device calls, not what it trained
+        stored = config_to_dict(config_from_dict(T.TrainConfig, meta["config"])) | {"resume": cfg.resume}
+        assert json.loads(json.dumps(stored)) == json.loads(json.dumps(config_to_dict(cfg))), arm
     graft = want["graft"].graft
     assert (graft.attention_loss, graft.logit_gain_param, graft.center, graft.lr_scale) == (
         0.1, "log", "keys", 10.0)
