@@ -463,19 +463,13 @@ def _fused_bank_kv(
         k, v = k + b_kv[0], v + b_kv[1]
     k, v = _split_heads(k, heads), _split_heads(v, heads)
     if cfg.qk_norm:  # _rms_heads with a per-(block, view) scale [m v k]
-        k32 = k.astype(jnp.float32)
-        k = (k32 * jax.lax.rsqrt(jnp.mean(jnp.square(k32), axis=-1, keepdims=True) + _RMS_EPS)).astype(dt)
-        k = k * stacked("k_head_scale").astype(dt)[None, :, :, None, None, :]
+        k = _rms(k).astype(dt) * stacked("k_head_scale").astype(dt)[None, :, :, None, None, :]
     return k, v
 
 
 def _layer_norm_blocks(x: Array, scale: Array, bias: Array | None, dt) -> Array:
     """_layer_norm of x [b v p d] under every block's scale (and bias) [m v d] at once: [b m v p d]."""
-    x32 = x.astype(jnp.float32)
-    mu = jnp.mean(x32, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x32 - mu), axis=-1, keepdims=True)
-    xhat = ((x32 - mu) * jax.lax.rsqrt(var + _LN_EPS)).astype(dt)
-    y = xhat[:, None] * scale.astype(dt)[None, :, :, None, :]
+    y = _normalized(x, dt)[:, None] * scale.astype(dt)[None, :, :, None, :]
     if bias is not None:
         y = y + bias.astype(dt)[None, :, :, None, :]
     return y
@@ -507,20 +501,29 @@ def _linear(x: Array, w: Array, b: Array | None, dt) -> Array:
 
 def _layer_norm(x: Array, scale: Array, bias: Array | None, dt) -> Array:
     """LayerNorm over the last axis, per-view scale [n, d], float32 statistics; LN(0) = 0 without bias."""
-    x32 = x.astype(jnp.float32)
-    mu = jnp.mean(x32, axis=-1, keepdims=True)
-    var = jnp.mean(jnp.square(x32 - mu), axis=-1, keepdims=True)
-    y = ((x32 - mu) * jax.lax.rsqrt(var + _LN_EPS)).astype(dt) * scale.astype(dt)[None, :, None, :]
+    y = _normalized(x, dt) * scale.astype(dt)[None, :, None, :]
     if bias is not None:
         y = y + bias.astype(dt)[None, :, None, :]
     return y
 
 
+def _normalized(x: Array, dt) -> Array:
+    """(x - mean) / std over the last axis, float32 statistics, in dt: LayerNorm before its scale."""
+    x32 = x.astype(jnp.float32)
+    mu = jnp.mean(x32, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x32 - mu), axis=-1, keepdims=True)
+    return ((x32 - mu) * jax.lax.rsqrt(var + _LN_EPS)).astype(dt)
+
+
+def _rms(x: Array) -> Array:
+    """x / rms(x) over the last axis, float32 (nu before its scale); 0 stays 0."""
+    x32 = x.astype(jnp.float32)
+    return x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + _RMS_EPS)
+
+
 def _rms_heads(x: Array, scale: Array) -> Array:
     """Per-head RMS norm (nu) of [b, n, s, h, k] with a per-view scale [n, k] shared over heads; nu(0) = 0."""
-    x32 = x.astype(jnp.float32)
-    y = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + _RMS_EPS)
-    return y.astype(x.dtype) * scale.astype(x.dtype)[None, :, None, None, :]
+    return _rms(x).astype(x.dtype) * scale.astype(x.dtype)[None, :, None, None, :]
 
 
 def _split_heads(x: Array, heads: int) -> Array:
