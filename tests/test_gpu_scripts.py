@@ -132,14 +132,15 @@ exec "$REAL_PY" "$@"
 '''
 
 
-def _suite(tmp_path, dry: bool) -> tuple[list[str], list[str], str]:
+def _suite(tmp_path, dry: bool, part: str = "all") -> tuple[list[str], list[str], str]:
     """gpu_suite.sh with the faked interpreter: (stages.txt lines, benchmark calls, results.tar names)."""
     out, fake, calls = tmp_path / "out", tmp_path / "fake_python", tmp_path / "calls.txt"
     out.mkdir(parents=True)
     fake.write_text(SUITE_PY)
     fake.chmod(0o755)
     env = dict(os.environ, NO_WHEELS="1", PY=str(fake), REAL_PY=sys.executable, CALLS=str(calls),
-               GPU_SUITE_WORK=str(tmp_path / "work"), GPU_SUITE_DRY="1" if dry else "0", JAX_PLATFORMS="cpu")
+               GPU_SUITE_WORK=str(tmp_path / "work"), GPU_SUITE_DRY="1" if dry else "0", JAX_PLATFORMS="cpu",
+               GPU_SUITE_PART=part)
     proc = subprocess.run(["bash", SUITE, str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
                           timeout=600)
     assert proc.returncode == 0, proc.stderr + proc.stdout
@@ -158,9 +159,15 @@ def test_suite_runs_serve_latency_after_train_step_and_before_pytest(tmp_path):
         assert all(" rc=0 " in s for s in stages[:6]), stages  # g, pack_trace: no trace was written
         assert stages[7] == "h skipped: dry run" if dry else " rc=0 " in stages[7]
         mods = [c.split()[1] for c in calls]
-        want = ["host_latency", "graft_bench", "sim_bench", "train_step", "serve_latency"]
+        want = ["host_latency", "graft_bench", "sim_bench", "train_step", "train_step", "serve_latency"]
         assert mods == [f"benchmarks.perf.{m}" for m in want] + ([] if dry else ["pytest"]), mods
-        serve = calls[4].split()
+        graft_step, vs_base = calls[3].split(), calls[4].split()
+        assert graft_step[graft_step.index("--host") + 1] == ("pi05_tiny" if dry else "pi05_gpu")
+        assert ("--batch" in graft_step) == dry  # the GPU preset's own batch
+        assert vs_base[vs_base.index("--host") + 1] == ("dit_tiny" if dry else "dit_mini")
+        assert "--vs-base" in vs_base
+        assert vs_base[vs_base.index("--batch") + 1] == ("2" if dry else "128")  # the experiment's batch
+        serve = calls[5].split()
         assert serve[serve.index("--checkpoint") + 1] == "benchmarks/assets/experiment_gpu_taught_graft"
         assert serve[serve.index("--clients") + 1 : serve.index("--clients") + 3] == ["1", "--batch-sizes"]
         assert int(serve[serve.index("--in-process-requests") + 1]) >= (3 if dry else 100)
@@ -168,12 +175,26 @@ def test_suite_runs_serve_latency_after_train_step_and_before_pytest(tmp_path):
         assert f"results/{json_name}" in names and "results/f.txt" in names
 
 
+@pytest.mark.parametrize("part,stages,mods", [
+    ("1", "abfg", ["host_latency", "serve_latency"]),
+    ("2", "acdeh", ["graft_bench", "sim_bench", "train_step", "train_step", "pytest"])])
+def test_suite_parts_split_the_stages_between_two_calls(tmp_path, part, stages, mods):
+    """GPU_SUITE_PART=1 and 2 run complementary stages (the versions in both), so that two calls on one warm
+    machine cover what one call on a fresh one cannot; a third value is refused."""
+    got, calls, _ = _suite(tmp_path, dry=False, part=part)
+    assert [s.split()[0] for s in got] == list(stages), got
+    assert [c.split()[1] for c in calls] == [m if m == "pytest" else f"benchmarks.perf.{m}" for m in mods]
+    env = dict(os.environ, NO_WHEELS="1", GPU_SUITE_PART="3", GPU_SUITE_WORK=str(tmp_path / "w3"))
+    proc = subprocess.run(["bash", SUITE, str(tmp_path)], cwd=ROOT, env=env, capture_output=True, text=True)
+    assert proc.returncode == 2 and "GPU_SUITE_PART" in proc.stderr
+
+
 def test_dry_serve_stage_runs_and_reports_the_in_process_ratio(tmp_path):
     """The dry run's serve stage for real, on the CPU: the server process on the tracked graft, one client,
     then the same chunk in this process; the JSON holds both and their ratio. The checkpoint and flags
     are the suite's own (read from its dry run), so the stage the GPU runs is the one that parses here."""
     _, calls, _ = _suite(tmp_path / "suite", dry=True)
-    args = calls[4].split()[2:]
+    args = calls[5].split()[2:]
     out = tmp_path / "serve.json"
     args[args.index("--out") + 1] = str(out)
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)

@@ -55,6 +55,7 @@ from jaxtyping import Array, Bool, Float, Int
 import hosts
 from benchmarks import policy
 from benchmarks.analysis.attention_pictures import PICTURE_CMAP, PICTURE_SCALE, attention_overlay
+from benchmarks.analysis.report import save_figure
 from benchmarks.data.fileio import atomic_open, write_json
 from benchmarks.policy import cell_masks as _cell_masks
 from benchmarks.policy import load_policy, target_cells
@@ -425,10 +426,7 @@ def plot(diag: Mapping[str, Any], path: str) -> str | None:
     ax.set_title(f"overhead attention on the target (step {at['step']})", fontsize=9)
     for a in axes:
         a.spines[["top", "right"]].set_visible(False)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def plot_attention(diag: Mapping[str, Any], frames: Mapping[str, Any], prefix: str) -> list[str]:
@@ -496,8 +494,7 @@ def plot_attention(diag: Mapping[str, Any], frames: Mapping[str, Any], prefix: s
                  va="center")
         text(left + bar_w + 8, H - 24, f"attention / uniform (1/{gh * gw}): 0 to {vmax:.2f}", va="center")
         path = f"{prefix}_attention_step{ck['step']}.png"
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
+        save_figure(fig, path, dpi=100, tight=False)  # the layout below is in these pixels
         ck["png"], ck["layout"] = path, {"rows": rows, "cols": cols, "panel_hw": [ph, pw], "size_hw": [H, W]}
         paths.append(path)
     return paths

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.data.fileio import write_json, write_text
+from benchmarks.data.fileio import atomic_open, write_json, write_text
 from graft_jax.modes import MODES
 
 CONFIGS = ("clean", "randomized")
@@ -241,14 +241,38 @@ def bar_chart(summary: Mapping[str, Any], path: str, title: str = "") -> str:
     return save_figure(fig, path)
 
 
-def save_figure(fig, path: str) -> str:
-    """Lay out, write and close a matplotlib figure; returns path."""
-    import matplotlib.pyplot as plt  # lazy: optional dependency
+def save_figure(fig, path: str, *, dpi: float | None = None, tight: bool = True) -> str:
+    """Lay out (unless tight=False: a figure placed in pixels), write and close a matplotlib figure as a
+    PNG at dpi (default the figure's); returns path.
 
-    fig.tight_layout()
-    fig.savefig(path)
+    Not fig.savefig: Agg writes RGBA at zlib level 6, and an opaque figure written as RGB at level 9 is
+    about 16 % smaller, the same pixels. The committed figures count against the device's 64 MiB carry."""
+    import matplotlib.pyplot as plt  # lazy: optional dependency
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    if tight:
+        fig.tight_layout()
+    if dpi is not None:
+        fig.set_dpi(dpi)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    rgba = np.asarray(canvas.buffer_rgba())
+    write_png(path, rgba[..., :3] if (rgba[..., 3] == 255).all() else rgba)
     plt.close(fig)
     return path
+
+
+def write_png(path: str, image: np.ndarray) -> None:
+    """An RGB or RGBA uint8 image [h w c] as a PNG at zlib level 9, written atomically."""
+    import cv2
+
+    code = cv2.COLOR_RGB2BGR if image.shape[-1] == 3 else cv2.COLOR_RGBA2BGRA
+    ok, png = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(image), code),
+                           [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    if not ok:
+        raise OSError(f"{path}: PNG encoding failed")
+    with atomic_open(path, "wb") as f:
+        f.write(png.tobytes())
 
 
 def write_report(

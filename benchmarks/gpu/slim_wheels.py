@@ -13,41 +13,57 @@ wheel keeps its name, its other members byte for byte, and a RECORD without the 
 
 from __future__ import annotations
 
+import fnmatch
 import glob
 import os
 import sys
 import zipfile
 
 CARRY_LIMIT = 64 * 2**20  # bytes: the device's working tree, tracked files and carried .whl together
-# the cp312 wheels of DEVELOPERS.md's list after slim() (mujoco 3.17.0 8.6 MB of 11.2), measured 2026-12-25:
-# what the tracked tree must leave room for (tests/test_slim_wheels.py holds the tree to it)
-SLIM_WHEELS_BYTES = 11_189_286
+CARRY_BLOCK = 4096  # the device counts each file in whole 4 KiB blocks: on 2026-12-25 it refused a tree of
+# 63.7 MiB of bytes, 65.5 MiB in blocks (855 tracked files and the wheels)
+# the cp312 wheels of DEVELOPERS.md's list after slim() (mujoco 3.17.0 7.7 MB of 11.2), in blocks, measured
+# 2026-12-25: what the tracked tree must leave room for (tests/test_slim_wheels.py holds the tree to it)
+SLIM_WHEELS_BYTES = 10_338_304
 
-# wheel glob -> member prefixes dropped from it
+
+def carried_bytes(size: int) -> int:
+    """What one file of size bytes counts against CARRY_LIMIT: its whole blocks."""
+    return -(-size // CARRY_BLOCK) * CARRY_BLOCK
+
+# wheel glob -> fnmatch patterns of the members dropped from it ('*' spans folders too)
 DROPPED = {
     # + the Filament renderer and the native simulate viewer's bindings (4.9 + 1.0 MB unpacked): only
-    # mujoco.viewer and mujoco.mjrf import them; this project renders with its own JAX ray caster
-    "mujoco-3.*.whl": ("mujoco/experimental/", "mujoco/_render_filament.", "mujoco/_simulate."),
-    "mujoco_mjx-3.*.whl": ("mujoco/mjx/test_data/",),
+    # mujoco.viewer and mujoco.mjrf import them; this project renders with its own JAX ray caster.
+    # + the bundled plugins (sensor, sdf, elasticity, actuator: 0.5 MB packed), which `import mujoco` loads
+    # by walking mujoco/plugin/ (a missing folder walks to nothing) and no model here names; the C headers,
+    # the test models and the *_test.py modules (0.4 MB packed), which nothing imports
+    "mujoco-3.*.whl": ("mujoco/experimental/*", "mujoco/_render_filament.*", "mujoco/_simulate.*",
+                       "mujoco/plugin/*", "mujoco/include/*", "mujoco/testdata/*", "mujoco/*_test.py"),
+    "mujoco_mjx-3.*.whl": ("mujoco/mjx/test_data/*",),
 }
 
 
-def slim(path: str, prefixes: tuple[str, ...]) -> tuple[int, int]:
-    """Rewrite the wheel at path without the members under prefixes; (members dropped, bytes saved)."""
+def dropped(name: str, patterns: tuple[str, ...]) -> bool:
+    return any(fnmatch.fnmatchcase(name, p) for p in patterns)
+
+
+def slim(path: str, patterns: tuple[str, ...]) -> tuple[int, int]:
+    """Rewrite the wheel at path without the members that match patterns; (members dropped, bytes saved)."""
     with zipfile.ZipFile(path) as src:
         infos = src.infolist()
-        drop = [i for i in infos if i.filename.startswith(prefixes)]
+        drop = [i for i in infos if dropped(i.filename, patterns)]
         if not drop:
             return 0, 0
         tmp = path + ".slim"
         with zipfile.ZipFile(tmp, "w") as dst:
             for info in infos:
-                if info.filename.startswith(prefixes):
+                if dropped(info.filename, patterns):
                     continue
                 data = src.read(info)
                 if info.filename.endswith(".dist-info/RECORD"):  # RECORD lists every file: drop theirs too
                     data = b"".join(line for line in data.splitlines(keepends=True)
-                                    if not line.decode().split(",", 1)[0].startswith(prefixes))
+                                    if not dropped(line.decode().split(",", 1)[0], patterns))
                 dst.writestr(info, data, compress_type=info.compress_type)
     before = os.path.getsize(path)
     os.replace(tmp, path)
@@ -57,9 +73,9 @@ def slim(path: str, prefixes: tuple[str, ...]) -> tuple[int, int]:
 def main(argv: list[str]) -> None:
     if len(argv) != 1 or not os.path.isdir(argv[0]):
         raise SystemExit("usage: python3 benchmarks/gpu/slim_wheels.py WHEEL_DIR")
-    for pattern, prefixes in DROPPED.items():
-        for path in sorted(glob.glob(os.path.join(argv[0], pattern))):
-            n, saved = slim(path, prefixes)
+    for wheel_glob, patterns in DROPPED.items():
+        for path in sorted(glob.glob(os.path.join(argv[0], wheel_glob))):
+            n, saved = slim(path, patterns)
             print(f"{os.path.basename(path)}: dropped {n} members, {saved / 1e6:.1f} MB")
 
 

@@ -37,6 +37,7 @@ import tyro
 from flax import nnx
 
 import hosts
+from benchmarks.analysis.report import save_figure
 from benchmarks.data.fileio import write_json
 from benchmarks.perf import host_latency as HL
 from benchmarks.perf import sim_bench
@@ -196,9 +197,7 @@ def plot(rec: dict, path: str) -> None:
     fig.suptitle(f"{rec['device']['kind']}, {rec['device']['cpus']} CPUs: floor = FLOPs / "
                  f"{rec['matmul_flops_per_s'] / 1e9:.0f} GFLOP/s (measured matmul); {rec['command']}",
                  fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
 
 
 @dataclasses.dataclass(frozen=True)

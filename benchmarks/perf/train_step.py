@@ -9,7 +9,8 @@
 Floor = 3 x the forward FLOPs (forward + backward), counted analytically for pi05 hosts
 (benchmarks.perf.host_latency.host_flops; XLA's own count is printed beside it; for a DiT host, which has
 no analytic count yet, XLA's count x the gradient slices: "flops_source" in the JSON), divided by the
-matmul rate measured here on a large float32 matmul. Timed, side by side in one run: the jitted
+matmul rate measured here on a large float32 matmul on the CPU, and by the nominal peak (the MFU's) on a
+GPU. Timed, side by side in one run: the jitted
 step alone on a device-resident batch (compiled as the trainer does, and with XLA's default
 options), and the trainer's whole iteration (benchmarks.run.train: sample indices, build the batch on the
 host and copy it in, ahead of the step in threads, step; batch assembly alone timed beside it; XLA's
@@ -197,7 +198,7 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
     else:  # no analytic count for this family yet: XLA's own count of the compiled step, whose scan over
         # gradient slices it counts once (the loop body), hence x microbatches
         train_flops, flops_source = xla_flops * microbatches, "xla_cost_analysis_x_microbatches"
-    floor_s = train_flops / rate
+    floor_s = train_flops / peak  # on a GPU the nominal peak: a float32 1024^3 matmul there reads ~7 TFLOP/s
     med = {n: statistics.median(v) for n, v in step_s.items()}
     med_step, med_loop = med["trainer"], statistics.median(loop_s)
     xla_default = med.get("xla_default")
