@@ -152,16 +152,19 @@ def _suite(tmp_path, dry: bool, part: str = "all") -> tuple[list[str], list[str]
 def test_suite_runs_serve_latency_after_train_step_and_before_pytest(tmp_path):
     """Both branches of gpu_suite.sh: every stage in order, each under a limit, the serve stage (f) after
     train_step (e) and before the trace (g) and pytest (h), on the tracked GPU-trained graft, at 1 client,
-    with its in-process reference; its JSON lands in results.tar."""
+    with its in-process reference; its JSON lands in results.tar. Stage c runs graft_bench then
+    attention_impl, and stage i the experiment's grafted step beside its base at its batch."""
     for dry in (True, False):
         stages, calls, names = _suite(tmp_path / str(dry), dry)
-        assert [s.split()[0] for s in stages] == list("abcdefgh"), stages
-        assert all(" rc=0 " in s for s in stages[:6]), stages  # g, pack_trace: no trace was written
-        assert stages[7] == "h skipped: dry run" if dry else " rc=0 " in stages[7]
+        assert [s.split()[0] for s in stages] == list("abcdefigh"), stages
+        assert all(" rc=0 " in s for s in stages[:7]), stages  # g, pack_trace: no trace was written
+        assert stages[8] == "h skipped: dry run" if dry else " rc=0 " in stages[8]
         mods = [c.split()[1] for c in calls]
-        want = ["host_latency", "graft_bench", "sim_bench", "train_step", "train_step", "serve_latency"]
+        want = ["host_latency", "graft_bench", "attention_impl", "sim_bench", "train_step", "serve_latency",
+                "train_step"]
         assert mods == [f"benchmarks.perf.{m}" for m in want] + ([] if dry else ["pytest"]), mods
-        graft_step, vs_base = calls[3].split(), calls[4].split()
+        attention, graft_step, vs_base = calls[2].split(), calls[4].split(), calls[6].split()
+        assert attention[attention.index("--preset") + 1] == ("pi05_tiny" if dry else "pi05_gpu")
         assert graft_step[graft_step.index("--host") + 1] == ("pi05_tiny" if dry else "pi05_gpu")
         assert ("--batch" in graft_step) == dry  # the GPU preset's own batch
         assert vs_base[vs_base.index("--host") + 1] == ("dit_tiny" if dry else "dit_mini")
@@ -176,8 +179,8 @@ def test_suite_runs_serve_latency_after_train_step_and_before_pytest(tmp_path):
 
 
 @pytest.mark.parametrize("part,stages,mods", [
-    ("1", "abfg", ["host_latency", "serve_latency"]),
-    ("2", "acdeh", ["graft_bench", "sim_bench", "train_step", "train_step", "pytest"])])
+    ("1", "abfig", ["host_latency", "serve_latency", "train_step"]),
+    ("2", "acdeh", ["graft_bench", "attention_impl", "sim_bench", "train_step", "pytest"])])
 def test_suite_parts_split_the_stages_between_two_calls(tmp_path, part, stages, mods):
     """GPU_SUITE_PART=1 and 2 run complementary stages (the versions in both), so that two calls on one warm
     machine cover what one call on a fresh one cannot; a third value is refused."""

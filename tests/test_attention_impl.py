@@ -1,0 +1,36 @@
+"""benchmarks/perf/attention_impl.py: jax.nn.dot_product_attention given the hosts' arguments computes the
+hosts' attention (so the cuDNN row a GPU times is the same function), and bad arguments are refused."""
+
+import pytest
+
+from benchmarks.perf import attention_impl as A
+
+
+def test_fused_attention_with_our_arguments_is_our_attention_in_float32():
+    """The XLA implementation of jax.nn.dot_product_attention, called as the benchmark calls cuDNN's (mask
+    as [b 1 t s], scale 1 on pre-scaled q, one KV head for several query heads), agrees with
+    hosts.core.layers.attend to float32 rounding, output and all three gradients; off a GPU the cuDNN row
+    is an error, not a time."""
+    rec = A.measure(A.AttentionArgs(preset="pi05_tiny", dtype="float32", quick=True))
+    sh = rec["shapes"]
+    assert (sh["t"], sh["n"], sh["k"]) == (A.PRESETS["pi05_tiny"].prefix_len + 8, 2, 1)
+    ours, xla = rec["impls"]["ours"], rec["impls"]["xla"]
+    assert set(ours["max_rel_diff_vs_ours"].values()) == {0.0}
+    assert max(xla["max_rel_diff_vs_ours"].values()) < 1e-5, xla["max_rel_diff_vs_ours"]
+    assert ours["forward_ms"] > 0 and xla["forward_backward_ms"] > 0
+    assert rec["forward_flops"] == 4.0 * 2 * sh["t"] ** 2 * 2 * 16
+    assert "error" in rec["impls"]["cudnn"]
+
+
+def test_the_prefix_attends_within_itself_and_the_actions_to_everything():
+    sh = A.shapes("pi05_tiny", 1)
+    *_, mask = A.inputs(sh, "float32")
+    p = sh["prefix"]
+    assert bool(mask[0, :p, :p].all()) and not bool(mask[0, :p, p:].any()) and bool(mask[0, p:].all())
+
+
+@pytest.mark.parametrize("kw,field", [({"preset": "nope"}, "preset"), ({"batch": 0}, "batch"),
+                                      ({"impls": ("xla",)}, "impls")])
+def test_bad_arguments_are_refused_by_name(kw, field):
+    with pytest.raises(ValueError, match=field):
+        A.AttentionArgs(**kw)
