@@ -34,3 +34,23 @@ def test_the_prefix_attends_within_itself_and_the_actions_to_everything():
 def test_bad_arguments_are_refused_by_name(kw, field):
     with pytest.raises(ValueError, match=field):
         A.AttentionArgs(**kw)
+
+
+@pytest.mark.parametrize("preset", ["pi05_tiny", "dit_tiny"])
+def test_a_hosts_attention_kernel_is_a_checked_config_field_that_old_configs_lack(preset):
+    """Both families carry `attention` ("einsum" by default: every preset and every checkpoint written before
+    the field keep today's kernel), --host-overrides.attention sets it (the graft follows), and a value
+    outside the two is refused by name before anything is built."""
+    import dataclasses
+
+    import hosts
+    from graft_jax.config import config_from_dict
+
+    cfg = hosts.get_preset(preset)
+    assert cfg.attention == "einsum"
+    cudnn = hosts.HostOverrides(attention="cudnn").apply(cfg)
+    assert cudnn.attention == "cudnn" and cudnn.graft == cfg.graft
+    old = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "attention"}
+    assert config_from_dict(type(cfg), old).attention == "einsum"
+    with pytest.raises(ValueError, match="attention"):
+        dataclasses.replace(cfg, attention="flash")

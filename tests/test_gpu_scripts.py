@@ -156,21 +156,23 @@ def test_suite_runs_serve_latency_after_train_step_and_before_pytest(tmp_path):
     attention_impl, and stage i the experiment's grafted step beside its base at its batch."""
     for dry in (True, False):
         stages, calls, names = _suite(tmp_path / str(dry), dry)
-        assert [s.split()[0] for s in stages] == list("abcdefigh"), stages
-        assert all(" rc=0 " in s for s in stages[:7]), stages  # g, pack_trace: no trace was written
-        assert stages[8] == "h skipped: dry run" if dry else " rc=0 " in stages[8]
+        assert [s.split()[0] for s in stages] == list("abcdejfigh"), stages
+        assert all(" rc=0 " in s for s in stages[:8]), stages  # g, pack_trace: no trace was written
+        assert stages[9] == "h skipped: dry run" if dry else " rc=0 " in stages[9]
         mods = [c.split()[1] for c in calls]
-        want = ["host_latency", "graft_bench", "attention_impl", "sim_bench", "train_step", "serve_latency",
-                "train_step"]
+        want = ["host_latency", "graft_bench", "attention_impl", "sim_bench", "train_step", "train_step",
+                "serve_latency", "train_step"]
         assert mods == [f"benchmarks.perf.{m}" for m in want] + ([] if dry else ["pytest"]), mods
-        attention, graft_step, vs_base = calls[2].split(), calls[4].split(), calls[6].split()
+        attention, graft_step, kernel_ab, vs_base = (calls[i].split() for i in (2, 4, 5, 7))
+        assert kernel_ab[kernel_ab.index("--attention") + 1] == ("einsum" if dry else "cudnn")
+        assert kernel_ab[kernel_ab.index("--host") + 1] == graft_step[graft_step.index("--host") + 1]
         assert attention[attention.index("--preset") + 1] == ("pi05_tiny" if dry else "pi05_gpu")
         assert graft_step[graft_step.index("--host") + 1] == ("pi05_tiny" if dry else "pi05_gpu")
         assert ("--batch" in graft_step) == dry  # the GPU preset's own batch
         assert vs_base[vs_base.index("--host") + 1] == ("dit_tiny" if dry else "dit_mini")
         assert "--vs-base" in vs_base
         assert vs_base[vs_base.index("--batch") + 1] == ("2" if dry else "128")  # the experiment's batch
-        serve = calls[5].split()
+        serve = calls[6].split()
         assert serve[serve.index("--checkpoint") + 1] == "benchmarks/assets/experiment_gpu_taught_graft"
         assert serve[serve.index("--clients") + 1 : serve.index("--clients") + 3] == ["1", "--batch-sizes"]
         assert int(serve[serve.index("--in-process-requests") + 1]) >= (3 if dry else 100)
@@ -180,14 +182,15 @@ def test_suite_runs_serve_latency_after_train_step_and_before_pytest(tmp_path):
 
 @pytest.mark.parametrize("part,stages,mods", [
     ("1", "abfig", ["host_latency", "serve_latency", "train_step"]),
-    ("2", "acdeh", ["graft_bench", "attention_impl", "sim_bench", "train_step", "pytest"])])
+    ("2", "acdeh", ["graft_bench", "attention_impl", "sim_bench", "train_step", "pytest"]),
+    ("3", "aj", ["train_step"])])
 def test_suite_parts_split_the_stages_between_two_calls(tmp_path, part, stages, mods):
-    """GPU_SUITE_PART=1 and 2 run complementary stages (the versions in both), so that two calls on one warm
-    machine cover what one call on a fresh one cannot; a third value is refused."""
+    """GPU_SUITE_PART=1, 2 and 3 run complementary stages (the versions in each), so that calls on one warm
+    machine cover what one call on a fresh one cannot; another value is refused."""
     got, calls, _ = _suite(tmp_path, dry=False, part=part)
     assert [s.split()[0] for s in got] == list(stages), got
     assert [c.split()[1] for c in calls] == [m if m == "pytest" else f"benchmarks.perf.{m}" for m in mods]
-    env = dict(os.environ, NO_WHEELS="1", GPU_SUITE_PART="3", GPU_SUITE_WORK=str(tmp_path / "w3"))
+    env = dict(os.environ, NO_WHEELS="1", GPU_SUITE_PART="4", GPU_SUITE_WORK=str(tmp_path / "w4"))
     proc = subprocess.run(["bash", SUITE, str(tmp_path)], cwd=ROOT, env=env, capture_output=True, text=True)
     assert proc.returncode == 2 and "GPU_SUITE_PART" in proc.stderr
 
@@ -197,7 +200,7 @@ def test_dry_serve_stage_runs_and_reports_the_in_process_ratio(tmp_path):
     then the same chunk in this process; the JSON holds both and their ratio. The checkpoint and flags
     are the suite's own (read from its dry run), so the stage the GPU runs is the one that parses here."""
     _, calls, _ = _suite(tmp_path / "suite", dry=True)
-    args = calls[5].split()[2:]
+    args = calls[6].split()[2:]
     out = tmp_path / "serve.json"
     args[args.index("--out") + 1] = str(out)
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONPATH=ROOT)

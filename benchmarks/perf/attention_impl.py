@@ -9,10 +9,11 @@ materialises its logits in float32: [b, K, T*G, S] at b 128 and 616 tokens (600 
 query heads on 1 KV head) is 1.55 GB a layer, and a train step keeps every layer's for the backward pass.
 A fused (flash) kernel keeps none. This times one layer's attention, forward and forward + backward (the
 gradient of <out, cotangent> with respect to q, k and v), for each implementation:
-  ours   hosts.core.layers.attend (the hosts' today)
-  xla    jax.nn.dot_product_attention(implementation="xla"), the same arguments
-  cudnn  jax.nn.dot_product_attention(implementation="cudnn"): cuDNN's fused attention, GPU only; the
-         boolean mask reaches it as a bias
+  ours   hosts.core.layers.attend, the hosts' default ("einsum")
+  xla    hosts.core.layers.fused_attend(implementation="xla"): jax.nn.dot_product_attention's XLA
+         kernel given the arguments the hosts' "cudnn" kernel passes (on the CPU, the check of them)
+  cudnn  attend(impl="cudnn"), a host with `attention="cudnn"` (--host-overrides.attention cudnn):
+         cuDNN's fused attention, GPU only; the boolean mask reaches it as a bias
 and records each one's largest difference from `ours` (output and gradients, relative to ours' largest
 entry) and XLA's temporary bytes of the compiled backward (memory_analysis), which is where the
 materialised logits show. The mask is openpi's prefix-LM rule (hosts.pi05.gemma.make_attn_mask): the
@@ -34,7 +35,7 @@ import tyro
 from benchmarks.data.fileio import write_json
 from benchmarks.perf.peaks import median_ms
 from benchmarks.perf.train_step import provenance
-from hosts.core.layers import attend
+from hosts.core.layers import attend, fused_attend
 from hosts.pi05 import PRESETS
 from hosts.pi05.gemma import make_attn_mask
 
@@ -85,13 +86,9 @@ def inputs(sh: dict, dtype, seed: int = 0):
 
 def attention_fn(impl: Impl):
     """(q, k, v, mask) -> out [b t n h] for impl."""
-    if impl == "ours":
-        return attend
-
-    def fused(q, k, v, mask):
-        return jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], scale=1.0, implementation=impl)
-
-    return fused
+    if impl == "xla":
+        return lambda q, k, v, mask: fused_attend(q, k, v, mask, "xla")
+    return lambda q, k, v, mask: attend(q, k, v, mask, "einsum" if impl == "ours" else "cudnn")
 
 
 def forward_and_backward(impl: Impl):

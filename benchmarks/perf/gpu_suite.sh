@@ -3,6 +3,7 @@
 # (carry the .whl folder); the second finds the first's compilation cache:
 #   mkdir -p $OUT && GPU_SUITE_PART=1 timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # a b f i g
 #   mkdir -p $OUT && GPU_SUITE_PART=2 timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # a c d e h
+#   mkdir -p $OUT && GPU_SUITE_PART=3 timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # a j (cuDNN A/B)
 # GPU_SUITE_PART=all (the default) runs every stage in one call: that fits 590 s only on a warm cache. On a
 # fresh H100 (2026-12-25) one call of all cut b, c, d and e at their shares, compiling
 # (benchmarks/results/gpu_h100/README.md), so the shares below are what each stage took there.
@@ -20,6 +21,8 @@
 #   d  sim_bench at batch 1, 64, 256, 1024, 4096
 #   e  train_step pi05_gpu (its benchmarks.run.train preset: bf16, batch 128): samples/s, step time, MFU
 #      against 800 TFLOP/s, peak memory
+#   j  train_step pi05_gpu again with the hosts' cuDNN attention (--attention cudnn): e's step, MFU and
+#      peak memory beside e's einsum kernel (part 3, its own call: e in part 2 is the other side)
 #   i  train_step of the experiment's grafted dit_mini beside its base at the experiment's batch 128
 #      (--vs-base: graft_over_base, issue 40 item 3)
 #   f  serve_latency of the GPU-trained grafted dit_mini (benchmarks/assets/experiment_gpu_taught_graft,
@@ -39,8 +42,9 @@ PART=${GPU_SUITE_PART:-all}
 case "$PART" in
   1) STAGES="a b f i g" ;;
   2) STAGES="a c d e h" ;;
-  all) STAGES="a b c d e f i g h" ;;
-  *) echo "GPU_SUITE_PART: expected 1, 2 or all, got '$PART'" >&2; exit 2 ;;
+  3) STAGES="a j" ;;
+  all) STAGES="a b c d e j f i g h" ;;
+  *) echo "GPU_SUITE_PART: expected 1, 2, 3 or all, got '$PART'" >&2; exit 2 ;;
 esac
 BUDGET_S=${BUDGET_S:-540}
 START=$(date +%s)
@@ -117,6 +121,8 @@ if [ "$DRY" = 1 ]; then  # the CPU: tiny presets and batches, every stage but py
   ARGS_GB="--quick --dtypes float32" ARGS_AT="--quick --preset pi05_tiny" stage c 300 kernels
   stage d 400 $M.sim_bench --quick --batches 1 2 --out-dir "$RES"
   stage e 400 $M.train_step --host pi05_tiny --batch 2 --steps 2 --out "$RES/train_step_pi05_tiny.json"
+  stage j 400 $M.train_step --host pi05_tiny --batch 2 --steps 2 --attention einsum \
+    --out "$RES/train_step_pi05_tiny_einsum.json"  # the CPU has no cuDNN: the flag's plumbing
   stage f 300 $M.serve_latency --checkpoint "$SERVE_CKPT" --clients 1 --batch-sizes 1 --num-steps 2 \
     --requests 3 --in-process-requests 3 --out "$RES/serve_latency.json"
   stage i 400 $M.train_step --host dit_tiny --batch 2 --steps 2 --vs-base --out "$RES/train_step_dit_tiny_vs_base.json"
@@ -132,6 +138,7 @@ else
   ARGS_GB="" ARGS_AT="--preset pi05_gpu --batch 128" stage c 110 kernels
   stage d 130 $M.sim_bench --batches 1 64 1024 4096 --out-dir "$RES"
   stage e 290 $M.train_step --host pi05_gpu --steps 20 --out "$RES/train_step_pi05_gpu.json"
+  stage j 290 $M.train_step --host pi05_gpu --steps 20 --attention cudnn --out "$RES/train_step_pi05_gpu_cudnn.json"
   stage f 90 $M.serve_latency --checkpoint "$SERVE_CKPT" --clients 1 --batch-sizes 1 --requests 100 \
     --in-process-requests 100 --out "$RES/serve_latency_gpu.json"
   # 128: the experiment's batch (its gpu presets)

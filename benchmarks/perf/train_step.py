@@ -92,16 +92,19 @@ def provenance(module: str) -> dict:
 
 
 def _setup(host: str, batch: int | None, microbatches: int | None, n_frames: int,
-           tap_pool: int | None = None) -> SimpleNamespace:
+           tap_pool: int | None = None, attention: str | None = None) -> SimpleNamespace:
     """The host's train step as benchmarks.run.train builds it, on n_frames synthetic frames (random taps for
     a grafted host), with its initial state, graphdef and the trainer's per-step batch assembly
-    host_batch(i). tap_pool: the bank's (benchmarks.run.train's --graft.tap-pool; None: the preset's)."""
+    host_batch(i). tap_pool: the bank's (benchmarks.run.train's --graft.tap-pool; None: the preset's);
+    attention: the host's kernel (--host-overrides.attention; None: the preset's)."""
     tcfg = T.get_preset(HOST_PRESETS[host])
     batch = batch or tcfg.batch_size
     microbatches = microbatches or tcfg.microbatches
     dtype = jnp.bfloat16 if tcfg.dtype == "bfloat16" else jnp.float32  # as benchmarks.run.train
     graft = None if tap_pool is None else hosts.GraftOverrides(tap_pool=tap_pool)
     cfg = policy.host_config(host, graft=graft)
+    if attention is not None:
+        cfg = hosts.HostOverrides(attention=attention).apply(cfg)
     probe = cfg if cfg.graft is not None else policy.host_config(host.removesuffix("_base"), graft=graft)
     frames = synthetic_frames(probe, n_frames, 0)
     norm = fit_norm_stats(frames["state"], frames["actions"])
@@ -132,15 +135,16 @@ def _setup(host: str, batch: int | None, microbatches: int | None, n_frames: int
 
 
 def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
-        microbatches: int | None = None, vs_base: bool = False, tap_pool: int | None = None) -> dict:
-    s = _setup(host, batch, microbatches, n_frames, tap_pool)
+        microbatches: int | None = None, vs_base: bool = False, tap_pool: int | None = None,
+        attention: str | None = None) -> dict:
+    s = _setup(host, batch, microbatches, n_frames, tap_pool, attention)
     cfg, batch, microbatches, dtype, train_step, state, host_batch = (
         s.cfg, s.batch, s.microbatches, s.dtype, s.train_step, s.state, s.host_batch)
     base = None
     if vs_base:  # the host's base at the same batch and slices, its step timed in the same loop
         if cfg.graft is None or f"{host}_base" not in HOST_PRESETS:
             raise ValueError(f"vs_base: expected a grafted host with a *_base preset, got {host!r}")
-        base = _setup(f"{host}_base", batch, microbatches, n_frames)
+        base = _setup(f"{host}_base", batch, microbatches, n_frames, attention=attention)
         base.compiled = jax.jit(base.train_step, compiler_options=cpu_compiler_options()).lower(
             base.state, base.host_batch(0)).compile()
         base.flops_xla = xla_flops_of(base.compiled)
@@ -205,6 +209,7 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
     return {
         **provenance("benchmarks.perf.train_step"),
         "host": host, "tap_pool": None if cfg.graft is None else cfg.graft.bank.tap_pool,
+        "attention": cfg.attention,
         "train_preset": HOST_PRESETS[host], "batch": batch, "microbatches": microbatches,
         "dtype": jnp.dtype(dtype).name,
         "steps_timed": steps, "params": counts,
@@ -242,11 +247,14 @@ class StepArgs:
     tap_pool: int | None = None
     """the bank's tap_pool (benchmarks.run.train's --graft.tap-pool 2 pools the 18x24 taps onto a 9x12 bank);
     default: the preset's"""
+    attention: Literal["einsum", "cudnn"] | None = None
+    """the host's attention kernel (hosts.core.layers.attend; cudnn: GPU only); default: the preset's"""
 
 
 def main(argv: list[str] | None = None) -> dict:
     a = tyro.cli(StepArgs, args=argv, description=__doc__.splitlines()[0])
-    rec = run(a.host, a.batch, a.steps, microbatches=a.microbatches, vs_base=a.vs_base, tap_pool=a.tap_pool)
+    rec = run(a.host, a.batch, a.steps, microbatches=a.microbatches, vs_base=a.vs_base, tap_pool=a.tap_pool,
+              attention=a.attention)
     kind = re.sub(r"[^a-z0-9]+", "_", rec["device"]["platform"]).strip("_")
     path = a.out or os.path.join("benchmarks", "results", f"train_step_{kind}_{a.host}.json")
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)

@@ -26,6 +26,7 @@ from graft_jax.config import (
     require,
     require_literals,
 )
+from hosts.core.layers import AttentionImpl
 
 Grafted = Literal["last_third", "all"] | tuple[int, ...]
 
@@ -75,7 +76,8 @@ class HostOverrides:
     # target's cells, "token" adds the true target offsets as one observation token (families with `oracle`)
     oracle: Literal["none", "attention", "token"] | None = None
     oracle_mass: float | None = None  # "attention": the share on the target's cells (the rest uniform)
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("oracle", "oracle_mass")  # absent from older configs
+    attention: AttentionImpl | None = None  # the host's attention kernel (hosts.core.layers.attend)
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("oracle", "oracle_mass", "attention")  # not in old configs
 
     def __post_init__(self):
         for name in ("horizon", "num_steps"):

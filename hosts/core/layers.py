@@ -5,6 +5,8 @@ Imports graft_jax.nnx_utils only (its CPU batching rule); nothing of benchmarks.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
@@ -12,6 +14,10 @@ from jaxtyping import Array, Bool, Float
 from graft_jax.nnx_utils import per_sample_on_cpu
 
 BIG_NEG = -2.3819763e38  # openpi's mask value (tests/data/README.md "Joint attention")
+# a host's attention kernel (its config's `attention`): "einsum", the openpi-exact einsums below; "cudnn",
+# cuDNN's fused attention (GPU, bfloat16 / float16), which keeps no [T, N, S] logits in memory
+AttentionImpl = Literal["einsum", "cudnn"]
+ATTENTION_IMPLS: tuple[str, ...] = ("einsum", "cudnn")
 
 
 def posemb_sincos(t: Float[Array, " b"], dim: int, min_period: float = 4e-3, max_period: float = 4.0):
@@ -27,8 +33,10 @@ def attend(
     k: Float[Array, "b s kh h"],
     v: Float[Array, "b s kh h"],
     mask: Bool[Array, "b t s"],
+    impl: AttentionImpl = "einsum",
 ) -> Float[Array, "b t n h"]:
     """MQA with logits in f32; query head n uses KV head n // (N / K) (README "Joint attention").
+    q comes scaled. impl "cudnn": the same attention through fused_attend (below).
 
     The G = N / K query heads of a KV head are folded into the query axis, so each (batch, KV head)
     is one [T*G, H] x [H, S] matmul: on the CPU this is a third faster than a G-batched product.
@@ -37,7 +45,16 @@ def attend(
     (benchmarks/perf/train_step.py: 2.4x faster forward, 1.5x forward + backward at the mini
     host's shapes; outputs agree with the batched form to float32 rounding, 5e-7).
     """
+    if impl == "cudnn":
+        return fused_attend(q, k, v, mask, "cudnn")
     return per_sample_on_cpu(_attend, q, k, v, mask)
+
+
+def fused_attend(q, k, v, mask, implementation: Literal["xla", "cudnn"]):
+    """attend's attention as jax.nn.dot_product_attention computes it (the mask as [b 1 t s], which cuDNN
+    takes as a bias; scale 1 on the scaled q). implementation "xla" is the CPU's check that these arguments
+    give attend's numbers (tests/test_attention_impl.py: float32 rounding, output and gradients)."""
+    return jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], scale=1.0, implementation=implementation)
 
 
 def _attend(q, k, v, mask):

@@ -24,6 +24,7 @@ from graft_jax.config import GraftConfig, require, require_ints
 from hosts.core.config import Grafted, HostOverrides, check_graft, grafted_blocks, refit_graft
 from hosts.core.config import graft_config_for as core_graft_config_for
 from hosts.core.encoders import ImageEncoderConfig
+from hosts.core.layers import ATTENTION_IMPLS, AttentionImpl
 from hosts.core.model import ORACLES
 
 
@@ -54,7 +55,8 @@ class DiTConfig:
     # "attention" only: the share of the mass on the target's cells, the rest uniform over every cell
     # (1: perfect selection; below it, a selection as sharp as a taught one, and never wrong)
     oracle_mass: float = 1.0
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("oracle", "oracle_mass")  # absent from older configs
+    attention: AttentionImpl = "einsum"  # self- and cross-attention's kernel (hosts.core.layers.attend)
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("oracle", "oracle_mass", "attention")  # not in old configs
 
     def __post_init__(self):
         require(isinstance(self.image, ImageEncoderConfig), "image", self.image, "an ImageEncoderConfig")
@@ -69,6 +71,7 @@ class DiTConfig:
                 "image_hw", self.image_hw, f"(H, W) of positive multiples of image.patch {p}")
         check_graft(self, self.depth, self.width, "DiT width")
         require(self.oracle in ORACLES, "oracle", self.oracle, f"one of {ORACLES}")
+        require(self.attention in ATTENTION_IMPLS, "attention", self.attention, f"one of {ATTENTION_IMPLS}")
         require(isinstance(self.oracle_mass, (int, float)) and 0.0 < self.oracle_mass <= 1.0, "oracle_mass",
                 self.oracle_mass, "a fraction in (0, 1]")
 

@@ -41,6 +41,7 @@ class DiTBlock(nnx.Module):
         kw = dict(rngs=rngs, dtype=dtype, param_dtype=param_dtype)
         zeros = nnx.initializers.zeros
         self.heads = cfg.num_heads
+        self.attention = cfg.attention  # a static str: which kernel attend uses
         # LoRA (cfg.lora_rank > 0) on the attention and MLP projections, as openpi's gemma puts it on the
         # attention and FFN einsums: nnx.LoRALinear keeps the kernel/bias paths of nnx.Linear (the base's
         # checkpoint restores into it) and adds lora.lora_a/lora_b (nnx.LoRAParam, B = 0: the base at init)
@@ -69,10 +70,10 @@ class DiTBlock(nnx.Module):
         q, k, v = (self._heads(a) for a in jnp.split(self.qkv(h), 3, axis=-1))
         full = jnp.ones((b, t, t), bool)
         hd = q.shape[-1]
-        x = x + g1 * self.attn_out(attend(q * hd**-0.5, k, v, full).reshape(b, t, -1))
+        x = x + g1 * self.attn_out(attend(q * hd**-0.5, k, v, full, self.attention).reshape(b, t, -1))
         q = self._heads(self.ca_q(self.norm_ca(x)))
         mask = jnp.broadcast_to(obs_mask[:, None, :], (b, t, obs_mask.shape[1]))
-        x = x + self.ca_out(attend(q * hd**-0.5, *kv, mask).reshape(b, t, -1))
+        x = x + self.ca_out(attend(q * hd**-0.5, *kv, mask, self.attention).reshape(b, t, -1))
         h = self.norm2(x) * (1 + c2) + s2
         return x + g2 * self.mlp_out(jax.nn.gelu(self.mlp_in(h), approximate=True))
 

@@ -8,11 +8,13 @@ action chunk, the grafted blocks and the graft's own config. Imports nothing of 
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 from graft_jax.config import GraftConfig, is_ints, require, require_ints
 from hosts.core.config import Grafted, HostOverrides, check_graft, grafted_blocks, refit_graft
 from hosts.core.config import graft_config_for as core_graft_config_for
 from hosts.core.encoders import ImageEncoderConfig
+from hosts.core.layers import ATTENTION_IMPLS, AttentionImpl
 from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
 
 
@@ -34,6 +36,8 @@ class HostConfig:
     graft: GraftConfig | None = None  # None: the base host (no graft)
     lora_rank: int = 0  # >0: rank-r LoRA adapters on every action-expert einsum
     num_steps: int = 10  # Euler steps of sample_actions (openpi default)
+    attention: AttentionImpl = "einsum"  # the joint attention's kernel (hosts.core.layers.attend)
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("attention",)  # absent from older configs
 
     def __post_init__(self):
         for name, cls in (("trunk", GemmaConfig), ("expert", GemmaConfig), ("image", ImageEncoderConfig)):
@@ -46,6 +50,7 @@ class HostConfig:
         require_ints(self, "num_views", "vocab_size", "max_text_tokens", "state_dim", "action_dim", "horizon",
                      "num_steps")
         require_ints(self, "lora_rank", low=0)
+        require(self.attention in ATTENTION_IMPLS, "attention", self.attention, f"one of {ATTENTION_IMPLS}")
         p = self.image.patch
         require(is_ints(self.image_hw, 2) and self.image_hw[0] % p == 0 and self.image_hw[1] % p == 0,
                 "image_hw", self.image_hw, f"(H, W) of positive multiples of image.patch {p}")

@@ -128,6 +128,7 @@ def joint_velocity(
         positions,
         [None, cond],
         hook=_graft_hook(model, graft_kv, kappa, capture),
+        attention=model.cfg.attention,
     )
     return model.action_out_proj(s_out[:, -h:]), p_out, s_out
 
@@ -137,7 +138,8 @@ def prefix_cache(model: Pi05, prefix_embs: Float[Array, "b s d"], prefix_mask: B
     mask = make_attn_mask(prefix_mask, jnp.zeros(prefix_mask.shape[1], bool))
     positions = jnp.cumsum(prefix_mask, axis=1) - 1
     (p_out, _), kv = forward(
-        [model.trunk, model.expert], [prefix_embs.astype(model.dtype), None], mask, positions, [None, None]
+        [model.trunk, model.expert], [prefix_embs.astype(model.dtype), None], mask, positions, [None, None],
+        attention=model.cfg.attention,
     )
     return kv, p_out
 
@@ -175,6 +177,7 @@ def cached_velocity(
         [None, cond],
         kv_cache=kv_cache,
         hook=_graft_hook(model, graft_kv, kappa, capture),
+        attention=model.cfg.attention,
     )
     return model.action_out_proj(s_out[:, -h:]), s_out
 

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
-from hosts.core.layers import attend
+from hosts.core.layers import AttentionImpl, attend
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,6 +181,7 @@ def forward(
     conds: Sequence[Float[Array, "b _d"] | None],
     kv_cache: KVCache | None = None,
     hook: Hook | None = None,
+    attention: AttentionImpl = "einsum",
 ) -> tuple[list, KVCache]:
     """Run the experts jointly (README "Block"); returns (final-normed outputs, this pass's K/V).
 
@@ -210,7 +211,7 @@ def forward(
         if kv_cache is not None:
             k = jnp.concatenate([kv_cache[0][layer].astype(k.dtype), k], axis=1)
             v = jnp.concatenate([kv_cache[1][layer].astype(v.dtype), v], axis=1)
-        enc = attend(q, k, v, mask)
+        enc = attend(q, k, v, mask, attention)
         start = 0
         for e in live:
             ex, t = experts[e], xs[e].shape[1]
