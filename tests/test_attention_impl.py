@@ -54,3 +54,14 @@ def test_a_hosts_attention_kernel_is_a_checked_config_field_that_old_configs_lac
     assert config_from_dict(type(cfg), old).attention == "einsum"
     with pytest.raises(ValueError, match="attention"):
         dataclasses.replace(cfg, attention="flash")
+
+
+def test_the_cudnn_kernel_off_a_gpu_is_the_einsum_kernel_bitwise():
+    """A checkpoint trained with attention="cudnn" evaluates on a CPU: there attend runs the einsums."""
+    import numpy as np
+
+    from hosts.core.layers import attend
+
+    q, k, v, _, mask = A.inputs(A.shapes("pi05_tiny", 2), "float32")
+    np.testing.assert_array_equal(np.asarray(attend(q, k, v, mask, "cudnn")),
+                                  np.asarray(attend(q, k, v, mask, "einsum")))

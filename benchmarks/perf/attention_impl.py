@@ -12,8 +12,9 @@ gradient of <out, cotangent> with respect to q, k and v), for each implementatio
   ours   hosts.core.layers.attend, the hosts' default ("einsum")
   xla    hosts.core.layers.fused_attend(implementation="xla"): jax.nn.dot_product_attention's XLA
          kernel given the arguments the hosts' "cudnn" kernel passes (on the CPU, the check of them)
-  cudnn  attend(impl="cudnn"), a host with `attention="cudnn"` (--host-overrides.attention cudnn):
-         cuDNN's fused attention, GPU only; the boolean mask reaches it as a bias
+  cudnn  fused_attend(implementation="cudnn"), what attend(impl="cudnn") runs on a GPU (a host with
+         `attention="cudnn"`, --host-overrides.attention cudnn): cuDNN's fused attention; the boolean
+         mask reaches it as a bias
 and records each one's largest difference from `ours` (output and gradients, relative to ours' largest
 entry) and XLA's temporary bytes of the compiled backward (memory_analysis), which is where the
 materialised logits show. The mask is openpi's prefix-LM rule (hosts.pi05.gemma.make_attn_mask): the
@@ -86,9 +87,9 @@ def inputs(sh: dict, dtype, seed: int = 0):
 
 def attention_fn(impl: Impl):
     """(q, k, v, mask) -> out [b t n h] for impl."""
-    if impl == "xla":
-        return lambda q, k, v, mask: fused_attend(q, k, v, mask, "xla")
-    return lambda q, k, v, mask: attend(q, k, v, mask, "einsum" if impl == "ours" else "cudnn")
+    if impl == "ours":
+        return attend
+    return lambda q, k, v, mask: fused_attend(q, k, v, mask, impl)
 
 
 def forward_and_backward(impl: Impl):

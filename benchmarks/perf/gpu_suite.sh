@@ -120,12 +120,12 @@ if [ "$DRY" = 1 ]; then  # the CPU: tiny presets and batches, every stage but py
     --trace-dir "$WORK/trace"
   ARGS_GB="--quick --dtypes float32" ARGS_AT="--quick --preset pi05_tiny" stage c 300 kernels
   stage d 400 $M.sim_bench --quick --batches 1 2 --out-dir "$RES"
-  stage e 400 $M.train_step --host pi05_tiny --batch 2 --steps 2 --out "$RES/train_step_pi05_tiny.json"
-  stage j 400 $M.train_step --host pi05_tiny --batch 2 --steps 2 --attention einsum \
+  stage e 400 $M.train_step --host pi05_tiny --batch 2 --microbatches 1 --steps 2 --out "$RES/train_step_pi05_tiny.json"
+  stage j 400 $M.train_step --host pi05_tiny --batch 2 --microbatches 1 --steps 2 --attention einsum \
     --out "$RES/train_step_pi05_tiny_einsum.json"  # the CPU has no cuDNN: the flag's plumbing
   stage f 300 $M.serve_latency --checkpoint "$SERVE_CKPT" --clients 1 --batch-sizes 1 --num-steps 2 \
     --requests 3 --in-process-requests 3 --out "$RES/serve_latency.json"
-  stage i 400 $M.train_step --host dit_tiny --batch 2 --steps 2 --vs-base --out "$RES/train_step_dit_tiny_vs_base.json"
+  stage i 400 $M.train_step --host dit_tiny --batch 2 --microbatches 1 --steps 2 --vs-base --out "$RES/train_step_dit_tiny_vs_base.json"
   stage g 30 pack_trace
   case " $STAGES " in *" h "*) echo "h skipped: dry run" | tee -a "$RES/stages.txt" ;; esac
 else
