@@ -29,6 +29,7 @@ from hosts.core.augment import augment_images, augment_observation
 from hosts.core.config import GraftOverrides, HostOverrides
 from hosts.core.encoders import tokenize
 from hosts.core.flow import MODES, bank_kv, make_banks, sample_attention_with
+from hosts.core.layers import attend, fused_attend
 from hosts.core.model import BACKBONE, GRAFT, HOST, LORA, Actions, ObsContext, Observation, check_batch
 
 FAMILIES: dict[str, ModuleType] = {"pi05": pi05, "dit": dit}
@@ -106,6 +107,7 @@ __all__ = [
     "HostOverrides",
     "ObsContext",
     "Observation",
+    "attend",
     "augment_images",
     "augment_observation",
     "bank_kv",
@@ -114,6 +116,7 @@ __all__ = [
     "create_host",
     "encode",
     "family",
+    "fused_attend",
     "get_preset",
     "init_split",
     "loss_fn",

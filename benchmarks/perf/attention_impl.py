@@ -17,8 +17,9 @@ gradient of <out, cotangent> with respect to q, k and v), for each implementatio
          mask reaches it as a bias
 and records each one's largest difference from `ours` (output and gradients, relative to ours' largest
 entry) and XLA's temporary bytes of the compiled backward (memory_analysis), which is where the
-materialised logits show. The mask is openpi's prefix-LM rule (hosts.pi05.gemma.make_attn_mask): the
-prefix attends within itself, the action tokens to everything. An implementation that cannot run here
+materialised logits show. The mask is openpi's prefix-LM rule for one prefix block and one action block
+(what hosts.pi05's make_attn_mask gives them): the prefix attends within itself, the actions to
+everything. An implementation that cannot run here
 (cudnn off a GPU) is recorded with its error, not timed. JSON: the command, device, versions and date.
 """
 
@@ -36,9 +37,8 @@ import tyro
 from benchmarks.data.fileio import write_json
 from benchmarks.perf.peaks import median_ms
 from benchmarks.perf.train_step import provenance
-from hosts.core.layers import attend, fused_attend
+from hosts import attend, fused_attend
 from hosts.pi05 import PRESETS
-from hosts.pi05.gemma import make_attn_mask
 
 Impl = Literal["ours", "xla", "cudnn"]
 
@@ -80,8 +80,8 @@ def inputs(sh: dict, dtype, seed: int = 0):
     q = (jax.random.normal(kq, (b, t, n, h)) * h**-0.5).astype(dtype)
     kk_, vv = (jax.random.normal(x, (b, t, k, h)).astype(dtype) for x in (kk, kv))
     cot = jax.random.normal(kc, (b, t, n, h)).astype(dtype)
-    ar = jnp.arange(t) == sh["prefix"]  # one block boundary: prefix | actions
-    mask = make_attn_mask(jnp.ones((b, t), bool), ar)
+    query, key = jnp.arange(t)[:, None], jnp.arange(t)[None, :]
+    mask = jnp.broadcast_to((key < sh["prefix"]) | (query >= sh["prefix"]), (b, t, t))
     return q, kk_, vv, cot, mask
 
 
