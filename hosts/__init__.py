@@ -29,7 +29,7 @@ from hosts.core.augment import augment_images, augment_observation
 from hosts.core.config import GraftOverrides, HostOverrides
 from hosts.core.encoders import tokenize
 from hosts.core.flow import MODES, bank_kv, make_banks, sample_attention_with
-from hosts.core.layers import attend, fused_attend
+from hosts.core.layers import AttentionImpl, attend, fused_attend
 from hosts.core.model import BACKBONE, GRAFT, HOST, LORA, Actions, ObsContext, Observation, check_batch
 
 FAMILIES: dict[str, ModuleType] = {"pi05": pi05, "dit": dit}
@@ -103,6 +103,7 @@ __all__ = [
     "MODES",
     "PRESETS",
     "Actions",
+    "AttentionImpl",
     "GraftOverrides",
     "HostOverrides",
     "ObsContext",

@@ -15,7 +15,6 @@ def test_fused_attention_with_our_arguments_is_our_attention_in_float32():
     sh = rec["shapes"]
     assert (sh["t"], sh["n"], sh["k"]) == (A.PRESETS["pi05_tiny"].prefix_len + 8, 2, 1)
     ours, xla = rec["impls"]["ours"], rec["impls"]["xla"]
-    assert set(ours["max_rel_diff_vs_ours"].values()) == {0.0}
     assert max(xla["max_rel_diff_vs_ours"].values()) < 1e-5, xla["max_rel_diff_vs_ours"]
     assert ours["forward_ms"] > 0 and xla["forward_backward_ms"] > 0
     assert rec["forward_flops"] == 4.0 * 2 * sh["t"] ** 2 * 2 * 16

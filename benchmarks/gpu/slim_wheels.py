@@ -31,6 +31,7 @@ def carried_bytes(size: int) -> int:
     """What one file of size bytes counts against CARRY_LIMIT: its whole blocks."""
     return -(-size // CARRY_BLOCK) * CARRY_BLOCK
 
+
 # wheel glob -> fnmatch patterns of the members dropped from it ('*' spans folders too)
 DROPPED = {
     # + the Filament renderer and the native simulate viewer's bindings (4.9 + 1.0 MB unpacked): only
@@ -45,6 +46,7 @@ DROPPED = {
 
 
 def dropped(name: str, patterns: tuple[str, ...]) -> bool:
+    """Whether the wheel member `name` matches one of the fnmatch patterns."""
     return any(fnmatch.fnmatchcase(name, p) for p in patterns)
 
 

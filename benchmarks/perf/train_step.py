@@ -247,7 +247,7 @@ class StepArgs:
     tap_pool: int | None = None
     """the bank's tap_pool (benchmarks.run.train's --graft.tap-pool 2 pools the 18x24 taps onto a 9x12 bank);
     default: the preset's"""
-    attention: Literal["einsum", "cudnn"] | None = None
+    attention: hosts.AttentionImpl | None = None
     """the host's attention kernel (hosts.core.layers.attend; cudnn: GPU only); default: the preset's"""
 
 

@@ -17,7 +17,6 @@ BIG_NEG = -2.3819763e38  # openpi's mask value (tests/data/README.md "Joint atte
 # a host's attention kernel (its config's `attention`): "einsum", the openpi-exact einsums below; "cudnn",
 # cuDNN's fused attention (GPU, bfloat16 / float16), which keeps no [T, N, S] logits in memory
 AttentionImpl = Literal["einsum", "cudnn"]
-ATTENTION_IMPLS: tuple[str, ...] = ("einsum", "cudnn")
 
 
 def posemb_sincos(t: Float[Array, " b"], dim: int, min_period: float = 4e-3, max_period: float = 4.0):

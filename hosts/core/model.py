@@ -199,7 +199,6 @@ def check_batch(cfg, batch, model: GraftedPolicy | None = None) -> None:
 # The oracle token (hosts' cfg.oracle "token"): target - each end effector, / ORACLE_SCALE metres, clipped to
 # [-1, 1] and Fourier-encoded with the bank's default bands, as the bank encodes its hand-relative points.
 ORACLE_ANCHORS, ORACLE_SCALE, ORACLE_BANDS = 2, 0.5, 10
-ORACLES = ("none", "attention", "token")
 
 
 def oracle_features(offset: Float[Array, "b e 3"]) -> Float[Array, "b f"]:

@@ -20,12 +20,11 @@ from __future__ import annotations
 import dataclasses
 from typing import ClassVar, Literal
 
-from graft_jax.config import GraftConfig, require, require_ints
+from graft_jax.config import GraftConfig, require, require_ints, require_literals
 from hosts.core.config import Grafted, HostOverrides, check_graft, grafted_blocks, refit_graft
 from hosts.core.config import graft_config_for as core_graft_config_for
 from hosts.core.encoders import ImageEncoderConfig
-from hosts.core.layers import ATTENTION_IMPLS, AttentionImpl
-from hosts.core.model import ORACLES
+from hosts.core.layers import AttentionImpl
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,8 +69,7 @@ class DiTConfig:
                 and all(isinstance(x, int) and x > 0 and x % p == 0 for x in self.image_hw),
                 "image_hw", self.image_hw, f"(H, W) of positive multiples of image.patch {p}")
         check_graft(self, self.depth, self.width, "DiT width")
-        require(self.oracle in ORACLES, "oracle", self.oracle, f"one of {ORACLES}")
-        require(self.attention in ATTENTION_IMPLS, "attention", self.attention, f"one of {ATTENTION_IMPLS}")
+        require_literals(self)  # oracle, attention
         require(isinstance(self.oracle_mass, (int, float)) and 0.0 < self.oracle_mass <= 1.0, "oracle_mass",
                 self.oracle_mass, "a fraction in (0, 1]")
 

@@ -10,11 +10,11 @@ from __future__ import annotations
 import dataclasses
 from typing import ClassVar
 
-from graft_jax.config import GraftConfig, is_ints, require, require_ints
+from graft_jax.config import GraftConfig, is_ints, require, require_ints, require_literals
 from hosts.core.config import Grafted, HostOverrides, check_graft, grafted_blocks, refit_graft
 from hosts.core.config import graft_config_for as core_graft_config_for
 from hosts.core.encoders import ImageEncoderConfig
-from hosts.core.layers import ATTENTION_IMPLS, AttentionImpl
+from hosts.core.layers import AttentionImpl
 from hosts.pi05.gemma import GEMMA_VARIANTS, GemmaConfig
 
 
@@ -50,7 +50,7 @@ class HostConfig:
         require_ints(self, "num_views", "vocab_size", "max_text_tokens", "state_dim", "action_dim", "horizon",
                      "num_steps")
         require_ints(self, "lora_rank", low=0)
-        require(self.attention in ATTENTION_IMPLS, "attention", self.attention, f"one of {ATTENTION_IMPLS}")
+        require_literals(self)  # attention
         p = self.image.patch
         require(is_ints(self.image_hw, 2) and self.image_hw[0] % p == 0 and self.image_hw[1] % p == 0,
                 "image_hw", self.image_hw, f"(H, W) of positive multiples of image.patch {p}")
