@@ -183,16 +183,18 @@ def test_suite_runs_serve_latency_after_train_step_and_before_pytest(tmp_path):
 @pytest.mark.parametrize("part,stages,mods", [
     ("1", "abfig", ["host_latency", "serve_latency", "train_step"]),
     ("2", "acdeh", ["graft_bench", "attention_impl", "sim_bench", "train_step", "pytest"]),
-    ("3", "aj", ["train_step"])])
+    ("3", "aj", ["train_step"]), ("a e  i", "aei", ["train_step", "train_step"])])
 def test_suite_parts_split_the_stages_between_two_calls(tmp_path, part, stages, mods):
     """GPU_SUITE_PART=1, 2 and 3 run complementary stages (the versions in each), so that calls on one warm
-    machine cover what one call on a fresh one cannot; another value is refused."""
+    machine cover what one call on a fresh one cannot; a list of stage letters runs those; another value is
+    refused."""
     got, calls, _ = _suite(tmp_path, dry=False, part=part)
     assert [s.split()[0] for s in got] == list(stages), got
     assert [c.split()[1] for c in calls] == [m if m == "pytest" else f"benchmarks.perf.{m}" for m in mods]
-    env = dict(os.environ, NO_WHEELS="1", GPU_SUITE_PART="4", GPU_SUITE_WORK=str(tmp_path / "w4"))
-    proc = subprocess.run(["bash", SUITE, str(tmp_path)], cwd=ROOT, env=env, capture_output=True, text=True)
-    assert proc.returncode == 2 and "GPU_SUITE_PART" in proc.stderr
+    for bad in ("4", "a x", " "):
+        env = dict(os.environ, NO_WHEELS="1", GPU_SUITE_PART=bad, GPU_SUITE_WORK=str(tmp_path / "w4"))
+        proc = subprocess.run(["bash", SUITE, str(tmp_path)], cwd=ROOT, env=env, capture_output=True, text=True)
+        assert proc.returncode == 2 and "GPU_SUITE_PART" in proc.stderr, (bad, proc.stderr)
 
 
 def test_dry_serve_stage_runs_and_reports_the_in_process_ratio(tmp_path):

@@ -26,7 +26,10 @@ def test_slim_drops_the_prefixes_from_the_archive_and_its_record(tmp_path):
         for name, data in {**kept, **dropped}.items():
             z.writestr(name, data)
         z.writestr("mujoco-3.17.0.dist-info/RECORD", record)
+    for unused in ("glfw-2.11.1-py2.py3-none-manylinux_2_28_x86_64.whl", "pyopengl-4.0.0-py3-none-any.whl"):
+        (tmp_path / unused).write_bytes(b"PK")
     slim_wheels.main([str(tmp_path)])
+    assert sorted(os.listdir(tmp_path)) == [path.name]  # the unused wheels are gone, the slimmed one stays
     with zipfile.ZipFile(path) as z:
         assert sorted(z.namelist()) == sorted([*kept, "mujoco-3.17.0.dist-info/RECORD"])
         assert all(z.read(name) == data for name, data in kept.items())

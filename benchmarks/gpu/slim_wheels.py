@@ -44,6 +44,12 @@ DROPPED = {
     "mujoco_mjx-3.*.whl": ("mujoco/mjx/test_data/*",),
 }
 
+# Whole wheels nothing on the device imports: glfw and PyOpenGL serve only mujoco.Renderer's OpenGL path
+# (test_render's comparison, which skips without a GL context; the bare GPU image has none unless the
+# device README's .gl packages are carried). PyOpenGL 4.0 alone is 3.1 MB, past the carry's room
+# (2026-12-25: a fresh download was 13.4 MB of wheels with them, 10.1 without).
+UNUSED_WHEELS = ("glfw-*.whl", "pyopengl-*.whl", "PyOpenGL-*.whl")
+
 
 def dropped(name: str, patterns: tuple[str, ...]) -> bool:
     """Whether the wheel member `name` matches one of the fnmatch patterns."""
@@ -75,6 +81,10 @@ def slim(path: str, patterns: tuple[str, ...]) -> tuple[int, int]:
 def main(argv: list[str]) -> None:
     if len(argv) != 1 or not os.path.isdir(argv[0]):
         raise SystemExit("usage: python3 benchmarks/gpu/slim_wheels.py WHEEL_DIR")
+    for wheel_glob in UNUSED_WHEELS:
+        for path in sorted(glob.glob(os.path.join(argv[0], wheel_glob))):
+            os.remove(path)
+            print(f"{os.path.basename(path)}: removed (unused on the device)")
     for wheel_glob, patterns in DROPPED.items():
         for path in sorted(glob.glob(os.path.join(argv[0], wheel_glob))):
             n, saved = slim(path, patterns)

@@ -4,6 +4,7 @@
 #   mkdir -p $OUT && GPU_SUITE_PART=1 timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # a b f i g
 #   mkdir -p $OUT && GPU_SUITE_PART=2 timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # a c d e h
 #   mkdir -p $OUT && GPU_SUITE_PART=3 timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # a j (cuDNN A/B)
+#   mkdir -p $OUT && GPU_SUITE_PART="a e j" timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # any stages
 # GPU_SUITE_PART=all (the default) runs every stage in one call: that fits 590 s only on a warm cache. On a
 # fresh H100 (2026-12-25) one call of all cut b, c, d and e at their shares, compiling
 # (benchmarks/results/gpu_h100/README.md), so the shares below are what each stage took there.
@@ -44,7 +45,12 @@ case "$PART" in
   2) STAGES="a c d e h" ;;
   3) STAGES="a j" ;;
   all) STAGES="a b c d e j f i g h" ;;
-  *) echo "GPU_SUITE_PART: expected 1, 2, 3 or all, got '$PART'" >&2; exit 2 ;;
+  *)  # or the stages themselves, e.g. "a e j" (run in the suite's order, not the list's)
+    for s in $PART; do
+      case " a b c d e j f i g h " in *" $s "*) ;; *) echo "GPU_SUITE_PART: expected 1, 2, 3, all or stage letters of a b c d e j f i g h, got '$PART'" >&2; exit 2 ;; esac
+    done
+    [ -n "${PART// }" ] || { echo "GPU_SUITE_PART: empty" >&2; exit 2; }
+    STAGES=$PART ;;
 esac
 BUDGET_S=${BUDGET_S:-540}
 START=$(date +%s)
