@@ -193,7 +193,8 @@ def test_suite_parts_split_the_stages_between_two_calls(tmp_path, part, stages, 
     assert [c.split()[1] for c in calls] == [m if m == "pytest" else f"benchmarks.perf.{m}" for m in mods]
     for bad in ("4", "a x", " "):
         env = dict(os.environ, NO_WHEELS="1", GPU_SUITE_PART=bad, GPU_SUITE_WORK=str(tmp_path / "w4"))
-        proc = subprocess.run(["bash", SUITE, str(tmp_path)], cwd=ROOT, env=env, capture_output=True, text=True)
+        proc = subprocess.run(["bash", SUITE, str(tmp_path)], cwd=ROOT, env=env, capture_output=True,
+                              text=True)
         assert proc.returncode == 2 and "GPU_SUITE_PART" in proc.stderr, (bad, proc.stderr)
 
 
