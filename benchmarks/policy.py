@@ -124,9 +124,11 @@ def to_batch(
         depth=depth_mm_to_m(depth),  # 0 stays 0 = invalid (masked in the bank)
         K=np.asarray(raw["K"], np.float32),
         T_cam_to_world=np.asarray(raw["T_cam_to_world"], np.float32),
-        # as stored (float16 from precompute_taps): the bank casts them on the device, where it is cheap
-        taps=None if taps is None else tuple(np.asarray(t) for t in taps),
-        predicted_depth=None if predicted_depth is None else np.asarray(predicted_depth, np.float32),
+        # as stored (float16 from precompute_taps): the bank casts them on the device, where it is cheap.
+        # The actor's taps are device arrays and stay there: a copy to the host would wait for the backbone
+        # and send them back up for the sampler (a GPU serve's chunk is launch-bound, issue 40)
+        taps=None if taps is None else tuple(_kept_on_device(t) for t in taps),
+        predicted_depth=None if predicted_depth is None else _kept_on_device(predicted_depth, np.float32),
         **oracle_inputs(raw, cfg),
     )
     acts = None
@@ -220,6 +222,13 @@ def delta_actions(
 ) -> Float[np.ndarray, "*b h 8"]:
     """World-frame action chunks -> chunks relative to the state they start from (DELTA_MASK dims)."""
     return np.asarray(actions, np.float32) - np.where(DELTA_MASK, state, 0.0)[..., None, :].astype(np.float32)
+
+
+def _kept_on_device(x, dtype=None):
+    """A jax array as it is (on its device; cast there), anything else as a NumPy array."""
+    if isinstance(x, jax.Array):
+        return x if dtype is None else x.astype(dtype)
+    return np.asarray(x, dtype)
 
 
 def absolute_actions(

@@ -217,6 +217,8 @@ def test_dry_serve_stage_runs_and_reports_the_in_process_ratio(tmp_path):
     assert one["requests"] == 3 and local["requests"] == 3
     assert 0 < local["p50_ms"] <= local["p99_ms"]
     assert rec["p99_over_in_process"] == one["round_trip"]["p99_ms"] / local["p50_ms"]
+    assert rec["p99_over_in_process_p99"] == one["round_trip"]["p99_ms"] / local["p99_ms"]
+    assert one["inference"]["p50_ms"] <= one["round_trip"]["p50_ms"]  # timed on the worker, inside the trip
 
 
 @pytest.mark.parametrize("argv,field", [(["--in-process-requests=-1"], "in_process_requests"),

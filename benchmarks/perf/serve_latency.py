@@ -8,8 +8,8 @@ listens); each client is a thread of this process with its own connection (bench
 openpi's bytes), sending one observation after another (closed loop) after one warm-up request. Per
 request: the round trip the client sees (pack + send + wait + unpack), split into serialisation
 (client pack + client unpack + the server's decode and validation), queueing (the server's wait for
-its batch, batching window included), inference (the batch's actor call) and the rest (transport,
-reply packing, event-loop scheduling). p50 / p99 of each and requests/s per concurrency; JSON under
+its batch, batching window included), inference (the batch's actor call, timed on the server's worker
+thread) and the rest (transport, reply packing, event-loop scheduling, the hops to and from that thread). p50 / p99 of each and requests/s per concurrency; JSON under
 benchmarks/results/ with the command, device, versions and date. The observation is synthetic but of
 the checkpoint's real layout and size (3 views of RGB + metric depth, K, rigid T, state, prompt).
 
@@ -17,7 +17,7 @@ Once the server has stopped (one process on the device at a time: a GPU process 
 memory), the same chunk runs in this process (--in-process-requests, 0: skipped): the server's own infer
 (stack, keys, the actor, the copy back) at batch 1 on the same observation, no socket, no queue.
 `p99_over_in_process` is the round trip's p99 at 1 client over that in-process p50 (issue 40's serving
-target: <= 1.2 on the GPU).
+target: <= 1.2 on the GPU); `p99_over_in_process_p99` the same p99 over the in-process p99 (tail to tail).
 """
 
 from __future__ import annotations
@@ -182,6 +182,7 @@ def main(argv: list[str] | None = None) -> dict:
         "concurrency": rows,
         "in_process": None,  # the server's infer at batch 1 in this process (module docstring)
         "p99_over_in_process": None,
+        "p99_over_in_process_p99": None,
     }
     name = Path(args.checkpoint.rstrip("/")).name
     out = Path(args.out or f"benchmarks/results/serve_latency_{name}_{dev.platform}.json")
@@ -191,6 +192,7 @@ def main(argv: list[str] | None = None) -> dict:
         local = report["in_process"] = in_process(args.checkpoint, args.num_steps, args.in_process_requests)
         if "1" in rows:
             report["p99_over_in_process"] = rows["1"]["round_trip"]["p99_ms"] / local["p50_ms"]
+            report["p99_over_in_process_p99"] = rows["1"]["round_trip"]["p99_ms"] / local["p99_ms"]
         out.write_text(json.dumps(report, indent=2))
     _print(report)
     print(f"wrote {out}")
@@ -210,7 +212,8 @@ def _print(report: dict) -> None:
         ip = report["in_process"]
         ratio = report["p99_over_in_process"]
         print(f"in process, batch 1: p50 {ip['p50_ms']:.1f} / p99 {ip['p99_ms']:.1f} ms"
-              + (f"; round trip p99 at 1 client / in-process p50: {ratio:.3f}" if ratio else ""))
+              + (f"; round trip p99 at 1 client / in-process p50: {ratio:.3f}, / in-process p99: "
+                 f"{report['p99_over_in_process_p99']:.3f}" if ratio else ""))
 
 
 if __name__ == "__main__":

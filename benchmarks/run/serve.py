@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import gc
 import hashlib
 import http
 import json
@@ -82,6 +83,12 @@ class Batcher:
         await self.queue.put(req)
         return await req.reply
 
+    def _timed_infer(self, frames: list, indices: list) -> tuple[tuple[np.ndarray, int], float]:
+        """infer on the worker thread, timed there: the hops to and from the thread are not inference."""
+        t0 = time.perf_counter()
+        out = self.infer(frames, indices)
+        return out, 1e3 * (time.perf_counter() - t0)
+
     async def run(self) -> None:
         loop = asyncio.get_running_loop()
         while True:
@@ -92,15 +99,14 @@ class Batcher:
                 batch.append(self.queue.get_nowait())
             start = time.perf_counter()
             try:
-                actions, padded = await loop.run_in_executor(
-                    self.pool, self.infer, [r.frame for r in batch], [r.index for r in batch]
+                (actions, padded), infer_ms = await loop.run_in_executor(
+                    self.pool, self._timed_infer, [r.frame for r in batch], [r.index for r in batch]
                 )
             except Exception as e:  # noqa: BLE001 - reported to each client; the server keeps serving
                 for r in batch:
                     if not r.reply.done():
                         r.reply.set_exception(e)
                 continue
-            infer_ms = 1e3 * (time.perf_counter() - start)
             for r, a in zip(batch, actions, strict=True):
                 if not r.reply.done():  # its client may have gone
                     r.reply.set_result((a, {"queue_ms": 1e3 * (start - r.queued), "infer_ms": infer_ms,
@@ -286,6 +292,10 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     server.warmup()
     print(f"compiled batch sizes {list(server.batch_sizes)} in {time.perf_counter() - t0:.1f} s", flush=True)
+    # Everything loaded and compiled so far lives as long as the server: out of the collector's reach, a
+    # request's garbage collection scans only that request's objects, not the whole jax heap (p99, issue 40)
+    gc.collect()
+    gc.freeze()
 
     def ready(port: int) -> None:
         print(f"serving {args.checkpoint} ({server.mode}) on ws://{args.host}:{port}", flush=True)
