@@ -9,8 +9,9 @@ openpi's bytes), sending one observation after another (closed loop) after one w
 request: the round trip the client sees (pack + send + wait + unpack), split into serialisation
 (client pack + client unpack + the server's decode and validation), queueing (the server's wait for
 its batch, batching window included), inference (the batch's actor call, timed on the server's worker
-thread) and the rest (transport, reply packing, event-loop scheduling, the hops to and from that thread). p50 / p99 of each and requests/s per concurrency; JSON under
-benchmarks/results/ with the command, device, versions and date. The observation is synthetic but of
+thread) and the rest (transport, reply packing, event-loop scheduling, the hops to and from that
+thread). p50 / p99 of each and requests/s per concurrency; JSON under benchmarks/results/ with the
+command, device, versions and date. The observation is synthetic but of
 the checkpoint's real layout and size (3 views of RGB + metric depth, K, rigid T, state, prompt).
 
 Once the server has stopped (one process on the device at a time: a GPU process preallocates most of its
