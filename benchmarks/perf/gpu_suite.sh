@@ -137,7 +137,7 @@ if [ "$DRY" = 1 ]; then  # the CPU: tiny presets and batches, every stage but py
 else
   # shares (part 1: a b f i g, part 2: a c d e h, each within BUDGET_S): b about 230 s on a warm cache,
   # over 170 cold; graft_bench 34-60 s; sim_bench about 25 s a batch size compiling; pi05_gpu's train step
-  # 220 s (109 s of compile); serve 51 s
+  # 220 s (109 s of compile); serve 51 s; dit_mini --vs-base over 180 s cold (cut off there once)
   stage a 30 versions
   stage b 330 $M.host_latency --preset pi05_full --dtype bfloat16 --batch 1 16 \
     --out "$RES/host_latency_pi05_full.json" --trace-dir "$WORK/trace"
@@ -148,7 +148,7 @@ else
   stage f 90 $M.serve_latency --checkpoint "$SERVE_CKPT" --clients 1 --batch-sizes 1 --requests 100 \
     --in-process-requests 100 --out "$RES/serve_latency_gpu.json"
   # 128: the experiment's batch (its gpu presets)
-  stage i 110 $M.train_step --host dit_mini --batch 128 --steps 20 --vs-base --out "$RES/train_step_dit_mini_vs_base.json"
+  stage i 240 $M.train_step --host dit_mini --batch 128 --steps 20 --vs-base --out "$RES/train_step_dit_mini_vs_base.json"
   stage g 15 pack_trace
   stage h 600 env -u JAX_PLATFORMS "$PY" -m pytest -q -x tests --ignore=tests/test_notebooks.py
 fi
