@@ -37,9 +37,9 @@ def test_bad_arguments_are_refused_by_name(kw, field):
 
 @pytest.mark.parametrize("preset", ["pi05_tiny", "dit_tiny"])
 def test_a_hosts_attention_kernel_is_a_checked_config_field_that_old_configs_lack(preset):
-    """Both families carry `attention` ("einsum" by default: every preset and every checkpoint written before
-    the field keep today's kernel), --host-overrides.attention sets it (the graft follows), and a value
-    outside the two is refused by name before anything is built."""
+    """Both families carry `attention` ("einsum" by default: every preset but pi05's GPU ones, and every
+    checkpoint written before the field, keep today's kernel), --host-overrides.attention sets it (the
+    graft follows), and a value outside the two is refused by name before anything is built."""
     import dataclasses
 
     import hosts
@@ -53,6 +53,18 @@ def test_a_hosts_attention_kernel_is_a_checked_config_field_that_old_configs_lac
     assert config_from_dict(type(cfg), old).attention == "einsum"
     with pytest.raises(ValueError, match="attention"):
         dataclasses.replace(cfg, attention="flash")
+
+
+def test_only_the_pi05_gpu_presets_default_to_cudnn():
+    """Measured on an H100 (benchmarks/results/gpu_h100_b/): the GPU presets train with cuDNN's kernel;
+    every other preset, both families, keeps the openpi-exact einsums."""
+    import hosts
+    from hosts.dit.config import PRESETS as DIT
+    from hosts.pi05.config import PRESETS as PI05
+
+    kernels = {name: hosts.get_preset(name).attention for name in (*PI05, *DIT)}
+    assert {n for n, k in kernels.items() if k == "cudnn"} == {"pi05_gpu", "pi05_gpu_base"}
+    assert set(kernels.values()) == {"einsum", "cudnn"}
 
 
 def test_the_cudnn_kernel_off_a_gpu_is_the_einsum_kernel_bitwise():

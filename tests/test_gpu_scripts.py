@@ -156,15 +156,19 @@ def test_suite_runs_serve_latency_after_train_step_and_before_pytest(tmp_path):
     attention_impl, and stage i the experiment's grafted step beside its base at its batch."""
     for dry in (True, False):
         stages, calls, names = _suite(tmp_path / str(dry), dry)
-        assert [s.split()[0] for s in stages] == list("abcdejfigh"), stages
-        assert all(" rc=0 " in s for s in stages[:8]), stages  # g, pack_trace: no trace was written
-        assert stages[9] == "h skipped: dry run" if dry else " rc=0 " in stages[9]
+        assert [s.split()[0] for s in stages] == list("abcdejfiklgh"), stages
+        assert all(" rc=0 " in s for s in stages[:10]), stages  # g, pack_trace: no trace was written
+        assert stages[11] == "h skipped: dry run" if dry else " rc=0 " in stages[11]
         mods = [c.split()[1] for c in calls]
         want = ["host_latency", "graft_bench", "attention_impl", "sim_bench", "train_step", "train_step",
-                "serve_latency", "train_step"]
+                "serve_latency", "train_step", "step_profile", "scaling_curves"]
         assert mods == [f"benchmarks.perf.{m}" for m in want] + ([] if dry else ["pytest"]), mods
-        attention, graft_step, kernel_ab, vs_base = (calls[i].split() for i in (2, 4, 5, 7))
+        attention, graft_step, kernel_ab, vs_base, profile = (calls[i].split() for i in (2, 4, 5, 7, 8))
         assert kernel_ab[kernel_ab.index("--attention") + 1] == ("einsum" if dry else "cudnn")
+        if not dry:  # e is the einsum side of the A/B whatever the preset's default
+            assert graft_step[graft_step.index("--attention") + 1] == "einsum"
+        assert profile[profile.index("--host") + 1] == graft_step[graft_step.index("--host") + 1]
+        assert ("--gpu-sizes" in calls[9].split()) != dry  # the issue's full sizes on the GPU
         assert kernel_ab[kernel_ab.index("--host") + 1] == graft_step[graft_step.index("--host") + 1]
         assert attention[attention.index("--preset") + 1] == ("pi05_tiny" if dry else "pi05_gpu")
         assert graft_step[graft_step.index("--host") + 1] == ("pi05_tiny" if dry else "pi05_gpu")
@@ -172,6 +176,7 @@ def test_suite_runs_serve_latency_after_train_step_and_before_pytest(tmp_path):
         assert vs_base[vs_base.index("--host") + 1] == ("dit_tiny" if dry else "dit_mini")
         assert "--vs-base" in vs_base
         assert vs_base[vs_base.index("--batch") + 1] == ("2" if dry else "128")  # the experiment's batch
+        assert vs_base[vs_base.index("--microbatches") + 1] == "1"  # and its GPU presets' one slice
         serve = calls[6].split()
         assert serve[serve.index("--checkpoint") + 1] == "benchmarks/assets/experiment_gpu_taught_graft"
         assert serve[serve.index("--clients") + 1 : serve.index("--clients") + 3] == ["1", "--batch-sizes"]
@@ -183,7 +188,8 @@ def test_suite_runs_serve_latency_after_train_step_and_before_pytest(tmp_path):
 @pytest.mark.parametrize("part,stages,mods", [
     ("1", "abfig", ["host_latency", "serve_latency", "train_step"]),
     ("2", "acdeh", ["graft_bench", "attention_impl", "sim_bench", "train_step", "pytest"]),
-    ("3", "aj", ["train_step"]), ("a e  i", "aei", ["train_step", "train_step"])])
+    ("3", "ajkl", ["train_step", "step_profile", "scaling_curves"]),
+    ("a e  i", "aei", ["train_step", "train_step"])])
 def test_suite_parts_split_the_stages_between_two_calls(tmp_path, part, stages, mods):
     """GPU_SUITE_PART=1, 2 and 3 run complementary stages (the versions in each), so that calls on one warm
     machine cover what one call on a fresh one cannot; a list of stage letters runs those; another value is

@@ -3,7 +3,7 @@
 # (carry the .whl folder); the second finds the first's compilation cache:
 #   mkdir -p $OUT && GPU_SUITE_PART=1 timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # a b f i g
 #   mkdir -p $OUT && GPU_SUITE_PART=2 timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # a c d e h
-#   mkdir -p $OUT && GPU_SUITE_PART=3 timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # a j (cuDNN A/B)
+#   mkdir -p $OUT && GPU_SUITE_PART=3 timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # a j k l
 #   mkdir -p $OUT && GPU_SUITE_PART="a e j" timeout 590 bash benchmarks/perf/gpu_suite.sh $OUT   # any stages
 # GPU_SUITE_PART=all (the default) runs every stage in one call: that fits 590 s only on a warm cache. On a
 # fresh H100 (2026-12-25) one call of all cut b, c, d and e at their shares, compiling
@@ -20,15 +20,19 @@
 #      pi05_gpu's joint attention at batch 128, the hosts' own against jax.nn.dot_product_attention's XLA
 #      and cuDNN implementations (times, agreement, the backward's temporary bytes)
 #   d  sim_bench at batch 1, 64, 256, 1024, 4096
-#   e  train_step pi05_gpu (its benchmarks.run.train preset: bf16, batch 128): samples/s, step time, MFU
-#      against 800 TFLOP/s, peak memory
-#   j  train_step pi05_gpu again with the hosts' cuDNN attention (--attention cudnn): e's step, MFU and
-#      peak memory beside e's einsum kernel (part 3, its own call: e in part 2 is the other side)
+#   e  train_step pi05_gpu (its benchmarks.run.train preset: bf16, batch 128) with the einsum attention:
+#      samples/s, step time, MFU against 800 TFLOP/s, peak memory
+#   j  train_step pi05_gpu again with cuDNN's attention (--attention cudnn, the preset's default since an
+#      H100 measured it): e's step, MFU and peak memory beside e's einsum kernel
 #   i  train_step of the experiment's grafted dit_mini beside its base at the experiment's batch 128
 #      (--vs-base: graft_over_base, issue 40 item 3)
 #   f  serve_latency of the GPU-trained grafted dit_mini (benchmarks/assets/experiment_gpu_taught_graft,
 #      the experiment's policy; a host whose load and compile fit the stage's share): p99 round trip at 1
 #      client over the same chunk's in-process latency (issue 40: <= 1.2x), one compiled batch size
+#   k  step_profile pi05_gpu (its preset: cuDNN attention): a jax.profiler trace of 3 steps, the GPU
+#      kernels' time summed by name and by kind (matmul, attention, copy, the rest): what the MFU misses
+#   l  scaling_curves --gpu-sizes (issue 40 item 4 on the GPU): chunk vs batch 1-64 and views 1-3, train
+#      step vs batch, sim vs batch 1-4096, bank build vs grid; JSON and its PNG
 #   g  the trace packed: its .xplane.pb files only, OUT/trace.tar.gz, dropped if over 16 MB
 #   h  pytest -q -x of tests/ with JAX_PLATFORMS unset, for what is left (stops at the first failure; not the
 #      notebooks, whose jupytext the GPU image lacks)
@@ -43,11 +47,11 @@ PART=${GPU_SUITE_PART:-all}
 case "$PART" in
   1) STAGES="a b f i g" ;;
   2) STAGES="a c d e h" ;;
-  3) STAGES="a j" ;;
-  all) STAGES="a b c d e j f i g h" ;;
+  3) STAGES="a j k l" ;;
+  all) STAGES="a b c d e j f i k l g h" ;;
   *)  # or the stages themselves, e.g. "a e j" (run in the suite's order, not the list's)
     for s in $PART; do
-      case " a b c d e j f i g h " in *" $s "*) ;; *) echo "GPU_SUITE_PART: expected 1, 2, 3, all or stage letters of a b c d e j f i g h, got '$PART'" >&2; exit 2 ;; esac
+      case " a b c d e j f i k l g h " in *" $s "*) ;; *) echo "GPU_SUITE_PART: expected 1, 2, 3, all or stage letters of a b c d e j f i k l g h, got '$PART'" >&2; exit 2 ;; esac
     done
     [ -n "${PART// }" ] || { echo "GPU_SUITE_PART: empty" >&2; exit 2; }
     STAGES=$PART ;;
@@ -132,6 +136,9 @@ if [ "$DRY" = 1 ]; then  # the CPU: tiny presets and batches, every stage but py
   stage f 300 $M.serve_latency --checkpoint "$SERVE_CKPT" --clients 1 --batch-sizes 1 --num-steps 2 \
     --requests 3 --in-process-requests 3 --out "$RES/serve_latency.json"
   stage i 400 $M.train_step --host dit_tiny --batch 2 --microbatches 1 --steps 2 --vs-base --out "$RES/train_step_dit_tiny_vs_base.json"
+  stage k 300 $M.step_profile --host pi05_tiny --batch 2 --microbatches 1 --out "$RES/step_profile_pi05_tiny.json"
+  stage l 300 $M.scaling_curves --quick --chunk-preset pi05_tiny --train-host pi05_tiny --bank-host pi05_tiny \
+    --out "$RES/scaling_curves_tiny.json"
   stage g 30 pack_trace
   case " $STAGES " in *" h "*) echo "h skipped: dry run" | tee -a "$RES/stages.txt" ;; esac
 else
@@ -143,12 +150,14 @@ else
     --out "$RES/host_latency_pi05_full.json" --trace-dir "$WORK/trace"
   ARGS_GB="" ARGS_AT="--preset pi05_gpu --batch 128" stage c 110 kernels
   stage d 130 $M.sim_bench --batches 1 64 1024 4096 --out-dir "$RES"
-  stage e 290 $M.train_step --host pi05_gpu --steps 20 --out "$RES/train_step_pi05_gpu.json"
+  stage e 290 $M.train_step --host pi05_gpu --steps 20 --attention einsum --out "$RES/train_step_pi05_gpu.json"
   stage j 290 $M.train_step --host pi05_gpu --steps 20 --attention cudnn --out "$RES/train_step_pi05_gpu_cudnn.json"
   stage f 90 $M.serve_latency --checkpoint "$SERVE_CKPT" --clients 1 --batch-sizes 1 --requests 100 \
     --in-process-requests 100 --out "$RES/serve_latency_gpu.json"
   # 128: the experiment's batch (its gpu presets)
-  stage i 240 $M.train_step --host dit_mini --batch 128 --steps 20 --vs-base --out "$RES/train_step_dit_mini_vs_base.json"
+  stage i 240 $M.train_step --host dit_mini --batch 128 --microbatches 1 --steps 20 --vs-base --out "$RES/train_step_dit_mini_vs_base.json"
+  stage k 150 $M.step_profile --host pi05_gpu --top 40 --out "$RES/step_profile_pi05_gpu.json"
+  stage l 300 $M.scaling_curves --gpu-sizes --out "$RES/scaling_curves_gpu.json"
   stage g 15 pack_trace
   stage h 600 env -u JAX_PLATFORMS "$PY" -m pytest -q -x tests --ignore=tests/test_notebooks.py
 fi

@@ -124,6 +124,10 @@ _GPU = HostConfig(  # one GPU, bf16; grafted on blocks 8-11 (the last third)
     expert=_GPU_GEMMA,
     image=ImageEncoderConfig(patch=6, width=256, depth=4, mlp_dim=1024, num_heads=8),
     horizon=16,
+    # cuDNN's fused attention: on one H100 the batch-128 train step ran 0.151 s against 0.209 s with the
+    # einsums (MFU 0.260 against 0.188) and peaked at 42.2 against 67.8 GiB, side by side in one call
+    # (benchmarks/results/gpu_h100_b/). Off a GPU it is the einsum kernel, bitwise.
+    attention="cudnn",
 )
 _TINY_GEMMA = GemmaConfig(width=32, depth=3, mlp_dim=64, num_heads=2, num_kv_heads=1, head_dim=16)
 _TINY = HostConfig(  # tests only: compiles in seconds; grafted on its last block
