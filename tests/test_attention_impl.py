@@ -67,6 +67,17 @@ def test_only_the_pi05_gpu_presets_default_to_cudnn():
     assert set(kernels.values()) == {"einsum", "cudnn"}
 
 
+def test_cudnn_is_taken_only_when_asked_on_a_gpu_in_a_half_dtype():
+    import jax.numpy as jnp
+
+    from hosts.core.layers import uses_cudnn
+
+    cases = {("cudnn", "gpu", jnp.bfloat16): True, ("cudnn", "gpu", jnp.float16): True,
+             ("cudnn", "gpu", jnp.float32): False, ("cudnn", "cpu", jnp.bfloat16): False,
+             ("einsum", "gpu", jnp.bfloat16): False}
+    assert {c: uses_cudnn(*c) for c in cases} == cases
+
+
 def test_the_cudnn_kernel_off_a_gpu_is_the_einsum_kernel_bitwise():
     """A checkpoint trained with attention="cudnn" evaluates on a CPU: there attend runs the einsums."""
     import numpy as np

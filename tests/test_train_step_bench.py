@@ -6,6 +6,7 @@ benchmarks.perf.graft_cost: its FLOP breakdown against closed forms (XLA's count
 """
 
 import json
+import math
 import statistics
 
 import pytest
@@ -27,6 +28,7 @@ def test_vs_base_times_the_base_beside_the_graft_and_records_their_ratio(tmp_pat
     assert saved["flops_xla_graft_over_base"] == pytest.approx(saved["flops_xla"] / saved["base_flops_xla"])
     assert saved["flops_xla_graft_over_base"] > 1  # the graft adds its bank and injection to the same host
     assert len(saved["trainer_iteration_s"]) == 3 and rec["device"]["platform"] == "cpu"
+    assert len(saved["trainer_losses"]) == 3 and all(math.isfinite(x) for x in saved["trainer_losses"])
     with pytest.raises(ValueError, match="vs_base: expected a grafted host"):
         train_step.run("pi05_tiny_base", 2, 1, vs_base=True)
 

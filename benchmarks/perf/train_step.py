@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import math
 import os
 import platform
 import re
@@ -184,12 +185,14 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
     # benchmarks.run.train), the loss read back every step (the trainer only when it logs: this is the slower
     # bound).
     batches = prefetch(lambda i: jax.device_put(host_batch(i)), range(1, steps + 1), T.PREFETCH_DEPTH)
-    t0 = time.perf_counter()
+    t0, losses = time.perf_counter(), []
     for b in batches:
         state, m = compiled["trainer"](state, b)
-        float(m["loss"])
+        losses.append(float(m["loss"]))
         loop_s.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
+    if not all(math.isfinite(x) for x in losses):  # a fast kernel that trains to NaN is no result
+        raise RuntimeError(f"{host}: the trainer's losses are not finite ({cfg.attention}): {losses}")
     rate = matmul_rate(jnp.float32, reps=20)
     peak = rate if on_cpu else H100_FLOPS[jnp.dtype(dtype).name]
     peak_source = "measured_cpu" if on_cpu else "h100_nominal"
@@ -225,6 +228,7 @@ def run(host: str, batch: int | None, steps: int, n_frames: int = 256,
         "xla_default_step_s_median": xla_default,
         "xla_default_over_trainer": None if xla_default is None else xla_default / med_step,
         "compile_s_by_variant": compile_s, "step_s": step_s, "trainer_iteration_s": loop_s,
+        "trainer_losses": losses,
         **({} if base is None else {
             "base_host": f"{host}_base", "base_step_s_median": statistics.median(base.step_s),
             "graft_over_base": med_step / statistics.median(base.step_s), "base_step_s": base.step_s,

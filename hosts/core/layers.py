@@ -35,8 +35,8 @@ def attend(
     impl: AttentionImpl = "einsum",
 ) -> Float[Array, "b t n h"]:
     """MQA with logits in f32; query head n uses KV head n // (N / K) (README "Joint attention").
-    q comes scaled. impl "cudnn": the same attention through fused_attend (below) on a GPU; on a backend
-    without cuDNN the einsums, so that a checkpoint trained with it evaluates and serves on a CPU.
+    q comes scaled. impl "cudnn": the same attention through fused_attend (below) on a GPU in bf16 / f16
+    (uses_cudnn); otherwise the einsums, so that a checkpoint trained with it evaluates and serves on a CPU.
 
     The G = N / K query heads of a KV head are folded into the query axis, so each (batch, KV head)
     is one [T*G, H] x [H, S] matmul: on the CPU this is a third faster than a G-batched product.
@@ -45,9 +45,15 @@ def attend(
     (benchmarks/perf/train_step.py: 2.4x faster forward, 1.5x forward + backward at the mini
     host's shapes; outputs agree with the batched form to float32 rounding, 5e-7).
     """
-    if impl == "cudnn" and jax.default_backend() == "gpu":
+    if uses_cudnn(impl, jax.default_backend(), q.dtype):
         return fused_attend(q, k, v, mask, "cudnn")
     return per_sample_on_cpu(_attend, q, k, v, mask)
+
+
+def uses_cudnn(impl: AttentionImpl, backend: str, dtype) -> bool:
+    """Whether attend takes cuDNN's kernel: asked for, on a GPU, in a half dtype (its flash attention has no
+    float32; a float32 run of a cuDNN preset, e.g. host_latency's f32 rows, keeps the einsums)."""
+    return impl == "cudnn" and backend == "gpu" and jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16)
 
 
 def fused_attend(q, k, v, mask, implementation: Literal["xla", "cudnn"]):
