@@ -61,7 +61,10 @@ _RMS_EPS = 1e-6
 
 @struct.dataclass
 class BankKV:
-    """Projected bank keys/values of every grafted block: k[i], v[i] are [b, views, p, heads, head_dim].
+    """Projected bank keys/values of every grafted block: k[i], v[i] are [b, views, heads, head_dim, p],
+    the layout the per-step dots read (batch axes, then each head's [head_dim, p] matrix): laid out so once
+    per observation, not transposed again at every Euler step (XLA does not hoist such copies out of the
+    sampler's loop; issue 40).
 
     Keys are after N, W_K (+ bias in paper mode) and the key head norm; values after N and W_V.
     primary_probs [b, p] (None: the softmax): weights over the primary view's P tokens that replace every
@@ -147,7 +150,7 @@ class Graft(nnx.Module):
         check_states(H, self.cfg, batch=kv.k[i].shape[0])
         if kv.primary_probs is None:
             return self.blocks[i].primary_attention(H, kv.k[i], kv.geometry)
-        shape = (H.shape[0], self.cfg.num_heads, H.shape[1], kv.k[i].shape[2])  # [b h t p]
+        shape = (H.shape[0], self.cfg.num_heads, H.shape[1], kv.k[i].shape[-1])  # [b h t p]
         return jnp.broadcast_to(kv.primary_probs.astype(jnp.float32)[:, None, None, :], shape)
 
     def view_attention(self, i: int, H: Float[Array, "b t host"], kv: BankKV) -> Float[Array, "b v h t p"]:
@@ -262,7 +265,7 @@ class InjectionBlock(nnx.Module):
             self.bridge_down = self.bridge_up = None
 
     def bank_kv(self, banks: Float[Array, "b v p d"]) -> tuple[Array, Array]:
-        """This block's K/V [b v p h k]: Graft.bank_kv's fused code on one block (one implementation)."""
+        """This block's K/V [b v h k p]: Graft.bank_kv's fused code on one block (one implementation)."""
         cas = [[self.primary] + ([self.aux] if self.aux is not None else [])]
         k, v = _fused_bank_kv(cas, banks.astype(self.dtype), self.cfg, one_matmul=_launch_bound())
         return k[:, 0], v[:, 0]
@@ -356,9 +359,9 @@ class CrossAttention(nnx.Module):
         dt = q.dtype
         if probs is None:
             probs = self.attention(q, k, geo)
-        shape = (*q.shape[:2], self.heads, q.shape[2], k.shape[2])
+        shape = (*q.shape[:2], self.heads, q.shape[2], v.shape[-1])  # [b n h t p]
         probs = jnp.broadcast_to(probs, shape).astype(dt)
-        out = jnp.einsum("bnhtp,bnphk->bnthk", probs, v)  # convex combination of values
+        out = jnp.einsum("bnhtp,bnhkp->bnthk", probs, v)  # convex combination of values
         out = out.reshape(*out.shape[:3], -1)
         return _linear(out, self.w_o[...], _opt(self.b_o), dt)
 
@@ -377,7 +380,7 @@ class CrossAttention(nnx.Module):
             scale = hd**-0.5
         gain = self.logit_gain[...].astype(jnp.float32)
         gain = jnp.minimum(jnp.exp(gain) if self.log_gain else gain, self.gain_max)  # [n h], clamped
-        logits = jnp.einsum("bnthk,bnphk->bnhtp", qh, k, preferred_element_type=jnp.float32)
+        logits = jnp.einsum("bnthk,bnhkp->bnhtp", qh, k, preferred_element_type=jnp.float32)
         logits = logits * (scale * gain)[None, :, :, None, None]
         if self.geo_query is not None:
             if geo is None:
@@ -416,7 +419,7 @@ def _launch_bound() -> bool:
 
 def _fused_bank_kv(
     cas: list[list[CrossAttention]], x: Float[Array, "b v p d"], cfg: GraftConfig, one_matmul: bool
-) -> tuple[Float[Array, "b m v p h k"], Float[Array, "b m v p h k"]]:
+) -> tuple[Float[Array, "b m v h k p"], Float[Array, "b m v h k p"]]:
     """(K, V) of M blocks at once; cas[i] = block i's cross-attentions whose views, concatenated, are the
     bank's v views (primary, then the auxiliary stack). Per block and view: N(B) (LayerNorm, float32
     statistics; of the token-centred bank for the keys with center_keys), W_K, W_V (+ biases in paper
@@ -464,7 +467,7 @@ def _fused_bank_kv(
     k, v = _split_heads(k, heads), _split_heads(v, heads)
     if cfg.qk_norm:  # _rms_heads with a per-(block, view) scale [m v k]
         k = _rms(k).astype(dt) * stacked("k_head_scale").astype(dt)[None, :, :, None, None, :]
-    return k, v
+    return k.transpose(0, 1, 2, 4, 5, 3), v.transpose(0, 1, 2, 4, 5, 3)  # [b m v h k p] (BankKV)
 
 
 def _layer_norm_blocks(x: Array, scale: Array, bias: Array | None, dt) -> Array:

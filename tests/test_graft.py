@@ -472,7 +472,7 @@ def test_cached_kv_equals_uncached():
     g = graft_for(cfg)
     H, banks = _inputs(cfg, 2)
     kv = jax.jit(lambda s, b: nnx.merge(nnx.graphdef(g), s).bank_kv(b))(nnx.state(g), banks)
-    assert kv.k[1].shape == (2, 3, 6, 2, 8) and kv.v[1].shape == (2, 3, 6, 2, 8)
+    assert kv.k[1].shape == (2, 3, 2, 8, 6) and kv.v[1].shape == (2, 3, 2, 8, 6)  # [b v h k p]
     cached, uncached = deltas(g, H, banks), deltas(g, H, banks, cached=False)
     assert np.abs(cached).max() > 1e-3
     # Not bitwise: Graft.bank_kv runs every block's K/V as one matmul batched over the M blocks, the
@@ -513,8 +513,11 @@ def test_fused_bank_kv_matches_float64_reference_per_block_in_one_matmul(mode, c
             if qk_norm:
                 k = k / np.sqrt((k**2).mean(-1, keepdims=True) + 1e-6) * par("k_head_scale")
             v = (_ref_ln(bank, ln_scale, ln_bias) @ par("w_v") + par("b_v")).reshape(2, -1, 2, hd)
-            np.testing.assert_allclose(np.asarray(kv.k[i][:, view]), k, rtol=1e-5, atol=1e-5)
-            np.testing.assert_allclose(np.asarray(kv.v[i][:, view]), v, rtol=1e-5, atol=1e-5)
+            # BankKV's [b h k p]: each head's [head_dim, p] matrix
+            np.testing.assert_allclose(np.asarray(kv.k[i][:, view]), k.transpose(0, 2, 3, 1), rtol=1e-5,
+                                       atol=1e-5)
+            np.testing.assert_allclose(np.asarray(kv.v[i][:, view]), v.transpose(0, 2, 3, 1), rtol=1e-5,
+                                       atol=1e-5)
     hlo = fn.lower(nnx.state(g), banks).compile().as_text()
     assert count_ops(hlo)["dots"] == (1 if one_matmul else 4 * cfg.num_blocks)
     if mode == "strict":
