@@ -9,9 +9,11 @@ backend), the entry computation's instructions that run as kernels (fusions, dot
 copies, ...: everything but parameters, tuples, constants and bitcasts) and the dot ops anywhere in the
 module. Calls: `bank_build` = BankBuilder then Graft.bank_kv (taps + geometry -> every block's bank K/V),
 `bank_kv` alone, `step` = the M grafted blocks' Delta from cached K/V (the graft's part of one denoising
-step). graft_jax.config.preset("pi05") shapes (d 1024, 3 views x 432 cells, 4 taps x 1536, M 6, 50
-action tokens), random weights, bfloat16 and float32, batch 1; the weights are abstract (nothing is
-allocated) unless --time, which also runs each call (median ms of --repeats, this CPU). The counts are
+step), `steps` = 10 such steps in one fori_loop, as the sampler runs them (also counted: the loop body's
+kernels and, of those, the data moves XLA left inside it, `loop_body_copies`).
+graft_jax.config.preset("pi05") shapes (d 1024, 3 views x 432 cells, 4 taps x 1536, M 6, 50 action
+tokens), random weights, bfloat16 and float32, batch 1; the weights are abstract (nothing is allocated)
+unless --time, which also runs each call (median ms of --repeats, this CPU). The counts are
 this backend's compiler's (on the CPU a proxy of a GPU's: XLA fuses differently there); --one-matmul on
 compiles the GPU's Graft.bank_kv path here.
 """
@@ -42,6 +44,7 @@ from graft_jax.graft import Graft
 from graft_jax.invariant import random_graft
 
 TOKENS = 50
+STEPS = 10  # the `steps` call's Euler steps (the sampler's default)
 # HLO instructions that launch nothing (layout-only or bookkeeping)
 _FREE = {"parameter", "tuple", "get-tuple-element", "constant", "bitcast", "after-all", "partition-id"}
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?[\w.\-]+\s*=\s*[^=]*?\s([a-z][\w\-]*)\(", re.M)
@@ -80,6 +83,19 @@ def count_ops(hlo: str) -> dict[str, int]:
     }
 
 
+def count_loop_body(hlo: str) -> dict[str, int]:
+    """{'kernels', 'copies'} of the body of the module's while loop (the first): the instructions that run
+    at every iteration, and those of them that only move data (copy / transpose / slice fusions and copies):
+    loop-invariant moves XLA left inside the loop."""
+    body_name = re.search(r"\swhile\([^\n]*?body=%?([\w.\-]+)", hlo).group(1)
+    start = re.search(rf"^%?{re.escape(body_name)}\s", hlo, re.M).start()
+    body = hlo[start: hlo.index("\n}", start)]
+    names_ops = re.findall(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*[^=]*?\s([a-z][\w\-]*)\(", body, re.M)
+    run = [(n, op) for n, op in names_ops if op not in _FREE]
+    moves = re.compile(r"copy|transpose|slice")
+    return {"kernels": len(run), "copies": sum(bool(moves.search(n)) or op == "copy" for n, op in run)}
+
+
 def inputs(cfg, b: int, dt) -> dict:
     """Random taps, depth, K, T, frame and host states H of the pi05 shapes (graft_bench's)."""
     rng = np.random.default_rng(0)
@@ -115,7 +131,17 @@ def calls(graphdef, cfg, one_matmul: str = "auto") -> dict:
         g = nnx.merge(graphdef, state)
         return [g.delta(i, H, kv) for i in range(cfg.num_blocks)]
 
-    return {"bank_build": bank_build, "bank_kv": bank_kv, "step": step}
+    def steps(state, H, kv):  # the sampler's shape: STEPS Euler steps of every block's Delta in one loop
+        g = nnx.merge(graphdef, state)
+
+        def body(_, h):
+            for i in range(cfg.num_blocks):
+                h = h + g.delta(i, h, kv)
+            return h
+
+        return jax.lax.fori_loop(0, STEPS, body, H)
+
+    return {"bank_build": bank_build, "bank_kv": bank_kv, "step": step, "steps": steps}
 
 
 def measure(cfg, dt, b: int, with_time: bool, repeats: int, one_matmul: str = "auto") -> dict:
@@ -125,17 +151,20 @@ def measure(cfg, dt, b: int, with_time: bool, repeats: int, one_matmul: str = "a
     fns = calls(graphdef, cfg, one_matmul)
     banks = jax.ShapeDtypeStruct((b, cfg.num_views, cfg.bank.num_tokens, cfg.width), dt)
     kv = jax.eval_shape(fns["bank_kv"], abstract, banks)
-    args = {"bank_build": (x,), "bank_kv": (banks,), "step": (x["H"], kv)}
+    args = {"bank_build": (x,), "bank_kv": (banks,), "step": (x["H"], kv), "steps": (x["H"], kv)}
     rows = {}
     for name, fn in fns.items():
-        compiled = jax.jit(fn).lower(abstract, *args[name]).compile()
-        rows[name] = count_ops(compiled.as_text())
+        hlo = jax.jit(fn).lower(abstract, *args[name]).compile().as_text()
+        rows[name] = count_ops(hlo)
+        if name == "steps":
+            rows[name].update({f"loop_body_{k}": v for k, v in count_loop_body(hlo).items()})
     if with_time:
         state = nnx.state(random_graft(cfg, 0, std=0.02, dtype=dt))
         real_banks = jax.jit(lambda s, x: nnx.merge(graphdef, s).bank(
             x["taps"], x["depth"], x["K"], x["T"], x["frame"]))(state, x)
         real_kv = jax.jit(fns["bank_kv"])(state, real_banks)
-        real = {"bank_build": (x,), "bank_kv": (real_banks,), "step": (x["H"], real_kv)}
+        real = {"bank_build": (x,), "bank_kv": (real_banks,), "step": (x["H"], real_kv),
+                "steps": (x["H"], real_kv)}
         for name, fn in fns.items():
             f = jax.jit(fn)
             rows[name]["cpu_median_ms"] = P.median_ms(lambda f=f, a=real[name]: f(state, *a), repeats)
