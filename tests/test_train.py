@@ -115,16 +115,17 @@ def test_existing_run_needs_resume_or_overwrite(runs):
 
 def test_resume_refusal_of_a_truncated_checkpoint_is_the_last_line(runs, tmp_path):
     """train(resume=True), as `python -m benchmarks.run.train ... --resume` runs it, in a fresh process on a
-    copy of the 4-step run with every array file but the largest halved: the restore's refusal (the
-    checkpoint, step 4, the entry) is the last line of stderr, the run's checkpoint manager closed before it
-    is raised."""
+    copy of the 4-step run with every array file emptied: the restore's refusal (the checkpoint, step 4, the
+    entry) is the last line of stderr, the run's checkpoint manager closed before it is raised. Every file:
+    with the largest spared, a full run of the suite once found all of step 4's arrays in it (OCDBT packs
+    arrays into files as its writers finish) and resumed (2026-12-25)."""
     import shutil
 
     from tests.test_invariant import refused_last, truncate_array_files
 
     tmp, *_ = runs
     shutil.copytree(tmp / "full", tmp_path / "full")
-    truncate_array_files(tmp_path / "full")
+    truncate_array_files(tmp_path / "full", spare_largest=False)
     code = ("from benchmarks.run import train as T; from tests.test_train import synth_frames, tiny; "
             f"T.train(tiny({str(tmp_path)!r}, 'full', steps=6, resume=True), synth_frames())")
     refused_last(["-c", code], str(tmp_path / "full"), 4)
