@@ -47,7 +47,7 @@ TOKENS = 50
 STEPS = 10  # the `steps` call's Euler steps (the sampler's default)
 # HLO instructions that launch nothing (layout-only or bookkeeping)
 _FREE = {"parameter", "tuple", "get-tuple-element", "constant", "bitcast", "after-all", "partition-id"}
-_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?[\w.\-]+\s*=\s*[^=]*?\s([a-z][\w\-]*)\(", re.M)
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*[^=]*?\s([a-z][\w\-]*)\(", re.M)  # (name, op)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,7 +71,7 @@ def count_ops(hlo: str) -> dict[str, int]:
     a GPU has), so kernels - weight_converts is the nearer proxy of a GPU's count in bfloat16."""
     entry = hlo[hlo.index("ENTRY"):]
     entry = entry[: entry.index("\n}")]
-    ops = _INSTR.findall(entry)
+    ops = [op for _, op in _INSTR.findall(entry)]
     params = set(re.findall(r"%([\w.\-]+)\s*=\s*[^=]*?\sparameter\(", entry))
     casts = re.findall(r"%wrapped_convert[\w.]*\s*=\s*\S+\s+fusion\(([^)]*)\)", entry)
     return {
@@ -90,8 +90,7 @@ def count_loop_body(hlo: str) -> dict[str, int]:
     body_name = re.search(r"\swhile\([^\n]*?body=%?([\w.\-]+)", hlo).group(1)
     start = re.search(rf"^%?{re.escape(body_name)}\s", hlo, re.M).start()
     body = hlo[start: hlo.index("\n}", start)]
-    names_ops = re.findall(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*[^=]*?\s([a-z][\w\-]*)\(", body, re.M)
-    run = [(n, op) for n, op in names_ops if op not in _FREE]
+    run = [(n, op) for n, op in _INSTR.findall(body) if op not in _FREE]
     moves = re.compile(r"copy|transpose|slice")
     return {"kernels": len(run), "copies": sum(bool(moves.search(n)) or op == "copy" for n, op in run)}
 

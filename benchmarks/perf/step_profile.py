@@ -70,14 +70,12 @@ def summarise_trace(trace: dict[str, Any], steps: int, top: int) -> dict[str, An
     for e in trace.get("traceEvents", []):
         if e.get("ph") != "X" or "dur" not in e:
             continue
-        lines[f"{proc.get(e['pid'], e['pid'])} | {thread.get((e['pid'], e.get('tid')), e.get('tid'))}"] += (
-            float(e["dur"]) / 1e3)
-        if not proc.get(e["pid"], "").startswith("/device:"):
-            continue
-        if not thread.get((e["pid"], e.get("tid")), "").startswith("Stream"):
-            continue
-        by_name[e["name"]] += float(e["dur"]) / 1e3  # us -> ms
-        count[e["name"]] += 1
+        pname, tname = proc.get(e["pid"], str(e["pid"])), thread.get((e["pid"], e.get("tid")), "")
+        ms = float(e["dur"]) / 1e3
+        lines[f"{pname} | {tname or e.get('tid')}"] += ms  # us -> ms
+        if pname.startswith("/device:") and tname.startswith("Stream"):
+            by_name[e["name"]] += ms
+            count[e["name"]] += 1
     by_kind: collections.Counter = collections.Counter()
     for name, ms in by_name.items():
         by_kind[kind_of(name)] += ms
